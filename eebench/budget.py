@@ -1,0 +1,72 @@
+"""Compute budgets (V, A, D): backbone exit depth, expert exit depth, Euler denoising steps.
+
+    >>> b = Budget.parse("16,24,3")
+    >>> b.validate(backbone_depth=32, expert_depth=32, vlm_exits=[8, 16, 24], expert_exits=[8, 16, 24])
+    Budget(V=16, A=24, D=3)
+    >>> Budget.full(32, 32, 10)
+    Budget(V=32, A=32, D=10)
+    >>> str(b)
+    '(16,24,3)'
+
+Depths count layers from 1: V=16 runs backbone layers 1..16, then the exit attached at 16.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from eebench.errors import EEBenchError
+
+
+@dataclass(frozen=True, order=True)
+class Budget:
+    V: int
+    A: int
+    D: int
+
+    @classmethod
+    def parse(cls, text: str) -> Budget:
+        """Parse ``"V,A,D"`` (also accepts ``(V,A,D)`` and spaces)."""
+        parts = [p.strip() for p in str(text).strip().strip("()[]").split(",")]
+        if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts):
+            raise EEBenchError(f"budget {text!r} is not V,A,D: give three integers, e.g. --vad 16,24,3")
+        return cls(*(int(p) for p in parts))
+
+    @classmethod
+    def full(cls, backbone_depth: int, expert_depth: int, steps: int) -> Budget:
+        return cls(backbone_depth, expert_depth, steps)
+
+    def is_full_depth(self, backbone_depth: int, expert_depth: int) -> bool:
+        return self.V == backbone_depth and self.A == expert_depth
+
+    def validate(
+        self,
+        backbone_depth: int,
+        expert_depth: int,
+        vlm_exits: Iterable[int] = (),
+        expert_exits: Iterable[int] = (),
+    ) -> Budget:
+        """Check the budget against a policy's depths and attached exits; return self or raise."""
+        valid_v = sorted(set(vlm_exits) | {backbone_depth})
+        valid_a = sorted(set(expert_exits) | {expert_depth})
+        problems = []
+        if self.V not in valid_v:
+            problems.append(f"V={self.V} is not one of {valid_v}")
+        if self.A not in valid_a:
+            problems.append(f"A={self.A} is not one of {valid_a}")
+        if self.D < 1:
+            problems.append(f"D={self.D} must be >= 1")
+        if problems:
+            raise EEBenchError(
+                f"impossible budget {self}: {'; '.join(problems)} "
+                f"(V: backbone depth {backbone_depth} or an attached VLM exit; "
+                f"A: expert depth {expert_depth} or an attached expert exit)"
+            )
+        return self
+
+    def as_list(self) -> list[int]:
+        return [self.V, self.A, self.D]
+
+    def __str__(self) -> str:
+        return f"({self.V},{self.A},{self.D})"
