@@ -12,9 +12,7 @@ import sys
 from eebench.cli.app import app
 
 # One module per subcommand; each registers itself on `app` when imported.
-SUBCOMMAND_MODULES = [
-    "eebench.cli.verify",
-    "eebench.cli.info",
+SUBCOMMAND_MODULES: list[str] = [
 ]
 
 for _name in SUBCOMMAND_MODULES:
