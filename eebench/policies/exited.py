@@ -1,0 +1,275 @@
+"""The exit-enabled policy: a frozen lerobot policy that runs any compute budget (V, A, D).
+
+    >>> import torch
+    >>> from eebench import Budget
+    >>> from eebench.policies.exited import ExitedPolicy
+    >>> ep = ExitedPolicy.load("smolvla-tiny")            # preset, hub id or checkpoint dir
+    >>> ep.backbone_depth, ep.vlm_exits, ep.expert_exits
+    (8, [2, 4, 6], [2, 4, 6])
+    >>> batch = ep.sample_batch()                          # or: ep.loaded.preprocessor(observation)
+    >>> noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0))
+    >>> ep.predict_action_chunk(batch, Budget(4, 6, 3), noise=noise).shape
+    torch.Size([1, 10, 4])
+
+The lerobot policy is never changed: ``use_budget`` installs a budgeted ``sample_actions`` on
+the model for the duration of a ``with`` block, so lerobot's own ``select_action`` /
+``predict_action_chunk`` (and lerobot-eval style loops) run at that budget. Exits are the only
+trainable parameters and live in their own small checkpoint (``save_exits`` / ``load_exits``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from eebench import __version__
+from eebench.budget import Budget
+from eebench.errors import EEBenchError
+from eebench.policies.adapter import RunOptions, adapter_for
+from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
+
+EXITS_WEIGHTS = "exits.safetensors"
+EXITS_META = "exits.json"
+EXITS_FORMAT = 1
+
+
+class ExitSet(nn.Module):
+    """Exit Transformers keyed by depth: ``vlm[str(V)]`` and ``expert[str(A)]``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.vlm = nn.ModuleDict()
+        self.expert = nn.ModuleDict()
+
+    @property
+    def vlm_depths(self) -> list[int]:
+        return sorted(int(k) for k in self.vlm)
+
+    @property
+    def expert_depths(self) -> list[int]:
+        return sorted(int(k) for k in self.expert)
+
+    def vlm_exit(self, depth: int) -> nn.Module:
+        return self.vlm[str(depth)]
+
+    def expert_exit(self, depth: int) -> nn.Module:
+        return self.expert[str(depth)]
+
+    def content_hash(self) -> str:
+        return state_dict_hash(self.state_dict())
+
+
+class ExitedPolicy:
+    """A frozen lerobot policy plus Exit Transformers, run at a Budget(V, A, D)."""
+
+    def __init__(self, loaded: LoadedPolicy, vlm_exits=None, expert_exits=None) -> None:
+        self.loaded = loaded
+        self.policy = loaded.policy
+        self.adapter = adapter_for(loaded.family, loaded.policy)
+        preset = loaded.preset
+        vlm_exits = list(vlm_exits if vlm_exits is not None else (preset.vlm_exits if preset else ()))
+        expert_exits = list(expert_exits if expert_exits is not None else (preset.expert_exits if preset else ()))
+        self._check_depths("VLM", vlm_exits, self.backbone_depth)
+        self._check_depths("expert", expert_exits, self.expert_depth)
+        self.exits = ExitSet()
+        for depth in vlm_exits:
+            self.exits.vlm[str(depth)] = self.adapter.new_vlm_exit(depth)
+        for depth in expert_exits:
+            self.exits.expert[str(depth)] = self.adapter.new_expert_exit(depth)
+        self.exits.to(next(self.policy.parameters()).device)
+        self.exits_source: str | None = None  # where trained exits came from; None = fresh copies
+
+    # --- construction ---
+    @classmethod
+    def load(cls, source: str, exits: str | Path | None = None, device: str = "cpu", meta: bool = False,
+             vlm_exits=None, expert_exits=None) -> ExitedPolicy:
+        """Load a policy (preset, hub id, directory) and attach exits (fresh copies, or a checkpoint)."""
+        loaded = load_policy(source, device=device, meta=meta)
+        if exits is not None:
+            meta_json = read_exits_meta(exits)
+            vlm_exits, expert_exits = meta_json["vlm_exits"], meta_json["expert_exits"]
+        if meta:
+            with torch.device("meta"):
+                ep = cls(loaded, vlm_exits, expert_exits)
+        else:
+            ep = cls(loaded, vlm_exits, expert_exits)
+        if exits is not None:
+            ep.load_exits(exits)
+        return ep
+
+    @staticmethod
+    def _check_depths(kind: str, depths, full: int) -> None:
+        bad = [d for d in depths if not 1 <= d < full]
+        if bad:
+            raise EEBenchError(f"{kind} exit depths {bad} are impossible: exits go at depths 1..{full - 1} of {full}")
+
+    # --- geometry ---
+    @property
+    def backbone_depth(self) -> int:
+        return self.adapter.backbone_depth
+
+    @property
+    def expert_depth(self) -> int:
+        return self.adapter.expert_depth
+
+    @property
+    def vlm_exits(self) -> list[int]:
+        return self.exits.vlm_depths
+
+    @property
+    def expert_exits(self) -> list[int]:
+        return self.exits.expert_depths
+
+    @property
+    def full_budget(self) -> Budget:
+        return Budget(self.backbone_depth, self.expert_depth, self.adapter.default_steps)
+
+    def budget(self, spec: str | Budget) -> Budget:
+        """Parse (if needed) and validate a budget against this policy's depths and exits."""
+        budget = Budget.parse(spec) if isinstance(spec, str) else spec
+        return budget.validate(self.backbone_depth, self.expert_depth, self.vlm_exits, self.expert_exits)
+
+    def budgets(self, sweep: str = "grid", steps=(1, 2, 3, 5, 10)) -> list[Budget]:
+        """Single-axis sweeps (``v``, ``a``, ``d``) or every combination (``grid``), full budget first."""
+        full = self.full_budget
+        vs, as_ = self.vlm_exits + [full.V], self.expert_exits + [full.A]
+        ds = sorted(set(steps) | {full.D})
+        if sweep == "v":
+            out = [Budget(v, full.A, full.D) for v in vs]
+        elif sweep == "a":
+            out = [Budget(full.V, a, full.D) for a in as_]
+        elif sweep == "d":
+            out = [Budget(full.V, full.A, d) for d in ds]
+        elif sweep == "grid":
+            out = [Budget(v, a, d) for v in vs for a in as_ for d in ds]
+        else:
+            raise EEBenchError(f"unknown sweep {sweep!r}: choose v, a, d or grid")
+        return [full] + [b for b in out if b != full]
+
+    # --- running ---
+    @contextlib.contextmanager
+    def use_budget(self, budget: str | Budget, kv_synthesis: bool = True, truncate: bool = False):
+        """Within the block, the lerobot policy's own inference runs at ``budget``."""
+        budget = self.budget(budget)
+        sampler = self.adapter.budget_sampler(budget, self.exits, RunOptions(kv_synthesis, truncate))
+        restore = self.adapter.install_sampler(sampler)
+        try:
+            yield budget
+        finally:
+            restore()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict, budget: str | Budget | None = None, noise=None,
+                             kv_synthesis: bool = True, truncate: bool = False) -> torch.Tensor:
+        """One action chunk at ``budget`` (default: full) through lerobot's ``predict_action_chunk``."""
+        with self.use_budget(budget or self.full_budget, kv_synthesis=kv_synthesis, truncate=truncate):
+            return self.policy.predict_action_chunk(batch, noise=noise)
+
+    def sample_batch(self, batch_size: int = 1, lang_tokens: int | None = None, seed: int = 0) -> dict:
+        return self.adapter.sample_batch(batch_size, lang_tokens, seed)
+
+    def noise_shape(self, batch_size: int = 1) -> tuple[int, ...]:
+        return self.adapter.noise_shape(batch_size)
+
+    # --- parameters ---
+    def parameter_counts(self) -> dict:
+        base = sum(p.numel() for p in self.policy.parameters())
+        vlm = {d: sum(p.numel() for p in self.exits.vlm_exit(d).parameters()) for d in self.vlm_exits}
+        expert = {d: sum(p.numel() for p in self.exits.expert_exit(d).parameters()) for d in self.expert_exits}
+        added = sum(vlm.values()) + sum(expert.values())
+        return {"base": base, "vlm_exits": vlm, "expert_exits": expert, "added": added, "added_percent": 100.0 * added / base}
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.exits.parameters() if p.requires_grad]
+
+    # --- exits checkpoints ---
+    def base_identity(self) -> dict:
+        """What exits are tied to: the base policy's id, revision and weights hash."""
+        state = self.policy.state_dict()
+        structure = hashlib.sha256(
+            json.dumps(sorted((k, list(v.shape)) for k, v in state.items())).encode()
+        ).hexdigest()[:16]
+        meta_device = any(t.device.type == "meta" for t in state.values())
+        return {
+            "base_policy": self.loaded.source,
+            "base_revision": self.loaded.revision,
+            "base_family": self.loaded.family,
+            "base_structure_hash": structure,
+            "base_weights_hash": None if meta_device else state_dict_hash(state),
+        }
+
+    def exits_id(self) -> str:
+        """A short id for the attached exits: the checkpoint's content hash, or 'untrained'."""
+        if self.exits_source is None:
+            return "untrained"
+        return "exits:" + self.exits.content_hash()
+
+    def save_exits(self, directory: str | Path, extra: dict | None = None) -> Path:
+        """Write ``exits.safetensors`` and ``exits.json`` atomically into ``directory``."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().to("cpu").contiguous() for k, v in self.exits.state_dict().items()}
+        tmp_weights = directory / (EXITS_WEIGHTS + ".tmp")
+        save_file(tensors, str(tmp_weights))
+        meta = {
+            "format": EXITS_FORMAT,
+            "eebench_version": __version__,
+            "vlm_exits": self.vlm_exits,
+            "expert_exits": self.expert_exits,
+            "exits_hash": self.exits.content_hash(),
+            **self.base_identity(),
+            **(extra or {}),
+        }
+        tmp_meta = directory / (EXITS_META + ".tmp")
+        tmp_meta.write_text(json.dumps(meta, indent=2))
+        tmp_weights.replace(directory / EXITS_WEIGHTS)
+        tmp_meta.replace(directory / EXITS_META)
+        return directory
+
+    def load_exits(self, directory: str | Path) -> None:
+        """Load exit weights saved for this same base policy; refuse another base policy."""
+        from safetensors.torch import load_file
+
+        meta = read_exits_meta(directory)
+        mine = self.base_identity()
+        if meta.get("base_family") != mine["base_family"] or meta.get("base_structure_hash") != mine["base_structure_hash"]:
+            raise EEBenchError(
+                f"exits in {directory} were made for {meta.get('base_policy')!r} ({meta.get('base_family')}), "
+                f"not for {self.loaded.source!r}: its architecture differs; distil exits for this policy"
+            )
+        theirs_w, mine_w = meta.get("base_weights_hash"), mine["base_weights_hash"]
+        if theirs_w and mine_w and theirs_w != mine_w:
+            raise EEBenchError(
+                f"exits in {directory} were made for {meta.get('base_policy')!r} (weights {theirs_w}), "
+                f"not for {self.loaded.source!r} (weights {mine_w}); distil exits for this policy"
+            )
+        if meta["vlm_exits"] != self.vlm_exits or meta["expert_exits"] != self.expert_exits:
+            raise EEBenchError(
+                f"exits in {directory} are at VLM {meta['vlm_exits']} / expert {meta['expert_exits']}, "
+                f"this policy has VLM {self.vlm_exits} / expert {self.expert_exits}"
+            )
+        weights = Path(directory) / EXITS_WEIGHTS
+        device = next(self.policy.parameters()).device
+        if device.type == "meta":
+            self.exits_source = str(directory)
+            return
+        state = load_file(str(weights), device=str(device))
+        self.exits.load_state_dict(state)
+        self.exits_source = str(directory)
+
+
+def read_exits_meta(directory: str | Path) -> dict:
+    path = Path(directory) / EXITS_META
+    if not path.exists():
+        raise EEBenchError(f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != EXITS_FORMAT:
+        raise EEBenchError(f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}")
+    return meta
