@@ -12,7 +12,9 @@ import sys
 from eebench.cli.app import app
 
 # One module per subcommand; each registers itself on `app` when imported.
-SUBCOMMAND_MODULES: list[str] = [
+SUBCOMMAND_MODULES = [
+    "eebench.cli.info",
+    "eebench.cli.verify",
 ]
 
 for _name in SUBCOMMAND_MODULES:
