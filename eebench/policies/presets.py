@@ -135,6 +135,30 @@ def _smolvla_tiny() -> Preset:
 
 
 @register_preset
+def _smolvla_testbed() -> Preset:
+    # The offline testbed's policy (ground truth section 6): deep enough for exits to matter,
+    # small enough to train on 2 CPU cores; 4 image tokens per 64 px camera.
+    return Preset(
+        name="smolvla-testbed",
+        family="smolvla",
+        description="testbed SmolVLA trained from scratch on Meta-World demos: 8 x 128, 4 image tokens (2.8 M)",
+        cameras=("observation.image",),
+        state_dim=4,
+        action_dim=4,
+        vlm_exits=(2, 4, 6),
+        expert_exits=(2, 4, 6),
+        lang_tokens=16,
+        image_size=64,
+        chunk_size=10,
+        n_action_steps=5,
+        text=TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256),
+        vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=4),
+        num_vlm_layers=8,
+        expert_width=0.75,
+    )
+
+
+@register_preset
 def _smolvla_metaworld() -> Preset:
     return Preset(
         name="smolvla-metaworld",

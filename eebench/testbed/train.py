@@ -1,0 +1,161 @@
+"""Train the testbed SmolVLA from scratch with lerobot's own trainer (``lerobot-train``).
+
+    >>> from eebench.testbed.train import train_policy
+    >>> ckpt = train_policy("results/testbed/demos", "results/testbed/train", steps=100)  # doctest: +SKIP
+
+``lerobot-train`` runs as a subprocess with the ``smolvla-testbed`` geometry passed as ordinary
+``--policy.*`` flags, exactly as a user would type them, so the model, loss, optimiser, data order
+and checkpoint format are lerobot's. eebench adds a progress bar (read from lerobot's log lines),
+resume (``--resume``: lerobot's own sample-exact resume from the last checkpoint), and makes the
+final checkpoint self-contained: the local VLM directory is copied in as ``vlm/`` and the config
+and tokenizer step point at it, so ``--policy <dir>`` and stock ``lerobot-eval`` load it anywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from eebench.errors import EEBenchError
+from eebench.policies.presets import get_preset, local_vlm_dir
+
+PRESET = "smolvla-testbed"
+STEP_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)")
+
+
+def _steps_from(text: str) -> int:
+    """lerobot logs steps as format_big_number ('200', '1K', '6K'); parse back to an int."""
+    units = {"K": 1e3, "M": 1e6, "B": 1e9}
+    if text[-1] in units:
+        return int(float(text[:-1]) * units[text[-1]])
+    return int(float(text))
+
+
+def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: int, lr: float, warmup: int,
+                       seed: int, save_freq: int, log_freq: int, num_workers: int, device: str) -> list[str]:
+    """The ``lerobot-train`` command line for the testbed policy on a local dataset."""
+    p = get_preset(PRESET)
+    s = p.vision.image_size
+    info = json.loads((dataset_root / "meta" / "info.json").read_text())
+    repo_id = info.get("repo_id") or "eebench/testbed-demos"
+    return [
+        "--policy.type=smolvla",
+        f"--policy.vlm_model_name={local_vlm_dir(p)}",
+        "--policy.load_vlm_weights=false",
+        f"--policy.num_vlm_layers={p.num_vlm_layers}",
+        f"--policy.expert_width_multiplier={p.expert_width}",
+        f"--policy.chunk_size={p.chunk_size}",
+        f"--policy.n_action_steps={p.n_action_steps}",
+        f"--policy.num_steps={p.num_steps}",
+        f"--policy.resize_imgs_with_padding=[{s},{s}]",
+        # from scratch: lerobot's defaults freeze the (random) VLM and vision tower
+        "--policy.freeze_vision_encoder=false",
+        "--policy.train_expert_only=false",
+        f"--policy.optimizer_lr={lr}",
+        f"--policy.scheduler_warmup_steps={warmup}",
+        f"--policy.scheduler_decay_steps={steps}",
+        f"--policy.scheduler_decay_lr={lr / 10}",
+        f"--policy.device={device}",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={dataset_root}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--seed={seed}",
+        f"--save_freq={save_freq}",
+        f"--log_freq={log_freq}",
+        f"--num_workers={num_workers}",
+        "--env_eval_freq=0",
+        "--wandb.enable=false",
+    ]
+
+
+def _lerobot_train() -> list[str]:
+    exe = Path(sys.executable).with_name("lerobot-train")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+
+
+def last_checkpoint(out: Path) -> Path | None:
+    last = out / "checkpoints" / "last"
+    return last.resolve() if last.exists() else None
+
+
+def train_policy(dataset_root: str | Path, out: str | Path, steps: int = 6000, batch_size: int = 64, lr: float = 5e-4,
+                 warmup: int = 200, seed: int = 0, save_freq: int = 1000, log_freq: int = 50, num_workers: int = 0,
+                 device: str = "cpu", resume: bool = False, threads: int | None = None, show_progress: bool = True) -> Path:
+    """Train (or resume, or reuse) the testbed policy; returns the final ``pretrained_model`` directory."""
+    dataset_root, out = Path(dataset_root).resolve(), Path(out).resolve()
+    if not (dataset_root / "meta" / "info.json").exists():
+        raise EEBenchError(f"no LeRobotDataset at {dataset_root}: run `eebench testbed demos` first")
+    done = out / "eebench-train.json"
+    if done.exists() and json.loads(done.read_text()).get("steps") == steps:
+        return Path(json.loads(done.read_text())["checkpoint"])
+    if out.exists() and not resume:
+        if last_checkpoint(out) is None:
+            shutil.rmtree(out)  # a run killed before its first checkpoint leaves nothing to resume
+        else:
+            resume = True
+    if resume and last_checkpoint(out) is not None:
+        cmd = _lerobot_train() + [f"--config_path={last_checkpoint(out) / 'pretrained_model' / 'train_config.json'}", "--resume=true"]
+    else:
+        if out.exists():
+            shutil.rmtree(out)
+        cmd = _lerobot_train() + lerobot_train_args(dataset_root, out, steps, batch_size, lr, warmup, seed, save_freq,
+                                                     log_freq, num_workers, device)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.parent / f"{out.name}.log"
+    start = time.perf_counter()
+    _run_with_progress(cmd, env, steps, log_path, show_progress)
+    ckpt = last_checkpoint(out)
+    if ckpt is None:
+        raise EEBenchError(f"lerobot-train finished without a checkpoint in {out}; see {log_path}")
+    pretrained = make_self_contained(ckpt / "pretrained_model")
+    done.write_text(json.dumps({"steps": steps, "checkpoint": str(pretrained), "seconds": round(time.perf_counter() - start, 1)}))
+    return pretrained
+
+
+def _run_with_progress(cmd: list[str], env: dict, steps: int, log_path: Path, show_progress: bool) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = [TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with log_path.open("a") as log, Progress(*columns, disable=not show_progress) as progress:
+        task = progress.add_task("train", total=steps, loss="-")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        for line in proc.stdout:
+            log.write(line)
+            match = STEP_LINE.search(line)
+            if match:
+                progress.update(task, completed=min(steps, _steps_from(match.group(1))), loss=match.group(2))
+        if proc.wait() != 0:
+            tail = log_path.read_text().strip().splitlines()[-1:] or ["(no output)"]
+            raise EEBenchError(f"lerobot-train failed (exit {proc.returncode}): {tail[0][:200]}; full log: {log_path}")
+        progress.update(task, completed=steps)
+
+
+def make_self_contained(pretrained: Path) -> Path:
+    """Copy the local VLM directory into the checkpoint and point config and tokenizer step at it."""
+    config_path = pretrained / "config.json"
+    config = json.loads(config_path.read_text())
+    vlm = pretrained / "vlm"
+    if not vlm.exists():
+        shutil.copytree(config["vlm_model_name"], vlm)
+    config["vlm_model_name"] = str(vlm)
+    config_path.write_text(json.dumps(config, indent=4))
+    for processor in pretrained.glob("*processor*.json"):
+        spec = json.loads(processor.read_text())
+        for step in spec.get("steps", []):
+            if step.get("registry_name") == "tokenizer_processor" and "tokenizer_name" in step.get("config", {}):
+                step["config"]["tokenizer_name"] = str(vlm)
+        processor.write_text(json.dumps(spec, indent=2))
+    return pretrained
