@@ -13,6 +13,10 @@ from eebench.cli.app import app
 
 # One module per subcommand; each registers itself on `app` when imported.
 SUBCOMMAND_MODULES: list[str] = [
+    "eebench.cli.results",
+    "eebench.cli.pareto",
+    "eebench.cli.heatmap",
+    "eebench.cli.best",
 ]
 
 for _name in SUBCOMMAND_MODULES:

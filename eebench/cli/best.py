@@ -1,0 +1,79 @@
+"""``eebench best BENCHMARK``: the best budget per task under a cost cap, and the oracle mean.
+
+    $ eebench best metaworld --max-latency-ms 200 --out results/budget_map.json
+    $ eebench eval ... --budget-map results/budget_map.json
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Json, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+
+
+@app.command("best")
+def best_cmd(
+    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    max_latency_ms: Annotated[float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")] = None,
+    max_gflops: Annotated[float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the task -> budget map JSON here (for eval --budget-map).")] = None,
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    flops: Flops = "profiler",
+    full: FullBudget = None,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Best budget per task (ties: cheaper wins) and mean success if each task uses its own best."""
+    import pandas as pd
+
+    from eebench.budget import Budget
+    from eebench.cli.render import print_json, print_table
+    from eebench.errors import EEBenchError
+    from eebench.select import choose_best, selection_to_json, write_budget_map
+    from eebench.store import ResultsStore
+    from eebench.summary import budget_label, cost_table, load_scope, rate_table
+
+    with ResultsStore.open(results, create=False) as store:
+        scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+        costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
+    sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
+    if not sel.budgets:
+        raise EEBenchError(
+            "no budget fits the cost cap on any task (budgets without profiled cost cannot be shown to fit: "
+            "run `eebench profile`)"
+        )
+    doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render)
+    if out is not None:
+        write_budget_map(out, doc)
+    if json_out:
+        print_json(doc | ({"written": str(out)} if out else {}))
+        return
+    group = scope.episodes.groupby("task")["group"].first()
+    cost = costs.set_index(["V", "A", "D"]) if not costs.empty else None
+    rows = []
+    for task, b in sel.budgets.items():
+        c = cost.loc[b] if cost is not None and b in cost.index else None
+        rows.append({
+            "group": group[task], "task": task, "best": f"{budget_label(b, scope.full)} ({b[0]},{b[1]},{b[2]})",
+            "rate": sel.rates[task], "full_success": sel.full_rates.get(task, float("nan")),
+            "latency_ms": float(c["latency_ms"]) if c is not None else float("nan"),
+            "gflops": float(c["gflops"]) if c is not None else float("nan"),
+        })
+    print_table(pd.DataFrame(rows), title=f"best budget per task: {scope.policy} on {benchmark}")
+    caps = ", ".join(f"{k}={v:g}" for k, v in sel.caps.items()) or "no cost cap"
+    print(
+        f"mean success: full {Budget(*scope.full)} {sel.full_mean * 100:.1f}% -> per-task best {sel.oracle_mean * 100:.1f}% "
+        f"({caps}; full is best on {sel.full_is_best}/{len(sel.budgets)} tasks"
+        + (f"; no budget fits on {len(sel.skipped)} tasks" if sel.skipped else "") + ")"
+    )
+    if out is not None:
+        print(f"wrote {out}")

@@ -1,0 +1,38 @@
+"""``eebench heatmap BENCHMARK``: success per budget (rows) and task (columns, grouped).
+
+    $ eebench heatmap metaworld --policy smolvla-metaworld
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Results
+from eebench.cli.pareto import OutDir
+from eebench.cli.results import DeviceFilter, ExitsFilter, FullBudget, PolicyFilter, RenderFilter
+
+
+@app.command("heatmap")
+def heatmap_cmd(
+    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    full: FullBudget = None,
+    out_dir: OutDir = Path("results") / "plots",
+    results: Results = None,
+) -> None:
+    """Per-task heatmap: full budget first, tasks grouped by difficulty/suite, best budget boxed."""
+    from eebench.budget import Budget
+    from eebench.plots.heatmap import heatmap_plot
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(results, create=False) as store:
+        paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir)
+    for path in paths:
+        print(path)

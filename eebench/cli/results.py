@@ -1,0 +1,186 @@
+"""``eebench results``: list runs, summarise success and cost, export tables, import lerobot evals.
+
+    $ eebench results runs
+    $ eebench results summary metaworld --by group
+    $ eebench results export episodes.parquet --table episodes
+    $ eebench results import outputs/eval/eval_info.json --policy smolvla-metaworld --vad 16,16,10
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Json, Results
+
+results_app = typer.Typer(
+    name="results",
+    help="List runs, summarise success per task/group/budget (95% Wilson intervals), export, import lerobot-eval.",
+    no_args_is_help=True,
+)
+app.add_typer(results_app, name="results")
+
+PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
+ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
+RenderFilter = Annotated[str | None, typer.Option("--render", help="Render mode (needed when episodes use several).")]
+DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
+Flops = Annotated[str, typer.Option("--flops", help="FLOP count: 'profiler' (the paper's convention) or 'full' (complete).")]
+FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
+
+EXPORT_TABLES = ("episodes", "runs", "profiles", "distil", "summary")
+EXPORT_FORMATS = ("csv", "parquet", "json")
+SUMMARY_BY = ("budget", "group", "task")
+
+
+def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None):
+    """Success per budget (and group or task) with Wilson bounds, latency and GFLOPs where known."""
+    from eebench.budget import Budget
+    from eebench.errors import EEBenchError, unknown
+    from eebench.summary import BUDGET_COLS, axis_of, budget_label, cost_table, load_scope, order_budgets, rate_table
+
+    if by not in SUMMARY_BY:
+        raise unknown("--by", by, SUMMARY_BY)
+    keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
+    if benchmark is None:
+        ep = store.episodes()
+        if ep.empty:
+            raise EEBenchError(f"no episodes in results store {store.path}: run `eebench eval` or `eebench results import` first")
+        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", *keys, *BUDGET_COLS])
+    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+    table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    table = table.merge(costs, on=BUDGET_COLS, how="left")
+    table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
+    budgets = list(zip(table["V"], table["A"], table["D"]))
+    table.insert(len(keys), "budget", [f"{budget_label(b, scope.full)} ({b[0]},{b[1]},{b[2]})" for b in budgets])
+    table["axis"] = [axis_of(b, scope.full) for b in budgets]
+    rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
+    table["_rank"] = [rank[b] for b in budgets]
+    table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
+    return table.reset_index(drop=True)
+
+
+@results_app.command("runs")
+def runs_cmd(
+    kind: Annotated[str | None, typer.Option("--kind", help="profile, eval, distil or import.")] = None,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """List the runs in the store with their provenance and row counts."""
+    from eebench.cli.render import print_json, print_table, records
+    from eebench.errors import EEBenchError, unknown
+    from eebench.store import RUN_KINDS, ResultsStore
+
+    if kind is not None and kind not in RUN_KINDS:
+        raise unknown("run kind", kind, RUN_KINDS)
+    with ResultsStore.open(results, create=False) as store:
+        df = store.runs(kind)
+        if df.empty:
+            raise EEBenchError(f"no runs in results store {store.path}" + (f" of kind {kind!r}" if kind else ""))
+        if json_out:
+            print_json(records(df))
+            return
+        cols = ["id", "kind", "status", "policy", "exits_id", "device", "started_at", "ended_at",
+                "git_revision", "n_episodes", "n_profiles", "n_distil"]
+        print_table(df, title=f"runs in {store.path}", columns=cols)
+
+
+@results_app.command("summary")
+def summary_cmd(
+    benchmark: Annotated[str | None, typer.Argument(help="metaworld, libero, ... (default: every benchmark, no costs).")] = None,
+    by: Annotated[str, typer.Option("--by", help="budget, group or task.")] = "budget",
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    flops: Flops = "profiler",
+    full: FullBudget = None,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Success rate per budget (and group or task) with 95% Wilson intervals, latency and GFLOPs."""
+    from eebench.cli.render import print_json, print_table, records
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(results, create=False) as store:
+        df = summary_frame(store, benchmark, by, policy, exits, render, device, flops, full)
+    if json_out:
+        print_json(records(df))
+        return
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} (95% Wilson interval)")
+
+
+@results_app.command("export")
+def export_cmd(
+    out: Annotated[Path, typer.Argument(help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.")],
+    table: Annotated[str, typer.Option("--table", help="episodes, runs, profiles, distil or summary.")] = "episodes",
+    fmt: Annotated[str | None, typer.Option("--format", help="csv, parquet or json.")] = None,
+    benchmark: Annotated[str | None, typer.Option("--benchmark", help="Only this benchmark (episodes, summary).")] = None,
+    by: Annotated[str, typer.Option("--by", help="For --table summary: budget, group or task.")] = "task",
+    policy: PolicyFilter = None,
+    results: Results = None,
+) -> None:
+    """Write one table of the store (or a summary) as CSV, Parquet or JSON."""
+    from eebench.errors import EEBenchError, unknown
+    from eebench.store import ResultsStore
+
+    if table not in EXPORT_TABLES:
+        raise unknown("table", table, EXPORT_TABLES)
+    fmt = fmt or out.suffix.lstrip(".").lower()
+    if fmt not in EXPORT_FORMATS:
+        raise EEBenchError(f"cannot tell the export format of {out}: use a .csv, .parquet or .json name, or --format")
+    with ResultsStore.open(results, create=False) as store:
+        if table == "episodes":
+            if benchmark is not None and benchmark not in store.benchmarks():
+                raise unknown("benchmark", benchmark, store.benchmarks())
+            df = store.episodes(benchmark=benchmark, policy=policy)
+        elif table == "runs":
+            df = store.runs()
+        elif table == "profiles":
+            df = store.profiles(policy=policy)
+        elif table == "distil":
+            df = store.distil_metrics(policy=policy)
+        else:
+            df = summary_frame(store, benchmark, by, policy)
+    if df.empty:
+        raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "csv":
+        df.to_csv(out, index=False)
+    elif fmt == "parquet":
+        df.to_parquet(out, index=False)
+    else:
+        df.to_json(out, orient="records", indent=2)
+    print(f"wrote {len(df)} {table} rows to {out}")
+
+
+@results_app.command("import")
+def import_cmd(
+    eval_info: Annotated[Path, typer.Argument(help="eval_info.json written by lerobot-eval.")],
+    policy: Annotated[str, typer.Option("--policy", "-p", help="Policy id to file the episodes under (e.g. smolvla-metaworld).")],
+    vad: Annotated[str, typer.Option("--vad", help="The budget lerobot ran at: the policy's full budget, e.g. 16,16,10.")],
+    benchmark: Annotated[str | None, typer.Option("--benchmark", help="metaworld or libero (default: guessed from task groups).")] = None,
+    exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
+    seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
+    render: Annotated[str, typer.Option("--render", help="Render mode label for these episodes.")] = "lerobot",
+    revision: Annotated[str | None, typer.Option("--revision", help="Policy revision or weights hash.")] = None,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Import a lerobot-eval result as episodes of a run of kind 'import' (stock numbers beside eebench's)."""
+    from eebench.budget import Budget
+    from eebench.cli.render import print_json
+    from eebench.lerobot_import import import_eval_info
+    from eebench.store import ResultsStore
+
+    budget = Budget.parse(vad)
+    with ResultsStore.open(results) as store:
+        run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark, exits, seed, render, revision)
+        path = store.path
+    if json_out:
+        print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})
+    else:
+        print(f"imported {added} new of {total} episodes from {eval_info} as run {run} in {path}")

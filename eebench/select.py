@@ -1,0 +1,176 @@
+"""Best budget per task under an optional cost cap, the paper's "oracle" mean, and budget maps.
+
+The oracle is the mean success over tasks if every task ran at its own best budget, against the
+mean success of the full policy (the paper: 60.7% -> 79.5% for SmolVLA on Meta-World).
+
+    >>> import pandas as pd
+    >>> rates = pd.DataFrame({"task": ["a", "a", "b", "b"], "V": [16, 8, 16, 8], "A": [16, 16, 16, 16],
+    ...                       "D": [10, 10, 10, 10], "n": [10] * 4, "successes": [5, 9, 7, 7]})
+    >>> costs = pd.DataFrame({"V": [16, 8], "A": [16, 16], "D": [10, 10], "latency_ms": [40.0, 30.0], "gflops": [300.0, 200.0]})
+    >>> sel = choose_best(rates, costs, full=(16, 16, 10))
+    >>> sel.budgets
+    {'a': (8, 16, 10), 'b': (8, 16, 10)}
+    >>> round(sel.full_mean, 2), round(sel.oracle_mean, 2)
+    (0.6, 0.8)
+
+Ties on success go to the cheaper budget: lower latency, then fewer GFLOPs, then the smaller
+V + A + D, then the smaller D. With a cap, budgets whose cost is unknown cannot be shown to fit
+and are left out.
+
+Budget map file (what ``eebench best --out`` writes and ``eval --budget-map`` reads)::
+
+    {"policy": "smolvla-metaworld", "benchmark": "metaworld", "exits_id": "none",
+     "budgets": {"reach-v3": [8, 16, 10], ...}, ...}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from eebench.budget import Budget
+from eebench.errors import EEBenchError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+BUDGET_MAP_FORMAT = "eebench-budget-map/1"
+
+
+@dataclass
+class Selection:
+    """Per-task choice and the two means (as fractions in [0, 1])."""
+
+    budgets: dict[str, tuple[int, int, int]]
+    rates: dict[str, float]
+    full_rates: dict[str, float]
+    full: tuple[int, int, int]
+    caps: dict[str, float] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)  # tasks where no budget fits the cap
+
+    @property
+    def oracle_mean(self) -> float:
+        return sum(self.rates.values()) / len(self.rates) if self.rates else math.nan
+
+    @property
+    def full_mean(self) -> float:
+        return sum(self.full_rates.values()) / len(self.full_rates) if self.full_rates else math.nan
+
+    @property
+    def full_is_best(self) -> int:
+        """How many tasks pick the full budget."""
+        return sum(1 for b in self.budgets.values() if b == self.full)
+
+
+def _nan_inf(x: Any) -> float:
+    return math.inf if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
+
+
+def choose_best(
+    rates: pd.DataFrame,
+    costs: pd.DataFrame,
+    full: tuple[int, int, int],
+    max_latency_ms: float | None = None,
+    max_gflops: float | None = None,
+) -> Selection:
+    """Best budget per task from a (task, V, A, D, n, successes) table and a (V, A, D, latency_ms, gflops) table."""
+    merged = rates.merge(costs, on=["V", "A", "D"], how="left") if not costs.empty else rates.assign(latency_ms=math.nan, gflops=math.nan)
+    merged = merged.assign(rate=merged["successes"] / merged["n"])
+    full_rows = merged[(merged["V"] == full[0]) & (merged["A"] == full[1]) & (merged["D"] == full[2])]
+    full_rates = {str(t): float(r) for t, r in zip(full_rows["task"], full_rows["rate"])}
+    caps: dict[str, float] = {}
+    if max_latency_ms is not None:
+        caps["max_latency_ms"] = max_latency_ms
+        merged = merged[merged["latency_ms"].notna() & (merged["latency_ms"] <= max_latency_ms)]
+    if max_gflops is not None:
+        caps["max_gflops"] = max_gflops
+        merged = merged[merged["gflops"].notna() & (merged["gflops"] <= max_gflops)]
+
+    budgets: dict[str, tuple[int, int, int]] = {}
+    chosen_rates: dict[str, float] = {}
+    for task, rows in merged.groupby("task", sort=True):
+        best = min(
+            rows.itertuples(index=False),
+            key=lambda r: (-r.rate, _nan_inf(r.latency_ms), _nan_inf(r.gflops), r.V + r.A + r.D, r.D),
+        )
+        budgets[str(task)] = (int(best.V), int(best.A), int(best.D))
+        chosen_rates[str(task)] = float(best.rate)
+    skipped = sorted(set(map(str, rates["task"])) - set(budgets))
+    return Selection(budgets, chosen_rates, full_rates, tuple(full), caps, skipped)
+
+
+# ---- budget map files ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BudgetMap:
+    """A task -> Budget map for one policy and benchmark, as read by ``eval --budget-map``."""
+
+    policy: str
+    benchmark: str
+    budgets: dict[str, Budget]
+    exits_id: str = "none"
+
+    def budget_for(self, task: str) -> Budget:
+        """The budget chosen for ``task``; an EEBenchError naming the map's tasks if it has none."""
+        if task not in self.budgets:
+            from eebench.errors import unknown
+
+            raise unknown("task in budget map", task, self.budgets)
+        return self.budgets[task]
+
+
+def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str, render: str) -> dict[str, Any]:
+    """The budget map document for a selection (also what ``best --json`` prints)."""
+    return {
+        "format": BUDGET_MAP_FORMAT,
+        "policy": policy,
+        "benchmark": benchmark,
+        "exits_id": exits_id,
+        "render": render,
+        "full": list(sel.full),
+        "caps": sel.caps,
+        "budgets": {t: list(b) for t, b in sel.budgets.items()},
+        "success": sel.rates,
+        "full_success": sel.full_rates,
+        "oracle_mean_success": sel.oracle_mean,
+        "full_mean_success": sel.full_mean,
+        "tasks_without_budget": sel.skipped,
+    }
+
+
+def write_budget_map(path: str | Path, doc: dict[str, Any]) -> Path:
+    """Write a budget map document as JSON (parent folders created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n")
+    return path
+
+
+def load_budget_map(path: str | Path) -> BudgetMap:
+    """Read a budget map written by ``eebench best --out``; one-line EEBenchError if it is not one.
+
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "m.json")
+    >>> _ = open(p, "w").write('{"policy": "p", "benchmark": "metaworld", "budgets": {"reach-v3": [8, 16, 10]}}')
+    >>> load_budget_map(p).budget_for("reach-v3")
+    Budget(V=8, A=16, D=10)
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EEBenchError(f"no budget map at {path}: write one with `eebench best BENCHMARK --out {path}`")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise EEBenchError(f"budget map {path} is not JSON: {err}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("budgets"), dict) or "policy" not in doc or "benchmark" not in doc:
+        raise EEBenchError(f"budget map {path} needs 'policy', 'benchmark' and a 'budgets' object of task -> [V, A, D]")
+    budgets: dict[str, Budget] = {}
+    for task, value in doc["budgets"].items():
+        if not (isinstance(value, list) and len(value) == 3 and all(isinstance(x, int) for x in value)):
+            raise EEBenchError(f"budget map {path}: task {task!r} has {value!r}, expected [V, A, D] integers")
+        budgets[task] = Budget(*value)
+    return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")))

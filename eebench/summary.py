@@ -1,0 +1,229 @@
+"""Success rates with Wilson intervals, costs per budget and the "full budget" rule, from the store.
+
+Everything the ``results``, ``pareto``, ``heatmap`` and ``best`` commands show is computed here
+from store query frames, so the four agree on what a budget's success and cost are.
+
+    >>> lo, hi = wilson_interval(5, 10)
+    >>> round(lo, 4), round(hi, 4)
+    (0.2366, 0.7634)
+    >>> wilson_interval(0, 0)
+    (nan, nan)
+    >>> axis_of((8, 16, 10), (16, 16, 10)), axis_of((8, 8, 10), (16, 16, 10)), axis_of((16, 16, 10), (16, 16, 10))
+    ('V', 'joint', 'full')
+
+Rules, chosen once here:
+
+* **Scope.** Plots and selection look at one policy, one exits id and one render at a time; the
+  plain policy's rows (exits id ``none``) join any exits id, since full-depth budgets use no
+  exit. When the store holds several and none is chosen, the error lists them.
+* **Full budget.** ``(max V, max A, max D)`` over the scope's episodes, unless given: the
+  policy's full depths and its default step count are the largest values anyone evaluates.
+* **Axis.** A budget that differs from full in V only lies on the V curve (likewise A, D); one
+  that differs in two or more is *joint*.
+* **Success of a budget over a benchmark** pools all its episodes (k successes of n); with the
+  same episodes per task this equals the mean over tasks.
+* **Cost.** From ``profile_records`` matched on (policy, exits id, V, A, D), optionally on one
+  device; when several rows match, the newest. Latency is the profile's median, falling back to
+  the median of the episodes' per-chunk latency; FLOPs are the profiler convention (the
+  paper's), or the complete count with ``flops="full"``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from eebench.budget import Budget
+from eebench.errors import EEBenchError, unknown
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from eebench.store import ResultsStore
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+BUDGET_COLS = ["V", "A", "D"]
+
+# Display order of groups; anything else follows alphabetically.
+GROUP_ORDER = {
+    "metaworld": ["easy", "medium", "hard", "very_hard"],
+    "libero": ["libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"],
+}
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (stays inside [0, 1], sane at 0/n and n/n)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def axis_of(budget: tuple[int, int, int] | Budget, full: tuple[int, int, int] | Budget) -> str:
+    """``"full"``, ``"V"``, ``"A"``, ``"D"`` (one axis changed) or ``"joint"``."""
+    b = tuple(budget.as_list()) if isinstance(budget, Budget) else tuple(budget)
+    f = tuple(full.as_list()) if isinstance(full, Budget) else tuple(full)
+    changed = [name for name, x, y in zip("VAD", b, f) if x != y]
+    if not changed:
+        return "full"
+    return changed[0] if len(changed) == 1 else "joint"
+
+
+def budget_label(budget: tuple[int, int, int], full: tuple[int, int, int]) -> str:
+    """Row label in the paper's style: ``Full``, ``VLM8``, ``AE4``, ``D2`` or ``(8,8,3)``."""
+    axis = axis_of(budget, full)
+    V, A, D = budget
+    return {"full": "Full", "V": f"VLM{V}", "A": f"AE{A}", "D": f"D{D}"}.get(axis, f"({V},{A},{D})")
+
+
+def group_order(benchmark: str, groups: list[str]) -> list[str]:
+    """Groups in display order (Meta-World by difficulty, LIBERO by suite, else alphabetical)."""
+    known = GROUP_ORDER.get(benchmark, [])
+    return [g for g in known if g in groups] + sorted(g for g in groups if g not in known)
+
+
+@dataclass(frozen=True)
+class Scope:
+    """The slice of the store one plot or selection is about."""
+
+    benchmark: str
+    policy: str
+    exits_id: str
+    render: str
+    full: tuple[int, int, int]
+    episodes: pd.DataFrame  # the scope's episode rows
+
+    @property
+    def full_budget(self) -> Budget:
+        return Budget(*self.full)
+
+
+def _choose(kind: str, wanted: str | None, present: list[str], option: str) -> str:
+    if wanted is not None:
+        if wanted not in present:
+            raise unknown(kind, wanted, present)
+        return wanted
+    if len(present) > 1:
+        raise EEBenchError(f"the store holds several {kind}s here ({', '.join(present)}); choose one with {option}")
+    return present[0]
+
+
+def load_scope(
+    store: ResultsStore,
+    benchmark: str,
+    policy: str | None = None,
+    exits_id: str | None = None,
+    render: str | None = None,
+    full: Budget | None = None,
+) -> Scope:
+    """The episodes of one benchmark/policy/exits/render, with the full budget; one-line errors otherwise."""
+    from eebench.store import NO_EXITS
+
+    known = store.benchmarks()
+    if not known:
+        raise EEBenchError(
+            f"no episodes in results store {store.path}: run `eebench eval` or `eebench results import` first"
+        )
+    if benchmark not in known:
+        raise unknown("benchmark", benchmark, known)
+    df = store.episodes(benchmark=benchmark)
+    policy = _choose("policy", policy, sorted(df["policy"].unique()), "--policy")
+    df = df[df["policy"] == policy]
+    exit_ids = sorted(set(df["exits_id"]) - {NO_EXITS}) or [NO_EXITS]
+    if exits_id is not None and exits_id == NO_EXITS:
+        chosen = NO_EXITS
+    else:
+        chosen = _choose("exits id", exits_id, exit_ids, "--exits")
+    df = df[df["exits_id"].isin({chosen, NO_EXITS})]
+    render = _choose("render", render, sorted(df["render"].unique()), "--render")
+    df = df[df["render"] == render].copy()
+    if full is None:
+        full_t = (int(df["V"].max()), int(df["A"].max()), int(df["D"].max()))
+    else:
+        full_t = tuple(full.as_list())
+    df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
+    df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
+    return Scope(benchmark, policy, chosen, render, full_t, df)
+
+
+def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
+    """Success counts, rate and 95% Wilson bounds per ``by`` key, plus median per-chunk latency."""
+    import pandas as pd
+
+    if episodes.empty:
+        return pd.DataFrame(columns=[*by, "n", "successes", "rate", "ci_low", "ci_high", "episode_latency_ms"])
+    g = episodes.groupby(by, sort=True, dropna=False)
+    out = g.agg(n=("success", "size"), successes=("success", "sum"), episode_latency_ms=("latency_ms", "median"))
+    out = out.reset_index()
+    out["successes"] = out["successes"].astype(int)
+    out["rate"] = out["successes"] / out["n"]
+    bounds = [wilson_interval(k, n) for k, n in zip(out["successes"], out["n"])]
+    out["ci_low"] = [b[0] for b in bounds]
+    out["ci_high"] = [b[1] for b in bounds]
+    return out[[*by, "n", "successes", "rate", "ci_low", "ci_high", "episode_latency_ms"]]
+
+
+def cost_table(
+    store: ResultsStore, policy: str, exits_id: str, device: str | None = None, flops: str = "profiler"
+) -> pd.DataFrame:
+    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest matching profile row."""
+    import pandas as pd
+
+    from eebench.store import NO_EXITS
+
+    if flops not in ("profiler", "full"):
+        raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
+    prof = store.profiles(policy=policy, device=device)
+    prof = prof[prof["exits_id"].isin({exits_id, NO_EXITS})]
+    if prof.empty:
+        return pd.DataFrame(columns=[*BUDGET_COLS, "latency_ms", "gflops", "device"])
+    # Rows of the chosen exits id win over plain-policy rows for the same budget, then newest wins.
+    prof = prof.assign(_own=(prof["exits_id"] == exits_id).astype(int)).sort_values(["_own", "id"])
+    prof = prof.groupby(BUDGET_COLS, as_index=False).last()
+    primary, fallback = ("gflops_profiler", "gflops_full") if flops == "profiler" else ("gflops_full", "gflops_profiler")
+    gflops = prof[primary].where(prof[primary].notna(), prof[fallback])
+    return pd.DataFrame(
+        {
+            "V": prof["V"].astype(int),
+            "A": prof["A"].astype(int),
+            "D": prof["D"].astype(int),
+            "latency_ms": prof["latency_median_ms"].astype(float),
+            "gflops": gflops.astype(float),
+            "device": prof["device"],
+        }
+    )
+
+
+def budget_table(scope: Scope, costs: pd.DataFrame) -> pd.DataFrame:
+    """One row per budget: pooled success with Wilson bounds, axis, label and cost columns.
+
+    ``latency_ms`` is the profiled median if any, else the episodes' median per-chunk latency
+    (``latency_source`` says which).
+    """
+    table = rate_table(scope.episodes, BUDGET_COLS)
+    table = table.merge(costs.drop(columns=["device"], errors="ignore"), on=BUDGET_COLS, how="left")
+    if "latency_ms" not in table:
+        table["latency_ms"] = float("nan")
+        table["gflops"] = float("nan")
+    profiled = table["latency_ms"].notna()
+    table["latency_source"] = ["profile" if p else ("episodes" if e == e else "none") for p, e in zip(profiled, table["episode_latency_ms"])]
+    table["latency_ms"] = table["latency_ms"].where(profiled, table["episode_latency_ms"])
+    table["budget"] = list(zip(table["V"].astype(int), table["A"].astype(int), table["D"].astype(int)))
+    table["axis"] = [axis_of(b, scope.full) for b in table["budget"]]
+    table["label"] = [budget_label(b, scope.full) for b in table["budget"]]
+    return table
+
+
+def order_budgets(budgets: list[tuple[int, int, int]], full: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+    """Full first, then the V, A and D curves from deepest to shallowest, then joint budgets."""
+    rank = {"full": 0, "V": 1, "A": 2, "D": 3, "joint": 4}
+
+    def key(b: tuple[int, int, int]) -> tuple:
+        axis = axis_of(b, full)
+        return (rank[axis], *(-x for x in b))
+
+    return sorted(set(budgets), key=key)
