@@ -156,9 +156,14 @@ def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
 
     if episodes.empty:
         return pd.DataFrame(columns=[*by, "n", "successes", "rate", "ci_low", "ci_high", "episode_latency_ms"])
+    import warnings
+
     g = episodes.groupby(by, sort=True, dropna=False)
-    out = g.agg(n=("success", "size"), successes=("success", "sum"), episode_latency_ms=("latency_ms", "median"))
-    out = out.reset_index()
+    with warnings.catch_warnings():
+        # budgets whose episodes recorded no latency: a NaN median is the right answer, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = g.agg(n=("success", "size"), successes=("success", "sum"), episode_latency_ms=("latency_ms", "median"))
+        out = out.reset_index()
     out["successes"] = out["successes"].astype(int)
     out["rate"] = out["successes"] / out["n"]
     bounds = [wilson_interval(k, n) for k, n in zip(out["successes"], out["n"])]
@@ -204,13 +209,17 @@ def budget_table(scope: Scope, costs: pd.DataFrame) -> pd.DataFrame:
     ``latency_ms`` is the profiled median if any, else the episodes' median per-chunk latency
     (``latency_source`` says which).
     """
+    import pandas as pd
+
     table = rate_table(scope.episodes, BUDGET_COLS)
     table = table.merge(costs.drop(columns=["device"], errors="ignore"), on=BUDGET_COLS, how="left")
     if "latency_ms" not in table:
         table["latency_ms"] = float("nan")
         table["gflops"] = float("nan")
     profiled = table["latency_ms"].notna()
-    table["latency_source"] = ["profile" if p else ("episodes" if e == e else "none") for p, e in zip(profiled, table["episode_latency_ms"])]
+    table["latency_source"] = [
+        "profile" if p else ("episodes" if pd.notna(e) else "none") for p, e in zip(profiled, table["episode_latency_ms"])
+    ]
     table["latency_ms"] = table["latency_ms"].where(profiled, table["episode_latency_ms"])
     table["budget"] = list(zip(table["V"].astype(int), table["A"].astype(int), table["D"].astype(int)))
     table["axis"] = [axis_of(b, scope.full) for b in table["budget"]]
