@@ -55,7 +55,7 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
-    table.insert(len(keys), "budget", [f"{budget_label(b, scope.full)} ({b[0]},{b[1]},{b[2]})" for b in budgets])
+    table.insert(len(keys), "budget", [budget_label(b, scope.full) for b in budgets])
     table["axis"] = [axis_of(b, scope.full) for b in budgets]
     rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
     table["_rank"] = [rank[b] for b in budgets]

@@ -50,12 +50,18 @@ def heatmap_matrix(scope, costs: pd.DataFrame):
     return rows, columns, spans, rates, best
 
 
+def _row_label(budget, full) -> str:
+    from eebench.summary import budget_label
+
+    label = budget_label(budget, full)
+    V, A, D = budget
+    return label if label.startswith("(") else f"{label}  ({V},{A},{D})"
+
+
 def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
     """The heatmap figure from :func:`heatmap_matrix` output."""
     import numpy as np
     from matplotlib.patches import Rectangle
-
-    from eebench.summary import budget_label
 
     plt = pyplot()
     n_rows, n_cols = rates.shape
@@ -80,8 +86,8 @@ def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
             ax.axvline(first - 0.5, color="black", lw=1.5)
         ax.text((first + last) / 2, -0.8, name, ha="center", va="bottom", fontsize=9, fontweight="bold", clip_on=False)
     ax.set_xticks(range(n_cols), columns, rotation=60, ha="right", rotation_mode="anchor", fontsize=7)
-    ax.set_yticks(range(n_rows), [f"{budget_label(b, full)}  ({b[0]},{b[1]},{b[2]})" for b in rows], fontsize=7)
-    ax.set_title(title, fontsize=10, pad=22)
+    ax.set_yticks(range(n_rows), [_row_label(b, full) for b in rows], fontsize=7)
+    ax.set_title(title, fontsize=10, pad=30)
     fig.tight_layout()
     return fig
 

@@ -44,6 +44,13 @@ def pareto_front(table: pd.DataFrame, cost_col: str) -> list:
     return front
 
 
+def _yerr(pts: pd.DataFrame):
+    """Asymmetric Wilson error bars in percent, as a (2, n) array."""
+    import numpy as np
+
+    return np.vstack([(pts["rate"] - pts["ci_low"]).to_numpy(), (pts["ci_high"] - pts["rate"]).to_numpy()]) * 100
+
+
 def _panel(ax, table: pd.DataFrame, cost_col: str, xlabel: str) -> None:
     data = table[table[cost_col].notna()]
     full = data[data["axis"] == "full"]
@@ -52,8 +59,8 @@ def _panel(ax, table: pd.DataFrame, cost_col: str, xlabel: str) -> None:
         if (pts["axis"] == axis).sum() == 0:
             continue
         ax.errorbar(
-            pts[cost_col], pts["rate"] * 100,
-            yerr=[(pts["rate"] - pts["ci_low"]) * 100, (pts["ci_high"] - pts["rate"]) * 100],
+            pts[cost_col].to_numpy(), pts["rate"].to_numpy() * 100,
+            yerr=_yerr(pts),
             color=color, marker=marker, ms=6, lw=1.5, capsize=3, label=name,
         )
         for _, r in pts[pts["axis"] == axis].iterrows():
@@ -61,16 +68,16 @@ def _panel(ax, table: pd.DataFrame, cost_col: str, xlabel: str) -> None:
     joint = data[data["axis"] == "joint"]
     if not joint.empty:
         ax.errorbar(
-            joint[cost_col], joint["rate"] * 100,
-            yerr=[(joint["rate"] - joint["ci_low"]) * 100, (joint["ci_high"] - joint["rate"]) * 100],
+            joint[cost_col].to_numpy(), joint["rate"].to_numpy() * 100,
+            yerr=_yerr(joint),
             fmt="*", color="tab:purple", ms=13, capsize=3, label="joint (V,A,D)",
         )
         for _, r in joint.iterrows():
             ax.annotate(r["label"], (r[cost_col], r["rate"] * 100), textcoords="offset points", xytext=(5, -10), fontsize=7, color="tab:purple")
     if not full.empty:
         ax.errorbar(
-            full[cost_col], full["rate"] * 100,
-            yerr=[(full["rate"] - full["ci_low"]) * 100, (full["ci_high"] - full["rate"]) * 100],
+            full[cost_col].to_numpy(), full["rate"].to_numpy() * 100,
+            yerr=_yerr(full),
             fmt="D", color="black", ms=9, capsize=3, label="full policy", zorder=5,
         )
         ax.axhline(float(full["rate"].iloc[0]) * 100, color="black", lw=0.8, ls=":", zorder=1)
