@@ -54,4 +54,8 @@ def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] |
         table.add_column(col, justify="right" if df[col].dtype.kind in "iuf" else "left")
     for row in df[columns].itertuples(index=False):
         table.add_row(*(_fmt(v, c) for v, c in zip(row, columns)))
-    Console().print(table)
+    console = Console()
+    if not console.is_terminal:
+        # piped or captured output has no width to respect; 80 columns would truncate every cell
+        console = Console(width=200)
+    console.print(table)

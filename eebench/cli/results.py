@@ -55,7 +55,10 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
-    table.insert(len(keys), "budget", [budget_label(b, scope.full) for b in budgets])
+    table.insert(len(keys), "budget", [
+        label if label.startswith("(") else f"{label} ({b[0]},{b[1]},{b[2]})"
+        for b, label in ((b, budget_label(b, scope.full)) for b in budgets)
+    ])
     table["axis"] = [axis_of(b, scope.full) for b in budgets]
     rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
     table["_rank"] = [rank[b] for b in budgets]
@@ -110,7 +113,8 @@ def summary_cmd(
     if json_out:
         print_json(records(df))
         return
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} (95% Wilson interval)")
+    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms")] if benchmark else None
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} (95% Wilson interval)", columns=shown)
 
 
 @results_app.command("export")

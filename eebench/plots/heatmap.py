@@ -68,8 +68,8 @@ def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
     fig_w = max(6.0, 0.34 * n_cols + 3.0)
     fig_h = max(3.0, 0.36 * n_rows + 2.8)
     fig, ax = plt.subplots(figsize=(fig_w, fig_h))
-    cmap = plt.get_cmap("RdYlGn").copy()
-    cmap.set_bad("#dddddd")
+    cmap = plt.get_cmap("RdYlGn")
+    cmap = cmap.with_extremes(bad="#dddddd")
     ax.imshow(np.ma.masked_invalid(rates * 100), cmap=cmap, vmin=0, vmax=100, aspect="auto")
     for i in range(n_rows):
         for j in range(n_cols):
