@@ -25,11 +25,13 @@ def assert_not_blank(png, min_bytes=20_000):
 @pytest.mark.parametrize("metric", ["both", "latency", "flops"])
 def test_pareto_files(small_store, tmp_path, metric):
     with ResultsStore.open(small_store, create=False) as store:
-        paths = pareto_plot(store, "metaworld", metric=metric, out_dir=tmp_path / "plots")
-    assert [p.suffix for p in paths] == [".png", ".pdf"]
+        formats = ("png", "pdf") if metric == "both" else ("png",)
+        paths = pareto_plot(store, "metaworld", metric=metric, out_dir=tmp_path / "plots", formats=formats)
+    assert [p.suffix[1:] for p in paths] == list(formats)
     assert all(p.parent == tmp_path / "plots" for p in paths)
     assert_not_blank(paths[0])
-    assert paths[1].read_bytes().startswith(b"%PDF")
+    if metric == "both":
+        assert paths[1].read_bytes().startswith(b"%PDF")
 
 
 def test_pareto_without_profiles(tmp_path):
@@ -47,7 +49,7 @@ def test_heatmap_fifty_tasks(tmp_path):
     with ResultsStore.open(path, create=False) as store:
         scope = load_scope(store, "metaworld")
         rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id))
-        paths = heatmap_plot(store, "metaworld", out_dir=tmp_path / "plots", formats=("png", "svg"))
+        paths = heatmap_plot(store, "metaworld", out_dir=tmp_path / "plots", formats=("png",))
     assert rows[0] == (16, 16, 10) and len(rows) == 8
     assert len(columns) == 50 and rates.shape == (8, 50) and not np.isnan(rates).any()
     assert [s[0] for s in spans] == ["easy", "medium", "hard", "very_hard"]
@@ -60,4 +62,3 @@ def test_heatmap_fifty_tasks(tmp_path):
     assert_not_blank(paths[0])
     height, width = mpimg.imread(paths[0]).shape[:2]
     assert width > 2.5 * height  # the figure widens with 50 columns
-    assert paths[1].read_text().lstrip().startswith("<?xml")

@@ -88,7 +88,8 @@ def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
     ax.set_xticks(range(n_cols), columns, rotation=60, ha="right", rotation_mode="anchor", fontsize=7)
     ax.set_yticks(range(n_rows), [_row_label(b, full) for b in rows], fontsize=7)
     ax.set_title(title, fontsize=10, pad=30)
-    fig.tight_layout()
+    # no tight_layout: save() crops with bbox_inches="tight", and each layout pass re-measures
+    # every one of the (budgets x tasks) cell labels
     return fig
 
 
