@@ -1,3 +1,6 @@
+"""``python -m eebench`` runs the CLI."""
+
 from eebench.cli import main
 
-main()
+if __name__ == "__main__":
+    main()

@@ -1,4 +1,5 @@
-"""Shared fixtures: one tiny real lerobot SmolVLA per session (built offline, random weights)."""
+"""Shared fixtures: one tiny real lerobot SmolVLA per session (built offline, random weights), and
+results stores populated through the real write path (see storedata.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,11 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from pathlib import Path
+
 import pytest
+
+from storedata import populate
 
 
 @pytest.fixture(scope="session")
@@ -28,3 +33,8 @@ def tiny_noise(tiny):
     import torch
 
     return torch.randn(tiny.noise_shape(2), generator=torch.Generator().manual_seed(3))
+
+
+@pytest.fixture
+def small_store(tmp_path: Path) -> Path:
+    return populate(tmp_path / "small.sqlite", n_tasks=8)

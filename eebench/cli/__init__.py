@@ -15,6 +15,10 @@ from eebench.cli.app import app
 SUBCOMMAND_MODULES = [
     "eebench.cli.info",
     "eebench.cli.verify",
+    "eebench.cli.results",
+    "eebench.cli.pareto",
+    "eebench.cli.heatmap",
+    "eebench.cli.best",
 ]
 
 for _name in SUBCOMMAND_MODULES:
