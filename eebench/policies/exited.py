@@ -108,6 +108,20 @@ class ExitedPolicy:
         if bad:
             raise EEBenchError(f"{kind} exit depths {bad} are impossible: exits go at depths 1..{full - 1} of {full}")
 
+    @classmethod
+    def from_spec(cls, source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
+        """Keyword-only rebuild used by worker processes (``PolicySpec(loader=...)``)."""
+        return cls.load(source, exits=exits, device=device)
+
+    # --- the lerobot policy's processors, so an ExitedPolicy drives lerobot-style loops directly ---
+    @property
+    def preprocessor(self):
+        return self.loaded.preprocessor
+
+    @property
+    def postprocessor(self):
+        return self.loaded.postprocessor
+
     # --- geometry ---
     @property
     def backbone_depth(self) -> int:
