@@ -135,6 +135,28 @@ def _smolvla_tiny() -> Preset:
 
 
 @register_preset
+def _smolvla_libero_tiny() -> Preset:
+    return Preset(
+        name="smolvla-libero-tiny",
+        family="smolvla",
+        description="smolvla-tiny with LIBERO's layout (2 cameras, 8-d state, 7-d action) for tests",
+        cameras=("observation.images.image", "observation.images.image2"),
+        state_dim=8,
+        action_dim=7,
+        vlm_exits=(2, 4, 6),
+        expert_exits=(2, 4, 6),
+        lang_tokens=13,
+        image_size=64,
+        chunk_size=10,
+        n_action_steps=5,
+        text=TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256),
+        vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=2),
+        num_vlm_layers=8,
+        expert_width=0.75,
+    )
+
+
+@register_preset
 def _smolvla_metaworld() -> Preset:
     return Preset(
         name="smolvla-metaworld",
