@@ -125,6 +125,17 @@ def test_unknown_task_did_you_mean():
         L.resolve_tasks("libero_goal:10")
 
 
+def test_single_env_is_lerobots_class_with_its_limits():
+    _libero()
+    from lerobot.envs.libero import LiberoEnv
+
+    env = L.make_env("libero_goal:1", episode_index=3, image_size=SIZE, fast_render=True)  # built lazily: no sim yet
+    assert isinstance(env, LiberoEnv) and env.init_state_id == 3 and env._max_episode_steps == 300
+    assert env.camera_name == ["agentview_image", "robot0_eye_in_hand_image"] and env.observation_width == SIZE
+    with pytest.raises(EEBenchError, match="one look per process"):
+        L.make_env("libero_goal:1", fast_render=False)
+
+
 # --- the simulator ---------------------------------------------------------------------------------
 
 

@@ -365,6 +365,7 @@ def make_env(
 
     with _quiet():
         suite = _get_suite(task.suite)
+    kwargs = {k: v for k, v in cfg.gym_kwargs.items() if k != "task_ids"}  # the vector factory's filter
     return LiberoEnv(
         task_suite=suite,
         task_id=task.index,
@@ -373,7 +374,7 @@ def make_env(
         camera_name=cfg.camera_name,
         episode_index=episode_index,
         control_mode=cfg.control_mode,
-        **cfg.gym_kwargs,
+        **kwargs,
     )
 
 
