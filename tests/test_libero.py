@@ -64,6 +64,10 @@ def test_bad_gl_backend_hints_egl(monkeypatch):
     with pytest.raises(EEBenchError, match="MUJOCO_GL=egl") as err:
         L._check_gl()
     assert "\n" not in str(err.value)
+    monkeypatch.setenv("MUJOCO_GL", "glx")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(EEBenchError, match="needs a display.*MUJOCO_GL=egl"):
+        L._check_gl()
 
 
 # --- offline plumbing and the registry -------------------------------------------------------------

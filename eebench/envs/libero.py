@@ -339,6 +339,10 @@ def make_vec_env(
 
     Sub-env ``i`` starts at init state ``i`` and advances by ``n_envs`` per reset (lerobot's
     scheme), so episodes 0, 1, 2, ... use init states 0, 1, 2, ... as in ``lerobot-eval``.
+
+    ``fast_render=True`` switches off shadow maps, multisampling and reflections (about 2x
+    faster steps on a CPU renderer). It is a different look from lerobot's, fixed per process:
+    train and evaluate a policy on the same look.
     """
     cfg = env_config(task, image_size=image_size, episode_length=episode_length, **overrides)
     _set_look(fast_render)
