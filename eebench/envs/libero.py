@@ -268,7 +268,7 @@ def resolve_tasks(spec: str) -> list[LiberoTask]:
             choices = list(names) + list(by_name)
             raise EEBenchError(
                 f"unknown LIBERO task {part!r}{did_you_mean(part, choices)}; use a suite ({', '.join(names)}), "
-                f"suite:index, or a task name ('eebench' lists them per suite)"
+                f"suite:index, or a task name (eebench.envs.libero.list_tasks lists them)"
             )
         out.extend(t for t in found if t not in out)
     if not out:
