@@ -112,6 +112,10 @@ SMOLVLM2_500M_VISION = VisionGeometry(
 )
 
 
+TINY_TEXT = TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256)
+TINY_VISION = VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=2)
+
+
 @register_preset
 def _smolvla_tiny() -> Preset:
     return Preset(
@@ -127,8 +131,30 @@ def _smolvla_tiny() -> Preset:
         image_size=64,
         chunk_size=10,
         n_action_steps=5,
-        text=TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256),
-        vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=2),
+        text=TINY_TEXT,
+        vision=TINY_VISION,
+        num_vlm_layers=8,
+        expert_width=0.75,
+    )
+
+
+@register_preset
+def _smolvla_libero_tiny() -> Preset:
+    return Preset(
+        name="smolvla-libero-tiny",
+        family="smolvla",
+        description="smolvla-tiny with LIBERO's layout (2 cameras, 8-d state, 7-d action) for tests",
+        cameras=("observation.images.image", "observation.images.image2"),
+        state_dim=8,
+        action_dim=7,
+        vlm_exits=(2, 4, 6),
+        expert_exits=(2, 4, 6),
+        lang_tokens=13,
+        image_size=64,
+        chunk_size=10,
+        n_action_steps=5,
+        text=TINY_TEXT,
+        vision=TINY_VISION,
         num_vlm_layers=8,
         expert_width=0.75,
     )
@@ -151,7 +177,7 @@ def _smolvla_testbed() -> Preset:
         image_size=64,
         chunk_size=10,
         n_action_steps=5,
-        text=TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256),
+        text=TINY_TEXT,
         vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=4),
         num_vlm_layers=8,
         expert_width=0.75,
