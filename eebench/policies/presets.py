@@ -297,3 +297,8 @@ def local_vlm_dir(preset: Preset) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
+
+
+# --- other families register their presets in their own modules -----------------------------------
+
+from eebench.policies import pi05_presets  # noqa: E402,F401  (pi05-tiny, pi05-libero, pi05-metaworld)
