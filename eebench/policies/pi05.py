@@ -126,6 +126,7 @@ def pi05_config(preset: Preset, device: str = "cpu"):
         num_inference_steps=preset.num_steps,
         image_resolution=(s, s),
         tokenizer_max_length=preset.tokenizer_max_length,
+        empty_cameras=preset.extra.get("empty_cameras", 0),
         device="cpu" if device == "meta" else device,
         push_to_hub=False,
     )
@@ -464,7 +465,8 @@ class PI05Adapter(FamilyAdapter):
         device = next(self.policy.parameters()).device
         batch = {}
         for key, feature in cfg.image_features.items():
-            batch[key] = torch.rand(batch_size, *feature.shape, generator=gen)
+            if ".empty_camera_" not in key:  # lerobot feeds absent cameras as -1 images, masked out
+                batch[key] = torch.rand(batch_size, *feature.shape, generator=gen)
         batch[OBS_STATE] = torch.rand(batch_size, cfg.robot_state_feature.shape[0], generator=gen) * 2 - 1
         total = cfg.tokenizer_max_length
         n = min(lang_tokens or total, total)
