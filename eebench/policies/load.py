@@ -149,11 +149,13 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
         raise EEBenchError(f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(FAMILIES)}")
     config.device = device
     _fix_local_vlm_path(config, path_or_id)
+    build, overrides = _family_loading(config.type, path_or_id)
     try:
-        with _quiet_lerobot():
+        with _quiet_lerobot(), build:
             policy = get_policy_class(config.type).from_pretrained(path_or_id, config=config)
         pre, post = make_pre_post_processors(
-            config, pretrained_path=path_or_id, preprocessor_overrides={"device_processor": {"device": device}}
+            config, pretrained_path=path_or_id,
+            preprocessor_overrides={"device_processor": {"device": device}, **overrides},
         )
     except EEBenchError:
         raise
@@ -162,6 +164,22 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     freeze(policy)
     revision = _checkpoint_revision(path_or_id)
     return LoadedPolicy(policy.to(device), pre, post, family=FAMILIES[config.type], source=source, revision=revision)
+
+
+def _family_loading(policy_type: str, path_or_id: str):
+    """(context to build the policy in, processor overrides) for a family's checkpoints.
+
+    pi0.5: checkpoints saved by eebench carry their geometry (tiny presets are shrunk through
+    lerobot's constructors) and a local tokenizer (lerobot's processor otherwise asks the hub for
+    ``google/paligemma-3b-pt-224``).
+    """
+    import contextlib
+
+    if policy_type == "pi05":
+        from eebench.policies.pi05 import checkpoint_geometry, pretrained_overrides, shrunk_pi05
+
+        return shrunk_pi05(checkpoint_geometry(path_or_id)), pretrained_overrides(path_or_id)
+    return contextlib.nullcontext(), {}
 
 
 def _fix_local_vlm_path(config, checkpoint: str) -> None:
