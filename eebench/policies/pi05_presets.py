@@ -89,17 +89,20 @@ def _pi05_tiny() -> Preset:
     )
 
 
-# LIBERO layout. lerobot's pi0.5 LIBERO checkpoints (lerobot/pi05_libero, openpi's pi05_libero)
-# feed the two LIBERO cameras as observation.images.image (agentview) and .image2 (wrist), the
-# names lerobot's LIBERO env produces, at 224 px: 2 x 256 image tokens + up to 200 prompt tokens.
-# (openpi's pi0.5 base has 3 image slots, the third one empty for LIBERO; lerobot feeds only the
-# cameras in input_features unless empty_cameras is set.) State 8-d, action 7-d.
+# LIBERO layout. lerobot's LIBERO env produces two cameras, observation.images.image (agentview)
+# and .image2 (wrist); state 8-d, action 7-d. pi0.5 (openpi's base, lerobot/pi05_base) has THREE
+# image slots (base, left wrist, right wrist); the LIBERO fine-tunes keep the third one as an empty
+# camera (lerobot's ``empty_cameras=1``: a -1 image, masked out, that still goes through SigLIP).
+# So the prefix is 3 x 256 image tokens + 200 prompt tokens (padded to tokenizer_max_length). This
+# is the layout whose FLOPs match the paper (5000.2 profiler-convention GFLOPs per chunk, the same
+# figure for LIBERO and Meta-World: both feed three image slots); with only 2 slots a chunk is
+# 3707 GFLOPs (complete count), far from it.
 @register_preset
 def _pi05_libero() -> Preset:
     return Preset(
         name="pi05-libero",
         family="pi05",
-        description="lerobot pi0.5 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 2 cameras",
+        description="lerobot pi0.5 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 2 cameras + 1 empty slot",
         cameras=("observation.images.image", "observation.images.image2"),
         state_dim=8,
         action_dim=7,
@@ -112,17 +115,18 @@ def _pi05_libero() -> Preset:
         num_steps=10,
         tokenizer_max_length=200,
         pad_language_to="max_length",
-        extra={"geometry": REAL_PI05},
+        extra={"geometry": REAL_PI05, "empty_cameras": 1},
     )
 
 
-# Meta-World layout (lerobot/metaworld_mt50): one camera observation.image, 4-d state and action.
+# Meta-World layout (lerobot/metaworld_mt50): one camera observation.image, 4-d state and action;
+# the other two of pi0.5's three image slots are empty cameras (see pi05-libero).
 @register_preset
 def _pi05_metaworld() -> Preset:
     return Preset(
         name="pi05-metaworld",
         family="pi05",
-        description="pi0.5 Meta-World geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 1 camera",
+        description="pi0.5 Meta-World geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 1 camera + 2 empty slots",
         cameras=("observation.image",),
         state_dim=4,
         action_dim=4,
@@ -135,5 +139,5 @@ def _pi05_metaworld() -> Preset:
         num_steps=10,
         tokenizer_max_length=200,
         pad_language_to="max_length",
-        extra={"geometry": REAL_PI05},
+        extra={"geometry": REAL_PI05, "empty_cameras": 2},
     )
