@@ -84,6 +84,10 @@ class FamilyAdapter(abc.ABC):
         """D of the stock policy (its config's number of Euler steps)."""
 
     # --- exits ---
+    def default_exit_depths(self, depth: int) -> tuple[int, ...]:
+        """Exit depths for a checkpoint that names none: the paper's quarters (16 -> 4, 8, 12)."""
+        return tuple(sorted({max(1, round(depth * q / 4)) for q in (1, 2, 3)} - {depth}))
+
     @abc.abstractmethod
     def new_vlm_exit(self, depth: int) -> nn.Module:
         """A fresh VLM Exit Transformer for depth V: a copy of the backbone layer at that depth."""

@@ -72,8 +72,11 @@ class ExitedPolicy:
         self.policy = loaded.policy
         self.adapter = adapter_for(loaded.family, loaded.policy)
         preset = loaded.preset
-        vlm_exits = list(vlm_exits if vlm_exits is not None else (preset.vlm_exits if preset else ()))
-        expert_exits = list(expert_exits if expert_exits is not None else (preset.expert_exits if preset else ()))
+        if vlm_exits is None:
+            vlm_exits = preset.vlm_exits if preset else self.adapter.default_exit_depths(self.backbone_depth)
+        if expert_exits is None:
+            expert_exits = preset.expert_exits if preset else self.adapter.default_exit_depths(self.expert_depth)
+        vlm_exits, expert_exits = sorted(vlm_exits), sorted(expert_exits)
         self._check_depths("VLM", vlm_exits, self.backbone_depth)
         self._check_depths("expert", expert_exits, self.expert_depth)
         self.exits = ExitSet()

@@ -169,6 +169,7 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
 def _family_loading(policy_type: str, path_or_id: str):
     """(context to build the policy in, processor overrides) for a family's checkpoints.
 
+    SmolVLA: checkpoints saved by eebench carry their VLM directory as ``vlm/``.
     pi0.5: checkpoints saved by eebench carry their geometry (tiny presets are shrunk through
     lerobot's constructors) and a local tokenizer (lerobot's processor otherwise asks the hub for
     ``google/paligemma-3b-pt-224``).
@@ -179,6 +180,10 @@ def _family_loading(policy_type: str, path_or_id: str):
         from eebench.policies.pi05 import checkpoint_geometry, pretrained_overrides, shrunk_pi05
 
         return shrunk_pi05(checkpoint_geometry(path_or_id)), pretrained_overrides(path_or_id)
+    local_vlm = Path(path_or_id) / "vlm"
+    if policy_type == "smolvla" and local_vlm.is_dir():
+        # the saved tokenizer step names the VLM directory it was trained with; use the copy inside
+        return contextlib.nullcontext(), {"tokenizer_processor": {"tokenizer_name": str(local_vlm)}}
     return contextlib.nullcontext(), {}
 
 

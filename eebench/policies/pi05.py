@@ -292,6 +292,10 @@ class PI05Adapter(FamilyAdapter):
         return self.policy.config.num_inference_steps
 
     # --- exits ---
+    def default_exit_depths(self, depth: int) -> tuple[int, ...]:
+        # the paper's pi0.5 depths (Table "Training hyperparameters") for the real 18-layer model
+        return (6, 9, 12, 14, 16) if depth == 18 else super().default_exit_depths(depth)
+
     def new_vlm_exit(self, depth: int) -> nn.Module:
         return _copy_layer(self.text.layers[depth - 1])
 
