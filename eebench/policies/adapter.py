@@ -55,7 +55,7 @@ class DistilOutputs:
     v_teacher: torch.Tensor  # full-depth velocity, (B, H, action_dim)
     u_target: torch.Tensor  # flow-matching target eps - A_t
     v_vlm: dict[int, torch.Tensor]  # V -> velocity with the backbone exiting at V (expert at full depth)
-    p_vlm: dict[int, torch.Tensor]  # V -> exit output P~_V over valid prefix tokens
+    p_vlm: dict[int, torch.Tensor]  # V -> exit output P~_V, (B, M, d_b) (padded tokens: see prefix_mask)
     p_last: torch.Tensor  # P_N, the backbone's last layer output (teacher features)
     prefix_mask: torch.Tensor  # (B, M) valid prefix tokens
     v_expert: dict[int, torch.Tensor]  # A -> velocity with the expert exiting at A (backbone at full depth)
@@ -123,4 +123,12 @@ class FamilyAdapter(abc.ABC):
 
     # --- distillation ---
     @abc.abstractmethod
-    def distil_forward(self, batch: dict, exits, noise: torch.Tensor, time: torch.Tensor, actions: torch.Tensor) -> DistilOutputs: ...
+    def distil_forward(self, batch: dict, exits, noise: torch.Tensor, time: torch.Tensor, actions: torch.Tensor,
+                       truncate: bool = False) -> DistilOutputs:
+        """Teacher (full depth, the inference path) and every exit at one (A^tau, tau).
+
+        ``actions`` are the model's padded actions (B, H, max_action_dim); ``noise`` has their shape and
+        ``time`` is (B,). ``truncate=True`` is the layer-truncation baseline: no Exit Transformers, the
+        intermediate state P_V (K/V synthesised from it) or S_A (final norm and head on it) is used as
+        it is; ``p_vlm`` then holds P_V.
+        """

@@ -267,12 +267,13 @@ class SmolVLAAdapter(FamilyAdapter):
         return embs, position_ids
 
     # --- distillation ---
-    def distil_forward(self, batch, exits, noise, time, actions) -> DistilOutputs:
+    def distil_forward(self, batch, exits, noise, time, actions, truncate: bool = False) -> DistilOutputs:
         """Teacher and every exit at one (x_t, tau), the way inference runs (prefix cache, one step).
 
         The teacher pass records P_V at every VLM exit depth (pre-hooks on each layer's input norm)
         and S_A at every expert exit depth; students start from those detached states, so each
-        exit's loss reaches only that exit's parameters.
+        exit's loss reaches only that exit's parameters. ``truncate=True``: layer truncation, the
+        exits are skipped (K/V synthesised from P_V; final norm and head on S_A).
         """
         from transformers import DynamicCache  # noqa: F401  (the cache type lerobot fills)
 
@@ -293,7 +294,7 @@ class SmolVLAAdapter(FamilyAdapter):
 
         v_vlm, p_vlm = {}, {}
         for v in vlm_depths:
-            p = self.vlm_exit_forward(exits.vlm_exit(v), p_states[v], position_ids, pad_masks)
+            p = p_states[v] if truncate else self.vlm_exit_forward(exits.vlm_exit(v), p_states[v], position_ids, pad_masks)
             student = _truncated_cache(cache, v)
             for index in range(v, n):
                 keys, values = self.synthesise_kv(index + 1, p, position_ids)
@@ -303,7 +304,7 @@ class SmolVLAAdapter(FamilyAdapter):
 
         v_expert = {}
         for a in expert_depths:
-            s = self.expert_exit_forward(exits.expert_exit(a), s_states[a])
+            s = s_states[a] if truncate else self.expert_exit_forward(exits.expert_exit(a), s_states[a])
             out = self.expert.norm(s)[:, -self.policy.config.chunk_size :].to(torch.float32)
             v_expert[a] = model.action_out_proj(out)
 
