@@ -1,0 +1,5 @@
+"""``python -m eebench``: the CLI."""
+
+from eebench.cli import main
+
+main()

@@ -1,0 +1,109 @@
+"""``eebench distil``: train the Exit Transformers of a frozen policy by distillation (paper, "Training").
+
+    $ eebench distil --policy smolvla-metaworld --dataset lerobot/metaworld_mt50 --out runs/mw
+    $ eebench distil --out runs/mw --resume            # continue exactly where it stopped
+    $ eebench distil --report runs/mw                  # held-out MSE per exit: ET vs layer truncation
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Device, Dtype, Json, Results
+
+
+def _depths(text: str | None, flag: str) -> list[int] | None:
+    from eebench.errors import EEBenchError
+
+    if text is None:
+        return None
+    if text.strip() in ("", "none"):
+        return []
+    try:
+        return sorted({int(p) for p in text.split(",") if p.strip()})
+    except ValueError:
+        raise EEBenchError(f"{flag} {text!r}: give comma-separated depths, e.g. {flag} 4,8,12") from None
+
+
+@app.command("distil")
+def distil(
+    policy: Annotated[str | None, typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.")] = None,
+    dataset: Annotated[str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")] = None,
+    vlm_exits: Annotated[str | None, typer.Option("--vlm-exits", help="VLM exit depths, e.g. 4,8,12 (default: the preset's; 'none' for no VLM exits).")] = None,
+    expert_exits: Annotated[str | None, typer.Option("--expert-exits", help="Expert exit depths, e.g. 4,8,12 (default: the preset's).")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).")] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step (paper: 8).")] = 8,
+    lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (paper: 1e-4).")] = 1e-4,
+    warmup: Annotated[int | None, typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO).")] = None,
+    out: Annotated[str | None, typer.Option("--out", help="Run directory: checkpoints, log.jsonl, report.json.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from checkpoints/last.")] = False,
+    device: Device = "cpu",
+    dtype: Dtype = "float32",
+    val_frames: Annotated[int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.")] = 256,
+    log_every: Annotated[int, typer.Option("--log-every", help="Log losses every N steps.")] = 10,
+    save_every: Annotated[int, typer.Option("--save-every", help="Checkpoint every N steps (and at the end).")] = 1000,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the data order, noise and flow time.")] = 0,
+    num_workers: Annotated[int, typer.Option("--num-workers", help="DataLoader workers (the data order does not depend on it).")] = 0,
+    report: Annotated[str | None, typer.Option("--report", help="Print the report of a finished run directory and exit.")] = None,
+    json_out: Json = False,
+    results: Results = None,
+) -> None:
+    """Distil Exit Transformers on a LeRobotDataset; the frozen policy is never updated."""
+    import json
+
+    from rich.console import Console
+
+    from eebench.errors import EEBenchError
+
+    console = Console(stderr=True)
+    if report is not None:
+        from eebench.distil.trainer import read_report, report_table
+
+        rep = read_report(report)
+        if json_out:
+            print(json.dumps(rep["val"], indent=2))
+        else:
+            Console().print(report_table(rep))
+        return
+    if out is None:
+        raise EEBenchError("--out is required: the run directory for checkpoints, log.jsonl and report.json")
+    if not resume and (policy is None or dataset is None):
+        raise EEBenchError("--policy and --dataset are required (or --resume with --out of an earlier run)")
+
+    from eebench.distil.trainer import DistilConfig, record_to_store, report_table, train
+
+    cfg = DistilConfig(
+        policy=policy, dataset=dataset, out=out, vlm_exits=_depths(vlm_exits, "--vlm-exits"),
+        expert_exits=_depths(expert_exits, "--expert-exits"), steps=steps, batch_size=batch_size, lr=lr,
+        warmup=warmup, seed=seed, val_frames=val_frames, log_every=log_every, save_every=save_every,
+        device=device, dtype=dtype, num_workers=num_workers,
+    )
+    if resume:
+        # Only what was given explicitly is checked against the saved run; the rest comes from it.
+        cfg = _explicit_only(cfg)
+    rep = train(cfg, resume=resume, console=console)
+    if results is not None:
+        record_to_store(rep, results)
+    if json_out:
+        print(json.dumps(rep, indent=2))
+    else:
+        Console().print(report_table(rep))
+
+
+def _explicit_only(cfg):
+    """For --resume: keep only the training options the user set on the command line (None elsewhere)."""
+    import click
+
+    from eebench.distil.trainer import RESUME_MUTABLE
+
+    ctx = click.get_current_context()
+    names = {"policy", "dataset", "vlm_exits", "expert_exits", "steps", "batch_size", "lr", "warmup", "seed",
+             "val_frames", "dtype"}
+    for name in names - RESUME_MUTABLE:
+        source = ctx.get_parameter_source(name)
+        if source is None or source.name != "COMMANDLINE":
+            setattr(cfg, name, None)
+    return cfg
