@@ -46,7 +46,18 @@ def open_dataset(spec: str, config, episodes: list[int] | None = None):
         ) from None
     check_features(meta.features, config, spec)
     delta = resolve_delta_timestamps(config, meta)
-    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta, episodes=episodes)
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta, episodes=episodes, video_backend=_video_backend())
+
+
+def _video_backend() -> str:
+    """lerobot's choice (torchcodec if it loads, else pyav), without its multi-line warning on failure."""
+    import importlib
+
+    try:
+        importlib.import_module("torchcodec")
+        return "torchcodec"
+    except (ImportError, OSError, RuntimeError):
+        return "pyav"
 
 
 def check_features(features: dict, config, name: str = "dataset") -> None:
