@@ -30,6 +30,7 @@ def _depths(text: str | None, flag: str) -> list[int] | None:
 
 @app.command("distil")
 def distil(
+    ctx: typer.Context,
     policy: Annotated[str | None, typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.")] = None,
     dataset: Annotated[str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")] = None,
     vlm_exits: Annotated[str | None, typer.Option("--vlm-exits", help="VLM exit depths, e.g. 4,8,12 (default: the preset's; 'none' for no VLM exits).")] = None,
@@ -83,7 +84,7 @@ def distil(
     )
     if resume:
         # Only what was given explicitly is checked against the saved run; the rest comes from it.
-        cfg = _explicit_only(cfg)
+        cfg = _explicit_only(cfg, ctx)
     rep = train(cfg, resume=resume, console=console)
     if results is not None:
         record_to_store(rep, results)
@@ -93,17 +94,14 @@ def distil(
         Console().print(report_table(rep))
 
 
-def _explicit_only(cfg):
+def _explicit_only(cfg, ctx):
     """For --resume: keep only the training options the user set on the command line (None elsewhere)."""
-    import click
-
     from eebench.distil.trainer import RESUME_MUTABLE
 
-    ctx = click.get_current_context()
     names = {"policy", "dataset", "vlm_exits", "expert_exits", "steps", "batch_size", "lr", "warmup", "seed",
              "val_frames", "dtype"}
     for name in names - RESUME_MUTABLE:
         source = ctx.get_parameter_source(name)
-        if source is None or source.name != "COMMANDLINE":
+        if source is None or getattr(source, "name", str(source)) != "COMMANDLINE":
             setattr(cfg, name, None)
     return cfg
