@@ -490,8 +490,8 @@ def report_table(report: dict):
         trunc = row.get("mse_truncation")
         untrained = row.get("mse_untrained")
         table.add_row(
-            name, f"{row['mse_exit']:.5f}", "-" if untrained is None else f"{untrained:.5f}",
-            "-" if trunc is None else f"{trunc:.5f}",
+            name, f"{row['mse_exit']:.3e}", "-" if untrained is None else f"{untrained:.3e}",
+            "-" if trunc is None else f"{trunc:.3e}",
             "-" if not trunc else f"{row['mse_exit'] / trunc:.3f}",
         )
     return table
