@@ -1,18 +1,24 @@
-"""Shared fixtures: one tiny real lerobot SmolVLA per session (built offline, random weights), and
-results stores populated through the real write path (see storedata.py)."""
+"""Shared fixtures: a tiny real lerobot SmolVLA (built offline, random weights), results stores
+populated through the real write path (storedata.py), and a small local LeRobotDataset with a
+teacher fitted to it (distil_data.py)."""
 
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
+# One thread per process: the test machine has 2 cores, often shared; oversubscribed OpenMP
+# threads make tiny models 10-30x slower. Must be set before torch is imported.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import pytest
+import pytest  # noqa: E402
 
-from storedata import populate
+from storedata import populate  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -38,3 +44,18 @@ def tiny_noise(tiny):
 @pytest.fixture
 def small_store(tmp_path: Path) -> Path:
     return populate(tmp_path / "small.sqlite", n_tasks=8)
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    from distil_data import make_dataset
+
+    return make_dataset(tmp_path_factory.mktemp("data") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_teacher(tiny_dataset, tmp_path_factory) -> Path:
+    """smolvla-tiny fitted to ``tiny_dataset`` briefly, saved as a lerobot checkpoint directory."""
+    from distil_data import train_teacher
+
+    return train_teacher(tiny_dataset, tmp_path_factory.mktemp("teacher") / "ckpt", steps=80, batch_size=8, lr=2e-3)
