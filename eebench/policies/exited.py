@@ -92,10 +92,10 @@ class ExitedPolicy:
     def load(cls, source: str, exits: str | Path | None = None, device: str = "cpu", meta: bool = False,
              vlm_exits=None, expert_exits=None) -> ExitedPolicy:
         """Load a policy (preset, hub id, directory) and attach exits (fresh copies, or a checkpoint)."""
-        loaded = load_policy(source, device=device, meta=meta)
-        if exits is not None:
+        if exits is not None:  # read first: a wrong path fails before a model is built
             meta_json = read_exits_meta(exits)
             vlm_exits, expert_exits = meta_json["vlm_exits"], meta_json["expert_exits"]
+        loaded = load_policy(source, device=device, meta=meta)
         if meta:
             with torch.device("meta"):
                 ep = cls(loaded, vlm_exits, expert_exits)
