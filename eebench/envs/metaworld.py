@@ -1,0 +1,358 @@
+"""Meta-World (MT50) as lerobot 0.6.1 defines it: task registry, ``--tasks`` specs, and envs.
+
+The registry is read from lerobot's own ``envs/metaworld_config.json`` (task sentences, the
+difficulty groups lerobot-eval uses), without importing MuJoCo, so the CLI can validate task
+names instantly:
+
+    >>> from eebench.envs.metaworld import GROUPS, resolve_tasks, task_description
+    >>> {g: len(t) for g, t in GROUPS.items()}
+    {'easy': 28, 'medium': 11, 'hard': 6, 'very_hard': 5}
+    >>> [(t.name, t.group) for t in resolve_tasks("push,door-open-v3")]
+    [('push-v3', 'hard'), ('door-open-v3', 'easy')]
+    >>> len(resolve_tasks("all"))
+    50
+    >>> task_description("reach-v3")
+    'Reach a goal position'
+
+Envs are lerobot's own ``lerobot.envs.metaworld.MetaworldEnv`` (camera ``corner2`` moved, image
+flipped on both axes, ``agent_pos`` = first 4 dims of the 39-d state, 4-d action, 500 steps,
+task sentence), subclassed only to choose the *look*:
+
+* ``faithful`` (default): lerobot's rendering, 480x480 — what lerobot's checkpoints trained on.
+* ``fast``: MuJoCo's shadow map, MSAA and reflections off, any image size (default 64 px);
+  ~7 ms per rendered step at 64 px instead of ~170 ms. The two looks differ: evaluate a policy
+  on the look it was trained on.
+
+    >>> from eebench.envs.metaworld import make_env, Look
+    >>> env = make_env("reach-v3", Look("fast", 64))       # doctest: +SKIP
+    >>> obs, info = env.reset(seed=1000)                     # doctest: +SKIP
+    >>> obs["pixels"].shape, obs["agent_pos"].shape          # doctest: +SKIP
+    ((64, 64, 3), (4,))
+
+Rendering needs an offscreen GL backend (``MUJOCO_GL=egl`` on a headless machine); without one
+the first render raises a one-line ``EEBenchError`` that says so.
+
+Gotcha (measured, root cause found here): gymnasium's MuJoCo renderer makes its GL context
+current only at creation, so with several envs in one process (or a new env after
+``env.close()``) every env but the newest renders all-black frames with no error. The env below
+makes its own context current before each render, which fixes both cases; :func:`cached_env`
+reuses one env per (task, look) per process, and frames are still checked with :func:`is_blank`.
+"""
+
+from __future__ import annotations
+
+import atexit
+import importlib.util
+import json
+import os
+import weakref
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from eebench.errors import EEBenchError, did_you_mean
+
+BENCHMARK = "metaworld"
+RENDER_MODES = ("faithful", "fast")
+FAITHFUL_SIZE = 480  # lerobot's MetaworldEnv renders at Meta-World's default 480x480
+FAST_DEFAULT_SIZE = 64
+GL_HINT = "set MUJOCO_GL=egl (headless GPU or Mesa) or MUJOCO_GL=osmesa"
+
+
+# --- registry (lerobot's metaworld_config.json, read without importing MuJoCo) --------------------
+
+
+@cache
+def _config() -> dict:
+    spec = importlib.util.find_spec("lerobot")
+    if spec is None or not spec.submodule_search_locations:
+        raise EEBenchError("lerobot is not installed: pip install 'lerobot[smolvla]==0.6.1' metaworld==3.0.0")
+    path = Path(next(iter(spec.submodule_search_locations))) / "envs" / "metaworld_config.json"
+    return json.loads(path.read_text())
+
+
+def _groups() -> dict[str, list[str]]:
+    return {g: list(t) for g, t in _config()["DIFFICULTY_TO_TASKS"].items()}
+
+
+GROUPS: dict[str, list[str]] = _groups()
+TASKS: list[str] = sorted(_config()["TASK_DESCRIPTIONS"])  # all 50 MT50 task names (``-v3``)
+TASK_GROUP: dict[str, str] = {t: g for g, ts in GROUPS.items() for t in ts}
+GROUP_NAMES = (*GROUPS, "all")
+
+
+def task_description(task: str) -> str:
+    """The language instruction lerobot feeds the policy for ``task`` (``TASK_DESCRIPTIONS``)."""
+    return _config()["TASK_DESCRIPTIONS"][canonical_task(task)]
+
+
+def canonical_task(name: str) -> str:
+    """``push`` / ``metaworld-push-v3`` / ``push-v3`` -> ``push-v3``; unknown names raise with a suggestion."""
+    raw = name.strip()
+    n = raw.lower().removeprefix("metaworld-")
+    for cand in (n, f"{n}-v3"):
+        if cand in TASK_GROUP:
+            return cand
+    choices = list(TASKS) + list(GROUP_NAMES)
+    hint = did_you_mean(n, choices) or did_you_mean(f"{n}-v3", choices)
+    raise EEBenchError(
+        f"unknown Meta-World task or group {raw!r}{hint}; groups: {', '.join(GROUP_NAMES)}; "
+        f"tasks: {', '.join(TASKS[:4])}, ... (50, see `metaworld.TASKS`)"
+    )
+
+
+@dataclass(frozen=True)
+class TaskRef:
+    """One Meta-World task with its lerobot difficulty group and instruction."""
+
+    name: str
+    group: str
+
+    @property
+    def description(self) -> str:
+        return task_description(self.name)
+
+
+def resolve_tasks(spec: str | list[str]) -> list[TaskRef]:
+    """Resolve a ``--tasks`` spec: comma list of task names and/or groups (easy, medium, hard, very_hard, all).
+
+    Order is kept (groups expand in lerobot's order), duplicates dropped.
+
+        >>> [t.name for t in resolve_tasks("very_hard")]
+        ['shelf-place-v3', 'disassemble-v3', 'stick-pull-v3', 'stick-push-v3', 'pick-place-wall-v3']
+        >>> resolve_tasks("pussh")
+        Traceback (most recent call last):
+        ...
+        eebench.errors.EEBenchError: unknown Meta-World task or group 'pussh' (did you mean 'push-v3'?); ...
+    """
+    parts = spec if isinstance(spec, list) else str(spec).split(",")
+    names: list[str] = []
+    for part in (p.strip() for p in parts):
+        if not part:
+            continue
+        key = part.lower()
+        if key == "all":
+            names += [t for g in GROUPS.values() for t in g]
+        elif key in GROUPS:
+            names += GROUPS[key]
+        else:
+            names.append(canonical_task(part))
+    if not names:
+        raise EEBenchError(f"--tasks {spec!r} names no task; give task names or groups ({', '.join(GROUP_NAMES)})")
+    seen: dict[str, None] = dict.fromkeys(names)
+    return [TaskRef(n, TASK_GROUP[n]) for n in seen]
+
+
+# --- the look ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Look:
+    """How frames are rendered: ``mode`` (faithful | fast) and square ``image_size`` in pixels.
+
+        >>> Look.parse("fast"), Look.parse("faithful")
+        (Look(mode='fast', image_size=64), Look(mode='faithful', image_size=480))
+        >>> str(Look("fast", 224))
+        'fast@224'
+    """
+
+    mode: str = "faithful"
+    image_size: int | None = None
+
+    def __post_init__(self):
+        if self.mode not in RENDER_MODES:
+            raise EEBenchError(f"unknown render mode {self.mode!r}{did_you_mean(self.mode, RENDER_MODES)}; choose from: faithful, fast")
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", FAITHFUL_SIZE if self.mode == "faithful" else FAST_DEFAULT_SIZE)
+        if not (16 <= int(self.image_size) <= 1024):
+            raise EEBenchError(f"--image-size {self.image_size} is out of range: give 16..1024 pixels")
+        object.__setattr__(self, "image_size", int(self.image_size))
+
+    @classmethod
+    def parse(cls, mode: str = "faithful", image_size: int | None = None) -> Look:
+        return cls(mode.strip().lower(), image_size)
+
+    @classmethod
+    def from_label(cls, label: str) -> Look:
+        """Inverse of ``str(look)``: ``'fast@64'`` -> ``Look('fast', 64)``."""
+        mode, _, size = label.partition("@")
+        return cls(mode, int(size) if size else None)
+
+    def __str__(self) -> str:
+        return f"{self.mode}@{self.image_size}"
+
+    def as_dict(self) -> dict:
+        return {"render": self.mode, "image_size": self.image_size}
+
+
+# --- envs ----------------------------------------------------------------------------------------
+
+
+def _import_lerobot_metaworld():
+    """Import lerobot's Meta-World module; GL problems at import (bad MUJOCO_GL) become one line."""
+    try:
+        from lerobot.envs import metaworld as lmw
+    except ImportError as err:
+        if "MUJOCO_GL" in str(err) or "OpenGL" in str(err) or "EGL" in str(err):
+            raise _gl_error(err) from None
+        raise EEBenchError(
+            f"cannot import Meta-World ({err}); install metaworld==3.0.0 and mujoco>=3.3,<3.17"
+        ) from None
+    except Exception as err:  # e.g. RuntimeError for an invalid MUJOCO_GL value
+        raise _gl_error(err) from None
+    return lmw
+
+
+def _gl_error(err: BaseException) -> EEBenchError:
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    current = os.environ.get("MUJOCO_GL")
+    return EEBenchError(
+        f"cannot render Meta-World offscreen (MUJOCO_GL={current or 'unset'}: {first}); {GL_HINT}"
+    )
+
+
+@cache
+def _env_class():
+    """lerobot's MetaworldEnv, subclassed to apply a :class:`Look` and keep the raw 39-d state."""
+    lmw = _import_lerobot_metaworld()
+    import mujoco
+
+    class EEBenchMetaworldEnv(lmw.MetaworldEnv):
+        """lerobot's env; ``look`` applied to MuJoCo before the first render; ``raw_obs`` kept for experts."""
+
+        def __init__(self, task: str, look: Look = Look(), **kwargs: Any):
+            self.look = look
+            self.raw_obs = None  # the 39-d Meta-World state behind the last observation (scripted experts need it)
+            super().__init__(
+                task=task,
+                obs_type="pixels_agent_pos",
+                observation_width=look.image_size,
+                observation_height=look.image_size,
+                **kwargs,
+            )
+
+        def _ensure_env(self) -> None:
+            if self._env is not None:
+                return
+            super()._ensure_env()
+            env = self._env
+            renderer = env.mujoco_renderer
+            # lerobot's MetaworldEnv ignores observation_width/height (Meta-World renders 480x480);
+            # the viewer is created lazily at the first render, so its size can still be set here.
+            renderer.width = renderer.height = env.width = env.height = self.look.image_size
+            if self.look.mode == "fast":
+                # Read by mjr_makeContext when the viewer is created: no shadow map, no MSAA.
+                env.model.vis.quality.shadowsize = 0
+                env.model.vis.quality.offsamples = 0
+            try:
+                viewer = renderer._get_viewer("rgb_array")  # create the GL context now: fail early and clearly
+            except Exception as err:
+                raise _gl_error(err) from None
+            if self.look.mode == "fast":
+                viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+        def _make_current(self) -> None:
+            # gymnasium makes a viewer's GL context current only when one renderer holds several
+            # viewers; with several envs in a process the newest context stays current and every
+            # other env renders black. Each env makes its own context current before it renders.
+            viewer = getattr(self._env.mujoco_renderer, "viewer", None) if self._env is not None else None
+            if viewer is not None:
+                viewer.make_context_current()
+
+        def render(self):
+            self._make_current()
+            return super().render()
+
+        def _format_raw_obs(self, raw_obs):
+            self.raw_obs = raw_obs
+            self._make_current()
+            return super()._format_raw_obs(raw_obs)
+
+        def expert_action(self):
+            """The scripted Meta-World expert's action for the current state, clipped to the action box."""
+            import numpy as np
+
+            action = self.expert_policy.get_action(self.raw_obs)
+            return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+        def close(self):
+            if self._env is not None:
+                self._make_current()  # free this env's own context, not whichever is current
+            super().close()
+            self._env = None
+
+    return EEBenchMetaworldEnv
+
+
+def make_env(task: str, look: Look | str = "faithful", image_size: int | None = None):
+    """One lerobot Meta-World gym env for ``task`` with the given look (GL context made now).
+
+    Returns lerobot's ``MetaworldEnv`` subclass: ``reset(seed=)`` -> ``{"pixels": HxWx3 uint8,
+    "agent_pos": (4,)}``, ``step(action4)``, ``task_description``, ``_max_episode_steps`` (500).
+    """
+    if isinstance(look, str):
+        look = Look.parse(look, image_size)
+    env = _env_class()(canonical_task(task), look)
+    env._ensure_env()
+    if not _LIVE_ENVS:
+        # Registered after the first GL context exists, i.e. after mujoco.egl registered its
+        # eglTerminate: atexit runs LIFO, so envs close before EGL goes away (no exit-time noise).
+        atexit.register(_close_live_envs)
+    _LIVE_ENVS.add(env)
+    return env
+
+
+_LIVE_ENVS: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_live_envs() -> None:
+    for env in list(_LIVE_ENVS):
+        try:
+            env.close()
+        except Exception:
+            pass
+
+
+_ENV_CACHE: dict[tuple[str, Look], Any] = {}
+
+
+def cached_env(task: str, look: Look):
+    """One env per (task, look) per process, reused across calls (a reset costs ~1 s less than a build)."""
+    key = (canonical_task(task), look)
+    if key not in _ENV_CACHE:
+        _ENV_CACHE[key] = make_env(key[0], look)
+    return _ENV_CACHE[key]
+
+
+def make_vec_env(task: str, look: Look):
+    """``gym.vector.SyncVectorEnv`` of one env: the batch-of-1 shape lerobot-eval's ``rollout`` drives."""
+    import gymnasium as gym
+
+    env = cached_env(task, look)
+    vec = gym.vector.SyncVectorEnv([lambda: env])
+    return vec
+
+
+def env_processors(task: str = "push-v3", policy_config: Any = None):
+    """lerobot's env pre/post-processors for Meta-World (``make_env_pre_post_processors``)."""
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+    from lerobot.envs.factory import make_env_pre_post_processors
+
+    return make_env_pre_post_processors(MetaworldEnvConfig(task=canonical_task(task)), policy_config)
+
+
+def is_blank(frame) -> bool:
+    """True for a frame with (almost) no content: the symptom of a dead EGL context."""
+    import numpy as np
+
+    f = np.asarray(frame)
+    return f.size == 0 or int(f.max()) - int(f.min()) < 8
+
+
+def check_frame(frame, task: str) -> None:
+    if is_blank(frame):
+        raise EEBenchError(
+            f"Meta-World {task} rendered a blank frame (dead GL context: an env was closed earlier in this "
+            f"process?); run one process per task, or {GL_HINT}"
+        )
