@@ -1,0 +1,1 @@
+"""A small trainable testbed: scripted-expert demos (``demos``), later training and building."""
