@@ -1,0 +1,46 @@
+"""``eebench testbed``: build a small trainable testbed (``demos`` now; ``train``/``build`` later).
+
+    $ MUJOCO_GL=egl eebench testbed demos --tasks reach,push --episodes-per-task 50
+    $ MUJOCO_GL=egl eebench testbed demos --tasks medium --episodes-per-task 20 --image-size 96 --workers 4
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+
+testbed_app = typer.Typer(
+    name="testbed",
+    help="Build a small trainable testbed: scripted-expert demos, training, exits.",
+    no_args_is_help=True,
+)
+app.add_typer(testbed_app, name="testbed")
+
+
+@testbed_app.command("demos")
+def demos(
+    tasks: Annotated[str, typer.Option("--tasks", help="Meta-World tasks and/or groups (easy, medium, hard, very_hard, all), comma-separated.")],
+    episodes_per_task: Annotated[int, typer.Option("--episodes-per-task", "-n", help="Successful expert episodes to keep per task.")] = 50,
+    out: Annotated[str, typer.Option("--out", help="Dataset directory (a LeRobotDataset).")] = "results/testbed/demos",
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Square camera image size in pixels (default: 64 fast, 480 faithful).")] = None,
+    render: Annotated[str, typer.Option("--render", help="fast (no shadows/MSAA/reflections) or faithful (lerobot's look).")] = "fast",
+    workers: Annotated[int | None, typer.Option("--workers", "-w", help="Processes, one task at a time each (default: CPU cores).")] = None,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Step limit per expert episode (default lerobot's 500).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing dataset at --out.")] = False,
+) -> None:
+    """Record Meta-World scripted-expert demos (successes only, seeds 0..999) as a local LeRobotDataset."""
+    from eebench.envs.metaworld import Look, resolve_tasks
+    from eebench.testbed.demos import collect_demos
+
+    refs = resolve_tasks(tasks)  # bad names fail here, before any process starts
+    look = Look.parse(render, image_size)
+    info = collect_demos(refs, episodes_per_task, out=out, look=look, workers=workers, max_steps=max_steps, overwrite=overwrite)
+    if not info.get("skipped"):
+        rate = info["episodes"] / max(info["collect_s"], 1e-9) * 60
+        print(
+            f"wrote {out}: {info['episodes']} episodes, {info['frames']} frames, {len(info['tasks'])} tasks, "
+            f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min), written in {info['write_s']:.1f} s"
+        )
