@@ -1,0 +1,116 @@
+"""Episodes with lerobot-eval's protocol, checked against lerobot's own eval machinery."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+
+from eebench.envs.metaworld import Look
+from eebench.envs.rollout import EpisodeResult, PolicySpec, run_task, run_tasks
+from eebench.errors import EEBenchError
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from eebench.policies.load import load_policy
+
+    return load_policy("smolvla-tiny")
+
+
+def test_two_short_episodes(tiny, tmp_path):
+    seen = []
+    res = run_task(
+        tiny, "reach", 2, look=Look("fast", 64), max_steps=30, videos_dir=tmp_path, video_episodes=1,
+        record_actions=True, progress=seen.append,
+    )
+    assert [r.seed for r in res] == [1000, 1001] and [r.episode for r in res] == [0, 1]
+    assert seen == res
+    for r in res:
+        assert isinstance(r, EpisodeResult)
+        assert (r.task, r.group, r.render) == ("reach-v3", "easy", "fast@64")
+        assert r.steps == 30 and r.success is False  # random weights never succeed
+        assert r.actions.shape == (30, 4) and np.isfinite(r.actions).all()
+        assert r.reward > 0  # Meta-World's shaped reward
+        # tiny preset: n_action_steps=5, so 30 steps run the model 6 times
+        assert r.chunk_calls == 6 and r.latency_ms > 0
+    assert res[0].video and os.path.getsize(res[0].video) > 1000 and res[1].video is None
+    assert not np.array_equal(res[0].actions, res[1].actions)
+    row = res[0].row("smolvla-tiny", exits_id=None)
+    assert list(row) == ["policy", "exits_id", "benchmark", "group", "task", "V", "A", "D", "episode", "seed",
+                         "success", "steps", "reward", "latency_ms", "render"]
+    # per-episode torch seeding: the same episode again gives the same actions
+    again = run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=30, record_actions=True)
+    np.testing.assert_array_equal(again[0].actions, res[0].actions)
+
+
+def test_budget_context_wraps_episodes(tiny):
+    from contextlib import contextmanager
+
+    from eebench.budget import Budget
+
+    entered = []
+
+    @contextmanager
+    def ctx(handle, budget):
+        assert handle is tiny
+        entered.append(budget)
+        yield
+
+    res = run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=5, budgets=[Budget(4, 4, 3), Budget(8, 8, 10)], budget_context=ctx)
+    assert entered == [Budget(4, 4, 3), Budget(8, 8, 10)]
+    assert [r.budget for r in res] == [(4, 4, 3), (8, 8, 10)]
+    assert res[0].row("x")["V"] == 4
+    with pytest.raises(EEBenchError, match="use_budget"):
+        run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=5, budgets=[Budget(4, 4, 3)])
+
+
+def test_matches_lerobot_eval(tiny):
+    """Our rollout == lerobot's own eval_policy/rollout, episode by episode and action by action.
+
+    lerobot's side uses its own env factory and its own (unsubclassed) MetaworldEnv; both sides
+    run lerobot-eval's seeding (set_seed(s), env seed s) for episode seeds 1000 and 1001.
+    """
+    import torch
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import eval_policy
+    from lerobot.utils.random_utils import set_seed
+
+    task, limit, seeds = "plate-slide-v3", 20, [1000, 1001]
+    cfg = MetaworldEnvConfig(task=task)
+    vec = make_env(cfg, n_envs=1)[task][0]
+    vec.envs[0]._max_episode_steps = limit  # lerobot's rollout reads its step limit from here
+    env_pre, env_post = make_env_pre_post_processors(cfg, tiny.policy.config)
+    theirs = []
+    for s in seeds:  # lerobot-eval run with --seed=s --eval.n_episodes=1
+        set_seed(s)
+        with torch.no_grad():
+            info = eval_policy(vec, tiny.policy, env_pre, env_post, tiny.preprocessor, tiny.postprocessor,
+                               n_episodes=1, start_seed=s, return_episode_data=True)
+        theirs.append((info["per_episode"][0], info["episodes"]["action"][:-1]))  # last action is padding
+
+    ours = run_task(tiny, task, 2, look=Look("faithful"), max_steps=limit, record_actions=True)
+    for r, (ep, actions) in zip(ours, theirs, strict=True):
+        assert r.seed == ep["seed"]
+        assert r.success == ep["success"]
+        assert r.reward == pytest.approx(ep["sum_reward"], rel=1e-6)
+        assert r.steps == len(actions) == limit
+        torch.testing.assert_close(torch.from_numpy(r.actions), actions.float(), rtol=0, atol=1e-6)
+
+
+def test_workers_equal_in_process(tiny):
+    kw = dict(look=Look("fast", 64), max_steps=10, record_actions=True)
+    here = run_tasks(tiny, "reach,door-open", 1, **kw)
+    events = []
+    there = run_tasks(PolicySpec("smolvla-tiny"), "reach,door-open", 1, workers=2, threads=1, progress=events.append, **kw)
+    assert [(r.task, r.seed) for r in there] == [("reach-v3", 1000), ("door-open-v3", 1000)]
+    assert sorted(e.task for e in events) == ["door-open-v3", "reach-v3"]
+    for a, b in zip(here, there, strict=True):
+        assert (a.task, a.steps, a.success) == (b.task, b.steps, b.success)
+        assert a.reward == pytest.approx(b.reward)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
+    with pytest.raises(EEBenchError, match="picklable"):
+        run_tasks(tiny, "reach,push", 1, workers=2, **kw)
