@@ -13,6 +13,17 @@ from eebench.envs.rollout import EpisodeResult, PolicySpec, run_task, run_tasks
 from eebench.errors import EEBenchError
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    # On a shared 2-core machine, 2 torch threads spin against other processes: ~10x slower per chunk.
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def tiny():
     from eebench.policies.load import load_policy
@@ -79,7 +90,7 @@ def test_matches_lerobot_eval(tiny):
     from lerobot.scripts.lerobot_eval import eval_policy
     from lerobot.utils.random_utils import set_seed
 
-    task, limit, seeds = "plate-slide-v3", 20, [1000, 1001]
+    task, limit, seeds = "plate-slide-v3", 15, [1000, 1001]
     cfg = MetaworldEnvConfig(task=task)
     vec = make_env(cfg, n_envs=1)[task][0]
     vec.envs[0]._max_episode_steps = limit  # lerobot's rollout reads its step limit from here

@@ -40,7 +40,7 @@ import statistics
 import time
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import AbstractContextManager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -102,8 +102,7 @@ class EpisodeResult:
 
     def light(self) -> EpisodeResult:
         """A copy without frames/actions (cheap to send between processes)."""
-        d = asdict(self) | {"frames": None, "actions": None}
-        return EpisodeResult(**d)
+        return dataclasses.replace(self, frames=None, actions=None)
 
 
 def _budget_tuple(budget: Any) -> tuple[int, int, int] | None:
@@ -195,9 +194,10 @@ class _Processors:
 
     @classmethod
     def get(cls, handle: Any):
-        key = id(handle)
+        config = getattr(handle.policy, "config", None)
+        key = type(config).__name__  # lerobot picks env processors by policy config class only
         if key not in cls._cache:
-            cls._cache[key] = env_processors(policy_config=getattr(handle.policy, "config", None))
+            cls._cache[key] = env_processors(policy_config=config)
         return cls._cache[key]
 
 

@@ -1,0 +1,89 @@
+"""`eebench testbed demos`: scripted experts -> a loadable LeRobotDataset in lerobot's Meta-World layout."""
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from eebench.cli import app
+from eebench.envs.metaworld import Look, task_description
+from eebench.errors import EEBenchError
+from eebench.testbed.demos import collect_demos, dataset_look
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tb") / "demos"
+    result = CliRunner().invoke(
+        app, ["testbed", "demos", "--tasks", "reach,drawer-close", "--episodes-per-task", "2", "--out", str(out), "--workers", "2"]
+    )
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    assert "wrote" in result.output and "episodes/min" in result.output
+    return out
+
+
+def test_dataset_loads_with_lerobot_layout(demos):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("eebench/metaworld-demos", root=demos)
+    assert ds.num_episodes == 4
+    assert ds.features["observation.image"]["shape"] == (64, 64, 3)
+    assert ds.features["observation.state"]["shape"] == (4,) and ds.features["action"]["shape"] == (4,)
+    assert ds.fps == 80
+    side = json.loads((demos / "eebench.json").read_text())
+    assert side["complete"] and side["look"] == "fast@64" and side["render"] == "fast" and side["image_size"] == 64
+    assert all(s < 1000 for seeds in side["seeds"].values() for s in seeds)  # never an evaluation seed
+    assert dataset_look(demos) == Look("fast", 64)
+    tasks = set()
+    for i in (0, ds.num_frames // 2, ds.num_frames - 1):
+        item = ds[i]
+        img = item["observation.image"]
+        assert img.shape == (3, 64, 64) and float(img.max() - img.min()) > 0.1  # not a black frame
+        assert item["action"].abs().max() <= 1.0
+        tasks.add(item["task"])
+    assert tasks == {task_description("reach"), task_description("drawer-close")}
+
+
+def test_first_frame_is_the_env_observation(demos):
+    """Recorded images/states are exactly what the eval env shows the policy at that seed."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eebench.envs.metaworld import cached_env
+
+    ds = LeRobotDataset("eebench/metaworld-demos", root=demos)
+    seed = json.loads((demos / "eebench.json").read_text())["seeds"]["reach-v3"][0]
+    obs = cached_env("reach-v3", Look("fast", 64)).reset(seed=seed)[0]
+    item = ds[0]
+    np.testing.assert_allclose(item["observation.state"].numpy(), obs["agent_pos"].astype(np.float32))
+    np.testing.assert_allclose(item["observation.image"].permute(1, 2, 0).numpy() * 255, obs["pixels"], atol=1)
+
+
+def test_rerun_is_idempotent_and_different_args_refused(demos, capsys):
+    info = collect_demos("reach,drawer-close", 2, out=demos, workers=1, show_progress=False)
+    assert info["skipped"]
+    with pytest.raises(EEBenchError, match="--overwrite"):
+        collect_demos("reach", 3, out=demos, workers=1, show_progress=False)
+
+
+def test_bad_task_is_one_line():
+    result = CliRunner().invoke(app, ["testbed", "demos", "--tasks", "reach,pussh", "-n", "1"])
+    assert isinstance(result.exception, EEBenchError) and "did you mean 'push-v3'" in str(result.exception)
+
+
+def test_task_parts_make_collection_resumable(tmp_path):
+    from eebench.envs.metaworld import resolve_tasks
+    from eebench.testbed.demos import collect_task
+
+    ref = resolve_tasks("reach")[0]
+    first = collect_task(ref, 1, Look("fast", 64), parts_dir=tmp_path)
+    assert (tmp_path / "reach-v3.npz").exists() and first["seeds"] == [0]
+    events = []
+    again = collect_task(ref, 1, Look("fast", 64), parts_dir=tmp_path, progress=events.append)
+    assert events and events[0]["cached"]  # loaded, not simulated
+    np.testing.assert_array_equal(again["demos"][0].images, first["demos"][0].images)
+    np.testing.assert_array_equal(again["demos"][0].actions, first["demos"][0].actions)
