@@ -233,7 +233,7 @@ def collect_demos(
     t0 = time.perf_counter()
     summaries = _collect_all(refs, episodes_per_task, look, parts, workers, max_steps, show_progress)
     collect_s = time.perf_counter() - t0
-    info = _write_dataset(refs, parts, out, want, summaries, repo_id)
+    info = _write_dataset(refs, parts, out, want, summaries, repo_id, show_progress)
     info["collect_s"] = round(collect_s, 2)
     info["write_s"] = round(time.perf_counter() - t0 - collect_s, 2)
     (out / SIDE_CAR).write_text(json.dumps(info, indent=2) + "\n")
@@ -306,8 +306,10 @@ def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event,
         manager.shutdown()
 
 
-def _write_dataset(refs, parts: Path, out: Path, sidecar: dict, summaries: dict, repo_id: str) -> dict:
+def _write_dataset(refs, parts: Path, out: Path, sidecar: dict, summaries: dict, repo_id: str, show_progress: bool = True) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eebench.envs.progress import episode_progress
 
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -321,7 +323,14 @@ def _write_dataset(refs, parts: Path, out: Path, sidecar: dict, summaries: dict,
     )
     frames = 0
     seeds: dict[str, list[int]] = {}
+    import datasets
+
+    # lerobot's save_episode runs a datasets `Map` with its own tqdm bar per episode; ours says it all.
+    datasets.disable_progress_bars()
+    bar = episode_progress(disable=not show_progress)
+    job = bar.add_task("writing dataset", total=sidecar["episodes_per_task"] * len(refs), steps=0, note=str(out))
     try:
+        bar.start()
         for ref in refs:
             part = load_part(parts / f"{ref.name}.npz")
             demos = part["demos"][: sidecar["episodes_per_task"]]
@@ -338,8 +347,11 @@ def _write_dataset(refs, parts: Path, out: Path, sidecar: dict, summaries: dict,
                     )
                 ds.save_episode()
                 frames += len(d.actions)
+                bar.update(job, advance=1, steps=frames)
     finally:
         ds.finalize()
+        bar.stop()
+        datasets.enable_progress_bars()
     info = sidecar | {
         "complete": True,
         "episodes": sum(len(s) for s in seeds.values()),
