@@ -125,3 +125,12 @@ def test_workers_equal_in_process(tiny):
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
     with pytest.raises(EEBenchError, match="picklable"):
         run_tasks(tiny, "reach,push", 1, workers=2, **kw)
+
+
+def test_episode_bar_counts(tiny):
+    from eebench.envs.progress import EpisodeBar
+
+    with EpisodeBar(["reach-v3"], 2, disable=True) as bar:
+        run_task(tiny, "reach", 2, look=Look("fast", 64), max_steps=5, progress=bar)
+    assert bar.done == {"reach-v3": 2} and bar.progress.tasks[bar.total].completed == 2
+    assert bar.progress.tasks[bar.rows["reach-v3"]].fields["steps"] == 10

@@ -121,7 +121,7 @@ def resolve_tasks(spec: str | list[str]) -> list[TaskRef]:
 
         >>> [t.name for t in resolve_tasks("very_hard")]
         ['shelf-place-v3', 'disassemble-v3', 'stick-pull-v3', 'stick-push-v3', 'pick-place-wall-v3']
-        >>> resolve_tasks("pussh")
+        >>> resolve_tasks("pussh")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         eebench.errors.EEBenchError: unknown Meta-World task or group 'pussh' (did you mean 'push-v3'?); ...

@@ -50,4 +50,46 @@ def episode_progress(**kwargs) -> Progress:
     )
 
 
-__all__ = ["RateColumn", "episode_progress"]
+
+
+
+class EpisodeBar:
+    """A ``progress`` callback for :func:`eebench.envs.rollout.run_tasks`: one row per task plus a total,
+    with success so far, episodes/min and steps/s.
+
+        >>> from eebench.envs.progress import EpisodeBar
+        >>> with EpisodeBar(["reach-v3", "push-v3"], episodes_per_task=10) as bar:   # doctest: +SKIP
+        ...     results = run_tasks(spec, "reach,push", 10, workers=2, progress=bar)
+    """
+
+    def __init__(self, tasks: list[str], episodes_per_task: int, disable: bool = False):
+        self.progress = episode_progress(disable=disable)
+        self.total = self.progress.add_task("all tasks", total=episodes_per_task * len(tasks), steps=0, note="")
+        self.rows = {t: self.progress.add_task(t, total=episodes_per_task, steps=0, note="", start=False) for t in tasks}
+        self.ok = {t: 0 for t in tasks}
+        self.done = {t: 0 for t in tasks}
+
+    def __call__(self, result) -> None:
+        task = result.task
+        if task not in self.rows:  # a task the caller did not announce
+            self.rows[task] = self.progress.add_task(task, total=None, steps=0, note="")
+            self.ok[task] = self.done[task] = 0
+        row = self.rows[task]
+        self.progress.start_task(row)
+        self.done[task] += 1
+        self.ok[task] += bool(result.success)
+        note = f"success {self.ok[task]}/{self.done[task]}"
+        self.progress.update(row, advance=1, steps=self.progress.tasks[row].fields["steps"] + result.steps, note=note)
+        all_ok, all_done = sum(self.ok.values()), sum(self.done.values())
+        self.progress.update(
+            self.total, advance=1, steps=self.progress.tasks[self.total].fields["steps"] + result.steps,
+            note=f"success {all_ok}/{all_done}",
+        )
+
+    def __enter__(self):
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.progress.stop()
+        return False
