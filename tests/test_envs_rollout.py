@@ -134,3 +134,40 @@ def test_episode_bar_counts(tiny):
         run_task(tiny, "reach", 2, look=Look("fast", 64), max_steps=5, progress=bar)
     assert bar.done == {"reach-v3": 2} and bar.progress.tasks[bar.total].completed == 2
     assert bar.progress.tasks[bar.rows["reach-v3"]].fields["steps"] == 10
+
+
+def test_episode_ends_at_first_success():
+    """Drive run_task with Meta-World's scripted expert as the 'policy': it must stop at the first
+    success, exactly where the demos recorder (same env, same seed) stops."""
+    import torch
+
+    from eebench.envs.metaworld import cached_env
+    from eebench.testbed.demos import expert_episode
+
+    look = Look("fast", 64)
+    env = cached_env("drawer-close-v3", look)
+
+    class Expert(torch.nn.Module):
+        def reset(self):
+            pass
+
+        def select_action(self, batch):
+            return torch.from_numpy(env.expert_action())[None]
+
+    class Handle:
+        policy = Expert()
+
+        @staticmethod
+        def preprocessor(batch):
+            return batch
+
+        @staticmethod
+        def postprocessor(action):
+            return action
+
+    res = run_task(Handle(), "drawer-close", 2, look=look)
+    ok, demo = expert_episode(env, 1001)
+    assert ok and res[1].success and res[1].steps == len(demo.actions) < 500
+    assert res[0].success and res[0].chunk_calls == res[0].steps  # no action queue: every call is an inference
+    with pytest.raises(EEBenchError, match="episode limit"):
+        run_task(Handle(), "drawer-close", 1, look=look, max_steps=501)

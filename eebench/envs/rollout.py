@@ -314,6 +314,8 @@ def run_task(
     if max_steps is not None and max_steps < 1:
         raise EEBenchError(f"--max-steps {max_steps}: give at least 1")
     env = cached_env(ref.name, look)
+    if max_steps is not None and max_steps > env._max_episode_steps:
+        raise EEBenchError(f"--max-steps {max_steps} exceeds Meta-World's episode limit {env._max_episode_steps}")
     ctx = budget_context or default_budget_context
     results: list[EpisodeResult] = []
     for budget in budgets:
