@@ -20,6 +20,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.pareto",
     "eebench.cli.heatmap",
     "eebench.cli.best",
+    "eebench.cli.testbed",
 ]
 
 for _name in SUBCOMMAND_MODULES:

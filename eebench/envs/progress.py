@@ -1,0 +1,95 @@
+"""A rich progress bar for episode work, with episodes/min and steps/s.
+
+    >>> from eebench.envs.progress import episode_progress
+    >>> with episode_progress() as bar:                  # doctest: +SKIP
+    ...     job = bar.add_task("reach-v3", total=10, steps=0)
+    ...     bar.update(job, advance=1, steps=76)
+"""
+
+from __future__ import annotations
+
+
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    SpinnerColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.text import Text
+
+
+class RateColumn(ProgressColumn):
+    """Episodes per minute and simulator steps per second since the task started."""
+
+    def render(self, task) -> Text:
+        elapsed = task.elapsed or 0.0
+        if elapsed <= 0 or not task.completed:
+            return Text("-- ep/min", style="progress.data.speed")
+        steps = task.fields.get("steps", 0)
+        rate = f"{task.completed / elapsed * 60:.1f} ep/min"
+        if steps:
+            rate += f" {steps / elapsed:.0f} steps/s"
+        return Text(rate, style="progress.data.speed")
+
+
+def episode_progress(**kwargs) -> Progress:
+    return Progress(
+        SpinnerColumn(),
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[note]}"),
+        RateColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        **kwargs,
+    )
+
+
+
+
+
+class EpisodeBar:
+    """A ``progress`` callback for :func:`eebench.envs.rollout.run_tasks`: one row per task plus a total,
+    with success so far, episodes/min and steps/s.
+
+        >>> from eebench.envs.progress import EpisodeBar
+        >>> with EpisodeBar(["reach-v3", "push-v3"], episodes_per_task=10) as bar:   # doctest: +SKIP
+        ...     results = run_tasks(spec, "reach,push", 10, workers=2, progress=bar)
+    """
+
+    def __init__(self, tasks: list[str], episodes_per_task: int, disable: bool = False):
+        self.progress = episode_progress(disable=disable)
+        self.total = self.progress.add_task("all tasks", total=episodes_per_task * len(tasks), steps=0, note="")
+        self.rows = {t: self.progress.add_task(t, total=episodes_per_task, steps=0, note="", start=False) for t in tasks}
+        self.ok = {t: 0 for t in tasks}
+        self.done = {t: 0 for t in tasks}
+
+    def __call__(self, result) -> None:
+        task = result.task
+        if task not in self.rows:  # a task the caller did not announce
+            self.rows[task] = self.progress.add_task(task, total=None, steps=0, note="")
+            self.ok[task] = self.done[task] = 0
+        row = self.rows[task]
+        self.progress.start_task(row)
+        self.done[task] += 1
+        self.ok[task] += bool(result.success)
+        note = f"success {self.ok[task]}/{self.done[task]}"
+        self.progress.update(row, advance=1, steps=self.progress.tasks[row].fields["steps"] + result.steps, note=note)
+        all_ok, all_done = sum(self.ok.values()), sum(self.done.values())
+        self.progress.update(
+            self.total, advance=1, steps=self.progress.tasks[self.total].fields["steps"] + result.steps,
+            note=f"success {all_ok}/{all_done}",
+        )
+
+    def __enter__(self):
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.progress.stop()
+        return False
