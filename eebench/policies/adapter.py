@@ -101,6 +101,20 @@ class FamilyAdapter(abc.ABC):
     def install_sampler(self, sampler) -> Callable[[], None]:
         """Install ``sampler`` on the lerobot policy; return a function that restores the stock one."""
 
+    def phase_hooks(self):
+        """A context manager: while active, phases that lerobot's own code runs are reported too.
+
+        The budget sampler marks the phases it runs itself (``eebench.phases.phase``: prefix,
+        backbone, vlm_exit, kv_synthesis, denoising, expert, expert_exit). Parts that only lerobot
+        calls (the vision tower, the action projections, the backbone's final norm) need module
+        hooks or method shadowing; an adapter installs them here and removes them on exit.
+        Profiling enters this around every counted or timed call. Default: no hooks, so those
+        parts are attributed to the enclosing phase. See ``eebench.phases`` for the vocabulary.
+        """
+        import contextlib
+
+        return contextlib.nullcontext()
+
     # --- verification ---
     @abc.abstractmethod
     def synthesise_kv(self, layer: int, hidden: torch.Tensor, position_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

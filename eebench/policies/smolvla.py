@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from eebench.errors import EEBenchError
+from eebench.phases import phase, pop, push
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
 
 # lerobot internals this adapter composes; a test asserts they exist so an upgrade fails loudly.
@@ -110,8 +111,14 @@ class SmolVLAAdapter(FamilyAdapter):
             use_cache=cache is not None, past_key_values=cache,
         )
         att = att.to(layer.self_attn.o_proj.weight.dtype)
-        out = layer.self_attn.o_proj(att) + hidden
-        return layer.mlp(layer.post_attention_layernorm(out)) + out
+        # In-place residuals exactly as lerobot's layer loop, so a block costs the same FLOPs
+        # (torch.profiler counts aten::add but not aten::add_).
+        out = layer.self_attn.o_proj(att)
+        out += hidden
+        residual = out.clone()
+        out = layer.mlp(layer.post_attention_layernorm(out))
+        out += residual
+        return out
 
     def vlm_exit_forward(self, block, p_v, position_ids, pad_masks):
         """ET_V over the prefix with bidirectional attention among valid tokens."""
@@ -162,7 +169,7 @@ class SmolVLAAdapter(FamilyAdapter):
     def prefix_pass(self, budget, exits, options: RunOptions, embs, pad_masks, att_2d, position_ids, capture=None):
         """Prefix to depth V, then the VLM exit and the K/V of layers V < i <= A. Returns the cache."""
         v, a = budget.V, budget.A
-        with self.limit_depth(v), _capture_input(self.text.norm) as p_v:
+        with self.limit_depth(v), _capture_input(self.text.norm) as p_v, phase("backbone"):
             _, cache = self.vwe.forward(
                 attention_mask=att_2d, position_ids=position_ids, past_key_values=None,
                 inputs_embeds=[embs, None], use_cache=True,
@@ -170,16 +177,22 @@ class SmolVLAAdapter(FamilyAdapter):
         if capture is not None:
             capture["p_v"] = p_v.value
         if v < a:
-            p = p_v.value if options.truncate else self.vlm_exit_forward(exits.vlm_exit(v), p_v.value, position_ids, pad_masks)
+            if options.truncate:
+                p = p_v.value
+            else:
+                with phase("vlm_exit"):
+                    p = self.vlm_exit_forward(exits.vlm_exit(v), p_v.value, position_ids, pad_masks)
             if capture is not None:
                 capture["p_exit"] = p
             if options.kv_synthesis:
-                for index in range(v, a):
-                    keys, values = self.synthesise_kv(index + 1, p, position_ids)
-                    cache.update(keys.transpose(1, 2), values.transpose(1, 2), index)
+                with phase("kv_synthesis"):
+                    for index in range(v, a):
+                        keys, values = self.synthesise_kv(index + 1, p, position_ids)
+                        cache.update(keys.transpose(1, 2), values.transpose(1, 2), index)
             else:
-                for index in range(v, a):
-                    p = self.run_block(self.text.layers[index], 0, p, position_ids, att_2d, cache=cache, layer_idx=index)
+                with phase("backbone"):
+                    for index in range(v, a):
+                        p = self.run_block(self.text.layers[index], 0, p, position_ids, att_2d, cache=cache, layer_idx=index)
         return cache
 
     @contextlib.contextmanager
@@ -189,9 +202,11 @@ class SmolVLAAdapter(FamilyAdapter):
             stack.enter_context(self.limit_depth(a))
             if a < self.expert_depth and not options.truncate:
                 block = exits.expert_exit(a)
-                handle = self.expert.norm.register_forward_pre_hook(
-                    lambda _module, args: (self.expert_exit_forward(block, args[0]),)
-                )
+                def route(_module, args):
+                    with phase("expert_exit"):
+                        return (self.expert_exit_forward(block, args[0]),)
+
+                handle = self.expert.norm.register_forward_pre_hook(route)
                 stack.callback(handle.remove)
             yield
 
@@ -201,15 +216,19 @@ class SmolVLAAdapter(FamilyAdapter):
         def sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=None, **kwargs):
             if noise is None:
                 noise = model.sample_noise((state.shape[0], cfg.chunk_size, cfg.max_action_dim), state.device)
-            embs, pad_masks, att_masks = model.embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
-            att_2d = make_att_2d_masks(pad_masks, att_masks)
-            position_ids = torch.cumsum(pad_masks, dim=1) - 1
-            cache = self.prefix_pass(budget, exits, options, embs, pad_masks, att_2d, position_ids)
-            with self.expert_to_depth(budget.A, exits, options):
+            with phase("prefix"):
+                embs, pad_masks, att_masks = model.embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
+                att_2d = make_att_2d_masks(pad_masks, att_masks)
+                position_ids = torch.cumsum(pad_masks, dim=1) - 1
+                cache = self.prefix_pass(budget, exits, options, embs, pad_masks, att_2d, position_ids)
+
+            def step(x_t, t):
+                with phase("expert"):
+                    return model.denoise_step(x_t=x_t, prefix_pad_masks=pad_masks, past_key_values=cache, timestep=t)
+
+            with self.expert_to_depth(budget.A, exits, options), phase("denoising"):
                 return euler_integrate(
-                    lambda x_t, t: model.denoise_step(
-                        x_t=x_t, prefix_pad_masks=pad_masks, past_key_values=cache, timestep=t
-                    ),
+                    step,
                     noise,
                     budget.D,
                     rtc_processor=model.rtc_processor,
@@ -220,6 +239,34 @@ class SmolVLAAdapter(FamilyAdapter):
                 )
 
         return sample_actions
+
+    @contextlib.contextmanager
+    def phase_hooks(self):
+        """Report the parts lerobot runs itself: vision tower + connector, action/time projections
+        (``embed_suffix`` is shadowed per instance, as ``install_sampler`` does), the final norm."""
+        vlm = self.vwe.get_vlm_model()
+        marked = [(vlm.vision_model, "vision"), (vlm.connector, "vision"), (self.text.norm, "backbone_norm"),
+                  (self.model.action_out_proj, "action_io")]
+        handles = []
+        for module, name in marked:
+            handles.append(module.register_forward_pre_hook(lambda _m, _a, name=name: push(name)))
+            handles.append(module.register_forward_hook(lambda _m, _a, _o, name=name: pop(name)))
+        stock_embed_suffix = self.model.embed_suffix
+        shadowed = "embed_suffix" in self.model.__dict__
+
+        def embed_suffix(*args, **kwargs):
+            with phase("action_io"):
+                return stock_embed_suffix(*args, **kwargs)
+
+        if not shadowed:
+            self.model.embed_suffix = embed_suffix
+        try:
+            yield
+        finally:
+            for handle in handles:
+                handle.remove()
+            if not shadowed:
+                del self.model.embed_suffix
 
     def install_sampler(self, sampler):
         # An instance attribute shadows the method, as lerobot's own torch.compile option does.

@@ -1,0 +1,20 @@
+"""Profiling (V, A, D) budgets: FLOPs (two conventions, per phase), latency, memory, parameters.
+
+    >>> from eebench.profiling import profile_budgets      # doctest: +SKIP
+    >>> records = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta")  # doctest: +SKIP
+
+Modules: ``flops`` (counting, meta device, breakdown), ``latency`` (timing), ``analytic``
+(geometry formula), ``peak`` (GPU peak TFLOP/s), ``record`` (the ProfileRecord and the runner).
+"""
+
+from __future__ import annotations
+
+__all__ = ["profile_budgets", "ProfileRecord"]
+
+
+def __getattr__(name):
+    if name in __all__:
+        from eebench.profiling import record
+
+        return getattr(record, name)
+    raise AttributeError(name)
