@@ -215,11 +215,39 @@ def _attribute_events(events, steps: int) -> FlopBreakdown:
     return out
 
 
+def _attribute_kineto(results, steps: int) -> FlopBreakdown:
+    """Same attribution as ``_attribute_events`` from the raw kineto events (nesting from times).
+
+    Building ``prof.events()`` (a Python object tree) takes longer than the profiled call itself
+    for a real-size policy on meta (~200 k events); the raw events carry name, flops and times.
+    """
+    out = FlopBreakdown(steps=steps)
+    by_thread: dict[int, list] = defaultdict(list)
+    for e in results.events():
+        if e.device_type().name != "CPU":
+            continue
+        by_thread[e.start_thread_id()].append((e.start_ns(), -e.end_ns(), e.name(), e.flops()))
+    for rows in by_thread.values():
+        rows.sort()
+        stack: list[tuple[int, str | None, bool]] = []  # (end, phase inside, children hidden)
+        for start, neg_end, name, flops in rows:
+            end = -neg_end
+            while stack and stack[-1][0] <= start and stack[-1][0] < end:
+                stack.pop()
+            phase, hidden = (stack[-1][1], stack[-1][2]) if stack else (None, False)
+            if flops and not hidden:
+                out.add(LEAF_BUCKETS.get(phase, "other"), name, flops)
+            if name.startswith(RANGE_PREFIX):
+                stack.append((end, name[len(RANGE_PREFIX):], hidden))
+            else:
+                stack.append((end, phase, hidden or _hides_children(name, flops)))
+    return out
+
+
 def count_profiler(fn: Callable[[], object], steps: int = 1) -> FlopBreakdown:
     """Run ``fn`` once under ``torch.profiler(with_flops=True)`` and sum FLOPs per phase."""
     import warnings
 
-    import torch
     from torch.profiler import ProfilerActivity, profile
 
     listener = _RangeListener()
@@ -228,9 +256,10 @@ def count_profiler(fn: Callable[[], object], steps: int = 1) -> FlopBreakdown:
         with profile(activities=[ProfilerActivity.CPU], with_flops=True, record_shapes=True) as prof:
             with phases.tracking(listener):
                 fn()
-        events = prof.events()
-    del torch
-    return _attribute_events(events, steps)
+        results = getattr(prof.profiler, "kineto_results", None)
+        if results is not None and hasattr(results, "events"):
+            return _attribute_kineto(results, steps)
+        return _attribute_events(prof.events(), steps)
 
 
 # --- the meta device ----------------------------------------------------------------------------
