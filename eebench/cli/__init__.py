@@ -13,6 +13,7 @@ from eebench.cli.app import app
 
 # One module per subcommand; each registers itself on `app` when imported.
 SUBCOMMAND_MODULES: list[str] = [
+    "eebench.cli.profile",
 ]
 
 for _name in SUBCOMMAND_MODULES:

@@ -1,0 +1,112 @@
+"""``eebench profile``: FLOPs, latency, memory and parameters of budgets beside the full policy.
+
+    $ eebench profile --vad 16,24,3                       # smolvla-libero, CPU
+    $ eebench profile --policy smolvla-metaworld --vad 8,8,3 --device meta --json
+    $ eebench profile --policy smolvla-tiny --sweep d
+
+Imports only typer and the standard library at module level.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated
+
+import typer
+
+from eebench.cli import options
+from eebench.cli.app import app
+
+SWEEPS = ("v", "a", "d", "grid")
+
+
+@app.command("profile")
+def profile(
+    policy: options.Policy = "smolvla-libero",
+    vad: options.Vad = None,
+    sweep: Annotated[str | None, typer.Option("--sweep", help="Also profile a sweep: v, a, d or grid.")] = None,
+    exits: options.Exits = None,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:N, or meta (FLOPs only, no compute).")] = "cpu",
+    dtype: options.Dtype = "float32",
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed calls per budget.")] = 10,
+    warmup: Annotated[int, typer.Option("--warmup", help="Untimed calls before timing.")] = 2,
+    lang_tokens: Annotated[
+        int | None, typer.Option("--lang-tokens", help="Prompt length in tokens (default: the preset's).")
+    ] = None,
+    no_kv_synthesis: Annotated[
+        bool, typer.Option("--no-kv-synthesis", help="Run backbone layers V < i <= A instead of synthesising their K/V.")
+    ] = False,
+    out: Annotated[str, typer.Option("--out", help="JSONL file every record is appended to.")] = "results/profile.jsonl",
+    as_json: options.Json = False,
+) -> None:
+    """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
+    from eebench.errors import EEBenchError
+
+    if sweep is not None and sweep not in SWEEPS:
+        raise EEBenchError(f"unknown sweep {sweep!r}: choose {', '.join(SWEEPS)}")
+
+    from eebench.profiling.record import append_jsonl, profile_budgets
+
+    def emit(rec):
+        append_jsonl([rec], out)
+        if as_json:
+            print(rec.to_json(), flush=True)
+
+    records = profile_budgets(
+        policy, vads=vad, sweep=sweep, exits=exits, device=device, dtype=dtype, repeats=repeats, warmup=warmup,
+        lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis, on_record=emit,
+    )
+    if not as_json:
+        print_table(records, out)
+
+
+def _fmt(x, spec=".1f", none="-"):
+    return none if x is None else format(x, spec)
+
+
+def print_table(records, out: str | None = None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    first = records[0]
+    inp = first.inputs
+    title = (
+        f"{first.policy} on {first.device} ({first.dtype}); batch 1, cameras {len(inp['cameras'])} at "
+        f"{inp['image_size']} px, {inp['lang_tokens']} language tokens, chunk {inp['chunk_size']}; "
+        f"exits: {first.exits}; KV synthesis {'on' if first.kv_synthesis else 'off'}"
+    )
+    table = Table(title=title, title_justify="left")
+    for name, justify in [
+        ("(V,A,D)", "left"), ("GFLOPs\nprofiler", "right"), ("GFLOPs\ncomplete", "right"), ("analytic", "right"),
+        ("ratio", "right"), ("vision", "right"), ("backbone", "right"), ("VLM exit", "right"),
+        ("KV synth", "right"), ("denoise\n/step", "right"), ("denoise\nall", "right"),
+        ("latency ms\nmedian [p10-p90]", "right"), ("lat.\nratio", "right"), ("vision/prefix/\ndenoise ms", "right"),
+        ("params\nadded", "right"),
+    ]:
+        table.add_column(name, justify=justify)
+    for r in records:
+        b = r.gflops_breakdown["profiler"]
+        lat = r.latency_ms
+        lat_s = "-" if lat is None else f"{lat['median']:.1f} [{lat['p10']:.1f}-{lat['p90']:.1f}]"
+        ph = r.latency_phases_ms
+        ph_s = "-" if not ph else "/".join(f"{ph[k]['median']:.0f}" for k in ("vision", "prefix", "denoising"))
+        table.add_row(
+            f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + (" full" if r.is_full else ""),
+            f"{r.gflops_profiler:.2f}", f"{r.gflops_full:.2f}", _fmt(r.gflops_analytic, ".2f"),
+            f"{r.ratios['flops_profiler']:.3f}", f"{b['vision']:.1f}", f"{b['backbone_layers']:.1f}",
+            f"{b['vlm_exit']:.1f}", f"{b['kv_synthesis']:.2f}", f"{b['denoising']['per_step']:.2f}",
+            f"{b['denoising']['total']:.1f}", lat_s, _fmt(r.ratios["latency"], ".3f"), ph_s,
+            f"{r.params_added['budget_percent']:.2f}%",
+        )
+    console = Console(file=sys.stdout, width=max(200, Console().width))
+    console.print(table)
+    console.print(
+        "GFLOPs per phase in the profiler convention (torch.profiler with_flops: no SDPA, no conv); "
+        "'complete' = FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise). "
+        + (f"Records appended to {out}." if out else "")
+    )
+
+
+def _dump(records) -> str:  # for tests
+    return "\n".join(json.dumps(r.to_dict()) for r in records)
