@@ -1,0 +1,105 @@
+"""``eebench profile``: JSON lines, the paper's figure, one-line errors."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args, cwd=None):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
+    return subprocess.run(
+        [sys.executable, "-c", "from eebench.cli import main; main()", *args],
+        capture_output=True, text=True, env=env, cwd=cwd or REPO, timeout=600,
+    )
+
+
+def records(stdout):
+    return [json.loads(line) for line in stdout.splitlines() if line.startswith("{")]
+
+
+def test_help_lists_profile_without_torch():
+    out = subprocess.run([sys.executable, "-c", "import sys, eebench.cli; print('torch' in sys.modules)"],
+                         capture_output=True, text=True, cwd=REPO)
+    assert out.stdout.strip() == "False"
+    assert "profile" in run_cli("--help").stdout
+
+
+def test_tiny_real_json_lines_and_results_file(tmp_path):
+    out = tmp_path / "profile.jsonl"
+    p = run_cli("profile", "--policy", "smolvla-tiny", "--vad", "4,6,3", "--repeats", "2", "--warmup", "1",
+                "--json", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    recs = records(p.stdout)
+    assert [r["vad"] for r in recs] == [[8, 8, 10], [4, 6, 3]]
+    for r in recs:
+        for key in ("gflops_profiler", "gflops_full", "gflops_breakdown", "latency_ms", "params_added", "device",
+                    "dtype", "policy", "inputs"):
+            assert key in r
+        assert set(r["latency_ms"]) == {"median", "p10", "p90"}
+        assert r["latency_ms"]["p10"] <= r["latency_ms"]["median"] <= r["latency_ms"]["p90"]
+        assert r["inputs"]["lang_tokens"] == 8 and r["inputs"]["cameras"] == ["observation.image"]
+    assert recs[1]["ratios"]["flops_profiler"] < 1 and recs[1]["params_added"]["budget"] > 0
+    assert len(out.read_text().splitlines()) == 2
+
+
+@pytest.mark.slow
+def test_metaworld_paper_figure_on_meta(tmp_path):
+    p = run_cli("profile", "--policy", "smolvla-metaworld", "--vad", "16,16,10", "--device", "meta", "--json",
+                "--out", str(tmp_path / "p.jsonl"))
+    assert p.returncode == 0, p.stderr
+    (rec,) = records(p.stdout)
+    assert rec["vad"] == [16, 16, 10] and rec["latency_ms"] is None
+    assert rec["gflops_profiler"] == pytest.approx(318.0, rel=0.01)
+    assert rec["inputs"]["lang_tokens"] == 48
+
+
+@pytest.mark.slow
+def test_libero_default_on_meta_under_a_minute(tmp_path):
+    t0 = time.time()
+    p = run_cli("profile", "--vad", "32,32,10", "--device", "meta", "--json", "--out", str(tmp_path / "p.jsonl"))
+    elapsed = time.time() - t0
+    assert p.returncode == 0, p.stderr
+    (rec,) = records(p.stdout)
+    assert rec["policy"] == "smolvla-libero" and rec["inputs"]["lang_tokens"] == 13
+    assert rec["gflops_profiler"] == pytest.approx(556.6, rel=0.01)
+    assert elapsed < 90  # the brief's "under a minute" on an idle 2-core machine; shared CI is slower
+
+
+def _one_line_error(p, *words):
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("eebench: error: "), p.stderr
+    for w in words:
+        assert w in lines[0]
+
+
+def test_unknown_policy_is_one_line():
+    _one_line_error(run_cli("profile", "--policy", "smolvla-tinny", "--vad", "4,6,3", "--device", "meta"),
+                    "unknown policy", "smolvla-tiny")
+
+
+def test_budget_beyond_depth_is_one_line():
+    _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--vad", "9,8,3", "--device", "meta"),
+                    "impossible budget", "V=9")
+
+
+def test_bad_sweep_and_device_are_one_line():
+    _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--sweep", "x"), "unknown sweep")
+    _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--device", "tpu"), "unknown device")
+
+
+def test_exits_for_another_model_are_one_line(tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
+    subprocess.run([sys.executable, "-c",
+                    "from eebench.policies.exited import ExitedPolicy;"
+                    f"ExitedPolicy.load('smolvla-tiny').save_exits({str(tmp_path / 'exits')!r})"],
+                   check=True, env=env, cwd=REPO, capture_output=True)
+    _one_line_error(run_cli("profile", "--policy", "smolvla-metaworld", "--exits", str(tmp_path / "exits"),
+                            "--vad", "8,8,3", "--device", "meta"), "were made for", "smolvla-tiny")
