@@ -41,9 +41,12 @@ def complete_only(setup, vad, kv_synthesis=True):
 @pytest.mark.parametrize("vad", ["8,8,10", "4,6,3", "2,8,2"])
 def test_meta_equals_real_to_the_last_digit(tiny, tiny_meta, vad):
     real, meta = count(tiny, vad), count(tiny_meta, vad)
-    assert real.profiler.as_dict() == meta.profiler.as_dict()
-    assert real.complete.as_dict() == meta.complete.as_dict()
-    assert real.profiler.total > 0 and real.complete.total > real.profiler.total - real.profiler.total
+    assert real.profiler.as_dict() == meta.profiler.as_dict()  # every phase and every operator
+    # complete count: equal per phase; per operator SigLIP's SDPA is the CPU flash kernel for real
+    # and its math decomposition (two bmm of the same FLOPs) on meta
+    strip = lambda d: {k: v for k, v in d.items() if k != "by_op"}  # noqa: E731
+    assert strip(real.complete.as_dict()) == strip(meta.complete.as_dict())
+    assert real.profiler.total > 0 and real.complete.total > 0
 
 
 def test_meta_adjustments_are_undone(tiny_meta):
