@@ -101,6 +101,15 @@ class FamilyAdapter(abc.ABC):
     def install_sampler(self, sampler) -> Callable[[], None]:
         """Install ``sampler`` on the lerobot policy; return a function that restores the stock one."""
 
+    def cast(self, dtype, exits) -> None:
+        """Run the policy (and its exits) in ``dtype`` the way the family's checkpoints do.
+
+        Default: every parameter. A family whose lerobot code keeps some parts in float32
+        (SmolVLA: only the VLM is bfloat16) overrides this.
+        """
+        self.policy.to(dtype)
+        exits.to(dtype)
+
     def phase_hooks(self):
         """A context manager: while active, phases that lerobot's own code runs are reported too.
 

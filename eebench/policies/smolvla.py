@@ -240,6 +240,11 @@ class SmolVLAAdapter(FamilyAdapter):
 
         return sample_actions
 
+    def cast(self, dtype, exits) -> None:
+        """lerobot's SmolVLA runs the VLM in ``dtype`` (it loads it so) and everything else in float32."""
+        self.vwe.vlm.to(dtype)
+        exits.vlm.to(dtype)
+
     @contextlib.contextmanager
     def phase_hooks(self):
         """Report the parts lerobot runs itself: vision tower + connector, action/time projections

@@ -174,8 +174,7 @@ def profile_budgets(
     if ep is None:
         ep = ExitedPolicy.load(policy, exits=exits, device="cpu" if meta else device, meta=meta)
     if tdtype is not torch.float32:
-        ep.policy.to(tdtype)
-        ep.exits.to(tdtype)
+        ep.adapter.cast(tdtype, ep.exits)
     budgets = resolve_budgets(ep, vads, sweep)  # validate everything before spending time
 
     preset = ep.loaded.preset
