@@ -15,6 +15,7 @@ from eebench.cli.app import app
 SUBCOMMAND_MODULES = [
     "eebench.cli.info",
     "eebench.cli.verify",
+    "eebench.cli.profile",
     "eebench.cli.distil",
     "eebench.cli.results",
     "eebench.cli.pareto",
