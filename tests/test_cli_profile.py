@@ -31,10 +31,10 @@ def test_help_lists_profile_without_torch():
     assert "profile" in run_cli("--help").stdout
 
 
-def test_tiny_real_json_lines_and_results_file(tmp_path):
-    out = tmp_path / "profile.jsonl"
+def test_tiny_real_json_lines_and_results_store(tmp_path):
+    out = tmp_path / "store.sqlite"
     p = run_cli("profile", "--policy", "smolvla-tiny", "--vad", "4,6,3", "--repeats", "2", "--warmup", "1",
-                "--json", "--out", str(out))
+                "--json", "--results", str(out))
     assert p.returncode == 0, p.stderr
     recs = records(p.stdout)
     assert [r["vad"] for r in recs] == [[8, 8, 10], [4, 6, 3]]
@@ -46,13 +46,17 @@ def test_tiny_real_json_lines_and_results_file(tmp_path):
         assert r["latency_ms"]["p10"] <= r["latency_ms"]["median"] <= r["latency_ms"]["p90"]
         assert r["inputs"]["lang_tokens"] == 8 and r["inputs"]["cameras"] == ["observation.image"]
     assert recs[1]["ratios"]["flops_profiler"] < 1 and recs[1]["params_added"]["budget"] > 0
-    assert len(out.read_text().splitlines()) == 2
+    from eebench.store import ResultsStore
+
+    stored = ResultsStore.open(out, create=False).profiles(policy="smolvla-tiny")
+    assert sorted(zip(stored["V"], stored["A"], stored["D"])) == [(4, 6, 3), (8, 8, 10)]
+    assert list(stored["gflops_profiler"].round(6)) == [round(r["gflops_profiler"], 6) for r in sorted(recs, key=lambda r: r["vad"])]
 
 
 @pytest.mark.slow
 def test_metaworld_paper_figure_on_meta(tmp_path):
     p = run_cli("profile", "--policy", "smolvla-metaworld", "--vad", "16,16,10", "--device", "meta", "--json",
-                "--out", str(tmp_path / "p.jsonl"))
+                "--results", str(tmp_path / "p.sqlite"))
     assert p.returncode == 0, p.stderr
     (rec,) = records(p.stdout)
     assert rec["vad"] == [16, 16, 10] and rec["latency_ms"] is None
@@ -63,7 +67,7 @@ def test_metaworld_paper_figure_on_meta(tmp_path):
 @pytest.mark.slow
 def test_libero_default_on_meta_under_a_minute(tmp_path):
     t0 = time.time()
-    p = run_cli("profile", "--vad", "32,32,10", "--device", "meta", "--json", "--out", str(tmp_path / "p.jsonl"))
+    p = run_cli("profile", "--vad", "32,32,10", "--device", "meta", "--json", "--results", str(tmp_path / "p.sqlite"))
     elapsed = time.time() - t0
     assert p.returncode == 0, p.stderr
     (rec,) = records(p.stdout)

@@ -37,7 +37,7 @@ def profile(
     no_kv_synthesis: Annotated[
         bool, typer.Option("--no-kv-synthesis", help="Run backbone layers V < i <= A instead of synthesising their K/V.")
     ] = False,
-    out: Annotated[str, typer.Option("--out", help="JSONL file every record is appended to.")] = "results/profile.jsonl",
+    results: options.Results = None,
     as_json: options.Json = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
@@ -46,19 +46,33 @@ def profile(
     if sweep is not None and sweep not in SWEEPS:
         raise EEBenchError(f"unknown sweep {sweep!r}: choose {', '.join(SWEEPS)}")
 
-    from eebench.profiling.record import append_jsonl, profile_budgets
+    from eebench.profiling.record import profile_budgets
+    from eebench.store import ResultsStore
 
-    def emit(rec):
-        append_jsonl([rec], out)
+    store = ResultsStore.open(results)
+    run: list[int] = []  # the run starts with the first measured record: bad input leaves no run behind
+
+    def emit(rec):  # each budget is stored as soon as it is measured
+        if not run:
+            where = rec.machine.get("gpu") or rec.machine.get("processor")
+            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})", extra={"dtype": dtype, "repeats": repeats, "warmup": warmup,
+                                                                 "exits": rec.exits, "machine": rec.machine}))
+        store.add_profile(run[0], rec.store_record())
         if as_json:
             print(rec.to_json(), flush=True)
 
-    records = profile_budgets(
-        policy, vads=vad, sweep=sweep, exits=exits, device=device, dtype=dtype, repeats=repeats, warmup=warmup,
-        lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis, on_record=emit,
-    )
+    try:
+        records = profile_budgets(
+            policy, vads=vad, sweep=sweep, exits=exits, device=device, dtype=dtype, repeats=repeats, warmup=warmup,
+            lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis, on_record=emit,
+        )
+    except BaseException:
+        if run:
+            store.finish_run(run[0], "failed")
+        raise
+    store.finish_run(run[0], "ok")
     if not as_json:
-        print_table(records, out)
+        print_table(records, str(store.path))
 
 
 def _fmt(x, spec=".1f", none="-"):
@@ -104,7 +118,7 @@ def print_table(records, out: str | None = None) -> None:
     console.print(
         "GFLOPs per phase in the profiler convention (torch.profiler with_flops: no SDPA, no conv); "
         "'complete' = FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise). "
-        + (f"Records appended to {out}." if out else "")
+        + (f"Records stored in {out}." if out else "")
     )
 
 

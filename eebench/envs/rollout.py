@@ -38,7 +38,7 @@ import importlib.util
 import os
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,19 +291,22 @@ def run_task(
     look: Look = Look(),
     start_seed: int = START_SEED,
     max_steps: int | None = None,
-    budgets: Sequence[Any] = (None,),
+    budgets: Sequence[Any] | Mapping[str, Sequence[Any]] = (None,),
     budget_context: Callable[[Any, Any], AbstractContextManager] | None = None,
     videos_dir: str | Path | None = None,
     video_episodes: int = 0,
     record_actions: bool = False,
     keep_frames: bool = False,
     progress: Callable[[EpisodeResult], None] | None = None,
+    skip: Collection[tuple] = (),
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of one task for each budget; seeds ``start_seed + i``.
 
     ``policy`` is a handle (``.policy/.preprocessor/.postprocessor``) or a zero-argument factory
     returning one (e.g. :class:`PolicySpec`). Each budget's episodes run inside
     ``budget_context(handle, budget)`` (default: ``handle.use_budget(budget)``; ``None`` = as is).
+    ``budgets`` may map task names to their own budgets (a per-task budget map).
+    ``skip`` holds ``(task, (V, A, D) or None, episode)`` already done (resume); they are not run.
     The first ``video_episodes`` episodes per (task, budget) are saved as mp4 under ``videos_dir``.
     ``progress`` is called with each finished episode.
     """
@@ -317,10 +320,15 @@ def run_task(
     if max_steps is not None and max_steps > env._max_episode_steps:
         raise EEBenchError(f"--max-steps {max_steps} exceeds Meta-World's episode limit {env._max_episode_steps}")
     ctx = budget_context or default_budget_context
+    if isinstance(budgets, Mapping):
+        budgets = budgets.get(ref.name, ())
     results: list[EpisodeResult] = []
     for budget in budgets:
+        todo = [i for i in range(episodes) if (ref.name, _budget_tuple(budget), i) not in skip]
+        if not todo:
+            continue
         with ctx(handle, budget):
-            for i in range(episodes):
+            for i in todo:
                 seed = start_seed + i
                 want_video = videos_dir is not None and i < video_episodes
                 t0 = time.perf_counter()

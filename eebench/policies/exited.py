@@ -111,11 +111,6 @@ class ExitedPolicy:
         if bad:
             raise EEBenchError(f"{kind} exit depths {bad} are impossible: exits go at depths 1..{full - 1} of {full}")
 
-    @classmethod
-    def from_spec(cls, source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
-        """Keyword-only rebuild used by worker processes (``PolicySpec(loader=...)``)."""
-        return cls.load(source, exits=exits, device=device)
-
     # --- the lerobot policy's processors, so an ExitedPolicy drives lerobot-style loops directly ---
     @property
     def preprocessor(self):
@@ -224,7 +219,7 @@ class ExitedPolicy:
         """A short id for the attached exits: the checkpoint's content hash, or 'untrained'."""
         if self.exits_source is None:
             return "untrained"
-        return "exits:" + self.exits.content_hash()
+        return "exits:" + self._exits_hash
 
     def save_exits(self, directory: str | Path, extra: dict | None = None) -> Path:
         """Write ``exits.safetensors`` and ``exits.json`` atomically into ``directory``."""
@@ -274,12 +269,16 @@ class ExitedPolicy:
             )
         weights = Path(directory) / EXITS_WEIGHTS
         device = next(self.policy.parameters()).device
-        if device.type == "meta":
-            self.exits_source = str(directory)
-            return
-        state = load_file(str(weights), device=str(device))
-        self.exits.load_state_dict(state)
+        # the id is the hash recorded at save time, so a meta-device load names the same exits
+        self._exits_hash = meta["exits_hash"]
         self.exits_source = str(directory)
+        if device.type != "meta":
+            self.exits.load_state_dict(load_file(str(weights), device=str(device)))
+
+
+def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
+    """Module-level constructor for worker processes: ``PolicySpec(loader="eebench.policies.exited:load_exited")``."""
+    return ExitedPolicy.load(source, exits=exits, device=device)
 
 
 def read_exits_meta(directory: str | Path) -> dict:

@@ -25,7 +25,6 @@ from eebench import __version__
 from eebench.errors import EEBenchError
 
 DTYPES = ("float32", "bfloat16")
-DEFAULT_JSONL = Path("results") / "profile.jsonl"
 
 
 @dataclass
@@ -66,13 +65,26 @@ class ProfileRecord:
         return json.dumps(self.to_dict(), sort_keys=False)
 
 
-def append_jsonl(records: Iterable[ProfileRecord], path: str | Path = DEFAULT_JSONL) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        for r in records:
-            f.write(r.to_json() + "\n")
-    return path
+    def store_record(self):
+        """This record as the results store keeps it.
+
+        Cost does not depend on exit weights, only on which blocks run, so profiles are stored
+        under exits id ``none``: they then sit beside the episodes of any exits checkpoint.
+        """
+        from eebench.budget import Budget
+        from eebench.store import ProfileRecord as StoredProfile
+
+        peak = (self.peak_memory or {}).get("peak_mb") if self.peak_memory else None
+        lat = self.latency_ms or {}
+        return StoredProfile(
+            policy=self.policy, exits_id="none", budget=Budget(*self.vad), device=self.device, dtype=self.dtype,
+            gflops_profiler=self.gflops_profiler, gflops_full=self.gflops_full,
+            breakdown={**self.gflops_breakdown, "latency_phases_ms": self.latency_phases_ms,
+                       "analytic": self.gflops_analytic, "ratios": self.ratios, "peak_memory": self.peak_memory},
+            latency_median_ms=lat.get("median"), latency_p10_ms=lat.get("p10"), latency_p90_ms=lat.get("p90"),
+            peak_memory_mb=peak, params_added=self.params_added["budget"],
+            inputs={**self.inputs, "kv_synthesis": self.kv_synthesis},
+        )
 
 
 def machine_info(device: str) -> dict:
