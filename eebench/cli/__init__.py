@@ -16,6 +16,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.info",
     "eebench.cli.verify",
     "eebench.cli.profile",
+    "eebench.cli.eval",
     "eebench.cli.distil",
     "eebench.cli.results",
     "eebench.cli.pareto",

@@ -1,4 +1,4 @@
-"""``eebench testbed``: build a small trainable testbed (``demos`` now; ``train``/``build`` later).
+"""``eebench testbed``: a small trainable testbed: demos, training, and the whole build.
 
     $ MUJOCO_GL=egl eebench testbed demos --tasks reach,push --episodes-per-task 50
     $ MUJOCO_GL=egl eebench testbed demos --tasks medium --episodes-per-task 20 --image-size 96 --workers 4
@@ -44,3 +44,39 @@ def demos(
             f"wrote {out}: {info['episodes']} episodes, {info['frames']} frames, {len(info['tasks'])} tasks, "
             f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min), written in {info['write_s']:.1f} s"
         )
+
+
+@testbed_app.command("train")
+def train(
+    dataset: Annotated[str, typer.Option("--dataset", help="Demos dataset from `eebench testbed demos`.")] = "results/testbed/demos",
+    out: Annotated[str, typer.Option("--out", help="lerobot-train output directory.")] = "results/testbed/train",
+    steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 4000,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size.")] = 64,
+    lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (cosine decay after warm-up).")] = 5e-4,
+    warmup: Annotated[int, typer.Option("--warmup", help="Warm-up steps.")] = 200,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in --out.")] = False,
+) -> None:
+    """Train the smolvla-testbed policy from scratch with lerobot-train; prints the checkpoint directory."""
+    from eebench.testbed.train import train_policy
+
+    checkpoint = train_policy(dataset, out, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, resume=resume)
+    print(f"checkpoint: {checkpoint}  (use it as --policy {checkpoint})")
+
+
+@testbed_app.command("build")
+def build(
+    config: Annotated[str, typer.Option("--config", help="Named configuration: full (about 45 min on 2 cores) or ci.")] = "full",
+    root: Annotated[str, typer.Option("--root", help="Where every stage caches its output.")] = "results/testbed",
+    results: Annotated[str | None, typer.Option("--results", envvar="EEBENCH_RESULTS", help="Results store.")] = None,
+    plots_dir: Annotated[str, typer.Option("--plots-dir", help="Where the heatmap and Pareto plots go.")] = "results/plots",
+    workers: Annotated[int | None, typer.Option("--workers", "-w", help="Processes for demos and evaluation.")] = None,
+) -> None:
+    """Demos, training, distillation, profiling, evaluation and plots; each stage cached and resumable."""
+    from eebench.testbed.build import build as run_build
+    from eebench.testbed.build import get_config, with_overrides
+
+    manifest = run_build(with_overrides(get_config(config), workers=workers), root=root, results=results, plots_dir=plots_dir)
+    print(f"checkpoint: {manifest['checkpoint']}\nexits: {manifest['exits']}")
+    for budget, row in (manifest.get("success") or {}).items():
+        print(f"  {budget}: {100 * row['success_rate']:.1f}% over {row['episodes']} episodes")
+    print("plots: " + ", ".join(manifest["plots"]))

@@ -49,10 +49,6 @@ def episode_progress(**kwargs) -> Progress:
         **kwargs,
     )
 
-
-
-
-
 class EpisodeBar:
     """A ``progress`` callback for :func:`eebench.envs.rollout.run_tasks`: one row per task plus a total,
     with success so far, episodes/min and steps/s.
@@ -62,10 +58,11 @@ class EpisodeBar:
         ...     results = run_tasks(spec, "reach,push", 10, workers=2, progress=bar)
     """
 
-    def __init__(self, tasks: list[str], episodes_per_task: int, disable: bool = False):
+    def __init__(self, tasks: list[str], episodes_per_task: int | dict[str, int], disable: bool = False):
+        per_task = episodes_per_task if isinstance(episodes_per_task, dict) else dict.fromkeys(tasks, episodes_per_task)
         self.progress = episode_progress(disable=disable)
-        self.total = self.progress.add_task("all tasks", total=episodes_per_task * len(tasks), steps=0, note="")
-        self.rows = {t: self.progress.add_task(t, total=episodes_per_task, steps=0, note="", start=False) for t in tasks}
+        self.total = self.progress.add_task("all tasks", total=sum(per_task[t] for t in tasks), steps=0, note="")
+        self.rows = {t: self.progress.add_task(t, total=per_task[t], steps=0, note="", start=False) for t in tasks}
         self.ok = {t: 0 for t in tasks}
         self.done = {t: 0 for t in tasks}
 

@@ -1,0 +1,59 @@
+"""``eebench eval``: per-task success in Meta-World and LIBERO at any (V, A, D).
+
+    $ eebench eval --policy smolvla-tiny --tasks reach-v3,door-open-v3 --vad 8,8,10 --vad 4,6,3 \\
+          --episodes 2 --max-steps 30 --render fast
+    $ eebench eval --policy ./ckpt --exits ./exits --tasks hard --budget-map results/budget_map.json
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+
+from eebench.cli import options
+from eebench.cli.app import app
+
+
+@app.command("eval")
+def eval_command(
+    policy: options.Policy = "smolvla-tiny",
+    exits: options.Exits = None,
+    benchmark: Annotated[str, typer.Option("--benchmark", "-b", help="metaworld or libero.")] = "metaworld",
+    tasks: Annotated[str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")] = "easy",
+    vad: options.Vad = None,
+    budget_map: Annotated[str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).")] = 1000,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).")] = None,
+    render: Annotated[str, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")] = "faithful",
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-w", help="Processes running tasks in parallel.")] = 1,
+    videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.")] = 0,
+    device: options.Device = "cpu",
+    results: options.Results = None,
+    as_json: options.Json = False,
+) -> None:
+    """Evaluate budgets per task with lerobot-eval's protocol; every episode goes to the results store."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from eebench.evaluate import EvalRequest, evaluate
+
+    req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
+                      exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render,
+                      image_size=image_size, workers=workers, videos=videos, device=device, results=results)
+    summary = evaluate(req, show_progress=not as_json)
+    if as_json:
+        print(json.dumps(summary))
+        return
+    console = Console()
+    table = Table(title=f"eval {policy} on {benchmark} ({summary['render']}; exits {summary['exits_id']}): "
+                  f"{summary['written']} episodes written, {summary['skipped']} already in {summary['store']}")
+    table.add_column("(V,A,D)")
+    table.add_column("episodes", justify="right")
+    table.add_column("success", justify="right")
+    for budget, row in summary["success"].items():
+        table.add_row(budget, str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+    console.print(table)

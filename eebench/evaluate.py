@@ -1,0 +1,147 @@
+"""Per-task success at compute budgets (``eebench eval``), stored episode by episode, resumable.
+
+    >>> from eebench.evaluate import EvalRequest, evaluate
+    >>> summary = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", vads=["8,8,10", "4,6,3"],
+    ...                                episodes=2, max_steps=30, render="fast"))   # doctest: +SKIP
+    >>> summary["written"]                                                          # doctest: +SKIP
+    4
+
+One loaded policy serves every budget of a run (or one per worker process). Each episode is
+written to the results store as it ends; a re-run of the same command skips what the store
+already holds for the same policy, exits, task, budget, episode, seed and look, so an
+interrupted evaluation resumes where it stopped. The protocol is lerobot-eval's (seeds
+``seed + i``, stop at first success, lerobot's step limits): see :mod:`eebench.envs.rollout`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from eebench.budget import Budget
+from eebench.errors import EEBenchError
+
+LOADER = "eebench.policies.exited:load_exited"
+
+
+@dataclass
+class EvalRequest:
+    policy: str
+    benchmark: str = "metaworld"
+    tasks: str = "easy"
+    vads: list[str] = field(default_factory=list)
+    budget_map: str | None = None
+    exits: str | None = None
+    episodes: int = 10
+    seed: int = 1000
+    max_steps: int | None = None
+    render: str = "faithful"
+    image_size: int | None = None
+    workers: int = 1
+    videos: int = 0
+    videos_dir: str = "results/videos"
+    device: str = "cpu"
+    results: str | None = None
+
+
+def _benchmark(name: str):
+    """The benchmark's rollout spec (task registry, envs, processors)."""
+    from eebench.envs.rollout import benchmark_spec
+
+    return benchmark_spec(name)
+
+
+def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
+    """Budgets per task: ``--vad`` budgets for every task, or each task's own from a budget map."""
+    if budget_map is not None:
+        if vads:
+            raise EEBenchError("give --vad or --budget-map, not both")
+        from eebench.select import load_budget_map
+
+        bmap = load_budget_map(budget_map)
+        return {ref.name: [ep.budget(bmap.budget_for(ref.name))] for ref in refs}
+    budgets = [ep.budget(v) for v in vads] if vads else [ep.full_budget]
+    budgets = list(dict.fromkeys(budgets))
+    return {ref.name: budgets for ref in refs}
+
+
+def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
+    """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
+    from eebench.envs.metaworld import Look
+    from eebench.envs.progress import EpisodeBar
+    from eebench.envs.rollout import PolicySpec, run_tasks
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    if req.episodes < 1:
+        raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    bench = _benchmark(req.benchmark)
+    refs = bench.resolve_tasks(req.tasks)
+    look = Look(req.render, req.image_size)
+    # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
+    # this process only needs depths and exits, which the meta device gives for free.
+    ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
+    budgets = plan_budgets(ep, refs, req.vads, req.budget_map)
+    exits_id = ep.exits_id()
+    render = str(look)
+
+    store = ResultsStore.open(req.results)
+    skip, todo = set(), {}
+    for ref in refs:
+        todo[ref.name] = 0
+        for b in budgets[ref.name]:
+            done = store.finished_episodes(req.policy, exits_id, bench.name, ref.name, b, render=render)
+            for i in range(req.episodes):
+                if (i, req.seed + i) in done:
+                    skip.add((ref.name, tuple(b.as_list()), i))
+                else:
+                    todo[ref.name] += 1
+    summary = {"request": asdict(req), "exits_id": exits_id, "render": render, "written": 0,
+               "skipped": len(skip), "store": str(store.path)}
+    if not sum(todo.values()):
+        return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets)}
+
+    run = store.start_run(
+        "eval", policy=req.policy, policy_revision=ep.loaded.revision, exits_id=exits_id,
+        exits_hash=exits_id.removeprefix("exits:") if exits_id.startswith("exits:") else None, device=req.device,
+        extra={"benchmark": bench.name, "tasks": [r.name for r in refs], "episodes": req.episodes, "seed": req.seed,
+               "max_steps": req.max_steps, "render": render, "workers": req.workers,
+               "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},
+    )
+    active = [r.name for r in refs if todo[r.name]]
+    with EpisodeBar(active, todo, disable=not show_progress) as bar:
+        def on_episode(result) -> None:
+            record = EpisodeRecord(
+                policy=req.policy, exits_id=exits_id, benchmark=bench.name, group=result.group, task=result.task,
+                budget=Budget(*result.budget), episode=result.episode, seed=result.seed, success=result.success,
+                steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
+            )
+            summary["written"] += store.add_episode(run, record)
+            bar(result)
+
+        handle = ep if req.workers == 1 else PolicySpec(req.policy, device=req.device, exits=req.exits, loader=LOADER)
+        try:
+            run_tasks(
+                handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
+                benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
+                skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
+            )
+        except KeyboardInterrupt:
+            store.finish_run(run, "interrupted")
+            raise
+        except BaseException:
+            store.finish_run(run, "failed")
+            raise
+    store.finish_run(run, "ok")
+    return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets)}
+
+
+def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str, budgets) -> dict:
+    """Success rate per budget over this request's tasks and episodes (what the store now holds)."""
+    df = store.episodes(benchmark=benchmark, policy=req.policy, exits_id=exits_id, render=render)
+    if df.empty:
+        return {}
+    df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])]
+    out = {}
+    for (v, a, d), rows in df.groupby(["V", "A", "D"]):
+        out[f"({v},{a},{d})"] = {"episodes": len(rows), "success_rate": float(rows["success"].mean())}
+    return out

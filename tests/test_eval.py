@@ -1,0 +1,58 @@
+"""``eebench eval`` end to end on a real simulator: store rows, resume, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+from helpers import CLI, ROOT, cli_env
+
+
+def eebench(*args, store):
+    env = {**cli_env(), "MUJOCO_GL": "egl", "EEBENCH_RESULTS": str(store)}
+    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+
+
+def test_two_budgets_two_tasks_write_eight_episodes_then_none(tmp_path):
+    store = tmp_path / "store.sqlite"
+    args = ["eval", "--policy", "smolvla-tiny", "--benchmark", "metaworld", "--tasks", "reach-v3,door-open-v3",
+            "--vad", "8,8,10", "--vad", "4,6,3", "--episodes", "2", "--max-steps", "30", "--render", "fast", "--json"]
+    first = eebench(*args, store=store)
+    assert first.returncode == 0, first.stderr
+    summary = json.loads(first.stdout)
+    assert summary["written"] == 8 and summary["skipped"] == 0
+    assert set(summary["success"]) == {"(8,8,10)", "(4,6,3)"}
+
+    from eebench.store import ResultsStore
+
+    rows = ResultsStore.open(store, create=False).episodes(benchmark="metaworld")
+    assert len(rows) == 8
+    assert sorted(set(rows["seed"])) == [1000, 1001] and set(rows["render"]) == {"fast@64"}
+    assert set(rows["group"]) == {"easy"} and rows["steps"].max() <= 30
+    assert rows["latency_ms"].notna().all()
+
+    again = eebench(*args, store=store)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["written"] == 0 and json.loads(again.stdout)["skipped"] == 8
+    assert len(ResultsStore.open(store, create=False).episodes(benchmark="metaworld")) == 8
+
+
+def one_line(result) -> str:
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("eebench: error: "), result.stderr
+    return lines[0]
+
+
+def test_unknown_task_and_benchmark_say_did_you_mean(tmp_path):
+    store = tmp_path / "s.sqlite"
+    line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--tasks", "door-opn", "--episodes", "1", store=store))
+    assert "did you mean" in line and "door-open" in line
+    line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--benchmark", "metawrld", "--tasks", "reach", store=store))
+    assert "did you mean 'metaworld'" in line
+
+
+def test_impossible_budget_is_one_line(tmp_path):
+    line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--tasks", "reach", "--vad", "5,8,10",
+                            store=tmp_path / "s.sqlite"))
+    assert "impossible budget" in line and "[2, 4, 6, 8]" in line
