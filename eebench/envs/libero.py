@@ -200,6 +200,11 @@ class LiberoTask:
     def key(self) -> str:
         return f"{self.suite}:{self.index}"
 
+    @property
+    def group(self) -> str:
+        """The results' group: the suite (as lerobot-eval's per-suite aggregates)."""
+        return self.suite
+
 
 def suites() -> tuple[str, ...]:
     """The suites lerobot gives a step limit and LIBERO knows, in lerobot's table order."""
@@ -415,3 +420,94 @@ def _one(task: LiberoTask | str) -> LiberoTask:
     if len(found) != 1:
         raise EEBenchError(f"{task!r} names {len(found)} LIBERO tasks; give one (suite:index or a task name)")
     return found[0]
+
+
+# --- the rollout's view of LIBERO ------------------------------------------------------------------
+
+BENCHMARK = "libero"
+FAITHFUL_SIZE = 256  # lerobot's LiberoEnv default; HuggingFaceVLA/libero and smolvla_libero use it
+FAST_DEFAULT_SIZE = 64
+
+_ENV_CACHE: dict = {}
+
+
+def look(mode: str = "faithful", image_size: int | None = None) -> Any:
+    """A :class:`~eebench.envs.metaworld.Look` with LIBERO's default sizes (faithful 256, fast 64).
+
+    ``faithful`` is lerobot's rendering; ``fast`` is ``make_env(fast_render=True)``.
+
+        >>> str(look()), str(look("fast")), str(look("fast", 128))   # doctest: +SKIP
+        ('faithful@256', 'fast@64', 'fast@128')
+    """
+    from eebench.envs.metaworld import Look
+
+    mode = mode.strip().lower()
+    if image_size is None and mode in ("faithful", "fast"):
+        image_size = FAITHFUL_SIZE if mode == "faithful" else FAST_DEFAULT_SIZE
+    return Look(mode, image_size)
+
+
+def episode_env(task: LiberoTask | str, look: Any, episode: int) -> Any:
+    """The process's env for ``task`` and ``look``, set so its next reset starts episode ``episode``.
+
+    lerobot-eval gives episode ``i`` of a task init state ``i`` (sub-env ``j`` of ``n`` starts at
+    ``episode_index=j`` and steps by ``n`` per reset), whatever the batch size. Setting the env's
+    ``init_state_id`` is what ``episode_index`` does at construction; reusing one env per (task,
+    look) avoids rebuilding LIBERO's scene for every episode (seconds on a CPU).
+
+        >>> env = episode_env("libero_spatial:0", look("fast"), 3)   # doctest: +SKIP
+        >>> env.init_state_id                                        # doctest: +SKIP
+        3
+    """
+    task = _one(task)
+    key = (task.key, look)
+    if key not in _ENV_CACHE:
+        env = make_env(task, image_size=look.image_size, fast_render=look.mode == "fast")
+        try:
+            with _quiet():
+                env._ensure_env()  # build the scene and its GL context now: fail early and in one line
+        except EEBenchError:
+            raise
+        except Exception as err:
+            gl = _gl_error(err)
+            if gl is not None:
+                raise gl from None
+            raise
+        _ENV_CACHE[key] = env
+    env = _ENV_CACHE[key]
+    env.init_state_id = episode
+    return env
+
+
+def frame(observation: dict) -> Any:
+    """The agentview picture of a batch-of-one observation, upright (as lerobot's ``render``)."""
+    import numpy as np
+
+    # LIBERO's cameras render upside down; lerobot's LiberoEnv.render flips both axes for videos.
+    return np.ascontiguousarray(np.asarray(observation["pixels"]["image"][0])[::-1, ::-1])
+
+
+def check_frame(image: Any, task: str) -> None:
+    """Raise a one-line EEBenchError for a blank frame (a lost EGL context renders black silently)."""
+    from eebench.envs.metaworld import is_blank
+
+    if is_blank(image):
+        raise EEBenchError(f"LIBERO {task} rendered a blank frame (lost GL context?); {_GL_HINT}")
+
+
+def _spec() -> Any:
+    from eebench.envs.registry import Benchmark
+
+    return Benchmark(
+        name=BENCHMARK,
+        title="LIBERO",
+        resolve_tasks=resolve_tasks,
+        look=look,
+        env_for=episode_env,
+        make_processors=lambda policy_config=None: env_processors(policy_config),
+        frame=frame,
+        check_frame=check_frame,
+    )
+
+
+BENCHMARK_SPEC = _spec()

@@ -356,3 +356,42 @@ def check_frame(frame, task: str) -> None:
             f"Meta-World {task} rendered a blank frame (dead GL context: an env was closed earlier in this "
             f"process?); run one process per task, or {GL_HINT}"
         )
+
+
+# --- the rollout's view of Meta-World --------------------------------------------------------------
+
+
+def _episode_env(ref: TaskRef, look: Look, episode: int):
+    # Meta-World's start state comes from the reset seed alone (lerobot-eval: 1000 + episode),
+    # so one cached env serves every episode of a task.
+    return cached_env(ref.name, look)
+
+
+def _frame(observation: dict):
+    return observation["pixels"][0]
+
+
+def _make_look(mode: str = "faithful", image_size: int | None = None) -> Look:
+    return Look.parse(mode, image_size)
+
+
+def _processors(policy_config: Any = None):
+    return env_processors(policy_config=policy_config)
+
+
+def _spec():
+    from eebench.envs.registry import Benchmark
+
+    return Benchmark(
+        name=BENCHMARK,
+        title="Meta-World",
+        resolve_tasks=resolve_tasks,
+        look=_make_look,
+        env_for=_episode_env,
+        make_processors=_processors,
+        frame=_frame,
+        check_frame=check_frame,
+    )
+
+
+BENCHMARK_SPEC = _spec()

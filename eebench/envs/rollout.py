@@ -4,10 +4,15 @@ The loop is lerobot-eval's ``rollout`` for a batch of one env, built from lerobo
 ``preprocess_observation`` -> task sentence -> env preprocessor -> policy preprocessor ->
 ``policy.select_action`` (under ``torch.inference_mode``) -> policy postprocessor -> env
 postprocessor -> ``env.step``. Protocol (as ``eval_policy``): episode ``i`` of a task is seeded
-``1000 + i``; ``policy.reset()`` before each episode; an episode ends at its first success (lerobot's
-Meta-World env terminates on ``info["success"]``) or at the step limit (500, or ``max_steps``);
+``1000 + i`` (and, on LIBERO, starts from init state ``i``); ``policy.reset()`` before each
+episode; an episode ends at its first success (lerobot's Meta-World and LIBERO envs terminate on
+success) or at the step limit (Meta-World 500, LIBERO's per-suite limit, or ``max_steps``);
 success = any step succeeded; reward = sum over the steps taken. The tests check this against
-lerobot's own ``rollout``/``eval_policy`` action by action.
+lerobot's own ``rollout``/``eval_policy`` action by action, on both benchmarks.
+
+What differs between benchmarks (tasks, envs and start states, env processors, step limit, the
+picture for videos) comes from one :class:`~eebench.envs.registry.Benchmark` per benchmark, named
+by ``benchmark=`` ("metaworld", the default, or "libero").
 
 Any lerobot policy works: pass anything with ``.policy``, ``.preprocessor``, ``.postprocessor``
 (a :class:`~eebench.policies.load.LoadedPolicy`). Budgets are applied by the caller's context
@@ -19,6 +24,13 @@ the policy's ordinary ``select_action`` then runs at that budget.
     >>> results = run_task(PolicySpec("smolvla-tiny"), "reach", episodes=2, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
     >>> [(r.seed, r.steps, r.success) for r in results]                                                       # doctest: +SKIP
     [(1000, 30, False), (1001, 30, False)]
+
+LIBERO (the libero extra), episodes 0 and 1 of task 0 of libero_spatial at init states 0 and 1:
+
+    >>> from eebench.envs.libero import look
+    >>> results = run_task(PolicySpec("smolvla-libero-tiny"), "libero_spatial:0", 2, look=look("fast"), max_steps=10, benchmark="libero")  # doctest: +SKIP
+    >>> [(r.group, r.seed, r.steps) for r in results]                                                                                      # doctest: +SKIP
+    [('libero_spatial', 1000, 10), ('libero_spatial', 1001, 10)]
 
 Several tasks in ``W`` worker processes (each rebuilds the policy from a picklable factory):
 
@@ -44,11 +56,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eebench.envs.metaworld import BENCHMARK, Look, TaskRef, cached_env, check_frame, env_processors, resolve_tasks
+from eebench.envs.metaworld import BENCHMARK, Look
+from eebench.envs.registry import Benchmark, benchmark_spec
 from eebench.errors import EEBenchError
 
 START_SEED = 1000  # lerobot-eval's default `--seed`; episode i of every task uses START_SEED + i
-VIDEO_FPS = 80  # lerobot's MetaworldEnv metadata["render_fps"]
+VIDEO_FPS = 80  # lerobot's MetaworldEnv and LiberoEnv metadata["render_fps"], when an env has none
 
 
 # --- records -------------------------------------------------------------------------------------
@@ -187,20 +200,6 @@ def _step_success(info: dict) -> bool:
     return bool(np.asarray(info.get("is_success", [False])).reshape(-1)[0])
 
 
-class _Processors:
-    """The env pre/post-processors lerobot-eval builds for Meta-World, once per process."""
-
-    _cache: dict = {}
-
-    @classmethod
-    def get(cls, handle: Any):
-        config = getattr(handle.policy, "config", None)
-        key = type(config).__name__  # lerobot picks env processors by policy config class only
-        if key not in cls._cache:
-            cls._cache[key] = env_processors(policy_config=config)
-        return cls._cache[key]
-
-
 def run_episode(
     env: Any,
     handle: Any,
@@ -211,8 +210,13 @@ def run_episode(
     record_actions: bool = False,
     seed_torch: bool = True,
     on_step: Callable[[int], None] | None = None,
+    benchmark: str = BENCHMARK,
 ) -> dict:
-    """One episode of lerobot-eval's rollout on a (single, unwrapped) lerobot Meta-World env.
+    """One episode of lerobot-eval's rollout on a (single, unwrapped) lerobot env of ``benchmark``.
+
+    ``env`` comes from the benchmark's ``env_for(ref, look, episode)``
+    (:mod:`eebench.envs.registry`), which also fixes the episode's start state where the seed
+    does not (LIBERO's init states).
 
     Returns ``{"success", "steps", "reward", "latencies_ms", "actions", "frames"}``.
     ``seed_torch`` calls lerobot's ``set_seed(seed)`` first, so the policy's flow-matching noise
@@ -226,21 +230,23 @@ def run_episode(
     from lerobot.utils.constants import ACTION
     from lerobot.utils.random_utils import set_seed
 
+    spec = benchmark if isinstance(benchmark, Benchmark) else benchmark_spec(benchmark)
     policy = handle.policy
-    env_pre, env_post = _Processors.get(handle)
+    env_pre, env_post = spec.processors(getattr(policy, "config", None))
     try:
         cuda = next(policy.parameters()).device.type == "cuda"
     except StopIteration:
         cuda = False
     vec = gym.vector.SyncVectorEnv([lambda: env])  # lerobot-eval drives a batch; the batch here is one
-    limit = int(max_steps or env._max_episode_steps)
+    limit = int(max_steps or spec.step_limit(env))
 
     policy.reset()
     if seed_torch:
         set_seed(seed)
     observation, _ = vec.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
-    check_frame(observation["pixels"][0], env.task)
-    frames = [observation["pixels"][0].copy()] if record_frames else None
+    first = spec.frame(observation)
+    spec.check_frame(first, env.task)
+    frames = [first.copy()] if record_frames else None
     actions, latencies = [], []
     success, reward, steps = False, 0.0, 0
     policy.eval()
@@ -265,7 +271,7 @@ def run_episode(
         if record_actions:
             actions.append(action_np[0].astype(np.float32))
         if record_frames:
-            frames.append(observation["pixels"][0].copy())
+            frames.append(spec.frame(observation).copy())
         if on_step is not None:
             on_step(steps)
         if bool(terminated[0]) or bool(truncated[0]):
@@ -285,10 +291,10 @@ def run_episode(
 
 def run_task(
     policy: Any,
-    task: str | TaskRef,
+    task: str | Any,
     episodes: int,
     *,
-    look: Look = Look(),
+    look: Look | None = None,
     start_seed: int = START_SEED,
     max_steps: int | None = None,
     budgets: Sequence[Any] | Mapping[str, Sequence[Any]] = (None,),
@@ -299,8 +305,14 @@ def run_task(
     keep_frames: bool = False,
     progress: Callable[[EpisodeResult], None] | None = None,
     skip: Collection[tuple] = (),
+    benchmark: str = BENCHMARK,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of one task for each budget; seeds ``start_seed + i``.
+
+    ``benchmark`` names the benchmark (:func:`eebench.envs.registry.benchmark_spec`: metaworld,
+    libero); ``task`` is a task spec of it naming one task, or one of its task refs. ``look``
+    defaults to the benchmark's faithful look (Meta-World 480 px, LIBERO 256 px). Episode ``i``
+    starts where lerobot-eval's would: seed ``start_seed + i`` and, on LIBERO, init state ``i``.
 
     ``policy`` is a handle (``.policy/.preprocessor/.postprocessor``) or a zero-argument factory
     returning one (e.g. :class:`PolicySpec`). Each budget's episodes run inside
@@ -310,15 +322,19 @@ def run_task(
     The first ``video_episodes`` episodes per (task, budget) are saved as mp4 under ``videos_dir``.
     ``progress`` is called with each finished episode.
     """
+    spec = benchmark_spec(benchmark)
     handle = policy() if callable(policy) and not hasattr(policy, "policy") else policy
-    ref = task if isinstance(task, TaskRef) else resolve_tasks(task)[0]
+    ref = spec.resolve_tasks(task)[0] if isinstance(task, str) else task
     if episodes < 1:
         raise EEBenchError(f"--episodes {episodes}: give at least 1")
     if max_steps is not None and max_steps < 1:
         raise EEBenchError(f"--max-steps {max_steps}: give at least 1")
-    env = cached_env(ref.name, look)
-    if max_steps is not None and max_steps > env._max_episode_steps:
-        raise EEBenchError(f"--max-steps {max_steps} exceeds Meta-World's episode limit {env._max_episode_steps}")
+    look = look if look is not None else spec.default_look()
+    env = spec.env_for(ref, look, 0)
+    limit = spec.step_limit(env)
+    if max_steps is not None and max_steps > limit:
+        raise EEBenchError(f"--max-steps {max_steps} exceeds {spec.title}'s episode limit {limit} for {ref.name}")
+    fps = int(getattr(env, "metadata", {}).get("render_fps", VIDEO_FPS))
     ctx = budget_context or default_budget_context
     if isinstance(budgets, Mapping):
         budgets = budgets.get(ref.name, ())
@@ -333,12 +349,13 @@ def run_task(
                 want_video = videos_dir is not None and i < video_episodes
                 t0 = time.perf_counter()
                 ep = run_episode(
-                    env,
+                    spec.env_for(ref, look, i),
                     handle,
                     seed=seed,
                     max_steps=max_steps,
                     record_frames=want_video or keep_frames,
                     record_actions=record_actions,
+                    benchmark=spec,
                 )
                 lat = ep["latencies_ms"]
                 result = EpisodeResult(
@@ -358,7 +375,7 @@ def run_task(
                     frames=ep["frames"] if keep_frames else None,
                 )
                 if want_video:
-                    result.video = str(write_mp4(_video_path(videos_dir, ref.name, result), ep["frames"], VIDEO_FPS))
+                    result.video = str(write_mp4(_video_path(videos_dir, ref.name, result), ep["frames"], fps))
                 results.append(result)
                 if progress is not None:
                     progress(result)
@@ -408,7 +425,7 @@ def _worker_init(threads: int, queue: Any) -> None:
     _WORKER["queue"] = queue
 
 
-def _worker_task(policy: Any, ref: TaskRef, kwargs: dict) -> list[EpisodeResult]:
+def _worker_task(policy: Any, ref: Any, kwargs: dict) -> list[EpisodeResult]:
     # One policy per worker process, built on first use and reused for its later tasks.
     key = repr(policy)
     if _WORKER.get("key") != key:
@@ -421,15 +438,16 @@ def _worker_task(policy: Any, ref: TaskRef, kwargs: dict) -> list[EpisodeResult]
 
 def run_tasks(
     policy: Callable[[], Any] | Any,
-    tasks: str | Iterable[TaskRef],
+    tasks: str | Iterable[Any],
     episodes: int,
     *,
     workers: int = 1,
     threads: int | None = None,
     progress: Callable[[EpisodeResult], None] | None = None,
+    benchmark: str = BENCHMARK,
     **task_kwargs: Any,
 ) -> list[EpisodeResult]:
-    """Run :func:`run_task` for every task in ``tasks`` (a ``--tasks`` spec or TaskRefs).
+    """Run :func:`run_task` for every task in ``tasks`` (a ``--tasks`` spec of ``benchmark`` or its task refs).
 
     ``workers=1`` runs here (``policy`` may be a live handle). ``workers>1`` starts W spawned
     processes, each rebuilding the policy once from ``policy``, which must then be a picklable
@@ -437,7 +455,8 @@ def run_tasks(
     Each worker uses ``threads`` torch threads (default: CPU cores // W). Results come back in
     task order; ``progress`` sees each episode as it finishes. Other keywords go to run_task.
     """
-    refs = resolve_tasks(tasks) if isinstance(tasks, str) else list(tasks)
+    refs = benchmark_spec(benchmark).resolve_tasks(tasks) if isinstance(tasks, str) else list(tasks)
+    task_kwargs["benchmark"] = benchmark
     if workers < 1:
         raise EEBenchError(f"--workers {workers}: give at least 1")
     workers = min(workers, len(refs))

@@ -1,0 +1,84 @@
+"""What a closed-loop rollout needs from one benchmark, and the benchmarks eebench knows.
+
+Each benchmark module (:mod:`eebench.envs.metaworld`, :mod:`eebench.envs.libero`) exposes one
+:class:`Benchmark` as ``BENCHMARK_SPEC``; :mod:`eebench.envs.rollout` runs lerobot-eval's loop
+against that and nothing else, so the loop has no per-benchmark branches.
+
+    >>> from eebench.envs.registry import BENCHMARKS, benchmark_spec
+    >>> BENCHMARKS
+    ('metaworld', 'libero')
+    >>> spec = benchmark_spec("metaworld")
+    >>> [(t.name, t.group) for t in spec.resolve_tasks("reach")], str(spec.look("fast"))
+    ([('reach-v3', 'easy')], 'fast@64')
+    >>> benchmark_spec("liberro")
+    Traceback (most recent call last):
+    ...
+    eebench.errors.EEBenchError: unknown benchmark 'liberro' (did you mean 'libero'?); choose from: libero, metaworld
+
+Importing a benchmark module imports no simulator (they load at the first env), so looking a
+spec up is cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from eebench.errors import unknown
+
+# name -> module holding its BENCHMARK_SPEC; lerobot's env type names, as rows' ``benchmark`` column.
+_MODULES = {"metaworld": "eebench.envs.metaworld", "libero": "eebench.envs.libero"}
+BENCHMARKS = tuple(_MODULES)
+
+
+def _lerobot_step_limit(env: Any) -> int:
+    # Both lerobot env classes keep their episode limit here, and lerobot-eval's rollout reads it
+    # from here (``env.call("_max_episode_steps")``).
+    return int(env._max_episode_steps)
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """One benchmark as the rollout sees it.
+
+    * ``resolve_tasks(spec)`` -> task refs with ``.name`` (the results' task) and ``.group``.
+    * ``look(mode="faithful", image_size=None)`` -> a :class:`~eebench.envs.metaworld.Look` with
+      this benchmark's default sizes; ``default_look()`` is ``look()``.
+    * ``env_for(ref, look, episode)`` -> a single (unvectorised) lerobot env that the next
+      ``reset`` puts in episode ``episode``'s start state, as lerobot-eval would.
+    * ``processors(policy_config)`` -> lerobot's env (pre, post) processors, once per process and
+      policy config class (lerobot chooses them by config class only).
+    * ``step_limit(env)`` -> the env's episode limit.
+    * ``frame(observation)`` -> the HxWx3 uint8 picture of a batch-of-one observation (videos,
+      blank-frame checks); ``check_frame(frame, task)`` raises a one-line error for a blank one.
+    """
+
+    name: str
+    title: str  # for messages: "Meta-World", "LIBERO"
+    resolve_tasks: Callable[[str], list]
+    look: Callable[..., Any]
+    env_for: Callable[[Any, Any, int], Any]
+    make_processors: Callable[[Any], tuple]
+    frame: Callable[[dict], Any]
+    check_frame: Callable[[Any, str], None]
+    step_limit: Callable[[Any], int] = _lerobot_step_limit
+    _processors: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def default_look(self) -> Any:
+        return self.look()
+
+    def processors(self, policy_config: Any = None) -> tuple:
+        key = type(policy_config).__name__
+        if key not in self._processors:
+            self._processors[key] = self.make_processors(policy_config)
+        return self._processors[key]
+
+
+def benchmark_spec(name: str) -> Benchmark:
+    """The :class:`Benchmark` called ``name``; an unknown name raises a one-line EEBenchError."""
+    key = str(name).strip().lower()
+    if key not in _MODULES:
+        raise unknown("benchmark", str(name), BENCHMARKS)
+    return importlib.import_module(_MODULES[key]).BENCHMARK_SPEC
