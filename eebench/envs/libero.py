@@ -11,8 +11,10 @@ and object assets hf-libero would otherwise download from the hub at run time.
     >>> task.max_steps, task.language                            # doctest: +SKIP
     (280, 'pick up the black bowl between the plate and the ramekin and place it on the plate')
     >>> env = libero.make_vec_env(task, n_envs=1, image_size=128, fast_render=True)  # doctest: +SKIP
-    >>> obs, info = env.reset(seed=[0])                          # lerobot's LiberoEnv, init state 0
-    >>> pre, post = libero.env_processors()                      # LiberoProcessorStep: 8-d state
+    >>> obs, info = env.reset(seed=[0])                          # doctest: +SKIP
+    >>> pre, post = libero.env_processors()                      # doctest: +SKIP
+
+(``env.reset`` puts lerobot's LiberoEnv at init state 0; ``pre`` is LiberoProcessorStep: 8-d state.)
 
 ``obs`` is lerobot's raw LIBERO observation (``pixels.image`` agentview, ``pixels.image2`` wrist,
 ``robot_state``); ``lerobot.envs.utils.preprocess_observation`` then ``pre`` turn it into
@@ -436,7 +438,7 @@ def look(mode: str = "faithful", image_size: int | None = None) -> Any:
 
     ``faithful`` is lerobot's rendering; ``fast`` is ``make_env(fast_render=True)``.
 
-        >>> str(look()), str(look("fast")), str(look("fast", 128))   # doctest: +SKIP
+        >>> str(look()), str(look("fast")), str(look("fast", 128))
         ('faithful@256', 'fast@64', 'fast@128')
     """
     from eebench.envs.metaworld import Look
