@@ -425,6 +425,9 @@ def _one(task: LiberoTask | str) -> LiberoTask:
 
 
 # --- the rollout's view of LIBERO ------------------------------------------------------------------
+# Measured here (shared 2-core CPU, one torch thread, smolvla-libero-tiny, libero_spatial:0):
+# fast@64 ~100 ms per step (median), 3.3 s per reset, 6.5 s to build the env; faithful@256
+# ~300 ms per step, ~8 s per reset. The simulator, not the tiny policy, dominates.
 
 BENCHMARK = "libero"
 FAITHFUL_SIZE = 256  # lerobot's LiberoEnv default; HuggingFaceVLA/libero and smolvla_libero use it
