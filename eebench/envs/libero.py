@@ -11,8 +11,10 @@ and object assets hf-libero would otherwise download from the hub at run time.
     >>> task.max_steps, task.language                            # doctest: +SKIP
     (280, 'pick up the black bowl between the plate and the ramekin and place it on the plate')
     >>> env = libero.make_vec_env(task, n_envs=1, image_size=128, fast_render=True)  # doctest: +SKIP
-    >>> obs, info = env.reset(seed=[0])                          # lerobot's LiberoEnv, init state 0
-    >>> pre, post = libero.env_processors()                      # LiberoProcessorStep: 8-d state
+    >>> obs, info = env.reset(seed=[0])                          # doctest: +SKIP
+    >>> pre, post = libero.env_processors()                      # doctest: +SKIP
+
+(``env.reset`` puts lerobot's LiberoEnv at init state 0; ``pre`` is LiberoProcessorStep: 8-d state.)
 
 ``obs`` is lerobot's raw LIBERO observation (``pixels.image`` agentview, ``pixels.image2`` wrist,
 ``robot_state``); ``lerobot.envs.utils.preprocess_observation`` then ``pre`` turn it into
@@ -199,6 +201,11 @@ class LiberoTask:
     @property
     def key(self) -> str:
         return f"{self.suite}:{self.index}"
+
+    @property
+    def group(self) -> str:
+        """The results' group: the suite (as lerobot-eval's per-suite aggregates)."""
+        return self.suite
 
 
 def suites() -> tuple[str, ...]:
@@ -415,3 +422,97 @@ def _one(task: LiberoTask | str) -> LiberoTask:
     if len(found) != 1:
         raise EEBenchError(f"{task!r} names {len(found)} LIBERO tasks; give one (suite:index or a task name)")
     return found[0]
+
+
+# --- the rollout's view of LIBERO ------------------------------------------------------------------
+# Measured here (shared 2-core CPU, one torch thread, smolvla-libero-tiny, libero_spatial:0):
+# fast@64 ~100 ms per step (median), 3.3 s per reset, 6.5 s to build the env; faithful@256
+# ~300 ms per step, ~8 s per reset. The simulator, not the tiny policy, dominates.
+
+BENCHMARK = "libero"
+FAITHFUL_SIZE = 256  # lerobot's LiberoEnv default; HuggingFaceVLA/libero and smolvla_libero use it
+FAST_DEFAULT_SIZE = 64
+
+_ENV_CACHE: dict = {}
+
+
+def look(mode: str = "faithful", image_size: int | None = None) -> Any:
+    """A :class:`~eebench.envs.metaworld.Look` with LIBERO's default sizes (faithful 256, fast 64).
+
+    ``faithful`` is lerobot's rendering; ``fast`` is ``make_env(fast_render=True)``.
+
+        >>> str(look()), str(look("fast")), str(look("fast", 128))
+        ('faithful@256', 'fast@64', 'fast@128')
+    """
+    from eebench.envs.metaworld import Look
+
+    mode = mode.strip().lower()
+    if image_size is None and mode in ("faithful", "fast"):
+        image_size = FAITHFUL_SIZE if mode == "faithful" else FAST_DEFAULT_SIZE
+    return Look(mode, image_size)
+
+
+def episode_env(task: LiberoTask | str, look: Any, episode: int) -> Any:
+    """The process's env for ``task`` and ``look``, set so its next reset starts episode ``episode``.
+
+    lerobot-eval gives episode ``i`` of a task init state ``i`` (sub-env ``j`` of ``n`` starts at
+    ``episode_index=j`` and steps by ``n`` per reset), whatever the batch size. Setting the env's
+    ``init_state_id`` is what ``episode_index`` does at construction; reusing one env per (task,
+    look) avoids rebuilding LIBERO's scene for every episode (seconds on a CPU).
+
+        >>> env = episode_env("libero_spatial:0", look("fast"), 3)   # doctest: +SKIP
+        >>> env.init_state_id                                        # doctest: +SKIP
+        3
+    """
+    task = _one(task)
+    key = (task.key, look)
+    if key not in _ENV_CACHE:
+        env = make_env(task, image_size=look.image_size, fast_render=look.mode == "fast")
+        try:
+            with _quiet():
+                env._ensure_env()  # build the scene and its GL context now: fail early and in one line
+        except EEBenchError:
+            raise
+        except Exception as err:
+            gl = _gl_error(err)
+            if gl is not None:
+                raise gl from None
+            raise
+        _ENV_CACHE[key] = env
+    env = _ENV_CACHE[key]
+    env.init_state_id = episode
+    return env
+
+
+def frame(observation: dict) -> Any:
+    """The agentview picture of a batch-of-one observation, upright (as lerobot's ``render``)."""
+    import numpy as np
+
+    # LIBERO's cameras render upside down; lerobot's LiberoEnv.render flips both axes for videos.
+    return np.ascontiguousarray(np.asarray(observation["pixels"]["image"][0])[::-1, ::-1])
+
+
+def check_frame(image: Any, task: str) -> None:
+    """Raise a one-line EEBenchError for a blank frame (a lost EGL context renders black silently)."""
+    from eebench.envs.metaworld import is_blank
+
+    if is_blank(image):
+        raise EEBenchError(f"LIBERO {task} rendered a blank frame (lost GL context?); {_GL_HINT}")
+
+
+def _spec() -> Any:
+    from eebench.envs.registry import Benchmark
+
+    return Benchmark(
+        name=BENCHMARK,
+        title="LIBERO",
+        resolve_tasks=resolve_tasks,
+        look=look,
+        env_for=episode_env,
+        make_processors=lambda policy_config=None: env_processors(policy_config),
+        frame=frame,
+        check_frame=check_frame,
+    )
+
+
+BENCHMARK_SPEC = _spec()
