@@ -45,7 +45,7 @@ class EvalRequest:
 
 def _benchmark(name: str):
     """The benchmark's rollout spec (task registry, envs, processors)."""
-    from eebench.envs.rollout import benchmark_spec
+    from eebench.envs.registry import benchmark_spec
 
     return benchmark_spec(name)
 
@@ -66,7 +66,6 @@ def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
 
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
-    from eebench.envs.metaworld import Look
     from eebench.envs.progress import EpisodeBar
     from eebench.envs.rollout import PolicySpec, run_tasks
     from eebench.policies.exited import ExitedPolicy
@@ -76,7 +75,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
         raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
-    look = Look(req.render, req.image_size)
+    look = bench.look(req.render, req.image_size)
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
