@@ -56,3 +56,21 @@ def test_impossible_budget_is_one_line(tmp_path):
     line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--tasks", "reach", "--vad", "5,8,10",
                             store=tmp_path / "s.sqlite"))
     assert "impossible budget" in line and "[2, 4, 6, 8]" in line
+
+
+def test_libero_one_task_one_episode_then_none(tmp_path):
+    import pytest
+
+    pytest.importorskip("libero")
+    store = tmp_path / "store.sqlite"
+    args = ["eval", "--policy", "smolvla-libero-tiny", "--benchmark", "libero", "--tasks", "libero_spatial:0",
+            "--vad", "8,8,10", "--episodes", "1", "--max-steps", "10", "--render", "fast", "--json"]
+    first = eebench(*args, store=store)
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["written"] == 1
+
+    from eebench.store import ResultsStore
+
+    (row,) = ResultsStore.open(store, create=False).episodes(benchmark="libero").to_dict("records")
+    assert row["group"] == "libero_spatial" and row["steps"] == 10 and row["seed"] == 1000
+    assert json.loads(eebench(*args, store=store).stdout)["written"] == 0

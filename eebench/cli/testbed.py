@@ -50,7 +50,7 @@ def demos(
 def train(
     dataset: Annotated[str, typer.Option("--dataset", help="Demos dataset from `eebench testbed demos`.")] = "results/testbed/demos",
     out: Annotated[str, typer.Option("--out", help="lerobot-train output directory.")] = "results/testbed/train",
-    steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 4000,
+    steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 3000,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size.")] = 64,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (cosine decay after warm-up).")] = 5e-4,
     warmup: Annotated[int, typer.Option("--warmup", help="Warm-up steps.")] = 200,

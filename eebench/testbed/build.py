@@ -39,10 +39,16 @@ class TestbedConfig:
     tasks: str = TESTBED_TASKS
     demos_per_task: int = 50
     image_size: int = 64
-    train_steps: int = 4000
+    train_steps: int = 3000
+    # One DataLoader worker decodes the next batch's PNGs while the trainer computes: measured
+    # 0.44 s compute + 0.45 s data per step in one process.
+    train_workers: int = 1
     train_batch: int = 64
     train_lr: float = 5e-4
     train_warmup: int = 200
+    # One OpenMP thread per process: on a shared or busy 2-core machine two threads per process
+    # made lerobot-train 10x slower (3.7 s/step against 0.3 s/step measured with one).
+    threads: int = 1
     distil_steps: int = 800
     distil_batch: int = 16
     distil_lr: float = 5e-4
@@ -58,7 +64,7 @@ class TestbedConfig:
 CONFIGS = {
     "full": TestbedConfig("full"),
     # Minutes-sized: the same stages on two tasks, a handful of demos and steps (CI runs this).
-    "ci": TestbedConfig("ci", tasks="drawer-close,push", demos_per_task=2, train_steps=20, train_batch=8,
+    "ci": TestbedConfig("ci", tasks="drawer-close,push", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
                         distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "4,8,10", "8,4,2"),
                         eval_episodes=1, eval_max_steps=15, workers=1, profile_repeats=1),
 }
@@ -108,7 +114,9 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
     stage("demos", run_demos)
     checkpoint = stage("train", lambda: str(train_policy(
         demos_dir, root / "train", steps=config.train_steps, batch_size=config.train_batch, lr=config.train_lr,
-        warmup=config.train_warmup, save_freq=max(1, config.train_steps // 4), show_progress=show_progress)))
+        warmup=config.train_warmup, save_freq=max(1, config.train_steps // 4), threads=config.threads,
+        num_workers=config.train_workers,
+        show_progress=show_progress)))
 
     distil_dir = root / "distil"
 
