@@ -43,6 +43,7 @@ from torch import nn
 
 from eebench.errors import EEBenchError
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
+from eebench.policies.hooks import capture_input, capture_layer_inputs, truncated_cache
 from eebench.policies.pi05_presets import REAL_PI05, GemmaGeometry, Pi05Geometry, SiglipGeometry
 from eebench.policies.presets import _CORPUS, Preset, eebench_home
 
@@ -372,7 +373,7 @@ class PI05Adapter(FamilyAdapter):
     def run_prefix(self, embs, mask_4d, position_ids, depth: int):
         """Backbone layers 1..depth over the prefix (lerobot's call); returns (P_depth, cache)."""
         self.text.config._attn_implementation = "eager"  # noqa: SLF001  (as lerobot's sample_actions does)
-        with self.limit_depth(self.text, depth), _capture_input(self.text.norm) as p:
+        with self.limit_depth(self.text, depth), capture_input(self.text.norm) as p:
             _, cache = self.pwe.forward(
                 attention_mask=mask_4d, position_ids=position_ids, past_key_values=None,
                 inputs_embeds=[embs, None], use_cache=True,
@@ -510,16 +511,16 @@ class PI05Adapter(FamilyAdapter):
 
         vlm_depths, expert_depths = exits.vlm_depths, exits.expert_depths
         with torch.no_grad():
-            with _capture_layer_inputs(self.text.layers, vlm_depths) as p_states:
+            with capture_layer_inputs(self.text.layers, vlm_depths) as p_states:
                 p_last, cache = self.run_prefix(embs, mask_4d, position_ids, n)
-            with _capture_layer_inputs(self.expert.layers, expert_depths) as s_states:
+            with capture_layer_inputs(self.expert.layers, expert_depths) as s_states:
                 v_teacher = model.denoise_step(prefix_pad_masks=pad_masks, past_key_values=cache, x_t=x_t, timestep=time)
             adarms_cond = model.embed_suffix(x_t, time)[3]
 
         v_vlm, p_vlm = {}, {}
         for v in vlm_depths:
             p = self.vlm_exit_forward(exits.vlm_exit(v), p_states[v], position_ids, mask_4d)
-            student = _truncated_cache(cache, v)
+            student = truncated_cache(cache, v)
             for index in range(v, n):
                 keys, values = self.synthesise_kv(index + 1, p, position_ids)
                 student.update(keys.transpose(1, 2), values.transpose(1, 2), index)
@@ -549,50 +550,3 @@ def _copy_layer(layer: nn.Module) -> nn.Module:
     for p in block.parameters():
         p.requires_grad_(True)
     return block
-
-
-class _Captured:
-    value: torch.Tensor | None = None
-
-
-@contextlib.contextmanager
-def _capture_input(module: nn.Module):
-    """Record the first positional input of ``module``'s next call (a forward pre-hook)."""
-    box = _Captured()
-
-    def hook(_module, args):
-        box.value = args[0]
-
-    handle = module.register_forward_pre_hook(hook)
-    try:
-        yield box
-    finally:
-        handle.remove()
-
-
-@contextlib.contextmanager
-def _capture_layer_inputs(layers, depths):
-    """{depth: output of 1-based layer ``depth``} = the input of 0-based layer ``depth``'s input norm."""
-    states: dict[int, torch.Tensor] = {}
-    handles = []
-    for depth in depths:
-        def hook(_module, args, depth=depth):
-            states[depth] = args[0]
-
-        handles.append(layers[depth].input_layernorm.register_forward_pre_hook(hook))
-    try:
-        yield states
-    finally:
-        for h in handles:
-            h.remove()
-
-
-def _truncated_cache(cache, depth: int):
-    """A new cache holding only layers 1..depth of ``cache`` (the student's real prefix K/V)."""
-    from transformers import DynamicCache
-
-    student = DynamicCache()
-    for index in range(depth):
-        layer = cache.layers[index]
-        student.update(layer.keys, layer.values, index)
-    return student

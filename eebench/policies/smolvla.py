@@ -35,6 +35,7 @@ from torch import nn
 from eebench.errors import EEBenchError
 from eebench.phases import phase, pop, push
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
+from eebench.policies.hooks import capture_input, capture_layer_inputs, truncated_cache
 
 # lerobot internals this adapter composes; a test asserts they exist so an upgrade fails loudly.
 from lerobot.policies.common.flow_matching import euler_integrate  # noqa: E402
@@ -169,7 +170,7 @@ class SmolVLAAdapter(FamilyAdapter):
     def prefix_pass(self, budget, exits, options: RunOptions, embs, pad_masks, att_2d, position_ids, capture=None):
         """Prefix to depth V, then the VLM exit and the K/V of layers V < i <= A. Returns the cache."""
         v, a = budget.V, budget.A
-        with self.limit_depth(v), _capture_input(self.text.norm) as p_v, phase("backbone"):
+        with self.limit_depth(v), capture_input(self.text.norm) as p_v, phase("backbone"):
             _, cache = self.vwe.forward(
                 attention_mask=att_2d, position_ids=position_ids, past_key_values=None,
                 inputs_embeds=[embs, None], use_cache=True,
@@ -336,18 +337,18 @@ class SmolVLAAdapter(FamilyAdapter):
 
         vlm_depths, expert_depths = exits.vlm_depths, exits.expert_depths
         with torch.no_grad():
-            with _capture_layer_inputs(self.text.layers, vlm_depths) as p_states, _capture_input(self.text.norm) as p_last:
+            with capture_layer_inputs(self.text.layers, vlm_depths) as p_states, capture_input(self.text.norm) as p_last:
                 _, cache = self.vwe.forward(
                     attention_mask=att_2d, position_ids=position_ids, past_key_values=None,
                     inputs_embeds=[embs, None], use_cache=True,
                 )
-            with _capture_layer_inputs(self.expert.layers, expert_depths) as s_states:
+            with capture_layer_inputs(self.expert.layers, expert_depths) as s_states:
                 v_teacher = model.denoise_step(x_t=x_t, prefix_pad_masks=pad_masks, past_key_values=cache, timestep=time)
 
         v_vlm, p_vlm = {}, {}
         for v in vlm_depths:
             p = p_states[v] if truncate else self.vlm_exit_forward(exits.vlm_exit(v), p_states[v], position_ids, pad_masks)
-            student = _truncated_cache(cache, v)
+            student = truncated_cache(cache, v)
             for index in range(v, n):
                 keys, values = self.synthesise_kv(index + 1, p, position_ids)
                 student.update(keys.transpose(1, 2), values.transpose(1, 2), index)
@@ -370,54 +371,3 @@ def _trainable(module: nn.Module) -> nn.Module:
     for p in module.parameters():
         p.requires_grad_(True)
     return module
-
-
-class _Captured:
-    value: torch.Tensor | None = None
-
-
-@contextlib.contextmanager
-def _capture_input(module: nn.Module):
-    """Record the first positional input of ``module``'s next call (a forward pre-hook)."""
-    box = _Captured()
-
-    def hook(_module, args):
-        box.value = args[0]
-
-    handle = module.register_forward_pre_hook(hook)
-    try:
-        yield box
-    finally:
-        handle.remove()
-
-
-@contextlib.contextmanager
-def _capture_layer_inputs(layers, depths):
-    """{depth: output of 1-based layer ``depth``} = the input of layer index ``depth``'s norm.
-
-    The depth equal to the stack's length reads the final norm's input instead (handled by the
-    caller passing only depths < len(layers)).
-    """
-    states: dict[int, torch.Tensor] = {}
-    handles = []
-    for depth in depths:
-        def hook(_module, args, depth=depth):
-            states[depth] = args[0]
-
-        handles.append(layers[depth].input_layernorm.register_forward_pre_hook(hook))
-    try:
-        yield states
-    finally:
-        for h in handles:
-            h.remove()
-
-
-def _truncated_cache(cache, depth: int):
-    """A new cache holding only layers 1..depth of ``cache`` (the student's real prefix K/V)."""
-    from transformers import DynamicCache
-
-    student = DynamicCache()
-    for index in range(depth):
-        layer = cache.layers[index]
-        student.update(layer.keys, layer.values, index)
-    return student

@@ -1,0 +1,69 @@
+"""Forward hooks and cache helpers shared by the family adapters.
+
+    >>> import torch
+    >>> from torch import nn
+    >>> from eebench.policies.hooks import capture_input
+    >>> norm = nn.LayerNorm(4)
+    >>> with capture_input(norm) as seen:
+    ...     _ = norm(torch.ones(1, 4))
+    >>> seen.value.shape
+    torch.Size([1, 4])
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch import nn
+
+
+class Captured:
+    value: torch.Tensor | None = None
+
+
+@contextlib.contextmanager
+def capture_input(module: nn.Module):
+    """Record the first positional input of ``module``'s next call (a forward pre-hook)."""
+    box = Captured()
+
+    def hook(_module, args):
+        box.value = args[0]
+
+    handle = module.register_forward_pre_hook(hook)
+    try:
+        yield box
+    finally:
+        handle.remove()
+
+
+@contextlib.contextmanager
+def capture_layer_inputs(layers, depths):
+    """{depth: output of 1-based layer ``depth``} = the input of layer index ``depth``'s norm.
+
+    The depth equal to the stack's length reads the final norm's input instead (handled by the
+    caller passing only depths < len(layers)).
+    """
+    states: dict[int, torch.Tensor] = {}
+    handles = []
+    for depth in depths:
+        def hook(_module, args, depth=depth):
+            states[depth] = args[0]
+
+        handles.append(layers[depth].input_layernorm.register_forward_pre_hook(hook))
+    try:
+        yield states
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def truncated_cache(cache, depth: int):
+    """A new cache holding only layers 1..depth of ``cache`` (the student's real prefix K/V)."""
+    from transformers import DynamicCache
+
+    student = DynamicCache()
+    for index in range(depth):
+        layer = cache.layers[index]
+        student.update(layer.keys, layer.values, index)
+    return student
