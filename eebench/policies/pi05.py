@@ -34,7 +34,6 @@ import contextlib
 import copy
 import json
 import shutil
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -45,7 +44,7 @@ from eebench.errors import EEBenchError
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
 from eebench.policies.hooks import capture_input, capture_layer_inputs, truncated_cache
 from eebench.policies.pi05_presets import REAL_PI05, GemmaGeometry, Pi05Geometry, SiglipGeometry
-from eebench.policies.presets import _CORPUS, Preset, eebench_home
+from eebench.policies.presets import _CORPUS, Preset, building_directory, eebench_home
 
 # lerobot / transformers internals this adapter composes; a test asserts they exist.
 from lerobot.policies.common.flow_matching import euler_integrate  # noqa: E402
@@ -194,9 +193,7 @@ def local_tokenizer_dir(vocab_size: int = 1024) -> Path:
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
     from transformers import PreTrainedTokenizerFast
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=".tok-"))
-    try:
+    with building_directory(target) as tmp:
         tok = Tokenizer(models.BPE(unk_token="<unk>"))
         tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
         tok.decoder = decoders.ByteLevel()
@@ -213,13 +210,6 @@ def local_tokenizer_dir(vocab_size: int = 1024) -> Path:
             tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>", unk_token="<unk>",
             model_max_length=8192,
         ).save_pretrained(tmp)
-        try:
-            tmp.rename(target)
-        except OSError:  # another process built it first
-            shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return target
 
 

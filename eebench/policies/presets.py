@@ -16,6 +16,7 @@ one under the eebench cache (``$EEBENCH_HOME``, default ``~/.cache/eebench``), d
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -317,6 +318,26 @@ def _smolvlm_config(preset: Preset, vocab: int, image_token_id: int):
     )
 
 
+@contextlib.contextmanager
+def building_directory(target: Path):
+    """Build a directory in a temporary sibling and rename it to ``target`` when the block succeeds.
+
+    Concurrent builders (test workers, eval processes) never see a half-written directory; the
+    one that loses the rename race keeps the winner's copy.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}-"))
+    try:
+        yield tmp
+        try:
+            tmp.rename(target)
+        except OSError:  # another process built it first
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def local_vlm_dir(preset: Preset) -> Path:
     """The local SmolVLM model directory for a preset, built on first use (atomic rename)."""
     target = eebench_home() / "models" / f"{preset.name}-{preset.fingerprint()}" / "vlm"
@@ -324,9 +345,7 @@ def local_vlm_dir(preset: Preset) -> Path:
         return target
     from transformers import AutoTokenizer, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=".vlm-"))
-    try:
+    with building_directory(target) as tmp:
         _build_tokenizer(tmp)
         tokenizer = AutoTokenizer.from_pretrained(tmp)
         image_token_id = tokenizer.convert_tokens_to_ids(SPECIAL_TOKENS["image_token"])
@@ -339,13 +358,6 @@ def local_vlm_dir(preset: Preset) -> Path:
             image_seq_len=preset.vision.tokens_per_image,
         )
         processor.save_pretrained(tmp)
-        try:
-            tmp.rename(target)
-        except OSError:  # another process built it first
-            shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return target
 
 
