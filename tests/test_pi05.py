@@ -257,3 +257,51 @@ def test_real_geometry_flops_on_meta(real_meta):
 
     assert gflops(Budget(18, 18, 10)) == pytest.approx(5024.4, abs=0.5)
     assert gflops(Budget(6, 18, 10)) == pytest.approx(2619.6, abs=0.5)  # 6 layers + ET_6 + 12 synthesised K/V
+
+
+@pytest.fixture(scope="module")
+def tiny_meta():
+    """pi05-tiny on the meta device, with the profiling batch and noise."""
+    ep = ExitedPolicy.load("pi05-tiny", meta=True)
+    batch = ep.sample_batch(lang_tokens=ep.loaded.preset.lang_tokens)
+    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to("meta")
+    return ep, batch, noise
+
+
+def _count(setup, vad, kv_synthesis=True):
+    from eebench.profiling import flops
+
+    ep, batch, noise = setup
+    return flops.count_budget(ep, Budget.parse(vad), batch, noise, kv_synthesis=kv_synthesis)
+
+
+def test_flop_breakdown_is_attributed_to_phases(tiny_meta):
+    """The adapter's phase marks + ``phase_hooks``: every bucket that runs is non-zero, they sum to
+    the total and (nearly) nothing is left in "other" (masks only)."""
+    c = _count(tiny_meta, "2,4,3")
+    for b in (c.profiler, c.complete):
+        g = b.gflops()
+        parts = g["vision"] + g["backbone_layers"] + g["vlm_exit"] + g["kv_synthesis"] + g["denoising"]["total"] + g["other"]
+        assert parts == pytest.approx(g["total"], rel=1e-12)
+        assert min(b.vision, b.backbone_layers, b.vlm_exit, b.kv_synthesis, b.expert_layers, b.expert_exit, b.action_io) > 0
+        assert b.other <= 1e-3 * b.total
+    full = _count(tiny_meta, "6,6,2")
+    for b in (full.profiler, full.complete):
+        assert b.vlm_exit == b.kv_synthesis == b.expert_exit == 0 and b.backbone_layers > 0
+        assert b.other <= 1e-3 * b.total
+
+
+def test_backbone_flops_with_kv_synthesis_proportional_to_v(tiny_meta):
+    """With synthesis the backbone bucket is V layers (+ one rotary table): affine in V with a tiny
+    offset; without it, V + (A - V) layers, i.e. the full backbone (+ the second rotary table)."""
+    for conv in ("profiler", "complete"):
+        b = {v: getattr(_count(tiny_meta, f"{v},6,1"), conv) for v in (2, 4, 6)}
+        two_layers = b[4].backbone_layers - b[2].backbone_layers
+        assert b[6].backbone_layers - b[4].backbone_layers == two_layers and two_layers % 2 == 0
+        per_layer = two_layers // 2
+        offset = b[2].backbone_layers - 2 * per_layer
+        assert 0 <= offset <= 1e-3 * per_layer
+        assert b[2].kv_synthesis > 0 and b[6].kv_synthesis == 0
+        no_synth = getattr(_count(tiny_meta, "2,6,1", kv_synthesis=False), conv)
+        assert no_synth.kv_synthesis == 0
+        assert 0 <= no_synth.backbone_layers - b[6].backbone_layers <= 1e-3 * per_layer

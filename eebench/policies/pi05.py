@@ -42,6 +42,7 @@ import torch
 from torch import nn
 
 from eebench.errors import EEBenchError
+from eebench.phases import phase, pop, push
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
 from eebench.policies.pi05_presets import REAL_PI05, GemmaGeometry, Pi05Geometry, SiglipGeometry
 from eebench.policies.presets import _CORPUS, Preset, eebench_home
@@ -372,7 +373,7 @@ class PI05Adapter(FamilyAdapter):
     def run_prefix(self, embs, mask_4d, position_ids, depth: int):
         """Backbone layers 1..depth over the prefix (lerobot's call); returns (P_depth, cache)."""
         self.text.config._attn_implementation = "eager"  # noqa: SLF001  (as lerobot's sample_actions does)
-        with self.limit_depth(self.text, depth), _capture_input(self.text.norm) as p:
+        with self.limit_depth(self.text, depth), _capture_input(self.text.norm) as p, phase("backbone"):
             _, cache = self.pwe.forward(
                 attention_mask=mask_4d, position_ids=position_ids, past_key_values=None,
                 inputs_embeds=[embs, None], use_cache=True,
@@ -386,20 +387,26 @@ class PI05Adapter(FamilyAdapter):
         if capture is not None:
             capture["p_v"] = p_v
         if v < a:
-            p = p_v if options.truncate else self.vlm_exit_forward(exits.vlm_exit(v), p_v, position_ids, mask_4d)
+            if options.truncate:
+                p = p_v
+            else:
+                with phase("vlm_exit"):
+                    p = self.vlm_exit_forward(exits.vlm_exit(v), p_v, position_ids, mask_4d)
             if capture is not None:
                 capture["p_exit"] = p
             if options.kv_synthesis:
-                for index in range(v, a):
-                    keys, values = self.synthesise_kv(index + 1, p, position_ids)
-                    cache.update(keys.transpose(1, 2), values.transpose(1, 2), index)
+                with phase("kv_synthesis"):
+                    for index in range(v, a):
+                        keys, values = self.synthesise_kv(index + 1, p, position_ids)
+                        cache.update(keys.transpose(1, 2), values.transpose(1, 2), index)
             else:
-                rotary = self.text.rotary_emb(p, position_ids)
-                for index in range(v, a):
-                    p = self.text.layers[index](
-                        p, attention_mask=mask_4d, position_ids=position_ids, past_key_values=cache,
-                        use_cache=True, position_embeddings=rotary,
-                    )
+                with phase("backbone"):
+                    rotary = self.text.rotary_emb(p, position_ids)
+                    for index in range(v, a):
+                        p = self.text.layers[index](
+                            p, attention_mask=mask_4d, position_ids=position_ids, past_key_values=cache,
+                            use_cache=True, position_embeddings=rotary,
+                        )
         return cache
 
     @contextlib.contextmanager
@@ -412,7 +419,8 @@ class PI05Adapter(FamilyAdapter):
 
                 def route(_module, args):
                     hidden, cond = args[0], args[1] if len(args) > 1 else None
-                    return (self.expert_exit_forward(block, hidden, cond), *args[1:])
+                    with phase("expert_exit"):
+                        return (self.expert_exit_forward(block, hidden, cond), *args[1:])
 
                 handle = self.expert.norm.register_forward_pre_hook(route)
                 stack.callback(handle.remove)
@@ -426,13 +434,17 @@ class PI05Adapter(FamilyAdapter):
             # ``num_steps`` is the stock signature's D; the budget's D takes its place.
             if noise is None:
                 noise = model.sample_noise((tokens.shape[0], cfg.chunk_size, cfg.max_action_dim), tokens.device)
-            embs, pad_masks, mask_4d, position_ids = self.prefix_inputs(images, img_masks, tokens, masks)
-            cache = self.prefix_pass(budget, exits, options, embs, mask_4d, position_ids)
-            with self.expert_to_depth(budget.A, exits, options):
+            with phase("prefix"):
+                embs, pad_masks, mask_4d, position_ids = self.prefix_inputs(images, img_masks, tokens, masks)
+                cache = self.prefix_pass(budget, exits, options, embs, mask_4d, position_ids)
+
+            def step(x_t, t):
+                with phase("expert"):
+                    return model.denoise_step(prefix_pad_masks=pad_masks, past_key_values=cache, x_t=x_t, timestep=t)
+
+            with self.expert_to_depth(budget.A, exits, options), phase("denoising"):
                 return euler_integrate(
-                    lambda x_t, t: model.denoise_step(
-                        prefix_pad_masks=pad_masks, past_key_values=cache, x_t=x_t, timestep=t
-                    ),
+                    step,
                     noise,
                     budget.D,
                     rtc_processor=model.rtc_processor,
@@ -443,6 +455,35 @@ class PI05Adapter(FamilyAdapter):
                 )
 
         return sample_actions
+
+    @contextlib.contextmanager
+    def phase_hooks(self):
+        """Report the parts lerobot runs itself: SigLIP tower + projector, the backbone's final norm,
+        the action/time projections (``embed_suffix`` is shadowed per instance, as
+        ``install_sampler`` does) and ``action_out_proj``."""
+        vlm = self.pwe.paligemma.model
+        marked = [(vlm.vision_tower, "vision"), (vlm.multi_modal_projector, "vision"), (self.text.norm, "backbone_norm"),
+                  (self.model.action_out_proj, "action_io")]
+        handles = []
+        for module, name in marked:
+            handles.append(module.register_forward_pre_hook(lambda _m, _a, name=name: push(name)))
+            handles.append(module.register_forward_hook(lambda _m, _a, _o, name=name: pop(name)))
+        stock_embed_suffix = self.model.embed_suffix
+        shadowed = "embed_suffix" in self.model.__dict__
+
+        def embed_suffix(*args, **kwargs):
+            with phase("action_io"):
+                return stock_embed_suffix(*args, **kwargs)
+
+        if not shadowed:
+            self.model.embed_suffix = embed_suffix
+        try:
+            yield
+        finally:
+            for handle in handles:
+                handle.remove()
+            if not shadowed:
+                del self.model.embed_suffix
 
     def install_sampler(self, sampler):
         # An instance attribute shadows the method, as lerobot's own compile_model option does.
