@@ -74,3 +74,15 @@ def test_libero_one_task_one_episode_then_none(tmp_path):
     (row,) = ResultsStore.open(store, create=False).episodes(benchmark="libero").to_dict("records")
     assert row["group"] == "libero_spatial" and row["steps"] == 10 and row["seed"] == 1000
     assert json.loads(eebench(*args, store=store).stdout)["written"] == 0
+
+
+def test_pi05_budgets_evaluate_on_libero(tmp_path):
+    import pytest
+
+    pytest.importorskip("libero")
+    store = tmp_path / "store.sqlite"
+    result = eebench("eval", "--policy", "pi05-tiny", "--benchmark", "libero", "--tasks", "libero_spatial:0",
+                     "--vad", "6,6,10", "--vad", "2,4,2", "--episodes", "1", "--max-steps", "5", "--render", "fast",
+                     "--json", store=store)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["written"] == 2
