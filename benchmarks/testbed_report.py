@@ -1,0 +1,88 @@
+"""Write the testbed's measured tables (success per task and budget, time per stage) as markdown.
+
+    $ python benchmarks/testbed_report.py                      # after `eebench testbed build`
+    $ python benchmarks/testbed_report.py --config ci --results /tmp/store.sqlite
+
+Reads only ``results/testbed/<config>/build.json`` and the results store; writes
+``results/testbed_<config>.md``, which the README quotes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+from eebench.budget import Budget
+from eebench.store import ResultsStore
+from eebench.summary import budget_label, load_scope, order_budgets, wilson_interval
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="full")
+    parser.add_argument("--root", default="results/testbed")
+    parser.add_argument("--results", default=None)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+
+    manifest = json.loads((Path(args.root) / args.config / "build.json").read_text())
+    store = ResultsStore.open(args.results, create=False)
+    eval_out = manifest["stages"]["eval"]["output"]
+    scope = load_scope(store, "metaworld", manifest["checkpoint"], eval_out["exits_id"], eval_out["render"], None)
+    episodes = scope.episodes
+    full = scope.full
+    budgets = order_budgets(sorted({tuple(int(x) for x in b) for b in episodes[["V", "A", "D"]].itertuples(index=False)}), full)
+    groups = {t: g for t, g in zip(episodes["task"], episodes["group"])}
+    order = {"easy": 0, "medium": 1, "hard": 2, "very_hard": 3}
+    tasks = sorted(groups, key=lambda t: (order.get(groups[t], 9), t))
+
+    lines = [f"# Testbed `{args.config}`: success per task and budget", ""]
+    cfg = manifest["config"]
+    lines.append(
+        f"Policy `smolvla-testbed` trained from scratch ({cfg['train_steps']} steps, batch {cfg['train_batch']}) on "
+        f"{cfg['demos_per_task']} scripted-expert demos per task (seeds 0-{cfg['demos_per_task'] - 1}), exits distilled "
+        f"{cfg['distil_steps']} steps; evaluated on held-out seeds 1000-{999 + cfg['eval_episodes']} "
+        f"({cfg['eval_episodes']} episodes per task and budget, at most {cfg['eval_max_steps']} steps, look "
+        f"{eval_out['render']}). Machine: {platform.machine()}, 2 CPU cores. Made by `eebench testbed build"
+        f"{'' if args.config == 'full' else ' --config ' + args.config}` then `python benchmarks/testbed_report.py`."
+    )
+    lines.append("")
+    header = "| budget | mean | " + " | ".join(f"{t.removesuffix('-v3')} ({groups[t]})" for t in tasks) + " |"
+    lines += [header, "|" + "---|" * (len(tasks) + 2)]
+    best = {}
+    for b in budgets:
+        rows = episodes[(episodes["V"] == b[0]) & (episodes["A"] == b[1]) & (episodes["D"] == b[2])]
+        per_task = rows.groupby("task")["success"].mean()
+        for t, rate in per_task.items():
+            if rate > best.get(t, (-1, None))[0]:
+                best[t] = (rate, b)
+        mean = rows["success"].mean()
+        lo, hi = wilson_interval(int(rows["success"].sum()), len(rows))
+        cells = [f"{100 * per_task.get(t, float('nan')):.0f}" for t in tasks]
+        lines.append(f"| {budget_label(b, full)} {Budget(*b)} | {100 * mean:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] | "
+                     + " | ".join(cells) + " |")
+    lines.append("")
+    full_rows = episodes[(episodes["V"] == full[0]) & (episodes["A"] == full[1]) & (episodes["D"] == full[2])]
+    oracle = sum(best[t][0] for t in tasks) / len(tasks)
+    n_full_best = sum(1 for t in tasks if best[t][1] == full)
+    lines.append(
+        f"Full budget {Budget(*full)}: {100 * full_rows['success'].mean():.1f}% mean success. Each task at its own "
+        f"best budget (the paper's oracle): {100 * oracle:.1f}%; the full budget is (one of) the best on "
+        f"{n_full_best}/{len(tasks)} tasks (ties go to the first budget listed). Success in %, mean with its 95% "
+        "Wilson interval."
+    )
+    lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
+    for name, stage in manifest["stages"].items():
+        worked = [s for s in stage.get("calls_s", [stage["seconds"]]) if s >= 1.0] or [stage["seconds"]]
+        lines.append(f"| {name} | {max(worked):.0f} |")
+    total = sum(max([s for s in st.get("calls_s", [st["seconds"]])] or [0]) for st in manifest["stages"].values())
+    lines += [f"| total | {total:.0f} |", ""]
+    out = Path(args.out or f"results/testbed_{args.config}.md")
+    out.write_text("\n".join(lines) + "\n")
+    print(out.read_text())
+
+
+if __name__ == "__main__":
+    main()
