@@ -29,7 +29,7 @@ DTYPES = ("float32", "bfloat16")
 
 @dataclass
 class ProfileRecord:
-    """One budget of one policy, as stored (JSONL now; ``ResultsStore.add_profile`` later)."""
+    """One budget of one policy as measured; ``store_record()`` is the row the results store keeps."""
 
     policy: str
     vad: list[int]
