@@ -1,3 +1,10 @@
+"""Measure LIBERO reset and step times for one task and look on this machine.
+
+    MUJOCO_GL=egl python benchmarks/libero_speed.py --fast --size 64
+
+Prints one JSON line and appends it to ``results/benchmarks/libero_speed.jsonl``.
+"""
+
 """Time LIBERO reset and step on this machine (one process per look: the look is per process).
 
 Usage: MUJOCO_GL=egl python scripts/libero_speed.py [--size 256] [--fast] [--steps 20] [--task libero_spatial:0]
@@ -32,5 +39,9 @@ t = time.perf_counter()
 for _ in range(a.steps):
     env.step(np.zeros(L.ACTION_DIM, dtype=np.float32))
 step = (time.perf_counter() - t) / a.steps
-print(json.dumps({"task": a.task, "size": a.size, "look": "fast" if a.fast else "lerobot", "first_reset_s": round(first, 2),
-                  "reset_s": round(float(np.mean(resets)), 2), "step_s": round(step, 3), "load1": os.getloadavg()[0]}))
+line = json.dumps({"task": a.task, "size": a.size, "look": "fast" if a.fast else "lerobot", "first_reset_s": round(first, 2),
+                   "reset_s": round(float(np.mean(resets)), 2), "step_s": round(step, 3), "load1": os.getloadavg()[0]})
+print(line)
+os.makedirs("results/benchmarks", exist_ok=True)
+with open("results/benchmarks/libero_speed.jsonl", "a") as f:
+    f.write(line + "\n")

@@ -1,9 +1,13 @@
 """Measure Meta-World speeds on this machine: render cost per look, expert demos/min, policy rollout.
 
-    MUJOCO_GL=egl HF_HUB_OFFLINE=1 PYTHONPATH=. python scripts/bench_metaworld.py
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/metaworld_speed.py
+
+Prints the measurements and writes them to ``results/benchmarks/metaworld_speed.json``.
 """
 
+import json
 import os
+from pathlib import Path
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -19,14 +23,16 @@ from eebench.testbed.demos import collect_task
 
 def main() -> None:
     torch.set_num_threads(1)
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    out = {"load_average": os.getloadavg()[0], "cpu_count": os.cpu_count(), "render_ms_per_step": {}}
+    print(f"load average {out['load_average']:.1f} on {os.cpu_count()} cores")
     for look in (Look("fast", 64), Look("fast", 224), Look("faithful")):
         env = cached_env("push-v3", look)
         env.reset(seed=1000)
         t = time.perf_counter()
         for _ in range(100):
             env.step(np.zeros(4, np.float32))
-        print(f"{look}: {(time.perf_counter() - t) * 10:.1f} ms per step (with render)")
+        out["render_ms_per_step"][str(look)] = (time.perf_counter() - t) * 10
+        print(f"{look}: {out['render_ms_per_step'][str(look)]:.1f} ms per step (with render)")
     tasks = resolve_tasks("reach,door-open,drawer-close,push")
     t, n, steps = time.perf_counter(), 0, 0
     for ref in tasks:
@@ -41,6 +47,11 @@ def main() -> None:
     per_step = sum(r.wall_s for r in res) / sum(r.steps for r in res) * 1000
     print(f"smolvla-tiny rollout fast@64: {lat:.0f} ms per chunk (median), {per_step:.1f} ms per env step incl. policy, "
           f"{len(res) / sum(r.wall_s for r in res) * 60:.1f} episodes/min at 100 steps")
+    out.update(expert_episodes_per_min=n / dt * 60, expert_ms_per_step=dt / steps * 1000, tiny_policy_ms_per_chunk=lat,
+               tiny_rollout_ms_per_step=per_step)
+    path = Path("results/benchmarks/metaworld_speed.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
