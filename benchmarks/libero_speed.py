@@ -7,7 +7,7 @@ Prints one JSON line and appends it to ``results/benchmarks/libero_speed.jsonl``
 
 """Time LIBERO reset and step on this machine (one process per look: the look is per process).
 
-Usage: MUJOCO_GL=egl python scripts/libero_speed.py [--size 256] [--fast] [--steps 20] [--task libero_spatial:0]
+Usage: MUJOCO_GL=egl python benchmarks/libero_speed.py [--size 256] [--fast] [--steps 20] [--task libero_spatial:0]
 Prints one JSON line: first reset (builds the model twice), later resets, mean step (2 cameras).
 """
 
