@@ -1,14 +1,8 @@
-"""Measure LIBERO reset and step times for one task and look on this machine.
-
-    MUJOCO_GL=egl python benchmarks/libero_speed.py --fast --size 64
-
-Prints one JSON line and appends it to ``results/benchmarks/libero_speed.jsonl``.
-"""
-
 """Time LIBERO reset and step on this machine (one process per look: the look is per process).
 
 Usage: MUJOCO_GL=egl python benchmarks/libero_speed.py [--size 256] [--fast] [--steps 20] [--task libero_spatial:0]
-Prints one JSON line: first reset (builds the model twice), later resets, mean step (2 cameras).
+Prints one JSON line (first reset, which builds the model twice; later resets; mean step with 2
+cameras) and appends it to ``results/benchmarks/libero_speed.jsonl``.
 """
 
 import argparse
