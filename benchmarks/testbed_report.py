@@ -61,24 +61,37 @@ def main() -> None:
         mean = rows["success"].mean()
         lo, hi = wilson_interval(int(rows["success"].sum()), len(rows))
         cells = [f"{100 * per_task.get(t, float('nan')):.0f}" for t in tasks]
-        lines.append(f"| {budget_label(b, full)} {Budget(*b)} | {100 * mean:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] | "
+        label = budget_label(b, full)
+        name = label if label.startswith("(") else f"{label} {Budget(*b)}"
+        lines.append(f"| {name} | {100 * mean:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] | "
                      + " | ".join(cells) + " |")
     lines.append("")
     full_rows = episodes[(episodes["V"] == full[0]) & (episodes["A"] == full[1]) & (episodes["D"] == full[2])]
+    full_rate = full_rows.groupby("task")["success"].mean()
     oracle = sum(best[t][0] for t in tasks) / len(tasks)
-    n_full_best = sum(1 for t in tasks if best[t][1] == full)
+    beaten = [t for t in tasks if best[t][0] > full_rate[t]]
+    rates = episodes.groupby(["task", "V", "A", "D"])["success"].mean()
+    # every budget but the full one runs fewer layers or steps, so any other budget is cheaper
+    tied = [t for t in tasks if t not in beaten and any(
+        rates[(t, *b)] == full_rate[t] for b in budgets if b != full and (t, *b) in rates.index)]
     lines.append(
         f"Full budget {Budget(*full)}: {100 * full_rows['success'].mean():.1f}% mean success. Each task at its own "
-        f"best budget (the paper's oracle): {100 * oracle:.1f}%; the full budget is (one of) the best on "
-        f"{n_full_best}/{len(tasks)} tasks (ties go to the first budget listed). Success in %, mean with its 95% "
-        "Wilson interval."
+        f"best budget (the paper's oracle): {100 * oracle:.1f}%. Another budget beats the full one on "
+        f"{len(beaten)}/{len(tasks)} tasks ({', '.join(t.removesuffix('-v3') for t in beaten) or 'none'}) and a "
+        f"cheaper budget equals it on {len(tied)} more. Success in %, mean with its 95% Wilson interval."
     )
     lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
+    seconds = {}
     for name, stage in manifest["stages"].items():
-        worked = [s for s in stage.get("calls_s", [stage["seconds"]]) if s >= 1.0] or [stage["seconds"]]
-        lines.append(f"| {name} | {max(worked):.0f} |")
-    total = sum(max([s for s in st.get("calls_s", [st["seconds"]])] or [0]) for st in manifest["stages"].values())
-    lines += [f"| total | {total:.0f} |", ""]
+        # a stage that found its work done takes ~0 s; report the call that did the work
+        seconds[name] = max(stage.get("calls_s", [stage["seconds"]]))
+    demos_meta = Path(manifest["stages"]["demos"]["output"]) / "eebench.json"
+    if demos_meta.exists():  # the demos' own record of how long collecting and writing took
+        meta = json.loads(demos_meta.read_text())
+        seconds["demos"] = max(seconds["demos"], meta.get("collect_s", 0) + meta.get("write_s", 0))
+    for name, value in seconds.items():
+        lines.append(f"| {name} | {value:.0f} |")
+    lines += [f"| total | {sum(seconds.values()):.0f} ({sum(seconds.values()) / 60:.1f} min) |", ""]
     out = Path(args.out or f"results/testbed_{args.config}.md")
     out.write_text("\n".join(lines) + "\n")
     print(out.read_text())

@@ -29,6 +29,23 @@ def save(fig, out_dir: str | Path, stem: str, formats: tuple[str, ...] = ("png",
     return paths
 
 
+def policy_label(policy: str) -> str:
+    """How a policy is named on a figure: a checkpoint directory relative to the working directory.
+
+    >>> policy_label("smolvla-tiny")
+    'smolvla-tiny'
+    """
+    from pathlib import Path
+
+    path = Path(policy)
+    if path.is_absolute():
+        try:
+            return str(path.relative_to(Path.cwd()))
+        except ValueError:
+            return policy
+    return policy
+
+
 def slug(text: str) -> str:
     """A file-name-safe version of a policy id or benchmark name."""
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_") or "x"

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from eebench.plots import DEFAULT_PLOT_DIR, pyplot, save, slug
+from eebench.plots import DEFAULT_PLOT_DIR, policy_label, pyplot, save, slug
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -111,11 +111,11 @@ def heatmap_plot(
     rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device))
     n_full_best = sum(1 for b in best.values() if b == scope.full)
     title = (
-        f"{scope.policy} on {benchmark}: success rate (%) per budget and task; boxed = best per task "
+        f"{policy_label(scope.policy)} on {benchmark}: success rate (%) per budget and task; boxed = best per task "
         f"(full is best on {n_full_best}/{len(best)})"
     )
     fig = draw_heatmap(rows, columns, spans, rates, best, scope.full, title)
     try:
-        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(scope.policy)}", formats)
+        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(policy_label(scope.policy))}", formats)
     finally:
         pyplot().close(fig)

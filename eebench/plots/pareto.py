@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from eebench.errors import EEBenchError
-from eebench.plots import DEFAULT_PLOT_DIR, pyplot, save, slug
+from eebench.plots import DEFAULT_PLOT_DIR, policy_label, pyplot, save, slug
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -133,9 +133,9 @@ def pareto_plot(
             f"no {what} for policy {scope.policy!r} on {benchmark}: run `eebench profile` for its budgets"
             + (" (latency can also come from episodes that record latency_ms)" if "latency" in missing else "")
         )
-    title = f"{scope.policy} on {benchmark} (exits {scope.exits_id}, full {scope.full_budget}, {scope.render} render)"
+    title = f"{policy_label(scope.policy)} on {benchmark} (exits {scope.exits_id}, full {scope.full_budget}, {scope.render} render)"
     fig = draw_pareto(table, have, title)
-    stem = f"pareto_{slug(benchmark)}_{slug(scope.policy)}_{'_'.join(have)}"
+    stem = f"pareto_{slug(benchmark)}_{slug(policy_label(scope.policy))}_{'_'.join(have)}"
     try:
         return save(fig, out_dir, stem, formats)
     finally:
