@@ -80,7 +80,7 @@ def main() -> None:
         f"{len(beaten)}/{len(tasks)} tasks ({', '.join(t.removesuffix('-v3') for t in beaten) or 'none'}) and a "
         f"cheaper budget equals it on {len(tied)} more. Success in %, mean with its 95% Wilson interval."
     )
-    lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
+    lines += ["", "### Time per stage", "", "| stage | seconds |", "|---|---|"]
     seconds = {}
     for name, stage in manifest["stages"].items():
         # a stage that found its work done takes ~0 s; report the call that did the work
