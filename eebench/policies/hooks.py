@@ -67,3 +67,49 @@ def truncated_cache(cache, depth: int):
         layer = cache.layers[index]
         student.update(layer.keys, layer.values, index)
     return student
+
+
+def shadow_attribute(obj, name: str, value):
+    """Set an instance attribute that shadows a method; return a function restoring what was there.
+
+    This is how a budgeted ``sample_actions`` is installed on a lerobot model, the same mechanism
+    lerobot's own ``compile_model`` option uses.
+    """
+    previous = obj.__dict__.get(name)
+    setattr(obj, name, value)
+
+    def restore() -> None:
+        if previous is None:
+            delattr(obj, name)
+        else:
+            setattr(obj, name, previous)
+
+    return restore
+
+
+@contextlib.contextmanager
+def phase_marks(modules, model, method: str = "embed_suffix", method_phase: str = "action_io"):
+    """Mark ``(module, phase)`` pairs with push/pop hooks, and ``model.<method>`` calls as ``method_phase``.
+
+    For the parts of a budgeted call that lerobot runs itself (vision tower, final norm, action
+    projections), so profilers can attribute them.
+    """
+    from eebench.phases import phase, pop, push
+
+    handles = []
+    for module, name in modules:
+        handles.append(module.register_forward_pre_hook(lambda _m, _a, name=name: push(name)))
+        handles.append(module.register_forward_hook(lambda _m, _a, _o, name=name: pop(name)))
+    stock = getattr(model, method)
+
+    def marked(*args, **kwargs):
+        with phase(method_phase):
+            return stock(*args, **kwargs)
+
+    restore = shadow_attribute(model, method, marked) if method not in model.__dict__ else (lambda: None)
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+        restore()

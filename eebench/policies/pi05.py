@@ -41,9 +41,9 @@ import torch
 from torch import nn
 
 from eebench.errors import EEBenchError
-from eebench.phases import phase, pop, push
+from eebench.phases import phase
 from eebench.policies.adapter import DistilOutputs, FamilyAdapter, RunOptions, register_adapter
-from eebench.policies.hooks import capture_input, capture_layer_inputs, truncated_cache
+from eebench.policies.hooks import capture_input, capture_layer_inputs, phase_marks, shadow_attribute, truncated_cache
 from eebench.policies.pi05_presets import REAL_PI05, GemmaGeometry, Pi05Geometry, SiglipGeometry
 from eebench.policies.presets import _CORPUS, Preset, building_directory, eebench_home
 
@@ -447,47 +447,16 @@ class PI05Adapter(FamilyAdapter):
 
         return sample_actions
 
-    @contextlib.contextmanager
     def phase_hooks(self):
         """Report the parts lerobot runs itself: SigLIP tower + projector, the backbone's final norm,
         the action/time projections (``embed_suffix`` is shadowed per instance, as
         ``install_sampler`` does) and ``action_out_proj``."""
         vlm = self.pwe.paligemma.model
-        marked = [(vlm.vision_tower, "vision"), (vlm.multi_modal_projector, "vision"), (self.text.norm, "backbone_norm"),
-                  (self.model.action_out_proj, "action_io")]
-        handles = []
-        for module, name in marked:
-            handles.append(module.register_forward_pre_hook(lambda _m, _a, name=name: push(name)))
-            handles.append(module.register_forward_hook(lambda _m, _a, _o, name=name: pop(name)))
-        stock_embed_suffix = self.model.embed_suffix
-        shadowed = "embed_suffix" in self.model.__dict__
-
-        def embed_suffix(*args, **kwargs):
-            with phase("action_io"):
-                return stock_embed_suffix(*args, **kwargs)
-
-        if not shadowed:
-            self.model.embed_suffix = embed_suffix
-        try:
-            yield
-        finally:
-            for handle in handles:
-                handle.remove()
-            if not shadowed:
-                del self.model.embed_suffix
+        return phase_marks([(vlm.vision_tower, "vision"), (vlm.multi_modal_projector, "vision"),
+                            (self.text.norm, "backbone_norm"), (self.model.action_out_proj, "action_io")], self.model)
 
     def install_sampler(self, sampler):
-        # An instance attribute shadows the method, as lerobot's own compile_model option does.
-        previous = self.model.__dict__.get("sample_actions")
-        self.model.sample_actions = sampler
-
-        def restore():
-            if previous is None:
-                del self.model.sample_actions
-            else:
-                self.model.sample_actions = previous
-
-        return restore
+        return shadow_attribute(self.model, "sample_actions", sampler)
 
     # --- inputs ---
     def sample_batch(self, batch_size: int = 1, lang_tokens: int | None = None, seed: int = 0) -> dict:
