@@ -62,3 +62,127 @@ def test_heatmap_fifty_tasks(tmp_path):
     assert_not_blank(paths[0])
     height, width = mpimg.imread(paths[0]).shape[:2]
     assert width > 2.5 * height  # the figure widens with 50 columns
+
+
+# ---- content: what a reader of a paper needs (issue 11 item 8) -------------------------------
+
+
+def _font_sizes(fig):
+    from eebench.plots.style import text_artists
+
+    fig.canvas.draw()
+    return [t.get_fontsize() for t in text_artists(fig)]
+
+
+def test_heatmap_content(small_store):
+    from eebench.plots.heatmap import heatmap_figure
+    from eebench.plots.style import MIN_FONT_PT, close
+
+    with ResultsStore.open(small_store, create=False) as store:
+        fig, (rows, columns, spans, rates, best), scope = heatmap_figure(store, "metaworld")
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        assert ax.images and ax.images[0].colorbar is not None  # a colorbar for the scale
+        assert ax.images[0].colorbar.ax.get_ylabel() == "success rate (%)"
+        assert ax.get_xlabel() == "task" and ax.get_ylabel() == "budget (V, A, D)"
+        assert min(_font_sizes(fig)) >= MIN_FONT_PT
+        title = ax.title
+        assert title.get_text().startswith("smolvla-metaworld on metaworld") and "/" not in title.get_text()
+        # the numbers in the cells are the table's rates
+        from matplotlib.text import Annotation
+
+        cells = {(round(t.get_position()[1]), round(t.get_position()[0])): t.get_text()
+                 for t in ax.texts if not isinstance(t, Annotation)}
+        for i in range(len(rows)):
+            for j in range(len(columns)):
+                assert cells[(i, j)] == f"{rates[i, j] * 100:.0f}"
+        # group names above the cells, none overprinting the title or each other
+        renderer = fig.canvas.get_renderer()
+        groups = [t for t in ax.texts if t.get_text() in {s[0] for s in spans}]
+        assert sorted(t.get_text() for t in groups) == sorted(s[0] for s in spans)
+        title_box = title.get_window_extent(renderer)
+        boxes = [t.get_window_extent(renderer) for t in groups]
+        assert not any(b.overlaps(title_box) for b in boxes)
+        assert not any(a.overlaps(b) for k, a in enumerate(boxes) for b in boxes[k + 1:])
+    finally:
+        close(fig)
+
+
+def assert_no_empty_canvas(png, max_blank=0.2):
+    """No wide white band: few image rows or columns are entirely background."""
+    import matplotlib.image as mpimg
+
+    white = (mpimg.imread(png)[..., :3] > 0.98).all(axis=-1)
+    assert white.all(axis=1).mean() < max_blank and white.all(axis=0).mean() < max_blank
+
+
+@pytest.mark.parametrize("n_tasks", [3, 8])
+def test_figures_no_empty_canvas(tmp_path, n_tasks):
+    path = populate(tmp_path / "s.sqlite", n_tasks=n_tasks, episodes=3)
+    with ResultsStore.open(path, create=False) as store:
+        heat = heatmap_plot(store, "metaworld", out_dir=tmp_path, formats=("png",))
+        pareto = pareto_plot(store, "metaworld", out_dir=tmp_path, formats=("png",))
+    assert_no_empty_canvas(heat[0])
+    assert_no_empty_canvas(pareto[0])
+
+
+def test_heatmap_title_names_checkpoint_not_path():
+    from eebench.plots.heatmap import heatmap_title
+
+    title = heatmap_title("/r/testbed/full/train/checkpoints/003000/pretrained_model", "metaworld")
+    assert title.startswith("train step 3000 on metaworld")
+
+
+def test_pareto_content(small_store):
+    from matplotlib.lines import Line2D
+
+    from eebench.plots.pareto import Z_CURVE, Z_FRONTIER, pareto_front
+    from eebench.plots.pareto import pareto_figure
+    from eebench.plots.style import MIN_FONT_PT, close
+
+    with ResultsStore.open(small_store, create=False) as store:
+        fig, table, metrics, scope = pareto_figure(store, "metaworld", metric="both")
+    try:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        assert metrics == ["latency", "flops"]
+        lat_ax, flops_ax = fig.axes[:2]
+        assert lat_ax.get_xlabel() == "CPU latency per action chunk (ms)"  # the profiles' device
+        assert flops_ax.get_xlabel() == "GFLOPs per action chunk"
+        assert min(_font_sizes(fig)) >= MIN_FONT_PT
+        assert "exits exits" not in fig._suptitle.get_text()
+        legend = fig.legends[0]
+        legend_box = legend.get_window_extent(renderer)
+        for ax, col in ((lat_ax, "latency_ms"), (flops_ax, "gflops")):
+            assert not legend_box.overlaps(ax.get_window_extent(renderer))  # legend off the data
+            lines = {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
+            frontier = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+            assert len(frontier) == 1 and frontier[0].get_zorder() > Z_CURVE
+            assert all(ln.get_zorder() < Z_FRONTIER for ln in ax.get_lines() if ln.get_linestyle() == "-")
+            front = table.loc[pareto_front(table, col)]
+            np.testing.assert_allclose(frontier[0].get_xdata(), front[col])
+            np.testing.assert_allclose(frontier[0].get_ydata(), front["rate"] * 100)
+            # each axis curve plots the table's values (its points plus the full policy)
+            for axis, name in (("V", "V (VLM exit)"), ("A", "A (expert exit)"), ("D", "D (denoising steps)")):
+                data_lines = [ln for ln in ax.get_lines() if isinstance(ln, Line2D) and ln.get_color() == lines_color(axis)]
+                pts = table[table["axis"].isin([axis, "full"])].sort_values(col)
+                assert any(np.allclose(ln.get_xdata(), pts[col]) and np.allclose(ln.get_ydata(), pts["rate"] * 100)
+                           for ln in data_lines), name
+            # labels: one per non-full budget, no two overlapping
+            labels = [t for t in ax.texts]
+            assert sorted(t.get_text() for t in labels) == sorted(table[table["axis"] != "full"]["label"])
+            boxes = [t.get_window_extent(renderer) for t in labels]
+            assert not any(a.overlaps(b) for k, a in enumerate(boxes) for b in boxes[k + 1:])
+            # y range fitted to the intervals, not fixed at 0-100
+            low, high = ax.get_ylim()
+            assert low <= table["ci_low"].min() * 100 and high >= table["ci_high"].max() * 100
+            assert (low, high) != (-3, 103) and high - low <= 100
+    finally:
+        close(fig)
+
+
+def lines_color(axis):
+    from eebench.plots.style import AXIS_STYLE
+
+    return AXIS_STYLE[axis][0]

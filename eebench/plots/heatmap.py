@@ -3,7 +3,7 @@
 Cells show the success rate in percent; the best budget of each task (same choice and tie-break
 as ``eebench best``) is boxed. Figure width grows with the number of tasks and labels are
 rotated, so all 50 Meta-World tasks stay readable; groups are separated by vertical rules and
-named above the columns.
+named on an axis above the columns; a colorbar gives the scale.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from eebench.plots import DEFAULT_PLOT_DIR, policy_label, pyplot, save, slug
+from eebench.plots import DEFAULT_PLOT_DIR, slug
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -58,39 +58,110 @@ def _row_label(budget, full) -> str:
     return label if label.startswith("(") else f"{label}  ({V},{A},{D})"
 
 
+CELL_W_IN, CELL_H_IN = 0.42, 0.34  # room for a 9 pt "100" in every cell
+
+
 def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
-    """The heatmap figure from :func:`heatmap_matrix` output."""
+    """The heatmap figure from :func:`heatmap_matrix` output.
+
+    Success in percent per cell (9 pt), a colorbar, the best budget per task boxed, groups named
+    on a top axis (so they never run into the title), axes labelled. The figure is sized to its
+    cells, so there is no empty canvas.
+    """
+    import matplotlib
     import numpy as np
     from matplotlib.patches import Rectangle
 
-    plt = pyplot()
+    from eebench.plots.style import MIN_FONT_PT, figure
+
     n_rows, n_cols = rates.shape
-    fig_w = max(6.0, 0.34 * n_cols + 3.0)
-    fig_h = max(3.0, 0.36 * n_rows + 2.8)
-    fig, ax = plt.subplots(figsize=(fig_w, fig_h))
-    cmap = plt.get_cmap("RdYlGn")
-    cmap = cmap.with_extremes(bad="#dddddd")
-    ax.imshow(np.ma.masked_invalid(rates * 100), cmap=cmap, vmin=0, vmax=100, aspect="auto")
-    for i in range(n_rows):
-        for j in range(n_cols):
-            if not np.isnan(rates[i, j]):
-                value = rates[i, j] * 100
-                ax.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=6,
-                        color="white" if value < 20 or value > 85 else "black")
-    row_index = {b: i for i, b in enumerate(rows)}
-    for j, task in enumerate(columns):
-        if task in best:
-            ax.add_patch(Rectangle((j - 0.5, row_index[best[task]] - 0.5), 1, 1, fill=False, ec="black", lw=2.0))
-    for name, first, last in spans:
-        if first > 0:
-            ax.axvline(first - 0.5, color="black", lw=1.5)
-        ax.text((first + last) / 2, -0.8, name, ha="center", va="bottom", fontsize=9, fontweight="bold", clip_on=False)
-    ax.set_xticks(range(n_cols), columns, rotation=60, ha="right", rotation_mode="anchor", fontsize=7)
-    ax.set_yticks(range(n_rows), [_row_label(b, full) for b in rows], fontsize=7)
-    ax.set_title(title, fontsize=10, pad=30)
+    label_w = 1.9  # budget labels on the left
+    fig_w = CELL_W_IN * n_cols + label_w + 1.1  # + colorbar
+    fig_h = CELL_H_IN * n_rows + 2.2  # + rotated task names, group axis and title
+    with figure(figsize=(fig_w, fig_h)) as (fig, ax):
+        fig.subplots_adjust(left=label_w / fig_w, right=1 - 1.0 / fig_w, bottom=1.5 / fig_h, top=1 - 0.75 / fig_h)
+        cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="#dddddd")
+        image = ax.imshow(np.ma.masked_invalid(rates * 100), cmap=cmap, vmin=0, vmax=100, aspect="auto")
+        for i in range(n_rows):
+            for j in range(n_cols):
+                if not np.isnan(rates[i, j]):
+                    value = rates[i, j] * 100
+                    ax.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=MIN_FONT_PT,
+                            color="white" if value < 20 or value > 85 else "black")
+        row_index = {b: i for i, b in enumerate(rows)}
+        for j, task in enumerate(columns):
+            if task in best:
+                ax.add_patch(Rectangle((j - 0.5, row_index[best[task]] - 0.5), 1, 1, fill=False, ec="black", lw=2.0))
+        for _name, first, _last in spans:
+            if first > 0:
+                ax.axvline(first - 0.5, color="black", lw=1.5)
+        ax.set_xticks(range(n_cols), columns, rotation=60, ha="right", rotation_mode="anchor")
+        ax.set_yticks(range(n_rows), [_row_label(b, full) for b in rows])
+        ax.set_xlabel("task")
+        ax.set_ylabel("budget (V, A, D)")
+        group_rows = _group_labels(ax, spans)
+        for side in ("top", "right"):
+            ax.spines[side].set_visible(True)
+        colorbar = fig.colorbar(image, ax=ax, fraction=0.6 / fig_w, pad=0.15 / fig_w)
+        colorbar.set_label("success rate (%)")
+        ax.set_title(title, pad=GROUP_ROW_PT * group_rows + 6)  # above the group names
     # no tight_layout: save() crops with bbox_inches="tight", and each layout pass re-measures
     # every one of the (budgets x tasks) cell labels
     return fig
+
+
+GROUP_ROW_PT = 13  # height of one row of group names above the cells
+
+
+def _group_labels(ax, spans) -> int:
+    """Name each group above its columns; a name that would run into its neighbour goes one row up.
+
+    Returns the number of rows used (the title sits above them).
+    """
+    renderer = ax.figure.canvas.get_renderer()
+    placed: list[tuple[int, object]] = []  # (row, box)
+    for name, first, last in spans:
+        row = 0
+        while True:
+            text = ax.annotate(name, ((first + last) / 2, 1.0), xycoords=("data", "axes fraction"),
+                               textcoords="offset points", xytext=(0, 3 + GROUP_ROW_PT * row), ha="center",
+                               va="bottom", fontweight="bold", annotation_clip=False)
+            box = text.get_window_extent(renderer).expanded(1.05, 1.0)
+            if not any(r == row and box.overlaps(b) for r, b in placed):
+                placed.append((row, box))
+                break
+            text.remove()
+            row += 1
+    return 1 + max((r for r, _ in placed), default=0)
+
+
+def heatmap_title(policy: str, benchmark: str) -> str:
+    """The heatmap's short title.
+
+    >>> heatmap_title("smolvla-tiny", "metaworld")
+    'smolvla-tiny on metaworld: success per budget and task (best boxed)'
+    """
+    from eebench.plots.style import short_policy_name
+
+    return f"{short_policy_name(policy)} on {benchmark}: success per budget and task (best boxed)"
+
+
+def heatmap_figure(
+    store: ResultsStore,
+    benchmark: str,
+    policy: str | None = None,
+    exits_id: str | None = None,
+    render: str | None = None,
+    full=None,
+    device: str | None = None,
+):
+    """``(figure, (rows, columns, spans, rates, best), scope)`` for one benchmark/policy from the store."""
+    from eebench.summary import cost_table, load_scope
+
+    scope = load_scope(store, benchmark, policy, exits_id, render, full)
+    matrix = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device))
+    fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark))
+    return fig, matrix, scope
 
 
 def heatmap_plot(
@@ -105,17 +176,10 @@ def heatmap_plot(
     formats: tuple[str, ...] = ("png", "pdf"),
 ) -> list[Path]:
     """Draw and save the per-task heatmap for one benchmark/policy from the store; returns the files."""
-    from eebench.summary import cost_table, load_scope
+    from eebench.plots.style import close, save, short_policy_name
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device))
-    n_full_best = sum(1 for b in best.values() if b == scope.full)
-    title = (
-        f"{policy_label(scope.policy)} on {benchmark}: success rate (%) per budget and task; boxed = best per task "
-        f"(full is best on {n_full_best}/{len(best)})"
-    )
-    fig = draw_heatmap(rows, columns, spans, rates, best, scope.full, title)
+    fig, _matrix, scope = heatmap_figure(store, benchmark, policy, exits_id, render, full, device)
     try:
-        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(policy_label(scope.policy))}", formats)
+        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}", formats)
     finally:
-        pyplot().close(fig)
+        close(fig)

@@ -3,7 +3,7 @@
 Each curve varies one axis with the other two at full (see :mod:`eebench.summary` for the full
 budget rule), joined to the full policy, which is drawn as the reference point; joint budgets
 (two or more axes changed) are stars; the Pareto frontier (no other budget is both cheaper and
-at least as successful) is the dashed step line, its points ringed. Error bars are 95% Wilson
+at least as successful) is the dashed step line drawn above the curves, its points ringed. Error bars are 95% Wilson
 intervals of the pooled success rate.
 
     >>> import pandas as pd
@@ -18,19 +18,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from eebench.errors import EEBenchError
-from eebench.plots import DEFAULT_PLOT_DIR, policy_label, pyplot, save, slug
+from eebench.plots import DEFAULT_PLOT_DIR, slug
+from eebench.plots.style import AXIS_STYLE
 
 if TYPE_CHECKING:
     import pandas as pd
 
     from eebench.store import ResultsStore
 
-METRICS = {"latency": ("latency_ms", "latency per action chunk (ms)"), "flops": ("gflops", "GFLOPs per action chunk")}
-AXIS_STYLE = {
-    "V": ("tab:blue", "o", "V (VLM exit)"),
-    "A": ("tab:orange", "s", "A (expert exit)"),
-    "D": ("tab:green", "^", "D (denoising steps)"),
-}
+METRICS = {"latency": ("latency_ms", "Latency per action chunk (ms)"), "flops": ("gflops", "GFLOPs per action chunk")}
 
 
 def pareto_front(table: pd.DataFrame, cost_col: str) -> list:
@@ -51,57 +47,125 @@ def _yerr(pts: pd.DataFrame):
     return np.vstack([(pts["rate"] - pts["ci_low"]).to_numpy(), (pts["ci_high"] - pts["rate"]).to_numpy()]) * 100
 
 
-def _panel(ax, table: pd.DataFrame, cost_col: str, xlabel: str) -> None:
+# layers, bottom to top: curves < joint stars < frontier < full marker < labels
+Z_CURVE, Z_JOINT, Z_FRONTIER, Z_FULL = 2, 3, 4, 5
+
+
+def _panel(ax, table: pd.DataFrame, cost_col: str, xlabel: str) -> list[tuple[float, float, str, str]]:
+    """Draw one panel; returns the (x, y, text, colour) point labels to place once the layout is fixed."""
+    from eebench.plots.style import FRONTIER_COLOR, FULL_COLOR, fit_percent_range
+
     data = table[table[cost_col].notna()]
     full = data[data["axis"] == "full"]
+    labels = []
     for axis, (color, marker, name) in AXIS_STYLE.items():
         pts = data[data["axis"].isin([axis, "full"])].sort_values(cost_col)
         if (pts["axis"] == axis).sum() == 0:
             continue
         ax.errorbar(
-            pts[cost_col].to_numpy(), pts["rate"].to_numpy() * 100,
-            yerr=_yerr(pts),
-            color=color, marker=marker, ms=6, lw=1.5, capsize=3, label=name,
+            pts[cost_col].to_numpy(), pts["rate"].to_numpy() * 100, yerr=_yerr(pts),
+            color=color, marker=marker, ms=6, lw=1.5, capsize=3, label=name, zorder=Z_CURVE,
         )
-        for _, r in pts[pts["axis"] == axis].iterrows():
-            ax.annotate(r["label"], (r[cost_col], r["rate"] * 100), textcoords="offset points", xytext=(4, 4), fontsize=7, color=color)
+        labels += [(r[cost_col], r["rate"] * 100, r["label"], color) for _, r in pts[pts["axis"] == axis].iterrows()]
     joint = data[data["axis"] == "joint"]
     if not joint.empty:
         ax.errorbar(
-            joint[cost_col].to_numpy(), joint["rate"].to_numpy() * 100,
-            yerr=_yerr(joint),
-            fmt="*", color="tab:purple", ms=13, capsize=3, label="joint (V,A,D)",
+            joint[cost_col].to_numpy(), joint["rate"].to_numpy() * 100, yerr=_yerr(joint),
+            fmt="*", color="tab:purple", ms=13, capsize=3, label="joint (V,A,D)", zorder=Z_JOINT,
         )
-        for _, r in joint.iterrows():
-            ax.annotate(r["label"], (r[cost_col], r["rate"] * 100), textcoords="offset points", xytext=(5, -10), fontsize=7, color="tab:purple")
-    if not full.empty:
-        ax.errorbar(
-            full[cost_col].to_numpy(), full["rate"].to_numpy() * 100,
-            yerr=_yerr(full),
-            fmt="D", color="black", ms=9, capsize=3, label="full policy", zorder=5,
-        )
-        ax.axhline(float(full["rate"].iloc[0]) * 100, color="black", lw=0.8, ls=":", zorder=1)
+        labels += [(r[cost_col], r["rate"] * 100, r["label"], "tab:purple") for _, r in joint.iterrows()]
     front = data.loc[pareto_front(data, cost_col)]
     if len(front):
-        ax.step(front[cost_col], front["rate"] * 100, where="post", color="gray", ls="--", lw=1.2, label="Pareto frontier", zorder=2)
-        ax.scatter(front[cost_col], front["rate"] * 100, s=160, facecolors="none", edgecolors="gray", lw=1.2, zorder=6)
+        ax.step(front[cost_col], front["rate"] * 100, where="post", color=FRONTIER_COLOR, ls="--", lw=2.0,
+                alpha=0.9, label="Pareto frontier", zorder=Z_FRONTIER)
+        ax.scatter(front[cost_col], front["rate"] * 100, s=170, facecolors="none", edgecolors=FRONTIER_COLOR,
+                   lw=1.6, zorder=Z_FRONTIER)
+    if not full.empty:
+        ax.errorbar(
+            full[cost_col].to_numpy(), full["rate"].to_numpy() * 100, yerr=_yerr(full),
+            fmt="D", color=FULL_COLOR, ms=9, capsize=3, label="full policy", zorder=Z_FULL,
+        )
+        ax.axhline(float(full["rate"].iloc[0]) * 100, color=FULL_COLOR, lw=0.8, ls=":", zorder=1)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (%)")
-    ax.set_ylim(-3, 103)
+    ax.set_ylim(*fit_percent_range(data["ci_low"], data["ci_high"]))
+    xs = data[cost_col].to_numpy(dtype=float)
+    span = (xs.max() - xs.min()) or max(xs.max(), 1.0)
+    ax.set_xlim(xs.min() - 0.08 * span, xs.max() + 0.12 * span)  # room for the outermost labels
     ax.grid(alpha=0.3)
+    return labels
 
 
-def draw_pareto(table: pd.DataFrame, metrics: list[str], title: str):
-    """A figure with one panel per metric ("latency", "flops") from a :func:`budget_table` frame."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(metrics), figsize=(6.2 * len(metrics), 4.6), squeeze=False)
-    for ax, metric in zip(axes[0], metrics):
-        col, xlabel = METRICS[metric]
-        _panel(ax, table, col, xlabel)
-    axes[0][-1].legend(fontsize=8, loc="lower right")
-    fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+def draw_pareto(table: pd.DataFrame, metrics: list[str], title: str, xlabels: dict[str, str] | None = None):
+    """A figure with one panel per metric ("latency", "flops") from a :func:`budget_table` frame.
+
+    ``xlabels`` overrides a metric's axis title (the latency axis names its device). The legend
+    sits below the panels, off the data; point labels are placed so that none overlap.
+    """
+    from eebench.plots.style import figure, place_labels
+
+    xlabels = xlabels or {}
+    width = 5.6 * len(metrics)
+    with figure(nrows=1, ncols=len(metrics), figsize=(width, 4.6), squeeze=False) as (fig, axes):
+        # the layout is fixed before labels are placed: their boxes are measured in this layout
+        fig.subplots_adjust(left=0.7 / width, right=1 - 0.2 / width, bottom=0.2, top=0.9, wspace=0.22)
+        for ax, metric in zip(axes[0], metrics):
+            col, default_label = METRICS[metric]
+            labels = _panel(ax, table, col, xlabels.get(metric, default_label))
+            place_labels(ax, labels)
+        handles, names = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, names, loc="lower center", ncol=min(len(names), 6), frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
+        fig.suptitle(title)
     return fig
+
+
+def pareto_title(policy: str, benchmark: str, exits_id: str, full) -> str:
+    """The Pareto figure's short title.
+
+    >>> pareto_title("smolvla-tiny", "metaworld", "exits:ab12cd", (16, 16, 10))
+    'smolvla-tiny on metaworld, exits ab12cd, full (16,16,10)'
+    >>> pareto_title("smolvla-tiny", "metaworld", "none", (16, 16, 10))
+    'smolvla-tiny on metaworld, full (16,16,10)'
+    """
+    from eebench.plots.style import short_exits_name, short_policy_name
+
+    exits = f", exits {short_exits_name(exits_id)}" if exits_id != "none" else ""
+    V, A, D = full
+    return f"{short_policy_name(policy)} on {benchmark}{exits}, full ({V},{A},{D})"
+
+
+def pareto_figure(
+    store: ResultsStore,
+    benchmark: str,
+    metric: str = "both",
+    policy: str | None = None,
+    exits_id: str | None = None,
+    render: str | None = None,
+    full=None,
+    device: str | None = None,
+    flops: str = "profiler",
+):
+    """``(figure, budget table, metrics drawn, scope)`` for one benchmark/policy from the store."""
+    from eebench.summary import budget_table, cost_table, load_scope
+
+    if metric not in ("latency", "flops", "both"):
+        raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
+    scope = load_scope(store, benchmark, policy, exits_id, render, full)
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
+    table = budget_table(scope, costs)
+    wanted = ["latency", "flops"] if metric == "both" else [metric]
+    have = [m for m in wanted if table[METRICS[m][0]].notna().any()]
+    missing = [m for m in wanted if m not in have]
+    if not have or (metric != "both" and missing):
+        what = " or ".join(missing)
+        raise EEBenchError(
+            f"no {what} for policy {scope.policy!r} on {benchmark}: run `eebench profile` for its budgets"
+            + (" (latency can also come from episodes that record latency_ms)" if "latency" in missing else "")
+        )
+    xlabels = {"latency": _latency_label(table, costs, scope, store)}
+    fig = draw_pareto(table, have, pareto_title(scope.policy, benchmark, scope.exits_id, scope.full), xlabels)
+    return fig, table, have, scope
 
 
 def pareto_plot(
@@ -118,25 +182,22 @@ def pareto_plot(
     formats: tuple[str, ...] = ("png", "pdf"),
 ) -> list[Path]:
     """Draw and save the Pareto figure for one benchmark/policy from the store; returns the files."""
-    from eebench.summary import budget_table, cost_table, load_scope
+    from eebench.plots.style import close, save, short_policy_name
 
-    if metric not in ("latency", "flops", "both"):
-        raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    table = budget_table(scope, cost_table(store, scope.policy, scope.exits_id, device, flops))
-    wanted = ["latency", "flops"] if metric == "both" else [metric]
-    have = [m for m in wanted if table[METRICS[m][0]].notna().any()]
-    missing = [m for m in wanted if m not in have]
-    if not have or (metric != "both" and missing):
-        what = " or ".join(missing)
-        raise EEBenchError(
-            f"no {what} for policy {scope.policy!r} on {benchmark}: run `eebench profile` for its budgets"
-            + (" (latency can also come from episodes that record latency_ms)" if "latency" in missing else "")
-        )
-    title = f"{policy_label(scope.policy)} on {benchmark} (exits {scope.exits_id}, full {scope.full_budget}, {scope.render} render)"
-    fig = draw_pareto(table, have, title)
-    stem = f"pareto_{slug(benchmark)}_{slug(policy_label(scope.policy))}_{'_'.join(have)}"
+    fig, _table, have, scope = pareto_figure(store, benchmark, metric, policy, exits_id, render, full, device, flops)
+    stem = f"pareto_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}_{'_'.join(have)}"
     try:
         return save(fig, out_dir, stem, formats)
     finally:
-        pyplot().close(fig)
+        close(fig)
+
+
+def _latency_label(table: pd.DataFrame, costs: pd.DataFrame, scope, store: ResultsStore) -> str:
+    """The latency axis title, naming the device of the profiles (or of the eval runs) it comes from."""
+    from eebench.plots.style import latency_axis_label
+
+    devices = set(costs["device"].dropna()) if "profile" in set(table["latency_source"]) else set()
+    if "episodes" in set(table["latency_source"]):
+        runs = store.runs("eval")
+        devices |= set(runs[runs["id"].isin(set(scope.episodes["run_id"]))]["device"].dropna())
+    return latency_axis_label(devices)
