@@ -141,8 +141,8 @@ def fit_percent_range(lows: Iterable[float], highs: Iterable[float], margin: flo
     hi = [x for x in highs if not math.isnan(x)]
     if not lo or not hi:
         return (0.0, 100.0)
-    bottom = max(0.0, math.floor(min(lo) * 100 - margin))
-    top = min(100.0, math.ceil(max(hi) * 100 + margin))
+    bottom = float(max(0, math.floor(min(lo) * 100 - margin)))
+    top = float(min(100, math.ceil(max(hi) * 100 + margin)))
     if top - bottom < 10:  # a flat curve still gets a readable axis
         bottom, top = max(0.0, bottom - 5), min(100.0, top + 5)
     return (bottom, top)
