@@ -174,3 +174,44 @@ def load_budget_map(path: str | Path) -> BudgetMap:
             raise EEBenchError(f"budget map {path}: task {task!r} has {value!r}, expected [V, A, D] integers")
         budgets[task] = Budget(*value)
     return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")))
+
+
+# ---- the oracle judged on episodes it did not choose on ---------------------------------------
+
+IN_SAMPLE_NOTE = "chosen and reported on the same episodes"
+
+
+def successes_at(episodes: pd.DataFrame, budgets: dict[str, tuple[int, int, int]]) -> tuple[int, int]:
+    """(successes, episodes) of every task at its budget in ``budgets``."""
+    chosen = {(t, *b) for t, b in budgets.items()}
+    rows = episodes[[k in chosen for k in zip(episodes["task"], episodes["V"], episodes["A"], episodes["D"])]]
+    return int(rows["success"].sum()), len(rows)
+
+
+def oracle_in_sample(episodes: pd.DataFrame, sel: Selection):
+    """The pooled success of every task at its chosen budget, on the episodes it was chosen on."""
+    from eebench.heldout import Estimate
+
+    return Estimate(*successes_at(episodes, sel.budgets))
+
+
+def oracle_cross_fit(
+    episodes: pd.DataFrame,
+    costs: pd.DataFrame,
+    full: tuple[int, int, int],
+    max_latency_ms: float | None = None,
+    max_gflops: float | None = None,
+):
+    """The per-task-best oracle in-sample and held out (two-fold by seed, :mod:`eebench.heldout`).
+
+    The figure is the pooled success of every task at its chosen budget (the mean over tasks
+    when every task ran the same episodes). Returns a :class:`eebench.heldout.CrossFit` whose
+    choices are task -> budget maps.
+    """
+    from eebench.heldout import cross_fit
+    from eebench.summary import rate_table
+
+    def select(ep: pd.DataFrame) -> dict[str, tuple[int, int, int]]:
+        return choose_best(rate_table(ep, ["task", "V", "A", "D"]), costs, full, max_latency_ms, max_gflops).budgets
+
+    return cross_fit(episodes, select, successes_at)

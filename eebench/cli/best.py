@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import HeldOut, Json, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
@@ -29,15 +29,27 @@ def best_cmd(
     flops: Flops = "profiler",
     full: FullBudget = None,
     results: Results = None,
+    held_out: HeldOut = False,
     json_out: Json = False,
 ) -> None:
-    """Best budget per task (ties: cheaper wins) and mean success if each task uses its own best."""
+    """Best budget per task (ties: cheaper wins) and mean success if each task uses its own best.
+
+    That mean is in-sample (chosen and reported on the same episodes); --held-out also reports it
+    on episodes the choice did not see (two-fold split by seed).
+    """
     import pandas as pd
 
     from eebench.budget import Budget
     from eebench.cli.render import print_json, print_table
     from eebench.errors import EEBenchError
-    from eebench.select import choose_best, selection_to_json, write_budget_map
+    from eebench.select import (
+        IN_SAMPLE_NOTE,
+        choose_best,
+        oracle_cross_fit,
+        oracle_in_sample,
+        selection_to_json,
+        write_budget_map,
+    )
     from eebench.store import ResultsStore
     from eebench.summary import budget_label, cost_table, load_scope, rate_table
 
@@ -52,6 +64,11 @@ def best_cmd(
             "run `eebench profile`)"
         )
     doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render)
+    fit = oracle_cross_fit(scope.episodes, costs, scope.full, max_latency_ms, max_gflops) if held_out else None
+    in_sample = fit.in_sample if fit else oracle_in_sample(scope.episodes, sel)
+    doc["in_sample"] = {**in_sample.to_json(), "note": IN_SAMPLE_NOTE}
+    if fit:
+        doc["held_out"] = fit.to_json(lambda budgets: {t: list(b) for t, b in budgets.items()})["held_out"]
     if out is not None:
         write_budget_map(out, doc)
     if json_out:
@@ -75,5 +92,11 @@ def best_cmd(
         f"({caps}; full is best on {sel.full_is_best}/{len(sel.budgets)} tasks"
         + (f"; no budget fits on {len(sel.skipped)} tasks" if sel.skipped else "") + ")"
     )
+    print(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {in_sample.text()}")
+    if fit:
+        print(f"per-task best, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "
+              f"{fit.held_out.text()}")
+    else:
+        print("(judge it on episodes it did not choose on with --held-out)")
     if out is not None:
         print(f"wrote {out}")

@@ -29,3 +29,11 @@ Results = Annotated[
     str | None,
     typer.Option("--results", envvar="EEBENCH_RESULTS", help="Results store (SQLite); default results/eebench.sqlite."),
 ]
+HeldOut = Annotated[
+    bool,
+    typer.Option(
+        "--held-out",
+        help="Also judge the selection on episodes it did not choose on: each task's seeds split in two, "
+        "chosen on one half, reported on the other, both ways.",
+    ),
+]
