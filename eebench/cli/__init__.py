@@ -22,6 +22,8 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.pareto",
     "eebench.cli.heatmap",
     "eebench.cli.best",
+    "eebench.cli.ablation",
+    "eebench.cli.compose",
     "eebench.cli.testbed",
 ]
 

@@ -1,0 +1,132 @@
+"""``eebench ablation truncation|kv BENCHMARK``: the paper's RQ3 ablations from the results store.
+
+    $ eebench ablation truncation metaworld            # figure (PNG + PDF) and table
+    $ eebench ablation kv libero --json                # KV-cache synthesis table with paired ΔSR
+
+Both read the store only; what they lack is named with the ``eebench eval`` / ``profile``
+command that makes it (exit status 2).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Json, Results
+from eebench.cli.pareto import OutDir
+from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+
+ablation_app = typer.Typer(help="The paper's ablations: early exits vs layer truncation, KV-cache synthesis.",
+                           no_args_is_help=True)
+app.add_typer(ablation_app, name="ablation")
+Benchmark = Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")]
+
+
+@ablation_app.command("truncation")
+def truncation_cmd(
+    benchmark: Benchmark,
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    full: FullBudget = None,
+    out_dir: OutDir = Path("results") / "plots",
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Early exits vs layer truncation: mean success (95% Wilson bars) against exit depth, V and A."""
+    from eebench.analysis import truncation as tr
+    from eebench.analysis.commands import missing_error
+    from eebench.analysis.scope import load_mode_scope
+    from eebench.budget import Budget
+    from eebench.cli.render import print_json, print_table, records
+    from eebench.plots import slug
+    from eebench.plots.style import close, save, short_policy_name
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(results, create=False) as store:
+        ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+    ep, full_t = ms.episodes, ms.full
+    gaps = tr.gaps(ep, full_t)
+    if gaps:
+        raise missing_error(gaps, ms.context)
+    table = tr.truncation_table(ep, full_t)
+    ref = tr.full_reference(ep, full_t)
+    name = short_policy_name(ms.scope.policy)
+    fig = tr.draw_truncation(table, ref, full_t, f"{name} on {benchmark}: early exits vs layer truncation")
+    try:
+        files = save(fig, out_dir, f"truncation_{slug(benchmark)}_{slug(name)}")
+    finally:
+        close(fig)
+    if json_out:
+        print_json({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                    "render": ms.scope.render, "full": {"budget": list(full_t), **ref},
+                    "rows": records(table), "files": [str(f) for f in files]})
+        return
+    shown = table.assign(
+        budget=[f"({r.V},{r.A},{r.D})" for r in table.itertuples()],
+        exits=[_sr(r.exits_rate, r.exits_ci_low, r.exits_ci_high) for r in table.itertuples()],
+        truncation=[_sr(r.truncate_rate, r.truncate_ci_low, r.truncate_ci_high) for r in table.itertuples()],
+        gap_pp=table["gap"] * 100,
+    )
+    print_table(shown, title=f"exits vs truncation: {name} on {benchmark}",
+                columns=["axis", "depth", "budget", "exits", "truncation", "gap_pp"])
+    print(f"full {Budget(*full_t)}: {_sr(ref['rate'], ref['ci_low'], ref['ci_high'])} ({ref['successes']}/{ref['n']})")
+    for path in files:
+        print(f"wrote {path}")
+
+
+def _sr(rate: float, low: float, high: float) -> str:
+    """``75.0 [53.1, 88.8]`` (percent)."""
+    return f"{rate * 100:.1f} [{low * 100:.1f}, {high * 100:.1f}]"
+
+
+@ablation_app.command("kv")
+def kv_cmd(
+    benchmark: Benchmark,
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    flops: Flops = "profiler",
+    full: FullBudget = None,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """KV-cache synthesis ablation per VLM exit V (expert at full): GFLOPs, latency, paired ΔSR."""
+    from eebench.analysis import kv
+    from eebench.analysis.commands import missing_error
+    from eebench.analysis.scope import load_mode_scope
+    from eebench.budget import Budget
+    from eebench.cli.render import print_json, print_table, records
+    from eebench.errors import EEBenchError
+    from eebench.store import ResultsStore
+
+    if flops not in ("profiler", "full"):
+        raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
+    with ResultsStore.open(results, create=False) as store:
+        ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device)
+    gaps = kv.gaps(ms.episodes, ms.profiles, ms.full)
+    if gaps:
+        raise missing_error(gaps, ms.context, device or "cpu")
+    table = kv.kv_table(ms.episodes, ms.profiles, ms.full, flops)
+    if json_out:
+        print_json({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                    "render": ms.scope.render, "full": list(ms.full), "flops": flops,
+                    "delta_sr": "SR(exits) - SR(no-kv-synthesis) on the same (task, seed); Newcombe 95% interval",
+                    "rows": records(table)})
+        return
+    shown = table.assign(
+        vlm_wo=table["vlm_gflops_without"], vlm_w=table["vlm_gflops_with"], x=table["vlm_speedup_x"],
+        vla_wo=table["vla_gflops_without"], vla_w=table["vla_gflops_with"], saving_pct=table["vla_saving_pct"],
+        ms_wo=table["latency_ms_without"], ms_w=table["latency_ms_with"],
+        dSR=[f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"
+             for r in table.itertuples()],
+    )
+    print_table(shown, title=f"KV-cache synthesis ablation: {ms.scope.policy} on {benchmark} "
+                             f"(w/o vs w/, A={ms.full[1]}, D={ms.full[2]}, GFLOPs {flops})",
+                columns=["V", "vlm_wo", "vlm_w", "x", "vla_wo", "vla_w", "saving_pct", "ms_wo", "ms_w", "dSR"])
+    print("vlm: backbone decoder layers that run; vla: the whole call; dSR (pp): w/ - w/o paired on the same "
+          "(task, seed), 95% Newcombe interval")

@@ -1,0 +1,131 @@
+"""``eebench compose BENCHMARK``: one operating point per axis, composed into a joint budget (RQ1).
+
+    $ eebench compose metaworld                         # the base/joint table
+    $ eebench compose metaworld --rule best --held-out  # judge the choice on other episodes
+    $ eebench compose metaworld --run                   # evaluate the joint budget if it is missing
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import HeldOut, Json, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+
+
+class RuleChoice(str, enum.Enum):
+    within_full_ci = "within-full-ci"
+    at_least_full = "at-least-full"
+    best = "best"
+
+
+class CostChoice(str, enum.Enum):
+    gflops = "gflops"
+    latency_ms = "latency_ms"
+
+
+@app.command("compose")
+def compose_cmd(
+    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: within-full-ci "
+                    "(cheapest with success >= the lower end of full's 95% interval), at-least-full "
+                    "(cheapest with success >= full's), best (highest success).")] = RuleChoice.within_full_ci,
+    cost: Annotated[CostChoice, typer.Option("--cost", help="What 'cheapest' means.")] = CostChoice.gflops,
+    run: Annotated[bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")] = False,
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    flops: Flops = "profiler",
+    full: FullBudget = None,
+    held_out: HeldOut = False,
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Choose a point per axis by --rule, compose them, and compare the joint budget with the base."""
+    from eebench.analysis import compose as co
+    from eebench.analysis.commands import eval_command, eval_context
+    from eebench.budget import Budget
+    from eebench.cli.render import print_json
+    from eebench.errors import EEBenchError
+    from eebench.heldout import Estimate, cross_fit
+    from eebench.store import ResultsStore
+    from eebench.summary import cost_table, load_scope
+
+    full_b = Budget.parse(full) if full else None
+    with ResultsStore.open(results, create=False) as store:
+        scope = load_scope(store, benchmark, policy, exits, render, full_b)
+        costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
+        context = eval_context(store, scope)
+    ep = scope.episodes
+
+    def select(frame):
+        return co.compose_budget(co.pooled_rates(frame), scope.full, rule.value, costs, cost.value).joint
+
+    comp = co.compose_budget(co.pooled_rates(ep), scope.full, rule.value, costs, cost.value)
+    tasks = sorted(ep[ep["budget"] == scope.full]["task"].unique())
+    have = set(ep[ep["budget"] == comp.joint]["task"])
+    if set(tasks) - have:
+        command = eval_command(context, [comp.joint], "exits", sorted(set(tasks) - have))
+        if not run:
+            raise EEBenchError(f"the joint budget {Budget(*comp.joint)} has no episodes on "
+                               f"{len(set(tasks) - have)} task(s) (evaluate it: {command}; or add --run)")
+        _evaluate_joint(context, comp.joint, sorted(set(tasks) - have), results)
+        with ResultsStore.open(results, create=False) as store:
+            ep = load_scope(store, benchmark, scope.policy, scope.exits_id, scope.render, Budget(*scope.full)).episodes
+    table = co.composition_table(ep, costs, scope.full, comp.joint)
+
+    def score(frame, joint):
+        rows = frame[frame["budget"] == joint]
+        return int(rows["success"].sum()), len(rows)
+
+    fit = cross_fit(ep, select, score) if held_out else None
+    in_sample = fit.in_sample if fit else Estimate(*score(ep, comp.joint))
+    doc = {"policy": scope.policy, "benchmark": benchmark, "exits_id": scope.exits_id, "render": scope.render,
+           "full": list(scope.full), **comp.to_json(), "cost": cost.value, "flops": flops, **table,
+           "in_sample": {**in_sample.to_json(), "note": "chosen and reported on the same episodes"}}
+    if fit:
+        doc["held_out"] = fit.to_json(list)["held_out"]
+    if json_out:
+        print_json(doc)
+        return
+    _print_table(scope, comp, table, in_sample, fit)
+
+
+def _evaluate_joint(context, joint, tasks, results) -> None:
+    from eebench.evaluate import EvalRequest, evaluate
+
+    look, _, size = context.render.partition("@")
+    evaluate(EvalRequest(policy=context.policy, exits=context.exits, benchmark=context.benchmark, tasks=",".join(tasks),
+                         vads=[",".join(map(str, joint))], episodes=context.episodes, seed=context.seed,
+                         max_steps=context.max_steps, render=look if look in ("fast", "faithful") else "faithful",
+                         image_size=int(size) if size else None, results=results))
+
+
+def _print_table(scope, comp, table, in_sample, fit) -> None:
+    import pandas as pd
+
+    from eebench.analysis.compose import RULE_TEXT
+    from eebench.cli.render import print_table
+
+    rows = []
+    for version in ("base", "joint"):
+        r = table[version]
+        rows.append({"version": version.capitalize(), "(V,A,D)": "({},{},{})".format(*r["budget"]),
+                     "SR (%)": f"{r['success'] * 100:.1f} [{r['ci_low'] * 100:.1f}, {r['ci_high'] * 100:.1f}]",
+                     "latency (s)": r["latency_ms"] / 1000, "GFLOPs": r["gflops"]})
+    print_table(pd.DataFrame(rows), title=f"base and joint budget: {scope.policy} on {scope.benchmark}")
+    print(f"rule ({comp.rule}): {RULE_TEXT[comp.rule]}; points: "
+          + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in comp.points.items()))
+    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, latency -{table['latency_reduction_pct']:.1f}%, "
+          f"GFLOPs -{table['gflops_reduction_pct']:.1f}%")
+    print(f"joint success, in-sample (chosen and reported on the same episodes): {in_sample.text()}")
+    if fit:
+        print("joint success, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "
+              f"{fit.held_out.text()}; joint chosen per fold: " + ", ".join(str(tuple(c)) for c in fit.fold_choices))
+    else:
+        print("(judge the choice on episodes it did not choose on with --held-out)")
