@@ -1,13 +1,14 @@
 """The episodes and profiles of one policy/exits/look, across run modes, for the ablations.
 
-:func:`eebench.summary.load_scope` picks the policy, exits id and look (one-line errors when
-the store holds several and none is chosen); here its episodes keep every run mode, since the
-ablations compare modes, and the matching profile records come beside them.
+:func:`eebench.summary.load_scope` picks the policy, exits id, look and step limit from the
+``exits`` episodes (one-line errors when the store holds several and none is chosen); the other
+modes' episodes of that same scope join them, since the ablations compare modes, and the
+policy's profile records of every mode come beside them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -43,13 +44,32 @@ def load_mode_scope(
     render: str | None = None,
     full=None,
     device: str | None = None,
+    modes: tuple[str, ...] = ("exits", "truncate", "no-kv-synthesis"),
 ) -> ModeScope:
-    """Episodes of every mode for one benchmark/policy/exits/look, and the policy's profiles."""
+    """Episodes of ``modes`` for one benchmark/policy/exits/look/step limit, and the policy's profiles.
+
+    The ``exits`` episodes fix the scope (policy, exits id, look, step limit, full budget); the
+    other modes' episodes are those of the same scope.
+    """
+    import pandas as pd
+
     from eebench.analysis.commands import eval_context
     from eebench.store import NO_EXITS
-    from eebench.summary import load_scope
+    from eebench.summary import axis_of, load_scope
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=None)
-    profiles = store.profiles(policy=scope.policy, device=device, mode=None)
-    profiles = profiles[profiles["exits_id"].isin({scope.exits_id, NO_EXITS})]
-    return ModeScope(scope, profiles, eval_context(store, scope))
+    base = load_scope(store, benchmark, policy, exits_id, render, full, mode="exits")
+    frames = [base.episodes]
+    for m in modes:
+        if m == "exits":
+            continue
+        other = store.episodes(benchmark=benchmark, policy=base.policy, render=base.render, mode=m,
+                               step_limit=base.step_limit)
+        other = other[other["exits_id"].isin({base.exits_id, NO_EXITS})].copy()
+        other["budget"] = list(zip(other["V"].astype(int), other["A"].astype(int), other["D"].astype(int)))
+        other["axis"] = [axis_of(b, base.full) for b in other["budget"]]
+        frames.append(other)
+    episodes = pd.concat(frames, ignore_index=True)
+    scope = replace(base, episodes=episodes)
+    profiles = store.profiles(policy=base.policy, device=device, mode=None)
+    profiles = profiles[profiles["exits_id"].isin({base.exits_id, NO_EXITS})]
+    return ModeScope(scope, profiles, eval_context(store, base))
