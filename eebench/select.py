@@ -65,6 +65,19 @@ class Selection:
         return sum(1 for b in self.budgets.values() if b == self.full)
 
 
+def budget_text(budget: tuple[int, int, int], full: tuple[int, int, int]) -> str:
+    """A budget's label with its (V, A, D), once: ``VLM8 (8,16,10)``, ``Full (16,16,10)``, ``(8,8,3)``.
+
+    >>> budget_text((8, 16, 10), (16, 16, 10)), budget_text((8, 8, 3), (16, 16, 10))
+    ('VLM8 (8,16,10)', '(8,8,3)')
+    """
+    from eebench.summary import budget_label
+
+    label = budget_label(budget, full)
+    V, A, D = budget
+    return label if label.startswith("(") else f"{label} ({V},{A},{D})"
+
+
 def _nan_inf(x: Any) -> float:
     return math.inf if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
 

@@ -44,6 +44,7 @@ def best_cmd(
     from eebench.errors import EEBenchError
     from eebench.select import (
         IN_SAMPLE_NOTE,
+        budget_text,
         choose_best,
         oracle_cross_fit,
         oracle_in_sample,
@@ -51,7 +52,7 @@ def best_cmd(
         write_budget_map,
     )
     from eebench.store import ResultsStore
-    from eebench.summary import budget_label, cost_table, load_scope, rate_table
+    from eebench.summary import cost_table, load_scope, rate_table
 
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
@@ -80,7 +81,7 @@ def best_cmd(
     for task, b in sel.budgets.items():
         c = cost.loc[b] if cost is not None and b in cost.index else None
         rows.append({
-            "group": group[task], "task": task, "best": f"{budget_label(b, scope.full)} ({b[0]},{b[1]},{b[2]})",
+            "group": group[task], "task": task, "best": budget_text(b, scope.full),
             "rate": sel.rates[task], "full_success": sel.full_rates.get(task, float("nan")),
             "latency_ms": float(c["latency_ms"]) if c is not None else float("nan"),
             "gflops": float(c["gflops"]) if c is not None else float("nan"),

@@ -50,14 +50,6 @@ def heatmap_matrix(scope, costs: pd.DataFrame):
     return rows, columns, spans, rates, best
 
 
-def _row_label(budget, full) -> str:
-    from eebench.summary import budget_label
-
-    label = budget_label(budget, full)
-    V, A, D = budget
-    return label if label.startswith("(") else f"{label}  ({V},{A},{D})"
-
-
 CELL_W_IN, CELL_H_IN = 0.42, 0.34  # room for a 9 pt "100" in every cell
 
 
@@ -73,6 +65,7 @@ def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
     from matplotlib.patches import Rectangle
 
     from eebench.plots.style import MIN_FONT_PT, figure
+    from eebench.select import budget_text
 
     n_rows, n_cols = rates.shape
     label_w = 1.9  # budget labels on the left
@@ -96,7 +89,7 @@ def draw_heatmap(rows, columns, spans, rates, best, full, title: str):
             if first > 0:
                 ax.axvline(first - 0.5, color="black", lw=1.5)
         ax.set_xticks(range(n_cols), columns, rotation=60, ha="right", rotation_mode="anchor")
-        ax.set_yticks(range(n_rows), [_row_label(b, full) for b in rows])
+        ax.set_yticks(range(n_rows), [budget_text(b, full) for b in rows])
         ax.set_xlabel("task")
         ax.set_ylabel("budget (V, A, D)")
         group_rows = _group_labels(ax, spans)
