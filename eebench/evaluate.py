@@ -8,8 +8,9 @@
 
 One loaded policy serves every budget of a run (or one per worker process). Each episode is
 written to the results store as it ends; a re-run of the same command skips what the store
-already holds for the same policy, exits, task, budget, episode, seed and look, so an
-interrupted evaluation resumes where it stopped. The protocol is lerobot-eval's (seeds
+already holds under the same key: the policy's weights (:func:`policy_id`, not the name typed),
+exits, task, budget, run mode, episode, seed, look and step limit, so an interrupted evaluation
+resumes where it stopped and a run under other conditions writes new episodes. The protocol is lerobot-eval's (seeds
 ``seed + i``, stop at first success, lerobot's step limits): see :mod:`eebench.envs.rollout`.
 """
 
@@ -19,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.mode import DEFAULT_MODE
 
 LOADER = "eebench.policies.exited:load_exited"
 
@@ -41,6 +43,7 @@ class EvalRequest:
     videos_dir: str = "results/videos"
     device: str = "cpu"
     results: str | None = None
+    mode: str = DEFAULT_MODE  # exits | truncate | no-kv-synthesis (eebench.mode)
 
 
 def _benchmark(name: str):
@@ -64,17 +67,50 @@ def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
     return {ref.name: budgets for ref in refs}
 
 
+def policy_id(ep) -> str:
+    """The identity of ``ep``'s base weights, which keys its episodes.
+
+    A preset's fingerprint, a checkpoint directory's ``model.safetensors`` hash (so a checkpoint
+    retrained at the same path gets new episodes), else the hash of the loaded state dict; only a
+    policy loaded without weights (meta, for workers) and without either falls back to its name.
+    """
+    from eebench.store import name_policy_id
+
+    if ep.loaded.revision:
+        return ep.loaded.revision
+    weights = ep.base_identity()["base_weights_hash"]
+    return f"weights:{weights}" if weights else name_policy_id(ep.loaded.source)
+
+
+def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
+    """Each task's effective step limit: ``--max-steps``, else the benchmark's own (checked against it)."""
+    if max_steps is not None and max_steps < 1:
+        raise EEBenchError(f"--max-steps {max_steps}: give at least 1")
+    out = {}
+    for ref in refs:
+        limit = bench.episode_limit(ref.group, ref.name)
+        if max_steps is not None and max_steps > limit:
+            raise EEBenchError(f"--max-steps {max_steps} exceeds {bench.title}'s episode limit {limit} for {ref.name}")
+        out[ref.name] = max_steps or limit
+    return out
+
+
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
+    import functools
+
+    from eebench import mode as modes
     from eebench.envs.progress import EpisodeBar
-    from eebench.envs.rollout import PolicySpec, run_tasks
+    from eebench.envs.rollout import PolicySpec, mode_budget_context, run_tasks
     from eebench.policies.exited import ExitedPolicy
     from eebench.store import EpisodeRecord, ResultsStore
 
     if req.episodes < 1:
         raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    mode = modes.check(req.mode)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
+    limits = step_limits(bench, refs, req.max_steps)
     look = bench.look(req.render, req.image_size)
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
@@ -82,28 +118,32 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map)
     exits_id = ep.exits_id()
     render = str(look)
+    pid = policy_id(ep)
+    key = {"mode": mode, "policy_id": pid}
 
     store = ResultsStore.open(req.results)
     skip, todo = set(), {}
     for ref in refs:
         todo[ref.name] = 0
         for b in budgets[ref.name]:
-            done = store.finished_episodes(req.policy, exits_id, bench.name, ref.name, b, render=render)
+            done = store.finished_episodes(req.policy, exits_id, bench.name, ref.name, b, render=render, group=ref.group,
+                                           step_limit=limits[ref.name], **key)
             for i in range(req.episodes):
                 if (i, req.seed + i) in done:
                     skip.add((ref.name, tuple(b.as_list()), i))
                 else:
                     todo[ref.name] += 1
-    summary = {"request": asdict(req), "exits_id": exits_id, "render": render, "written": 0,
-               "skipped": len(skip), "store": str(store.path)}
+    summary = {"request": asdict(req), "exits_id": exits_id, "render": render, "mode": mode, "policy_id": pid,
+               "step_limits": limits, "written": 0, "skipped": len(skip), "store": str(store.path)}
     if not sum(todo.values()):
-        return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets)}
+        return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets, limits, key)}
 
     run = store.start_run(
         "eval", policy=req.policy, policy_revision=ep.loaded.revision, exits_id=exits_id,
         exits_hash=exits_id.removeprefix("exits:") if exits_id.startswith("exits:") else None, device=req.device,
         extra={"benchmark": bench.name, "tasks": [r.name for r in refs], "episodes": req.episodes, "seed": req.seed,
-               "max_steps": req.max_steps, "render": render, "workers": req.workers,
+               "max_steps": req.max_steps, "step_limits": limits, "mode": mode, "policy_id": pid,
+               "render": render, "workers": req.workers,
                "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},
     )
     active = [r.name for r in refs if todo[r.name]]
@@ -113,6 +153,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 policy=req.policy, exits_id=exits_id, benchmark=bench.name, group=result.group, task=result.task,
                 budget=Budget(*result.budget), episode=result.episode, seed=result.seed, success=result.success,
                 steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
+                step_limit=limits[result.task], **key,
             )
             summary["written"] += store.add_episode(run, record)
             bar(result)
@@ -123,6 +164,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
                 benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
                 skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
+                budget_context=functools.partial(mode_budget_context, mode=mode),
             )
         except KeyboardInterrupt:
             store.finish_run(run, "interrupted")
@@ -131,15 +173,18 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
             store.finish_run(run, "failed")
             raise
     store.finish_run(run, "ok")
-    return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets)}
+    return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets, limits, key)}
 
 
-def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str, budgets) -> dict:
+def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str, budgets, limits, key) -> dict:
     """Success rate per budget over this request's tasks and episodes (what the store now holds)."""
-    df = store.episodes(benchmark=benchmark, policy=req.policy, exits_id=exits_id, render=render)
+    df = store.episodes(benchmark=benchmark, exits_id=exits_id, render=render, **key)
     if df.empty:
         return {}
-    df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])]
+    df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])
+            & (df["step_limit"] == df["task"].map(limits))]
+    wanted = {tuple(b.as_list()) for bs in budgets.values() for b in bs}
+    df = df[[(v, a, d) in wanted for v, a, d in zip(df["V"], df["A"], df["D"])]]
     out = {}
     for (v, a, d), rows in df.groupby(["V", "A", "D"]):
         out[f"({v},{a},{d})"] = {"episodes": len(rows), "success_rate": float(rows["success"].mean())}

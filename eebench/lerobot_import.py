@@ -20,32 +20,22 @@ lerobot always runs the full policy, e.g. ``16,16,10`` for SmolVLA).
 from __future__ import annotations
 
 import json
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 from eebench.budget import Budget
+from eebench.envs.registry import BENCHMARKS
 from eebench.errors import EEBenchError, unknown
-from eebench.store import NO_EXITS, EpisodeRecord, ResultsStore
+from eebench.store import NO_EXITS, EpisodeRecord, ResultsStore, policy_identity
 
-BENCHMARKS = ("metaworld", "libero")
-LEROBOT_RENDER = "lerobot"  # the stock 480 px Meta-World / 256 px LIBERO look
 LEROBOT_DEFAULT_SEED = 1000
 
 
-@lru_cache(maxsize=1)
 def metaworld_groups() -> dict[str, list[str]]:
-    """lerobot's Meta-World ``DIFFICULTY_TO_TASKS`` (read from its JSON, without importing lerobot)."""
-    import importlib.util
+    """lerobot's Meta-World ``DIFFICULTY_TO_TASKS`` (the registry's, read from lerobot's JSON without importing lerobot)."""
+    from eebench.envs.metaworld import GROUPS
 
-    spec = importlib.util.find_spec("lerobot")
-    if spec is None or not spec.submodule_search_locations:
-        raise EEBenchError("lerobot is not installed, so Meta-World task ids cannot be named")
-    config = Path(list(spec.submodule_search_locations)[0]) / "envs" / "metaworld_config.json"
-    try:
-        return json.loads(config.read_text())["DIFFICULTY_TO_TASKS"]
-    except (OSError, ValueError, KeyError) as err:
-        raise EEBenchError(f"cannot read Meta-World task groups from {config}: {err}") from None
+    return GROUPS
 
 
 def libero_task_name(suite: str, task_id: int) -> str:
@@ -123,9 +113,14 @@ def episodes_from_eval_info(
     budget: Budget,
     exits_id: str = NO_EXITS,
     seed: int = LEROBOT_DEFAULT_SEED,
-    render: str = LEROBOT_RENDER,
+    render: str | None = None,
+    policy_revision: str | None = None,
 ) -> list[EpisodeRecord]:
-    """One :class:`EpisodeRecord` per episode of every task in the document."""
+    """One :class:`EpisodeRecord` per episode of every task in the document.
+
+    lerobot-eval runs the stock policy (mode ``exits`` at the full budget is the same computation)
+    to the benchmark's own step limit; ``render`` None is the stock look (``faithful@<size>``).
+    """
     records = []
     for entry in info["per_task"]:
         group, task = resolve_task(benchmark, str(entry["task_group"]), int(entry["task_id"]))
@@ -137,7 +132,7 @@ def episodes_from_eval_info(
                     policy=policy, exits_id=exits_id, benchmark=benchmark, group=group, task=task, budget=budget,
                     episode=i, seed=seed + i, success=bool(success),
                     reward=float(rewards[i]) if i < len(rewards) and rewards[i] is not None else None,
-                    render=render,
+                    render=render, policy_id=policy_identity(policy, policy_revision),
                 )
             )
     return records
@@ -151,7 +146,7 @@ def import_eval_info(
     benchmark: str | None = None,
     exits_id: str = NO_EXITS,
     seed: int = LEROBOT_DEFAULT_SEED,
-    render: str = LEROBOT_RENDER,
+    render: str | None = None,
     policy_revision: str | None = None,
 ) -> tuple[int, int, int]:
     """Store a lerobot eval as a run of kind ``import``; returns (run id, new episodes, episodes in file)."""
@@ -159,7 +154,7 @@ def import_eval_info(
     benchmark = benchmark or guess_benchmark(info)
     if benchmark not in BENCHMARKS:
         raise unknown("benchmark", benchmark, BENCHMARKS)
-    records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render)
+    records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render, policy_revision)
     run = store.start_run(
         "import", policy=policy, policy_revision=policy_revision, exits_id=exits_id,
         extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),

@@ -123,7 +123,8 @@ class BudgetMap:
         return self.budgets[task]
 
 
-def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str, render: str) -> dict[str, Any]:
+def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str, render: str,
+                      mode: str = "exits") -> dict[str, Any]:
     """The budget map document for a selection (also what ``best --json`` prints)."""
     return {
         "format": BUDGET_MAP_FORMAT,
@@ -131,6 +132,7 @@ def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str
         "benchmark": benchmark,
         "exits_id": exits_id,
         "render": render,
+        "mode": mode,
         "full": list(sel.full),
         "caps": sel.caps,
         "budgets": {t: list(b) for t, b in sel.budgets.items()},

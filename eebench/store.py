@@ -26,21 +26,24 @@ Write API (what ``profile``, ``eval`` and ``distil`` call)::
     >>> store.close()
 
 Resuming is the caller's job: before rolling out an episode, skip it when its ``(episode, seed)``
-is in :meth:`ResultsStore.finished_episodes`.
+is in :meth:`ResultsStore.finished_episodes` for the same key.
 
-Schema (version 1)
+Schema (version 2)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (1)
+``schema_version.version``    integer schema version of this file (2)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
 ``runs.started_at/ended_at``  UTC ISO 8601
-``runs.policy``               policy id (preset name, hub id or directory)
-``runs.policy_revision``      hub revision or weights hash of the policy
+``runs.pid/host``             the writing process and its host, so a run whose process died
+                              reads as ``stale`` (:meth:`ResultsStore.runs`' ``state``)
+``runs.heartbeat_at``         UTC ISO 8601 of the run's last write (every record refreshes it)
+``runs.policy``               policy as the user named it (preset name, hub id or directory)
+``runs.policy_revision``      hub revision, preset fingerprint or weights hash of the policy
 ``runs.exits_id``             exits checkpoint id (``none`` for the plain policy)
 ``runs.exits_hash``           hash of the exits weights, when there are any
 ``runs.device``               device in words, given by the caller
@@ -48,24 +51,33 @@ table / column                meaning
 ``runs.lerobot_version`` ...  ``lerobot``, ``torch``, ``transformers`` versions (package metadata)
 ``runs.command``              the command line (``sys.argv``)
 ``runs.extra``                JSON object with anything else the command wants to keep
-``profile_records``           one row per (policy, exits_id, V, A, D, device, dtype, inputs_hash):
-                              ``gflops_profiler`` (torch-profiler convention, the paper's),
+``profile_records``           one row per (policy, exits_id, V, A, D, device, dtype, inputs_hash,
+                              mode): ``gflops_profiler`` (torch-profiler convention, the paper's),
                               ``gflops_full`` (complete count), ``breakdown`` JSON,
                               ``latency_median_ms``/``latency_p10_ms``/``latency_p90_ms``,
-                              ``peak_memory_mb``, ``params_added``, ``inputs`` JSON; a re-profile of
-                              the same key replaces the row (newest measurement wins)
-``episodes``                  one row per episode: policy, exits_id, benchmark, ``group`` (Meta-World
-                              difficulty or LIBERO suite), task, V, A, D, episode, seed, success
-                              (0/1), steps, reward, ``latency_ms`` (median inference latency per
-                              action chunk), ``render`` (the camera look), run_id; UNIQUE on
-                              (policy, exits_id, benchmark, task, V, A, D, episode, seed, render),
-                              inserted with ``INSERT OR IGNORE`` so a re-run is idempotent
+                              ``peak_memory_mb``, ``params_added``, ``inputs`` JSON, ``mode``; a
+                              re-profile of the same key replaces the row (newest measurement wins)
+``episodes``                  one row per episode: policy (display name), ``policy_id`` (the
+                              weights' identity), exits_id, benchmark, ``group`` (Meta-World
+                              difficulty or LIBERO suite), task, V, A, D, ``mode``, episode, seed,
+                              success (0/1), steps, ``step_limit`` (the episode's step limit),
+                              reward, ``latency_ms`` (median inference latency per action chunk),
+                              ``render`` (the look's label), run_id; UNIQUE on (policy_id,
+                              exits_id, benchmark, task, V, A, D, mode, episode, seed, render,
+                              step_limit), inserted with ``INSERT OR IGNORE`` so a re-run is idempotent
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
 
-``exits_id`` and ``render`` are ``NOT NULL`` (``"none"`` and ``"default"`` when not given)
-because SQLite treats NULLs as distinct in UNIQUE keys, which would defeat idempotency.
+Key columns are ``NOT NULL`` because SQLite treats NULLs as distinct in UNIQUE keys, which
+would defeat idempotency. A record that leaves them out gets: ``exits_id`` ``none``, ``mode``
+``exits``, ``render`` the benchmark's stock look (``faithful@480`` on Meta-World,
+``faithful@256`` on LIBERO), ``step_limit`` the benchmark's own limit for the task (Meta-World
+500, LIBERO per suite; 0 for a benchmark eebench does not know), ``policy_id`` ``name:<policy>``.
+
+Schema-v1 files migrate in place, in one transaction, the first time a writer opens them
+(:func:`migrate_v1`); a reader (``open(create=False)``) never writes: it reads a v1 file
+through an in-memory migrated copy. Details in docs/store.md.
 """
 
 from __future__ import annotations
@@ -74,7 +86,9 @@ import hashlib
 import json
 import os
 import random
+import socket
 import sqlite3
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -84,18 +98,23 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.mode import DEFAULT_MODE, MODES
+from eebench.mode import check as check_mode
 from eebench.provenance import collect, utc_now
 
 if TYPE_CHECKING:
     import pandas as pd
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
 RUN_KINDS = ("profile", "eval", "distil", "import")
 RUN_STATUSES = ("running", "ok", "failed", "interrupted")
 NO_EXITS = "none"
-DEFAULT_RENDER = "default"
+UNKNOWN_STEP_LIMIT = 0  # a benchmark eebench does not know: its own limit cannot be looked up
+# A running run on another host whose heartbeat is older than this reads as stale (on this host
+# the pid answers instead): episodes refresh it, and the slowest (pi0.5 on LIBERO on a CPU) take minutes.
+STALE_AFTER_S = 30 * 60
 
 # How long one statement waits for another process's lock, and how long the retry loop around a
 # whole transaction keeps trying before giving up (a long eval can hold the file for a moment).
@@ -123,7 +142,10 @@ CREATE TABLE IF NOT EXISTS runs (
     torch_version TEXT,
     transformers_version TEXT,
     command TEXT,
-    extra TEXT NOT NULL DEFAULT '{}'
+    extra TEXT NOT NULL DEFAULT '{}',
+    pid INTEGER,
+    host TEXT,
+    heartbeat_at TEXT
 );
 CREATE TABLE IF NOT EXISTS profile_records (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -143,27 +165,31 @@ CREATE TABLE IF NOT EXISTS profile_records (
     params_added INTEGER,
     inputs TEXT NOT NULL DEFAULT '{}',
     inputs_hash TEXT NOT NULL,
-    UNIQUE (policy, exits_id, V, A, D, device, dtype, inputs_hash)
+    mode TEXT NOT NULL DEFAULT 'exits' CHECK (mode IN ('exits', 'truncate', 'no-kv-synthesis')),
+    UNIQUE (policy, exits_id, V, A, D, device, dtype, inputs_hash, mode)
 );
 CREATE TABLE IF NOT EXISTS episodes (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     run_id INTEGER NOT NULL REFERENCES runs(id),
     policy TEXT NOT NULL,
+    policy_id TEXT NOT NULL,
     exits_id TEXT NOT NULL,
     benchmark TEXT NOT NULL,
     "group" TEXT NOT NULL,
     task TEXT NOT NULL,
     V INTEGER NOT NULL, A INTEGER NOT NULL, D INTEGER NOT NULL,
+    mode TEXT NOT NULL CHECK (mode IN ('exits', 'truncate', 'no-kv-synthesis')),
     episode INTEGER NOT NULL,
     seed INTEGER NOT NULL,
     success INTEGER NOT NULL CHECK (success IN (0, 1)),
     steps INTEGER,
+    step_limit INTEGER NOT NULL,
     reward REAL,
     latency_ms REAL,
     render TEXT NOT NULL,
-    UNIQUE (policy, exits_id, benchmark, task, V, A, D, episode, seed, render)
+    UNIQUE (policy_id, exits_id, benchmark, task, V, A, D, mode, episode, seed, render, step_limit)
 );
-CREATE INDEX IF NOT EXISTS episodes_by_benchmark ON episodes (benchmark, policy, exits_id);
+CREATE INDEX IF NOT EXISTS episodes_by_benchmark ON episodes (benchmark, policy, exits_id, mode);
 CREATE TABLE IF NOT EXISTS distil_records (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     run_id INTEGER NOT NULL REFERENCES runs(id),
@@ -177,10 +203,55 @@ CREATE TABLE IF NOT EXISTS distil_records (
 );
 """
 
+EPISODE_COLUMNS = ("run_id", "policy", "policy_id", "exits_id", "benchmark", "group", "task", "V", "A", "D", "mode",
+                   "episode", "seed", "success", "steps", "step_limit", "reward", "latency_ms", "render")
+PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dtype", "gflops_profiler", "gflops_full",
+                   "breakdown", "latency_median_ms", "latency_p10_ms", "latency_p90_ms", "peak_memory_mb",
+                   "params_added", "inputs", "inputs_hash", "mode")
+
+
+def _statements(script: str) -> list[str]:
+    return [st for st in script.split(";") if st.strip()]
+
+
+def _insert_sql(table: str, columns: tuple[str, ...], verb: str = "INSERT") -> str:
+    cols = ", ".join(f'"{c}"' for c in columns)
+    return f"{verb} INTO {table} ({cols}) VALUES ({', '.join('?' for _ in columns)})"
+
+
+def name_policy_id(policy: str) -> str:
+    """The identity of a policy whose weights gave none (no revision, no hash): its name, marked as such."""
+    return f"name:{policy}"
+
+
+def policy_identity(policy: str, revision: str | None) -> str:
+    """``policy_id`` of a policy: its revision / fingerprint / weights hash, else :func:`name_policy_id`."""
+    return revision or name_policy_id(policy)
+
+
+def default_step_limit(benchmark: str, group: str, task: str) -> int:
+    """The benchmark's own episode limit for a task (lerobot's numbers); 0 for an unknown benchmark."""
+    from eebench.envs.registry import BENCHMARKS, benchmark_spec
+
+    if benchmark not in BENCHMARKS:
+        return UNKNOWN_STEP_LIMIT
+    return int(benchmark_spec(benchmark).episode_limit(group, task))
+
+
+def _render_label(benchmark: str, render: str | None) -> str:
+    from eebench.envs.look import render_label
+
+    return render_label(benchmark, render)
+
 
 @dataclass(frozen=True)
 class EpisodeRecord:
-    """One finished episode at one budget. ``latency_ms`` is the median inference time per chunk."""
+    """One finished episode at one budget. ``latency_ms`` is the median inference time per chunk.
+
+    ``policy`` is the name shown in reports; ``policy_id`` the weights' identity that keys the
+    row (default :func:`name_policy_id`). ``render`` (default: the benchmark's stock look),
+    ``mode`` and ``step_limit`` (default: the benchmark's own limit for the task) are part of the key.
+    """
 
     policy: str
     exits_id: str
@@ -194,15 +265,29 @@ class EpisodeRecord:
     steps: int | None = None
     reward: float | None = None
     latency_ms: float | None = None
-    render: str = DEFAULT_RENDER
+    render: str | None = None
+    mode: str = DEFAULT_MODE
+    step_limit: int | None = None
+    policy_id: str | None = None
+
+    def row(self, run_id: int) -> tuple:
+        """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
+        b = self.budget
+        step_limit = self.step_limit if self.step_limit is not None else default_step_limit(self.benchmark, self.group, self.task)
+        return (
+            run_id, self.policy, self.policy_id or name_policy_id(self.policy), self.exits_id or NO_EXITS,
+            self.benchmark, self.group, self.task, b.V, b.A, b.D, check_mode(self.mode), int(self.episode),
+            int(self.seed), int(bool(self.success)), self.steps, int(step_limit), self.reward, self.latency_ms,
+            _render_label(self.benchmark, self.render),
+        )
 
 
 @dataclass(frozen=True)
 class ProfileRecord:
-    """Cost of one action chunk at one budget on one device/dtype for given inputs.
+    """Cost of one action chunk at one budget on one device/dtype for given inputs, in one mode.
 
     ``inputs`` describes what was fed (cameras, resolution, token counts, batch); its hash is part
-    of the unique key so profiles of different inputs sit side by side.
+    of the unique key so profiles of different inputs sit side by side, as is ``mode``.
     """
 
     policy: str
@@ -219,10 +304,22 @@ class ProfileRecord:
     peak_memory_mb: float | None = None
     params_added: int | None = None
     inputs: dict[str, Any] = field(default_factory=dict)
+    mode: str = DEFAULT_MODE
 
     @property
     def inputs_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def row(self, run_id: int) -> tuple:
+        """The ``profile_records`` row in :data:`PROFILE_COLUMNS` order."""
+        b = self.budget
+        return (
+            run_id, self.policy, self.exits_id or NO_EXITS, b.V, b.A, b.D, self.device, self.dtype,
+            self.gflops_profiler, self.gflops_full, json.dumps(self.breakdown, sort_keys=True, default=str),
+            self.latency_median_ms, self.latency_p10_ms, self.latency_p90_ms, self.peak_memory_mb,
+            self.params_added, json.dumps(self.inputs, sort_keys=True, default=str), self.inputs_hash,
+            check_mode(self.mode),
+        )
 
 
 @dataclass(frozen=True)
@@ -236,6 +333,82 @@ class DistilMetric:
     metric: str
     value: float
     step: int | None = None
+
+
+# ---- migration ----------------------------------------------------------------------------------
+
+
+def _v1_step_limit(run_extra: str | None, benchmark: str, group: str, task: str) -> int:
+    """A v1 episode's limit: its eval run's ``--max-steps`` (kept in the run's extra), else the benchmark's own."""
+    try:
+        max_steps = json.loads(run_extra or "{}").get("max_steps")
+    except ValueError:
+        max_steps = None
+    return int(max_steps) if max_steps else default_step_limit(benchmark, group, task)
+
+
+def _v1_profile_mode(inputs: str | None) -> str:
+    """v1 profiles kept ``--no-kv-synthesis`` as ``inputs["kv_synthesis"]``; nothing else existed then."""
+    try:
+        kv = json.loads(inputs or "{}").get("kv_synthesis", True)
+    except ValueError:
+        kv = True
+    return "exits" if kv else "no-kv-synthesis"
+
+
+def _rebuild(cur: sqlite3.Cursor, table: str, rows: list[tuple], columns: tuple[str, ...]) -> int:
+    """SQLite's documented recipe for a changed UNIQUE key: new table, copy, drop, rename. Returns rows kept."""
+    create = next(st for st in _statements(_SCHEMA) if f"EXISTS {table} (" in st)
+    cur.execute(create.replace(f"EXISTS {table} (", f"EXISTS {table}_v2 ("))
+    # Rows that v2's key makes identical (the same episode measured twice) keep the first.
+    cur.executemany(_insert_sql(f"{table}_v2", ("id", *columns), "INSERT OR IGNORE"), rows)
+    kept = cur.execute(f"SELECT COUNT(*) FROM {table}_v2").fetchone()[0]
+    cur.execute(f"DROP TABLE {table}")
+    cur.execute(f"ALTER TABLE {table}_v2 RENAME TO {table}")
+    return kept
+
+
+def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
+    """Schema v1 -> v2 inside the caller's transaction; returns ``{table: rows kept}``.
+
+    * ``runs`` gain ``pid``, ``host``, ``heartbeat_at`` (NULL for v1 runs: a v1 run still
+      ``running`` reads as stale).
+    * ``episodes`` gain ``mode`` (``exits``: v1 could run nothing else), ``step_limit`` (the
+      eval run's ``max_steps``, else the benchmark's limit for the task) and ``policy_id`` (the
+      run's ``policy_revision``, else ``name:<policy>``); ``render`` labels ``default`` and
+      ``lerobot`` become the stock look's ``faithful@<size>``.
+    * ``profile_records`` gain ``mode`` (``no-kv-synthesis`` where v1 kept
+      ``inputs.kv_synthesis = false``, else ``exits``).
+    """
+    for column, kind in (("pid", "INTEGER"), ("host", "TEXT"), ("heartbeat_at", "TEXT")):
+        cur.execute(f"ALTER TABLE runs ADD COLUMN {column} {kind}")
+    cur.execute("DROP INDEX IF EXISTS episodes_by_benchmark")
+    episodes = []
+    for r in cur.execute(
+        'SELECT e.id, e.run_id, e.policy, r.policy_revision, e.exits_id, e.benchmark, e."group", e.task, e.V, e.A, e.D, '
+        "e.episode, e.seed, e.success, e.steps, r.extra, e.reward, e.latency_ms, e.render "
+        "FROM episodes e LEFT JOIN runs r ON r.id = e.run_id ORDER BY e.id"
+    ).fetchall():
+        (id_, run, policy, revision, exits, bench, group, task, V, A, D, episode, seed, success, steps, extra,
+         reward, latency, render) = tuple(r)
+        episodes.append((id_, run, policy, policy_identity(policy, revision), exits, bench, group, task, V, A, D,
+                         "exits", episode, seed, success, steps, _v1_step_limit(extra, bench, group, task),
+                         reward, latency, _render_label(bench, render)))
+    profiles = [
+        (*tuple(r)[:-1], _v1_profile_mode(r["inputs"]))
+        for r in cur.execute(
+            "SELECT id, " + ", ".join(f'"{c}"' for c in PROFILE_COLUMNS[:-1]) + ", NULL AS mode FROM profile_records ORDER BY id"
+        ).fetchall()
+    ]
+    kept = {
+        "episodes": _rebuild(cur, "episodes", episodes, EPISODE_COLUMNS),
+        "profile_records": _rebuild(cur, "profile_records", profiles, PROFILE_COLUMNS),
+    }
+    for statement in _statements(_SCHEMA):  # v2's index
+        if "CREATE INDEX" in statement:
+            cur.execute(statement)
+    cur.execute("UPDATE schema_version SET version = 2")
+    return kept
 
 
 def resolve_path(path: str | os.PathLike | None = None) -> Path:
@@ -276,14 +449,18 @@ class ResultsStore:
     # ---- opening -------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, path: str | os.PathLike | None = None, *, create: bool = True) -> ResultsStore:
+    def open(cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None) -> ResultsStore:
         """Open (and with ``create``, create) the store at :func:`resolve_path` ``(path)``.
 
-        Readers pass ``create=False``: a missing file is an :class:`EEBenchError`, not a new empty store.
+        Readers pass ``create=False``: a missing file is an :class:`EEBenchError`, not a new empty
+        store, and the handle is read-only (``readonly`` defaults to ``not create``): nothing is
+        written to the file, not even a schema-v1 file's migration, which happens in memory.
+        A writer's handle migrates a v1 file in place.
         """
         path = resolve_path(path)
+        readonly = (not create) if readonly is None else readonly
         if not path.exists():
-            if not create:
+            if not create or readonly:
                 raise EEBenchError(
                     f"no results store at {path}: run `eebench eval` or `eebench profile`, "
                     "or `eebench results import`, or point --results / EEBENCH_RESULTS at a store"
@@ -292,19 +469,53 @@ class ResultsStore:
         elif path.is_dir():
             raise EEBenchError(f"results store {path} is a directory; give a .sqlite file path")
         try:
-            # isolation_level=None: we issue BEGIN IMMEDIATE ourselves, so a transaction takes the
-            # write lock up front instead of failing when it upgrades from a read lock.
-            conn = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
+            if readonly:
+                conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S,
+                                       isolation_level=None)
+            else:
+                # isolation_level=None: we issue BEGIN IMMEDIATE ourselves, so a transaction takes the
+                # write lock up front instead of failing when it upgrades from a read lock.
+                conn = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
         except sqlite3.OperationalError as err:
             raise EEBenchError(f"cannot open results store {path}: {err}") from None
         conn.row_factory = sqlite3.Row
         store = cls(path, conn)
         try:
-            store._setup()
+            store._setup_readonly() if readonly else store._setup()
         except sqlite3.DatabaseError as err:
-            conn.close()
+            store.close()
             raise EEBenchError(f"{path} is not an eebench results store: {err}") from None
+        except BaseException:
+            store.close()
+            raise
         return store
+
+    def _check_version(self, version: int | None) -> None:
+        if version is not None and version not in (1, SCHEMA_VERSION):
+            raise EEBenchError(
+                f"results store {self.path} has schema version {version}, this eebench reads "
+                f"1 and {SCHEMA_VERSION}; upgrade eebench or use a new --results file"
+            )
+
+    def _setup_readonly(self) -> None:
+        self._conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        row = self._conn.execute("SELECT version FROM schema_version").fetchone()
+        version = None if row is None else row[0]
+        if version is None:
+            raise sqlite3.DatabaseError("no schema version")
+        self._check_version(version)
+        if version == 1:
+            # Read a migrated copy: the reader sees v2, the file stays as it is.
+            memory = sqlite3.connect(":memory:", isolation_level=None)
+            self._conn.backup(memory)
+            self._conn.close()
+            memory.row_factory = sqlite3.Row
+            self._conn = memory
+            with self._transaction() as cur:
+                migrate_v1(cur)
+            print(f"eebench: note: {self.path} is a schema-v1 results store, read through a migrated copy in memory; "
+                  "the next command that writes to it (eval, profile, distil, results import) migrates the file",
+                  file=sys.stderr)
 
     def _setup(self) -> None:
         self._conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
@@ -318,16 +529,17 @@ class ResultsStore:
         def create() -> None:
             with self._transaction() as cur:
                 # Statement by statement: executescript() would COMMIT our transaction early.
-                for statement in filter(str.strip, _SCHEMA.split(";")):
-                    cur.execute(statement)
+                cur.execute(_statements(_SCHEMA)[0])  # schema_version
                 row = cur.execute("SELECT version FROM schema_version").fetchone()
+                self._check_version(None if row is None else row[0])
+                if row is not None and row[0] == 1:
+                    # Inside the same write transaction as the version check: two processes
+                    # opening a v1 file at once migrate it once; a failure leaves it at v1.
+                    migrate_v1(cur)
+                for statement in _statements(_SCHEMA)[1:]:
+                    cur.execute(statement)
                 if row is None:
                     cur.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION,))
-                elif row[0] != SCHEMA_VERSION:
-                    raise EEBenchError(
-                        f"results store {self.path} has schema version {row[0]}, this eebench reads "
-                        f"{SCHEMA_VERSION}; use a new --results file"
-                    )
 
         _retry(create)
 
@@ -387,6 +599,9 @@ class ResultsStore:
             "exits_hash": exits_hash,
             **prov,
             "extra": json.dumps(extra or {}, sort_keys=True, default=str),
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "heartbeat_at": utc_now(),
         }
         cols = ", ".join(row)
         marks = ", ".join("?" for _ in row)
@@ -396,9 +611,19 @@ class ResultsStore:
         """Mark a run ``ok``, ``failed`` or ``interrupted`` and stamp its end time."""
         if status not in RUN_STATUSES:
             raise ValueError(f"run status {status!r} is not one of {RUN_STATUSES}")
+        now = utc_now()
         self._write(
-            lambda cur: cur.execute("UPDATE runs SET status = ?, ended_at = ? WHERE id = ?", (status, utc_now(), run_id))
+            lambda cur: cur.execute("UPDATE runs SET status = ?, ended_at = ?, heartbeat_at = ? WHERE id = ?",
+                                    (status, now, now, run_id))
         )
+
+    def heartbeat(self, run_id: int) -> None:
+        """Say the run is alive (records do this too): a long step without records should call it."""
+        self._write(lambda cur: self._beat(cur, run_id))
+
+    @staticmethod
+    def _beat(cur: sqlite3.Cursor, run_id: int) -> None:
+        cur.execute("UPDATE runs SET heartbeat_at = ? WHERE id = ?", (utc_now(), run_id))
 
     # ---- records -------------------------------------------------------------------------
 
@@ -408,45 +633,26 @@ class ResultsStore:
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
         """Store several episodes in one transaction (imports); returns how many were new."""
-        rows = [
-            (
-                run_id, r.policy, r.exits_id or NO_EXITS, r.benchmark, r.group, r.task,
-                r.budget.V, r.budget.A, r.budget.D, int(r.episode), int(r.seed), int(bool(r.success)),
-                r.steps, r.reward, r.latency_ms, r.render or DEFAULT_RENDER,
-            )
-            for r in recs
-        ]
+        rows = [r.row(run_id) for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
             before = self._conn.total_changes
-            cur.executemany(
-                'INSERT OR IGNORE INTO episodes (run_id, policy, exits_id, benchmark, "group", task, V, A, D, '
-                "episode, seed, success, steps, reward, latency_ms, render) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                rows,
-            )
-            return self._conn.total_changes - before
+            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS, "INSERT OR IGNORE"), rows)
+            added = self._conn.total_changes - before
+            self._beat(cur, run_id)
+            return added
 
         return self._write(insert)
 
     def add_profile(self, run_id: int, rec: ProfileRecord) -> None:
         """Store a profile; an existing row with the same key is replaced (newest measurement wins)."""
-        b = rec.budget
-        values = (
-            run_id, rec.policy, rec.exits_id or NO_EXITS, b.V, b.A, b.D, rec.device, rec.dtype,
-            rec.gflops_profiler, rec.gflops_full, json.dumps(rec.breakdown, sort_keys=True, default=str),
-            rec.latency_median_ms, rec.latency_p10_ms, rec.latency_p90_ms, rec.peak_memory_mb,
-            rec.params_added, json.dumps(rec.inputs, sort_keys=True, default=str), rec.inputs_hash,
-        )
-        self._write(
-            lambda cur: cur.execute(
-                "INSERT OR REPLACE INTO profile_records (run_id, policy, exits_id, V, A, D, device, dtype, "
-                "gflops_profiler, gflops_full, breakdown, latency_median_ms, latency_p10_ms, latency_p90_ms, "
-                "peak_memory_mb, params_added, inputs, inputs_hash) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                values,
-            )
-        )
+        row = rec.row(run_id)
+
+        def insert(cur: sqlite3.Cursor) -> None:
+            cur.execute(_insert_sql("profile_records", PROFILE_COLUMNS, "INSERT OR REPLACE"), row)
+            self._beat(cur, run_id)
+
+        self._write(insert)
 
     def add_distil_metric(self, run_id: int, rec: DistilMetric) -> None:
         """Store one distillation metric value."""
@@ -469,13 +675,26 @@ class ResultsStore:
         benchmark: str,
         task: str,
         budget: Budget,
-        render: str = DEFAULT_RENDER,
+        render: str | None = None,
+        *,
+        mode: str = DEFAULT_MODE,
+        step_limit: int | None = None,
+        policy_id: str | None = None,
+        group: str = "",
     ) -> set[tuple[int, int]]:
-        """``{(episode, seed)}`` already stored for this policy/exits/task/budget/render: skip these."""
+        """``{(episode, seed)}`` already stored under this key (skip these when resuming).
+
+        The key is the episodes' UNIQUE key without (episode, seed); left out, ``policy_id``,
+        ``render`` and ``step_limit`` take the defaults :class:`EpisodeRecord` gives them
+        (``group`` is needed for LIBERO's per-suite default limit).
+        """
+        probe = EpisodeRecord(policy, exits_id, benchmark, group, task, budget, 0, 0, False, render=render, mode=mode,
+                              step_limit=step_limit, policy_id=policy_id)
+        row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
+        key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
         rows = self._conn.execute(
-            "SELECT episode, seed FROM episodes WHERE policy = ? AND exits_id = ? AND benchmark = ? "
-            "AND task = ? AND V = ? AND A = ? AND D = ? AND render = ?",
-            (policy, exits_id or NO_EXITS, benchmark, task, budget.V, budget.A, budget.D, render or DEFAULT_RENDER),
+            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" = ?' for k in key),
+            tuple(row[k] for k in key),
         ).fetchall()
         return {(r[0], r[1]) for r in rows}
 
@@ -496,9 +715,14 @@ class ResultsStore:
         return " WHERE " + " AND ".join(p for p, _ in parts), tuple(v for _, v in parts)
 
     def runs(self, kind: str | None = None) -> pd.DataFrame:
-        """All runs (newest last) with provenance columns and episode/profile/distil row counts."""
+        """All runs (newest last) with provenance columns, episode/profile/distil row counts and ``state``.
+
+        ``state`` is the status, except that a ``running`` run whose process is gone reads
+        ``stale``: on this host, its pid no longer exists; on another host, no heartbeat for
+        :data:`STALE_AFTER_S` seconds; with no pid at all (a schema-v1 run), always.
+        """
         where, params = (" WHERE r.kind = ?", (kind,)) if kind else ("", ())
-        return self._frame(
+        df = self._frame(
             "SELECT r.*, "
             "(SELECT COUNT(*) FROM episodes e WHERE e.run_id = r.id) AS n_episodes, "
             "(SELECT COUNT(*) FROM profile_records p WHERE p.run_id = r.id) AS n_profiles, "
@@ -506,6 +730,8 @@ class ResultsStore:
             f"FROM runs r{where} ORDER BY r.id",
             params,
         )
+        df["state"] = [run_state(r["status"], r["pid"], r["host"], r["heartbeat_at"]) for _, r in df.iterrows()]
+        return df
 
     def episodes(
         self,
@@ -514,18 +740,24 @@ class ResultsStore:
         exits_id: str | None = None,
         task: str | None = None,
         render: str | None = None,
+        mode: str | None = DEFAULT_MODE,
+        step_limit: int | None = None,
+        policy_id: str | None = None,
     ) -> pd.DataFrame:
-        """Episode rows, optionally filtered; ``success`` as bool, budget as V, A, D columns."""
+        """Episode rows of one mode (``mode=None``: every mode), optionally filtered; ``success`` as bool."""
         where, params = self._where(
-            {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render}
+            {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render,
+             "mode": None if mode is None else check_mode(mode), "step_limit": step_limit, "policy_id": policy_id}
         )
         df = self._frame(f"SELECT * FROM episodes{where} ORDER BY id", params)
         df["success"] = df["success"].astype(bool)
         return df
 
-    def profiles(self, policy: str | None = None, exits_id: str | None = None, device: str | None = None) -> pd.DataFrame:
-        """Profile rows (``breakdown`` and ``inputs`` as JSON text)."""
-        where, params = self._where({"policy": policy, "exits_id": exits_id, "device": device})
+    def profiles(self, policy: str | None = None, exits_id: str | None = None, device: str | None = None,
+                 mode: str | None = DEFAULT_MODE) -> pd.DataFrame:
+        """Profile rows of one mode (``mode=None``: every mode); ``breakdown`` and ``inputs`` as JSON text."""
+        where, params = self._where({"policy": policy, "exits_id": exits_id, "device": device,
+                                     "mode": None if mode is None else check_mode(mode)})
         return self._frame(f"SELECT * FROM profile_records{where} ORDER BY id", params)
 
     def distil_metrics(self, policy: str | None = None, exits_id: str | None = None) -> pd.DataFrame:
@@ -533,9 +765,17 @@ class ResultsStore:
         where, params = self._where({"policy": policy, "exits_id": exits_id})
         return self._frame(f"SELECT * FROM distil_records{where} ORDER BY id", params)
 
-    def benchmarks(self) -> list[str]:
-        """Benchmarks that have at least one episode."""
-        return [r[0] for r in self._conn.execute("SELECT DISTINCT benchmark FROM episodes ORDER BY benchmark")]
+    def benchmarks(self, mode: str | None = None) -> list[str]:
+        """Benchmarks that have at least one episode (of ``mode``, when given)."""
+        where, params = self._where({"mode": mode})
+        return [r[0] for r in self._conn.execute(f"SELECT DISTINCT benchmark FROM episodes{where} ORDER BY benchmark", params)]
+
+    def modes(self, table: str = "episodes") -> list[str]:
+        """The modes that have rows in ``episodes`` or ``profile_records``, in :data:`~eebench.mode.MODES` order."""
+        if table not in ("episodes", "profile_records"):
+            raise ValueError(f"table {table!r} has no mode")
+        have = {r[0] for r in self._conn.execute(f"SELECT DISTINCT mode FROM {table}")}
+        return [m for m in MODES if m in have]
 
     def count(self, table: str) -> int:
         """Row count of one of the store's tables."""
@@ -546,3 +786,25 @@ class ResultsStore:
     def integrity_ok(self) -> bool:
         """SQLite's own consistency check of the file."""
         return self._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def run_state(status: str, pid: int | None, host: str | None, heartbeat_at: str | None, now: float | None = None) -> str:
+    """``status``, or ``stale`` for a ``running`` run whose process is gone (see :meth:`ResultsStore.runs`)."""
+    if status != "running":
+        return status
+    if pid is None or pid != pid:  # NULL (pandas NaN): a run recorded before pids were kept
+        return "stale"
+    if host == socket.gethostname():
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            return "stale"
+        except PermissionError:
+            pass  # another user's live process
+        return "running"
+    from datetime import datetime
+
+    if not heartbeat_at:
+        return "stale"
+    age = (now if now is not None else time.time()) - datetime.fromisoformat(heartbeat_at).timestamp()
+    return "running" if age < STALE_AFTER_S else "stale"

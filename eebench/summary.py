@@ -13,16 +13,19 @@ from store query frames, so the four agree on what a budget's success and cost a
 
 Rules, chosen once here:
 
-* **Scope.** Plots and selection look at one policy, one exits id and one render at a time; the
-  plain policy's rows (exits id ``none``) join any exits id, since full-depth budgets use no
-  exit. When the store holds several and none is chosen, the error lists them.
+* **Scope.** Plots and selection look at one run mode (default ``exits``; a mode's rows never
+  mix with another's), one policy, one exits id and one render at a time; the plain policy's
+  rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. When the
+  store holds several and none is chosen, the error lists them. Episodes cut at different step
+  limits are never pooled: the scope takes the largest limit present (the benchmark's own,
+  when any episode ran to it) unless one is chosen.
 * **Full budget.** ``(max V, max A, max D)`` over the scope's episodes, unless given: the
   policy's full depths and its default step count are the largest values anyone evaluates.
 * **Axis.** A budget that differs from full in V only lies on the V curve (likewise A, D); one
   that differs in two or more is *joint*.
 * **Success of a budget over a benchmark** pools all its episodes (k successes of n); with the
   same episodes per task this equals the mean over tasks.
-* **Cost.** From ``profile_records`` matched on (policy, exits id, V, A, D), optionally on one
+* **Cost.** From ``profile_records`` matched on (policy, exits id, mode, V, A, D), optionally on one
   device; when several rows match, the newest. Latency is the profile's median, falling back to
   the median of the episodes' per-chunk latency; FLOPs are the profiler convention (the
   paper's), or the complete count with ``flops="full"``.
@@ -36,6 +39,7 @@ from typing import TYPE_CHECKING
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
+from eebench.mode import DEFAULT_MODE
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -44,12 +48,6 @@ if TYPE_CHECKING:
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 BUDGET_COLS = ["V", "A", "D"]
-
-# Display order of groups; anything else follows alphabetically.
-GROUP_ORDER = {
-    "metaworld": ["easy", "medium", "hard", "very_hard"],
-    "libero": ["libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"],
-}
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -81,8 +79,14 @@ def budget_label(budget: tuple[int, int, int], full: tuple[int, int, int]) -> st
 
 
 def group_order(benchmark: str, groups: list[str]) -> list[str]:
-    """Groups in display order (Meta-World by difficulty, LIBERO by suite, else alphabetical)."""
-    known = GROUP_ORDER.get(benchmark, [])
+    """Groups in the benchmark registry's order (Meta-World by difficulty, LIBERO by suite), others alphabetically.
+
+        >>> group_order("metaworld", ["hard", "zzz", "easy"])
+        ['easy', 'hard', 'zzz']
+    """
+    from eebench.envs.registry import BENCHMARKS, benchmark_spec
+
+    known = list(benchmark_spec(benchmark).groups()) if benchmark in BENCHMARKS else []
     return [g for g in known if g in groups] + sorted(g for g in groups if g not in known)
 
 
@@ -96,6 +100,8 @@ class Scope:
     render: str
     full: tuple[int, int, int]
     episodes: pd.DataFrame  # the scope's episode rows
+    mode: str = DEFAULT_MODE
+    step_limit: int | None = None  # the step limit of the scope's episodes
 
     @property
     def full_budget(self) -> Budget:
@@ -119,18 +125,24 @@ def load_scope(
     exits_id: str | None = None,
     render: str | None = None,
     full: Budget | None = None,
+    mode: str = DEFAULT_MODE,
+    step_limit: int | None = None,
 ) -> Scope:
-    """The episodes of one benchmark/policy/exits/render, with the full budget; one-line errors otherwise."""
+    """The episodes of one benchmark/mode/policy/exits/render/step limit, with the full budget; one-line errors otherwise."""
     from eebench.store import NO_EXITS
 
-    known = store.benchmarks()
-    if not known:
+    if not store.benchmarks():
         raise EEBenchError(
             f"no episodes in results store {store.path}: run `eebench eval` or `eebench results import` first"
         )
+    known = store.benchmarks(mode=mode)
     if benchmark not in known:
-        raise unknown("benchmark", benchmark, known)
-    df = store.episodes(benchmark=benchmark)
+        others = [m for m in store.modes() if m != mode and benchmark in store.benchmarks(mode=m)]
+        if others:
+            raise EEBenchError(f"no {mode} episodes of {benchmark} in {store.path} (it has {', '.join(others)}): "
+                               f"choose --mode {others[0]}, or run `eebench eval --mode {mode}`")
+        raise unknown("benchmark", benchmark, store.benchmarks())
+    df = store.episodes(benchmark=benchmark, mode=mode)
     policy = _choose("policy", policy, sorted(df["policy"].unique()), "--policy")
     df = df[df["policy"] == policy]
     exit_ids = sorted(set(df["exits_id"]) - {NO_EXITS}) or [NO_EXITS]
@@ -140,14 +152,20 @@ def load_scope(
         chosen = _choose("exits id", exits_id, exit_ids, "--exits")
     df = df[df["exits_id"].isin({chosen, NO_EXITS})]
     render = _choose("render", render, sorted(df["render"].unique()), "--render")
-    df = df[df["render"] == render].copy()
+    df = df[df["render"] == render]
+    limits = sorted(int(x) for x in df["step_limit"].unique())
+    if step_limit is None:
+        step_limit = limits[-1]
+    elif step_limit not in limits:
+        raise EEBenchError(f"no episodes with step limit {step_limit} here; the store has {', '.join(map(str, limits))}")
+    df = df[df["step_limit"] == step_limit].copy()
     if full is None:
         full_t = (int(df["V"].max()), int(df["A"].max()), int(df["D"].max()))
     else:
         full_t = tuple(full.as_list())
     df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
     df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
-    return Scope(benchmark, policy, chosen, render, full_t, df)
+    return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit)
 
 
 def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
@@ -173,16 +191,17 @@ def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
 
 
 def cost_table(
-    store: ResultsStore, policy: str, exits_id: str, device: str | None = None, flops: str = "profiler"
+    store: ResultsStore, policy: str, exits_id: str, device: str | None = None, flops: str = "profiler",
+    mode: str = DEFAULT_MODE,
 ) -> pd.DataFrame:
-    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest matching profile row."""
+    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest matching profile row of ``mode``."""
     import pandas as pd
 
     from eebench.store import NO_EXITS
 
     if flops not in ("profiler", "full"):
         raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
-    prof = store.profiles(policy=policy, device=device)
+    prof = store.profiles(policy=policy, device=device, mode=mode)
     prof = prof[prof["exits_id"].isin({exits_id, NO_EXITS})]
     if prof.empty:
         return pd.DataFrame(columns=[*BUDGET_COLS, "latency_ms", "gflops", "device"])

@@ -86,3 +86,44 @@ def test_pi05_budgets_evaluate_on_libero(tmp_path):
                      "--json", store=store)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["written"] == 2
+
+
+def test_another_step_limit_is_another_episode(tmp_path):
+    """A re-run with another --max-steps writes new episodes (the limit is part of the key), not '1 already in'."""
+    store = tmp_path / "store.sqlite"
+    base = ["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "1", "--render", "fast", "--json"]
+    for limit in (5, 12):
+        res = eebench(*base, "--max-steps", limit, store=store)
+        assert res.returncode == 0, res.stderr
+        out = json.loads(res.stdout)
+        assert out["written"] == 1 and out["skipped"] == 0 and out["step_limits"] == {"reach-v3": limit}
+
+    from eebench.store import ResultsStore
+
+    rows = ResultsStore.open(store, create=False).episodes(benchmark="metaworld").sort_values("step_limit")
+    assert rows["step_limit"].tolist() == [5, 12] and rows["steps"].tolist()[0] == 5 and 5 < rows["steps"].tolist()[1] <= 12
+    assert rows["policy_id"].nunique() == 1 and not rows["policy_id"].iloc[0].startswith("name:")  # the preset's fingerprint
+    assert json.loads(eebench(*base, "--max-steps", 12, store=store).stdout)["skipped"] == 1
+
+
+def test_modes_are_separate_episodes_and_reports(tmp_path):
+    """--mode truncate then --mode exits both write their episode; a report of one mode never shows the other."""
+    store = tmp_path / "store.sqlite"
+    base = ["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--vad", "4,8,10", "--episodes", "1",
+            "--max-steps", "10", "--render", "fast", "--json"]
+    for mode in ("truncate", "exits"):
+        res = eebench(*base, "--mode", mode, store=store)
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout)["written"] == 1 and json.loads(res.stdout)["mode"] == mode
+
+    from eebench.store import ResultsStore
+
+    rows = ResultsStore.open(store, create=False).episodes(mode=None)
+    assert sorted(rows["mode"]) == ["exits", "truncate"]
+    for mode in ("truncate", "exits"):
+        res = eebench("results", "summary", "metaworld", "--mode", mode, "--json", store=store)
+        assert res.returncode == 0, res.stderr
+        (row,) = json.loads(res.stdout)
+        assert row["mode"] == mode and row["n"] == 1
+    res = eebench("results", "summary", "metaworld", "--mode", "no-kv-synthesis", "--json", store=store)
+    assert res.returncode == 2 and "no no-kv-synthesis episodes" in res.stderr and "--mode" in res.stderr

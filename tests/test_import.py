@@ -45,7 +45,7 @@ def test_import_eval_info(tmp_path):
     bp = df[df["task"] == "button-press-v3"]
     assert bp["success"].tolist() == [True, False, True] and bp["seed"].tolist() == [1000, 1001, 1002]
     assert bp["reward"].tolist() == [10.0, 1.0, 12.0]
-    assert set(df["render"]) == {"lerobot"} and set(zip(df["V"], df["A"], df["D"])) == {(16, 16, 10)}
+    assert set(df["render"]) == {"faithful@480"} and set(zip(df["V"], df["A"], df["D"])) == {(16, 16, 10)}
     runs = store.runs()
     assert runs["kind"].tolist() == ["import"] and runs["status"].tolist() == ["ok"]
     # importing the same file again adds nothing

@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, Json, ModeFilter, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
@@ -28,6 +28,7 @@ def best_cmd(
     device: DeviceFilter = None,
     flops: Flops = "profiler",
     full: FullBudget = None,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
     json_out: Json = False,
 ) -> None:
@@ -42,8 +43,8 @@ def best_cmd(
     from eebench.summary import budget_label, cost_table, load_scope, rate_table
 
     with ResultsStore.open(results, create=False) as store:
-        scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+        scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode.value)
+        costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode.value).drop(columns=["device"])
     rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
     sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
     if not sel.budgets:
@@ -51,7 +52,7 @@ def best_cmd(
             "no budget fits the cost cap on any task (budgets without profiled cost cannot be shown to fit: "
             "run `eebench profile`)"
         )
-    doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render)
+    doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render, mode=scope.mode)
     if out is not None:
         write_budget_map(out, doc)
     if json_out:
@@ -68,7 +69,7 @@ def best_cmd(
             "latency_ms": float(c["latency_ms"]) if c is not None else float("nan"),
             "gflops": float(c["gflops"]) if c is not None else float("nan"),
         })
-    print_table(pd.DataFrame(rows), title=f"best budget per task: {scope.policy} on {benchmark}")
+    print_table(pd.DataFrame(rows), title=f"best budget per task: {scope.policy} on {benchmark} ({scope.mode})")
     caps = ", ".join(f"{k}={v:g}" for k, v in sel.caps.items()) or "no cost cap"
     print(
         f"mean success: full {Budget(*scope.full)} {sel.full_mean * 100:.1f}% -> per-task best {sel.oracle_mean * 100:.1f}% "

@@ -32,6 +32,7 @@ def eval_command(
     workers: Annotated[int, typer.Option("--workers", "-w", help="Processes running tasks in parallel.")] = 1,
     videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.")] = 0,
     device: options.Device = "cpu",
+    mode: options.Mode = options.DEFAULT_MODE_CHOICE,
     results: options.Results = None,
     as_json: options.Json = False,
 ) -> None:
@@ -43,13 +44,14 @@ def eval_command(
 
     req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
                       exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render,
-                      image_size=image_size, workers=workers, videos=videos, device=device, results=results)
+                      image_size=image_size, workers=workers, videos=videos, device=device, results=results,
+                      mode=mode.value)
     summary = evaluate(req, show_progress=not as_json)
     if as_json:
         print(json.dumps(summary))
         return
     console = Console()
-    table = Table(title=f"eval {policy} on {benchmark} ({summary['render']}; exits {summary['exits_id']}): "
+    table = Table(title=f"eval {policy} on {benchmark} ({summary['render']}; {summary['mode']}; exits {summary['exits_id']}): "
                   f"{summary['written']} episodes written, {summary['skipped']} already in {summary['store']}")
     table.add_column("(V,A,D)")
     table.add_column("episodes", justify="right")

@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, ModeFilter, Results
 from eebench.cli.pareto import OutDir
 from eebench.cli.results import DeviceFilter, ExitsFilter, FullBudget, PolicyFilter, RenderFilter
 
@@ -25,6 +25,7 @@ def heatmap_cmd(
     device: DeviceFilter = None,
     full: FullBudget = None,
     out_dir: OutDir = Path("results") / "plots",
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
 ) -> None:
     """Per-task heatmap: full budget first, tasks grouped by difficulty/suite, best budget boxed."""
@@ -33,6 +34,7 @@ def heatmap_cmd(
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results, create=False) as store:
-        paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir)
+        paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir,
+                             mode=mode.value)
     for path in paths:
         print(path)

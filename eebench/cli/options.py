@@ -29,3 +29,28 @@ Results = Annotated[
     str | None,
     typer.Option("--results", envvar="EEBENCH_RESULTS", help="Results store (SQLite); default results/eebench.sqlite."),
 ]
+
+
+def _mode_choices():
+    import enum
+
+    from eebench.mode import MODES
+
+    return enum.Enum("ModeChoice", {m.replace("-", "_"): m for m in MODES}, type=str)
+
+
+# The run mode (eebench.mode) as an enum, so --help lists the choices; commands read `.value`.
+ModeChoice = _mode_choices()
+DEFAULT_MODE_CHOICE = ModeChoice("exits")
+Mode = Annotated[
+    ModeChoice,
+    typer.Option(
+        "--mode",
+        help="Run mode: exits (the paper's method), truncate (layer truncation, no exits), "
+        "no-kv-synthesis (exits, backbone layers V<i<=A run instead of synthesised).",
+    ),
+]
+ModeFilter = Annotated[
+    ModeChoice,
+    typer.Option("--mode", help="Only rows of this run mode: exits, truncate or no-kv-synthesis."),
+]

@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, ModeFilter, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
 
 OutDir = Annotated[Path, typer.Option("--out-dir", help="Folder for the PNG and PDF.")]
@@ -28,6 +28,7 @@ def pareto_cmd(
     flops: Flops = "profiler",
     full: FullBudget = None,
     out_dir: OutDir = Path("results") / "plots",
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
 ) -> None:
     """Pareto curves: success (95% Wilson bars) vs cost for V, A, D alone, joint budgets as stars."""
@@ -37,6 +38,6 @@ def pareto_cmd(
 
     with ResultsStore.open(results, create=False) as store:
         paths = pareto_plot(store, benchmark, metric, policy, exits, render,
-                            Budget.parse(full) if full else None, device, flops, out_dir)
+                            Budget.parse(full) if full else None, device, flops, out_dir, mode=mode.value)
     for path in paths:
         print(path)

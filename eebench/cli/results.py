@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, Json, ModeFilter, Results
 
 results_app = typer.Typer(
     name="results",
@@ -35,8 +35,9 @@ EXPORT_FORMATS = ("csv", "parquet", "json")
 SUMMARY_BY = ("budget", "group", "task")
 
 
-def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None):
-    """Success per budget (and group or task) with Wilson bounds, latency and GFLOPs where known."""
+def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None,
+                  mode="exits"):
+    """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs where known."""
     from eebench.budget import Budget
     from eebench.errors import EEBenchError, unknown
     from eebench.summary import BUDGET_COLS, axis_of, budget_label, cost_table, load_scope, order_budgets, rate_table
@@ -45,13 +46,14 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
         raise unknown("--by", by, SUMMARY_BY)
     keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
     if benchmark is None:
-        ep = store.episodes()
+        ep = store.episodes(mode=mode)
         if ep.empty:
-            raise EEBenchError(f"no episodes in results store {store.path}: run `eebench eval` or `eebench results import` first")
-        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", *keys, *BUDGET_COLS])
-    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
+                               "or `eebench results import` first")
+        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
+    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode)
     table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
@@ -63,6 +65,8 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
     table["_rank"] = [rank[b] for b in budgets]
     table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
+    table["mode"] = scope.mode
+    table["step_limit"] = scope.step_limit
     return table.reset_index(drop=True)
 
 
@@ -86,7 +90,7 @@ def runs_cmd(
         if json_out:
             print_json(records(df))
             return
-        cols = ["id", "kind", "status", "policy", "exits_id", "device", "started_at", "ended_at",
+        cols = ["id", "kind", "state", "policy", "exits_id", "device", "host", "pid", "started_at", "ended_at",
                 "git_revision", "n_episodes", "n_profiles", "n_distil"]
         print_table(df, title=f"runs in {store.path}", columns=cols)
 
@@ -101,6 +105,7 @@ def summary_cmd(
     device: DeviceFilter = None,
     flops: Flops = "profiler",
     full: FullBudget = None,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
     json_out: Json = False,
 ) -> None:
@@ -109,12 +114,14 @@ def summary_cmd(
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results, create=False) as store:
-        df = summary_frame(store, benchmark, by, policy, exits, render, device, flops, full)
+        df = summary_frame(store, benchmark, by, policy, exits, render, device, flops, full, mode=mode.value)
     if json_out:
         print_json(records(df))
         return
-    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms")] if benchmark else None
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} (95% Wilson interval)", columns=shown)
+    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit")] if benchmark else None
+    limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} ({mode.value}{limit}; 95% Wilson interval)",
+                columns=shown)
 
 
 @results_app.command("export")
@@ -125,9 +132,10 @@ def export_cmd(
     benchmark: Annotated[str | None, typer.Option("--benchmark", help="Only this benchmark (episodes, summary).")] = None,
     by: Annotated[str, typer.Option("--by", help="For --table summary: budget, group or task.")] = "task",
     policy: PolicyFilter = None,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
 ) -> None:
-    """Write one table of the store (or a summary) as CSV, Parquet or JSON."""
+    """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON."""
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
 
@@ -140,15 +148,15 @@ def export_cmd(
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy)
+            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode.value)
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":
-            df = store.profiles(policy=policy)
+            df = store.profiles(policy=policy, mode=mode.value)
         elif table == "distil":
             df = store.distil_metrics(policy=policy)
         else:
-            df = summary_frame(store, benchmark, by, policy)
+            df = summary_frame(store, benchmark, by, policy, mode=mode.value)
     if df.empty:
         raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -169,7 +177,7 @@ def import_cmd(
     benchmark: Annotated[str | None, typer.Option("--benchmark", help="metaworld or libero (default: guessed from task groups).")] = None,
     exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
     seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
-    render: Annotated[str, typer.Option("--render", help="Render mode label for these episodes.")] = "lerobot",
+    render: Annotated[str, typer.Option("--render", help="Look label for these episodes (default: the benchmark's stock look, faithful@<size>).")] = "faithful",
     revision: Annotated[str | None, typer.Option("--revision", help="Policy revision or weights hash.")] = None,
     results: Results = None,
     json_out: Json = False,

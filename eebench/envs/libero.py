@@ -37,6 +37,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from eebench.envs import look as looks
 from eebench.errors import EEBenchError, did_you_mean
 
 EXTRA_HINT = "pip install -e '.[libero]'"
@@ -239,6 +240,35 @@ def list_tasks(suite: str | None = None) -> list[LiberoTask]:
     return [t for s in names for t in _suite_tasks(s)]
 
 
+@cache
+def suite_step_limits() -> dict[str, int]:
+    """lerobot's ``TASK_SUITE_MAX_STEPS``, read from its source without importing LIBERO.
+
+    ``lerobot.envs.libero`` imports libero (and robosuite) at module level; the results store
+    needs these limits to migrate and key LIBERO episodes on machines without the libero extra.
+    tests/test_libero.py checks the table equals the imported one.
+    """
+    import ast
+
+    spec = importlib.util.find_spec("lerobot")
+    if spec is None or not spec.submodule_search_locations:
+        raise EEBenchError("lerobot is not installed: pip install 'lerobot[smolvla]==0.6.1'")
+    source = Path(next(iter(spec.submodule_search_locations))) / "envs" / "libero.py"
+    for node in ast.parse(source.read_text()).body:
+        if isinstance(node, ast.AnnAssign | ast.Assign):
+            targets = [node.target] if isinstance(node, ast.AnnAssign) else node.targets
+            if any(getattr(t, "id", None) == "TASK_SUITE_MAX_STEPS" for t in targets):
+                return dict(ast.literal_eval(node.value))
+    raise EEBenchError(f"lerobot's {source} has no TASK_SUITE_MAX_STEPS table: is lerobot 0.6.1 installed?")
+
+
+def _episode_limit(group: str, task: str) -> int:
+    limits = suite_step_limits()
+    if group not in limits:
+        raise EEBenchError(f"LIBERO suite {group!r} has no step limit in lerobot's TASK_SUITE_MAX_STEPS ({', '.join(limits)})")
+    return limits[group]
+
+
 def max_steps(suite: str) -> int:
     """lerobot's per-suite episode limit (``TASK_SUITE_MAX_STEPS``)."""
     return list_tasks(suite)[0].max_steps
@@ -431,25 +461,23 @@ def _one(task: LiberoTask | str) -> LiberoTask:
 
 BENCHMARK = "libero"
 FAITHFUL_SIZE = 256  # lerobot's LiberoEnv default; HuggingFaceVLA/libero and smolvla_libero use it
-FAST_DEFAULT_SIZE = 64
 
 _ENV_CACHE: dict = {}
 
 
-def look(mode: str = "faithful", image_size: int | None = None) -> Any:
-    """A :class:`~eebench.envs.metaworld.Look` with LIBERO's default sizes (faithful 256, fast 64).
+class Look(looks.Look):
+    """LIBERO's look (:class:`eebench.envs.look.Look`): faithful is lerobot's 256 px."""
 
-    ``faithful`` is lerobot's rendering; ``fast`` is ``make_env(fast_render=True)``.
+    faithful_size = FAITHFUL_SIZE
+
+
+def look(mode: str = "faithful", image_size: int | None = None) -> Look:
+    """LIBERO's look: ``faithful`` is lerobot's rendering; ``fast`` is ``make_env(fast_render=True)``.
 
         >>> str(look()), str(look("fast")), str(look("fast", 128))
         ('faithful@256', 'fast@64', 'fast@128')
     """
-    from eebench.envs.metaworld import Look
-
-    mode = mode.strip().lower()
-    if image_size is None and mode in ("faithful", "fast"):
-        image_size = FAITHFUL_SIZE if mode == "faithful" else FAST_DEFAULT_SIZE
-    return Look(mode, image_size)
+    return Look.parse(mode, image_size)
 
 
 def episode_env(task: LiberoTask | str, look: Any, episode: int) -> Any:
@@ -494,10 +522,7 @@ def frame(observation: dict) -> Any:
 
 def check_frame(image: Any, task: str) -> None:
     """Raise a one-line EEBenchError for a blank frame (a lost EGL context renders black silently)."""
-    from eebench.envs.metaworld import is_blank
-
-    if is_blank(image):
-        raise EEBenchError(f"LIBERO {task} rendered a blank frame (lost GL context?); {_GL_HINT}")
+    looks.check_frame(image, f"LIBERO {task} rendered a blank frame (lost GL context?); {_GL_HINT}")
 
 
 def _spec() -> Any:
@@ -512,6 +537,8 @@ def _spec() -> Any:
         make_processors=lambda policy_config=None: env_processors(policy_config),
         frame=frame,
         check_frame=check_frame,
+        episode_limit=_episode_limit,
+        groups=lambda: tuple(suite_step_limits()),  # lerobot's table order: spatial, object, goal, 10, 90
     )
 
 

@@ -51,12 +51,13 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from eebench.envs import look as looks
+from eebench.envs.look import is_blank  # noqa: F401  (re-exported: frames are checked with it)
 from eebench.errors import EEBenchError, did_you_mean
 
 BENCHMARK = "metaworld"
-RENDER_MODES = ("faithful", "fast")
+EPISODE_STEPS = 500  # lerobot's MetaworldEnv: ``self._max_episode_steps = 500`` (MT1's max_path_length)
 FAITHFUL_SIZE = 480  # lerobot's MetaworldEnv renders at Meta-World's default 480x480
-FAST_DEFAULT_SIZE = 64
 GL_HINT = "set MUJOCO_GL=egl (headless GPU or Mesa) or MUJOCO_GL=osmesa"
 
 
@@ -147,9 +148,8 @@ def resolve_tasks(spec: str | list[str]) -> list[TaskRef]:
 # --- the look ------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Look:
-    """How frames are rendered: ``mode`` (faithful | fast) and square ``image_size`` in pixels.
+class Look(looks.Look):
+    """Meta-World's look (:class:`eebench.envs.look.Look`): faithful is lerobot's 480 px.
 
         >>> Look.parse("fast"), Look.parse("faithful")
         (Look(mode='fast', image_size=64), Look(mode='faithful', image_size=480))
@@ -157,33 +157,7 @@ class Look:
         'fast@224'
     """
 
-    mode: str = "faithful"
-    image_size: int | None = None
-
-    def __post_init__(self):
-        if self.mode not in RENDER_MODES:
-            raise EEBenchError(f"unknown render mode {self.mode!r}{did_you_mean(self.mode, RENDER_MODES)}; choose from: faithful, fast")
-        if self.image_size is None:
-            object.__setattr__(self, "image_size", FAITHFUL_SIZE if self.mode == "faithful" else FAST_DEFAULT_SIZE)
-        if not (16 <= int(self.image_size) <= 1024):
-            raise EEBenchError(f"--image-size {self.image_size} is out of range: give 16..1024 pixels")
-        object.__setattr__(self, "image_size", int(self.image_size))
-
-    @classmethod
-    def parse(cls, mode: str = "faithful", image_size: int | None = None) -> Look:
-        return cls(mode.strip().lower(), image_size)
-
-    @classmethod
-    def from_label(cls, label: str) -> Look:
-        """Inverse of ``str(look)``: ``'fast@64'`` -> ``Look('fast', 64)``."""
-        mode, _, size = label.partition("@")
-        return cls(mode, int(size) if size else None)
-
-    def __str__(self) -> str:
-        return f"{self.mode}@{self.image_size}"
-
-    def as_dict(self) -> dict:
-        return {"render": self.mode, "image_size": self.image_size}
+    faithful_size = FAITHFUL_SIZE
 
 
 # --- envs ----------------------------------------------------------------------------------------
@@ -342,20 +316,9 @@ def env_processors(task: str = "push-v3", policy_config: Any = None):
     return make_env_pre_post_processors(MetaworldEnvConfig(task=canonical_task(task)), policy_config)
 
 
-def is_blank(frame) -> bool:
-    """True for a frame with (almost) no content: the symptom of a dead EGL context."""
-    import numpy as np
-
-    f = np.asarray(frame)
-    return f.size == 0 or int(f.max()) - int(f.min()) < 8
-
-
 def check_frame(frame, task: str) -> None:
-    if is_blank(frame):
-        raise EEBenchError(
-            f"Meta-World {task} rendered a blank frame (dead GL context: an env was closed earlier in this "
-            f"process?); run one process per task, or {GL_HINT}"
-        )
+    looks.check_frame(frame, f"Meta-World {task} rendered a blank frame (dead GL context: an env was closed earlier in "
+                            f"this process?); run one process per task, or {GL_HINT}")
 
 
 # --- the rollout's view of Meta-World --------------------------------------------------------------
@@ -391,6 +354,8 @@ def _spec():
         make_processors=_processors,
         frame=_frame,
         check_frame=check_frame,
+        episode_limit=lambda group, task: EPISODE_STEPS,
+        groups=lambda: tuple(GROUPS),
     )
 
 

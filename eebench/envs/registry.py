@@ -44,13 +44,17 @@ class Benchmark:
     """One benchmark as the rollout sees it.
 
     * ``resolve_tasks(spec)`` -> task refs with ``.name`` (the results' task) and ``.group``.
-    * ``look(mode="faithful", image_size=None)`` -> a :class:`~eebench.envs.metaworld.Look` with
+    * ``look(mode="faithful", image_size=None)`` -> a :class:`~eebench.envs.look.Look` with
       this benchmark's default sizes; ``default_look()`` is ``look()``.
     * ``env_for(ref, look, episode)`` -> a single (unvectorised) lerobot env that the next
       ``reset`` puts in episode ``episode``'s start state, as lerobot-eval would.
     * ``processors(policy_config)`` -> lerobot's env (pre, post) processors, once per process and
       policy config class (lerobot chooses them by config class only).
     * ``step_limit(env)`` -> the env's episode limit.
+    * ``groups()`` -> the task groups in display order (Meta-World difficulties, LIBERO suites).
+    * ``episode_limit(group, task)`` -> the same limit without building an env (lerobot's own
+      numbers: Meta-World 500, LIBERO per suite); what a stored episode's ``step_limit`` is when
+      no ``--max-steps`` cut it.
     * ``frame(observation)`` -> the HxWx3 uint8 picture of a batch-of-one observation (videos,
       blank-frame checks); ``check_frame(frame, task)`` raises a one-line error for a blank one.
     """
@@ -63,6 +67,8 @@ class Benchmark:
     make_processors: Callable[[Any], tuple]
     frame: Callable[[dict], Any]
     check_frame: Callable[[Any, str], None]
+    episode_limit: Callable[[str, str], int]
+    groups: Callable[[], tuple[str, ...]]
     step_limit: Callable[[Any], int] = _lerobot_step_limit
     _processors: dict = field(default_factory=dict, repr=False, compare=False)
 

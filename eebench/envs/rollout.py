@@ -56,7 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eebench.envs.metaworld import BENCHMARK, Look
+from eebench.envs.look import Look
+from eebench.envs.metaworld import BENCHMARK
 from eebench.envs.registry import Benchmark, benchmark_spec
 from eebench.errors import EEBenchError
 
@@ -168,12 +169,24 @@ class PolicySpec:
 
 def default_budget_context(handle: Any, budget: Any) -> AbstractContextManager:
     """``handle.use_budget(budget)``; no budget: the policy as it is."""
+    return mode_budget_context(handle, budget)
+
+
+def mode_budget_context(handle: Any, budget: Any, mode: str = "exits") -> AbstractContextManager:
+    """``handle.use_budget(budget)`` run in ``mode`` (:mod:`eebench.mode`); no budget: the policy as it is.
+
+    Module-level, so ``functools.partial(mode_budget_context, mode=...)`` pickles for workers.
+    """
+    from eebench import mode as modes
+
     if budget is None:
         return contextlib.nullcontext()
     use = getattr(handle, "use_budget", None)
     if use is None:
         raise EEBenchError(f"budget {budget} requested but the policy handle {type(handle).__name__} has no use_budget()")
-    return use(budget)
+    if mode == modes.DEFAULT_MODE:
+        return use(budget)
+    return use(budget, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode))
 
 
 # --- one episode ---------------------------------------------------------------------------------
@@ -332,6 +345,9 @@ def run_task(
     look = look if look is not None else spec.default_look()
     env = spec.env_for(ref, look, 0)
     limit = spec.step_limit(env)
+    if limit != spec.episode_limit(ref.group, ref.name):  # the store keys episodes by the latter
+        raise RuntimeError(f"{spec.title} {ref.name}: the env's step limit {limit} is not the registry's "
+                           f"{spec.episode_limit(ref.group, ref.name)}; lerobot's limits moved, update eebench.envs")
     if max_steps is not None and max_steps > limit:
         raise EEBenchError(f"--max-steps {max_steps} exceeds {spec.title}'s episode limit {limit} for {ref.name}")
     fps = int(getattr(env, "metadata", {}).get("render_fps", VIDEO_FPS))

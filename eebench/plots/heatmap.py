@@ -103,19 +103,21 @@ def heatmap_plot(
     device: str | None = None,
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
+    mode: str = "exits",
 ) -> list[Path]:
     """Draw and save the per-task heatmap for one benchmark/policy from the store; returns the files."""
     from eebench.summary import cost_table, load_scope
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device))
+    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
+    rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device, mode=mode))
     n_full_best = sum(1 for b in best.values() if b == scope.full)
     title = (
-        f"{policy_label(scope.policy)} on {benchmark}: success rate (%) per budget and task; boxed = best per task "
+        f"{policy_label(scope.policy)} on {benchmark}" + ("" if mode == "exits" else f" ({mode})") + ": success rate (%) per budget and task; boxed = best per task "
         f"(full is best on {n_full_best}/{len(best)})"
     )
     fig = draw_heatmap(rows, columns, spans, rates, best, scope.full, title)
     try:
-        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(policy_label(scope.policy))}", formats)
+        suffix = "" if mode == "exits" else f"_{slug(mode)}"
+        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(policy_label(scope.policy))}{suffix}", formats)
     finally:
         pyplot().close(fig)

@@ -116,14 +116,15 @@ def pareto_plot(
     flops: str = "profiler",
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
+    mode: str = "exits",
 ) -> list[Path]:
     """Draw and save the Pareto figure for one benchmark/policy from the store; returns the files."""
     from eebench.summary import budget_table, cost_table, load_scope
 
     if metric not in ("latency", "flops", "both"):
         raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    table = budget_table(scope, cost_table(store, scope.policy, scope.exits_id, device, flops))
+    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
+    table = budget_table(scope, cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode))
     wanted = ["latency", "flops"] if metric == "both" else [metric]
     have = [m for m in wanted if table[METRICS[m][0]].notna().any()]
     missing = [m for m in wanted if m not in have]
@@ -133,9 +134,9 @@ def pareto_plot(
             f"no {what} for policy {scope.policy!r} on {benchmark}: run `eebench profile` for its budgets"
             + (" (latency can also come from episodes that record latency_ms)" if "latency" in missing else "")
         )
-    title = f"{policy_label(scope.policy)} on {benchmark} (exits {scope.exits_id}, full {scope.full_budget}, {scope.render} render)"
+    title = f"{policy_label(scope.policy)} on {benchmark} ({mode}, exits {scope.exits_id}, full {scope.full_budget}, {scope.render} render)"
     fig = draw_pareto(table, have, title)
-    stem = f"pareto_{slug(benchmark)}_{slug(policy_label(scope.policy))}_{'_'.join(have)}"
+    stem = f"pareto_{slug(benchmark)}_{slug(policy_label(scope.policy))}_{'_'.join(have)}" + ("" if mode == "exits" else f"_{slug(mode)}")
     try:
         return save(fig, out_dir, stem, formats)
     finally:

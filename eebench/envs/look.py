@@ -1,0 +1,103 @@
+"""How a benchmark's frames are rendered (the *look*), shared by every benchmark module.
+
+A look is a mode and a square image size; its label (``str(look)``) is what the results store
+keeps in ``episodes.render`` and what reports filter on:
+
+* ``faithful``: the benchmark's stock rendering through lerobot's env, at its stock size
+  (Meta-World 480 px, LIBERO 256 px): what lerobot's checkpoints trained on.
+* ``fast``: shadows, MSAA and reflections off, any size (default 64 px); much cheaper, but a
+  different picture: evaluate a policy on the look it was trained on.
+
+Each benchmark subclasses :class:`Look` only to give its faithful size:
+
+    >>> from eebench.envs.metaworld import Look
+    >>> Look.parse("fast"), str(Look("faithful")), str(Look("fast", 224))
+    (Look(mode='fast', image_size=64), 'faithful@480', 'fast@224')
+    >>> faithful_label("libero"), render_label("metaworld", "lerobot"), render_label("metaworld", "fast@64")
+    ('faithful@256', 'faithful@480', 'fast@64')
+
+Schema v1 stores called the stock look ``default`` (a record written without a look) or
+``lerobot`` (a ``lerobot-eval`` import); :func:`render_label` maps both to ``faithful@<size>``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+from eebench.errors import EEBenchError, did_you_mean
+
+RENDER_MODES = ("faithful", "fast")
+FAST_DEFAULT_SIZE = 64
+LEGACY_LABELS = ("default", "lerobot")  # schema v1's names for the stock (faithful) look
+
+
+@dataclass(frozen=True)
+class Look:
+    """How frames are rendered: ``mode`` (faithful | fast) and square ``image_size`` in pixels.
+
+    ``image_size=None`` takes the benchmark's size: ``faithful_size`` (set by each benchmark's
+    subclass) for faithful, 64 px for fast.
+    """
+
+    mode: str = "faithful"
+    image_size: int | None = None
+    faithful_size: ClassVar[int | None] = None
+
+    def __post_init__(self):
+        if self.mode not in RENDER_MODES:
+            raise EEBenchError(f"unknown render mode {self.mode!r}{did_you_mean(self.mode, RENDER_MODES)}; choose from: faithful, fast")
+        if self.image_size is None:
+            size = self.faithful_size if self.mode == "faithful" else FAST_DEFAULT_SIZE
+            if size is None:
+                raise EEBenchError("the faithful look needs an image size: use a benchmark's look (e.g. metaworld.Look)")
+            object.__setattr__(self, "image_size", size)
+        if not (16 <= int(self.image_size) <= 1024):
+            raise EEBenchError(f"--image-size {self.image_size} is out of range: give 16..1024 pixels")
+        object.__setattr__(self, "image_size", int(self.image_size))
+
+    @classmethod
+    def parse(cls, mode: str = "faithful", image_size: int | None = None) -> Look:
+        return cls(mode.strip().lower(), image_size)
+
+    @classmethod
+    def from_label(cls, label: str) -> Look:
+        """Inverse of ``str(look)``: ``'fast@64'`` -> ``Look('fast', 64)``."""
+        mode, _, size = label.partition("@")
+        return cls(mode, int(size) if size else None)
+
+    def __str__(self) -> str:
+        return f"{self.mode}@{self.image_size}"
+
+    def as_dict(self) -> dict:
+        return {"render": self.mode, "image_size": self.image_size}
+
+
+def faithful_label(benchmark: str) -> str:
+    """The stock look's label on ``benchmark`` (``faithful@480``); ``faithful`` for a benchmark eebench does not know."""
+    from eebench.envs.registry import BENCHMARKS, benchmark_spec
+
+    if benchmark not in BENCHMARKS:
+        return "faithful"
+    return str(benchmark_spec(benchmark).default_look())
+
+
+def render_label(benchmark: str, label: str | None) -> str:
+    """The stored label of a look: no look or a schema-v1 name of the stock look -> its faithful label."""
+    if label is None or label in LEGACY_LABELS or label == "faithful":
+        return faithful_label(benchmark)
+    return label
+
+
+def is_blank(frame) -> bool:
+    """True for a frame with (almost) no content: the symptom of a dead EGL context."""
+    import numpy as np
+
+    f = np.asarray(frame)
+    return f.size == 0 or int(f.max()) - int(f.min()) < 8
+
+
+def check_frame(frame, message: str) -> None:
+    """Raise ``EEBenchError(message)`` for a blank frame (a lost GL context renders black silently)."""
+    if is_blank(frame):
+        raise EEBenchError(message)
