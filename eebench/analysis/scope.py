@@ -67,7 +67,8 @@ def load_mode_scope(
         other = other[other["exits_id"].isin({base.exits_id, NO_EXITS})].copy()
         other["budget"] = list(zip(other["V"].astype(int), other["A"].astype(int), other["D"].astype(int)))
         other["axis"] = [axis_of(b, base.full) for b in other["budget"]]
-        frames.append(other)
+        if len(other):  # (concatenating an empty frame would blur the column dtypes)
+            frames.append(other)
     episodes = pd.concat(frames, ignore_index=True)
     scope = replace(base, episodes=episodes)
     profiles = store.profiles(policy=base.policy, device=device, mode=None)

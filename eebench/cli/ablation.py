@@ -41,7 +41,7 @@ def truncation_cmd(
     from eebench.analysis.commands import missing_error
     from eebench.analysis.scope import load_mode_scope
     from eebench.budget import Budget
-    from eebench.cli.render import print_json, print_table, records
+    from eebench.cli.render import plain, print_json, print_table, records
     from eebench.plots import slug
     from eebench.plots.style import close, save, short_policy_name
     from eebench.store import ResultsStore
@@ -61,9 +61,9 @@ def truncation_cmd(
     finally:
         close(fig)
     if json_out:
-        print_json({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
-                    "render": ms.scope.render, "full": {"budget": list(full_t), **ref},
-                    "rows": records(table), "files": [str(f) for f in files]})
+        print_json(plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                          "render": ms.scope.render, "full": {"budget": list(full_t), **ref},
+                          "rows": records(table), "files": [str(f) for f in files]}))
         return
     shown = table.assign(
         budget=[f"({r.V},{r.A},{r.D})" for r in table.itertuples()],

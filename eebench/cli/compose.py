@@ -50,7 +50,7 @@ def compose_cmd(
     from eebench.analysis import compose as co
     from eebench.analysis.commands import eval_command, eval_context
     from eebench.budget import Budget
-    from eebench.cli.render import print_json
+    from eebench.cli.render import plain, print_json
     from eebench.errors import EEBenchError
     from eebench.heldout import Estimate, cross_fit
     from eebench.store import ResultsStore
@@ -91,7 +91,7 @@ def compose_cmd(
     if fit:
         doc["held_out"] = fit.to_json(list)["held_out"]
     if json_out:
-        print_json(doc)
+        print_json(plain(doc))
         return
     _print_table(scope, comp, table, in_sample, fit)
 

@@ -128,15 +128,18 @@ def _group_labels(ax, spans) -> int:
     return 1 + max((r for r, _ in placed), default=0)
 
 
-def heatmap_title(policy: str, benchmark: str) -> str:
-    """The heatmap's short title.
+def heatmap_title(policy: str, benchmark: str, mode: str = "exits") -> str:
+    """The heatmap's short title (the run mode named unless it is the default, exits).
 
     >>> heatmap_title("smolvla-tiny", "metaworld")
     'smolvla-tiny on metaworld: success per budget and task (best boxed)'
+    >>> heatmap_title("smolvla-tiny", "metaworld", "truncate")
+    'smolvla-tiny on metaworld (truncate): success per budget and task (best boxed)'
     """
     from eebench.plots.style import short_policy_name
 
-    return f"{short_policy_name(policy)} on {benchmark}: success per budget and task (best boxed)"
+    tag = "" if mode == "exits" else f" ({mode})"
+    return f"{short_policy_name(policy)} on {benchmark}{tag}: success per budget and task (best boxed)"
 
 
 def heatmap_figure(
@@ -147,13 +150,14 @@ def heatmap_figure(
     render: str | None = None,
     full=None,
     device: str | None = None,
+    mode: str = "exits",
 ):
-    """``(figure, (rows, columns, spans, rates, best), scope)`` for one benchmark/policy from the store."""
+    """``(figure, (rows, columns, spans, rates, best), scope)`` for one benchmark/policy/mode from the store."""
     from eebench.summary import cost_table, load_scope
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    matrix = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device))
-    fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark))
+    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
+    matrix = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device, mode=mode))
+    fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark, mode))
     return fig, matrix, scope
 
 
@@ -167,12 +171,14 @@ def heatmap_plot(
     device: str | None = None,
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
+    mode: str = "exits",
 ) -> list[Path]:
     """Draw and save the per-task heatmap for one benchmark/policy from the store; returns the files."""
     from eebench.plots.style import close, save, short_policy_name
 
-    fig, _matrix, scope = heatmap_figure(store, benchmark, policy, exits_id, render, full, device)
+    fig, _matrix, scope = heatmap_figure(store, benchmark, policy, exits_id, render, full, device, mode)
     try:
-        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}", formats)
+        suffix = "" if mode == "exits" else f"_{slug(mode)}"
+        return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}{suffix}", formats)
     finally:
         close(fig)

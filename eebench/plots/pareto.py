@@ -120,19 +120,22 @@ def draw_pareto(table: pd.DataFrame, metrics: list[str], title: str, xlabels: di
     return fig
 
 
-def pareto_title(policy: str, benchmark: str, exits_id: str, full) -> str:
-    """The Pareto figure's short title.
+def pareto_title(policy: str, benchmark: str, exits_id: str, full, mode: str = "exits") -> str:
+    """The Pareto figure's short title (the run mode named unless it is the default, exits).
 
     >>> pareto_title("smolvla-tiny", "metaworld", "exits:ab12cd", (16, 16, 10))
     'smolvla-tiny on metaworld, exits ab12cd, full (16,16,10)'
     >>> pareto_title("smolvla-tiny", "metaworld", "none", (16, 16, 10))
     'smolvla-tiny on metaworld, full (16,16,10)'
+    >>> pareto_title("smolvla-tiny", "metaworld", "none", (16, 16, 10), "truncate")
+    'smolvla-tiny on metaworld (truncate), full (16,16,10)'
     """
     from eebench.plots.style import short_exits_name, short_policy_name
 
     exits = f", exits {short_exits_name(exits_id)}" if exits_id != "none" else ""
     V, A, D = full
-    return f"{short_policy_name(policy)} on {benchmark}{exits}, full ({V},{A},{D})"
+    tag = "" if mode == "exits" else f" ({mode})"
+    return f"{short_policy_name(policy)} on {benchmark}{tag}{exits}, full ({V},{A},{D})"
 
 
 def pareto_figure(
@@ -145,14 +148,15 @@ def pareto_figure(
     full=None,
     device: str | None = None,
     flops: str = "profiler",
+    mode: str = "exits",
 ):
-    """``(figure, budget table, metrics drawn, scope)`` for one benchmark/policy from the store."""
+    """``(figure, budget table, metrics drawn, scope)`` for one benchmark/policy/mode from the store."""
     from eebench.summary import budget_table, cost_table, load_scope
 
     if metric not in ("latency", "flops", "both"):
         raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
+    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode)
     table = budget_table(scope, costs)
     wanted = ["latency", "flops"] if metric == "both" else [metric]
     have = [m for m in wanted if table[METRICS[m][0]].notna().any()]
@@ -164,7 +168,7 @@ def pareto_figure(
             + (" (latency can also come from episodes that record latency_ms)" if "latency" in missing else "")
         )
     xlabels = {"latency": _latency_label(table, costs, scope, store)}
-    fig = draw_pareto(table, have, pareto_title(scope.policy, benchmark, scope.exits_id, scope.full), xlabels)
+    fig = draw_pareto(table, have, pareto_title(scope.policy, benchmark, scope.exits_id, scope.full, mode), xlabels)
     return fig, table, have, scope
 
 
@@ -180,12 +184,14 @@ def pareto_plot(
     flops: str = "profiler",
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
+    mode: str = "exits",
 ) -> list[Path]:
     """Draw and save the Pareto figure for one benchmark/policy from the store; returns the files."""
     from eebench.plots.style import close, save, short_policy_name
 
-    fig, _table, have, scope = pareto_figure(store, benchmark, metric, policy, exits_id, render, full, device, flops)
-    stem = f"pareto_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}_{'_'.join(have)}"
+    fig, _table, have, scope = pareto_figure(store, benchmark, metric, policy, exits_id, render, full, device, flops, mode)
+    stem = f"pareto_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}_{'_'.join(have)}" + (
+        "" if mode == "exits" else f"_{slug(mode)}")
     try:
         return save(fig, out_dir, stem, formats)
     finally:
