@@ -96,11 +96,13 @@ def kv_cmd(
     json_out: Json = False,
 ) -> None:
     """KV-cache synthesis ablation per VLM exit V (expert at full): GFLOPs, latency, paired ΔSR."""
+    import pandas as pd
+
     from eebench.analysis import kv
     from eebench.analysis.commands import missing_error
     from eebench.analysis.scope import load_mode_scope
     from eebench.budget import Budget
-    from eebench.cli.render import print_json, print_table, records
+    from eebench.cli.render import plain, print_json, print_table, records
     from eebench.errors import EEBenchError
     from eebench.store import ResultsStore
 
@@ -113,20 +115,23 @@ def kv_cmd(
         raise missing_error(gaps, ms.context, device or "cpu")
     table = kv.kv_table(ms.episodes, ms.profiles, ms.full, flops)
     if json_out:
-        print_json({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
-                    "render": ms.scope.render, "full": list(ms.full), "flops": flops,
-                    "delta_sr": "SR(exits) - SR(no-kv-synthesis) on the same (task, seed); Newcombe 95% interval",
-                    "rows": records(table)})
+        print_json(plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                          "render": ms.scope.render, "full": list(ms.full), "flops": flops,
+                          "vlm_gflops": "backbone decoder layers that run (profile breakdown: backbone_layers)",
+                          "delta_sr": "SR(exits) - SR(no-kv-synthesis) on the same (task, seed); Newcombe 95% interval",
+                          "rows": records(table)}))
         return
-    shown = table.assign(
-        vlm_wo=table["vlm_gflops_without"], vlm_w=table["vlm_gflops_with"], x=table["vlm_speedup_x"],
-        vla_wo=table["vla_gflops_without"], vla_w=table["vla_gflops_with"], saving_pct=table["vla_saving_pct"],
-        ms_wo=table["latency_ms_without"], ms_w=table["latency_ms_with"],
-        dSR=[f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"
-             for r in table.itertuples()],
-    )
-    print_table(shown, title=f"KV-cache synthesis ablation: {ms.scope.policy} on {benchmark} "
-                             f"(w/o vs w/, A={ms.full[1]}, D={ms.full[2]}, GFLOPs {flops})",
-                columns=["V", "vlm_wo", "vlm_w", "x", "vla_wo", "vla_w", "saving_pct", "ms_wo", "ms_w", "dSR"])
-    print("vlm: backbone decoder layers that run; vla: the whole call; dSR (pp): w/ - w/o paired on the same "
-          "(task, seed), 95% Newcombe interval")
+    shown = pd.DataFrame({
+        "V": table["V"],
+        "VLM GFLOPs w/o->w/": [f"{r.vlm_gflops_without:.1f}->{r.vlm_gflops_with:.1f} ({r.vlm_speedup_x:.1f}x)"
+                               for r in table.itertuples()],
+        "VLA GFLOPs w/o->w/": [f"{r.vla_gflops_without:.0f}->{r.vla_gflops_with:.0f} ({r.vla_saving_pct:+.1f}%)"
+                               for r in table.itertuples()],
+        "ms w/o->w/": [f"{r.latency_ms_without:.1f}->{r.latency_ms_with:.1f}" for r in table.itertuples()],
+        "dSR pp [95%]": [f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"
+                         for r in table.itertuples()],
+    })
+    print_table(shown, title=f"KV-cache synthesis: {ms.scope.policy} on {benchmark}, A={ms.full[1]}, D={ms.full[2]}")
+    print(f"w/o: mode no-kv-synthesis, w/: mode exits. VLM: backbone decoder layers that run; VLA: the whole "
+          f"call ({flops} FLOP count); saving (w/o - w/) / w/o; ms: profiled median latency; dSR: w/ - w/o, paired "
+          "on the same (task, seed), 95% Newcombe interval")

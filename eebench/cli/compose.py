@@ -117,7 +117,7 @@ def _print_table(scope, comp, table, in_sample, fit) -> None:
         r = table[version]
         rows.append({"version": version.capitalize(), "(V,A,D)": "({},{},{})".format(*r["budget"]),
                      "SR (%)": f"{r['success'] * 100:.1f} [{r['ci_low'] * 100:.1f}, {r['ci_high'] * 100:.1f}]",
-                     "latency (s)": r["latency_ms"] / 1000, "GFLOPs": r["gflops"]})
+                     "latency (ms)": r["latency_ms"], "GFLOPs": r["gflops"]})
     print_table(pd.DataFrame(rows), title=f"base and joint budget: {scope.policy} on {scope.benchmark}")
     print(f"rule ({comp.rule}): {RULE_TEXT[comp.rule]}; points: "
           + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in comp.points.items()))
