@@ -185,3 +185,27 @@ def test_compose_cli(tmp_path):
     assert doc["base"]["budget"] == list(FULL) and doc["joint"]["budget"] == doc["joint"]["budget"]
     assert doc["in_sample"]["n"] == doc["held_out"]["n"] == 8 * len(TASKS)
     assert "in-sample" in cli(joint_store, "compose", "metaworld").stdout
+
+
+def test_compose_run_evaluates_the_missing_joint_budget(tmp_path):
+    """--run evaluates the joint budget with the stored episodes' conditions (policy, look, seeds,
+    step limit), and the table then comes from the new episodes."""
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path = tmp_path / "tiny.sqlite"
+    full, point = (8, 8, 10), {(4, 8, 10), (8, 4, 10), (8, 8, 3)}
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="smolvla-tiny", device="cpu", extra={"max_steps": 5},
+                              argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"])
+        store.add_episodes(run, [
+            EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "reach-v3", Budget(*b), e, 1000 + e,
+                          True, 5, 0.0, 1.0, render="fast@32", step_limit=5)
+            for b in [full, *point] for e in range(2)])
+        store.finish_run(run, "ok")
+    proc = cli(path, "compose", "metaworld")
+    assert_one_line_error(proc, "(4,4,3)", "--vad 4,4,3", "--max-steps 5", "--render fast --image-size 32", "--run")
+    proc = cli(path, "compose", "metaworld", "--run", "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["joint"]["budget"] == [4, 4, 3] and doc["joint"]["n"] == 2

@@ -53,7 +53,7 @@ def compose_cmd(
     from eebench.cli.render import plain, print_json
     from eebench.errors import EEBenchError
     from eebench.heldout import Estimate, cross_fit
-    from eebench.store import ResultsStore
+    from eebench.store import NO_EXITS, ResultsStore
     from eebench.summary import cost_table, load_scope
 
     full_b = Budget.parse(full) if full else None
@@ -74,9 +74,11 @@ def compose_cmd(
         if not run:
             raise EEBenchError(f"the joint budget {Budget(*comp.joint)} has no episodes on "
                                f"{len(set(tasks) - have)} task(s) (evaluate it: {command}; or add --run)")
-        _evaluate_joint(context, comp.joint, sorted(set(tasks) - have), results)
+        _evaluate_joint(context, comp.joint, sorted(set(tasks) - have), results, show_progress=not json_out)
+        # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
+        exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         with ResultsStore.open(results, create=False) as store:
-            ep = load_scope(store, benchmark, scope.policy, scope.exits_id, scope.render, Budget(*scope.full)).episodes
+            ep = load_scope(store, benchmark, scope.policy, exits_id, scope.render, Budget(*scope.full)).episodes
     table = co.composition_table(ep, costs, scope.full, comp.joint)
 
     def score(frame, joint):
@@ -96,14 +98,14 @@ def compose_cmd(
     _print_table(scope, comp, table, in_sample, fit)
 
 
-def _evaluate_joint(context, joint, tasks, results) -> None:
+def _evaluate_joint(context, joint, tasks, results, show_progress: bool) -> None:
     from eebench.evaluate import EvalRequest, evaluate
 
     look, _, size = context.render.partition("@")
     evaluate(EvalRequest(policy=context.policy, exits=context.exits, benchmark=context.benchmark, tasks=",".join(tasks),
                          vads=[",".join(map(str, joint))], episodes=context.episodes, seed=context.seed,
                          max_steps=context.max_steps, render=look if look in ("fast", "faithful") else "faithful",
-                         image_size=int(size) if size else None, results=results))
+                         image_size=int(size) if size else None, results=results), show_progress=show_progress)
 
 
 def _print_table(scope, comp, table, in_sample, fit) -> None:
