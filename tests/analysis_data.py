@@ -20,12 +20,13 @@ def outcome(task_index: int, budget, mode: str, seed: int) -> bool:
     return ((seed * 37 + task_index * 11 + V * 3 + A * 5 + D) % 100) / 100 < p
 
 
-def write_episodes(store: ResultsStore, cells, episodes: int = 6, seed: int = 1000, render: str = "fast@64") -> None:
-    """Episodes of ``(budget, mode)`` cells on every task in :data:`TASKS`."""
+def write_episodes(store: ResultsStore, cells, episodes: int = 6, seed: int = 1000, render: str = "fast@64",
+                   wins=outcome) -> None:
+    """Episodes of ``(budget, mode)`` cells on every task in :data:`TASKS`; ``wins(task index, budget, mode, seed)``."""
     run = store.start_run("eval", policy=POLICY, exits_id="none", device="cpu",
                           argv=["eebench", "eval", "--policy", POLICY])
     recs = [EpisodeRecord(POLICY, "none", "metaworld", group, task, Budget(*b), e, seed + e,
-                          outcome(ti, b, mode, seed + e), 10, 1.0, 5.0, render=render, mode=mode)
+                          wins(ti, b, mode, seed + e), 10, 1.0, 5.0, render=render, mode=mode)
             for b, mode in cells for ti, (group, task) in enumerate(TASKS) for e in range(episodes)]
     store.add_episodes(run, recs)
     store.finish_run(run, "ok")
@@ -47,9 +48,9 @@ def write_profiles(store: ResultsStore, cells) -> None:
     store.finish_run(run, "ok")
 
 
-def make_store(path: Path, cells, profiles=(), episodes: int = 6) -> Path:
+def make_store(path: Path, cells, profiles=(), episodes: int = 6, wins=outcome) -> Path:
     with ResultsStore.open(path) as store:
-        write_episodes(store, cells, episodes)
+        write_episodes(store, cells, episodes, wins=wins)
         if profiles:
             write_profiles(store, profiles)
     return path

@@ -172,10 +172,11 @@ def test_ablation_kv_cli(tmp_path):
 
 def test_compose_cli(tmp_path):
     cells = [(FULL, "exits"), ((8, 16, 10), "exits"), ((16, 8, 10), "exits"), ((16, 16, 3), "exits")]
-    store = make_store(tmp_path / "s.sqlite", cells, episodes=8)
-    proc = cli(store, "compose", "metaworld", "--rule", "best")
-    if proc.returncode == 2:  # the joint budget is not in the store yet: the command to make it
-        assert_one_line_error(proc, "eebench eval --policy smolvla-metaworld", "--mode exits", "--run")
+    # every point as good as full: each axis takes its cheapest point, and (8,8,3) was never evaluated
+    store = make_store(tmp_path / "s.sqlite", cells, episodes=8, wins=lambda *a: True)
+    assert_one_line_error(cli(store, "compose", "metaworld"), "(8,8,3) has no episodes on 3 task(s)",
+                          "eebench eval --policy smolvla-metaworld --benchmark metaworld", "--vad 8,8,3 --mode exits",
+                          "--episodes 8 --seed 1000", "--run")
     joint_store = make_store(tmp_path / "j.sqlite", [*cells, *(((v, a, d), "exits") for v in (8, 16) for a in (8, 16)
                                                                 for d in (3, 10))], episodes=8)
     proc = cli(joint_store, "compose", "metaworld", "--held-out", "--json")

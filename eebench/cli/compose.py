@@ -52,7 +52,7 @@ def compose_cmd(
     from eebench.budget import Budget
     from eebench.cli.render import plain, print_json
     from eebench.errors import EEBenchError
-    from eebench.heldout import Estimate, cross_fit
+    from eebench.heldout import FOLDS, Estimate, cross_fit, seed_folds
     from eebench.store import NO_EXITS, ResultsStore
     from eebench.summary import cost_table, load_scope
 
@@ -67,14 +67,23 @@ def compose_cmd(
         return co.compose_budget(co.pooled_rates(frame), scope.full, rule.value, costs, cost.value).joint
 
     comp = co.compose_budget(co.pooled_rates(ep), scope.full, rule.value, costs, cost.value)
-    tasks = sorted(ep[ep["budget"] == scope.full]["task"].unique())
-    have = set(ep[ep["budget"] == comp.joint]["task"])
-    if set(tasks) - have:
-        command = eval_command(context, [comp.joint], "exits", sorted(set(tasks) - have))
+    # the joint budget, and with --held-out each fold's joint, must have episodes on every task
+    needed = [comp.joint]
+    if held_out:
+        folds = seed_folds(ep)
+        needed += [j for j in (select(ep[folds == k]) for k in FOLDS) if j not in needed]
+    tasks = set(ep[ep["budget"] == scope.full]["task"])
+    lacking = {b: sorted(tasks - set(ep[ep["budget"] == b]["task"])) for b in needed}
+    lacking = {b: t for b, t in lacking.items() if t}
+    if lacking:
+        missing_tasks = sorted(set().union(*lacking.values()))
+        command = eval_command(context, list(lacking), "exits", missing_tasks)
         if not run:
-            raise EEBenchError(f"the joint budget {Budget(*comp.joint)} has no episodes on "
-                               f"{len(set(tasks) - have)} task(s) (evaluate it: {command}; or add --run)")
-        _evaluate_joint(context, comp.joint, sorted(set(tasks) - have), results, show_progress=not json_out)
+            names = ", ".join(str(Budget(*b)) for b in lacking)
+            raise EEBenchError(f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
+                               f"no episodes on {len(missing_tasks)} task(s) "
+                               f"(evaluate it: {command}; or add --run)")
+        _evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=not json_out)
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         with ResultsStore.open(results, create=False) as store:
@@ -98,12 +107,12 @@ def compose_cmd(
     _print_table(scope, comp, table, in_sample, fit)
 
 
-def _evaluate_joint(context, joint, tasks, results, show_progress: bool) -> None:
+def _evaluate_joint(context, budgets, tasks, results, show_progress: bool) -> None:
     from eebench.evaluate import EvalRequest, evaluate
 
     look, _, size = context.render.partition("@")
     evaluate(EvalRequest(policy=context.policy, exits=context.exits, benchmark=context.benchmark, tasks=",".join(tasks),
-                         vads=[",".join(map(str, joint))], episodes=context.episodes, seed=context.seed,
+                         vads=[",".join(map(str, b)) for b in budgets], episodes=context.episodes, seed=context.seed,
                          max_steps=context.max_steps, render=look if look in ("fast", "faithful") else "faithful",
                          image_size=int(size) if size else None, results=results), show_progress=show_progress)
 
