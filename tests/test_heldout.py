@@ -75,3 +75,13 @@ def test_best_held_out_cli(small_store):
     assert plain.returncode == 0 and "in-sample" in plain.stdout and "--held-out" in plain.stdout
     text = run_cli("best", "metaworld", "--held-out", env_store=small_store)
     assert "held-out" in text.stdout and "in-sample" in text.stdout
+
+
+def test_best_held_out_needs_two_seeds_one_line(tmp_path):
+    from storedata import populate
+
+    store = populate(tmp_path / "one.sqlite", n_tasks=2, episodes=1)
+    proc = run_cli("best", "metaworld", "--held-out", env_store=store)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("eebench: error: --held-out needs at least 2 seeds per task") and "--episodes" in line
