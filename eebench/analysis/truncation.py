@@ -61,11 +61,15 @@ def _pooled(rows: pd.DataFrame) -> dict:
     return {"n": n, "successes": k, "rate": k / n if n else float("nan"), "ci_low": low, "ci_high": high}
 
 
+def _at_full(episodes: pd.DataFrame, full) -> pd.DataFrame:
+    """The full budget's ``exits`` episodes (at full depth no exit runs: the modes coincide)."""
+    return episodes[(episodes["mode"] == "exits") & (episodes["V"] == full[0]) & (episodes["A"] == full[1])
+                    & (episodes["D"] == full[2])]
+
+
 def full_reference(episodes: pd.DataFrame, full) -> dict:
-    """Pooled success of the full budget (``exits`` episodes: at full depth no exit runs)."""
-    at_full = episodes[(episodes["mode"] == "exits") & (episodes["V"] == full[0]) & (episodes["A"] == full[1])
-                       & (episodes["D"] == full[2])]
-    return _pooled(at_full)
+    """Pooled success of the full budget."""
+    return _pooled(_at_full(episodes, full))
 
 
 def truncation_table(episodes: pd.DataFrame, full) -> pd.DataFrame:
@@ -116,9 +120,8 @@ def gaps(episodes: pd.DataFrame, full) -> list[Gap]:
 
 
 def full_tasks(episodes: pd.DataFrame, full) -> set[str]:
-    at_full = episodes[(episodes["mode"] == "exits") & (episodes["V"] == full[0]) & (episodes["A"] == full[1])
-                       & (episodes["D"] == full[2])]
-    return set(at_full["task"])
+    """Tasks with episodes at the full budget (the ones every depth and mode must cover)."""
+    return set(_at_full(episodes, full)["task"])
 
 
 def draw_truncation(table: pd.DataFrame, full_ref: dict, full, title: str):
