@@ -65,7 +65,7 @@ def test_truncation_figure_plots_the_table():
             curves = {c.get_label(): c.lines[0] for c in ax.containers}  # errorbar: (data line, caps, bars)
             for mode in ("exits", "truncate"):
                 line = curves[MODE_STYLE[mode][2]]
-                np.testing.assert_allclose(line.get_xdata(), part["depth"])
+                np.testing.assert_allclose(line.get_xdata(), part["depth"] + tr.DODGE[mode])
                 np.testing.assert_allclose(line.get_ydata(), part[f"{mode}_rate"] * 100)
             full_line = lines[f"full depth ({FULL[0]},{FULL[1]},{FULL[2]})"]
             assert full_line.get_linestyle() == "--"

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 AXES = ("V", "A")
 MODES = ("exits", "truncate")
 _AXIS_INDEX = {"V": 0, "A": 1}
+DODGE = {"exits": -0.12, "truncate": 0.12}  # layers: the two modes' bars side by side, not on top of each other
 AXIS_TITLE = {"V": "VLM exit depth V", "A": "action-expert exit depth A"}
 
 
@@ -146,7 +147,7 @@ def draw_truncation(table: pd.DataFrame, full_ref: dict, full, title: str):
                 rate = part[f"{mode}_rate"].to_numpy() * 100
                 yerr = np.vstack([rate - part[f"{mode}_ci_low"].to_numpy() * 100,
                                   part[f"{mode}_ci_high"].to_numpy() * 100 - rate])
-                ax.errorbar(part["depth"].to_numpy(), rate, yerr=yerr, color=color, marker=marker, ms=6, lw=1.6,
+                ax.errorbar(part["depth"].to_numpy() + DODGE[mode], rate, yerr=yerr, color=color, marker=marker, ms=6, lw=1.6,
                             capsize=3, label=name, zorder=3)
             ax.set_ylim(*ylim)
             ax.set_xlim(0, full_depth + 1)
