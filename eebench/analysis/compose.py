@@ -33,6 +33,10 @@ from eebench.errors import unknown
 if TYPE_CHECKING:
     import pandas as pd
 
+    from eebench.analysis.commands import EvalContext
+    from eebench.store import ResultsStore
+    from eebench.summary import Scope
+
 Rule = Literal["within-full-ci", "at-least-full", "best"]
 RULES: tuple[str, ...] = get_args(Rule)
 DEFAULT_RULE: Rule = "within-full-ci"
@@ -136,3 +140,54 @@ def composition_table(episodes: pd.DataFrame, costs: pd.DataFrame | None, full, 
 
     return {"base": base, "joint": comp, "delta_success_pp": (comp["success"] - base["success"]) * 100,
             "latency_reduction_pct": reduction("latency_ms"), "gflops_reduction_pct": reduction("gflops")}
+
+
+def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int, int], list[str]]:
+    """Per budget of ``budgets``: the tasks with full-budget episodes but none at that budget (only budgets lacking some)."""
+    full = tuple(int(x) for x in full)
+    at = list(zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int)))
+    by_budget: dict[tuple, set] = {}
+    for b, task in zip(at, episodes["task"]):
+        by_budget.setdefault(b, set()).add(task)
+    tasks = by_budget.get(full, set())
+    lacking = {tuple(b): sorted(tasks - by_budget.get(tuple(b), set())) for b in budgets}
+    return {b: t for b, t in lacking.items() if t}
+
+
+def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: bool = True, workers: int = 1) -> dict:
+    """Evaluate ``budgets`` (mode ``exits``) on ``tasks`` under the stored episodes' conditions ``context``
+    (an :class:`~eebench.analysis.commands.EvalContext`): what ``eebench compose --run`` does."""
+    from eebench.evaluate import EvalRequest, evaluate
+
+    look, _, size = context.render.partition("@")
+    return evaluate(EvalRequest(policy=context.policy, exits=context.exits, benchmark=context.benchmark,
+                                tasks=",".join(tasks), vads=[",".join(map(str, b)) for b in budgets],
+                                episodes=context.episodes, seed=context.seed, max_steps=context.max_steps,
+                                render=look if look in ("fast", "faithful") else "faithful",
+                                image_size=int(size) if size else None, workers=workers, results=results),
+                    show_progress=show_progress)
+
+
+@dataclass(frozen=True)
+class StoreComposition:
+    """A composition chosen from the store, with what it was chosen on."""
+
+    scope: Scope  # the exits episodes it was chosen on
+    costs: pd.DataFrame  # the profiled cost per budget ("cheapest" reads it)
+    context: EvalContext  # how to evaluate more episodes like the scope's
+    composition: Composition
+
+
+def compose_in_store(
+    store: ResultsStore, benchmark: str, policy: str | None = None, exits_id: str | None = None,
+    render: str | None = None, full=None, rule: str = DEFAULT_RULE, cost: str = "gflops",
+    device: str | None = None, flops: str = "profiler",
+) -> StoreComposition:
+    """What ``eebench compose`` chooses: the scope's exits episodes and profiled costs, composed by ``rule``."""
+    from eebench.analysis.commands import eval_context
+    from eebench.summary import cost_table, load_scope
+
+    scope = load_scope(store, benchmark, policy, exits_id, render, full)
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
+    comp = compose_budget(pooled_rates(scope.episodes), scope.full, rule, costs, cost)
+    return StoreComposition(scope, costs, eval_context(store, scope), comp)

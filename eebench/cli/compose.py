@@ -48,33 +48,29 @@ def compose_cmd(
 ) -> None:
     """Choose a point per axis by --rule, compose them, and compare the joint budget with the base."""
     from eebench.analysis import compose as co
-    from eebench.analysis.commands import eval_command, eval_context
+    from eebench.analysis.commands import eval_command
     from eebench.budget import Budget
     from eebench.cli.render import plain, print_json
     from eebench.errors import EEBenchError
     from eebench.heldout import FOLDS, Estimate, cross_fit, seed_folds
     from eebench.store import NO_EXITS, ResultsStore
-    from eebench.summary import cost_table, load_scope
+    from eebench.summary import load_scope
 
     full_b = Budget.parse(full) if full else None
     with ResultsStore.open(results, create=False) as store:
-        scope = load_scope(store, benchmark, policy, exits, render, full_b)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
-        context = eval_context(store, scope)
+        found = co.compose_in_store(store, benchmark, policy, exits, render, full_b, rule.value, cost.value, device, flops)
+    scope, costs, context, comp = found.scope, found.costs, found.context, found.composition
     ep = scope.episodes
 
     def select(frame):
         return co.compose_budget(co.pooled_rates(frame), scope.full, rule.value, costs, cost.value).joint
 
-    comp = co.compose_budget(co.pooled_rates(ep), scope.full, rule.value, costs, cost.value)
     # the joint budget, and with --held-out each fold's joint, must have episodes on every task
     needed = [comp.joint]
     if held_out:
         folds = seed_folds(ep)
         needed += [j for j in (select(ep[folds == k]) for k in FOLDS) if j not in needed]
-    tasks = set(ep[ep["budget"] == scope.full]["task"])
-    lacking = {b: sorted(tasks - set(ep[ep["budget"] == b]["task"])) for b in needed}
-    lacking = {b: t for b, t in lacking.items() if t}
+    lacking = co.tasks_lacking(ep, scope.full, needed)
     if lacking:
         missing_tasks = sorted(set().union(*lacking.values()))
         command = eval_command(context, list(lacking), "exits", missing_tasks)
@@ -83,7 +79,7 @@ def compose_cmd(
             raise EEBenchError(f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
                                f"no episodes on {len(missing_tasks)} task(s) "
                                f"(evaluate it: {command}; or add --run)")
-        _evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=not json_out)
+        co.evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=not json_out)
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         with ResultsStore.open(results, create=False) as store:
@@ -105,16 +101,6 @@ def compose_cmd(
         print_json(plain(doc))
         return
     _print_table(scope, comp, table, in_sample, fit)
-
-
-def _evaluate_joint(context, budgets, tasks, results, show_progress: bool) -> None:
-    from eebench.evaluate import EvalRequest, evaluate
-
-    look, _, size = context.render.partition("@")
-    evaluate(EvalRequest(policy=context.policy, exits=context.exits, benchmark=context.benchmark, tasks=",".join(tasks),
-                         vads=[",".join(map(str, b)) for b in budgets], episodes=context.episodes, seed=context.seed,
-                         max_steps=context.max_steps, render=look if look in ("fast", "faithful") else "faithful",
-                         image_size=int(size) if size else None, results=results), show_progress=show_progress)
 
 
 def _print_table(scope, comp, table, in_sample, fit) -> None:

@@ -15,11 +15,12 @@ the single-axis and joint budgets are evaluated on held-out seeds (1000 and up; 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from eebench.errors import unknown
+from eebench.errors import EEBenchError, unknown
 
 # Easy, medium and hard tasks; two hard ones that a small policy can learn from demonstrations.
 TESTBED_TASKS = (
@@ -36,37 +37,64 @@ class TestbedConfig:
     """One named testbed configuration (openpi-style); every stage reads only these fields."""
 
     name: str
+    """The configuration's name: its stages cache under ``<root>/<name>/``."""
     tasks: str = TESTBED_TASKS
+    """Meta-World tasks (comma-separated) for demos, training and every evaluation."""
     demos_per_task: int = 50
+    """Successful scripted-expert demos recorded per task (seeds 0 and up)."""
     image_size: int = 64
+    """Square camera image size (pixels) of the demos and of every evaluation (look ``fast``)."""
     train_steps: int = 3000
-    # One DataLoader worker decodes the next batch's PNGs while the trainer computes: measured
-    # 0.44 s compute + 0.45 s data per step in one process.
+    """lerobot-train steps of the policy trained from scratch."""
     train_workers: int = 1
+    """DataLoader workers: one decodes the next batch's PNGs while the trainer computes (measured
+    0.44 s compute + 0.45 s data per step in one process)."""
     train_batch: int = 64
+    """Training batch size."""
     train_lr: float = 5e-4
+    """Peak training learning rate (cosine decay after warm-up)."""
     train_warmup: int = 200
-    # One OpenMP thread per process: on a shared or busy 2-core machine two threads per process
-    # made lerobot-train 10x slower (3.7 s/step against 0.3 s/step measured with one).
+    """Training warm-up steps."""
     threads: int = 1
+    """OpenMP threads per process: on a shared or busy 2-core machine two threads per process made
+    lerobot-train 10x slower (3.7 s/step against 0.3 s/step measured with one)."""
     distil_steps: int = 800
+    """Exit distillation steps."""
     distil_batch: int = 16
+    """Distillation batch size."""
     distil_lr: float = 5e-4
+    """Peak distillation learning rate."""
     distil_warmup: int = 50
+    """Distillation warm-up steps."""
     budgets: tuple[str, ...] = SWEEP
-    eval_episodes: int = 5
+    """Budgets ``V,A,D`` the ``eval`` stage evaluates in mode ``exits`` (and ``profile`` profiles)."""
+    eval_episodes: int = 10
+    """Episodes per task, budget and mode (seeds ``seed`` and up): at least 10 so that the held-out
+    split (two folds by seed) has 5 per cell; 2 is the least it accepts."""
     eval_max_steps: int = 300
+    """Step limit of every evaluated episode."""
+    seed: int = 1000
+    """First evaluation seed (the demos use 0..999, so every evaluation is on held-out seeds)."""
+    modes: bool = True
+    """Also run the paper's three questions: the ``truncation`` stage (mode ``truncate`` at every
+    exit depth on both axes), the ``kv`` stage (mode ``no-kv-synthesis`` at every evaluated budget
+    with V < A, episodes and profiles), the ``compose`` stage (the joint budget of ``eebench
+    compose``) and, in ``plots``, their figure and tables."""
     workers: int = 2
+    """Processes for demos and evaluation."""
     profile_repeats: int = 5
+    """Timed calls per profiled budget."""
     extra: dict = field(default_factory=dict, compare=False)
+    """Free-form notes kept in ``build.json`` (not read by any stage)."""
 
 
 CONFIGS = {
     "full": TestbedConfig("full"),
-    # Minutes-sized: the same stages on two tasks, a handful of demos and steps (CI runs this).
+    # Minutes-sized: the same stages on one task, a handful of demos and steps (CI runs this); two
+    # episodes per cell are the least the held-out split takes.
     "ci": TestbedConfig("ci", tasks="drawer-close,push", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
                         distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "4,8,10", "8,4,2"),
-                        eval_episodes=1, eval_max_steps=15, workers=1, profile_repeats=1),
+                        eval_episodes=2, eval_max_steps=15, workers=1, profile_repeats=1),
 }
 
 
@@ -133,26 +161,30 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
 
     exits = stage("distil", run_distil)
 
-    def run_profile() -> int:
-        from eebench.profiling.record import profile_budgets
-        from eebench.store import ResultsStore
+    scope = _PolicyBudgets.of(checkpoint, exits, config)
 
-        store = ResultsStore.open(results)
-        have = store.profiles(policy=checkpoint)
-        if len(have) >= len(config.budgets):
-            return len(have)
-        run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name})
-        records = profile_budgets(checkpoint, vads=list(config.budgets), exits=exits, device="cpu",
-                                  repeats=config.profile_repeats, warmup=1,
-                                  on_record=lambda rec: store.add_profile(run, rec.store_record()))
-        store.finish_run(run, "ok")
-        return len(records)
+    def profile(budgets, mode: str) -> int:
+        """Profile those of ``budgets`` the store has no ``mode`` record of; the store's record count."""
+        return _profile_missing(results, checkpoint, exits, budgets, mode, config)
 
-    stage("profile", run_profile)
-    evaluation = stage("eval", lambda: evaluate(EvalRequest(
-        policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, vads=list(config.budgets),
-        episodes=config.eval_episodes, max_steps=config.eval_max_steps, render="fast", image_size=config.image_size,
-        workers=config.workers, results=results), show_progress=show_progress))
+    stage("profile", lambda: profile(scope.exits_budgets, "exits"))
+
+    def run_eval(budgets, mode: str = "exits") -> dict:
+        return evaluate(EvalRequest(
+            policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, vads=list(budgets),
+            episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
+            image_size=config.image_size, workers=config.workers, results=results, mode=mode),
+            show_progress=show_progress)
+
+    evaluation = stage("eval", lambda: run_eval(config.budgets))
+    if config.modes:
+        # exits episodes at every axis depth too: the figure sets each truncated depth beside its exit
+        stage("truncation", lambda: {mode: run_eval(scope.axis_budgets, mode)["success"]
+                                     for mode in ("exits", "truncate")})
+        stage("kv", lambda: {"episodes": run_eval(scope.kv_budgets, "no-kv-synthesis")["success"],
+                             "profiles": profile(scope.kv_budgets, "no-kv-synthesis")})
+        stage("compose", lambda: _compose(results, checkpoint, evaluation, config, show_progress))
+    reports = root / "report"
 
     def run_plots() -> list[str]:
         from eebench.plots.heatmap import heatmap_plot
@@ -160,15 +192,116 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
         from eebench.store import ResultsStore
 
         store = ResultsStore.open(results)
-        scope = dict(policy=checkpoint, exits_id=evaluation["exits_id"], render=evaluation["render"])
-        files = heatmap_plot(store, "metaworld", out_dir=plots_dir, **scope)
-        files += pareto_plot(store, "metaworld", metric="both", out_dir=plots_dir, **scope)
+        where = dict(policy=checkpoint, exits_id=evaluation["exits_id"], render=evaluation["render"])
+        files = heatmap_plot(store, "metaworld", out_dir=plots_dir, **where)
+        files += pareto_plot(store, "metaworld", metric="both", out_dir=plots_dir, **where)
+        if config.modes:
+            files += _analysis_reports(reports, plots_dir, results, **where)
         return [str(f) for f in files]
 
     plots = stage("plots", run_plots)
-    manifest.update(checkpoint=checkpoint, exits=exits, plots=plots, success=evaluation.get("success"))
+    manifest.update(checkpoint=checkpoint, exits=exits, plots=plots, success=evaluation.get("success"),
+                    reports=str(reports) if config.modes else None)
     manifest_path.write_text(json.dumps(manifest, indent=2, default=str))
     return manifest
+
+
+@dataclass(frozen=True)
+class _PolicyBudgets:
+    """The budgets each stage evaluates, derived from the policy's depths and exits."""
+
+    exits_budgets: tuple[str, ...]  # mode exits: the config's budgets, plus every axis depth with modes on
+    axis_budgets: tuple[str, ...]  # every exit depth on the V and the A axis, the others at full
+    kv_budgets: tuple[str, ...]  # the exits budgets with V < A (where K/V synthesis runs)
+
+    @classmethod
+    def of(cls, checkpoint: str, exits: str, config: TestbedConfig) -> _PolicyBudgets:
+        from eebench.budget import Budget
+        from eebench.policies.exited import ExitedPolicy
+
+        ep = ExitedPolicy.load(checkpoint, exits=exits, meta=True)  # depths and exits only: no weights
+        full = ep.full_budget
+        axis = [b for b in ep.budgets("v") + ep.budgets("a") if b != full] if config.modes else []
+        text = [",".join(map(str, b.as_list())) for b in axis]
+        evaluated = list(dict.fromkeys([*config.budgets, *text]))
+        kv = [b for b in evaluated if Budget.parse(b).V < Budget.parse(b).A] if config.modes else []
+        return cls(tuple(evaluated), tuple(text), tuple(kv))
+
+
+def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, config: TestbedConfig) -> int:
+    from dataclasses import replace as with_mode
+
+    from eebench import mode as modes
+    from eebench.budget import Budget
+    from eebench.profiling.record import profile_budgets
+    from eebench.store import ResultsStore
+
+    store = ResultsStore.open(results)
+    have = store.profiles(policy=checkpoint, mode=mode)
+    done = set(zip(have["V"], have["A"], have["D"]))
+    todo = [b for b in budgets if tuple(Budget.parse(b).as_list()) not in done]
+    if todo:
+        run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name, "mode": mode})
+        try:
+            profile_budgets(checkpoint, vads=todo, exits=exits, device="cpu", repeats=config.profile_repeats, warmup=1,
+                            kv_synthesis=modes.kv_synthesis(mode),
+                            on_record=lambda rec: store.add_profile(run, with_mode(rec.store_record(), mode=mode)))
+        except BaseException:
+            store.finish_run(run, "interrupted" if isinstance(sys.exc_info()[1], KeyboardInterrupt) else "failed")
+            raise
+        store.finish_run(run, "ok")
+    return len(store.profiles(policy=checkpoint, mode=mode))
+
+
+def _compose(results, checkpoint: str, evaluation: dict, config: TestbedConfig, show_progress: bool) -> dict:
+    """``eebench compose`` (default rule) on the eval's scope; its joint budget evaluated if missing."""
+    from eebench.analysis import compose as co
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(results) as store:
+        found = co.compose_in_store(store, "metaworld", checkpoint, evaluation["exits_id"], evaluation["render"])
+    lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
+    if lacking:
+        co.evaluate_joint(found.context, list(lacking), sorted(set().union(*lacking.values())), results,
+                          show_progress=show_progress, workers=config.workers)
+    return {**found.composition.to_json(), "evaluated": bool(lacking)}
+
+
+# The analyses the report stage runs through the real CLI, each answering one JSON document:
+# name -> (the command's words, its options besides the scope and --json).
+REPORTS = {
+    "truncation": (["ablation", "truncation"], []),
+    "ablation_kv": (["ablation", "kv"], []),
+    "compose": (["compose"], []),
+    "best_held_out": (["best"], ["--held-out"]),
+}
+
+
+def _analysis_reports(reports: Path, plots_dir, results, policy: str, exits_id: str, render: str) -> list[Path]:
+    """Run each of :data:`REPORTS` with ``--json`` on the build's scope; write ``<name>.json`` and
+    ``<name>.md`` under ``reports``. Returns the figures written (the truncation figure)."""
+    import subprocess
+
+    from eebench.testbed.tables import MARKDOWN
+
+    reports.mkdir(parents=True, exist_ok=True)
+    figures: list[Path] = []
+    for name, (command, options) in REPORTS.items():
+        args = [sys.executable, "-m", "eebench", *command, "metaworld", *options, "--policy", policy,
+                "--exits", exits_id, "--render", render, "--json"]
+        if name == "truncation":
+            args += ["--out-dir", str(plots_dir)]
+        if results:
+            args += ["--results", str(results)]
+        done = subprocess.run(args, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise EEBenchError(f"`eebench {' '.join(command)}` failed in the report stage: "
+                               f"{done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode}")
+        doc = json.loads(done.stdout)
+        (reports / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
+        (reports / f"{name}.md").write_text(MARKDOWN[name](doc) + "\n")
+        figures += [Path(f) for f in doc.get("files", []) if str(f).endswith(".png")]
+    return figures
 
 
 def with_overrides(config: TestbedConfig, **overrides) -> TestbedConfig:

@@ -1,0 +1,97 @@
+"""Markdown tables of the analyses' JSON documents (``ablation truncation|kv``, ``compose``, ``best --held-out``).
+
+The testbed build's report stage writes each document and its table under
+``results/testbed/<config>/report/``; ``benchmarks/testbed_report.py`` quotes the tables.
+
+    >>> ci = lambda r: {"success": r, "ci_low": r - 0.1, "ci_high": r + 0.1, "successes": 9, "n": 20}
+    >>> print(best_markdown({"full": [8, 8, 10], "full_mean_success": 0.4, "in_sample": ci(0.45), "held_out": ci(0.35)}))
+    | oracle (each task at its own best budget) | success (%) [95% CI] | episodes |
+    |---|---|---|
+    | full budget (8,8,10), no selection | 40.0 | - |
+    | in-sample (chosen and reported on the same episodes) | 45.0 [35.0, 55.0] | 9/20 |
+    | held-out (chosen on one half of each task's seeds, judged on the other, both ways) | 35.0 [25.0, 45.0] | 9/20 |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+
+def _num(value, fmt: str = ".1f", scale: float = 1.0) -> str:
+    """A number (None / NaN: ``-``)."""
+    if value is None or value != value:
+        return "-"
+    return format(value * scale, fmt)
+
+
+def _sr(doc: dict, prefix: str = "") -> str:
+    """Success in % with its 95% interval: ``75.0 [53.1, 88.8]``."""
+    rate = doc.get(f"{prefix}rate", doc.get(f"{prefix}success"))
+    return f"{_num(rate, scale=100)} [{_num(doc[f'{prefix}ci_low'], scale=100)}, {_num(doc[f'{prefix}ci_high'], scale=100)}]"
+
+
+def _budget(b) -> str:
+    return "({},{},{})".format(*b)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                     + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def truncation_markdown(doc: dict) -> str:
+    """Exits against truncation at every exit depth, with the gap (``eebench ablation truncation``)."""
+    full = doc["full"]
+    rows = [[r["axis"], str(r["depth"]), _budget((r["V"], r["A"], r["D"])), _sr(r, "exits_"), _sr(r, "truncate_"),
+             _num(r["gap"], "+.1f", 100)] for r in doc["rows"]]
+    rows.append(["full", "-", _budget(full["budget"]), _sr(full), _sr(full), "0.0"])
+    return _table(["axis", "depth", "(V,A,D)", "exits SR (%)", "truncation SR (%)", "gap (pp)"], rows)
+
+
+def kv_markdown(doc: dict) -> str:
+    """The KV-cache synthesis ablation per VLM exit (``eebench ablation kv``)."""
+    rows = [[str(r["V"]), f"{_num(r['vlm_gflops_without'], '.2f')} -> {_num(r['vlm_gflops_with'], '.2f')}",
+             _num(r["vlm_speedup_x"], ".1f") + "x",
+             f"{_num(r['vla_gflops_without'], '.2f')} -> {_num(r['vla_gflops_with'], '.2f')}",
+             _num(r["vla_saving_pct"], ".1f") + "%",
+             f"{_num(r['latency_ms_without'])} -> {_num(r['latency_ms_with'])}",
+             f"{_num(r['delta_sr'], '+.1f', 100)} [{_num(r['delta_ci_low'], '+.1f', 100)}, "
+             f"{_num(r['delta_ci_high'], '+.1f', 100)}]", str(r["pairs"])] for r in doc["rows"]]
+    return _table(["V", "VLM GFLOPs w/o -> w/", "speedup", "VLA GFLOPs w/o -> w/", "saving", "latency ms w/o -> w/",
+                   "ΔSR pp [95%]", "pairs"], rows)
+
+
+def compose_markdown(doc: dict) -> str:
+    """The base and the joint budget (``eebench compose``), the joint's success in-sample."""
+    rows = []
+    for version in ("base", "joint"):
+        r = doc[version]
+        rows.append([version, _budget(r["budget"]), _sr(r), f"{r['successes']}/{r['n']}", _num(r["latency_ms"], ".2f"),
+                     _num(r["gflops"], ".2f")])
+    rows.append(["joint vs base", "-", _num(doc["delta_success_pp"], "+.1f") + " pp", "-",
+                 "-" + _num(doc["latency_reduction_pct"]) + "%", "-" + _num(doc["gflops_reduction_pct"]) + "%"])
+    points = ", ".join(f"{axis} -> {_budget(b)}" for axis, b in doc["points"].items())
+    return (_table(["version", "(V,A,D)", "SR (%) [95% CI]", "episodes", "latency (ms)", "GFLOPs"], rows)
+            + f"\n\nRule `{doc['rule']}`: {doc['rule_text']}; points: {points}. The joint success is in-sample "
+            "(chosen and reported on the same episodes).")
+
+
+def best_markdown(doc: dict) -> str:
+    """The per-task oracle in-sample beside held-out (``eebench best --held-out``)."""
+    def row(name: str, r: dict) -> list[str]:
+        return [name, _sr(r), f"{r['successes']}/{r['n']}"]
+
+    rows = [[f"full budget {_budget(doc['full'])}, no selection", _num(doc["full_mean_success"], scale=100), "-"],
+            row("in-sample (chosen and reported on the same episodes)", doc["in_sample"])]
+    if "held_out" in doc:
+        rows.append(row("held-out (chosen on one half of each task's seeds, judged on the other, both ways)",
+                        doc["held_out"]))
+    return _table(["oracle (each task at its own best budget)", "success (%) [95% CI]", "episodes"], rows)
+
+
+MARKDOWN: dict[str, Callable[[dict], str]] = {
+    "truncation": truncation_markdown,
+    "ablation_kv": kv_markdown,
+    "compose": compose_markdown,
+    "best_held_out": best_markdown,
+}
