@@ -3,8 +3,9 @@
     $ python benchmarks/testbed_report.py                      # after `eebench testbed build`
     $ python benchmarks/testbed_report.py --config ci --results /tmp/store.sqlite
 
-Reads only ``results/testbed/<config>/build.json`` and the results store; writes
-``results/testbed_<config>.md``, which the README quotes.
+Reads only ``results/testbed/<config>/build.json``, the results store and the report stage's
+tables (``results/testbed/<config>/report/*.md``: ``ablation truncation``, ``ablation kv``,
+``compose``, ``best --held-out``); writes ``results/testbed_<config>.md``, which the README quotes.
 """
 
 from __future__ import annotations
@@ -40,10 +41,11 @@ def main() -> None:
 
     lines = [f"# Testbed `{args.config}`: success per task and budget", ""]
     cfg = manifest["config"]
+    seed = cfg.get("seed", 1000)
     lines.append(
         f"Policy `smolvla-testbed` trained from scratch ({cfg['train_steps']} steps, batch {cfg['train_batch']}) on "
         f"{cfg['demos_per_task']} scripted-expert demos per task (seeds 0-{cfg['demos_per_task'] - 1}), exits distilled "
-        f"{cfg['distil_steps']} steps; evaluated on held-out seeds 1000-{999 + cfg['eval_episodes']} "
+        f"{cfg['distil_steps']} steps; evaluated on held-out seeds {seed}-{seed + cfg['eval_episodes'] - 1} "
         f"({cfg['eval_episodes']} episodes per task and budget, at most {cfg['eval_max_steps']} steps, look "
         f"{eval_out['render']}). Machine: {platform.machine()}, 2 CPU cores. Made by `eebench testbed build"
         f"{'' if args.config == 'full' else ' --config ' + args.config}` then `python benchmarks/testbed_report.py`."
@@ -78,8 +80,10 @@ def main() -> None:
         f"Full budget {Budget(*full)}: {100 * full_rows['success'].mean():.1f}% mean success. Each task at its own "
         f"best budget (the paper's oracle): {100 * oracle:.1f}%. Another budget beats the full one on "
         f"{len(beaten)}/{len(tasks)} tasks ({', '.join(t.removesuffix('-v3') for t in beaten) or 'none'}) and a "
-        f"cheaper budget equals it on {len(tied)} more. Success in %, mean with its 95% Wilson interval."
+        f"cheaper budget equals it on {len(tied)} more. Success in %, mean with its 95% Wilson interval. The "
+        "oracle is in-sample (chosen and reported on the same episodes); its held-out figure is below."
     )
+    lines += analysis_sections(Path(args.root) / args.config / "report", manifest)
     lines += ["", "### Time per stage", "", "| stage | seconds |", "|---|---|"]
     seconds = {}
     for name, stage in manifest["stages"].items():
@@ -95,6 +99,30 @@ def main() -> None:
     out = Path(args.out or f"results/testbed_{args.config}.md")
     out.write_text("\n".join(lines) + "\n")
     print(out.read_text())
+
+
+# The report stage's tables (eebench/testbed/tables.py), in the paper's order, and the command behind each.
+SECTIONS = (
+    ("truncation", "Early exits vs layer truncation (RQ3)", "eebench ablation truncation metaworld"),
+    ("ablation_kv", "KV-cache synthesis ablation", "eebench ablation kv metaworld"),
+    ("compose", "Base and joint budget (RQ1)", "eebench compose metaworld"),
+    ("best_held_out", "Each task at its own best budget, in-sample and held-out (RQ2)",
+     "eebench best metaworld --held-out"),
+)
+
+
+def analysis_sections(reports: Path, manifest: dict) -> list[str]:
+    """One section per analysis table the build's report stage wrote (none if it did not run)."""
+    lines = []
+    for name, title, command in SECTIONS:
+        table = reports / f"{name}.md"
+        if not table.exists():
+            continue
+        lines += ["", f"### {title}", "", f"`{command}` (its JSON: `{reports / (name + '.json')}`):", "",
+                  table.read_text().rstrip()]
+        if name == "truncation":
+            lines += [""] + [f"![exits vs truncation]({f})" for f in manifest.get("plots", []) if "truncation_" in f]
+    return lines
 
 
 if __name__ == "__main__":

@@ -9,17 +9,28 @@ import pytest
 
 from helpers import CLI, ROOT, cli_env
 
+# The ci config: one task, 2 episodes per cell; eval budgets (8,8,10) and (8,8,2); exits at 2, 4, 6 on both axes.
+AXIS = {(2, 8, 10), (4, 8, 10), (6, 8, 10), (8, 2, 10), (8, 4, 10), (8, 6, 10)}
+EXITS = {(8, 8, 10), (8, 8, 2)} | AXIS
+KV = {(2, 8, 10), (4, 8, 10), (6, 8, 10)}  # the exits budgets with V < A
+
+
+def _cells(frame, mode: str) -> dict[tuple, int]:
+    rows = frame[frame["mode"] == mode]
+    return {tuple(int(x) for x in k): len(g) for k, g in rows.groupby(["V", "A", "D"])}
+
 
 @pytest.mark.slow
-def test_ci_build_produces_checkpoint_exits_rows_and_plots(tmp_path):
+def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     env = {**cli_env(), "MUJOCO_GL": "egl"}
     store, plots = tmp_path / "store.sqlite", tmp_path / "plots"
     args = [*CLI, "testbed", "build", "--config", "ci", "--root", str(tmp_path / "tb"), "--results", str(store),
             "--plots-dir", str(plots)]
-    result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=1200)
+    result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=1500)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     manifest = json.loads((tmp_path / "tb" / "ci" / "build.json").read_text())
-    assert set(manifest["stages"]) == {"demos", "train", "distil", "profile", "eval", "plots"}
+    assert list(manifest["stages"]) == ["demos", "train", "distil", "profile", "eval", "truncation", "kv", "compose",
+                                        "plots"]
     checkpoint = manifest["checkpoint"]
     assert (tmp_path / "tb" / "ci" / "train").exists() and checkpoint.endswith("pretrained_model")
     exits = json.loads((tmp_path / "tb" / "ci" / "distil" / "checkpoints" / "last" / "exits.json").read_text())
@@ -28,13 +39,43 @@ def test_ci_build_produces_checkpoint_exits_rows_and_plots(tmp_path):
     from eebench.store import ResultsStore
 
     db = ResultsStore.open(store, create=False)
-    episodes = db.episodes(benchmark="metaworld", policy=checkpoint)
-    assert len(episodes) == 2 * 3  # 2 tasks x 3 budgets x 1 episode
-    assert len(db.profiles(policy=checkpoint)) == 3
-    for path in manifest["plots"]:
-        assert (plots / path.split("/")[-1]).stat().st_size > 10_000
+    episodes = db.episodes(benchmark="metaworld", policy=checkpoint, mode=None)
+    joint = tuple(manifest["stages"]["compose"]["output"]["joint"])
+    assert _cells(episodes, "exits") == {b: 2 for b in EXITS | {joint}}  # 1 task x 2 episodes (seeds 1000, 1001)
+    assert set(episodes["seed"]) == {1000, 1001} and set(episodes["step_limit"]) == {5}
+    assert _cells(episodes, "truncate") == {b: 2 for b in AXIS}
+    assert _cells(episodes, "no-kv-synthesis") == {b: 2 for b in KV}
+    for mode, budgets in (("exits", EXITS), ("no-kv-synthesis", KV)):
+        have = db.profiles(policy=checkpoint, mode=mode)
+        assert budgets <= set(zip(have["V"], have["A"], have["D"])), mode
+
+    reports = tmp_path / "tb" / "ci" / "report"
+    kv = json.loads((reports / "ablation_kv.json").read_text())
+    assert [r["V"] for r in kv["rows"]] == [2, 4, 6] and all(r["pairs"] == 2 for r in kv["rows"])
+    truncation = json.loads((reports / "truncation.json").read_text())
+    assert {(r["V"], r["A"], r["D"]) for r in truncation["rows"]} == AXIS
+    assert json.loads((reports / "compose.json").read_text())["joint"]["budget"] == list(joint)
+    best = json.loads((reports / "best_held_out.json").read_text())
+    assert best["in_sample"]["n"] == best["held_out"]["n"] == 2
+    for name in ("truncation", "ablation_kv", "compose", "best_held_out"):
+        assert (reports / f"{name}.md").read_text().startswith("| ")
+    names = [path.split("/")[-1] for path in manifest["plots"]]
+    assert any(n.startswith("truncation_") for n in names) and any(n.startswith("heatmap_") for n in names)
+    for name in names:
+        assert (plots / name).stat().st_size > 10_000
+
+    report = tmp_path / "testbed_ci.md"
+    made = subprocess.run([*CLI[:1], "benchmarks/testbed_report.py", "--config", "ci", "--root", str(tmp_path / "tb"),
+                           "--results", str(store), "--out", str(report)], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=300)
+    assert made.returncode == 0, made.stderr[-3000:]
+    text = report.read_text()
+    for title in ("Early exits vs layer truncation", "KV-cache synthesis", "Base and joint budget", "held-out"):
+        assert title in text
 
     # a second build finds every stage done and adds nothing
+    counts = {t: db.count(t) for t in ("episodes", "profile_records")}
     again = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert len(ResultsStore.open(store, create=False).episodes(benchmark="metaworld", policy=checkpoint)) == 6
+    db = ResultsStore.open(store, create=False)
+    assert {t: db.count(t) for t in counts} == counts

@@ -181,13 +181,13 @@ class StoreComposition:
 def compose_in_store(
     store: ResultsStore, benchmark: str, policy: str | None = None, exits_id: str | None = None,
     render: str | None = None, full=None, rule: str = DEFAULT_RULE, cost: str = "gflops",
-    device: str | None = None, flops: str = "profiler",
+    device: str | None = None, flops: str = "profiler", step_limit: int | None = None,
 ) -> StoreComposition:
     """What ``eebench compose`` chooses: the scope's exits episodes and profiled costs, composed by ``rule``."""
     from eebench.analysis.commands import eval_context
     from eebench.summary import cost_table, load_scope
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full)
+    scope = load_scope(store, benchmark, policy, exits_id, render, full, step_limit=step_limit)
     costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
     comp = compose_budget(pooled_rates(scope.episodes), scope.full, rule, costs, cost)
     return StoreComposition(scope, costs, eval_context(store, scope), comp)

@@ -90,11 +90,12 @@ class TestbedConfig:
 
 CONFIGS = {
     "full": TestbedConfig("full"),
-    # Minutes-sized: the same stages on one task, a handful of demos and steps (CI runs this); two
-    # episodes per cell are the least the held-out split takes.
-    "ci": TestbedConfig("ci", tasks="drawer-close,push", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
-                        distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "4,8,10", "8,4,2"),
-                        eval_episodes=2, eval_max_steps=15, workers=1, profile_repeats=1),
+    # Minutes-sized: the same stages on one task, a handful of demos and steps, one policy call per
+    # episode (CI runs this); two episodes per cell are the least the held-out split takes.
+    # Its eval stage's budgets are few: the truncation stage adds every exit depth on both axes.
+    "ci": TestbedConfig("ci", tasks="drawer-close", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
+                        distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "8,8,2"),
+                        eval_episodes=2, eval_max_steps=5, workers=1, profile_repeats=1),
 }
 
 
@@ -259,7 +260,8 @@ def _compose(results, checkpoint: str, evaluation: dict, config: TestbedConfig, 
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results) as store:
-        found = co.compose_in_store(store, "metaworld", checkpoint, evaluation["exits_id"], evaluation["render"])
+        found = co.compose_in_store(store, "metaworld", checkpoint, evaluation["exits_id"], evaluation["render"],
+                                    step_limit=config.eval_max_steps)
     lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
     if lacking:
         co.evaluate_joint(found.context, list(lacking), sorted(set().union(*lacking.values())), results,
