@@ -184,7 +184,7 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
                                      for mode in ("exits", "truncate")})
         stage("kv", lambda: {"episodes": run_eval(scope.kv_budgets, "no-kv-synthesis")["success"],
                              "profiles": profile(scope.kv_budgets, "no-kv-synthesis")})
-        stage("compose", lambda: _compose(results, checkpoint, evaluation, config, show_progress))
+        stage("compose", lambda: _compose(results, checkpoint, exits, evaluation, config, show_progress))
     reports = root / "report"
 
     def run_plots() -> list[str]:
@@ -254,7 +254,7 @@ def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, c
     return len(store.profiles(policy=checkpoint, mode=mode))
 
 
-def _compose(results, checkpoint: str, evaluation: dict, config: TestbedConfig, show_progress: bool) -> dict:
+def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: TestbedConfig, show_progress: bool) -> dict:
     """``eebench compose`` (default rule) on the eval's scope; its joint budget evaluated if missing."""
     from eebench.analysis import compose as co
     from eebench.store import ResultsStore
@@ -262,9 +262,11 @@ def _compose(results, checkpoint: str, evaluation: dict, config: TestbedConfig, 
     with ResultsStore.open(results) as store:
         found = co.compose_in_store(store, "metaworld", checkpoint, evaluation["exits_id"], evaluation["render"],
                                     step_limit=config.eval_max_steps)
+    # the context reads --exits off the eval runs' command lines, which here were `testbed build`
+    context = replace(found.context, exits=exits)
     lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
     if lacking:
-        co.evaluate_joint(found.context, list(lacking), sorted(set().union(*lacking.values())), results,
+        co.evaluate_joint(context, list(lacking), sorted(set().union(*lacking.values())), results,
                           show_progress=show_progress, workers=config.workers)
     return {**found.composition.to_json(), "evaluated": bool(lacking)}
 
