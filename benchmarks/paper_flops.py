@@ -59,7 +59,7 @@ def run(policies) -> dict:
                 continue
             t0 = time.perf_counter()
             wanted = vads if kv else [f"{v},{abl[0]},{abl[1]}" for v in abl[2]]
-            recs = profile_budgets(policy, vads=wanted, device="meta", kv_synthesis=kv)
+            recs = profile_budgets(policy, vads=wanted, device="meta", mode="exits" if kv else "no-kv-synthesis")
             out[policy][setting] = {_key(r.vad): r.to_dict() for r in recs}
             print(f"{policy} kv_synthesis={kv}: {len(recs)} budgets in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return out

@@ -107,3 +107,69 @@ def test_exits_for_another_model_are_one_line(tmp_path):
                    check=True, env=env, cwd=REPO, capture_output=True)
     _one_line_error(run_cli("profile", "--policy", "smolvla-metaworld", "--exits", str(tmp_path / "exits"),
                             "--vad", "8,8,3", "--device", "meta"), "were made for", "smolvla-tiny")
+
+
+def profile_docs(stdout):
+    """The profile records, whether --json prints JSON lines or one document (a list, or {"records": [...]})."""
+    try:
+        doc = json.loads(stdout)
+    except ValueError:
+        return records(stdout)
+    return doc if isinstance(doc, list) else doc["records"]
+
+
+def _backbone(rec):
+    return rec["gflops_breakdown"]["profiler"]["backbone_layers"]
+
+
+def test_modes_on_tiny_meta_against_an_independent_count(tmp_path):
+    """no-kv-synthesis runs layers V<i<=A, exits synthesises their K/V, truncate adds no exit parameters or FLOPs."""
+    store = tmp_path / "p.sqlite"
+    recs = {}
+    for mode in ("exits", "no-kv-synthesis", "truncate"):
+        p = run_cli("profile", "--policy", "smolvla-tiny", "--device", "meta", "--mode", mode, "--vad", "2,6,10",
+                    "--json", "--results", str(store))
+        assert p.returncode == 0, p.stderr
+        full, budget = profile_docs(p.stdout)
+        assert budget["vad"] == [2, 6, 10] and budget["mode"] == mode
+        recs[mode] = budget
+    # every backbone layer costs the same (same prefix): 2 of 8 layers run with synthesis, 6 without
+    assert _backbone(recs["no-kv-synthesis"]) == pytest.approx(_backbone(full) * 6 / 8)
+    assert _backbone(recs["exits"]) == pytest.approx(_backbone(full) * 2 / 8)
+    assert recs["no-kv-synthesis"]["gflops_breakdown"]["profiler"]["kv_synthesis"] == 0
+    # truncation: the exits' cost and parameters are gone, everything else is the exits mode's
+    ex, tr = recs["exits"]["gflops_breakdown"]["profiler"], recs["truncate"]["gflops_breakdown"]["profiler"]
+    assert ex["vlm_exit"] > 0 and ex["denoising"]["expert_exit"] > 0
+    assert tr["vlm_exit"] == 0 and tr["denoising"]["expert_exit"] == 0
+    assert recs["truncate"]["gflops_profiler"] == pytest.approx(
+        recs["exits"]["gflops_profiler"] - ex["vlm_exit"] - ex["denoising"]["expert_exit"])
+    assert recs["truncate"]["params_added"]["budget"] == 0 < recs["exits"]["params_added"]["budget"]
+    from eebench.store import ResultsStore
+
+    stored = ResultsStore.open(store, create=False)
+    for mode in recs:  # one row per mode and budget, each report sees its own
+        prof = stored.profiles(policy="smolvla-tiny", mode=mode)
+        assert set(prof["mode"]) == {mode} and len(prof) == 2
+    assert stored.profiles(policy="smolvla-tiny", mode="truncate").set_index("V").loc[2, "params_added"] == 0
+
+
+def test_no_kv_synthesis_flag_is_the_mode(tmp_path):
+    p = run_cli("profile", "--policy", "smolvla-tiny", "--device", "meta", "--no-kv-synthesis", "--vad", "2,8,10",
+                "--json", "--results", str(tmp_path / "p.sqlite"))
+    assert p.returncode == 0, p.stderr
+    assert [r["mode"] for r in profile_docs(p.stdout)] == ["no-kv-synthesis"] * 2
+    p = run_cli("profile", "--policy", "smolvla-tiny", "--device", "meta", "--no-kv-synthesis", "--mode", "truncate",
+                "--results", str(tmp_path / "p.sqlite"))
+    _one_line_error(p, "--no-kv-synthesis", "--mode truncate")
+
+
+@pytest.mark.slow
+def test_kv_ablation_rows_of_paper_flops_from_the_command_line(tmp_path):
+    """results/benchmarks/paper_flops.md: smolvla-libero V=8 (A=32, D=10), backbone layers 91.9 w/o and 23.0 w/."""
+    got = {}
+    for mode in ("no-kv-synthesis", "exits"):
+        p = run_cli("profile", "--policy", "smolvla-libero", "--device", "meta", "--mode", mode, "--vad", "8,32,10",
+                    "--json", "--results", str(tmp_path / "p.sqlite"))
+        assert p.returncode == 0, p.stderr
+        got[mode] = round(_backbone(profile_docs(p.stdout)[1]), 1)
+    assert got == {"no-kv-synthesis": 91.9, "exits": 23.0}

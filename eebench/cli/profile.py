@@ -34,8 +34,9 @@ def profile(
     lang_tokens: Annotated[
         int | None, typer.Option("--lang-tokens", help="Prompt length in tokens (default: the preset's).")
     ] = None,
+    mode: options.Mode = options.DEFAULT_MODE_CHOICE,
     no_kv_synthesis: Annotated[
-        bool, typer.Option("--no-kv-synthesis", help="Run backbone layers V < i <= A instead of synthesising their K/V.")
+        bool, typer.Option("--no-kv-synthesis", help="Alias of --mode no-kv-synthesis.")
     ] = False,
     results: options.Results = None,
     as_json: options.Json = False,
@@ -45,6 +46,11 @@ def profile(
 
     if sweep is not None and sweep not in SWEEPS:
         raise EEBenchError(f"unknown sweep {sweep!r}: choose {', '.join(SWEEPS)}")
+    run_mode = mode.value
+    if no_kv_synthesis:
+        if run_mode not in ("exits", "no-kv-synthesis"):
+            raise EEBenchError(f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one")
+        run_mode = "no-kv-synthesis"
 
     from eebench.profiling.record import profile_budgets
     from eebench.store import ResultsStore
@@ -55,7 +61,7 @@ def profile(
     def emit(rec):  # each budget is stored as soon as it is measured
         if not run:
             where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})", extra={"dtype": dtype, "repeats": repeats, "warmup": warmup,
+            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})", extra={"dtype": dtype, "repeats": repeats, "warmup": warmup, "mode": run_mode,
                                                                  "exits": rec.exits, "machine": rec.machine}))
         store.add_profile(run[0], rec.store_record())
         if as_json:
@@ -64,7 +70,7 @@ def profile(
     try:
         records = profile_budgets(
             policy, vads=vad, sweep=sweep, exits=exits, device=device, dtype=dtype, repeats=repeats, warmup=warmup,
-            lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis, on_record=emit,
+            lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
         )
     except BaseException:
         if run:
@@ -88,7 +94,7 @@ def print_table(records, out: str | None = None) -> None:
     title = (
         f"{first.policy} on {first.device} ({first.dtype}); batch 1, cameras {len(inp['cameras'])} at "
         f"{inp['image_size']} px, {inp['lang_tokens']} language tokens, chunk {inp['chunk_size']}; "
-        f"exits: {first.exits}; KV synthesis {'on' if first.kv_synthesis else 'off'}"
+        f"exits: {first.exits}; mode {first.mode}"
     )
     table = Table(title=title, title_justify="left")
     for name, justify in [

@@ -4,12 +4,13 @@
     >>> records = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta")  # doctest: +SKIP
 
 Modules: ``flops`` (counting, meta device, breakdown), ``latency`` (timing), ``analytic``
-(geometry formula), ``peak`` (GPU peak TFLOP/s), ``record`` (the ProfileRecord and the runner).
+(geometry formula), ``peak`` (GPU peak TFLOP/s), ``record`` (``BudgetProfile``, one budget's measurement, and the runner; the stored row is
+:class:`eebench.store.ProfileRecord`).
 """
 
 from __future__ import annotations
 
-__all__ = ["profile_budgets", "ProfileRecord"]
+__all__ = ["profile_budgets", "BudgetProfile"]
 
 
 def __getattr__(name):

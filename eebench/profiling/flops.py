@@ -316,12 +316,12 @@ class FlopCount:
     complete: FlopBreakdown
 
 
-def budget_call(ep, budget, batch: dict, noise, kv_synthesis: bool = True) -> Callable[[], object]:
+def budget_call(ep, budget, batch: dict, noise, kv_synthesis: bool = True, truncate: bool = False) -> Callable[[], object]:
     """The measured call: one ``predict_action_chunk`` at ``budget`` with the adapter's phase hooks."""
 
     def call():
         with ep.adapter.phase_hooks():
-            return ep.predict_action_chunk(batch, budget, noise=noise, kv_synthesis=kv_synthesis)
+            return ep.predict_action_chunk(batch, budget, noise=noise, kv_synthesis=kv_synthesis, truncate=truncate)
 
     return call
 

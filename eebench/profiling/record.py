@@ -1,14 +1,23 @@
-"""Profile budgets of one policy: the ProfileRecord and the runner behind ``eebench profile``.
+"""Profile budgets of one policy: the measurement and the runner behind ``eebench profile``.
 
     >>> from eebench.profiling.record import profile_budgets
-    >>> recs = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta")   # doctest: +SKIP
-    >>> recs[0].vad, recs[1].vad                                          # doctest: +SKIP
-    ([8, 8, 10], [4, 6, 3])
+    >>> recs = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta", mode="truncate")   # doctest: +SKIP
+    >>> recs[0].vad, recs[1].vad, recs[1].params_added["budget"]                           # doctest: +SKIP
+    ([8, 8, 10], [4, 6, 3], 0)
+
+A :class:`BudgetProfile` is everything one budget's measurement found (for the table and
+``--json``); :meth:`BudgetProfile.store_record` turns it into the results store's one
+:class:`~eebench.store.ProfileRecord`.
 
 Every budget gets one action-generation call at batch 1 counted twice (the paper's
 ``torch.profiler`` convention and the complete ``FlopCounterMode`` count), an analytic count
 where the family has a formula, and (not on meta) latency over ``repeats`` after ``warmup``
 and peak memory. The full budget is always profiled first; ratios are against it.
+
+The run mode (:mod:`eebench.mode`) is part of every record: ``truncate`` runs no Exit
+Transformer, so it adds no parameters (``params_added["budget"] == 0``) and no exit FLOPs (the
+``vlm_exit`` and ``expert_exit`` phases are 0); ``no-kv-synthesis`` runs backbone layers
+V < i <= A instead of synthesising their K/V.
 """
 
 from __future__ import annotations
@@ -22,13 +31,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from eebench import __version__
+from eebench import mode as modes
 from eebench.errors import EEBenchError
 
 DTYPES = ("float32", "bfloat16")
 
 
 @dataclass
-class ProfileRecord:
+class BudgetProfile:
     """One budget of one policy as measured; ``store_record()`` is the row the results store keeps."""
 
     policy: str
@@ -57,6 +67,7 @@ class ProfileRecord:
     eebench_version: str = __version__
     torch_version: str = ""
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
+    mode: str = modes.DEFAULT_MODE
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -72,18 +83,18 @@ class ProfileRecord:
         under exits id ``none``: they then sit beside the episodes of any exits checkpoint.
         """
         from eebench.budget import Budget
-        from eebench.store import ProfileRecord as StoredProfile
+        from eebench.store import ProfileRecord
 
         peak = (self.peak_memory or {}).get("peak_mb") if self.peak_memory else None
         lat = self.latency_ms or {}
-        return StoredProfile(
+        return ProfileRecord(
             policy=self.policy, exits_id="none", budget=Budget(*self.vad), device=self.device, dtype=self.dtype,
             gflops_profiler=self.gflops_profiler, gflops_full=self.gflops_full,
             breakdown={**self.gflops_breakdown, "latency_phases_ms": self.latency_phases_ms,
                        "analytic": self.gflops_analytic, "ratios": self.ratios, "peak_memory": self.peak_memory},
             latency_median_ms=lat.get("median"), latency_p10_ms=lat.get("p10"), latency_p90_ms=lat.get("p90"),
             peak_memory_mb=peak, params_added=self.params_added["budget"],
-            inputs={**self.inputs, "kv_synthesis": self.kv_synthesis},
+            inputs={**self.inputs, "kv_synthesis": self.kv_synthesis}, mode=self.mode,
         )
 
 
@@ -123,13 +134,15 @@ def _torch_dtype(dtype: str):
     return getattr(torch, dtype)
 
 
-def budget_params(ep, budget) -> dict:
+def budget_params(ep, budget, mode: str = modes.DEFAULT_MODE) -> dict:
+    """Parameters of the base policy and of its exits; ``budget``: those this budget runs (none when truncating)."""
     counts = ep.parameter_counts()
     used = 0
-    if budget.V < budget.A and budget.V in counts["vlm_exits"]:
-        used += counts["vlm_exits"][budget.V]
-    if budget.A < ep.expert_depth and budget.A in counts["expert_exits"]:
-        used += counts["expert_exits"][budget.A]
+    if not modes.truncate(mode):
+        if budget.V < budget.A and budget.V in counts["vlm_exits"]:
+            used += counts["vlm_exits"][budget.V]
+        if budget.A < ep.expert_depth and budget.A in counts["expert_exits"]:
+            used += counts["expert_exits"][budget.A]
     per_exit = {f"vlm:{d}": n for d, n in counts["vlm_exits"].items()}
     per_exit.update({f"expert:{d}": n for d, n in counts["expert_exits"].items()})
     return {
@@ -167,15 +180,18 @@ def profile_budgets(
     repeats: int = 10,
     warmup: int = 2,
     lang_tokens: int | None = None,
-    kv_synthesis: bool = True,
-    on_record: Callable[[ProfileRecord], None] | None = None,
+    mode: str = modes.DEFAULT_MODE,
+    on_record: Callable[[BudgetProfile], None] | None = None,
     ep=None,
-) -> list[ProfileRecord]:
+) -> list[BudgetProfile]:
+    """Profile the full budget, then ``vads``, then ``sweep``'s budgets, in run ``mode``."""
     import torch
 
     from eebench.policies.exited import ExitedPolicy
     from eebench.profiling import analytic, flops, latency, peak
 
+    mode = modes.check(mode)
+    kv_synthesis, truncate = modes.kv_synthesis(mode), modes.truncate(mode)
     device = _check_device(device)
     tdtype = _torch_dtype(dtype)
     if repeats < 1 or warmup < 0:
@@ -205,17 +221,20 @@ def profile_budgets(
         "expert_depth": ep.expert_depth,
     }
     machine = machine_info(device)
-    records: list[ProfileRecord] = []
+    records: list[BudgetProfile] = []
     full = None
     for budget in budgets:
-        call = flops.budget_call(ep, budget, batch, noise, kv_synthesis)
+        call = flops.budget_call(ep, budget, batch, noise, kv_synthesis, truncate=truncate)
         count = flops.count_flops(call, steps=budget.D, meta=meta)
         ana = analytic.analytic_flops(ep, budget, n_lang, kv_synthesis)
+        if ana is not None and truncate:  # the formula counts exits; truncation runs none
+            ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
+            ana["total"] = sum(v for k, v in ana.items() if k != "total")
         lat = mem = None
         if not meta:
             lat = latency.time_call(call, repeats=repeats, warmup=warmup, device=device)
             mem = latency.peak_memory(call, device=device)
-        rec = ProfileRecord(
+        rec = BudgetProfile(
             policy=ep.loaded.source,
             vad=budget.as_list(),
             device=device,
@@ -230,7 +249,7 @@ def profile_budgets(
             latency_ms=None if lat is None else lat.summary(),
             latency_phases_ms=None if lat is None else lat.phases,
             peak_memory=mem,
-            params_added=budget_params(ep, budget),
+            params_added=budget_params(ep, budget, mode),
             ratios={},
             utilisation=None if lat is None else peak.utilisation(count.complete.total, lat.median, machine["gpu"], dtype),
             is_full=budget == ep.full_budget,
@@ -240,6 +259,7 @@ def profile_budgets(
             flops_profiler=count.profiler.total,
             flops_full=count.complete.total,
             torch_version=torch.__version__,
+            mode=mode,
         )
         if full is None:
             full = rec
