@@ -118,3 +118,61 @@ def test_reading_commands_never_import_torch(small_store, tmp_path):
     ) % str(tmp_path / "w.sqlite")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert res.stdout.split()[-2:] == ["False", "False"]
+
+
+def add_truncation_rows(path: Path) -> None:
+    """Truncation episodes (a success at episode 0 only) and profiles (10x the cost) beside the store's exit rows."""
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ProfileRecord, ResultsStore
+
+    store = ResultsStore.open(path)
+    exits = store.episodes(benchmark="metaworld")
+    run = store.start_run("eval", policy="smolvla-metaworld")
+    store.add_episodes(run, [
+        EpisodeRecord(r["policy"], r["exits_id"], r["benchmark"], r["group"], r["task"], Budget(r["V"], r["A"], r["D"]),
+                      r["episode"], r["seed"], r["episode"] == 0, r["steps"], 0.0, r["latency_ms"], r["render"], mode="truncate")
+        for r in exits.to_dict("records")])
+    prof = store.start_run("profile", policy="smolvla-metaworld")
+    for r in store.profiles().to_dict("records"):
+        store.add_profile(prof, ProfileRecord(r["policy"], r["exits_id"], Budget(r["V"], r["A"], r["D"]), r["device"],
+                                              r["dtype"], gflops_profiler=10 * r["gflops_profiler"],
+                                              latency_median_ms=10 * r["latency_median_ms"],
+                                              inputs=json.loads(r["inputs"]), mode="truncate"))
+    store.close()
+
+
+def test_a_mode_never_leaks_into_another_modes_report(small_store, tmp_path):
+    before = json.loads(cli("results", "summary", "metaworld", "--results", small_store, "--json").stdout)
+    add_truncation_rows(small_store)
+    exits = json.loads(cli("results", "summary", "metaworld", "--results", small_store, "--json").stdout)
+    trunc = json.loads(cli("results", "summary", "metaworld", "--mode", "truncate", "--results", small_store, "--json").stdout)
+    assert exits == before  # the default report is the exits mode's, untouched by the new rows
+    assert {r["mode"] for r in exits} == {"exits"} and {r["mode"] for r in trunc} == {"truncate"}
+    assert [r["n"] for r in trunc] == [r["n"] for r in exits] and all(r["successes"] == 8 for r in trunc)  # 8 tasks
+    assert [r["gflops"] for r in trunc] == pytest.approx([10 * r["gflops"] for r in exits])  # its own profiles
+    everything = json.loads(cli("results", "summary", "--mode", "truncate", "--results", small_store, "--json").stdout)
+    assert {r["mode"] for r in everything} == {"truncate"}
+    best = json.loads(cli("best", "metaworld", "--mode", "truncate", "--results", small_store, "--json").stdout)
+    assert best["mode"] == "truncate" and best["oracle_mean_success"] == pytest.approx(1 / 6)  # 1 of 6 episodes per task
+    assert json.loads(cli("best", "metaworld", "--results", small_store, "--json").stdout)["oracle_mean_success"] > 1 / 6
+    out = tmp_path / "truncate.csv"
+    cli("results", "export", out, "--mode", "truncate", "--results", small_store)
+    import pandas as pd
+
+    assert set(pd.read_csv(out)["mode"]) == {"truncate"}
+    res = cli("pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out-dir", tmp_path)
+    assert all("truncate" in Path(p).name for p in res.stdout.split())
+
+
+def test_results_runs_shows_stale_runs(tmp_path):
+    """A run whose process was killed reads 'stale' in `results runs`; a finished one its status."""
+    import signal
+
+    path = tmp_path / "s.sqlite"
+    code = ("import os, signal; from eebench.store import ResultsStore; s = ResultsStore.open(%r);"
+            "s.finish_run(s.start_run('eval', policy='done'), 'ok'); s.start_run('eval', policy='killed');"
+            "os.kill(os.getpid(), signal.SIGKILL)") % str(path)
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": ""}).returncode == -signal.SIGKILL
+    runs = json.loads(cli("results", "runs", "--results", path, "--json").stdout)
+    assert [(r["policy"], r["status"], r["state"]) for r in runs] == [("done", "ok", "ok"), ("killed", "running", "stale")]
+    assert "stale" in cli("results", "runs", "--results", path).stdout

@@ -184,3 +184,18 @@ def test_rollout_tiny_smolvla_through_lerobot_processors(vec_env):
     assert out["action"].shape == (1, 10, L.ACTION_DIM)  # episode_length=10 ends the episode
     assert out["done"][0, -1]
     assert np.isfinite(out["action"].numpy()).all()
+
+
+def test_step_limits_read_without_libero_equal_lerobots_table():
+    """The store keys LIBERO episodes by lerobot's per-suite limit, read from source; it must equal the imported table."""
+    _libero()
+    L.setup()
+    from lerobot.envs.libero import TASK_SUITE_MAX_STEPS
+
+    assert L.suite_step_limits() == TASK_SUITE_MAX_STEPS
+    from eebench.envs.registry import benchmark_spec
+
+    spec = benchmark_spec("libero")
+    assert spec.groups() == tuple(TASK_SUITE_MAX_STEPS)
+    assert [spec.episode_limit(t.suite, t.name) for t in L.resolve_tasks("libero_goal:0,libero_10:0")] == [
+        t.max_steps for t in L.resolve_tasks("libero_goal:0,libero_10:0")]

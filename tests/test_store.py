@@ -117,6 +117,7 @@ def test_resume_after_killed_writer(tmp_path):
     assert n < 100
     runs = store.runs()
     assert runs["status"].tolist() == ["running"]  # killed: never finished
+    assert runs["state"].tolist() == ["stale"]  # and `results runs` says its process is gone
     store.close()
     # the re-run fills exactly the rest
     done = subprocess.run([sys.executable, str(WRITER), str(path), "w", "4", "25"], cwd=ROOT, env=_writer_env(),
