@@ -53,14 +53,16 @@ def _benchmark(name: str):
     return benchmark_spec(name)
 
 
-def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
-    """Budgets per task: ``--vad`` budgets for every task, or each task's own from a budget map."""
+def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[str, list[Budget]]:
+    """Budgets per task: ``--vad`` budgets for every task, or each task's own from a budget map of ``mode``."""
     if budget_map is not None:
         if vads:
             raise EEBenchError("give --vad or --budget-map, not both")
         from eebench.select import load_budget_map
 
         bmap = load_budget_map(budget_map)
+        if bmap.mode != mode:
+            raise EEBenchError(f"budget map {budget_map} was chosen in mode {bmap.mode}: run it with --mode {bmap.mode}")
         return {ref.name: [ep.budget(bmap.budget_for(ref.name))] for ref in refs}
     budgets = [ep.budget(v) for v in vads] if vads else [ep.full_budget]
     budgets = list(dict.fromkeys(budgets))
@@ -115,7 +117,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
-    budgets = plan_budgets(ep, refs, req.vads, req.budget_map)
+    budgets = plan_budgets(ep, refs, req.vads, req.budget_map, mode)
     exits_id = ep.exits_id()
     render = str(look)
     pid = policy_id(ep)

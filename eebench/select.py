@@ -113,6 +113,7 @@ class BudgetMap:
     benchmark: str
     budgets: dict[str, Budget]
     exits_id: str = "none"
+    mode: str = "exits"  # the run mode the budgets were chosen in
 
     def budget_for(self, task: str) -> Budget:
         """The budget chosen for ``task``; an EEBenchError naming the map's tasks if it has none."""
@@ -175,4 +176,5 @@ def load_budget_map(path: str | Path) -> BudgetMap:
         if not (isinstance(value, list) and len(value) == 3 and all(isinstance(x, int) for x in value)):
             raise EEBenchError(f"budget map {path}: task {task!r} has {value!r}, expected [V, A, D] integers")
         budgets[task] = Budget(*value)
-    return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")))
+    return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")),
+                     str(doc.get("mode", "exits")))

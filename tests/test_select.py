@@ -89,3 +89,17 @@ def test_budget_map_errors(tmp_path):
     bad.write_text("{")
     with pytest.raises(EEBenchError, match="not JSON"):
         load_budget_map(bad)
+
+
+def test_a_budget_map_runs_in_the_mode_it_was_chosen_in(tmp_path):
+    import json
+
+    from eebench.errors import EEBenchError
+    from eebench.evaluate import plan_budgets
+    from eebench.select import load_budget_map
+
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps({"policy": "p", "benchmark": "metaworld", "mode": "truncate", "budgets": {"reach-v3": [4, 8, 10]}}))
+    assert load_budget_map(path).mode == "truncate"
+    with pytest.raises(EEBenchError, match="chosen in mode truncate: run it with --mode truncate"):
+        plan_budgets(None, [], [], str(path), mode="exits")
