@@ -154,3 +154,14 @@ def test_a_record_refreshes_its_runs_heartbeat(tmp_path):
     assert store.runs().iloc[0]["heartbeat_at"] > "2000-01-01T00:00:00+00:00"
     row = store.runs().iloc[0]
     assert row["pid"] == os.getpid() and row["host"] == socket.gethostname()
+
+
+def test_two_writers_opening_a_v1_store_at_once_migrate_it_once(tmp_path):
+    path = v1_copy(tmp_path)
+    code = "from eebench.store import ResultsStore; s = ResultsStore.open(%r); print(s.count('episodes')); s.close()" % str(path)
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=cli_env(), stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=120)[0].split() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0] and outs == [["9"], ["9"]]
+    assert raw(path, "SELECT version FROM schema_version") == [(2,)]
+    assert [r[0] for r in raw(path, "SELECT id FROM episodes ORDER BY id")] == list(range(1, 10))
