@@ -52,7 +52,7 @@ def test_two_short_episodes(tiny, tmp_path):
     row = res[0].row("smolvla-tiny", exits_id=None)
     assert list(row) == ["policy", "exits_id", "benchmark", "group", "task", "V", "A", "D", "episode", "seed",
                          "success", "steps", "reward", "latency_ms", "render"]
-    # per-episode torch seeding: the same episode again gives the same actions
+    # per-episode noise: the same episode again gives the same actions
     again = run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=30, record_actions=True)
     np.testing.assert_array_equal(again[0].actions, res[0].actions)
 
@@ -81,14 +81,18 @@ def test_budget_context_wraps_episodes(tiny):
 def test_matches_lerobot_eval(tiny):
     """Our rollout == lerobot's own eval_policy/rollout, episode by episode and action by action.
 
-    lerobot's side uses its own env factory and its own (unsubclassed) MetaworldEnv; both sides
-    run lerobot-eval's seeding (set_seed(s), env seed s) for episode seeds 1000 and 1001.
+    lerobot's side uses its own env factory and its own (unsubclassed) MetaworldEnv, seeded as
+    lerobot-eval seeds it (env seed s) for episode seeds 1000 and 1001; its policy draws its
+    flow-matching noise from the same per-episode generator eebench uses (EpisodeNoise), where
+    lerobot-eval would draw it from one global stream after set_seed (see
+    benchmarks/noise_parity.py for that comparison, in distribution).
     """
     import torch
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy
-    from lerobot.utils.random_utils import set_seed
+
+    from eebench.envs.rollout import EpisodeNoise, lerobot_sampling_noise
 
     task, limit, seeds = "plate-slide-v3", 15, [1000, 1001]
     cfg = MetaworldEnvConfig(task=task)
@@ -97,8 +101,7 @@ def test_matches_lerobot_eval(tiny):
     env_pre, env_post = make_env_pre_post_processors(cfg, tiny.policy.config)
     theirs = []
     for s in seeds:  # lerobot-eval run with --seed=s --eval.n_episodes=1
-        set_seed(s)
-        with torch.no_grad():
+        with torch.no_grad(), lerobot_sampling_noise(tiny.policy, EpisodeNoise.for_policy(tiny.policy, [s])):
             info = eval_policy(vec, tiny.policy, env_pre, env_post, tiny.preprocessor, tiny.postprocessor,
                                n_episodes=1, start_seed=s, return_episode_data=True)
         theirs.append((info["per_episode"][0], info["episodes"]["action"][:-1]))  # last action is padding
@@ -110,6 +113,21 @@ def test_matches_lerobot_eval(tiny):
         assert r.reward == pytest.approx(ep["sum_reward"], rel=1e-6)
         assert r.steps == len(actions) == limit
         torch.testing.assert_close(torch.from_numpy(r.actions), actions.float(), rtol=0, atol=1e-6)
+
+
+def test_batch_of_four_equals_batch_of_one(tiny):
+    """--batch-size 4 steps four episodes through one vector env (one policy call per step) and
+    gives each the row it gets alone: same success and steps; the summed reward up to float32
+    round-off of a batched matmul (~1e-7 per action)."""
+    kw = dict(look=Look("fast", 64), max_steps=20, record_actions=True)
+    alone = run_task(tiny, "reach", 4, **kw)
+    together = run_task(tiny, "reach", 4, batch_size=4, **kw)
+    assert [r.seed for r in together] == [1000, 1001, 1002, 1003]
+    for a, b in zip(alone, together, strict=True):
+        assert (a.seed, a.success, a.steps, a.chunk_calls) == (b.seed, b.success, b.steps, b.chunk_calls)
+        assert a.reward == pytest.approx(b.reward, rel=1e-6)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
+    assert len({r.reward for r in together}) == 4  # four different episodes, not one four times
 
 
 def test_workers_equal_in_process(tiny):

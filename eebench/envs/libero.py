@@ -452,20 +452,21 @@ def look(mode: str = "faithful", image_size: int | None = None) -> Any:
     return Look(mode, image_size)
 
 
-def episode_env(task: LiberoTask | str, look: Any, episode: int) -> Any:
+def episode_env(task: LiberoTask | str, look: Any, episode: int, slot: int = 0) -> Any:
     """The process's env for ``task`` and ``look``, set so its next reset starts episode ``episode``.
 
     lerobot-eval gives episode ``i`` of a task init state ``i`` (sub-env ``j`` of ``n`` starts at
     ``episode_index=j`` and steps by ``n`` per reset), whatever the batch size. Setting the env's
     ``init_state_id`` is what ``episode_index`` does at construction; reusing one env per (task,
-    look) avoids rebuilding LIBERO's scene for every episode (seconds on a CPU).
+    look) avoids rebuilding LIBERO's scene for every episode (seconds on a CPU); ``slot`` j is
+    sub-env j of a batch, so the episodes of one batch get distinct envs.
 
         >>> env = episode_env("libero_spatial:0", look("fast"), 3)   # doctest: +SKIP
         >>> env.init_state_id                                        # doctest: +SKIP
         3
     """
     task = _one(task)
-    key = (task.key, look)
+    key = (task.key, look, int(slot))
     if key not in _ENV_CACHE:
         env = make_env(task, image_size=look.image_size, fast_render=look.mode == "fast")
         try:

@@ -314,12 +314,13 @@ def _close_live_envs() -> None:
             pass
 
 
-_ENV_CACHE: dict[tuple[str, Look], Any] = {}
+_ENV_CACHE: dict[tuple[str, Look, int], Any] = {}
 
 
-def cached_env(task: str, look: Look):
-    """One env per (task, look) per process, reused across calls (a reset costs ~1 s less than a build)."""
-    key = (canonical_task(task), look)
+def cached_env(task: str, look: Look, slot: int = 0):
+    """One env per (task, look, slot) per process, reused across calls (a reset costs ~1 s less
+    than a build); ``slot`` j is sub-env j of a batch, so a batch gets distinct envs."""
+    key = (canonical_task(task), look, int(slot))
     if key not in _ENV_CACHE:
         _ENV_CACHE[key] = make_env(key[0], look)
     return _ENV_CACHE[key]
@@ -361,10 +362,10 @@ def check_frame(frame, task: str) -> None:
 # --- the rollout's view of Meta-World --------------------------------------------------------------
 
 
-def _episode_env(ref: TaskRef, look: Look, episode: int):
+def _episode_env(ref: TaskRef, look: Look, episode: int, slot: int = 0):
     # Meta-World's start state comes from the reset seed alone (lerobot-eval: 1000 + episode),
-    # so one cached env serves every episode of a task.
-    return cached_env(ref.name, look)
+    # so one cached env per batch slot serves every episode of a task.
+    return cached_env(ref.name, look, slot)
 
 
 def _frame(observation: dict):

@@ -46,8 +46,9 @@ class Benchmark:
     * ``resolve_tasks(spec)`` -> task refs with ``.name`` (the results' task) and ``.group``.
     * ``look(mode="faithful", image_size=None)`` -> a :class:`~eebench.envs.metaworld.Look` with
       this benchmark's default sizes; ``default_look()`` is ``look()``.
-    * ``env_for(ref, look, episode)`` -> a single (unvectorised) lerobot env that the next
-      ``reset`` puts in episode ``episode``'s start state, as lerobot-eval would.
+    * ``env_for(ref, look, episode, slot=0)`` -> a single (unvectorised) lerobot env that the
+      next ``reset`` puts in episode ``episode``'s start state, as lerobot-eval would; distinct
+      ``slot`` values give distinct envs (the sub-envs of one batch).
     * ``processors(policy_config)`` -> lerobot's env (pre, post) processors, once per process and
       policy config class (lerobot chooses them by config class only).
     * ``step_limit(env)`` -> the env's episode limit.

@@ -190,100 +190,207 @@ def _queue_empty(policy: Any) -> bool:
     return True  # no queue: every call is an inference
 
 
-def _step_success(info: dict) -> bool:
-    # lerobot's MetaworldEnv sets info["is_success"] on every step; a SyncVectorEnv of one stacks it.
+class EpisodeNoise:
+    """The flow-matching noise of a batch of episodes: row ``j`` comes from a generator seeded by
+    episode ``j``'s seed, so an episode's noise (and its outcome) does not depend on which other
+    episodes share its batch, on the worker or backend that runs it, or on anything run before.
+
+        >>> noise = EpisodeNoise([1000, 1001], (2, 3))
+        >>> alone = EpisodeNoise([1001], (2, 3))
+        >>> import torch; torch.equal(noise.draw()[1], alone.draw()[0])
+        True
+    """
+
+    def __init__(self, seeds: Sequence[int], shape: Sequence[int], device: Any = "cpu"):
+        import torch
+
+        self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        self.shape, self.device = tuple(shape), device
+
+    @classmethod
+    def for_policy(cls, policy: Any, seeds: Sequence[int]) -> EpisodeNoise | None:
+        """Noise shaped (chunk_size, max_action_dim) for a lerobot flow-matching policy; None for
+        any other policy (it samples, or does not, on its own)."""
+        cfg = getattr(policy, "config", None)
+        if not (hasattr(cfg, "chunk_size") and hasattr(cfg, "max_action_dim")):
+            return None
+        try:
+            device = next(policy.parameters()).device
+        except (StopIteration, AttributeError):
+            device = "cpu"
+        return cls(seeds, (cfg.chunk_size, cfg.max_action_dim), device)
+
+    def draw(self) -> Any:
+        """The next (batch, *shape) float32 noise: one draw from each episode's generator."""
+        import torch
+
+        rows = [torch.randn(self.shape, generator=g, dtype=torch.float32) for g in self.generators]
+        return torch.stack(rows).to(self.device)
+
+
+@contextlib.contextmanager
+def lerobot_sampling_noise(policy: Any, noise: EpisodeNoise):
+    """Make a stock lerobot policy's own sampling (``policy.model.sample_noise``) draw from
+    ``noise``, so lerobot's ``rollout``/``eval_policy`` can be compared episode by episode with
+    eebench's rollout on the same per-episode noise (parity tests and benchmarks)."""
+    model = policy.model
+    model.sample_noise = lambda shape, device: noise.draw().to(device)
+    try:
+        yield policy
+    finally:
+        del model.sample_noise
+
+
+class _ChunkedActions:
+    """lerobot's ``select_action`` for a flow-matching policy, with the noise passed in: run
+    ``predict_action_chunk(batch, noise=...)`` when the queue is empty and hand out its first
+    ``n_action_steps`` actions one step at a time (what smolvla's and pi0.5's ``select_action``
+    do; pi0.5's takes no ``noise``). Policies without that interface use their own ``select_action``."""
+
+    def __init__(self, policy: Any, noise: EpisodeNoise | None):
+        from collections import deque
+
+        self.policy, self.noise, self.queue = policy, noise, deque()
+        self.chunked = noise is not None and hasattr(policy, "predict_action_chunk")
+
+    def runs_model(self) -> bool:
+        return len(self.queue) == 0 if self.chunked else _queue_empty(self.policy)
+
+    def __call__(self, batch: dict) -> Any:
+        if not self.chunked:
+            return self.policy.select_action(batch)
+        if not self.queue:
+            chunk = self.policy.predict_action_chunk(batch, noise=self.noise.draw())
+            self.queue.extend(chunk[:, : self.policy.config.n_action_steps].transpose(0, 1))
+        return self.queue.popleft()
+
+
+def _row(observation: Any, j: int) -> Any:
+    """Sub-env ``j``'s part of a vector-env observation, still shaped as a batch of one."""
+    if isinstance(observation, Mapping):
+        return {k: _row(v, j) for k, v in observation.items()}
+    return observation[j : j + 1]
+
+
+def _step_successes(info: dict, n: int) -> list[bool]:
+    # lerobot-eval's reading of a vector env's info: final_info["is_success"] where an env
+    # finished this step (gymnasium's SAME_STEP autoreset), else info["is_success"].
     import numpy as np
 
     final = info.get("final_info")
     if isinstance(final, dict) and "is_success" in final:
-        return bool(np.asarray(final["is_success"]).reshape(-1)[0])
-    return bool(np.asarray(info.get("is_success", [False])).reshape(-1)[0])
+        return [bool(x) for x in np.asarray(final["is_success"]).reshape(-1)]
+    if "is_success" in info:
+        return [bool(x) for x in np.asarray(info["is_success"]).reshape(-1)]
+    return [False] * n
 
 
-def run_episode(
-    env: Any,
+def run_episodes(
+    envs: Sequence[Any],
     handle: Any,
     *,
-    seed: int,
+    seeds: Sequence[int],
     max_steps: int | None = None,
-    record_frames: bool = False,
+    record_frames: bool | Sequence[bool] = False,
     record_actions: bool = False,
-    seed_torch: bool = True,
     on_step: Callable[[int], None] | None = None,
     benchmark: str = BENCHMARK,
-) -> dict:
-    """One episode of lerobot-eval's rollout on a (single, unwrapped) lerobot env of ``benchmark``.
+) -> list[dict]:
+    """Episodes ``seeds`` stepped together through one gymnasium vector env, as lerobot-eval's
+    ``rollout`` steps ``eval.batch_size`` of them: one policy call per step for the whole batch.
 
-    ``env`` comes from the benchmark's ``env_for(ref, look, episode)``
-    (:mod:`eebench.envs.registry`), which also fixes the episode's start state where the seed
-    does not (LIBERO's init states).
+    ``envs`` are distinct single lerobot envs of one task of ``benchmark`` (from its
+    ``env_for(ref, look, episode, slot=j)``), each set to its episode's start state. Each is wrapped
+    in lerobot's ``FreezeAfterEpisodeEnd``, so an episode that ended stops costing simulator time
+    while the others run on. An episode's steps, reward and success stop at its own first
+    termination (lerobot-eval's done mask); the policy's noise comes from :class:`EpisodeNoise`.
 
-    Returns ``{"success", "steps", "reward", "latencies_ms", "actions", "frames"}``.
-    ``seed_torch`` calls lerobot's ``set_seed(seed)`` first, so the policy's flow-matching noise
-    is reproducible per episode whatever the task order or process layout.
+    Returns one ``{"success", "steps", "reward", "latencies_ms", "actions", "frames"}`` per seed;
+    ``latencies_ms`` are the batch's chunk inferences while that episode ran.
     """
     import gymnasium as gym
     import numpy as np
     import torch
     from lerobot.envs import preprocess_observation
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, FreezeAfterEpisodeEnd
     from lerobot.utils.constants import ACTION
-    from lerobot.utils.random_utils import set_seed
 
     spec = benchmark if isinstance(benchmark, Benchmark) else benchmark_spec(benchmark)
+    n = len(envs)
+    if len(seeds) != n:
+        raise ValueError(f"{n} envs but {len(seeds)} seeds")
+    frames_for = [bool(record_frames)] * n if isinstance(record_frames, bool) else [bool(x) for x in record_frames]
     policy = handle.policy
     env_pre, env_post = spec.processors(getattr(policy, "config", None))
     try:
         cuda = next(policy.parameters()).device.type == "cuda"
-    except StopIteration:
+    except (StopIteration, AttributeError):
         cuda = False
-    vec = gym.vector.SyncVectorEnv([lambda: env])  # lerobot-eval drives a batch; the batch here is one
-    limit = int(max_steps or spec.step_limit(env))
+    vec = gym.vector.SyncVectorEnv([lambda env=env: FreezeAfterEpisodeEnd(env) for env in envs])
+    limit = int(max_steps or spec.step_limit(envs[0]))
+    descriptions = [env.task_description for env in envs]
 
     policy.reset()
-    if seed_torch:
-        set_seed(seed)
-    observation, _ = vec.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
-    first = spec.frame(observation)
-    spec.check_frame(first, env.task)
-    frames = [first.copy()] if record_frames else None
-    actions, latencies = [], []
-    success, reward, steps = False, 0.0, 0
+    act = _ChunkedActions(policy, EpisodeNoise.for_policy(policy, seeds))
+    observation, _ = vec.reset(seed=[int(s) for s in seeds], options={NEW_ROLLOUT_OPTION: True})
+    frames: list[list | None] = [None] * n
+    for j in range(n):
+        first = spec.frame(_row(observation, j))
+        spec.check_frame(first, envs[j].task)
+        if frames_for[j]:
+            frames[j] = [first.copy()]
+    actions: list[list] = [[] for _ in range(n)]
+    latencies: list[tuple[int, float]] = []  # (step, ms) of each chunk inference
+    success, reward, steps = [False] * n, [0.0] * n, [0] * n
+    done = np.zeros(n, dtype=bool)
     policy.eval()
-    while steps < limit:
+    step = 0
+    while not done.all() and step < limit:
         batch = preprocess_observation(observation)
-        batch["task"] = [env.task_description]
+        batch["task"] = list(descriptions)
         batch = handle.preprocessor(env_pre(batch))
-        runs_model = _queue_empty(policy)
+        runs_model = act.runs_model()
         t0 = time.perf_counter()
         with torch.inference_mode():
-            action = policy.select_action(batch)
+            action = act(batch)
         if cuda:
             torch.cuda.synchronize()
         if runs_model:
-            latencies.append((time.perf_counter() - t0) * 1000.0)
+            latencies.append((step, (time.perf_counter() - t0) * 1000.0))
         action = env_post({ACTION: handle.postprocessor(action)})[ACTION]
         action_np = action.to("cpu").numpy()
         observation, rew, terminated, truncated, info = vec.step(action_np)
-        steps += 1
-        reward += float(np.asarray(rew).reshape(-1)[0])
-        success = success or _step_success(info)
-        if record_actions:
-            actions.append(action_np[0].astype(np.float32))
-        if record_frames:
-            frames.append(spec.frame(observation).copy())
+        step += 1
+        ok = _step_successes(info, n)
+        ended = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        for j in np.flatnonzero(~done):
+            steps[j] = step
+            reward[j] += float(np.asarray(rew).reshape(-1)[j])
+            success[j] = success[j] or ok[j]
+            if record_actions:
+                actions[j].append(action_np[j].astype(np.float32))
+            if frames_for[j]:
+                frames[j].append(spec.frame(_row(observation, j)).copy())
+        done |= ended
         if on_step is not None:
-            on_step(steps)
-        if bool(terminated[0]) or bool(truncated[0]):
-            break
-    return {
-        "success": success,
-        "steps": steps,
-        "reward": reward,
-        "latencies_ms": latencies,
-        "actions": np.stack(actions) if record_actions and actions else None,
-        "frames": frames,
-    }
+            on_step(step)
+    return [
+        {
+            "success": success[j],
+            "steps": steps[j],
+            "reward": reward[j],
+            "latencies_ms": [ms for s, ms in latencies if s < steps[j]],  # inferences while it ran
+            "actions": np.stack(actions[j]) if record_actions and actions[j] else None,
+            "frames": frames[j],
+        }
+        for j in range(n)
+    ]
+
+
+def run_episode(env: Any, handle: Any, *, seed: int, **kwargs: Any) -> dict:
+    """One episode of lerobot-eval's rollout: :func:`run_episodes` with a batch of one env."""
+    record_frames = kwargs.pop("record_frames", False)
+    return run_episodes([env], handle, seeds=[seed], record_frames=[record_frames], **kwargs)[0]
 
 
 # --- one task ------------------------------------------------------------------------------------
@@ -306,6 +413,8 @@ def run_task(
     progress: Callable[[EpisodeResult], None] | None = None,
     skip: Collection[tuple] = (),
     benchmark: str = BENCHMARK,
+    batch_size: int = 1,
+    episode_ids: Collection[int] | None = None,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of one task for each budget; seeds ``start_seed + i``.
 
@@ -321,6 +430,10 @@ def run_task(
     ``skip`` holds ``(task, (V, A, D) or None, episode)`` already done (resume); they are not run.
     The first ``video_episodes`` episodes per (task, budget) are saved as mp4 under ``videos_dir``.
     ``progress`` is called with each finished episode.
+    ``batch_size`` episodes of a budget step together through one vector env
+    (:func:`run_episodes`, lerobot-eval's ``eval.batch_size``); the rows are the same at any size.
+    ``episode_ids`` runs only those episode indices (a sweep unit's block) instead of ``range(episodes)``;
+    ``wall_s`` is the block's wall time shared evenly by its episodes.
     """
     spec = benchmark_spec(benchmark)
     handle = policy() if callable(policy) and not hasattr(policy, "policy") else policy
@@ -329,6 +442,8 @@ def run_task(
         raise EEBenchError(f"--episodes {episodes}: give at least 1")
     if max_steps is not None and max_steps < 1:
         raise EEBenchError(f"--max-steps {max_steps}: give at least 1")
+    if batch_size < 1:
+        raise EEBenchError(f"--batch-size {batch_size}: give at least 1")
     look = look if look is not None else spec.default_look()
     env = spec.env_for(ref, look, 0)
     limit = spec.step_limit(env)
@@ -339,46 +454,50 @@ def run_task(
     if isinstance(budgets, Mapping):
         budgets = budgets.get(ref.name, ())
     results: list[EpisodeResult] = []
+    wanted = range(episodes) if episode_ids is None else sorted(set(episode_ids))
     for budget in budgets:
-        todo = [i for i in range(episodes) if (ref.name, _budget_tuple(budget), i) not in skip]
+        todo = [i for i in wanted if (ref.name, _budget_tuple(budget), i) not in skip]
         if not todo:
             continue
         with ctx(handle, budget):
-            for i in todo:
-                seed = start_seed + i
-                want_video = videos_dir is not None and i < video_episodes
+            # Blocks of batch_size episodes in episode order; an episode's outcome depends only on
+            # its own seed (EpisodeNoise), so how the episodes are blocked changes nothing stored.
+            for block in (todo[k : k + batch_size] for k in range(0, len(todo), batch_size)):
+                want_video = [videos_dir is not None and i < video_episodes for i in block]
                 t0 = time.perf_counter()
-                ep = run_episode(
-                    spec.env_for(ref, look, i),
+                eps = run_episodes(
+                    [spec.env_for(ref, look, i, slot=j) for j, i in enumerate(block)],
                     handle,
-                    seed=seed,
+                    seeds=[start_seed + i for i in block],
                     max_steps=max_steps,
-                    record_frames=want_video or keep_frames,
+                    record_frames=[w or keep_frames for w in want_video],
                     record_actions=record_actions,
                     benchmark=spec,
                 )
-                lat = ep["latencies_ms"]
-                result = EpisodeResult(
-                    task=ref.name,
-                    group=ref.group,
-                    episode=i,
-                    seed=seed,
-                    success=bool(ep["success"]),
-                    steps=ep["steps"],
-                    reward=ep["reward"],
-                    latency_ms=statistics.median(lat) if lat else None,
-                    render=str(look),
-                    chunk_calls=len(lat),
-                    wall_s=time.perf_counter() - t0,
-                    budget=_budget_tuple(budget),
-                    actions=ep["actions"],
-                    frames=ep["frames"] if keep_frames else None,
-                )
-                if want_video:
-                    result.video = str(write_mp4(_video_path(videos_dir, ref.name, result), ep["frames"], fps))
-                results.append(result)
-                if progress is not None:
-                    progress(result)
+                wall = (time.perf_counter() - t0) / len(block)
+                for i, ep, video in zip(block, eps, want_video, strict=True):
+                    lat = ep["latencies_ms"]
+                    result = EpisodeResult(
+                        task=ref.name,
+                        group=ref.group,
+                        episode=i,
+                        seed=start_seed + i,
+                        success=bool(ep["success"]),
+                        steps=ep["steps"],
+                        reward=ep["reward"],
+                        latency_ms=statistics.median(lat) if lat else None,
+                        render=str(look),
+                        chunk_calls=len(lat),
+                        wall_s=wall,
+                        budget=_budget_tuple(budget),
+                        actions=ep["actions"],
+                        frames=ep["frames"] if keep_frames else None,
+                    )
+                    if video:
+                        result.video = str(write_mp4(_video_path(videos_dir, ref.name, result), ep["frames"], fps))
+                    results.append(result)
+                    if progress is not None:
+                        progress(result)
     return results
 
 
