@@ -81,21 +81,21 @@ def test_one_short_episode(tiny, fast, tmp_path):
 
 
 def test_matches_lerobot_rollout(tiny, fast):
-    """Episodes 0 and 1 == lerobot's own ``rollout`` on its own vector env (init states 0, 1; seeds
-    1000, 1001 with lerobot-eval's ``set_seed``), action by action, reward and steps."""
+    """Episodes 0 and 1 == lerobot's own ``rollout`` on its own vector env (init states 0, 1; env
+    seeds 1000, 1001; the policy's noise from the same per-episode generators as eebench's),
+    action by action, reward and steps."""
     import torch
     from lerobot.scripts.lerobot_eval import rollout
-    from lerobot.utils.random_utils import set_seed
 
     from eebench.envs import libero as L
+    from eebench.envs.rollout import EpisodeNoise, lerobot_sampling_noise
 
     vec = L.make_vec_env(TASK, n_envs=1, image_size=fast.image_size, fast_render=True, episode_length=LIMIT)
     env_pre, env_post = L.env_processors(tiny.policy.config)
     theirs = []
     try:
         for seed in (1000, 1001):  # lerobot-eval's episodes 0 and 1 of this task, batch size 1
-            set_seed(seed)
-            with torch.no_grad():
+            with torch.no_grad(), lerobot_sampling_noise(tiny.policy, EpisodeNoise.for_policy(tiny.policy, [seed])):
                 out = rollout(vec, tiny.policy, env_pre, env_post, tiny.preprocessor, tiny.postprocessor, seeds=[seed])
             theirs.append(out)
         assert vec.envs[0].init_state_id == 2  # their env reset to init states 0 then 1

@@ -1,0 +1,280 @@
+"""Where a sweep's units run: this process, local worker processes, or a Ray cluster.
+
+Every backend takes the same :class:`UnitJob` (the policy recipe and what all units share) and the
+pending units, and calls ``on_episode(unit, result)`` in the driver process for each finished
+episode: the driver is the only writer to the results store and draws the one progress view.
+Rows do not depend on the backend: each episode's outcome depends on its own seed only.
+
+    >>> from eebench.sweep.backends import BACKENDS, make_backend
+    >>> sorted(BACKENDS)
+    ['local', 'ray']
+    >>> make_backend("rey")
+    Traceback (most recent call last):
+    ...
+    eebench.errors.EEBenchError: unknown sweep backend 'rey' (did you mean 'ray'?); choose from: local, ray
+
+Ray (the ``ray`` extra): long-lived actors each load the policy once and take units one at a
+time; a unit whose actor dies goes back in the queue for another actor (a replacement actor is
+started), up to ``max_retries`` times. ``address=None`` starts a local instance;
+``"auto"`` or ``"HOST:PORT"`` joins a running cluster (``ray start --head`` on the head node).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+from eebench.errors import EEBenchError, unknown
+from eebench.sweep.units import Unit
+
+OnEpisode = Callable[[Unit, Any], None]
+
+# Environment a Ray worker needs to behave as this process does (offscreen GL, offline hub).
+_WORKER_ENV = ("MUJOCO_GL", "HF_HUB_OFFLINE", "HF_HOME", "HF_LEROBOT_HOME", "PYOPENGL_PLATFORM")
+# On a local instance the workers also see this process's checkout and thread settings.
+_LOCAL_WORKER_ENV = ("PYTHONPATH", "OMP_NUM_THREADS")
+
+
+@dataclass(frozen=True)
+class SweepPolicy:
+    """Picklable recipe for the sweep's exit-enabled policy, rebuilt once per worker."""
+
+    source: str
+    device: str = "cpu"
+    exits: str | None = None
+    vlm_exits: tuple[int, ...] | None = None
+    expert_exits: tuple[int, ...] | None = None
+
+    def __call__(self, meta: bool = False):
+        from eebench.policies.exited import ExitedPolicy
+
+        return ExitedPolicy.load(
+            self.source, exits=self.exits, device=self.device, meta=meta,
+            vlm_exits=None if self.exits else self.vlm_exits, expert_exits=None if self.exits else self.expert_exits,
+        )
+
+
+@dataclass(frozen=True)
+class UnitJob:
+    """What every unit of one sweep shares."""
+
+    policy: SweepPolicy
+    benchmark: str
+    look: str  # label, e.g. "fast@64"
+    seed: int
+    max_steps: int | None
+    batch_size: int = 1
+    threads: int | None = None  # torch threads per worker (None: leave as is)
+
+
+def mode_context(handle: Any, budget: Any, mode: str = "exits"):
+    """The budget in a run mode: ``exits``, ``truncate`` (no exit transformer), ``no-kv-synthesis``."""
+    return handle.use_budget(budget, kv_synthesis=mode != "no-kv-synthesis", truncate=mode == "truncate")
+
+
+def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], None] | None = None) -> list:
+    """Run one unit's episodes on a loaded policy; returns their :class:`EpisodeResult` (light)."""
+    from eebench.budget import Budget
+    from eebench.envs.metaworld import Look
+    from eebench.envs.registry import benchmark_spec
+    from eebench.envs.rollout import run_task
+
+    spec = benchmark_spec(job.benchmark)
+    ref = next(r for r in spec.resolve_tasks(unit.task) if r.name == unit.task)
+    results = run_task(
+        handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[Budget(*unit.budget)],
+        budget_context=partial(mode_context, mode=unit.mode), look=Look.from_label(job.look), start_seed=job.seed,
+        max_steps=job.max_steps, batch_size=job.batch_size, benchmark=job.benchmark, progress=progress,
+    )
+    return [r.light() for r in results]
+
+
+# --- this process and local worker processes ------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _init_worker(threads: int | None) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _worker_unit(job: UnitJob, unit: Unit) -> list:
+    # One policy per worker process, loaded at its first unit and kept for the rest.
+    if _WORKER.get("policy") != job.policy:
+        _WORKER["handle"], _WORKER["policy"] = job.policy(), job.policy
+    return run_unit(_WORKER["handle"], job, unit)
+
+
+@dataclass
+class LocalBackend:
+    """``workers=1``: every unit here, episodes reported as they end. ``workers>1``: spawned
+    processes (one policy each), units reported as they end; a worker that dies (killed, out of
+    memory) breaks the pool, which is rebuilt and the unfinished units run again."""
+
+    workers: int = 1
+    max_retries: int = 2
+    handle: Any = None  # an already loaded policy for workers=1 (else built from the job)
+
+    def run(self, job: UnitJob, units: Sequence[Unit], on_episode: OnEpisode) -> None:
+        if self.workers < 1:
+            raise EEBenchError(f"--workers {self.workers}: give at least 1")
+        if self.workers == 1 or len(units) <= 1:
+            handle = self.handle if self.handle is not None else job.policy()
+            if job.threads:
+                _init_worker(job.threads)
+            for unit in units:
+                run_unit(handle, job, unit, progress=partial(on_episode, unit))
+            return
+        self._run_pool(job, list(units), on_episode)
+
+    def _run_pool(self, job: UnitJob, units: list[Unit], on_episode: OnEpisode) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        ctx = mp.get_context("spawn")  # a forked child would inherit torch threads and GL state
+        threads = job.threads or max(1, (os.cpu_count() or 1) // self.workers)
+        todo, attempts = list(units), 0
+        while todo:
+            with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
+                futures = {pool.submit(_worker_unit, job, u): u for u in todo}
+                broken = False
+                while futures and not broken:
+                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        unit = futures.pop(fut)
+                        try:
+                            results = fut.result()
+                        except BrokenProcessPool:
+                            broken = True
+                            futures[fut] = unit  # not finished: run again
+                            continue
+                        todo.remove(unit)
+                        for r in results:
+                            on_episode(unit, r)
+            if todo:
+                attempts += 1
+                if attempts > self.max_retries:
+                    raise EEBenchError(
+                        f"local workers died {attempts} times; {len(todo)} units left (re-run the same command to resume)"
+                    )
+
+
+# --- Ray --------------------------------------------------------------------------------------------
+
+
+class _UnitActor:
+    """A Ray actor: one loaded policy, any number of units."""
+
+    def __init__(self, job: UnitJob):
+        _init_worker(job.threads)
+        self.job, self.handle = job, job.policy()
+
+    def run(self, unit: Unit) -> list:
+        return run_unit(self.handle, self.job, unit)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+@dataclass
+class RayBackend:
+    """Units over ``workers`` long-lived Ray actors, each with ``cpus_per_worker`` CPUs and
+    ``gpus_per_worker`` GPUs (fractions allowed, e.g. 0.25: four actors share one GPU)."""
+
+    workers: int = 2
+    address: str | None = None
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+    max_retries: int = 3
+    num_cpus: int | None = None  # a local instance's CPUs (None: Ray's own count)
+    actors: list = field(default_factory=list, repr=False)
+    busy: dict = field(default_factory=dict, repr=False)  # ObjectRef -> (actor, unit)
+    startup_s: float | None = None
+
+    def _connect(self, local_env: bool):
+        try:
+            import ray
+        except ImportError:
+            raise EEBenchError("--backend ray needs Ray: pip install 'eebench[ray]' (or --backend local)") from None
+        keys = _WORKER_ENV + (_LOCAL_WORKER_ENV if local_env else ())
+        env = {k: os.environ[k] for k in keys if k in os.environ}
+        if not ray.is_initialized():
+            t0 = time.perf_counter()
+            kwargs = dict(include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+            if self.address is None:
+                kwargs["num_cpus"] = self.num_cpus
+            try:
+                ray.init(address=self.address, **kwargs)
+            except ConnectionError as err:
+                raise EEBenchError(f"cannot reach a Ray cluster at {self.address!r}: {err} "
+                                   "(start one with `ray start --head`, or leave out --address)") from None
+            self.startup_s = time.perf_counter() - t0
+        return ray
+
+    def _new_actor(self, ray, job: UnitJob):
+        remote = ray.remote(num_cpus=self.cpus_per_worker, num_gpus=self.gpus_per_worker)(_UnitActor)
+        return remote.remote(job)
+
+    def run(self, job: UnitJob, units: Sequence[Unit], on_episode: OnEpisode) -> None:
+        if self.workers < 1:
+            raise EEBenchError(f"--workers {self.workers}: give at least 1")
+        ray = self._connect(local_env=self.address is None)
+        from ray.exceptions import RayActorError
+
+        if job.threads is None:
+            job = UnitJob(**{**job.__dict__, "threads": max(1, int(self.cpus_per_worker))})
+        queue, retries = deque(units), {}
+        self.actors = [self._new_actor(ray, job) for _ in range(min(self.workers, len(units)))]
+        idle = deque(self.actors)
+        try:
+            while queue or self.busy:
+                while queue and idle:
+                    actor, unit = idle.popleft(), queue.popleft()
+                    self.busy[actor.run.remote(unit)] = (actor, unit)
+                ready, _ = ray.wait(list(self.busy), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    actor, unit = self.busy.pop(ref)
+                    try:
+                        results = ray.get(ref)
+                    except RayActorError as err:
+                        retries[unit] = retries.get(unit, 0) + 1
+                        if retries[unit] > self.max_retries:
+                            raise EEBenchError(f"unit {unit.label} lost its actor {retries[unit]} times ({err}); "
+                                               "re-run the same command to resume") from None
+                        queue.appendleft(unit)  # to the next free actor
+                        replacement = self._new_actor(ray, job)
+                        self.actors[self.actors.index(actor)] = replacement
+                        idle.append(replacement)
+                        continue
+                    for r in results:
+                        on_episode(unit, r)
+                    idle.append(actor)
+        finally:
+            for actor in self.actors:
+                ray.kill(actor)
+            self.actors, self.busy = [], {}
+
+    def busy_actors(self) -> list:
+        """Actors running a unit right now (tests kill one of them)."""
+        return [actor for actor, _ in self.busy.values()]
+
+
+BACKENDS: dict[str, type] = {"local": LocalBackend, "ray": RayBackend}
+
+
+def make_backend(name: str, **options: Any):
+    """A backend by name with its options (unknown names: "did you mean")."""
+    if name not in BACKENDS:
+        raise unknown("sweep backend", name, BACKENDS)
+    cls = BACKENDS[name]
+    fields = cls.__dataclass_fields__
+    return cls(**{k: v for k, v in options.items() if k in fields and v is not None})

@@ -1,0 +1,243 @@
+"""What a sweep evaluates: :class:`SweepSpec`, read from TOML or one of the built-in named specs.
+
+A TOML spec names everything that changes a result (keys not given take the defaults below)::
+
+    name = "reach-quick"
+    policy = "smolvla-tiny"
+    benchmark = "metaworld"
+    tasks = "reach,push"
+    axes = ["v", "d"]            # single-axis sweeps from the full budget (or "grid")
+    budgets = ["8,8,10"]         # explicit budgets, added to the axes' ones
+    steps = [1, 3, 10]           # D values of the d axis / the grid
+    modes = ["exits"]
+    episodes = 2
+    look = "fast"
+    image_size = 64
+    max_steps = 30
+
+Built-in specs reproduce the paper's grids; their exit depths are the paper's "Training
+hyperparameters" table, as fractions of the loaded policy's depth (SmolVLA quarters: 8/16/24 of
+32 layers, 4/8/12 of 16; pi0.5: 6/9/12/14/16 of 18), so they resolve on any size of policy:
+
+    >>> from eebench.sweep.spec import builtin
+    >>> spec = builtin("paper-metaworld-heatmap")
+    >>> spec.benchmark, spec.tasks, spec.axes, spec.episodes
+    ('metaworld', 'all', ('v', 'a', 'd'), 30)
+    >>> paper_exit_depths("smolvla", 32), paper_exit_depths("smolvla", 16), paper_exit_depths("pi05", 18)
+    ([8, 16, 24], [4, 8, 12], [6, 9, 12, 14, 16])
+    >>> builtin("paper-metaworld-heatmp")
+    Traceback (most recent call last):
+    ...
+    eebench.errors.EEBenchError: unknown sweep spec 'paper-metaworld-heatmp' (did you mean 'paper-metaworld-heatmap'?); choose from: paper-libero-kv, paper-libero-truncation, paper-metaworld-heatmap, smoke
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+from eebench.errors import EEBenchError, unknown
+
+Mode = Literal["exits", "truncate", "no-kv-synthesis"]
+MODES: tuple[str, ...] = get_args(Mode)
+Axis = Literal["v", "a", "d"]
+ExitDepths = Literal["attached", "paper"]
+BenchmarkName = Literal["metaworld", "libero"]
+LookMode = Literal["faithful", "fast"]
+
+# The paper's Table "Training hyperparameters": exit depths per checkpoint family, as fractions of
+# the backbone depth N (SmolVLA N=32: {8,16,24}, N=16: {4,8,12}; pi0.5 N=18: {6,9,12,14,16}).
+PAPER_EXIT_FRACTIONS: dict[str, tuple[float, ...]] = {
+    "smolvla": (8 / 32, 16 / 32, 24 / 32),
+    "pi05": (6 / 18, 9 / 18, 12 / 18, 14 / 18, 16 / 18),
+}
+
+
+def paper_exit_depths(family: str, depth: int) -> list[int]:
+    """The paper's exit depths for a ``family`` policy of ``depth`` layers (1..depth-1, distinct)."""
+    if family not in PAPER_EXIT_FRACTIONS:
+        raise unknown("policy family for the paper's exit depths", family, PAPER_EXIT_FRACTIONS)
+    return sorted({min(depth - 1, max(1, round(f * depth))) for f in PAPER_EXIT_FRACTIONS[family]})
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """One declared experiment. Every field that changes a stored result is here."""
+
+    name: str
+    """Label of the sweep (shown in progress and stored with its runs)."""
+    policy: str | None = None
+    """Policy source (preset, hub id, checkpoint directory); ``--policy`` overrides it."""
+    exits: str | None = None
+    """Exits checkpoint from ``eebench distil``; None: fresh (untrained) exits at ``exit_depths``."""
+    benchmark: BenchmarkName = "metaworld"
+    """Benchmark the tasks come from."""
+    tasks: str = "easy"
+    """Tasks, groups (easy, hard, all, ...) or LIBERO suites, comma-separated, as ``eval --tasks``."""
+    axes: tuple[Axis, ...] = ()
+    """Single-axis sweeps from the full budget: ``v`` over the VLM exits, ``a`` over the expert
+    exits, ``d`` over ``steps``; the full budget is always included."""
+    grid: bool = False
+    """Every combination of V (exits and full), A (exits and full) and D (``steps``)."""
+    budgets: tuple[str, ...] = ()
+    """Explicit budgets "V,A,D", in addition to the axes' and grid's."""
+    steps: tuple[int, ...] = (1, 2, 3, 5, 10)
+    """D values for the ``d`` axis and the grid (the policy's default D is always added)."""
+    exit_depths: ExitDepths | tuple[int, ...] = "attached"
+    """Where the exits are: ``attached`` (those of ``exits``, or the policy's default fresh ones),
+    ``paper`` (the paper's table, resolved against the policy's depth), or explicit depths."""
+    modes: tuple[Mode, ...] = ("exits",)
+    """Run modes: ``exits`` (exit transformers), ``truncate`` (layer truncation, no exit),
+    ``no-kv-synthesis`` (exits without the synthesised prefix KV cache)."""
+    episodes: int = 10
+    """Episodes per task, budget and mode."""
+    seed: int = 1000
+    """Seed of episode 0 (lerobot-eval's default); episode i uses seed + i."""
+    look: LookMode = "faithful"
+    """Rendering: ``faithful`` (lerobot's look) or ``fast``."""
+    image_size: int | None = None
+    """Camera resolution; None: the benchmark's default for the look."""
+    max_steps: int | None = None
+    """Cut episodes at this many steps; None: lerobot's limit for the task."""
+    description: str = ""
+    """One line saying what the sweep reproduces (``--list``)."""
+
+    def __post_init__(self):
+        _check_choice("benchmark", self.benchmark, get_args(BenchmarkName))
+        _check_choice("look", self.look, get_args(LookMode))
+        for axis in self.axes:
+            _check_choice("axis", axis, get_args(Axis))
+        for mode in self.modes:
+            _check_choice("mode", mode, MODES)
+        if isinstance(self.exit_depths, str):
+            _check_choice("exit_depths", self.exit_depths, get_args(ExitDepths))
+        if not self.modes:
+            raise EEBenchError(f"sweep {self.name!r}: modes is empty (give at least one of {', '.join(MODES)})")
+        if self.episodes < 1:
+            raise EEBenchError(f"sweep {self.name!r}: episodes = {self.episodes} (give at least 1)")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise EEBenchError(f"sweep {self.name!r}: max_steps = {self.max_steps} (give at least 1)")
+        if any(d < 1 for d in self.steps):
+            raise EEBenchError(f"sweep {self.name!r}: steps {list(self.steps)} must all be >= 1")
+
+    def replace(self, **changes: Any) -> SweepSpec:
+        """A copy with some fields changed (command-line overrides); None values change nothing."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_choice(what: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise unknown(f"sweep {what}", str(value), [str(c) for c in choices])
+
+
+_TUPLE_FIELDS = {"axes", "budgets", "steps", "modes"}
+
+
+def from_dict(data: dict, name: str) -> SweepSpec:
+    """A spec from parsed TOML; unknown keys are answered with "did you mean"."""
+    names = {f.name for f in dataclasses.fields(SweepSpec)}
+    values: dict[str, Any] = {"name": name}
+    for key, value in data.items():
+        if key not in names:
+            raise unknown("sweep spec key", key, names)
+        if key in _TUPLE_FIELDS:
+            value = (value,) if isinstance(value, str | int) else tuple(value)
+        if key == "axes" and value == ("grid",):
+            key, value = "grid", True
+        if key == "exit_depths" and not isinstance(value, str):
+            value = tuple(int(v) for v in value)
+        values[key] = value
+    try:
+        return SweepSpec(**values)
+    except TypeError as err:
+        raise EEBenchError(f"sweep spec {name!r}: {err}") from None
+
+
+def load_toml(path: str | Path) -> SweepSpec:
+    """Read a TOML spec file (its ``name`` defaults to the file's stem)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise EEBenchError(f"sweep spec {path} does not exist (give a TOML file or a name from `eebench sweep --list`)") from None
+    except tomllib.TOMLDecodeError as err:
+        raise EEBenchError(f"sweep spec {path} is not valid TOML: {err} (fix the file)") from None
+    return from_dict(data, str(data.pop("name", path.stem)))
+
+
+# --- built-in specs -------------------------------------------------------------------------------
+
+_BUILTINS: dict[str, Callable[[], SweepSpec]] = {}
+
+
+def register(fn: Callable[[], SweepSpec]) -> Callable[[], SweepSpec]:
+    """Register a built-in spec under its ``name``; a second spec with the same name is refused."""
+    spec = fn()
+    if spec.name in _BUILTINS:
+        raise ValueError(f"sweep spec {spec.name!r} is already registered")
+    _BUILTINS[spec.name] = fn
+    return fn
+
+
+@register
+def _paper_metaworld_heatmap() -> SweepSpec:
+    return SweepSpec(
+        name="paper-metaworld-heatmap", benchmark="metaworld", tasks="all", axes=("v", "a", "d"),
+        exit_depths="paper", episodes=30,
+        description="Fig. 'Task analysis' heatmap: MT50, one axis at a time from the full budget, 30 episodes",
+    )
+
+
+@register
+def _paper_libero_truncation() -> SweepSpec:
+    return SweepSpec(
+        name="paper-libero-truncation", benchmark="libero",
+        tasks="libero_spatial,libero_object,libero_goal,libero_10", axes=("v", "a"), exit_depths="paper",
+        modes=("exits", "truncate"), episodes=50,
+        description="Fig. 'Early exits vs. layer truncation': LIBERO, V and A axes, exits and truncation",
+    )
+
+
+@register
+def _paper_libero_kv() -> SweepSpec:
+    return SweepSpec(
+        name="paper-libero-kv", benchmark="libero", tasks="libero_spatial,libero_object,libero_goal,libero_10",
+        axes=("v",), exit_depths="paper", modes=("exits", "no-kv-synthesis"), episodes=30,
+        description="Table 'KV cache synthesis ablation': LIBERO, V axis, with and without synthesis "
+        "(30 episodes per task as for SmolVLA; pi0.5 used 40: --episodes 40)",
+    )
+
+
+@register
+def _smoke() -> SweepSpec:
+    return SweepSpec(
+        name="smoke", benchmark="metaworld", tasks="reach", axes=("v",), episodes=2, look="fast", image_size=64,
+        max_steps=20, description="A minute on a CPU: reach-v3, V axis, 2 short episodes, fast look",
+    )
+
+
+def builtin_names() -> list[str]:
+    return sorted(_BUILTINS)
+
+
+def builtin(name: str) -> SweepSpec:
+    """The built-in spec called ``name``; an unknown name is answered with "did you mean"."""
+    if name not in _BUILTINS:
+        raise unknown("sweep spec", name, _BUILTINS)
+    return _BUILTINS[name]()
+
+
+def resolve(spec_or_path: str) -> SweepSpec:
+    """A built-in name or a TOML file path."""
+    if spec_or_path.endswith(".toml") or Path(spec_or_path).is_file():
+        return load_toml(spec_or_path)
+    return builtin(spec_or_path)
+
+
