@@ -23,6 +23,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.heatmap",
     "eebench.cli.best",
     "eebench.cli.testbed",
+    "eebench.cli.sweep",
 ]
 
 for _name in SUBCOMMAND_MODULES:

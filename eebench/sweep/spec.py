@@ -191,7 +191,7 @@ def _paper_metaworld_heatmap() -> SweepSpec:
     return SweepSpec(
         name="paper-metaworld-heatmap", benchmark="metaworld", tasks="all", axes=("v", "a", "d"),
         exit_depths="paper", episodes=30,
-        description="Fig. 'Task analysis' heatmap: MT50, one axis at a time from the full budget, 30 episodes",
+        description="Fig. 'Task analysis' heatmap: MT50, one axis at a time, 30 episodes",
     )
 
 
@@ -201,7 +201,7 @@ def _paper_libero_truncation() -> SweepSpec:
         name="paper-libero-truncation", benchmark="libero",
         tasks="libero_spatial,libero_object,libero_goal,libero_10", axes=("v", "a"), exit_depths="paper",
         modes=("exits", "truncate"), episodes=50,
-        description="Fig. 'Early exits vs. layer truncation': LIBERO, V and A axes, exits and truncation",
+        description="Fig. 'Early exits vs. layer truncation': LIBERO, V and A axes, both modes",
     )
 
 
@@ -210,8 +210,8 @@ def _paper_libero_kv() -> SweepSpec:
     return SweepSpec(
         name="paper-libero-kv", benchmark="libero", tasks="libero_spatial,libero_object,libero_goal,libero_10",
         axes=("v",), exit_depths="paper", modes=("exits", "no-kv-synthesis"), episodes=30,
-        description="Table 'KV cache synthesis ablation': LIBERO, V axis, with and without synthesis "
-        "(30 episodes per task as for SmolVLA; pi0.5 used 40: --episodes 40)",
+        # 30 episodes per task as for SmolVLA (300 per suite); pi0.5's table used 40: --episodes 40.
+        description="Table 'KV cache synthesis ablation': LIBERO, V axis, synthesis on/off",
     )
 
 

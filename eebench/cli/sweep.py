@@ -1,0 +1,135 @@
+"""``eebench sweep SPEC``: a declared experiment (a TOML file or a built-in name), resumable.
+
+    $ eebench sweep --list
+    $ eebench sweep paper-metaworld-heatmap --policy smolvla-tiny --dry-run
+    $ eebench sweep smoke --policy smolvla-tiny --batch-size 2 --workers 2
+    $ eebench sweep my.toml --backend ray --address auto --workers 8 --gpus-per-worker 0.25
+    $ eebench sweep my.toml --shard 3/16 --results shard3.sqlite     # one job of an array, no Ray
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated
+
+import typer
+
+from eebench.cli import options
+from eebench.cli.app import app
+
+
+def _fmt_seconds(s: float | None) -> str:
+    if s is None:
+        return "no estimate (the store has no finished eval run to measure seconds per step from)"
+    h, rem = divmod(int(round(s)), 3600)
+    return f"{h}h{rem // 60:02d}m" if h else f"{rem // 60}m{rem % 60:02d}s"
+
+
+@app.command("sweep")
+def sweep_command(
+    spec: Annotated[str | None, typer.Argument(help="A TOML spec file or a built-in name (see --list).")] = None,
+    list_specs: Annotated[bool, typer.Option("--list", help="List the built-in specs and exit.")] = False,
+    policy: Annotated[str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).")] = None,
+    exits: options.Exits = None,
+    tasks: Annotated[str | None, typer.Option("--tasks", help="Tasks (overrides the spec's).")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.")] = None,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps.")] = None,
+    render: Annotated[str | None, typer.Option("--render", help="faithful or fast (overrides the spec's).")] = None,
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.")] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.")] = 1,
+    workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.")] = 1,
+    backend: Annotated[str, typer.Option("--backend", help="local or ray.")] = "local",
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")] = None,
+    gpus_per_worker: Annotated[float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).")] = 0.0,
+    cpus_per_worker: Annotated[float, typer.Option("--cpus-per-worker", help="CPUs per Ray actor.")] = 1.0,
+    block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.")] = 10,
+    shard: Annotated[str | None, typer.Option("--shard", help="K/N: run the K-th of N shares of the units.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")] = False,
+    device: options.Device = "cpu",
+    results: options.Results = None,
+    as_json: options.Json = False,
+) -> None:
+    """Run a declared sweep (budgets x modes x tasks x episodes) on this machine or a Ray cluster."""
+    from eebench.errors import EEBenchError
+    from eebench.sweep import spec as specs
+
+    if list_specs:
+        _print_list(specs, as_json)
+        return
+    if spec is None:
+        raise EEBenchError("give a sweep spec: a TOML file or a built-in name (`eebench sweep --list`)")
+    if backend not in ("local", "ray"):
+        from eebench.errors import unknown
+
+        raise unknown("sweep backend", backend, ["local", "ray"])
+    if address is not None and backend != "ray":
+        raise EEBenchError("--address needs --backend ray")
+    from eebench.sweep.run import SweepRequest, plan_sweep, run_sweep
+    from eebench.sweep.units import parse_shard
+
+    if shard is not None:
+        parse_shard(shard)
+    chosen = specs.resolve(spec).replace(policy=policy, exits=exits, tasks=tasks, episodes=episodes,
+                                         max_steps=max_steps, look=render, image_size=image_size)
+    req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
+                       address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
+                       device=device, results=results)
+    if dry_run:
+        summary = plan_sweep(req).summary()
+        if as_json:
+            print(json.dumps(summary))
+        else:
+            _print_plan(summary)
+        return
+    summary = run_sweep(req, show_progress=not as_json)
+    if as_json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "unit_labels"}))
+        return
+    _print_done(summary)
+
+
+def _print_list(specs, as_json: bool) -> None:
+    rows = [specs.builtin(n) for n in specs.builtin_names()]
+    if as_json:
+        print(json.dumps([r.as_dict() for r in rows]))
+        return
+    print("built-in sweep specs (eebench sweep NAME --policy P [--dry-run]):")
+    for r in rows:
+        budgets = "+".join(r.axes) + (" grid" if r.grid else "") or "full"
+        print(f"  {r.name:<26} {r.benchmark:<10} axes {budgets:<6} modes {','.join(r.modes)}")
+        print(f"      {r.description}")
+
+
+def _print_plan(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(stderr=False)
+    table = Table(title=f"sweep {s['spec']}: {s['policy']} on {s['benchmark']} ({s['render']}), "
+                  f"{s['tasks']} tasks, exits V {s['vlm_exits']} A {s['expert_exits']}")
+    for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("stored", "right"), ("to run", "right")):
+        table.add_column(col, justify=just)
+    for row in s["by_budget"]:
+        table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]),
+                      str(row["episodes"] - row["to_run"]), str(row["to_run"]))
+    console.print(table)
+    shard = f" (shard {s['shard']})" if s["shard"] else ""
+    print(f"{s['units']} units{shard}, {s['episodes']} episodes: {s['stored']} already in the store, "
+          f"{s['to_run']} to run in {s['pending_units']} units")
+    sps = s["seconds_per_step"]
+    est = _fmt_seconds(s["estimate_s"])
+    print(f"estimate: {est}" + (f" ({sps * 1000:.1f} ms per env step, measured in the store)" if sps else ""))
+    sys.stdout.flush()
+
+
+def _print_done(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"sweep {s['spec']}: {s['written']} episodes written, {s['stored']} already in {s['store']}")
+    for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("success", "right")):
+        table.add_column(col, justify=just)
+    for row in s["success"]:
+        table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+    Console().print(table)

@@ -1,0 +1,259 @@
+"""Plan and run a sweep: the driver. It loads only the policy's depths to plan, hands the pending
+units to a backend, and is the single writer of every finished episode to the results store.
+
+    >>> from eebench.sweep.run import SweepRequest, plan_sweep, run_sweep
+    >>> from eebench.sweep.spec import builtin
+    >>> req = SweepRequest(builtin("smoke").replace(policy="smolvla-tiny"), results="/tmp/s.sqlite")  # doctest: +SKIP
+    >>> plan_sweep(req).summary()["to_run"]                                                          # doctest: +SKIP
+    8
+    >>> run_sweep(req)["written"]                                                                    # doctest: +SKIP
+    8
+
+A re-run of the same request skips what the store holds (same policy, exits, task, budget, mode,
+episode, seed, look and step limit), so an interrupted sweep resumes where it stopped; shards of
+one sweep (``shard="K/N"``) write disjoint episodes, and ``eebench results merge`` joins their stores.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from eebench.errors import EEBenchError
+from eebench.sweep.spec import SweepSpec, paper_exit_depths
+from eebench.sweep.units import (
+    Unit, expected_steps, plan_units, seconds_per_step, shard, step_limit, sweep_budgets,
+)
+
+
+@dataclass
+class SweepRequest:
+    """A spec plus how to run it (nothing here changes a stored result)."""
+
+    spec: SweepSpec
+    """The experiment."""
+    backend: Literal["local", "ray"] = "local"
+    """Where units run: this machine's processes, or a Ray cluster."""
+    workers: int = 1
+    """Local worker processes, or Ray actors."""
+    batch_size: int = 1
+    """Episodes of one task and budget stepped together through one vector env."""
+    block: int = 10
+    """Episodes per unit (rounded up to a multiple of ``batch_size``)."""
+    shard: str | None = None
+    """``K/N``: run only the K-th of N interleaved shares of the units (job arrays)."""
+    address: str | None = None
+    """Ray cluster address (``auto``, ``HOST:PORT``); None: start a local instance."""
+    gpus_per_worker: float = 0.0
+    """GPUs per Ray actor (fractions share a GPU)."""
+    cpus_per_worker: float = 1.0
+    """CPUs per Ray actor (and its torch threads)."""
+    device: str = "cpu"
+    """Device the workers run the policy on."""
+    results: str | None = None
+    """Results store; default results/eebench.sqlite."""
+    threads: int | None = None
+    """Torch threads per worker; None: cores / workers locally, cpus_per_worker on Ray."""
+
+
+@dataclass
+class Plan:
+    request: SweepRequest
+    policy: Any  # SweepPolicy
+    exits_id: str
+    render: str
+    refs: list
+    budgets: list
+    limits: dict[str, int]
+    units: list[Unit]
+    pending: list[Unit]
+    stored: int
+    vlm_exits: list[int] = field(default_factory=list)
+    expert_exits: list[int] = field(default_factory=list)
+    seconds_per_step: float | None = None
+    estimate_s: float | None = None
+
+    def summary(self) -> dict:
+        spec = self.request.spec
+        rows = Counter()
+        todo = Counter()
+        for u in self.units:
+            rows[(u.budget, u.mode)] += len(u.episodes)
+        for u in self.pending:
+            todo[(u.budget, u.mode)] += len(u.episodes)
+        return {
+            "spec": spec.name, "policy": spec.policy, "exits_id": self.exits_id, "benchmark": spec.benchmark,
+            "render": self.render, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
+            "expert_exits": self.expert_exits, "budgets": [b.as_list() for b in self.budgets], "modes": list(spec.modes),
+            "units": len(self.units), "episodes": sum(len(u.episodes) for u in self.units), "stored": self.stored,
+            "to_run": sum(len(u.episodes) for u in self.pending), "pending_units": len(self.pending),
+            "shard": self.request.shard, "seconds_per_step": self.seconds_per_step, "estimate_s": self.estimate_s,
+            "by_budget": [
+                {"budget": list(b), "mode": m, "episodes": n, "to_run": todo[(b, m)]} for (b, m), n in rows.items()
+            ],
+            "unit_labels": [u.label for u in self.pending],
+        }
+
+
+def _exit_depths(spec: SweepSpec, ep) -> tuple[list[int], list[int]]:
+    if spec.exit_depths == "attached":
+        return list(ep.vlm_exits), list(ep.expert_exits)
+    if spec.exit_depths == "paper":
+        family = ep.adapter.family
+        return paper_exit_depths(family, ep.backbone_depth), paper_exit_depths(family, ep.expert_depth)
+    return list(spec.exit_depths), list(spec.exit_depths)
+
+
+def _store_keys_modes(store) -> bool:
+    """Does this store's episode key hold the run mode (schema v2)?"""
+    return "mode" in store.episodes(task="\0").columns
+
+
+def _finished(store, plan_ctx: dict, task: str, budget, mode: str) -> set[int]:
+    """Episode indices of (task, budget, mode) the store already holds at this sweep's key."""
+    from eebench.budget import Budget
+
+    if mode != "exits" and not _store_keys_modes(store):
+        return set()
+    done = store.finished_episodes(plan_ctx["policy"], plan_ctx["exits_id"], plan_ctx["benchmark"], task,
+                                   Budget(*budget), render=plan_ctx["render"])
+    return {i for i, s in done if s == plan_ctx["seed"] + i}
+
+
+def plan_sweep(req: SweepRequest, store=None) -> Plan:
+    """Resolve the spec against the policy's depths (meta device: no weights), cut it into units
+    and find what the store already holds. Reads the store only."""
+    from eebench.envs.registry import benchmark_spec
+    from eebench.store import ResultsStore
+    from eebench.sweep.backends import SweepPolicy
+
+    spec = req.spec
+    if not spec.policy:
+        raise EEBenchError(f"sweep {spec.name!r} names no policy (give --policy, or policy = \"...\" in the spec)")
+    if req.batch_size < 1:
+        raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
+    if req.workers < 1:
+        raise EEBenchError(f"--workers {req.workers}: give at least 1")
+    bench = benchmark_spec(spec.benchmark)
+    refs = bench.resolve_tasks(spec.tasks)
+    look = bench.look(spec.look, spec.image_size)
+    limits = {ref.name: step_limit(ref, spec.max_steps) for ref in refs}
+    recipe = SweepPolicy(spec.policy, device=req.device, exits=spec.exits)
+    ep = recipe(meta=True)
+    vlm, expert = _exit_depths(spec, ep)
+    if spec.exits is not None:
+        missing = sorted(set(vlm) - set(ep.vlm_exits)) + sorted(set(expert) - set(ep.expert_exits))
+        if missing:
+            raise EEBenchError(f"exits {spec.exits} have VLM exits {ep.vlm_exits} and expert exits {ep.expert_exits}, "
+                               f"the sweep needs depths {missing} too (distil them, or exit_depths = \"attached\")")
+    elif (vlm, expert) != (list(ep.vlm_exits), list(ep.expert_exits)):
+        recipe = SweepPolicy(spec.policy, device=req.device, vlm_exits=tuple(vlm), expert_exits=tuple(expert))
+        ep = recipe(meta=True)
+    budgets = sweep_budgets(spec, ep)
+    block = -(-req.block // req.batch_size) * req.batch_size
+    units = shard(plan_units([r.name for r in refs], budgets, spec.modes, spec.episodes, block), req.shard)
+
+    own = store is None
+    if own:
+        store = ResultsStore.open(req.results)
+    try:
+        ctx = {"policy": spec.policy, "exits_id": ep.exits_id(), "benchmark": bench.name, "render": str(look),
+               "seed": spec.seed}
+        cache: dict = {}
+        pending = []
+        for u in units:
+            key = (u.task, u.budget, u.mode)
+            if key not in cache:
+                cache[key] = _finished(store, ctx, *key)
+            left = u.without(cache[key])
+            if left is not None:
+                pending.append(left)
+        stored = sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending)
+        sps = seconds_per_step(store, spec.policy)
+        estimate = None
+        if sps is not None:
+            steps = {r.name: expected_steps(store, bench.name, r.name, limits[r.name]) for r in refs}
+            estimate = sum(len(u.episodes) * steps[u.task] for u in pending) * sps / req.workers
+    finally:
+        if own:
+            store.close()
+    return Plan(req, recipe, ctx["exits_id"], ctx["render"], refs, budgets, limits, units, pending, stored,
+                vlm, expert, sps, estimate)
+
+
+def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_written=None) -> dict:
+    """Run (or resume) a sweep; returns its plan summary with ``written`` and success per budget.
+
+    ``backend`` overrides the one the request names (tests pass a backend they can reach into);
+    ``on_written(unit, result)`` is called after each episode is stored."""
+    from eebench.budget import Budget
+    from eebench.envs.progress import EpisodeBar
+    from eebench.store import EpisodeRecord, ResultsStore
+    from eebench.sweep.backends import UnitJob, make_backend
+
+    store = ResultsStore.open(req.results)
+    plan = plan_sweep(req, store)
+    spec = req.spec
+    summary = plan.summary() | {"written": 0, "store": str(store.path), "backend": req.backend}
+    if not plan.pending:
+        return summary | {"success": _success(store, plan)}
+    if any(u.mode != "exits" for u in plan.pending) and not _store_keys_modes(store):
+        raise EEBenchError("run modes other than 'exits' need a results store whose episodes are keyed by mode "
+                           "(schema v2); use a new --results file with this eebench")
+    backend = backend or make_backend(
+        req.backend, workers=req.workers, address=req.address, gpus_per_worker=req.gpus_per_worker,
+        cpus_per_worker=req.cpus_per_worker,
+    )
+    job = UnitJob(plan.policy, spec.benchmark, plan.render, spec.seed, spec.max_steps, req.batch_size, req.threads)
+    run = store.start_run(
+        "eval", policy=spec.policy, exits_id=plan.exits_id, device=req.device,
+        extra={"sweep": spec.as_dict(), "backend": req.backend, "workers": req.workers, "batch_size": req.batch_size,
+               "shard": req.shard, "benchmark": spec.benchmark, "render": plan.render, "vlm_exits": plan.vlm_exits,
+               "expert_exits": plan.expert_exits, "budgets": [b.as_list() for b in plan.budgets]},
+    )
+    groups = {r.name: r.group for r in plan.refs}
+    todo = Counter()
+    for u in plan.pending:
+        todo[u.task] += len(u.episodes)
+    with EpisodeBar(list(todo), dict(todo), disable=not show_progress) as bar:
+        def on_episode(unit: Unit, result) -> None:
+            record = EpisodeRecord(
+                policy=spec.policy, exits_id=plan.exits_id, benchmark=spec.benchmark, group=groups[unit.task],
+                task=unit.task, budget=Budget(*unit.budget), episode=result.episode, seed=result.seed,
+                success=result.success, steps=result.steps, reward=result.reward, latency_ms=result.latency_ms,
+                render=result.render,
+            )
+            summary["written"] += store.add_episode(run, record)
+            bar(result)
+            if on_written is not None:
+                on_written(unit, result)
+
+        try:
+            backend.run(job, plan.pending, on_episode)
+        except KeyboardInterrupt:
+            store.finish_run(run, "interrupted")
+            raise
+        except BaseException:
+            store.finish_run(run, "failed")
+            raise
+    store.finish_run(run, "ok")
+    return summary | {"success": _success(store, plan)}
+
+
+def _success(store, plan: Plan) -> list[dict]:
+    """Success rate per budget over this sweep's tasks and episodes (what the store now holds)."""
+    spec = plan.request.spec
+    df = store.episodes(benchmark=spec.benchmark, policy=spec.policy, exits_id=plan.exits_id, render=plan.render)
+    if df.empty:
+        return []
+    tasks = {r.name for r in plan.refs}
+    df = df[df["task"].isin(tasks) & (df["episode"] < spec.episodes) & (df["seed"] == spec.seed + df["episode"])]
+    wanted = {tuple(b.as_list()) for b in plan.budgets}
+    keys = ["V", "A", "D"] + (["mode"] if "mode" in df.columns else [])
+    out = []
+    for key, rows in df.groupby(keys):
+        if tuple(int(x) for x in key[:3]) in wanted:
+            out.append({"budget": [int(x) for x in key[:3]], "mode": key[3] if len(key) > 3 else "exits",
+                        "episodes": len(rows), "success_rate": float(rows["success"].mean())})
+    return out
