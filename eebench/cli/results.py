@@ -4,6 +4,7 @@
     $ eebench results summary metaworld --by group
     $ eebench results export episodes.parquet --table episodes
     $ eebench results import outputs/eval/eval_info.json --policy smolvla-metaworld --vad 16,16,10
+    $ eebench results merge shard1.sqlite shard2.sqlite --into all.sqlite
 """
 
 from __future__ import annotations
@@ -188,3 +189,23 @@ def import_cmd(
         print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})
     else:
         print(f"imported {added} new of {total} episodes from {eval_info} as run {run} in {path}")
+
+
+@results_app.command("merge")
+def merge_cmd(
+    stores: Annotated[list[Path], typer.Argument(help="Results stores to merge (e.g. the shards of one sweep).")],
+    into: Annotated[Path, typer.Option("--into", help="Store to merge into (created if missing).")],
+    as_json: Json = False,
+) -> None:
+    """Merge stores into one: the union of their episodes and profiles, runs copied with provenance; idempotent."""
+    import json
+
+    from eebench.merge import merge_stores
+
+    counts = merge_stores(stores, into)
+    if as_json:
+        print(json.dumps(counts | {"into": str(into)}))
+        return
+    added = ", ".join(f"{n} {t}" for t, n in counts.items() if t not in ("sources", "runs", "runs_known"))
+    print(f"merged {counts['sources']} stores into {into}: {counts['runs']} runs copied "
+          f"({counts['runs_known']} already there), new rows: {added or 'none'}")
