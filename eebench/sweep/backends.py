@@ -196,7 +196,9 @@ class RayBackend:
     gpus_per_worker: float = 0.0
     max_retries: int = 3
     num_cpus: int | None = None  # a local instance's CPUs (None: Ray's own count)
+    keep_actors: bool = False  # keep the actors (and their loaded policy) for the next run of the same job
     actors: list = field(default_factory=list, repr=False)
+    job: UnitJob | None = field(default=None, repr=False)
     busy: dict = field(default_factory=dict, repr=False)  # ObjectRef -> (actor, unit)
     startup_s: float | None = None
 
@@ -233,7 +235,10 @@ class RayBackend:
         if job.threads is None:
             job = UnitJob(**{**job.__dict__, "threads": max(1, int(self.cpus_per_worker))})
         queue, retries = deque(units), {}
-        self.actors = [self._new_actor(ray, job) for _ in range(min(self.workers, len(units)))]
+        if self.job != job or not self.actors:
+            self.close()
+            self.actors = [self._new_actor(ray, job) for _ in range(min(self.workers, len(units)))]
+            self.job = job
         idle = deque(self.actors)
         try:
             while queue or self.busy:
@@ -259,9 +264,18 @@ class RayBackend:
                         on_episode(unit, r)
                     idle.append(actor)
         finally:
+            self.busy = {}
+            if not self.keep_actors:
+                self.close()
+
+    def close(self) -> None:
+        """Stop this backend's actors."""
+        if self.actors:
+            import ray
+
             for actor in self.actors:
                 ray.kill(actor)
-            self.actors, self.busy = [], {}
+        self.actors, self.job = [], None
 
     def busy_actors(self) -> list:
         """Actors running a unit right now (tests kill one of them)."""
