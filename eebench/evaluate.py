@@ -37,6 +37,7 @@ class EvalRequest:
     render: str = "faithful"
     image_size: int | None = None
     workers: int = 1
+    batch_size: int = 1
     videos: int = 0
     videos_dir: str = "results/videos"
     device: str = "cpu"
@@ -73,6 +74,8 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
 
     if req.episodes < 1:
         raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    if req.batch_size < 1:
+        raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     look = bench.look(req.render, req.image_size)
@@ -103,7 +106,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
         "eval", policy=req.policy, policy_revision=ep.loaded.revision, exits_id=exits_id,
         exits_hash=exits_id.removeprefix("exits:") if exits_id.startswith("exits:") else None, device=req.device,
         extra={"benchmark": bench.name, "tasks": [r.name for r in refs], "episodes": req.episodes, "seed": req.seed,
-               "max_steps": req.max_steps, "render": render, "workers": req.workers,
+               "max_steps": req.max_steps, "render": render, "workers": req.workers, "batch_size": req.batch_size,
                "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},
     )
     active = [r.name for r in refs if todo[r.name]]
@@ -122,7 +125,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
             run_tasks(
                 handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
                 benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
-                skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
+                skip=frozenset(skip), batch_size=req.batch_size, videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
             )
         except KeyboardInterrupt:
             store.finish_run(run, "interrupted")

@@ -30,6 +30,7 @@ def eval_command(
     render: Annotated[str, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")] = "faithful",
     image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).")] = None,
     workers: Annotated[int, typer.Option("--workers", "-w", help="Processes running tasks in parallel.")] = 1,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes of a task and budget stepped together (one policy call per step).")] = 1,
     videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.")] = 0,
     device: options.Device = "cpu",
     results: options.Results = None,
@@ -43,7 +44,7 @@ def eval_command(
 
     req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
                       exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render,
-                      image_size=image_size, workers=workers, videos=videos, device=device, results=results)
+                      image_size=image_size, workers=workers, batch_size=batch_size, videos=videos, device=device, results=results)
     summary = evaluate(req, show_progress=not as_json)
     if as_json:
         print(json.dumps(summary))
