@@ -1,0 +1,149 @@
+"""Evaluation throughput (episodes per minute) in one run: eebench at batch 1 against batched
+rollouts, one process against local workers and a local Ray instance with two actors, and
+lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference.
+
+    $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy
+    $ MUJOCO_GL=egl python benchmarks/eval_throughput.py --policy smolvla-tiny --episodes 4 --max-steps 20
+
+Every configuration runs the same episodes (seeds 1000..1000+E-1 of one task at the full budget,
+same look, same step limit) in this one invocation, so the ratios compare like with like on
+whatever machine runs it. In-process configurations load the policy and build their envs before
+the clock starts (a short warm-up at the same batch size); worker and Ray configurations include
+starting their processes / actors and loading the policy there (``startup`` says how long Ray's
+own start took). Writes results/benchmarks/eval_throughput.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def _rate(episodes: int, wall: float) -> float:
+    return 60.0 * episodes / wall if wall > 0 else float("nan")
+
+
+def main() -> None:
+    from _testbed import default_policy
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default=None, help="default: the testbed checkpoint, else smolvla-tiny")
+    parser.add_argument("--task", default="push-v3")
+    parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--max-steps", type=int, default=None, help="default: Meta-World's 500")
+    parser.add_argument("--batch-sizes", default="1,4,8")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--render", default="fast")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument("--skip", default="", help="comma-separated configurations to leave out: workers,ray,lerobot")
+    parser.add_argument("--out", default="results/benchmarks")
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TQDM_DISABLE", "1")  # lerobot's per-rollout progress bars
+
+    import gymnasium as gym
+    import torch
+    from lerobot.scripts.lerobot_eval import eval_policy
+
+    from eebench.envs.metaworld import Look, env_processors, make_env, resolve_tasks
+    from eebench.envs.rollout import run_task
+    from eebench.sweep.backends import LocalBackend, RayBackend, SweepPolicy, UnitJob
+    from eebench.sweep.units import plan_units
+
+    torch.set_num_threads(args.threads)
+    policy = args.policy or default_policy()
+    batches = [int(b) for b in args.batch_sizes.split(",")]
+    skip = set(filter(None, args.skip.split(",")))
+    look = Look.parse(args.render, args.image_size)
+    [ref] = resolve_tasks(args.task)
+    recipe = SweepPolicy(policy)
+    ep = recipe()
+    full = ep.full_budget
+    E = args.episodes
+    rows = []
+
+    def record(name: str, batch: int, wall: float, **extra) -> None:
+        rows.append({"config": name, "batch_size": batch, "episodes": E, "wall_s": wall,
+                     "episodes_per_min": _rate(E, wall), **extra})
+        print(f"{name:<34} batch {batch:>2}: {wall:8.1f} s  {_rate(E, wall):7.2f} episodes/min", flush=True)
+
+    kw = dict(look=look, max_steps=args.max_steps, budgets=[full])
+    for b in batches:  # eebench, one process
+        run_task(ep, ref, b, batch_size=b, **{**kw, "max_steps": 2})  # warm-up: envs of every slot exist
+        t0 = time.perf_counter()
+        out = run_task(ep, ref, E, batch_size=b, **kw)
+        record("eebench, one process", b, time.perf_counter() - t0, steps=sum(r.steps for r in out))
+
+    job = lambda b: UnitJob(recipe, "metaworld", str(look), 1000, args.max_steps, b, args.threads)  # noqa: E731
+    b_par = max(1, max(batches) // args.workers)  # each worker gets a share of one batch
+    if "workers" not in skip:
+        units = plan_units([ref.name], [full], ["exits"], E, block=max(1, -(-E // args.workers)))
+        t0 = time.perf_counter()
+        LocalBackend(workers=args.workers).run(job(b_par), units, lambda u, r: None)
+        record(f"eebench, {args.workers} local workers", b_par, time.perf_counter() - t0)
+    if "ray" not in skip:
+        units = plan_units([ref.name], [full], ["exits"], E, block=max(1, -(-E // 2)))
+        backend = RayBackend(workers=2, num_cpus=max(2, args.workers))
+        t0 = time.perf_counter()
+        try:
+            backend.run(job(b_par), units, lambda u, r: None)
+            record("eebench, local Ray, 2 actors", b_par, time.perf_counter() - t0, startup_s=backend.startup_s)
+        finally:
+            import ray
+
+            ray.shutdown()
+
+    if "lerobot" not in skip:  # lerobot-eval's eval_policy on the same envs, stock policy (no budget installed)
+        env_pre, env_post = env_processors(ref.name, ep.policy.config)
+        for b in batches:
+            envs = [make_env(ref.name, look) for _ in range(b)]
+            for env in envs:
+                if args.max_steps:
+                    env._max_episode_steps = args.max_steps  # lerobot's rollout reads its limit here
+            vec = gym.vector.SyncVectorEnv([lambda env=env: env for env in envs])
+            with torch.no_grad():
+                eval_policy(vec, ep.policy, env_pre, env_post, ep.preprocessor, ep.postprocessor,
+                            n_episodes=b, start_seed=1000)  # warm-up
+                t0 = time.perf_counter()
+                eval_policy(vec, ep.policy, env_pre, env_post, ep.preprocessor, ep.postprocessor,
+                            n_episodes=E, start_seed=1000)
+            record("lerobot eval_policy", b, time.perf_counter() - t0)
+            for env in envs:
+                env.close()
+
+    base = next(r["episodes_per_min"] for r in rows if r["config"] == "eebench, one process" and r["batch_size"] == 1)
+    for r in rows:
+        r["vs_eebench_batch1"] = r["episodes_per_min"] / base
+    meta = {"policy": policy, "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500, "look": str(look),
+            "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(), "machine": platform.machine(),
+            "command": " ".join(["python", "benchmarks/eval_throughput.py", *sys.argv[1:]])}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval_throughput.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    lines = [
+        "# Evaluation throughput", "",
+        f"`{meta['command']}`: policy `{policy}`, {ref.name}, {E} episodes per configuration, at most "
+        f"{meta['max_steps']} steps, look {look}, full budget {full}, {args.threads} torch thread(s) per process, "
+        f"{meta['cpus']} CPUs.", "",
+        "| configuration | batch | wall s | episodes/min | vs eebench batch 1 |", "|---|---:|---:|---:|---:|",
+        *[f"| {r['config']} | {r['batch_size']} | {r['wall_s']:.1f} | {r['episodes_per_min']:.2f} | "
+          f"{r['vs_eebench_batch1']:.2f}x |" for r in rows], "",
+        "Worker and Ray rows include starting their processes and loading the policy there"
+        + (f" (Ray's own start: {next(r['startup_s'] for r in rows if 'startup_s' in r):.1f} s)."
+           if any("startup_s" in r for r in rows) else "."), "",
+    ]
+    (out / "eval_throughput.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
