@@ -12,10 +12,12 @@ from eebench.errors import EEBenchError
 from eebench.sweep.spec import SweepSpec, builtin, from_dict, load_toml
 from eebench.sweep.units import plan_units, shard
 
-# 3 episodes x 2 budgets of reach-v3, 10 steps each, fast look: 6 units of one episode.
-SMALL = SweepSpec(name="small", policy="smolvla-tiny", tasks="reach", budgets=("8,8,10", "4,8,3"), episodes=3,
-                  look="fast", image_size=64, max_steps=10)
-KEY = ["task", "V", "A", "D", "episode", "seed", "render", "policy", "exits_id"]
+# 2 episodes x 2 budgets (full and (4,8,3)) x 2 modes of reach-v3, 10 steps each, fast look:
+# 8 units of one episode.
+SMALL = SweepSpec(name="small", policy="smolvla-tiny", tasks="reach", budgets=("4,8,3",), modes=("exits", "truncate"),
+                  episodes=2, look="fast", image_size=64, max_steps=10)
+N = 8
+KEY = ["task", "V", "A", "D", "mode", "episode", "seed", "render", "step_limit", "policy", "policy_id", "exits_id"]
 OUTCOME = ["success", "steps", "reward"]
 
 
@@ -23,7 +25,7 @@ def _rows(path):
     from eebench.store import ResultsStore
 
     with ResultsStore.open(path) as store:
-        return store.episodes().sort_values(KEY)[KEY + OUTCOME].reset_index(drop=True)
+        return store.episodes(mode=None).sort_values(KEY)[KEY + OUTCOME].reset_index(drop=True)
 
 
 def _request(tmp, name, **kw):
@@ -86,9 +88,14 @@ def local_store(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
     req = _request(tmp, "local")
     first = run_sweep(req, show_progress=False)
-    assert first["written"] == 6 and first["to_run"] == 6
+    assert first["written"] == N and first["to_run"] == N
+    rows = _rows(tmp / "local.sqlite")
+    assert sorted(set(rows["mode"])) == ["exits", "truncate"] and set(rows["step_limit"]) == {10}
+    truncated = rows[(rows["V"] == 4) & (rows["mode"] == "truncate")]["reward"].tolist()
+    exited = rows[(rows["V"] == 4) & (rows["mode"] == "exits")]["reward"].tolist()
+    assert truncated != exited  # the mode reached the policy
     again = run_sweep(req, show_progress=False)
-    assert (again["written"], again["stored"], again["to_run"]) == (0, 6, 0)
+    assert (again["written"], again["stored"], again["to_run"]) == (0, N, 0)
     return tmp / "local.sqlite"
 
 
@@ -113,7 +120,7 @@ def test_local_and_ray_backends_write_identical_rows(local_store, ray_instance, 
 
     summary = run_sweep(_request(tmp_path, "ray", backend="ray", workers=2), show_progress=False,
                         backend=ray_instance[1])
-    assert summary["written"] == 6
+    assert summary["written"] == N
     assert _rows(tmp_path / "ray.sqlite").equals(_rows(local_store))
 
 
@@ -131,7 +138,7 @@ def test_a_killed_ray_actor_loses_and_duplicates_nothing(local_store, ray_instan
     summary = run_sweep(_request(tmp_path, "killed", backend="ray", workers=2), show_progress=False,
                         backend=backend, on_written=kill_one_busy_actor)
     assert killed, "no actor was busy after the first episode"
-    assert summary["written"] == 6  # every episode written exactly once, the lost unit run again
+    assert summary["written"] == N  # every episode written exactly once, the lost unit run again
     assert _rows(tmp_path / "killed.sqlite").equals(_rows(local_store))
 
 
@@ -140,10 +147,10 @@ def test_shards_merge_into_the_whole_sweep(local_store, tmp_path):
     from eebench.sweep.run import run_sweep
 
     for k in (1, 2):
-        assert run_sweep(_request(tmp_path, f"shard{k}", shard=f"{k}/2"), show_progress=False)["written"] == 3
+        assert run_sweep(_request(tmp_path, f"shard{k}", shard=f"{k}/2"), show_progress=False)["written"] == N // 2
     shards = [tmp_path / "shard1.sqlite", tmp_path / "shard2.sqlite"]
     counts = merge_stores(shards, tmp_path / "all.sqlite")
-    assert (counts["runs"], counts["episodes"]) == (2, 6)
+    assert (counts["runs"], counts["episodes"]) == (2, N)
     assert _rows(tmp_path / "all.sqlite").equals(_rows(local_store))
 
 

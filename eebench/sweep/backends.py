@@ -72,23 +72,18 @@ class UnitJob:
     threads: int | None = None  # torch threads per worker (None: leave as is)
 
 
-def mode_context(handle: Any, budget: Any, mode: str = "exits"):
-    """The budget in a run mode: ``exits``, ``truncate`` (no exit transformer), ``no-kv-synthesis``."""
-    return handle.use_budget(budget, kv_synthesis=mode != "no-kv-synthesis", truncate=mode == "truncate")
-
-
 def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], None] | None = None) -> list:
     """Run one unit's episodes on a loaded policy; returns their :class:`EpisodeResult` (light)."""
     from eebench.budget import Budget
-    from eebench.envs.metaworld import Look
+    from eebench.envs.look import Look
     from eebench.envs.registry import benchmark_spec
-    from eebench.envs.rollout import run_task
+    from eebench.envs.rollout import mode_budget_context, run_task
 
     spec = benchmark_spec(job.benchmark)
     ref = next(r for r in spec.resolve_tasks(unit.task) if r.name == unit.task)
     results = run_task(
         handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[Budget(*unit.budget)],
-        budget_context=partial(mode_context, mode=unit.mode), look=Look.from_label(job.look), start_seed=job.seed,
+        budget_context=partial(mode_budget_context, mode=unit.mode), look=Look.from_label(job.look), start_seed=job.seed,
         max_steps=job.max_steps, batch_size=job.batch_size, benchmark=job.benchmark, progress=progress,
     )
     return [r.light() for r in results]

@@ -9,8 +9,8 @@ units to a backend, and is the single writer of every finished episode to the re
     >>> run_sweep(req)["written"]                                                                    # doctest: +SKIP
     8
 
-A re-run of the same request skips what the store holds (same policy, exits, task, budget, mode,
-episode, seed, look and step limit), so an interrupted sweep resumes where it stopped; shards of
+A re-run of the same request skips what the store holds (same policy weights, exits, task,
+budget, mode, episode, seed, look and step limit), so an interrupted sweep resumes where it stopped; shards of
 one sweep (``shard="K/N"``) write disjoint episodes, and ``eebench results merge`` joins their stores.
 """
 
@@ -22,9 +22,7 @@ from typing import Any, Literal
 
 from eebench.errors import EEBenchError
 from eebench.sweep.spec import SweepSpec, paper_exit_depths
-from eebench.sweep.units import (
-    Unit, expected_steps, plan_units, seconds_per_step, shard, step_limit, sweep_budgets,
-)
+from eebench.sweep.units import Unit, expected_steps, plan_units, seconds_per_step, shard, sweep_budgets
 
 
 @dataclass
@@ -61,6 +59,7 @@ class SweepRequest:
 class Plan:
     request: SweepRequest
     policy: Any  # SweepPolicy
+    policy_id: str
     exits_id: str
     render: str
     refs: list
@@ -83,8 +82,8 @@ class Plan:
         for u in self.pending:
             todo[(u.budget, u.mode)] += len(u.episodes)
         return {
-            "spec": spec.name, "policy": spec.policy, "exits_id": self.exits_id, "benchmark": spec.benchmark,
-            "render": self.render, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
+            "spec": spec.name, "policy": spec.policy, "policy_id": self.policy_id, "exits_id": self.exits_id, "benchmark": spec.benchmark,
+            "render": self.render, "step_limits": self.limits, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
             "expert_exits": self.expert_exits, "budgets": [b.as_list() for b in self.budgets], "modes": list(spec.modes),
             "units": len(self.units), "episodes": sum(len(u.episodes) for u in self.units), "stored": self.stored,
             "to_run": sum(len(u.episodes) for u in self.pending), "pending_units": len(self.pending),
@@ -105,26 +104,21 @@ def _exit_depths(spec: SweepSpec, ep) -> tuple[list[int], list[int]]:
     return list(spec.exit_depths), list(spec.exit_depths)
 
 
-def _store_keys_modes(store) -> bool:
-    """Does this store's episode key hold the run mode (schema v2)?"""
-    return "mode" in store.episodes(task="\0").columns
-
-
-def _finished(store, plan_ctx: dict, task: str, budget, mode: str) -> set[int]:
-    """Episode indices of (task, budget, mode) the store already holds at this sweep's key."""
+def _finished(store, key: dict, ref, budget, mode: str, step_limit: int) -> set[int]:
+    """Episode indices of (task, budget, mode) the store already holds at this sweep's full key."""
     from eebench.budget import Budget
 
-    if mode != "exits" and not _store_keys_modes(store):
-        return set()
-    done = store.finished_episodes(plan_ctx["policy"], plan_ctx["exits_id"], plan_ctx["benchmark"], task,
-                                   Budget(*budget), render=plan_ctx["render"])
-    return {i for i, s in done if s == plan_ctx["seed"] + i}
+    done = store.finished_episodes(key["policy"], key["exits_id"], key["benchmark"], ref.name, Budget(*budget),
+                                   render=key["render"], mode=mode, step_limit=step_limit,
+                                   policy_id=key["policy_id"], group=ref.group)
+    return {i for i, s in done if s == key["seed"] + i}
 
 
 def plan_sweep(req: SweepRequest, store=None) -> Plan:
     """Resolve the spec against the policy's depths (meta device: no weights), cut it into units
     and find what the store already holds. Reads the store only."""
     from eebench.envs.registry import benchmark_spec
+    from eebench.evaluate import policy_id, step_limits
     from eebench.store import ResultsStore
     from eebench.sweep.backends import SweepPolicy
 
@@ -138,7 +132,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     bench = benchmark_spec(spec.benchmark)
     refs = bench.resolve_tasks(spec.tasks)
     look = bench.look(spec.look, spec.image_size)
-    limits = {ref.name: step_limit(ref, spec.max_steps) for ref in refs}
+    limits = step_limits(bench, refs, spec.max_steps)
     recipe = SweepPolicy(spec.policy, device=req.device, exits=spec.exits)
     ep = recipe(meta=True)
     vlm, expert = _exit_depths(spec, ep)
@@ -158,14 +152,15 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     if own:
         store = ResultsStore.open(req.results)
     try:
-        ctx = {"policy": spec.policy, "exits_id": ep.exits_id(), "benchmark": bench.name, "render": str(look),
-               "seed": spec.seed}
+        ctx = {"policy": spec.policy, "policy_id": policy_id(ep), "exits_id": ep.exits_id(), "benchmark": bench.name,
+               "render": str(look), "seed": spec.seed}
+        by_name = {r.name: r for r in refs}
         cache: dict = {}
         pending = []
         for u in units:
             key = (u.task, u.budget, u.mode)
             if key not in cache:
-                cache[key] = _finished(store, ctx, *key)
+                cache[key] = _finished(store, ctx, by_name[u.task], u.budget, u.mode, limits[u.task])
             left = u.without(cache[key])
             if left is not None:
                 pending.append(left)
@@ -178,7 +173,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     finally:
         if own:
             store.close()
-    return Plan(req, recipe, ctx["exits_id"], ctx["render"], refs, budgets, limits, units, pending, stored,
+    return Plan(req, recipe, ctx["policy_id"], ctx["exits_id"], ctx["render"], refs, budgets, limits, units, pending, stored,
                 vlm, expert, sps, estimate)
 
 
@@ -198,9 +193,6 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
     summary = plan.summary() | {"written": 0, "store": str(store.path), "backend": req.backend}
     if not plan.pending:
         return summary | {"success": _success(store, plan)}
-    if any(u.mode != "exits" for u in plan.pending) and not _store_keys_modes(store):
-        raise EEBenchError("run modes other than 'exits' need a results store whose episodes are keyed by mode "
-                           "(schema v2); use a new --results file with this eebench")
     backend = backend or make_backend(
         req.backend, workers=req.workers, address=req.address, gpus_per_worker=req.gpus_per_worker,
         cpus_per_worker=req.cpus_per_worker,
@@ -209,7 +201,8 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
     run = store.start_run(
         "eval", policy=spec.policy, exits_id=plan.exits_id, device=req.device,
         extra={"sweep": spec.as_dict(), "backend": req.backend, "workers": req.workers, "batch_size": req.batch_size,
-               "shard": req.shard, "benchmark": spec.benchmark, "render": plan.render, "vlm_exits": plan.vlm_exits,
+               "shard": req.shard, "benchmark": spec.benchmark, "render": plan.render, "policy_id": plan.policy_id,
+               "step_limits": plan.limits, "modes": list(spec.modes), "vlm_exits": plan.vlm_exits,
                "expert_exits": plan.expert_exits, "budgets": [b.as_list() for b in plan.budgets]},
     )
     groups = {r.name: r.group for r in plan.refs}
@@ -222,7 +215,7 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
                 policy=spec.policy, exits_id=plan.exits_id, benchmark=spec.benchmark, group=groups[unit.task],
                 task=unit.task, budget=Budget(*unit.budget), episode=result.episode, seed=result.seed,
                 success=result.success, steps=result.steps, reward=result.reward, latency_ms=result.latency_ms,
-                render=result.render,
+                render=result.render, mode=unit.mode, step_limit=plan.limits[unit.task], policy_id=plan.policy_id,
             )
             summary["written"] += store.add_episode(run, record)
             bar(result)
@@ -244,16 +237,17 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
 def _success(store, plan: Plan) -> list[dict]:
     """Success rate per budget over this sweep's tasks and episodes (what the store now holds)."""
     spec = plan.request.spec
-    df = store.episodes(benchmark=spec.benchmark, policy=spec.policy, exits_id=plan.exits_id, render=plan.render)
+    df = store.episodes(benchmark=spec.benchmark, policy_id=plan.policy_id, exits_id=plan.exits_id,
+                        render=plan.render, mode=None)
     if df.empty:
         return []
-    tasks = {r.name for r in plan.refs}
-    df = df[df["task"].isin(tasks) & (df["episode"] < spec.episodes) & (df["seed"] == spec.seed + df["episode"])]
+    df = df[df["task"].isin(list(plan.limits)) & (df["episode"] < spec.episodes)
+            & (df["seed"] == spec.seed + df["episode"]) & (df["step_limit"] == df["task"].map(plan.limits))
+            & df["mode"].isin(list(spec.modes))]
     wanted = {tuple(b.as_list()) for b in plan.budgets}
-    keys = ["V", "A", "D"] + (["mode"] if "mode" in df.columns else [])
     out = []
-    for key, rows in df.groupby(keys):
-        if tuple(int(x) for x in key[:3]) in wanted:
-            out.append({"budget": [int(x) for x in key[:3]], "mode": key[3] if len(key) > 3 else "exits",
-                        "episodes": len(rows), "success_rate": float(rows["success"].mean())})
+    for (v, a, d, mode), rows in df.groupby(["V", "A", "D", "mode"], sort=False):
+        if (int(v), int(a), int(d)) in wanted:
+            out.append({"budget": [int(v), int(a), int(d)], "mode": mode, "episodes": len(rows),
+                        "success_rate": float(rows["success"].mean())})
     return out

@@ -41,9 +41,8 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from eebench.errors import EEBenchError, unknown
+from eebench.mode import MODES, Mode
 
-Mode = Literal["exits", "truncate", "no-kv-synthesis"]
-MODES: tuple[str, ...] = get_args(Mode)
 Axis = Literal["v", "a", "d"]
 ExitDepths = Literal["attached", "paper"]
 BenchmarkName = Literal["metaworld", "libero"]

@@ -21,9 +21,6 @@ from dataclasses import dataclass
 
 from eebench.errors import EEBenchError
 
-METAWORLD_STEP_LIMIT = 500  # lerobot's MetaworldEnv._max_episode_steps (MT1 max_path_length)
-
-
 @dataclass(frozen=True, order=True)
 class Unit:
     """One task at one budget and run mode, for the episode indices ``episodes``."""
@@ -89,15 +86,6 @@ def shard(units: Sequence[Unit], spec: str | None) -> list[Unit]:
     return [u for i, u in enumerate(units) if i % n == k - 1]
 
 
-def step_limit(ref, max_steps: int | None) -> int:
-    """An episode's effective step limit, without building an env: ``max_steps`` or the benchmark's
-    own (LIBERO's per-suite limit, Meta-World's 500)."""
-    own = getattr(ref, "max_steps", None) or METAWORLD_STEP_LIMIT
-    if max_steps is not None and max_steps > own:
-        raise EEBenchError(f"--max-steps {max_steps} exceeds the episode limit {own} for {ref.name}")
-    return int(max_steps or own)
-
-
 def seconds_per_step(store, policy: str) -> float | None:
     """Measured wall seconds per env step of this policy's finished eval runs in the store (all
     policies' when it has none); None when the store has no finished run with episodes."""
@@ -111,7 +99,7 @@ def seconds_per_step(store, policy: str) -> float | None:
     runs = mine if not mine.empty else runs
     if runs.empty:
         return None
-    episodes = store.episodes()
+    episodes = store.episodes(mode=None)
     steps = episodes.groupby("run_id")["steps"].sum()
     wall = (pd.to_datetime(runs["ended_at"]) - pd.to_datetime(runs["started_at"])).dt.total_seconds()
     total_steps = float(sum(steps.get(r, 0) for r in runs["id"]))
@@ -121,7 +109,7 @@ def seconds_per_step(store, policy: str) -> float | None:
 def expected_steps(store, benchmark: str, task: str, limit: int) -> float:
     """Steps an episode of ``task`` should take: the stored mean where episodes exist (they stop at
     success), else the limit."""
-    df = store.episodes(benchmark=benchmark, task=task)
+    df = store.episodes(benchmark=benchmark, task=task, mode=None)
     if df.empty:
         return float(limit)
     return float(min(limit, statistics.fmean(df["steps"].fillna(limit))))
