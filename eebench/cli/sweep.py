@@ -82,7 +82,14 @@ def sweep_command(
         else:
             _print_plan(summary)
         return
-    summary = run_sweep(req, show_progress=not as_json)
+    try:
+        summary = run_sweep(req, show_progress=not as_json)
+    except KeyboardInterrupt:
+        from eebench.store import resolve_path
+
+        print(f"eebench: interrupted: every finished episode is kept in {resolve_path(results)}; "
+              "run the same command again to resume", file=sys.stderr)
+        raise SystemExit(130) from None
     if as_json:
         print(json.dumps({k: v for k, v in summary.items() if k != "unit_labels"}))
         return

@@ -1,14 +1,25 @@
 """Closed-loop episodes with lerobot-eval's protocol, one record per episode.
 
-The loop is lerobot-eval's ``rollout`` for a batch of one env, built from lerobot's own parts:
-``preprocess_observation`` -> task sentence -> env preprocessor -> policy preprocessor ->
-``policy.select_action`` (under ``torch.inference_mode``) -> policy postprocessor -> env
-postprocessor -> ``env.step``. Protocol (as ``eval_policy``): episode ``i`` of a task is seeded
-``1000 + i`` (and, on LIBERO, starts from init state ``i``); ``policy.reset()`` before each
-episode; an episode ends at its first success (lerobot's Meta-World and LIBERO envs terminate on
-success) or at the step limit (Meta-World 500, LIBERO's per-suite limit, or ``max_steps``);
-success = any step succeeded; reward = sum over the steps taken. The tests check this against
-lerobot's own ``rollout``/``eval_policy`` action by action, on both benchmarks.
+The loop is lerobot-eval's ``rollout`` over a gymnasium vector env of ``batch_size`` envs
+(lerobot-eval's ``eval.batch_size``; default 1), built from lerobot's own parts:
+``preprocess_observation`` -> task sentences -> env preprocessor -> policy preprocessor -> the
+policy's action (one call per step for the whole batch, under ``torch.inference_mode``) ->
+policy postprocessor -> env postprocessor -> ``env.step``. Protocol (as ``eval_policy``): episode
+``i`` of a task is seeded ``1000 + i`` (and, on LIBERO, starts from init state ``i``);
+``policy.reset()`` before each batch; an episode ends at its first success (lerobot's Meta-World
+and LIBERO envs terminate on success) or at the step limit (Meta-World 500, LIBERO's per-suite
+limit, or ``max_steps``); success = any step succeeded; reward = sum over the steps taken.
+
+Noise: a flow-matching policy's noise for episode ``i`` comes from a generator seeded by that
+episode's seed (:class:`EpisodeNoise`, passed as ``predict_action_chunk(batch, noise=...)``), so
+an episode's outcome does not depend on the batch, the worker, the shard or what ran before it.
+(lerobot-eval draws it from the global stream after one ``set_seed``; per episode the two differ,
+in distribution they agree: ``benchmarks/noise_parity.py``.) The tests check the loop against
+lerobot's own ``rollout``/``eval_policy`` driven with the same per-episode noise
+(:func:`lerobot_sampling_noise`), action by action, on both benchmarks, and batch 4 against batch 1.
+
+Several Meta-World envs in one process (a batch) each make their own GL context current before
+they render (:mod:`eebench.envs.metaworld`); each batch slot is its own cached env.
 
 What differs between benchmarks (tasks, envs and start states, env processors, step limit, the
 picture for videos) comes from one :class:`~eebench.envs.registry.Benchmark` per benchmark, named
@@ -36,9 +47,13 @@ Several tasks in ``W`` worker processes (each rebuilds the policy from a picklab
 
     >>> results = run_tasks(PolicySpec("smolvla-tiny"), "reach,push", episodes=2, workers=2, max_steps=30)  # doctest: +SKIP
 
-Latency: ``latency_ms`` is the median wall time of the ``select_action`` calls that ran the
-model (those that found the policy's action queue empty), i.e. one action-chunk inference each,
-with CUDA synchronised before the clock stops.
+Four episodes per vector env (the same rows as one at a time):
+
+    >>> results = run_task(PolicySpec("smolvla-tiny"), "reach", 8, batch_size=4, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
+
+Latency: ``latency_ms`` is the median wall time of the calls that ran the model (one action-chunk
+inference each, for the whole batch the episode ran in), with CUDA synchronised before the clock
+stops.
 """
 
 from __future__ import annotations
