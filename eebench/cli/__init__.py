@@ -25,6 +25,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.ablation",
     "eebench.cli.compose",
     "eebench.cli.testbed",
+    "eebench.cli.sweep",
 ]
 
 for _name in SUBCOMMAND_MODULES:
