@@ -1,0 +1,55 @@
+"""``consistency-exit``: go deeper in the action expert only when adjacent exits disagree (DeeR-like).
+
+Rule, per chunk, with one noise draw shared by every run: run the expert to its shallowest exit
+``exits[0]``, then the next, ... (default: every attached expert exit, then full depth) at
+V = ``v`` and D = ``d``; stop at the first exit A whose actions lie within ``threshold`` (RMS
+over the chunk, normalised action units) of the previous exit's, and execute A's actions;
+otherwise execute the last (deepest) level.
+
+Training-free (it needs the exits; distilled ones give meaningful agreement). Every run is paid
+for: stopping at the second exit costs both runs.
+
+    >>> from eebench.controllers import parse_controller
+    >>> parse_controller("consistency-exit:threshold=0.1,exits=2-4-8").params()["exits"]
+    [2, 4, 8]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from eebench.budget import Budget
+from eebench.controllers.base import Controller, first_agreement, register_controller
+from eebench.errors import EEBenchError
+
+
+@register_controller("consistency-exit")
+@dataclass(frozen=True)
+class ConsistencyExit(Controller):
+    """Expert exit depth per chunk from the agreement of adjacent exits."""
+
+    threshold: float = 0.05
+    """Largest RMS difference (normalised action units) of two adjacent exits' actions that counts as agreement."""
+    exits: tuple[int, ...] | None = None
+    """The ladder of expert depths A, increasing (spec: ``2-4-8``); default: the attached exits, then full depth."""
+    v: int | None = None
+    """VLM exit depth of every run; default: full depth."""
+    d: int | None = None
+    """Denoising steps of every run; default: the policy's own."""
+
+    per_chunk = True
+
+    def bind(self, policy, fit=None):
+        full = policy.full_budget
+        exits = self.exits or tuple(sorted(set(policy.expert_exits) | {full.A}))
+        if len(exits) < 2 or list(exits) != sorted(set(exits)):
+            raise EEBenchError(f"consistency-exit: exits={'-'.join(map(str, exits))} must be at least two increasing depths")
+        if self.threshold < 0:
+            raise EEBenchError(f"consistency-exit: threshold={self.threshold} must be >= 0")
+        v, d = self.v or full.V, self.d or full.D
+        for a in exits:
+            policy.budget(Budget(v, a, d))
+        return replace(self, exits=exits, v=v, d=d)
+
+    def act(self, ctx, run):
+        return first_agreement(run, [Budget(self.v, a, self.d) for a in self.exits], self.threshold)
