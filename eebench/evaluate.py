@@ -30,6 +30,7 @@ class EvalRequest:
     tasks: str = "easy"
     vads: list[str] = field(default_factory=list)
     budget_map: str | None = None
+    controller: str | None = None
     exits: str | None = None
     episodes: int = 10
     seed: int = 1000
@@ -73,6 +74,10 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
 
     if req.episodes < 1:
         raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    if req.controller is not None:
+        from eebench.controllers.eval import evaluate_controller
+
+        return evaluate_controller(req, show_progress)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     look = bench.look(req.render, req.image_size)

@@ -60,6 +60,9 @@ table / column                meaning
                               action chunk), ``render`` (the camera look), run_id; UNIQUE on
                               (policy, exits_id, benchmark, task, V, A, D, episode, seed, render),
                               inserted with ``INSERT OR IGNORE`` so a re-run is idempotent
+``episodes`` (v3)             ``controller`` (canonical spec, ``static`` for a fixed budget; in the
+                              UNIQUE key), ``budget_counts`` JSON ``{"V,A,D": runs}``, ``chunk_budgets``, ``chunks``,
+                              ``controller_overhead_ms``: see :func:`migrate_v3_controllers`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
@@ -89,7 +92,7 @@ from eebench.provenance import collect, utc_now
 if TYPE_CHECKING:
     import pandas as pd
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 3  # 2: run modes (helper `store`), 3: controllers (below)
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
 RUN_KINDS = ("profile", "eval", "distil", "import")
@@ -178,6 +181,46 @@ CREATE TABLE IF NOT EXISTS distil_records (
 """
 
 
+# ---- schema v3: controllers (helper `controllers`; stacks on v2, touches only `episodes`) ----------
+
+STATIC_CONTROLLER = "static"
+
+
+def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
+    """Episodes gain ``controller`` (in the UNIQUE key), ``budget_counts``, ``chunk_budgets``, ``chunks``, ``controller_overhead_ms``.
+
+    ``controller`` is the canonical controller spec (``static`` for a fixed budget, the rows of
+    every older version); ``budget_counts`` the JSON ``{"V,A,D": model runs}`` of a controller
+    episode (every run it paid for), whose own V, A, D are then 0; ``chunk_budgets`` the JSON list
+    of the budget executed at each chunk; ``chunks`` its action chunks; ``controller_overhead_ms``
+    the controller's own time per chunk. SQLite cannot alter a UNIQUE constraint, so the table is
+    rebuilt from its own CREATE statement (whatever earlier steps made of it) with the new columns
+    and ``controller`` appended to its key, and its rows copied.
+    """
+    import re
+
+    sql = cur.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'episodes'").fetchone()[0]
+    cols = [r[1] for r in cur.execute("PRAGMA table_info(episodes)")]
+    added = ("controller TEXT NOT NULL DEFAULT 'static', budget_counts TEXT, chunk_budgets TEXT, chunks INTEGER, "
+             "controller_overhead_ms REAL")
+    unique = re.search(r"UNIQUE\s*\(([^)]*)\)", sql)
+    new_sql = sql[: unique.start()] + f"{added},\n    UNIQUE ({unique.group(1).strip()}, controller)" + sql[unique.end():]
+    new_sql = re.sub(r"CREATE TABLE( IF NOT EXISTS)? episodes", "CREATE TABLE episodes_v3", new_sql, count=1)
+    indexes = [r[0] for r in cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' AND sql IS NOT NULL")]
+    quoted = ", ".join(f'"{c}"' for c in cols)
+    cur.execute(new_sql)
+    cur.execute(f"INSERT INTO episodes_v3 ({quoted}) SELECT {quoted} FROM episodes")
+    cur.execute("DROP TABLE episodes")
+    cur.execute("ALTER TABLE episodes_v3 RENAME TO episodes")
+    for index in indexes:
+        cur.execute(index)
+
+
+MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], None]] = {3: migrate_v3_controllers}
+
+# ---- end of schema v3 ----------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class EpisodeRecord:
     """One finished episode at one budget. ``latency_ms`` is the median inference time per chunk."""
@@ -195,6 +238,12 @@ class EpisodeRecord:
     reward: float | None = None
     latency_ms: float | None = None
     render: str = DEFAULT_RENDER
+    # schema v3 (controllers): see migrate_v3_controllers
+    controller: str = STATIC_CONTROLLER
+    budget_counts: dict[str, int] | None = None
+    chunk_budgets: list[str] | None = None
+    chunks: int | None = None
+    controller_overhead_ms: float | None = None
 
 
 @dataclass(frozen=True)
@@ -321,13 +370,18 @@ class ResultsStore:
                 for statement in filter(str.strip, _SCHEMA.split(";")):
                     cur.execute(statement)
                 row = cur.execute("SELECT version FROM schema_version").fetchone()
-                if row is None:
-                    cur.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION,))
-                elif row[0] != SCHEMA_VERSION:
+                if row is None:  # a new file: the version-1 tables above, then every step
+                    cur.execute("INSERT INTO schema_version (version) VALUES (1)")
+                    row = (1,)
+                if row[0] > SCHEMA_VERSION:
                     raise EEBenchError(
                         f"results store {self.path} has schema version {row[0]}, this eebench reads "
                         f"{SCHEMA_VERSION}; use a new --results file"
                     )
+                for version in range(row[0] + 1, SCHEMA_VERSION + 1):
+                    if version in MIGRATIONS:  # in the same transaction: all steps or none
+                        MIGRATIONS[version](cur)
+                    cur.execute("UPDATE schema_version SET version = ?", (version,))
 
         _retry(create)
 
@@ -413,6 +467,8 @@ class ResultsStore:
                 run_id, r.policy, r.exits_id or NO_EXITS, r.benchmark, r.group, r.task,
                 r.budget.V, r.budget.A, r.budget.D, int(r.episode), int(r.seed), int(bool(r.success)),
                 r.steps, r.reward, r.latency_ms, r.render or DEFAULT_RENDER,
+                r.controller or STATIC_CONTROLLER, None if r.budget_counts is None else json.dumps(r.budget_counts, sort_keys=True),
+                None if r.chunk_budgets is None else json.dumps(r.chunk_budgets), r.chunks, r.controller_overhead_ms,
             )
             for r in recs
         ]
@@ -421,8 +477,9 @@ class ResultsStore:
             before = self._conn.total_changes
             cur.executemany(
                 'INSERT OR IGNORE INTO episodes (run_id, policy, exits_id, benchmark, "group", task, V, A, D, '
-                "episode, seed, success, steps, reward, latency_ms, render) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "episode, seed, success, steps, reward, latency_ms, render, "
+                "controller, budget_counts, chunk_budgets, chunks, controller_overhead_ms) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 rows,
             )
             return self._conn.total_changes - before
@@ -470,12 +527,14 @@ class ResultsStore:
         task: str,
         budget: Budget,
         render: str = DEFAULT_RENDER,
+        controller: str = STATIC_CONTROLLER,
     ) -> set[tuple[int, int]]:
-        """``{(episode, seed)}`` already stored for this policy/exits/task/budget/render: skip these."""
+        """``{(episode, seed)}`` already stored for this policy/exits/task/budget/render/controller: skip these."""
         rows = self._conn.execute(
             "SELECT episode, seed FROM episodes WHERE policy = ? AND exits_id = ? AND benchmark = ? "
-            "AND task = ? AND V = ? AND A = ? AND D = ? AND render = ?",
-            (policy, exits_id or NO_EXITS, benchmark, task, budget.V, budget.A, budget.D, render or DEFAULT_RENDER),
+            "AND task = ? AND V = ? AND A = ? AND D = ? AND render = ? AND controller = ?",
+            (policy, exits_id or NO_EXITS, benchmark, task, budget.V, budget.A, budget.D, render or DEFAULT_RENDER,
+             controller),
         ).fetchall()
         return {(r[0], r[1]) for r in rows}
 
@@ -514,10 +573,15 @@ class ResultsStore:
         exits_id: str | None = None,
         task: str | None = None,
         render: str | None = None,
+        controller: str | None = STATIC_CONTROLLER,
     ) -> pd.DataFrame:
-        """Episode rows, optionally filtered; ``success`` as bool, budget as V, A, D columns."""
+        """Episode rows, optionally filtered; ``success`` as bool, budget as V, A, D columns.
+
+        By default only fixed-budget rows (``controller='static'``); ``controller=None`` gives all.
+        """
         where, params = self._where(
-            {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render}
+            {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render,
+             "controller": controller}
         )
         df = self._frame(f"SELECT * FROM episodes{where} ORDER BY id", params)
         df["success"] = df["success"].astype(bool)

@@ -3,6 +3,7 @@
     $ eebench eval --policy smolvla-tiny --tasks reach-v3,door-open-v3 --vad 8,8,10 --vad 4,6,3 \\
           --episodes 2 --max-steps 30 --render fast
     $ eebench eval --policy ./ckpt --exits ./exits --tasks hard --budget-map results/budget_map.json
+    $ eebench eval --policy smolvla-tiny --tasks reach-v3 --controller adaptive-steps:threshold=0.05 --render fast
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def eval_command(
     tasks: Annotated[str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")] = "easy",
     vad: options.Vad = None,
     budget_map: Annotated[str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")] = None,
+    controller: options.Controller = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.")] = 10,
     seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).")] = 1000,
     max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).")] = None,
@@ -41,7 +43,7 @@ def eval_command(
 
     from eebench.evaluate import EvalRequest, evaluate
 
-    req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
+    req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map, controller=controller,
                       exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render,
                       image_size=image_size, workers=workers, videos=videos, device=device, results=results)
     summary = evaluate(req, show_progress=not as_json)
@@ -55,5 +57,6 @@ def eval_command(
     table.add_column("episodes", justify="right")
     table.add_column("success", justify="right")
     for budget, row in summary["success"].items():
-        table.add_row(budget, str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+        rate = row["success_rate"]
+        table.add_row(budget, str(row["episodes"]), "-" if rate is None else f"{100 * rate:.1f}%")
     console.print(table)

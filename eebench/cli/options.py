@@ -29,3 +29,8 @@ Results = Annotated[
     str | None,
     typer.Option("--results", envvar="EEBENCH_RESULTS", help="Results store (SQLite); default results/eebench.sqlite."),
 ]
+Controller = Annotated[
+    str | None,
+    typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
+                 "consistency-exit[:threshold=T] (see docs/controllers.md)."),
+]
