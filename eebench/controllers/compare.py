@@ -1,0 +1,188 @@
+"""Controllers side by side (``eebench controllers BENCH``), judged on episodes they did not choose on.
+
+Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and latency per chunk:
+
+* ``static``: every stored fixed budget (no selection; the full budget among them).
+* ``best static``: the one budget of highest pooled success over all tasks (ties to the cheaper),
+  **in-sample** (chosen and scored on all episodes) and **held-out** (chosen on one seed fold,
+  scored on the other, both ways: two-fold cross-fitting, :mod:`eebench.controllers.split`).
+* ``oracle``: each task at its own best budget (``eebench best``), in-sample (the paper's figure)
+  and held-out.
+* ``router``: fitted on one fold, scored on the other (**held-out**), and **leave-one-task-out**:
+  each task scored by a router fitted on the other fold *without that task*, so the instruction
+  it routes is one it never saw.
+* every controller found in the store (``eval --controller``): per-chunk controllers are
+  training-free and scored on all their episodes; a stored router's rows only where their seeds
+  lie outside its calibration fold; a task map is marked in-sample.
+
+Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
+per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from eebench.errors import EEBenchError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+Assignment = dict  # task -> (V, A, D)
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    kind: str  # static | best-static | oracle | router | controller
+    judged: str  # no selection | in-sample | held-out | leave-one-task-out | training-free
+    n: int
+    successes: int
+    gflops: float
+    latency_ms: float
+    detail: dict
+
+    def doc(self) -> dict[str, Any]:
+        from eebench.summary import wilson_interval
+
+        lo, hi = wilson_interval(self.successes, self.n)
+        nan = lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else x  # noqa: E731
+        return {"name": self.name, "kind": self.kind, "judged": self.judged, "episodes": self.n,
+                "successes": self.successes, "rate": nan(self.successes / self.n if self.n else math.nan),
+                "ci_low": nan(lo), "ci_high": nan(hi), "gflops_per_chunk": nan(self.gflops),
+                "latency_ms_per_chunk": nan(self.latency_ms), **self.detail}
+
+
+def _cost_lookup(costs: pd.DataFrame) -> dict:
+    return {(int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)}
+
+
+def score_assignment(name: str, kind: str, judged: str, episodes: pd.DataFrame, assign: Assignment,
+                     costs: dict, detail: dict | None = None) -> Row:
+    """Success of ``assign`` (task -> budget) on ``episodes``; each scored episode costs its budget's profile."""
+    hit = episodes[[assign.get(t) == b for t, b in zip(episodes["task"], episodes["budget"])]]
+    cost = [costs.get(b, (math.nan, math.nan)) for b in hit["budget"]]
+    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan  # noqa: E731
+    return Row(name, kind, judged, len(hit), int(hit["success"].sum()), mean([c[0] for c in cost]),
+               mean([c[1] for c in cost]), detail or {})
+
+
+def _tie_key(costs: dict, b: tuple) -> tuple:
+    g, lat = costs.get(b, (math.nan, math.nan))
+    inf = lambda x: math.inf if math.isnan(x) else x  # noqa: E731
+    return (inf(lat), inf(g), sum(b), b[2])
+
+
+def best_static(episodes: pd.DataFrame, costs: dict) -> tuple | None:
+    """The budget of highest pooled success among those stored for every task (ties: cheaper)."""
+    tasks = set(episodes["task"])
+    pooled = episodes.groupby("budget")["success"].agg(["sum", "size"])
+    cover = episodes.groupby("budget")["task"].nunique()
+    candidates = [b for b in pooled.index if cover[b] == len(tasks)]
+    if not candidates:
+        return None
+    return min(candidates, key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)))
+
+
+def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple) -> Assignment:
+    from eebench.select import choose_best
+    from eebench.summary import rate_table
+
+    return choose_best(rate_table(episodes, ["task", "V", "A", "D"]), costs, full).budgets
+
+
+def compare(store, benchmark: str, policy=None, exits_id=None, render=None, device=None, flops="profiler",
+            k: int = 1) -> dict[str, Any]:
+    """The comparison document (what ``eebench controllers --json`` prints)."""
+    from eebench.controllers.router import RouterFit, instruction_of
+    from eebench.controllers.split import FOLDS, in_fold, other
+    from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
+
+    scope = load_scope(store, benchmark, policy, exits_id, render)
+    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    costs = _cost_lookup(costs_df)
+    eps = scope.episodes
+    full = scope.full
+    rows: list[Row] = []
+    everything = {t: None for t in eps["task"].unique()}
+
+    for b in order_budgets(list(eps["budget"]), full):
+        rows.append(score_assignment(f"static {budget_label(b, full)} {b[0]},{b[1]},{b[2]}", "static", "no selection",
+                                     eps, {t: b for t in everything}, costs, {"budget": list(b)}))
+
+    # best single budget and per-task oracle: in-sample, then held-out by two-fold cross-fitting
+    b = best_static(eps, costs)
+    if b is not None:
+        rows.append(score_assignment("best static", "best-static", "in-sample", eps, {t: b for t in everything}, costs,
+                                     {"budget": list(b)}))
+    rows.append(score_assignment("oracle per task", "oracle", "in-sample", eps, oracle(eps, costs_df, full), costs))
+    instructions = {t: instruction_of(benchmark, t) for t in everything}
+    held = {"best static": [], "oracle per task": [], "router": [], "router LOTO": []}
+    checks = []
+    for fold in FOLDS:
+        fit_eps, score_eps = in_fold(eps, fold), in_fold(eps, other(fold))
+        if fit_eps.empty or score_eps.empty:
+            continue
+        checks.append({"fit_seeds": sorted(map(int, fit_eps["seed"].unique())),
+                       "scored_seeds": sorted(map(int, score_eps["seed"].unique()))})
+        b = best_static(fit_eps, costs)
+        if b is not None:
+            held["best static"].append((score_eps, {t: b for t in everything}))
+        held["oracle per task"].append((score_eps, oracle(fit_eps, costs_df, full)))
+        rates = rate_table(fit_eps, ["task", "V", "A", "D"])
+        fit = RouterFit.build(rates, costs_df, instructions)
+        held["router"].append((score_eps, {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}))
+        loto = {}
+        for t in everything:
+            others = rates[rates["task"] != t]
+            if others.empty:
+                continue
+            loto[t] = tuple(RouterFit.build(others, costs_df, instructions).route(instructions[t], k).as_list())
+        held["router LOTO"].append((score_eps, loto))
+    kinds = {"best static": ("best-static", "held-out"), "oracle per task": ("oracle", "held-out"),
+             "router": ("router", "held-out"), "router LOTO": ("router", "leave-one-task-out")}
+    for name, parts in held.items():
+        if not parts:
+            continue
+        scored = [score_assignment(name, *kinds[name], e, a, costs) for e, a in parts]
+        n = sum(r.n for r in scored)
+        wmean = lambda xs: sum(x * r.n for x, r in zip(xs, scored)) / n if n else math.nan  # noqa: E731
+        rows.append(Row(name, *kinds[name], n, sum(r.successes for r in scored), wmean([r.gflops for r in scored]),
+                        wmean([r.latency_ms for r in scored]), {"k": k} if name.startswith("router") else {}))
+
+    rows += controller_rows(store, benchmark, scope, costs_df)
+    return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
+            "full": list(full), "flops": flops, "device": device, "split": "seed parity, two folds",
+            "folds": checks, "rows": [r.doc() for r in rows]}
+
+
+def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
+    """One row per controller spec stored for the scope (``eval --controller``)."""
+    from eebench.controllers.base import controller_class
+    from eebench.controllers.cost import chunk_costs
+    from eebench.controllers.split import fold_of
+    from eebench.store import NO_EXITS, STATIC_CONTROLLER
+
+    df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, controller=None)
+    df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
+    rows = []
+    for spec, eps in df.groupby("controller", sort=True):
+        name = spec.partition(":")[0]
+        try:
+            cls = controller_class(name)
+        except EEBenchError:
+            continue
+        judged = "training-free" if cls.per_chunk else "in-sample"
+        if cls.fitted:
+            m = re.search(r"fold=(\d)", spec)
+            fitted_fold = int(m.group(1)) if m else None
+            eps = eps[[fold_of(s) != fitted_fold for s in eps["seed"]]]
+            judged = "held-out"
+        cost = chunk_costs(eps.to_dict("records"), costs_df)
+        rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
+                        {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
+                         "unprofiled_budgets": [list(b) for b in cost.unprofiled]}))
+    return rows
