@@ -22,6 +22,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.pareto",
     "eebench.cli.heatmap",
     "eebench.cli.best",
+    "eebench.cli.controllers",
     "eebench.cli.testbed",
 ]
 

@@ -101,6 +101,9 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
     from eebench.controllers.split import FOLDS, in_fold, other
     from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
 
+    if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark).empty:
+        raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
+                           f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
     scope = load_scope(store, benchmark, policy, exits_id, render)
     costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
     costs = _cost_lookup(costs_df)

@@ -1,0 +1,68 @@
+"""``eebench controllers BENCHMARK``: compute controllers side by side, judged on held-out episodes.
+
+    $ eebench controllers metaworld
+    $ eebench controllers metaworld --json > results/controllers.json
+
+Rows: every static budget, the best single static budget and the per-task oracle (in-sample and
+held-out), the router (held-out and leave-one-task-out), and every controller evaluated with
+``eebench eval --controller``. See docs/controllers.md for how each is judged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eebench.cli.app import app
+from eebench.cli.options import Json, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, PolicyFilter, RenderFilter
+
+
+@app.command("controllers")
+def controllers_cmd(
+    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    policy: PolicyFilter = None,
+    exits: ExitsFilter = None,
+    render: RenderFilter = None,
+    device: DeviceFilter = None,
+    flops: Flops = "profiler",
+    k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.")] = 1,
+    plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Also draw the Pareto figure (PNG, PDF).")] = True,
+    out_dir: Annotated[Path, typer.Option("--out-dir", help="Folder for the figure.")] = Path("results") / "plots",
+    results: Results = None,
+    json_out: Json = False,
+) -> None:
+    """Success (95% Wilson) and cost per chunk of controllers against the static budgets."""
+    import pandas as pd
+
+    from eebench.cli.render import print_json, print_table
+    from eebench.controllers.compare import compare
+    from eebench.errors import EEBenchError
+    from eebench.plots.controllers import controllers_plot
+    from eebench.store import ResultsStore
+
+    if k < 1:
+        raise EEBenchError(f"--k {k}: give at least 1")
+    with ResultsStore.open(results, create=False) as store:
+        doc = compare(store, benchmark, policy, exits, render, device, flops, k)
+    paths = controllers_plot(doc, out_dir) if plot else []
+    if json_out:
+        print_json(doc | {"figures": [str(p) for p in paths]})
+        return
+    short = {"no selection": "-", "leave-one-task-out": "LOTO", "training-free": "free"}
+    pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    table = pd.DataFrame([{
+        "name": r["name"] if len(r["name"]) <= 24 else r["name"][:23] + "~",
+        "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
+        "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
+        "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
+        "GFLOPs": r["gflops_per_chunk"], "ms": r["latency_ms_per_chunk"],
+    } for r in doc["rows"]])
+    print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})")
+    print("held-out: chosen on one seed fold, scored on the other, both ways; LOTO: router fitted without\n"
+          "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
+          "costs per action chunk (a controller pays every run it makes, plus its own time)")
+    for p in paths:
+        print(p)
