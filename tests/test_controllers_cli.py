@@ -1,0 +1,100 @@
+"""Controllers through the real rollout and CLI (smolvla-tiny, fast look, few steps)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+from helpers import CLI, cli_env
+
+from eebench.budget import Budget
+
+
+def run_cli(*args):
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=600)
+
+
+def test_static_controller_executes_exactly_what_vad_executes(tiny):
+    """Same noise as lerobot's own sampling: static:B through the controller path == --vad B."""
+    import numpy as np
+
+    from eebench.controllers import parse_controller
+    from eebench.controllers.runtime import ControlledHandle, ControllerToken, budget_context
+    from eebench.envs.metaworld import Look
+    from eebench.envs.rollout import run_task
+
+    look, b = Look("fast", 64), Budget(4, 6, 3)
+    [plain] = run_task(tiny, "reach-v3", 1, look=look, max_steps=12, budgets=[b], record_actions=True)
+    handle = ControlledHandle(tiny, parse_controller("static:4,6,3").bind(tiny))
+    [ctl] = run_task(handle, "reach-v3", 1, look=look, max_steps=12, budgets={"reach-v3": [ControllerToken("reach-v3")]},
+                     budget_context=budget_context, record_actions=True)
+    np.testing.assert_array_equal(plain.actions, ctl.actions)
+    stats = handle.episode_stats
+    # smolvla-tiny executes 5 actions per chunk: 12 steps are 3 chunks
+    assert stats.chunks == 3 and stats.budget_counts() == {"4,6,3": 3} and stats.chunk_budgets() == ["4,6,3"] * 3
+    assert handle.instruction == "Reach a goal position"  # what the rollout handed the preprocessor
+
+
+def test_bad_controller_spec_is_one_line_before_any_model(tmp_path):
+    p = run_cli("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "adaptive-stepz",
+                "--results", str(tmp_path / "r.sqlite"))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "did you mean 'adaptive-steps'" in p.stderr
+
+
+@pytest.fixture(scope="module")
+def store_with_controller(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ctl") / "r.sqlite"
+    vads = ["--vad", "8,8,10", "--vad", "8,8,2", "--vad", "8,8,1"]
+    for args in (["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", *vads, "--episodes", "2",
+                  "--max-steps", "10", "--render", "fast"],
+                 ["profile", "--policy", "smolvla-tiny", *vads, "--repeats", "1", "--warmup", "0"],
+                 ["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "adaptive-steps",
+                  "--episodes", "1", "--max-steps", "20", "--render", "fast", "--json"]):
+        p = run_cli(*args, "--results", str(out))
+        assert p.returncode == 0, p.stderr[-2000:]
+    return out, json.loads(p.stdout)
+
+
+def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store_with_controller, tmp_path):
+    from eebench.store import ResultsStore
+
+    out, summary = store_with_controller
+    spec = summary["controller"]
+    assert spec == "adaptive-steps:threshold=0.05,steps=1-2-10,v=8,a=8" and summary["written"] == 1
+    with ResultsStore.open(out, create=False) as store:
+        [row] = store.episodes(controller=spec).to_dict("records")
+        prof = store.profiles(policy="smolvla-tiny").set_index(["V", "A", "D"])
+    counts, per_chunk = json.loads(row["budget_counts"]), json.loads(row["chunk_budgets"])
+    assert row["chunks"] == len(per_chunk) == 4 and (row["V"], row["A"], row["D"]) == (0, 0, 0)  # 20 steps, 5 per chunk
+    assert set(per_chunk) <= {"8,8,2", "8,8,10"} and counts["8,8,1"] == counts["8,8,2"] == 4
+    p = run_cli("controllers", "metaworld", "--json", "--results", str(out), "--out-dir", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    rows = {r["name"]: r for r in doc["rows"]}
+    assert {"static Full 8,8,10", "static D2 8,8,2", "static D1 8,8,1"} <= set(rows)
+    ctl = rows[spec]
+    assert ctl["judged"] == "training-free" and ctl["episodes"] == 1 and ctl["chunks"] == 4
+    expected = sum(n * prof.loc[tuple(map(int, b.split(","))), "gflops_profiler"] for b, n in counts.items()) / 4
+    assert ctl["gflops_per_chunk"] == pytest.approx(expected)
+    assert ctl["latency_ms_per_chunk"] > ctl["overhead_ms_per_chunk"] >= 0
+    assert any(f.endswith(".png") for f in doc["figures"])
+    # a re-run finds the episode and writes nothing
+    p = run_cli("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "adaptive-steps",
+                "--episodes", "1", "--max-steps", "20", "--render", "fast", "--json", "--results", str(out))
+    assert json.loads(p.stdout)["written"] == 0
+
+
+def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controller):
+    out, _ = store_with_controller
+    p = run_cli("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "router:fold=0",
+                "--episodes", "2", "--max-steps", "10", "--render", "fast", "--json", "--results", str(out))
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads(p.stdout)
+    assert summary["written"] == 1 and summary["calibration_fold_skipped"] == 1
+    assert summary["controller_params"]["fitted_tasks"] == ["reach-v3"]
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(out, create=False) as store:
+        rows = store.episodes(controller=summary["controller"])
+    assert list(rows["seed"]) == [1001]  # fitted on seed 1000's episodes, scored on 1001 only
