@@ -44,11 +44,15 @@ def test_bad_controller_spec_is_one_line_before_any_model(tmp_path):
 
 @pytest.fixture(scope="module")
 def store_with_controller(tmp_path_factory):
+    """Static budgets (in this process: no second torch import), their profiles, then the controller by the CLI."""
+    from eebench.evaluate import EvalRequest, evaluate
+
     out = tmp_path_factory.mktemp("ctl") / "r.sqlite"
-    vads = ["--vad", "8,8,10", "--vad", "8,8,2", "--vad", "8,8,1"]
-    for args in (["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", *vads, "--episodes", "2",
-                  "--max-steps", "10", "--render", "fast"],
-                 ["profile", "--policy", "smolvla-tiny", *vads, "--repeats", "1", "--warmup", "0"],
+    vads = ["8,8,10", "8,8,2", "8,8,1"]
+    evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", vads=vads, episodes=2, max_steps=10, render="fast",
+                         results=str(out)), show_progress=False)
+    for args in (["profile", "--policy", "smolvla-tiny", *(x for v in vads for x in ("--vad", v)), "--repeats", "1",
+                  "--warmup", "0"],
                  ["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "adaptive-steps",
                   "--episodes", "1", "--max-steps", "20", "--render", "fast", "--json"]):
         p = run_cli(*args, "--results", str(out))
@@ -79,22 +83,20 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
     assert ctl["gflops_per_chunk"] == pytest.approx(expected)
     assert ctl["latency_ms_per_chunk"] > ctl["overhead_ms_per_chunk"] >= 0
     assert any(f.endswith(".png") for f in doc["figures"])
-    # a re-run finds the episode and writes nothing
-    p = run_cli("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "adaptive-steps",
-                "--episodes", "1", "--max-steps", "20", "--render", "fast", "--json", "--results", str(out))
-    assert json.loads(p.stdout)["written"] == 0
 
 
 def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controller):
-    out, _ = store_with_controller
-    p = run_cli("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--controller", "router:fold=0",
-                "--episodes", "2", "--max-steps", "10", "--render", "fast", "--json", "--results", str(out))
-    assert p.returncode == 0, p.stderr[-2000:]
-    summary = json.loads(p.stdout)
-    assert summary["written"] == 1 and summary["calibration_fold_skipped"] == 1
-    assert summary["controller_params"]["fitted_tasks"] == ["reach-v3"]
+    from eebench.evaluate import EvalRequest, evaluate
     from eebench.store import ResultsStore
 
+    out, _ = store_with_controller
+    summary = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
+                                   max_steps=10, render="fast", results=str(out)), show_progress=False)
+    assert summary["written"] == 1 and summary["calibration_fold_skipped"] == 1
+    assert summary["controller_params"]["fitted_tasks"] == ["reach-v3"]
     with ResultsStore.open(out, create=False) as store:
         rows = store.episodes(controller=summary["controller"])
     assert list(rows["seed"]) == [1001]  # fitted on seed 1000's episodes, scored on 1001 only
+    again = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
+                                 max_steps=10, render="fast", results=str(out)), show_progress=False)
+    assert again["written"] == 0 and again["skipped"] == 1  # resumes: nothing run twice
