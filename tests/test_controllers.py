@@ -51,7 +51,7 @@ def test_specs_are_canonical_with_every_parameter():
         "consistency-exit:threshold=0.1,exits=2-4-6-8,v=8,d=10")
     with pytest.raises(EEBenchError, match="impossible budget"):
         parse_controller("consistency-exit:exits=3-8").bind(p)
-    with pytest.raises(EEBenchError, match="increasing"):
+    with pytest.raises(EEBenchError, match="two increasing levels"):
         parse_controller("adaptive-steps:steps=2-1").bind(p)
 
 

@@ -22,13 +22,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from eebench.budget import Budget
-from eebench.controllers.base import Controller, first_agreement, register_controller
-from eebench.errors import EEBenchError
+from eebench.controllers.base import AgreementLadder, register_controller
 
 
 @register_controller("adaptive-steps")
 @dataclass(frozen=True)
-class AdaptiveSteps(Controller):
+class AdaptiveSteps(AgreementLadder):
     """Denoising steps per chunk from the agreement of successive integrations."""
 
     threshold: float = 0.05
@@ -40,19 +39,9 @@ class AdaptiveSteps(Controller):
     a: int | None = None
     """Expert exit depth of every run; default: full depth."""
 
-    per_chunk = True
-
-    def bind(self, policy, fit=None):
+    def resolve(self, policy):
         full = policy.full_budget
-        steps = self.steps or tuple(sorted({1, 2, full.D}))
-        if len(steps) < 2 or list(steps) != sorted(set(steps)) or steps[0] < 1:
-            raise EEBenchError(f"adaptive-steps: steps={'-'.join(map(str, steps))} must be at least two increasing counts >= 1, e.g. 1-2-10")
-        if self.threshold < 0:
-            raise EEBenchError(f"adaptive-steps: threshold={self.threshold} must be >= 0")
-        v, a = self.v or full.V, self.a or full.A
-        for d in steps:
-            policy.budget(Budget(v, a, d))
-        return replace(self, steps=steps, v=v, a=a)
+        return replace(self, steps=self.steps or tuple(sorted({1, 2, full.D})), v=self.v or full.V, a=self.a or full.A)
 
-    def act(self, ctx, run):
-        return first_agreement(run, [Budget(self.v, self.a, d) for d in self.steps], self.threshold)
+    def ladder(self):
+        return [Budget(self.v, self.a, d) for d in self.steps]

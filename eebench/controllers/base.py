@@ -241,6 +241,36 @@ def _text(v: Any) -> str:
     return str(v)
 
 
+class AgreementLadder(Controller):
+    """Per chunk: walk a ladder of budgets, cheap to dear, and stop where adjacent levels agree.
+
+    Subclasses give ``threshold`` as their first field and :meth:`resolve` (defaults resolved,
+    the ladder validated against the policy) and :meth:`ladder`.
+    """
+
+    per_chunk = True
+
+    def bind(self, policy, fit=None):
+        if self.threshold < 0:
+            raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0")
+        bound = self.resolve(policy)
+        ladder = bound.ladder()
+        if len(ladder) < 2 or ladder != sorted(set(ladder)):
+            raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels")
+        for budget in ladder:
+            policy.budget(budget)
+        return bound
+
+    @abc.abstractmethod
+    def resolve(self, policy: Geometry) -> AgreementLadder: ...
+
+    @abc.abstractmethod
+    def ladder(self) -> list[Budget]: ...
+
+    def act(self, ctx, run):
+        return first_agreement(run, self.ladder(), self.threshold)
+
+
 def first_agreement(run: Runner, ladder: list[Budget], threshold: float):
     """Walk ``ladder`` (cheap to dear); stop at the first budget whose actions agree with the previous one's.
 

@@ -19,13 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from eebench.budget import Budget
-from eebench.controllers.base import Controller, first_agreement, register_controller
-from eebench.errors import EEBenchError
+from eebench.controllers.base import AgreementLadder, register_controller
 
 
 @register_controller("consistency-exit")
 @dataclass(frozen=True)
-class ConsistencyExit(Controller):
+class ConsistencyExit(AgreementLadder):
     """Expert exit depth per chunk from the agreement of adjacent exits."""
 
     threshold: float = 0.05
@@ -37,19 +36,10 @@ class ConsistencyExit(Controller):
     d: int | None = None
     """Denoising steps of every run; default: the policy's own."""
 
-    per_chunk = True
-
-    def bind(self, policy, fit=None):
+    def resolve(self, policy):
         full = policy.full_budget
         exits = self.exits or tuple(sorted(set(policy.expert_exits) | {full.A}))
-        if len(exits) < 2 or list(exits) != sorted(set(exits)):
-            raise EEBenchError(f"consistency-exit: exits={'-'.join(map(str, exits))} must be at least two increasing depths")
-        if self.threshold < 0:
-            raise EEBenchError(f"consistency-exit: threshold={self.threshold} must be >= 0")
-        v, d = self.v or full.V, self.d or full.D
-        for a in exits:
-            policy.budget(Budget(v, a, d))
-        return replace(self, exits=exits, v=v, d=d)
+        return replace(self, exits=exits, v=self.v or full.V, d=self.d or full.D)
 
-    def act(self, ctx, run):
-        return first_agreement(run, [Budget(self.v, a, self.d) for a in self.exits], self.threshold)
+    def ladder(self):
+        return [Budget(self.v, a, self.d) for a in self.exits]
