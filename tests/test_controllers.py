@@ -211,3 +211,21 @@ def test_store_v1_file_migrates_to_v3_keeping_rows(tmp_path):
         df = store.episodes(controller=None)
         assert len(df) == 24 and set(df["controller"]) == {"static"}
         assert not math.isnan(df["seed"].sum())
+
+
+def test_figure_plots_the_table_values(tmp_path):
+    from eebench.controllers.compare import compare
+    from eebench.plots.controllers import controllers_plot, draw_controllers
+
+    with _split_store(tmp_path / "s.sqlite") as store:
+        doc = compare(store, "metaworld")
+    fig = draw_controllers(doc, ["flops", "latency"])
+    plotted = set()
+    for line in fig.axes[0].lines:
+        xs, ys = line.get_data()
+        plotted |= {(round(float(x), 6), round(float(y), 6)) for x, y in zip(xs, ys)}
+    for r in doc["rows"]:
+        assert (round(r["gflops_per_chunk"], 6), round(100 * r["rate"], 6)) in plotted, r["name"]
+    assert fig.axes[0].get_xlabel() == "GFLOPs per action chunk" and "ms" in fig.axes[1].get_xlabel()
+    paths = controllers_plot(doc, tmp_path)
+    assert sorted(p.suffix for p in paths) == [".pdf", ".png"] and all(p.stat().st_size > 0 for p in paths)

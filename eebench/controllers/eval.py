@@ -32,6 +32,8 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     if req.workers != 1:
         raise EEBenchError("--controller runs in one process: drop --workers (or give --workers 1)")
     controller = parse_controller(req.controller)  # a bad spec fails before a model is built
+    if controller.fitted:  # and a missing calibration store too
+        ResultsStore.open(req.results, create=False).close()
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     look = bench.look(req.render, req.image_size)

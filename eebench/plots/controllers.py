@@ -25,7 +25,8 @@ def _points(rows: list[dict], col: str) -> list[dict]:
 
 
 def _bars(r: dict) -> list[list[float]]:
-    return [[100 * (r["rate"] - r["ci_low"])], [100 * (r["ci_high"] - r["rate"])]]
+    # max(0, .): the Wilson bound and k/n can differ in the last bit at 0 and 1
+    return [[max(0.0, 100 * (r["rate"] - r["ci_low"]))], [max(0.0, 100 * (r["ci_high"] - r["rate"]))]]
 
 
 def _panel(ax, doc: dict, col: str, xlabel: str) -> None:
@@ -52,7 +53,7 @@ def _panel(ax, doc: dict, col: str, xlabel: str) -> None:
         color = COLORS[r["kind"]]
         ax.errorbar([r[col]], [100 * r["rate"]], yerr=_bars(r), fmt=MARKERS[r["kind"]], ms=11, capsize=3, color=color,
                     mfc=color if filled else "none", zorder=5)
-        label = r["name"].split(":")[0] + ("" if r["kind"] == "controller" else f" ({r['judged']})")
+        label = r["name"].split(":")[0] + {"in-sample": " (in-sample)", "held-out": " (held-out)"}.get(r["judged"], "")
         ax.annotate(label, (r[col], 100 * r["rate"]), textcoords="offset points", xytext=(6, 4), fontsize=8, color=color)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (%)")
