@@ -140,7 +140,7 @@ def export_cmd(
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy)
+            df = store.episodes(benchmark=benchmark, policy=policy, controller=None)  # every row, controllers too
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":
