@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, Json, ModeFilter, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, PolicyFilter, RenderFilter
 
 
@@ -29,6 +29,8 @@ def controllers_cmd(
     device: DeviceFilter = None,
     flops: Flops = "profiler",
     k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.")] = 1,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
+    step_limit: Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).")] = None,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Also draw the Pareto figure (PNG, PDF).")] = True,
     out_dir: Annotated[Path, typer.Option("--out-dir", help="Folder for the figure.")] = Path("results") / "plots",
     results: Results = None,
@@ -46,7 +48,7 @@ def controllers_cmd(
     if k < 1:
         raise EEBenchError(f"--k {k}: give at least 1")
     with ResultsStore.open(results, create=False) as store:
-        doc = compare(store, benchmark, policy, exits, render, device, flops, k)
+        doc = compare(store, benchmark, policy, exits, render, device, flops, k, mode.value, step_limit)
     paths = controllers_plot(doc, out_dir) if plot else []
     if json_out:
         print_json(doc | {"figures": [str(p) for p in paths]})

@@ -173,6 +173,10 @@ class FitSource:
     policy: str
     exits_id: str
     render: str
+    mode: str = "exits"
+    """Run mode of the calibration episodes (eebench.mode)."""
+    step_limit: int | None = None
+    """Step limit of the calibration episodes (None: the largest stored)."""
 
 
 # --- spec parsing ---------------------------------------------------------------------------

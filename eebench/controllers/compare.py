@@ -95,17 +95,17 @@ def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple) -> Assignme
 
 
 def compare(store, benchmark: str, policy=None, exits_id=None, render=None, device=None, flops="profiler",
-            k: int = 1) -> dict[str, Any]:
+            k: int = 1, mode: str = "exits", step_limit: int | None = None) -> dict[str, Any]:
     """The comparison document (what ``eebench controllers --json`` prints)."""
     from eebench.controllers.router import RouterFit, instruction_of
     from eebench.controllers.split import FOLDS, in_fold, other
     from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
 
-    if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark).empty:
+    if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark, mode=mode).empty:
         raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
                            f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
-    scope = load_scope(store, benchmark, policy, exits_id, render)
-    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    scope = load_scope(store, benchmark, policy, exits_id, render, mode=mode, step_limit=step_limit)
+    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
     costs = _cost_lookup(costs_df)
     eps = scope.episodes
     full = scope.full
@@ -158,7 +158,7 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
 
     rows += controller_rows(store, benchmark, scope, costs_df)
     return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
-            "full": list(full), "flops": flops, "device": device, "split": "seed parity, two folds",
+            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "split": "seed parity, two folds",
             "folds": checks, "rows": [r.doc() for r in rows]}
 
 
@@ -169,7 +169,8 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     from eebench.controllers.split import fold_of
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
 
-    df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, controller=None)
+    df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, mode=scope.mode,
+                        step_limit=scope.step_limit, controller=None)
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
     rows = []
     for spec, eps in df.groupby("controller", sort=True):

@@ -24,7 +24,8 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     from eebench.controllers.split import fold_of, other
     from eebench.envs.progress import EpisodeBar
     from eebench.envs.rollout import run_tasks
-    from eebench.evaluate import _benchmark
+    from eebench import mode as modes
+    from eebench.evaluate import _benchmark, policy_id, step_limits
     from eebench.store import EpisodeRecord, ResultsStore
 
     if req.vads or req.budget_map:
@@ -34,8 +35,10 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     controller = parse_controller(req.controller)  # a bad spec fails before a model is built
     if controller.fitted:  # and a missing calibration store too
         ResultsStore.open(req.results, create=False).close()
+    mode = modes.check(req.mode)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
+    limits = step_limits(bench, refs, req.max_steps)
     look = bench.look(req.render, req.image_size)
     render = str(look)
 
@@ -43,7 +46,9 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
 
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device)
     exits_id = ep.exits_id()
-    controller = controller.bind(ep, FitSource(req.results, bench.name, req.policy, exits_id, render))
+    key = {"mode": mode, "policy_id": policy_id(ep)}
+    one_limit = next(iter(set(limits.values()))) if len(set(limits.values())) == 1 else None
+    controller = controller.bind(ep, FitSource(req.results, bench.name, req.policy, exits_id, render, mode, one_limit))
     if hasattr(controller, "check_tasks"):
         controller.check_tasks([r.name for r in refs])
     spec = controller.spec
@@ -62,7 +67,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     skip, todo = set(held_back and [(r.name, TOKEN_BUDGET, i) for r in refs for i in held_back]), {}
     for ref in refs:
         done = store.finished_episodes(req.policy, exits_id, bench.name, ref.name, token_budget, render=render,
-                                       controller=spec)
+                                       group=ref.group, step_limit=limits[ref.name], controller=spec, **key)
         todo[ref.name] = 0
         for i in episodes:
             if (i, req.seed + i) in done:
@@ -70,17 +75,19 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
             else:
                 todo[ref.name] += 1
     summary = {"request": asdict(req), "controller": spec, "controller_params": controller.params(),
-               "exits_id": exits_id, "render": render, "written": 0, "skipped": len(skip) - len(held_back) * len(refs),
+               "exits_id": exits_id, "render": render, "mode": mode, "policy_id": key["policy_id"],
+               "step_limits": limits, "written": 0, "skipped": len(skip) - len(held_back) * len(refs),
                "calibration_fold_skipped": len(held_back) * len(refs), "store": str(store.path)}
     if sum(todo.values()):
         run = store.start_run(
             "eval", policy=req.policy, policy_revision=ep.loaded.revision, exits_id=exits_id,
             exits_hash=exits_id.removeprefix("exits:") if exits_id.startswith("exits:") else None, device=req.device,
             extra={"benchmark": bench.name, "tasks": [r.name for r in refs], "episodes": req.episodes, "seed": req.seed,
-                   "max_steps": req.max_steps, "render": render, "controller": spec,
+                   "max_steps": req.max_steps, "step_limits": limits, "mode": mode, "policy_id": key["policy_id"],
+                   "render": render, "controller": spec,
                    "controller_params": controller.params()},
         )
-        handle = ControlledHandle(ep, controller)
+        handle = ControlledHandle(ep, controller, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode))
         active = [r.name for r in refs if todo[r.name]]
         with EpisodeBar(active, todo, disable=not show_progress) as bar:
             def on_episode(result) -> None:
@@ -89,7 +96,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
                     policy=req.policy, exits_id=exits_id, benchmark=bench.name, group=result.group, task=result.task,
                     budget=token_budget, episode=result.episode, seed=result.seed, success=result.success,
                     steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
-                    controller=spec, budget_counts=stats.budget_counts(), chunk_budgets=stats.chunk_budgets(), chunks=stats.chunks,
+                    step_limit=limits[result.task], **key, controller=spec, budget_counts=stats.budget_counts(), chunk_budgets=stats.chunk_budgets(), chunks=stats.chunks,
                     controller_overhead_ms=stats.overhead_ms_per_chunk,
                 )
                 summary["written"] += store.add_episode(run, record)
@@ -108,7 +115,8 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
                 store.finish_run(run, "failed")
                 raise
         store.finish_run(run, "ok")
-    rows = store.episodes(benchmark=bench.name, policy=req.policy, exits_id=exits_id, render=render, controller=spec)
-    rows = rows[rows["task"].isin([r.name for r in refs]) & rows["episode"].isin(list(episodes))]
+    rows = store.episodes(benchmark=bench.name, exits_id=exits_id, render=render, controller=spec, **key)
+    rows = rows[rows["task"].isin([r.name for r in refs]) & rows["episode"].isin(list(episodes))
+                & (rows["step_limit"] == rows["task"].map(limits))]
     summary["success"] = {spec: {"episodes": len(rows), "success_rate": float(rows["success"].mean()) if len(rows) else None}}
     return summary
