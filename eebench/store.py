@@ -453,7 +453,8 @@ def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
              "controller_overhead_ms REAL")
     unique = re.search(r"UNIQUE\s*\(([^)]*)\)", sql)
     new_sql = sql[: unique.start()] + f"{added},\n    UNIQUE ({unique.group(1).strip()}, controller)" + sql[unique.end():]
-    new_sql = re.sub(r"CREATE TABLE( IF NOT EXISTS)? episodes", "CREATE TABLE episodes_v3", new_sql, count=1)
+    # after an earlier rebuild's RENAME, SQLite keeps the name quoted: CREATE TABLE "episodes" (...)
+    new_sql = re.sub(r'CREATE TABLE( IF NOT EXISTS)? ["`]?episodes["`]?', "CREATE TABLE episodes_v3", new_sql, count=1)
     indexes = [r[0] for r in cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' AND sql IS NOT NULL")]
     quoted = ", ".join(f'"{c}"' for c in cols)
     cur.execute(new_sql)

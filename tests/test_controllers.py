@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 
 import pandas as pd
 import pytest
@@ -188,29 +187,45 @@ def test_chunk_cost_accounting_against_profile_records(tmp_path):
     store.close()
 
 
-def test_store_v1_file_migrates_to_v3_keeping_rows(tmp_path):
+def _version(path) -> int:
     import sqlite3
 
-    from eebench.store import SCHEMA_VERSION, ResultsStore
+    with sqlite3.connect(path) as conn:
+        return conn.execute("SELECT version FROM schema_version").fetchone()[0]
+
+
+@pytest.mark.parametrize("start", [1, 2])
+def test_v1_and_v2_stores_migrate_to_v3_with_controller_in_the_key(tmp_path, start):
+    import shutil
+    import sqlite3
+    from pathlib import Path
+
+    from eebench.store import SCHEMA_VERSION, EpisodeRecord, ResultsStore, migrate_v1
 
     path = tmp_path / "old.sqlite"
-    _split_store(path).close()
-    with sqlite3.connect(path) as conn:  # make it look like a version-1 file again
-        conn.execute("CREATE TABLE e1 AS SELECT id, run_id, policy, exits_id, benchmark, \"group\", task, V, A, D, "
-                     "episode, seed, success, steps, reward, latency_ms, render FROM episodes")
-        conn.execute("DROP TABLE episodes")
-        from eebench.store import _SCHEMA
-
-        create = next(s for s in _SCHEMA.split(";") if "TABLE IF NOT EXISTS episodes" in s)
-        conn.execute(create)
-        conn.execute("INSERT INTO episodes SELECT * FROM e1")
-        conn.execute("DROP TABLE e1")
-        conn.execute("UPDATE schema_version SET version = 1")
+    shutil.copy(Path(__file__).parent / "fixtures" / "store_v1.sqlite", path)  # written by the v1 release
+    if start == 2:  # the v2 step alone, as a v2 release wrote its files
+        conn = sqlite3.connect(path, isolation_level=None)
+        conn.row_factory = sqlite3.Row
+        conn.execute("BEGIN")
+        migrate_v1(conn.cursor())
+        conn.execute("COMMIT")
+        conn.close()
+    with sqlite3.connect(path) as conn:
+        n = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+    with ResultsStore.open(path, create=False) as reader:  # readers migrate a copy in memory only
+        assert len(reader.episodes(mode=None, controller=None)) == n
+    assert _version(path) == start
     with ResultsStore.open(path) as store:
-        assert store._conn.execute("SELECT version FROM schema_version").fetchone()[0] == SCHEMA_VERSION
-        df = store.episodes(controller=None)
-        assert len(df) == 24 and set(df["controller"]) == {"static"}
-        assert not math.isnan(df["seed"].sum())
+        df = store.episodes(mode=None, controller=None)
+        assert len(df) == n and set(df["controller"]) == {"static"} and _version(path) == SCHEMA_VERSION
+        r = df.iloc[0]
+        rec = EpisodeRecord(r["policy"], r["exits_id"], r["benchmark"], r["group"], r["task"],
+                            Budget(int(r["V"]), int(r["A"]), int(r["D"])), int(r["episode"]), int(r["seed"]), True,
+                            render=r["render"], mode=r["mode"], step_limit=int(r["step_limit"]), policy_id=r["policy_id"])
+        run = store.start_run("eval", policy="p")
+        assert not store.add_episode(run, rec)  # the same key: already there
+        assert store.add_episode(run, EpisodeRecord(**{**rec.__dict__, "controller": "adaptive-steps:x"}))
 
 
 def test_figure_plots_the_table_values(tmp_path):

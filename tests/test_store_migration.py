@@ -15,7 +15,7 @@ from pathlib import Path
 from helpers import CLI, ROOT, cli_env
 
 from eebench.budget import Budget
-from eebench.store import EpisodeRecord, ResultsStore, run_state
+from eebench.store import SCHEMA_VERSION, EpisodeRecord, ResultsStore, run_state
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "store_v1.sqlite"
 TABLES = ("runs", "episodes", "profile_records", "distil_records")
@@ -53,7 +53,7 @@ def test_migration_keeps_every_row_with_the_right_new_values(tmp_path):
     before = dump(path)
     store = ResultsStore.open(path)  # a writer: migrates in place
     after = dump(path)
-    assert after["version"] == [(2,)] and store.integrity_ok()
+    assert after["version"] == [(SCHEMA_VERSION,)] and store.integrity_ok()
     for table in TABLES:
         assert [r[0] for r in after[table]] == [r[0] for r in before[table]], table  # same rows, same ids
     assert after["distil_records"] == before["distil_records"]
