@@ -49,7 +49,8 @@ def store_with_controller(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("ctl") / "r.sqlite"
     vads = ["8,8,10", "8,8,2", "8,8,1"]
-    evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", vads=vads, episodes=2, max_steps=10, render="fast",
+    # the same step limit as the controller's episodes: the store keeps other limits apart
+    evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", vads=vads, episodes=2, max_steps=20, render="fast",
                          results=str(out)), show_progress=False)
     for args in (["profile", "--policy", "smolvla-tiny", *(x for v in vads for x in ("--vad", v)), "--repeats", "1",
                   "--warmup", "0"],
@@ -91,12 +92,12 @@ def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controll
 
     out, _ = store_with_controller
     summary = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
-                                   max_steps=10, render="fast", results=str(out)), show_progress=False)
+                                   max_steps=20, render="fast", results=str(out)), show_progress=False)
     assert summary["written"] == 1 and summary["calibration_fold_skipped"] == 1
     assert summary["controller_params"]["fitted_tasks"] == ["reach-v3"]
     with ResultsStore.open(out, create=False) as store:
         rows = store.episodes(controller=summary["controller"])
     assert list(rows["seed"]) == [1001]  # fitted on seed 1000's episodes, scored on 1001 only
     again = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
-                                 max_steps=10, render="fast", results=str(out)), show_progress=False)
+                                 max_steps=20, render="fast", results=str(out)), show_progress=False)
     assert again["written"] == 0 and again["skipped"] == 1  # resumes: nothing run twice
