@@ -98,6 +98,13 @@ def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controll
     with ResultsStore.open(out, create=False) as store:
         rows = store.episodes(controller=summary["controller"])
     assert list(rows["seed"]) == [1001]  # fitted on seed 1000's episodes, scored on 1001 only
+    assert summary["controller_params"]["fit_seeds"] == [1000]
+    from eebench.controllers.compare import compare
+
+    with ResultsStore.open(out, create=False) as store:
+        doc = compare(store, "metaworld")
+    [row] = [r for r in doc["rows"] if r["name"] == summary["controller"]]
+    assert row["judged"] == "held-out" and row["episodes"] == 1
     again = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
                                  max_steps=20, render="fast", results=str(out)), show_progress=False)
     assert again["written"] == 0 and again["skipped"] == 1  # resumes: nothing run twice

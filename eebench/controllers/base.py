@@ -134,6 +134,11 @@ class Controller(abc.ABC):
         """The parameters that change what the controller does (default: all fields)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.repr}
 
+    @property
+    def seeds_read(self) -> frozenset:
+        """Seeds of the stored episodes a fitted controller read; ``eval`` never scores it on them."""
+        return frozenset()
+
     def bind(self, policy: Geometry, fit: FitSource | None = None) -> Controller:
         """A copy with defaults resolved against the policy (and fitted, for fitted controllers)."""
         return self

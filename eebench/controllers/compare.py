@@ -12,8 +12,8 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
   each task scored by a router fitted on the other fold *without that task*, so the instruction
   it routes is one it never saw.
 * every controller found in the store (``eval --controller``): per-chunk controllers are
-  training-free and scored on all their episodes; a stored router's rows only where their seeds
-  lie outside its calibration fold; a task map is marked in-sample.
+  training-free and scored on all their episodes; a stored router's rows only where their seed is
+  not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
 
 Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
 per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
@@ -22,7 +22,6 @@ per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -98,7 +97,7 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
             k: int = 1, mode: str = "exits", step_limit: int | None = None) -> dict[str, Any]:
     """The comparison document (what ``eebench controllers --json`` prints)."""
     from eebench.controllers.router import RouterFit, instruction_of
-    from eebench.controllers.split import FOLDS, in_fold, other
+    from eebench.controllers.split import FOLDS, in_fold
     from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
 
     if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark, mode=mode).empty:
@@ -126,7 +125,7 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
     held = {"best static": [], "oracle per task": [], "router": [], "router LOTO": []}
     checks = []
     for fold in FOLDS:
-        fit_eps, score_eps = in_fold(eps, fold), in_fold(eps, other(fold))
+        fit_eps, score_eps = in_fold(eps, fold), in_fold(eps, 1 - fold)
         if fit_eps.empty or score_eps.empty:
             continue
         checks.append({"fit_seeds": sorted(map(int, fit_eps["seed"].unique())),
@@ -166,12 +165,12 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     """One row per controller spec stored for the scope (``eval --controller``)."""
     from eebench.controllers.base import controller_class
     from eebench.controllers.cost import chunk_costs
-    from eebench.controllers.split import fold_of
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
 
     df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, mode=scope.mode,
                         step_limit=scope.step_limit, controller=None)
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
+    read = _seeds_read(store)
     rows = []
     for spec, eps in df.groupby("controller", sort=True):
         name = spec.partition(":")[0]
@@ -180,13 +179,23 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         except EEBenchError:
             continue
         judged = "training-free" if cls.per_chunk else "in-sample"
-        if cls.fitted:
-            m = re.search(r"fold=(\d)", spec)
-            fitted_fold = int(m.group(1)) if m else None
-            eps = eps[[fold_of(s) != fitted_fold for s in eps["seed"]]]
+        if cls.fitted:  # only episodes whose seed the fit did not read (eval runs no others)
+            eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
             judged = "held-out"
         cost = chunk_costs(eps.to_dict("records"), costs_df)
         rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
                         {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
                          "unprofiled_budgets": [list(b) for b in cost.unprofiled]}))
     return rows
+
+
+def _seeds_read(store) -> dict[int, set[int]]:
+    """Eval run id -> the seeds its fitted controller read when it was fitted (kept in the run's extra)."""
+    import json
+
+    out, runs = {}, store.runs("eval")
+    for run_id, extra in zip(runs["id"], runs["extra"]):
+        params = json.loads(extra or "{}").get("controller_params") or {}
+        if "fit_seeds" in params:
+            out[int(run_id)] = set(params["fit_seeds"])
+    return out

@@ -6,8 +6,8 @@
 Each episode row names the controller (its canonical spec, every parameter included) and keeps
 the budgets it ran (``budget_counts``), its chunks and the controller's own time per chunk; its
 V, A, D are 0. A re-run skips episodes already stored for the same controller spec. A fitted
-controller (``router``) runs only the episodes of the fold it was not fitted on; the others are
-left out and counted in ``calibration_fold_skipped``.
+controller (``router``) runs only episodes whose seed it did not read when it was fitted (its
+calibration fold); the others are left out and counted in ``calibration_fold_skipped``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from eebench.errors import EEBenchError
 def evaluate_controller(req, show_progress: bool = True) -> dict:
     from eebench.controllers import FitSource, parse_controller
     from eebench.controllers.runtime import TOKEN_BUDGET, ControlledHandle, ControllerToken, budget_context
-    from eebench.controllers.split import fold_of, other
     from eebench.envs.progress import EpisodeBar
     from eebench.envs.rollout import run_tasks
     from eebench import mode as modes
@@ -54,13 +53,12 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     spec = controller.spec
     episodes = range(req.episodes)
     held_back = []
-    if controller.fitted:  # never score a fitted controller on the fold it read
-        scored = other(controller.fold)
-        held_back = [i for i in episodes if fold_of(req.seed + i) != scored]
-        episodes = [i for i in episodes if fold_of(req.seed + i) == scored]
+    if controller.fitted:  # never score a fitted controller on an episode it read
+        held_back = [i for i in episodes if req.seed + i in controller.seeds_read]
+        episodes = [i for i in episodes if req.seed + i not in controller.seeds_read]
         if not episodes:
-            raise EEBenchError(f"{spec} is fitted on seeds of parity {controller.fold}: give --episodes 2 or more "
-                               "so some episodes fall in the other fold")
+            raise EEBenchError(f"{spec} was fitted on the episodes of seeds {sorted(controller.seeds_read)}: "
+                               "give more --episodes (or another --seed) so some are new to it")
 
     store = ResultsStore.open(req.results)
     token_budget = Budget(*TOKEN_BUDGET)

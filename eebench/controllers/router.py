@@ -49,9 +49,11 @@ class RouterFit:
     idf: dict
     rates: dict  # task -> {budget tuple: rate}
     cost_key: dict  # budget tuple -> tie-break key (latency, gflops, V+A+D, D)
+    seeds: frozenset = frozenset()  # the episodes' seeds it read: never to be scored on
 
     @classmethod
-    def build(cls, rates: pd.DataFrame, costs: pd.DataFrame, instructions: dict[str, str]) -> RouterFit:
+    def build(cls, rates: pd.DataFrame, costs: pd.DataFrame, instructions: dict[str, str],
+              seeds: frozenset = frozenset()) -> RouterFit:
         """From a (task, V, A, D, n, successes) table, a (V, A, D, latency_ms, gflops) table and task instructions."""
         if rates.empty:
             raise EEBenchError("router: no calibration episodes to fit on (evaluate static budgets first)")
@@ -69,7 +71,7 @@ class RouterFit:
             lat = float(row["latency_ms"]) if row is not None and not math.isnan(row["latency_ms"]) else math.inf
             gf = float(row["gflops"]) if row is not None and not math.isnan(row["gflops"]) else math.inf
             cost[b] = (lat, gf, sum(b), b[2])
-        return cls(tasks, tuple(_embed(d, idf) for d in docs), idf, per_task, cost)
+        return cls(tasks, tuple(_embed(d, idf) for d in docs), idf, per_task, cost, frozenset(seeds))
 
     def neighbours(self, instruction: str, k: int) -> list[tuple[str, float]]:
         """The ``k`` most similar fitted tasks with their cosine similarity (all, weight 1, if none shares a word)."""
@@ -146,7 +148,12 @@ class Router(PerTaskController):
 
     def params(self):
         return {"fold": self.fold, "k": self.k, "fit_sha": self.fit_sha,
-                "fitted_tasks": list(self.fit.tasks) if self.fit else []}
+                "fitted_tasks": list(self.fit.tasks) if self.fit else [],
+                "fit_seeds": sorted(self.fit.seeds) if self.fit else []}
+
+    @property
+    def seeds_read(self) -> frozenset:
+        return self.fit.seeds if self.fit else frozenset()
 
     def budget_for(self, task: str, instruction: str) -> Budget:
         if self.fit is None:
@@ -167,4 +174,5 @@ def load_calibration(source, fold: int, exclude: tuple[str, ...] = ()) -> Router
     episodes = in_fold(scope.episodes, fold)
     episodes = episodes[~episodes["task"].isin(exclude)]
     rates = rate_table(episodes, ["task", "V", "A", "D"])
-    return RouterFit.build(rates, costs, {t: instruction_of(source.benchmark, t) for t in rates["task"].unique()})
+    return RouterFit.build(rates, costs, {t: instruction_of(source.benchmark, t) for t in rates["task"].unique()},
+                           frozenset(int(x) for x in episodes["seed"]))

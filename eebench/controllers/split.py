@@ -1,12 +1,12 @@
-"""The calibration / scoring split of stored episodes: two folds by seed parity, per task.
+"""The calibration / scoring split of stored episodes: two folds by seed, per task.
 
 Fitted controllers (``router``) fit on one fold and are scored on the other, both ways
-(two-fold cross-fitting), so no episode they are scored on was read when fitting them.
+(two-fold cross-fitting), so no episode they are scored on was read when fitting them. A fitted
+controller also records the seeds it read, and ``eval`` never runs it on one of them.
 
-    >>> fold_of(1000), fold_of(1001)
-    (0, 1)
-    >>> other(0)
-    1
+    >>> import pandas as pd
+    >>> folds(pd.DataFrame({"task": ["a"] * 4, "seed": [1000, 1001, 1002, 1003]})).tolist()
+    [0, 1, 0, 1]
 """
 
 from __future__ import annotations
@@ -19,15 +19,11 @@ if TYPE_CHECKING:
 FOLDS = (0, 1)
 
 
-def fold_of(seed: int) -> int:
-    """The fold of an episode: its seed's parity (episode i of a task has seed start + i)."""
-    return int(seed) % 2
-
-
-def other(fold: int) -> int:
-    return 1 - fold
+def folds(episodes: pd.DataFrame) -> pd.Series:
+    """The fold (0 or 1) of every episode row: its seed's parity (episode i of a task has seed start + i)."""
+    return episodes["seed"].astype(int) % 2
 
 
 def in_fold(episodes: pd.DataFrame, fold: int) -> pd.DataFrame:
-    """The rows of ``episodes`` whose seed is in ``fold``."""
-    return episodes[episodes["seed"].astype(int) % 2 == fold]
+    """The rows of ``episodes`` in ``fold``."""
+    return episodes[folds(episodes) == fold]
