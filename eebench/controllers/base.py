@@ -197,7 +197,7 @@ def _parse_params(cls: type[Controller], text: str) -> dict[str, Any]:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.repr}
     raw: dict[str, str] = {}
     key = None
-    for token in filter(None, (t.strip() for t in text.split(","))) if text.strip() else ():
+    for token in [t.strip() for t in text.split(",") if t.strip()]:
         k, eq, v = token.partition("=")
         if eq and k.strip() in fields:
             key = k.strip()
