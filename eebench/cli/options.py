@@ -54,6 +54,14 @@ ModeFilter = Annotated[
     ModeChoice,
     typer.Option("--mode", help="Only rows of this run mode: exits, truncate or no-kv-synthesis."),
 ]
+HeldOut = Annotated[
+    bool,
+    typer.Option(
+        "--held-out",
+        help="Also judge the selection on episodes it did not choose on: each task's seeds split in two, "
+        "chosen on one half, reported on the other, both ways.",
+    ),
+]
 Controller = Annotated[
     str | None,
     typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "

@@ -5,10 +5,10 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
 * ``static``: every stored fixed budget (no selection; the full budget among them).
 * ``best static``: the one budget of highest pooled success over all tasks (ties to the cheaper),
   **in-sample** (chosen and scored on all episodes) and **held-out** (chosen on one seed fold,
-  scored on the other, both ways: two-fold cross-fitting, :mod:`eebench.controllers.split`).
+  scored on the other, both ways: two-fold cross-fitting, :func:`eebench.heldout.cross_fit`).
 * ``oracle``: each task at its own best budget (``eebench best``), in-sample (the paper's figure)
   and held-out.
-* ``router``: fitted on one fold, scored on the other (**held-out**), and **leave-one-task-out**:
+* ``router``: in-sample, fitted on one fold and scored on the other (**held-out**), and **leave-one-task-out**:
   each task scored by a router fitted on the other fold *without that task*, so the instruction
   it routes is one it never saw.
 * every controller found in the store (``eval --controller``): per-chunk controllers are
@@ -55,6 +55,11 @@ class Row:
                 "latency_ms_per_chunk": nan(self.latency_ms), **self.detail}
 
 
+def _budget_detail(choice: Assignment) -> dict:
+    budgets = set(choice.values())
+    return {"budget": list(next(iter(budgets)))} if len(budgets) == 1 else {}
+
+
 def _cost_lookup(costs: pd.DataFrame) -> dict:
     return {(int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)}
 
@@ -97,14 +102,16 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
             k: int = 1, mode: str = "exits", step_limit: int | None = None) -> dict[str, Any]:
     """The comparison document (what ``eebench controllers --json`` prints)."""
     from eebench.controllers.router import RouterFit, instruction_of
-    from eebench.controllers.split import FOLDS, in_fold
+    from eebench.heldout import cross_fit, seed_folds
     from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
 
     if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark, mode=mode).empty:
         raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
                            f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
     scope = load_scope(store, benchmark, policy, exits_id, render, mode=mode, step_limit=step_limit)
-    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
+    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode)
+    devices = sorted(set(map(str, costs_df["device"].dropna())))
+    costs_df = costs_df.drop(columns=["device"])
     costs = _cost_lookup(costs_df)
     eps = scope.episodes
     full = scope.full
@@ -115,50 +122,57 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
         rows.append(score_assignment(f"static {budget_label(b, full)} {b[0]},{b[1]},{b[2]}", "static", "no selection",
                                      eps, {t: b for t in everything}, costs, {"budget": list(b)}))
 
-    # best single budget and per-task oracle: in-sample, then held-out by two-fold cross-fitting
-    b = best_static(eps, costs)
-    if b is not None:
-        rows.append(score_assignment("best static", "best-static", "in-sample", eps, {t: b for t in everything}, costs,
-                                     {"budget": list(b)}))
-    rows.append(score_assignment("oracle per task", "oracle", "in-sample", eps, oracle(eps, costs_df, full), costs))
+    # Selections, each in-sample and held-out by eebench.heldout's two-fold cross-fitting
     instructions = {t: instruction_of(benchmark, t) for t in everything}
-    held = {"best static": [], "oracle per task": [], "router": [], "router LOTO": []}
-    checks = []
-    for fold in FOLDS:
-        fit_eps, score_eps = in_fold(eps, fold), in_fold(eps, 1 - fold)
-        if fit_eps.empty or score_eps.empty:
+
+    def route_all(df):
+        fit = RouterFit.build(rate_table(df, ["task", "V", "A", "D"]), costs_df, instructions)
+        return {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}
+
+    def route_unseen(df):  # each task routed by a router fitted without it
+        rates = rate_table(df, ["task", "V", "A", "D"])
+        return {t: tuple(RouterFit.build(rates[rates["task"] != t], costs_df, instructions).route(instructions[t], k).as_list())
+                for t in everything if (rates["task"] != t).any()}
+
+    def one_budget(df):
+        b = best_static(df, costs)
+        return {t: b for t in everything} if b is not None else {}
+
+    selections = [("best static", "best-static", one_budget, True), ("oracle per task", "oracle",
+                  lambda df: oracle(df, costs_df, full), True), ("router", "router", route_all, True),
+                  ("router LOTO", "router", route_unseen, False)]
+    folds = seed_folds(eps)
+    checks = [{"fold": f, "fit_seeds": sorted(map(int, eps[folds == f]["seed"].unique())),
+               "scored_seeds": sorted(map(int, eps[folds != f]["seed"].unique())),
+               "disjoint_per_task": all(not set(g[folds[g.index] == f]["seed"]) & set(g[folds[g.index] != f]["seed"])
+                                        for _, g in eps.groupby("task"))} for f in (0, 1)]
+    notes = []
+    for name, kind, select, report_in_sample in selections:
+        def score(df, assign, name=name, kind=kind):
+            r = score_assignment(name, kind, "", df, assign, costs)
+            return r.successes, r.n
+        try:
+            fit = cross_fit(eps, select, score)
+        except EEBenchError as err:
+            notes.append(f"{name}: no held-out figure ({err})")
+            fit = None
+        if report_in_sample:
+            choice = fit.choice if fit else select(eps)
+            rows.append(score_assignment(name, kind, "in-sample", eps, choice, costs, _budget_detail(choice)))
+        if fit is None:
             continue
-        checks.append({"fit_seeds": sorted(map(int, fit_eps["seed"].unique())),
-                       "scored_seeds": sorted(map(int, score_eps["seed"].unique()))})
-        b = best_static(fit_eps, costs)
-        if b is not None:
-            held["best static"].append((score_eps, {t: b for t in everything}))
-        held["oracle per task"].append((score_eps, oracle(fit_eps, costs_df, full)))
-        rates = rate_table(fit_eps, ["task", "V", "A", "D"])
-        fit = RouterFit.build(rates, costs_df, instructions)
-        held["router"].append((score_eps, {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}))
-        loto = {}
-        for t in everything:
-            others = rates[rates["task"] != t]
-            if others.empty:
-                continue
-            loto[t] = tuple(RouterFit.build(others, costs_df, instructions).route(instructions[t], k).as_list())
-        held["router LOTO"].append((score_eps, loto))
-    kinds = {"best static": ("best-static", "held-out"), "oracle per task": ("oracle", "held-out"),
-             "router": ("router", "held-out"), "router LOTO": ("router", "leave-one-task-out")}
-    for name, parts in held.items():
-        if not parts:
-            continue
-        scored = [score_assignment(name, *kinds[name], e, a, costs) for e, a in parts]
-        n = sum(r.n for r in scored)
-        wmean = lambda xs: sum(x * r.n for x, r in zip(xs, scored)) / n if n else math.nan  # noqa: E731
-        rows.append(Row(name, *kinds[name], n, sum(r.successes for r in scored), wmean([r.gflops for r in scored]),
-                        wmean([r.latency_ms for r in scored]), {"k": k} if name.startswith("router") else {}))
+        parts = [score_assignment(name, kind, "", eps[folds != f], c, costs) for f, c in enumerate(fit.fold_choices)]
+        n = sum(r.n for r in parts)
+        wmean = lambda xs: sum(x * r.n for x, r in zip(xs, parts)) / n if n else math.nan  # noqa: E731
+        rows.append(Row(name, kind, "leave-one-task-out" if name.endswith("LOTO") else "held-out",
+                        fit.held_out.n, fit.held_out.successes, wmean([r.gflops for r in parts]),
+                        wmean([r.latency_ms for r in parts]), {"k": k} if kind == "router" else {}))
 
     rows += controller_rows(store, benchmark, scope, costs_df)
     return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
-            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "split": "seed parity, two folds",
-            "folds": checks, "rows": [r.doc() for r in rows]}
+            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "latency_devices": devices,
+            "split": "eebench.heldout: per task, seeds sorted and alternating between two folds",
+            "folds": checks, "notes": notes, "rows": [r.doc() for r in rows]}
 
 
 def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:

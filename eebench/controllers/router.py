@@ -121,7 +121,7 @@ class Router(PerTaskController):
     """Route each task by its instruction to a budget learned on calibration episodes."""
 
     fold: int = 0
-    """Calibration fold: seeds of this parity are fitted on; only the other fold may be scored."""
+    """Calibration fold (eebench.heldout's split: each task's seeds sorted, alternating): only its episodes are read."""
     k: int = 1
     """Neighbours among the fitted tasks whose success is averaged (weighted by similarity)."""
     fit: RouterFit | None = field(default=None, repr=False, compare=False)
@@ -131,7 +131,7 @@ class Router(PerTaskController):
 
     def bind(self, policy, fit=None):
         if self.fold not in (0, 1):
-            raise EEBenchError(f"router: fold={self.fold} must be 0 or 1 (the seed parity it is fitted on)")
+            raise EEBenchError(f"router: fold={self.fold} must be 0 or 1 (the half of each task's seeds it is fitted on)")
         if self.k < 1:
             raise EEBenchError(f"router: k={self.k} must be >= 1")
         if self.fit is not None:

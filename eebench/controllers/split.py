@@ -1,12 +1,12 @@
-"""The calibration / scoring split of stored episodes: two folds by seed, per task.
+"""The calibration fold of a fitted controller: :func:`eebench.heldout.seed_folds`'s split.
 
-Fitted controllers (``router``) fit on one fold and are scored on the other, both ways
-(two-fold cross-fitting), so no episode they are scored on was read when fitting them. A fitted
-controller also records the seeds it read, and ``eval`` never runs it on one of them.
+Within each task the distinct seeds are sorted and alternate between fold 0 and fold 1. A router
+fitted on fold ``f`` reads those episodes only and records their seeds; ``eval`` never runs it
+on one of them, and ``eebench controllers`` scores it on the other fold (both ways).
 
     >>> import pandas as pd
-    >>> folds(pd.DataFrame({"task": ["a"] * 4, "seed": [1000, 1001, 1002, 1003]})).tolist()
-    [0, 1, 0, 1]
+    >>> in_fold(pd.DataFrame({"task": ["a"] * 4, "seed": [1000, 1001, 1002, 1003]}), 1)["seed"].tolist()
+    [1001, 1003]
 """
 
 from __future__ import annotations
@@ -16,14 +16,9 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import pandas as pd
 
-FOLDS = (0, 1)
-
-
-def folds(episodes: pd.DataFrame) -> pd.Series:
-    """The fold (0 or 1) of every episode row: its seed's parity (episode i of a task has seed start + i)."""
-    return episodes["seed"].astype(int) % 2
-
 
 def in_fold(episodes: pd.DataFrame, fold: int) -> pd.DataFrame:
-    """The rows of ``episodes`` in ``fold``."""
-    return episodes[folds(episodes) == fold]
+    """The rows of ``episodes`` in ``fold`` (0 or 1)."""
+    from eebench.heldout import seed_folds
+
+    return episodes[seed_folds(episodes) == fold]
