@@ -32,6 +32,7 @@ class EvalRequest:
     tasks: str = "easy"
     vads: list[str] = field(default_factory=list)
     budget_map: str | None = None
+    controller: str | None = None
     exits: str | None = None
     episodes: int = 10
     seed: int = 1000
@@ -113,6 +114,10 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     if req.batch_size < 1:
         raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
     mode = modes.check(req.mode)
+    if req.controller is not None:
+        from eebench.controllers.eval import evaluate_controller
+
+        return evaluate_controller(req, show_progress)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     limits = step_limits(bench, refs, req.max_steps)

@@ -24,6 +24,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.best",
     "eebench.cli.ablation",
     "eebench.cli.compose",
+    "eebench.cli.controllers",
     "eebench.cli.testbed",
     "eebench.cli.sweep",
 ]

@@ -149,7 +149,7 @@ def export_cmd(
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode.value)
+            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode.value, controller=None)  # controllers too
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":
