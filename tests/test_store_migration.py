@@ -163,5 +163,5 @@ def test_two_writers_opening_a_v1_store_at_once_migrate_it_once(tmp_path):
              for _ in range(2)]
     outs = [p.communicate(timeout=120)[0].split() for p in procs]
     assert [p.returncode for p in procs] == [0, 0] and outs == [["9"], ["9"]]
-    assert raw(path, "SELECT version FROM schema_version") == [(2,)]
+    assert raw(path, "SELECT version FROM schema_version") == [(SCHEMA_VERSION,)]
     assert [r[0] for r in raw(path, "SELECT id FROM episodes ORDER BY id")] == list(range(1, 10))
