@@ -37,9 +37,6 @@ class Budget:
     def full(cls, backbone_depth: int, expert_depth: int, steps: int) -> Budget:
         return cls(backbone_depth, expert_depth, steps)
 
-    def is_full_depth(self, backbone_depth: int, expert_depth: int) -> bool:
-        return self.V == backbone_depth and self.A == expert_depth
-
     def validate(
         self,
         backbone_depth: int,

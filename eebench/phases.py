@@ -34,12 +34,6 @@ import contextlib
 from collections.abc import Iterator
 from typing import Protocol
 
-PHASES = (
-    "prefix", "vision", "backbone", "backbone_norm", "vlm_exit", "kv_synthesis",
-    "denoising", "expert", "expert_exit", "action_io",
-)
-
-
 class Listener(Protocol):
     def enter(self, name: str) -> None: ...
 
@@ -88,10 +82,6 @@ def current() -> str | None:
 
 def stack() -> tuple[str, ...]:
     return tuple(_stack)
-
-
-def is_tracking() -> bool:
-    return _active > 0
 
 
 @contextlib.contextmanager

@@ -36,7 +36,7 @@ def make_dataset(root: Path, episodes: int = 4, frames: int = 24, features: dict
     def oscillators(phase, dim):  # [sin p1, cos p1, sin p2, cos p2, ...] cut to dim
         return np.stack([f(p) for p in phase for f in (np.sin, np.cos)])[:dim].astype(np.float32)
 
-    for ep in range(episodes):
+    for episode in range(episodes):
         phase0 = rng.uniform(0, 2 * np.pi, size=max(state_dim, action_dim))
         for t in range(frames):
             phase = phase0 + omega * t
@@ -46,7 +46,7 @@ def make_dataset(root: Path, episodes: int = 4, frames: int = 24, features: dict
             cx, cy = int(32 + 24 * s[0]), int(32 + 24 * s[1 % state_dim])
             img[max(0, cy - 6) : cy + 6, max(0, cx - 6) : cx + 6] = [1.0, 0.9, 0.1]
             img = (np.clip(img + rng.normal(0, 0.02, img.shape), 0, 1) * 255).astype(np.uint8)
-            ds.add_frame({camera: img, "observation.state": s, "action": a, "task": tasks[ep % 2]})
+            ds.add_frame({camera: img, "observation.state": s, "action": a, "task": tasks[episode % 2]})
         ds.save_episode()
     ds.finalize()
     return Path(root)

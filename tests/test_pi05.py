@@ -105,7 +105,7 @@ def test_budgets_leave_the_policy_unchanged(pi05, batch, noise):
 def test_kv_synthesis_equals_the_layers_own_kv(pi05, batch):
     adapter = pi05.adapter
     hidden, position_ids = adapter.prefix_states(dict(batch))
-    pad = adapter.batch_prefix_inputs(dict(batch))[1]
+    pad = adapter.batch_prefix(dict(batch)).pad_masks
     assert not pad.all()  # padded prompt tokens are part of the check
     for layer in range(1, pi05.backbone_depth + 1):
         k_syn, v_syn = adapter.synthesise_kv(layer, hidden, position_ids)
@@ -118,9 +118,10 @@ def test_kv_synthesis_equals_the_layers_own_kv(pi05, batch):
 def test_synthesised_cache_is_what_the_backbone_caches(pi05, batch):
     """V = 6 with synthesis from P_5 run by layer 6's own weights: the same cache as the full prefix."""
     adapter = pi05.adapter
-    embs, pad, mask_4d, pos = adapter.batch_prefix_inputs(dict(batch))
-    _, full = adapter.run_prefix(embs, mask_4d, pos, 6)
-    p5, partial = adapter.run_prefix(embs, mask_4d, pos, 5)
+    prefix = adapter.batch_prefix(dict(batch))
+    pos = prefix.position_ids
+    _, full = adapter.run_backbone(prefix, 6)
+    p5, partial = adapter.run_backbone(prefix, 5)
     keys, values = adapter.synthesise_kv(6, p5, pos)
     assert torch.allclose(keys.transpose(1, 2), full.layers[5].keys, atol=1e-6)
     assert torch.allclose(values.transpose(1, 2), full.layers[5].values, atol=1e-6)
@@ -168,10 +169,9 @@ def test_exits_round_trip(pi05, batch, noise, tmp_path):
 
 def test_checkpoint_directory_round_trip_offline(pi05, batch, noise, tmp_path):
     """A pi0.5 directory saved by eebench loads through lerobot's own from_pretrained, tokenizer included."""
-    from eebench.policies.load import load_policy
-    from eebench.policies.pi05 import save_pi05_checkpoint
+    from eebench.policies.load import load_policy, save_checkpoint
 
-    save_pi05_checkpoint(pi05.loaded, tmp_path / "ckpt")
+    save_checkpoint(pi05.loaded, tmp_path / "ckpt")
     loaded = load_policy(str(tmp_path / "ckpt"))
     assert loaded.family == "pi05" and loaded.weights_hash() == pi05.loaded.weights_hash()
     ep = ExitedPolicy(loaded, vlm_exits=[2], expert_exits=[4])

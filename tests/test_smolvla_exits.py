@@ -67,7 +67,8 @@ def test_budgets_leave_the_policy_unchanged(tiny, tiny_batch, tiny_noise):
 def test_run_block_reproduces_lerobots_layer_loop(tiny, tiny_batch):
     """The block used for exits is lerobot's layer computation: stacking it gives lerobot's P_N."""
     adapter = tiny.adapter
-    embs, pad, att_2d, pos = adapter.prefix_inputs(dict(tiny_batch))
+    prefix = adapter.batch_prefix(dict(tiny_batch))
+    embs, pad, att_2d, pos = prefix.embs, prefix.pad_masks, prefix.attention, prefix.position_ids
     captured = {}
     handle = adapter.text.norm.register_forward_pre_hook(lambda m, args: captured.setdefault("p_n", args[0]))
     try:
@@ -83,10 +84,11 @@ def test_run_block_reproduces_lerobots_layer_loop(tiny, tiny_batch):
 
 def test_kv_synthesis_equals_the_skipped_layers_own_projection(tiny, tiny_batch):
     adapter = tiny.adapter
-    embs, pad, _, pos = adapter.prefix_inputs(dict(tiny_batch))
+    prefix = adapter.batch_prefix(dict(tiny_batch))
+    embs, pad, pos = prefix.embs, prefix.pad_masks, prefix.position_ids
     for v in tiny.vlm_exits:
         # the state synthesis actually propagates: the VLM exit's output at depth v
-        state = adapter.vlm_exit_forward(tiny.exits.vlm_exit(v), embs, pos, pad)
+        state = adapter.vlm_exit_forward(tiny.exits.vlm_exit(v), embs, prefix)
         for layer in range(v + 1, tiny.backbone_depth + 1):
             k_syn, v_syn = adapter.synthesise_kv(layer, state, pos)
             k_ref, v_ref = adapter.layer_kv(layer, state, pos, pad)
@@ -99,10 +101,10 @@ def test_synthesised_cache_matches_running_the_first_skipped_layer(tiny, tiny_ba
     from eebench.policies.adapter import RunOptions
 
     adapter = tiny.adapter
-    embs, pad, att_2d, pos = adapter.prefix_inputs(dict(tiny_batch))
+    prefix = adapter.batch_prefix(dict(tiny_batch))
     budget = Budget(4, 8, 1)
-    with_syn = adapter.prefix_pass(budget, tiny.exits, RunOptions(kv_synthesis=True), embs, pad, att_2d, pos)
-    without = adapter.prefix_pass(budget, tiny.exits, RunOptions(kv_synthesis=False), embs, pad, att_2d, pos)
+    with_syn = adapter.prefix_pass(budget, tiny.exits, RunOptions(kv_synthesis=True), prefix)
+    without = adapter.prefix_pass(budget, tiny.exits, RunOptions(kv_synthesis=False), prefix)
     assert len(with_syn.layers) == len(without.layers) == 8
     for index in range(4):  # real layers 1..V: identical
         assert torch.equal(with_syn.layers[index].keys, without.layers[index].keys)

@@ -96,8 +96,8 @@ def split_frames(dataset, val_frames: int) -> Split:
     ``val_frames`` frames, evenly spaced, are taken from the held-out part (all of it if fewer);
     training never sees any held-out frame. ``val_frames=0``: no validation, all frames train.
     """
-    eps = dataset.meta.episodes
-    bounds = [(int(a), int(b)) for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True)]
+    episode_table = dataset.meta.episodes
+    bounds = [(int(a), int(b)) for a, b in zip(episode_table["dataset_from_index"], episode_table["dataset_to_index"], strict=True)]
     if dataset.episodes is not None:  # a subset was opened: keep those episodes, in the dataset's index space
         bounds = [bounds[e] for e in dataset.episodes]
     if val_frames <= 0:
@@ -107,17 +107,17 @@ def split_frames(dataset, val_frames: int) -> Split:
         n_val = min(n_val, len(bounds) - 1)
         train = [i for a, b in bounds[:-n_val] for i in range(a, b)]
         held = [i for a, b in bounds[-n_val:] for i in range(a, b)]
-        val_eps = list(range(len(bounds) - n_val, len(bounds)))
+        val_episode_ids = list(range(len(bounds) - n_val, len(bounds)))
     else:
         a, b = bounds[0]
         cut = b - max(1, (b - a) // 10)
-        train, held, val_eps = list(range(a, cut)), list(range(cut, b)), []
+        train, held, val_episode_ids = list(range(a, cut)), list(range(cut, b)), []
     if not train:
         raise EEBenchError("dataset too small: nothing left to train on after holding out validation frames")
     if len(held) > val_frames:
         stride = len(held) / val_frames
         held = [held[int(k * stride)] for k in range(val_frames)]
-    return Split(train, held, val_eps)
+    return Split(train, held, val_episode_ids)
 
 
 def to_position(dataset, indices: list[int]) -> list[int]:

@@ -33,14 +33,7 @@ from pathlib import Path
 
 from eebench.errors import EEBenchError
 
-# Paper Table "Training hyperparameters" (steps, warm-up); lr 1e-4 and batch 8 for all.
-PRESET_DEFAULTS: dict[str, dict] = {
-    "smolvla-libero": {"steps": 31184, "warmup": 1000},
-    "smolvla-metaworld": {"steps": 25600, "warmup": 1000},
-    "pi05-libero": {"steps": 15592, "warmup": 500},
-    "pi05-metaworld": {"steps": 25600, "warmup": 1000},
-    "smolvla-tiny": {"steps": 500, "warmup": 50},
-}
+# Defaults where the preset names none (its ``distil`` field: the paper's Table "Training hyperparameters").
 DEFAULT_STEPS = 25600
 DEFAULT_WARMUP = 1000
 DEFAULT_LR = 1e-4
@@ -65,7 +58,7 @@ class DistilConfig:
     out: str
     vlm_exits: list[int] | None = None  # None: the preset's exits
     expert_exits: list[int] | None = None
-    steps: int | None = None  # None: PRESET_DEFAULTS or DEFAULT_STEPS
+    steps: int | None = None  # None: the preset's distil steps, or DEFAULT_STEPS
     batch_size: int = DEFAULT_BATCH
     lr: float = DEFAULT_LR
     warmup: int | None = None
@@ -80,7 +73,9 @@ class DistilConfig:
     extra: dict = field(default_factory=dict)
 
     def resolved(self) -> DistilConfig:
-        d = PRESET_DEFAULTS.get(self.policy, {})
+        from eebench.policies.presets import PRESETS
+
+        d = PRESETS[self.policy].distil if self.policy in PRESETS else {}
         steps = self.steps if self.steps is not None else d.get("steps", DEFAULT_STEPS)
         warmup = self.warmup if self.warmup is not None else d.get("warmup", DEFAULT_WARMUP)
         if steps < 1 or self.batch_size < 1 or warmup < 0 or self.lr <= 0:
@@ -154,7 +149,7 @@ def autocast(cfg: DistilConfig, device):
 # --- validation -----------------------------------------------------------------------------------
 
 
-def validate(ep, dataset, frames: list[int], cfg: DistilConfig, truncation: bool = True) -> dict:
+def validate(ep, dataset, frames: list[int], cfg: DistilConfig, truncate_baseline: bool = True) -> dict:
     """Held-out velocity MSE against the teacher, per exit, for the exits and for layer truncation.
 
     Fixed frames, and per chunk of frames a fixed (eps, tau) (seeded; the global RNG is left alone).
@@ -180,7 +175,7 @@ def validate(ep, dataset, frames: list[int], cfg: DistilConfig, truncation: bool
                 torch.manual_seed(step_seed(VAL_SEED + cfg.seed, n))
                 actions, noise, tau = flow_inputs(ep, batch)
             pad = batch.get("action_is_pad")
-            runs = [("mse_exit", False)] + ([("mse_truncation", True)] if truncation else [])
+            runs = [("mse_exit", False)] + ([("mse_truncation", True)] if truncate_baseline else [])
             for name, truncate in runs:
                 with autocast(cfg, device):
                     out = ep.adapter.distil_forward(batch, ep.exits, noise, tau, actions, truncate=truncate)
@@ -192,7 +187,7 @@ def validate(ep, dataset, frames: list[int], cfg: DistilConfig, truncation: bool
     rows = []
     for (axis, depth), s in sums.items():
         row = {"axis": axis, "depth": depth, "mse_exit": s["mse_exit"] / max(1, total)}
-        if truncation:
+        if truncate_baseline:
             row["mse_truncation"] = s["mse_truncation"] / max(1, total)
         rows.append(row)
     return {"frames": total, "exits": rows}
@@ -344,7 +339,7 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
     else:
         (out / CONFIG_FILE).write_text(json.dumps(asdict(cfg), indent=2))
         if split.val:
-            initial = validate(ep, dataset, split.val, cfg, truncation=False)
+            initial = validate(ep, dataset, split.val, cfg, truncate_baseline=False)
             (out / INITIAL_VAL_FILE).write_text(json.dumps(initial, indent=2))
             write_log({"event": "val", "step": 0, **initial})
 

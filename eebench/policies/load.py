@@ -6,21 +6,29 @@
     ('smolvla', 'smolvla-tiny')
 
 A hub id or a directory goes through lerobot's own ``from_pretrained`` and processor loading,
-exactly as ``lerobot-eval`` does; offline with nothing cached this fails in one line.
+exactly as ``lerobot-eval`` does; offline with nothing cached this fails in one line. After
+loading, every tensor of the policy's state dict is checked against ``model.safetensors``
+(names, shapes, values): lerobot's pi0.5 ``from_pretrained`` keeps random weights with only a
+warning when the state dict does not load, so a partial checkpoint is an error here, naming the
+tensors. What differs per family (how a preset is built, what a checkpoint carries beside
+lerobot's files) comes from ``eebench/policies/<family>/build.py`` and ``checkpoint.py``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from eebench.errors import EEBenchError
-from eebench.policies.presets import PRESETS, Preset, get_preset, local_vlm_dir
+from eebench.policies.adapter import families, family_module
+from eebench.policies.presets import PRESETS, Preset, get_preset
 
-FAMILIES = {"smolvla": "smolvla", "pi05": "pi05"}  # lerobot policy type -> eebench adapter family
+WEIGHTS_FILE = "model.safetensors"  # lerobot's SAFETENSORS_SINGLE_FILE
+CONFIG_FILE = "config.json"
 
 
 @dataclass
@@ -34,7 +42,7 @@ class LoadedPolicy:
     source: str  # preset name, hub id, or directory as given
     revision: str | None = None
     preset: Preset | None = None
-    meta: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)  # tensors_loaded: (from the checkpoint, in the policy)
 
     def weights_hash(self) -> str:
         """sha256 over the frozen policy's state dict (names, shapes, bytes), 16 hex digits."""
@@ -61,62 +69,18 @@ def freeze(policy) -> None:
         p.requires_grad_(False)
 
 
-def _smolvla_config(preset: Preset, device: str):
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-
-    s = preset.vision.image_size
-    inputs = {cam: PolicyFeature(type=FeatureType.VISUAL, shape=(3, preset.image_size, preset.image_size)) for cam in preset.cameras}
-    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(preset.state_dim,))
-    return SmolVLAConfig(
-        vlm_model_name=str(local_vlm_dir(preset)),
-        load_vlm_weights=False,
-        num_vlm_layers=preset.num_vlm_layers,
-        expert_width_multiplier=preset.expert_width,
-        input_features=inputs,
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(preset.action_dim,))},
-        chunk_size=preset.chunk_size,
-        n_action_steps=preset.n_action_steps,
-        num_steps=preset.num_steps,
-        resize_imgs_with_padding=(s, s),
-        pad_language_to=preset.pad_language_to,
-        tokenizer_max_length=preset.tokenizer_max_length,
-        device=device,
-        push_to_hub=False,
-    )
-
-
 def build_preset(preset: Preset | str, device: str = "cpu", meta: bool = False) -> LoadedPolicy:
     """Build a preset policy locally (random weights from ``preset.seed``).
 
     ``meta=True`` builds it on the meta device: no memory, no compute (for FLOP counting).
     """
-    import torch
-
     preset = get_preset(preset) if isinstance(preset, str) else preset
-    if preset.family == "smolvla":
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-        from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+    return family_module(preset.family, "build").build(preset, device=device, meta=meta)
 
-        config = _smolvla_config(preset, device)
-        policy_cls, make_processors = SmolVLAPolicy, make_smolvla_pre_post_processors
-    elif preset.family == "pi05":
-        from eebench.policies.pi05 import build_pi05_preset
 
-        return build_pi05_preset(preset, device=device, meta=meta)
-    else:
-        raise EEBenchError(f"preset {preset.name!r} has unknown family {preset.family!r}")
-
-    with _quiet_lerobot():
-        if meta:
-            with torch.device("meta"):
-                policy = policy_cls(config)
-        else:
-            torch.manual_seed(preset.seed)
-            policy = policy_cls(config).to(device)
-    freeze(policy)
-    pre, post = make_processors(config, dataset_stats=None)
-    return LoadedPolicy(policy, pre, post, family=preset.family, source=preset.name, revision=preset.fingerprint(), preset=preset)
+def save_checkpoint(loaded: LoadedPolicy, directory: str | Path) -> Path:
+    """Write ``loaded`` as a self-contained checkpoint directory that ``load_policy`` reads offline."""
+    return family_module(loaded.family, "checkpoint").save_checkpoint(loaded, directory)
 
 
 def load_policy(source: str, device: str = "cpu", meta: bool = False) -> LoadedPolicy:
@@ -125,6 +89,7 @@ def load_policy(source: str, device: str = "cpu", meta: bool = False) -> LoadedP
         return build_preset(source, device=device, meta=meta)
     path = Path(source).expanduser()
     if path.is_dir():
+        check_checkpoint_directory(path, source)
         return _load_pretrained(str(path), source, device)
     if "/" in source and not source.startswith((".", "/")) and source.count("/") == 1:
         return _load_pretrained(source, source, device)
@@ -136,22 +101,46 @@ def load_policy(source: str, device: str = "cpu", meta: bool = False) -> LoadedP
     )
 
 
+def check_checkpoint_directory(path: Path, source: str) -> str:
+    """A checkpoint directory's config.json and weights, checked before any model is built; returns its type."""
+    config = path / CONFIG_FILE
+    if not config.is_file():
+        raise EEBenchError(
+            f"checkpoint directory {source!r} has no {CONFIG_FILE} (a lerobot policy directory written by save_pretrained "
+            "holds config.json and model.safetensors)"
+        )
+    try:
+        data = json.loads(config.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise EEBenchError(f"{config} is not valid JSON ({err}); restore it from the policy's checkpoint") from None
+    policy_type = data.get("type") if isinstance(data, dict) else None
+    if not policy_type:
+        raise EEBenchError(f"{config} names no policy \"type\"; restore it from the policy's checkpoint")
+    if policy_type not in families():
+        raise EEBenchError(f"policy {source!r} is a lerobot {policy_type!r} policy; eebench supports: {', '.join(families())}")
+    if not (path / WEIGHTS_FILE).is_file():
+        raise EEBenchError(f"checkpoint directory {source!r} has no {WEIGHTS_FILE}; copy the policy's weights beside its config.json")
+    return policy_type
+
+
 def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     """lerobot's own loading path: config, weights, and the saved pre/post-processors."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+    local = Path(path_or_id).is_dir()
     try:
         config = PreTrainedConfig.from_pretrained(path_or_id)
     except Exception as err:  # hub errors come in many classes; classify by message
+        if local:
+            raise EEBenchError(f"cannot read the config of checkpoint {source!r}: {_first_line(err)}") from None
         raise _hub_error(source, err) from None
-    if config.type not in FAMILIES:
-        raise EEBenchError(f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(FAMILIES)}")
+    if config.type not in families():
+        raise EEBenchError(f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(families())}")
     config.device = device
-    _fix_local_vlm_path(config, path_or_id)
-    build, overrides = _family_loading(config.type, path_or_id)
+    build, overrides = family_module(config.type, "checkpoint").loading(path_or_id, config)
     try:
-        with _quiet_lerobot(), build:
+        with quiet_lerobot(), build:
             policy = get_policy_class(config.type).from_pretrained(path_or_id, config=config)
         pre, post = make_pre_post_processors(
             config, pretrained_path=path_or_id,
@@ -160,50 +149,83 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     except EEBenchError:
         raise
     except Exception as err:
+        if local:
+            raise EEBenchError(f"cannot load checkpoint {source!r}: {_first_line(err)}") from None
         raise _hub_error(source, err) from None
+    weights = _weights_file(path_or_id)
+    loaded_count = check_weights_loaded(policy, weights, source)
     freeze(policy)
-    revision = _checkpoint_revision(path_or_id)
-    return LoadedPolicy(policy.to(device), pre, post, family=FAMILIES[config.type], source=source, revision=revision)
+    revision = _file_revision(weights)
+    return LoadedPolicy(policy.to(device), pre, post, family=config.type, source=source, revision=revision,
+                        meta={"tensors_loaded": loaded_count})
 
 
-def _family_loading(policy_type: str, path_or_id: str):
-    """(context to build the policy in, processor overrides) for a family's checkpoints.
+def _weights_file(path_or_id: str) -> Path:
+    path = Path(path_or_id) / WEIGHTS_FILE
+    if path.is_file():
+        return path
+    from huggingface_hub import try_to_load_from_cache
 
-    SmolVLA: checkpoints saved by eebench carry their VLM directory as ``vlm/``.
-    pi0.5: checkpoints saved by eebench carry their geometry (tiny presets are shrunk through
-    lerobot's constructors) and a local tokenizer (lerobot's processor otherwise asks the hub for
-    ``google/paligemma-3b-pt-224``).
+    cached = try_to_load_from_cache(path_or_id, WEIGHTS_FILE)
+    if not isinstance(cached, str):
+        raise EEBenchError(f"policy {path_or_id!r} has no {WEIGHTS_FILE} in the local cache; download it or use a checkpoint directory")
+    return Path(cached)
+
+
+def check_weights_loaded(policy, weights: Path, source: str) -> tuple[int, int]:
+    """Every tensor of ``policy``'s state dict equals the one of that name in ``weights``.
+
+    Tensors that share storage (tied weights, written once by safetensors) count as loaded when
+    one of their names is in the file. Returns (tensors loaded, tensors in the policy); raises
+    an ``EEBenchError`` naming the missing, unexpected, mis-shaped or not-loaded tensors.
     """
-    import contextlib
+    import torch
+    from safetensors import safe_open
 
-    if policy_type == "pi05":
-        from eebench.policies.pi05 import checkpoint_geometry, pretrained_overrides, shrunk_pi05
+    state = policy.state_dict()
+    try:
+        handle = safe_open(str(weights), framework="pt")
+    except Exception as err:
+        raise EEBenchError(f"cannot read {weights} ({_first_line(err)}); restore the checkpoint's weights") from None
+    with handle as f:
+        in_file = set(f.keys())
+        storage: dict[int, set[str]] = {}
+        for name, tensor in state.items():
+            storage.setdefault(tensor.untyped_storage().data_ptr() if tensor.device.type != "meta" else id(tensor), set()).add(name)
+        tied = {name: names for names in storage.values() for name in names}
+        missing = sorted(n for n in state if n not in in_file and not (tied[n] & in_file))
+        unexpected = sorted(in_file - set(state))
+        shapes, values = [], []
+        for name in sorted(in_file & set(state)):
+            stored = f.get_slice(name)
+            if tuple(stored.get_shape()) != tuple(state[name].shape):
+                shapes.append(f"{name} {tuple(stored.get_shape())} vs {tuple(state[name].shape)}")
+            elif not torch.equal(f.get_tensor(name).to(state[name].dtype), state[name].detach().cpu()):
+                values.append(name)
+    problems = [(missing, "missing from the checkpoint"), (unexpected, "not in the policy"),
+                (shapes, "of another shape (checkpoint vs policy)"), (values, "not loaded (random weights kept)")]
+    text = "; ".join(f"{len(names)} {what}: {_names(names)}" for names, what in problems if names)
+    if text:
+        raise EEBenchError(f"checkpoint {source!r} does not fully load: {text} (use the checkpoint this policy was saved as)")
+    return len(state), len(state)
 
-        return shrunk_pi05(checkpoint_geometry(path_or_id)), pretrained_overrides(path_or_id)
-    local_vlm = Path(path_or_id) / "vlm"
-    if policy_type == "smolvla" and local_vlm.is_dir():
-        # the saved tokenizer step names the VLM directory it was trained with; use the copy inside
-        return contextlib.nullcontext(), {"tokenizer_processor": {"tokenizer_name": str(local_vlm)}}
-    return contextlib.nullcontext(), {}
+
+def _names(names: list[str], limit: int = 5) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
-def _fix_local_vlm_path(config, checkpoint: str) -> None:
-    """Checkpoints made by eebench carry their VLM directory beside the weights as ``vlm/``."""
-    local = Path(checkpoint) / "vlm"
-    if getattr(config, "vlm_model_name", None) and local.is_dir():
-        config.vlm_model_name = str(local)
+def _file_revision(weights: Path) -> str:
+    h = hashlib.sha256()
+    with weights.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()[:16]
 
 
-def _checkpoint_revision(path_or_id: str) -> str | None:
-    path = Path(path_or_id)
-    weights = path / "model.safetensors"
-    if weights.exists():
-        h = hashlib.sha256()
-        with weights.open("rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        return "sha256:" + h.hexdigest()[:16]
-    return None
+def _first_line(err: Exception) -> str:
+    text = f"{type(err).__name__}: {err}"
+    return text.splitlines()[0]
 
 
 def _hub_error(source: str, err: Exception) -> EEBenchError:
@@ -218,7 +240,7 @@ def _hub_error(source: str, err: Exception) -> EEBenchError:
     return EEBenchError(f"cannot load policy {source!r}: {text.splitlines()[0]}")
 
 
-class _quiet_lerobot:
+class quiet_lerobot:
     """lerobot prints 'Reducing the number of VLM layers ...' on every build; keep stdout clean."""
 
     def __enter__(self):

@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 
 from eebench.errors import EEBenchError
-from eebench.policies.presets import get_preset, local_vlm_dir
+from eebench.policies.presets import get_preset
+from eebench.policies.smolvla.build import local_vlm_dir
 
 PRESET = "smolvla-testbed"
 STEP_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)")

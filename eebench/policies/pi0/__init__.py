@@ -1,0 +1,1 @@
+"""pi0 (lerobot's ``PI0Policy``): presets, local builds, checkpoints and the adapter."""

@@ -1,0 +1,1 @@
+"""SmolVLA (lerobot's ``SmolVLAPolicy``): presets, local builds, checkpoints and the adapter."""
