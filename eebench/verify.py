@@ -6,7 +6,8 @@
     >>> report.passed, report.full_budget_max_abs_diff
     (True, 0.0)
 
-Three checks on one sample input:
+Three checks on one sample input (a checkpoint's weights were checked when it loaded: every
+tensor of the policy came from its ``model.safetensors``, reported as ``tensors_loaded``):
 (a) the full budget equals lerobot's own ``predict_action_chunk`` with the same noise, bit for bit;
 (b) for every backbone layer, K/V synthesised from a state equal what that layer itself projects
     from the same state (lerobot's attention code), within ``KV_TOLERANCE``;
@@ -50,6 +51,7 @@ class VerifyReport:
     budgets: list[BudgetCheck] = field(default_factory=list)
     budgets_ok: bool = True
     seconds: float = 0.0
+    tensors_loaded: list[int] | None = None  # (from the checkpoint, in the policy); None: built from a preset
 
     @property
     def passed(self) -> bool:
@@ -120,4 +122,5 @@ def verify(ep, seed: int = 0, lang_tokens: int | None = None, progress=None) -> 
         budgets=checks,
         budgets_ok=all(c.ok for c in checks),
         seconds=time.perf_counter() - start,
+        tensors_loaded=list(ep.loaded.meta["tensors_loaded"]) if "tensors_loaded" in ep.loaded.meta else None,
     )

@@ -43,6 +43,11 @@ def verify(
         table.add_column("check")
         table.add_column("result", justify="right")
         table.add_column("", justify="center")
+        if report.tensors_loaded is None:
+            table.add_row("weights: built from the preset (random, seeded)", "-", "")
+        else:
+            loaded, total = report.tensors_loaded
+            table.add_row("weights: tensors loaded from the checkpoint", f"{loaded}/{total}", mark[loaded == total])
         table.add_row(f"(a) full budget {tuple(report.full_budget)} vs lerobot predict_action_chunk, max |diff|",
                       f"{report.full_budget_max_abs_diff:.3g}", mark[report.full_budget_ok])
         worst = max(report.kv_max_abs_diff, key=report.kv_max_abs_diff.get)
@@ -56,5 +61,6 @@ def verify(
         console.print(table)
         for c in bad:
             console.print(f"[red]budget {tuple(c.vad)}: shape {c.shape}, finite {c.finite}[/red]")
-        console.print(f"{'passed' if report.passed else 'FAILED'} in {report.seconds:.1f} s")
+        loaded = "" if report.tensors_loaded is None else "; {}/{} tensors loaded".format(*report.tensors_loaded)
+        console.print(f"{'passed' if report.passed else 'FAILED'} in {report.seconds:.1f} s{loaded}")
     raise typer.Exit(0 if report.passed else 1)

@@ -94,6 +94,7 @@ class ExitedPolicy:
         """Load a policy (preset, hub id, directory) and attach exits (fresh copies, or a checkpoint)."""
         if exits is not None:  # read first: a wrong path fails before a model is built
             meta_json = read_exits_meta(exits)
+            exits_weight_names(exits)
             vlm_exits, expert_exits = meta_json["vlm_exits"], meta_json["expert_exits"]
         loaded = load_policy(source, device=device, meta=meta)
         if meta:
@@ -270,10 +271,19 @@ class ExitedPolicy:
         weights = Path(directory) / EXITS_WEIGHTS
         device = next(self.policy.parameters()).device
         # the id is the hash recorded at save time, so a meta-device load names the same exits
-        self._exits_hash = meta["exits_hash"]
+        self._exits_hash = meta.get("exits_hash") or "unknown"
         self.exits_source = str(directory)
         if device.type != "meta":
-            self.exits.load_state_dict(load_file(str(weights), device=str(device)))
+            try:
+                state = load_file(str(weights), device=str(device))
+            except Exception as err:  # a missing, truncated or foreign file: safetensors' own classes vary
+                raise EEBenchError(f"cannot read exit weights {weights} ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
+                                   "distil the exits again or restore the checkpoint") from None
+            try:
+                self.exits.load_state_dict(state)
+            except RuntimeError as err:
+                raise EEBenchError(f"exit weights {weights} do not match {EXITS_META} ({str(err).splitlines()[0]}); "
+                                   "distil the exits again or restore the checkpoint") from None
 
 
 def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
@@ -281,11 +291,29 @@ def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> E
     return ExitedPolicy.load(source, exits=exits, device=device)
 
 
+def exits_weight_names(directory: str | Path) -> list[str]:
+    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one line)."""
+    from safetensors import safe_open
+
+    weights = Path(directory) / EXITS_WEIGHTS
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            return list(f.keys())
+    except Exception as err:  # missing, truncated or not safetensors: the classes vary
+        raise EEBenchError(f"cannot read exit weights {weights} ({type(err).__name__}); "
+                           "distil the exits again or restore the checkpoint") from None
+
+
 def read_exits_meta(directory: str | Path) -> dict:
     path = Path(directory) / EXITS_META
     if not path.exists():
         raise EEBenchError(f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)")
-    meta = json.loads(path.read_text())
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise EEBenchError(f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint") from None
+    if not isinstance(meta, dict) or not {"vlm_exits", "expert_exits"} <= meta.keys():
+        raise EEBenchError(f"{path} is not an exits description (no vlm_exits / expert_exits); distil the exits again")
     if meta.get("format") != EXITS_FORMAT:
         raise EEBenchError(f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}")
     return meta
