@@ -18,13 +18,24 @@ TINY_FEATURES = {
 }
 
 
+# LIBERO's layout (two cameras, 8-d state, 7-d action), for the pi0 / pi0.5 presets.
+LIBERO_FEATURES = {
+    "observation.images.image": TINY_FEATURES["observation.image"],
+    "observation.images.image2": TINY_FEATURES["observation.image"],
+    "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+    "action": {"dtype": "float32", "shape": (7,), "names": None},
+}
+
+
 def make_dataset(root: Path, episodes: int = 4, frames: int = 24, features: dict | None = None,
                  camera: str = "observation.image", seed: int = 0) -> Path:
+    """``features``: TINY_FEATURES (default) or LIBERO_FEATURES; every camera sees the same scene."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = dict(features or TINY_FEATURES)
-    if camera != "observation.image":
+    if camera != "observation.image" and "observation.image" in features:
         features[camera] = features.pop("observation.image")
+    cameras = [k for k, f in features.items() if f["dtype"] == "image"]
     state_dim = features["observation.state"]["shape"][0]
     action_dim = features["action"]["shape"][0]
     ds = LeRobotDataset.create(f"local/{Path(root).name}", fps=10, features=features, root=root, use_videos=False)
@@ -46,7 +57,7 @@ def make_dataset(root: Path, episodes: int = 4, frames: int = 24, features: dict
             cx, cy = int(32 + 24 * s[0]), int(32 + 24 * s[1 % state_dim])
             img[max(0, cy - 6) : cy + 6, max(0, cx - 6) : cx + 6] = [1.0, 0.9, 0.1]
             img = (np.clip(img + rng.normal(0, 0.02, img.shape), 0, 1) * 255).astype(np.uint8)
-            ds.add_frame({camera: img, "observation.state": s, "action": a, "task": tasks[episode % 2]})
+            ds.add_frame({**dict.fromkeys(cameras, img), "observation.state": s, "action": a, "task": tasks[episode % 2]})
         ds.save_episode()
     ds.finalize()
     return Path(root)
