@@ -124,24 +124,31 @@ class FamilyAdapter(abc.ABC):
         self.policy = policy
         self.model = policy.model
 
-    # --- geometry (hooks) ---
-    @property
-    @abc.abstractmethod
-    def backbone_layers(self) -> nn.ModuleList: ...
+    # --- geometry ---
+    # A family's __init__ sets ``self.text`` (the backbone decoder) and ``self.expert`` (the action
+    # expert's decoder), each with ``.layers`` and a final ``.norm``, and ``self.with_expert``
+    # (lerobot's two-stream model, whose ``forward`` runs the prefix and fills the K/V cache).
+    text: Any
+    expert: Any
+    with_expert: Any
 
     @property
-    @abc.abstractmethod
-    def expert_layers(self) -> nn.ModuleList: ...
+    def backbone_layers(self) -> nn.ModuleList:
+        return self.text.layers
 
     @property
-    @abc.abstractmethod
+    def expert_layers(self) -> nn.ModuleList:
+        return self.expert.layers
+
+    @property
     def backbone_norm(self) -> nn.Module:
         """The backbone's final norm: its input is the residual stream P_V."""
+        return self.text.norm
 
     @property
-    @abc.abstractmethod
     def expert_norm(self) -> nn.Module:
         """The expert's final norm: S_A is routed through ET_A by a pre-hook on it."""
+        return self.expert.norm
 
     @property
     @abc.abstractmethod
@@ -194,9 +201,13 @@ class FamilyAdapter(abc.ABC):
     def limit_expert(self, depth: int) -> contextlib.AbstractContextManager:
         """Within the block, lerobot's expert call runs only its first ``depth`` layers."""
 
-    @abc.abstractmethod
     def backbone_forward(self, prefix: Prefix):
         """lerobot's prefix call (fills and returns the K/V cache of the layers it runs)."""
+        _, cache = self.with_expert.forward(
+            attention_mask=prefix.attention, position_ids=prefix.position_ids, past_key_values=None,
+            inputs_embeds=[prefix.embs, None], use_cache=True,
+        )
+        return cache
 
     @abc.abstractmethod
     def run_backbone_layers(self, p, prefix: Prefix, cache, start: int, stop: int):

@@ -58,6 +58,30 @@ def capture_layer_inputs(layers, depths):
             h.remove()
 
 
+@contextlib.contextmanager
+def setting(obj, **values):
+    """Within the block, ``obj``'s attributes have ``values`` (how layer counts are limited); restored after."""
+    saved = {name: getattr(obj, name) for name in values}
+    for name, value in values.items():
+        setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(obj, name, value)
+
+
+def causal_positions(tokens: torch.Tensor):
+    """(positions 0..S-1, causal boolean mask (B, S, S)) for an exit over the S tokens of ``tokens`` (B, S, d).
+
+    RoPE is relative, so positions from 0 give the same attention as the tokens' own positions.
+    """
+    b, s = tokens.shape[:2]
+    positions = torch.arange(s, device=tokens.device)[None].expand(b, s)
+    causal = torch.ones(s, s, dtype=torch.bool, device=tokens.device).tril()[None].expand(b, s, s)
+    return positions, causal
+
+
 def truncated_cache(cache, depth: int):
     """A new cache holding only layers 1..depth of ``cache`` (the student's real prefix K/V)."""
     from transformers import DynamicCache

@@ -27,7 +27,6 @@ restored on exit (context managers). "Depth" counts layers from 1: ET_V copies l
 
 from __future__ import annotations
 
-import contextlib
 import copy
 
 import torch
@@ -35,7 +34,7 @@ from torch import nn
 
 from eebench.policies.adapter import FamilyAdapter, Prefix, require_equal_depths
 from eebench.policies.gemma.geometry import PAPER_EXITS
-from eebench.policies.hooks import phase_marks
+from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 # lerobot / transformers internals this adapter composes; the family tests assert they exist.
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d  # noqa: E402
@@ -52,28 +51,12 @@ class GemmaFamilyAdapter(FamilyAdapter):
 
     def __init__(self, policy) -> None:
         super().__init__(policy)
-        self.pwe = self.model.paligemma_with_expert  # PaliGemmaWithExpertModel
+        self.pwe = self.with_expert = self.model.paligemma_with_expert  # PaliGemmaWithExpertModel
         self.text = self.pwe.paligemma.model.language_model  # PiGemmaModel (backbone)
         self.expert = self.pwe.gemma_expert.model  # PiGemmaModel (action expert)
         require_equal_depths(self.family_label, len(self.text.layers), len(self.expert.layers))
 
     # --- geometry ---
-    @property
-    def backbone_layers(self):
-        return self.text.layers
-
-    @property
-    def expert_layers(self):
-        return self.expert.layers
-
-    @property
-    def backbone_norm(self):
-        return self.text.norm
-
-    @property
-    def expert_norm(self):
-        return self.expert.norm
-
     @property
     def default_steps(self) -> int:
         return self.policy.config.num_inference_steps
@@ -105,9 +88,7 @@ class GemmaFamilyAdapter(FamilyAdapter):
 
         RoPE is relative, so positions 0..S-1 give the same attention as the suffix's own positions.
         """
-        b, h = s_a.shape[:2]
-        positions = torch.arange(h, device=s_a.device)[None].expand(b, h)
-        causal = torch.ones(h, h, dtype=torch.bool, device=s_a.device).tril()[None].expand(b, h, h)
+        positions, causal = causal_positions(s_a)
         return block(
             s_a, attention_mask=prepare_attention_masks_4d(causal), position_ids=positions,
             position_embeddings=self.expert.rotary_emb(s_a, positions), adarms_cond=condition,
@@ -144,15 +125,9 @@ class GemmaFamilyAdapter(FamilyAdapter):
         return stored.keys.transpose(1, 2), stored.values.transpose(1, 2)
 
     # --- the pieces of one forward ---
-    @contextlib.contextmanager
     def limit_depth(self, model, depth: int):
         """``PiGemmaModel.forward`` runs ``self.layers[: config.num_hidden_layers]``: limit it for the block."""
-        saved = model.config.num_hidden_layers
-        model.config.num_hidden_layers = depth
-        try:
-            yield
-        finally:
-            model.config.num_hidden_layers = saved
+        return setting(model.config, num_hidden_layers=depth)
 
     def limit_backbone(self, depth: int):
         return self.limit_depth(self.text, depth)
@@ -171,11 +146,7 @@ class GemmaFamilyAdapter(FamilyAdapter):
 
     def backbone_forward(self, prefix: Prefix):
         self.text.config._attn_implementation = "eager"  # noqa: SLF001  (as lerobot's sample_actions does)
-        _, cache = self.pwe.forward(
-            attention_mask=prefix.attention, position_ids=prefix.position_ids, past_key_values=None,
-            inputs_embeds=[prefix.embs, None], use_cache=True,
-        )
-        return cache
+        return super().backbone_forward(prefix)
 
     def run_backbone_layers(self, p, prefix: Prefix, cache, start: int, stop: int):
         rotary = self.text.rotary_emb(p, prefix.position_ids)

@@ -89,13 +89,27 @@ def preset_config(config_class, preset: Preset, device: str = "cpu"):
     )
 
 
-def build(family: str, modeling, policy_class, config, preset: Preset, make_pre_post, meta: bool = False):
-    """Build ``policy_class(config)`` at the preset's geometry (random weights from ``preset.seed``);
-    ``meta``: on the meta device, no memory."""
+def lerobot_modules(family: str):
+    """(modeling, configuration, processor) modules of lerobot's ``family`` (``lerobot.policies.<type>``:
+    ``modeling_<type>``, ``configuration_<type>``, ``processor_<type>``, lerobot's own layout)."""
+    import importlib
+
+    return tuple(importlib.import_module(f"lerobot.policies.{family}.{part}_{family}") for part in ("modeling", "configuration", "processor"))
+
+
+def build(family: str, preset: Preset, device: str = "cpu", meta: bool = False):
+    """Build lerobot's ``family`` policy (``PI0Policy``, ``PI05Policy``) for ``preset`` at its geometry
+    (random weights from ``preset.seed``); ``meta``: on the meta device, no memory."""
     import torch
+
+    from lerobot.policies.factory import get_policy_class
 
     from eebench.policies.load import LoadedPolicy, freeze, quiet_lerobot
 
+    modeling, configuration, processor = lerobot_modules(family)
+    policy_class = get_policy_class(family)
+    config = preset_config(policy_class.config_class, preset, device)
+    make_pre_post = getattr(processor, f"make_{family}_pre_post_processors")
     geometry = preset_geometry(preset)
     with quiet_lerobot(), shrunk(modeling, geometry):
         if meta:

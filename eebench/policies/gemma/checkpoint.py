@@ -48,8 +48,11 @@ def checkpoint_geometry(path_or_id: str) -> PaliGemmaGeometry:
         raise EEBenchError(f"{file} is not a geometry eebench wrote ({type(err).__name__}: {err}); restore it or delete it") from None
 
 
-def loading(modeling, path_or_id: str):
-    """(context to build the policy in, processor overrides) for a checkpoint of the family of ``modeling``."""
+def loading(family: str, path_or_id: str):
+    """(context to build the policy in, processor overrides) for a checkpoint of lerobot's ``family``."""
+    from eebench.policies.gemma.build import lerobot_modules
+
+    modeling = lerobot_modules(family)[0]
     local = Path(path_or_id) / TOKENIZER_DIR
     overrides = {"tokenizer_processor": {"tokenizer_name": str(local)}} if local.is_dir() else {}
     return shrunk(modeling, checkpoint_geometry(path_or_id)), overrides

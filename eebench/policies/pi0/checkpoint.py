@@ -1,15 +1,13 @@
 """pi0 checkpoint directories: lerobot's files plus the geometry and the local tokenizer
-(see ``eebench.policies.gemma.checkpoint``)."""
+(``eebench.policies.gemma.checkpoint``)."""
 
 from __future__ import annotations
 
-from eebench.policies.gemma.checkpoint import save_checkpoint  # noqa: F401  (this family's writer)
+from eebench.policies.gemma import checkpoint as gemma
+
+save_checkpoint = gemma.save_checkpoint
 
 
 def loading(path_or_id: str, config):
     """(context to build the policy in, processor overrides) for a pi0 checkpoint."""
-    from lerobot.policies.pi0 import modeling_pi0
-
-    from eebench.policies.gemma.checkpoint import loading as gemma_loading
-
-    return gemma_loading(modeling_pi0, path_or_id)
+    return gemma.loading("pi0", path_or_id)

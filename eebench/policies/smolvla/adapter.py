@@ -27,7 +27,6 @@ states to keys and values. It attends causally over the H action tokens and only
 
 from __future__ import annotations
 
-import contextlib
 import copy
 
 import torch
@@ -35,7 +34,7 @@ from torch import nn
 
 from eebench.errors import EEBenchError
 from eebench.policies.adapter import FamilyAdapter, Prefix, register_adapter, require_equal_depths
-from eebench.policies.hooks import phase_marks
+from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 # lerobot internals this adapter composes; a test asserts they exist so an upgrade fails loudly.
 from lerobot.policies.common.vla_utils import make_att_2d_masks  # noqa: E402
@@ -50,7 +49,7 @@ class SmolVLAAdapter(FamilyAdapter):
 
     def __init__(self, policy) -> None:
         super().__init__(policy)
-        self.vwe = self.model.vlm_with_expert  # SmolVLMWithExpertModel
+        self.vwe = self.with_expert = self.model.vlm_with_expert  # SmolVLMWithExpertModel
         self.text = self.vwe.get_vlm_model().text_model
         self.expert = self.vwe.lm_expert
         require_equal_depths("SmolVLA", self.vwe.num_vlm_layers, self.vwe.num_expert_layers)
@@ -59,22 +58,6 @@ class SmolVLAAdapter(FamilyAdapter):
         self.head_dim = self.vwe.vlm.config.text_config.head_dim
 
     # --- geometry ---
-    @property
-    def backbone_layers(self):
-        return self.text.layers
-
-    @property
-    def expert_layers(self):
-        return self.expert.layers
-
-    @property
-    def backbone_norm(self):
-        return self.text.norm
-
-    @property
-    def expert_norm(self):
-        return self.expert.norm
-
     @property
     def default_steps(self) -> int:
         return self.policy.config.num_steps
@@ -134,9 +117,7 @@ class SmolVLAAdapter(FamilyAdapter):
 
     def expert_exit_forward(self, block, s_a, condition=None):
         """ET_A over the H action tokens with causal attention (RoPE is relative: positions 0..H-1)."""
-        b, h = s_a.shape[:2]
-        positions = torch.arange(h, device=s_a.device)[None].expand(b, h)
-        causal = torch.ones(h, h, dtype=torch.bool, device=s_a.device).tril()[None].expand(b, h, h)
+        positions, causal = causal_positions(s_a)
         return self.run_block(block, 1, s_a, positions, causal)
 
     # --- KV-cache synthesis ---
@@ -163,15 +144,9 @@ class SmolVLAAdapter(FamilyAdapter):
         return cache.layers[layer - 1].keys.transpose(1, 2), cache.layers[layer - 1].values.transpose(1, 2)
 
     # --- the pieces of one forward ---
-    @contextlib.contextmanager
     def limit_depth(self, depth: int):
         """Run only the first ``depth`` layers of both streams (lerobot loops over num_vlm_layers)."""
-        saved = (self.vwe.num_vlm_layers, self.vwe.num_expert_layers)
-        self.vwe.num_vlm_layers = self.vwe.num_expert_layers = depth
-        try:
-            yield
-        finally:
-            self.vwe.num_vlm_layers, self.vwe.num_expert_layers = saved
+        return setting(self.vwe, num_vlm_layers=depth, num_expert_layers=depth)
 
     def limit_backbone(self, depth: int):
         return self.limit_depth(depth)
@@ -188,13 +163,6 @@ class SmolVLAAdapter(FamilyAdapter):
         images, img_masks = self.policy.prepare_images(batch)
         state = self.policy.prepare_state(batch)
         return self.embed_prefix(images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
-
-    def backbone_forward(self, prefix: Prefix):
-        _, cache = self.vwe.forward(
-            attention_mask=prefix.attention, position_ids=prefix.position_ids, past_key_values=None,
-            inputs_embeds=[prefix.embs, None], use_cache=True,
-        )
-        return cache
 
     def run_backbone_layers(self, p, prefix: Prefix, cache, start: int, stop: int):
         for index in range(start, stop):
