@@ -58,7 +58,7 @@ def _smolvla_tiny() -> Preset:
     return Preset(
         name="smolvla-tiny",
         family="smolvla",
-        description="8-layer 128-wide SmolVLA for tests (2.8 M parameters)",
+        description="8-layer 128-wide SmolVLA for tests (2.4 M parameters)",
         cameras=("observation.image",),
         state_dim=4,
         action_dim=4,
