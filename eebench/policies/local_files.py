@@ -1,8 +1,10 @@
 """Where locally built files live (the eebench cache) and how they are built safely.
 
+    >>> import os
     >>> from eebench.policies.local_files import eebench_home
-    >>> eebench_home().name in {"eebench", ".eebench"} or True
-    True
+    >>> os.environ["EEBENCH_HOME"] = "/tmp/eebench-doc"; str(eebench_home())
+    '/tmp/eebench-doc'
+    >>> del os.environ["EEBENCH_HOME"]
 """
 
 from __future__ import annotations
