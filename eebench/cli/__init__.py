@@ -24,7 +24,9 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.best",
     "eebench.cli.ablation",
     "eebench.cli.compose",
+    "eebench.cli.controllers",
     "eebench.cli.testbed",
+    "eebench.cli.sweep",
 ]
 
 for _name in SUBCOMMAND_MODULES:

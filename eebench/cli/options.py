@@ -62,3 +62,8 @@ HeldOut = Annotated[
         "chosen on one half, reported on the other, both ways.",
     ),
 ]
+Controller = Annotated[
+    str | None,
+    typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
+                 "consistency-exit[:threshold=T] (see docs/controllers.md)."),
+]

@@ -1,0 +1,215 @@
+"""Controllers side by side (``eebench controllers BENCH``), judged on episodes they did not choose on.
+
+Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and latency per chunk:
+
+* ``static``: every stored fixed budget (no selection; the full budget among them).
+* ``best static``: the one budget of highest pooled success over all tasks (ties to the cheaper),
+  **in-sample** (chosen and scored on all episodes) and **held-out** (chosen on one seed fold,
+  scored on the other, both ways: two-fold cross-fitting, :func:`eebench.heldout.cross_fit`).
+* ``oracle``: each task at its own best budget (``eebench best``), in-sample (the paper's figure)
+  and held-out.
+* ``router``: in-sample, fitted on one fold and scored on the other (**held-out**), and **leave-one-task-out**:
+  each task scored by a router fitted on the other fold *without that task*, so the instruction
+  it routes is one it never saw.
+* every controller found in the store (``eval --controller``): per-chunk controllers are
+  training-free and scored on all their episodes; a stored router's rows only where their seed is
+  not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
+
+Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
+per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from eebench.errors import EEBenchError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+Assignment = dict  # task -> (V, A, D)
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    kind: str  # static | best-static | oracle | router | controller
+    judged: str  # no selection | in-sample | held-out | leave-one-task-out | training-free
+    n: int
+    successes: int
+    gflops: float
+    latency_ms: float
+    detail: dict
+
+    def doc(self) -> dict[str, Any]:
+        from eebench.summary import wilson_interval
+
+        lo, hi = wilson_interval(self.successes, self.n)
+        nan = lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else x  # noqa: E731
+        return {"name": self.name, "kind": self.kind, "judged": self.judged, "episodes": self.n,
+                "successes": self.successes, "rate": nan(self.successes / self.n if self.n else math.nan),
+                "ci_low": nan(lo), "ci_high": nan(hi), "gflops_per_chunk": nan(self.gflops),
+                "latency_ms_per_chunk": nan(self.latency_ms), **self.detail}
+
+
+def _budget_detail(choice: Assignment) -> dict:
+    budgets = set(choice.values())
+    return {"budget": list(next(iter(budgets)))} if len(budgets) == 1 else {}
+
+
+def _cost_lookup(costs: pd.DataFrame) -> dict:
+    return {(int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)}
+
+
+def score_assignment(name: str, kind: str, judged: str, episodes: pd.DataFrame, assign: Assignment,
+                     costs: dict, detail: dict | None = None) -> Row:
+    """Success of ``assign`` (task -> budget) on ``episodes``; each scored episode costs its budget's profile."""
+    hit = episodes[[assign.get(t) == b for t, b in zip(episodes["task"], episodes["budget"])]]
+    cost = [costs.get(b, (math.nan, math.nan)) for b in hit["budget"]]
+    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan  # noqa: E731
+    return Row(name, kind, judged, len(hit), int(hit["success"].sum()), mean([c[0] for c in cost]),
+               mean([c[1] for c in cost]), detail or {})
+
+
+def _tie_key(costs: dict, b: tuple) -> tuple:
+    g, lat = costs.get(b, (math.nan, math.nan))
+    inf = lambda x: math.inf if math.isnan(x) else x  # noqa: E731
+    return (inf(lat), inf(g), sum(b), b[2])
+
+
+def best_static(episodes: pd.DataFrame, costs: dict) -> tuple | None:
+    """The budget of highest pooled success among those stored for every task (ties: cheaper)."""
+    tasks = set(episodes["task"])
+    pooled = episodes.groupby("budget")["success"].agg(["sum", "size"])
+    cover = episodes.groupby("budget")["task"].nunique()
+    candidates = [b for b in pooled.index if cover[b] == len(tasks)]
+    if not candidates:
+        return None
+    return min(candidates, key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)))
+
+
+def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple) -> Assignment:
+    from eebench.select import choose_best
+    from eebench.summary import rate_table
+
+    return choose_best(rate_table(episodes, ["task", "V", "A", "D"]), costs, full).budgets
+
+
+def compare(store, benchmark: str, policy=None, exits_id=None, render=None, device=None, flops="profiler",
+            k: int = 1, mode: str = "exits", step_limit: int | None = None) -> dict[str, Any]:
+    """The comparison document (what ``eebench controllers --json`` prints)."""
+    from eebench.controllers.router import RouterFit, instruction_of
+    from eebench.heldout import cross_fit, seed_folds
+    from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
+
+    if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark, mode=mode).empty:
+        raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
+                           f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
+    scope = load_scope(store, benchmark, policy, exits_id, render, mode=mode, step_limit=step_limit)
+    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode)
+    devices = sorted(set(map(str, costs_df["device"].dropna())))
+    costs_df = costs_df.drop(columns=["device"])
+    costs = _cost_lookup(costs_df)
+    eps = scope.episodes
+    full = scope.full
+    rows: list[Row] = []
+    everything = {t: None for t in eps["task"].unique()}
+
+    for b in order_budgets(list(eps["budget"]), full):
+        rows.append(score_assignment(f"static {budget_label(b, full)} {b[0]},{b[1]},{b[2]}", "static", "no selection",
+                                     eps, {t: b for t in everything}, costs, {"budget": list(b)}))
+
+    # Selections, each in-sample and held-out by eebench.heldout's two-fold cross-fitting
+    instructions = {t: instruction_of(benchmark, t) for t in everything}
+
+    def route_all(df):
+        fit = RouterFit.build(rate_table(df, ["task", "V", "A", "D"]), costs_df, instructions)
+        return {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}
+
+    def route_unseen(df):  # each task routed by a router fitted without it
+        rates = rate_table(df, ["task", "V", "A", "D"])
+        return {t: tuple(RouterFit.build(rates[rates["task"] != t], costs_df, instructions).route(instructions[t], k).as_list())
+                for t in everything if (rates["task"] != t).any()}
+
+    def one_budget(df):
+        b = best_static(df, costs)
+        return {t: b for t in everything} if b is not None else {}
+
+    selections = [("best static", "best-static", one_budget, True), ("oracle per task", "oracle",
+                  lambda df: oracle(df, costs_df, full), True), ("router", "router", route_all, True),
+                  ("router LOTO", "router", route_unseen, False)]
+    folds = seed_folds(eps)
+    checks = [{"fold": f, "fit_seeds": sorted(map(int, eps[folds == f]["seed"].unique())),
+               "scored_seeds": sorted(map(int, eps[folds != f]["seed"].unique())),
+               "disjoint_per_task": all(not set(g[folds[g.index] == f]["seed"]) & set(g[folds[g.index] != f]["seed"])
+                                        for _, g in eps.groupby("task"))} for f in (0, 1)]
+    notes = []
+    for name, kind, select, report_in_sample in selections:
+        def score(df, assign, name=name, kind=kind):
+            r = score_assignment(name, kind, "", df, assign, costs)
+            return r.successes, r.n
+        try:
+            fit = cross_fit(eps, select, score)
+        except EEBenchError as err:
+            notes.append(f"{name}: no held-out figure ({err})")
+            fit = None
+        if report_in_sample:
+            choice = fit.choice if fit else select(eps)
+            rows.append(score_assignment(name, kind, "in-sample", eps, choice, costs, _budget_detail(choice)))
+        if fit is None:
+            continue
+        parts = [score_assignment(name, kind, "", eps[folds != f], c, costs) for f, c in enumerate(fit.fold_choices)]
+        n = sum(r.n for r in parts)
+        wmean = lambda xs: sum(x * r.n for x, r in zip(xs, parts)) / n if n else math.nan  # noqa: E731
+        rows.append(Row(name, kind, "leave-one-task-out" if name.endswith("LOTO") else "held-out",
+                        fit.held_out.n, fit.held_out.successes, wmean([r.gflops for r in parts]),
+                        wmean([r.latency_ms for r in parts]), {"k": k} if kind == "router" else {}))
+
+    rows += controller_rows(store, benchmark, scope, costs_df)
+    return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
+            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "latency_devices": devices,
+            "split": "eebench.heldout: per task, seeds sorted and alternating between two folds",
+            "folds": checks, "notes": notes, "rows": [r.doc() for r in rows]}
+
+
+def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
+    """One row per controller spec stored for the scope (``eval --controller``)."""
+    from eebench.controllers.base import controller_class
+    from eebench.controllers.cost import chunk_costs
+    from eebench.store import NO_EXITS, STATIC_CONTROLLER
+
+    df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, mode=scope.mode,
+                        step_limit=scope.step_limit, controller=None)
+    df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
+    read = _seeds_read(store)
+    rows = []
+    for spec, eps in df.groupby("controller", sort=True):
+        name = spec.partition(":")[0]
+        try:
+            cls = controller_class(name)
+        except EEBenchError:
+            continue
+        judged = "training-free" if cls.per_chunk else "in-sample"
+        if cls.fitted:  # only episodes whose seed the fit did not read (eval runs no others)
+            eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
+            judged = "held-out"
+        cost = chunk_costs(eps.to_dict("records"), costs_df)
+        rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
+                        {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
+                         "unprofiled_budgets": [list(b) for b in cost.unprofiled]}))
+    return rows
+
+
+def _seeds_read(store) -> dict[int, set[int]]:
+    """Eval run id -> the seeds its fitted controller read when it was fitted (kept in the run's extra)."""
+    import json
+
+    out, runs = {}, store.runs("eval")
+    for run_id, extra in zip(runs["id"], runs["extra"]):
+        params = json.loads(extra or "{}").get("controller_params") or {}
+        if "fit_seeds" in params:
+            out[int(run_id)] = set(params["fit_seeds"])
+    return out
