@@ -154,7 +154,8 @@ def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int,
     return {b: t for b, t in lacking.items() if t}
 
 
-def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: bool = True, workers: int = 1) -> dict:
+def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: bool = True, workers: int = 1,
+                   batch_size: int = 1) -> dict:
     """Evaluate ``budgets`` (mode ``exits``) on ``tasks`` under the stored episodes' conditions ``context``
     (an :class:`~eebench.analysis.commands.EvalContext`): what ``eebench compose --run`` does."""
     from eebench.evaluate import EvalRequest, evaluate
@@ -164,7 +165,8 @@ def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: 
                                 tasks=",".join(tasks), vads=[",".join(map(str, b)) for b in budgets],
                                 episodes=context.episodes, seed=context.seed, max_steps=context.max_steps,
                                 render=look if look in ("fast", "faithful") else "faithful",
-                                image_size=int(size) if size else None, workers=workers, results=results),
+                                image_size=int(size) if size else None, workers=workers, batch_size=batch_size,
+                                results=results),
                     show_progress=show_progress)
 
 

@@ -73,6 +73,9 @@ class TestbedConfig:
     split (two folds by seed) has 5 per cell; 2 is the least it accepts."""
     eval_max_steps: int = 300
     """Step limit of every evaluated episode."""
+    eval_batch: int = 1
+    """Episodes of one task and budget stepped together through one vector env (``eval --batch-size``,
+    lerobot-eval's ``eval.batch_size``); an episode's row is the same at any size."""
     seed: int = 1000
     """First evaluation seed (the demos use 0..999, so every evaluation is on held-out seeds)."""
     modes: bool = True
@@ -174,7 +177,8 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
         return evaluate(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, vads=list(budgets),
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
-            image_size=config.image_size, workers=config.workers, results=results, mode=mode),
+            image_size=config.image_size, workers=config.workers, batch_size=config.eval_batch, results=results,
+            mode=mode),
             show_progress=show_progress)
 
     evaluation = stage("eval", lambda: run_eval(config.budgets))
@@ -230,9 +234,6 @@ class _PolicyBudgets:
 
 
 def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, config: TestbedConfig) -> int:
-    from dataclasses import replace as with_mode
-
-    from eebench import mode as modes
     from eebench.budget import Budget
     from eebench.profiling.record import profile_budgets
     from eebench.store import ResultsStore
@@ -245,8 +246,7 @@ def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, c
         run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name, "mode": mode})
         try:
             profile_budgets(checkpoint, vads=todo, exits=exits, device="cpu", repeats=config.profile_repeats, warmup=1,
-                            kv_synthesis=modes.kv_synthesis(mode),
-                            on_record=lambda rec: store.add_profile(run, with_mode(rec.store_record(), mode=mode)))
+                            mode=mode, on_record=lambda rec: store.add_profile(run, rec.store_record()))
         except BaseException:
             store.finish_run(run, "interrupted" if isinstance(sys.exc_info()[1], KeyboardInterrupt) else "failed")
             raise
@@ -267,7 +267,7 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
     lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
     if lacking:
         co.evaluate_joint(context, list(lacking), sorted(set().union(*lacking.values())), results,
-                          show_progress=show_progress, workers=config.workers)
+                          show_progress=show_progress, workers=config.workers, batch_size=config.eval_batch)
     return {**found.composition.to_json(), "evaluated": bool(lacking)}
 
 
