@@ -21,6 +21,7 @@ def _cells(frame, mode: str) -> dict[tuple, int]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # two builds, the second finding everything done; 2 shared cores can be slow
 def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     env = {**cli_env(), "MUJOCO_GL": "egl"}
     store, plots = tmp_path / "store.sqlite", tmp_path / "plots"

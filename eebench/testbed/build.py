@@ -1,15 +1,22 @@
-"""The offline testbed, end to end: demos -> train -> distil -> profile -> eval -> plots.
+"""The offline testbed, end to end: demos -> train -> distil -> profile -> eval, then the paper's
+three questions (truncation -> kv -> compose) -> plots and report tables.
 
-    $ eebench testbed build                 # the full testbed (about 45 minutes on 2 CPU cores)
+    $ eebench testbed build                 # the full testbed (each stage's time: build.json)
     $ eebench testbed build --config ci     # minutes-sized: the same pipeline on a sliver
 
 Every stage is cached under ``results/testbed/<config>/`` and resumable: demos keep finished tasks,
-training resumes from lerobot's last checkpoint, distillation from its last checkpoint, and
-evaluation skips the episodes the results store already holds. A re-run redoes nothing.
+training resumes from lerobot's last checkpoint, distillation from its last checkpoint, profiling
+measures only budgets (and modes) the store lacks, and evaluation skips the episodes the results
+store already holds. A re-run redoes nothing.
 
 The policy is ``smolvla-testbed`` (8 layers, 4 image tokens per camera) trained from scratch on
 Meta-World scripted-expert demos with lerobot's own trainer, then its exits are distilled and
 the single-axis and joint budgets are evaluated on held-out seeds (1000 and up; demos use 0..999).
+With ``modes`` on, the ``truncation`` stage runs mode ``truncate`` at every exit depth on both
+axes, ``kv`` runs mode ``no-kv-synthesis`` (episodes and profiles) at every budget with V < A,
+``compose`` evaluates the joint budget of ``eebench compose``, and ``plots`` writes the
+exits-vs-truncation figure and the JSON and markdown tables of ``ablation truncation``,
+``ablation kv``, ``compose`` and ``best --held-out`` under ``<root>/<config>/report/``.
 """
 
 from __future__ import annotations
