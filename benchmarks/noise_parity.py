@@ -100,6 +100,10 @@ def main() -> None:
     (out / "noise_parity.json").write_text(json.dumps({"policy": policy, "command": command, "look": str(look),
                                                        "tasks": per_task, "pooled": pooled}, indent=2))
 
+    differ = [t for t, c in [*per_task.items(), ("all", pooled)] if min(c["fisher_p"], c["mannwhitney_p"]) < 0.05]
+    verdict = (f"At the 5% level the two differ on: {', '.join(differ)}." if differ else
+               "At the 5% level, no test finds a difference between the two noise schemes' success or reward.")
+
     def line(name, c):
         return (f"| {name} | {c['episodes']} | {c['eebench_success']} [{c['eebench_ci'][0]:.2f}, {c['eebench_ci'][1]:.2f}] | "
                 f"{c['lerobot_success']} [{c['lerobot_ci'][0]:.2f}, {c['lerobot_ci'][1]:.2f}] | {c['fisher_p']:.2f} | "
@@ -111,8 +115,7 @@ def main() -> None:
         "| task | episodes | eebench successes [95% CI of rate] | lerobot-eval successes | Fisher p | "
         "eebench mean reward | lerobot-eval mean reward | Mann-Whitney p |",
         "|---|---:|---|---|---:|---:|---:|---:|",
-        *[line(t, c) for t, c in per_task.items()], line("**all**", pooled), "",
-        "High p values: no evidence the two noise schemes give different success or reward distributions.", "",
+        *[line(t, c) for t, c in per_task.items()], line("**all**", pooled), "", verdict, "",
     ]
     (out / "noise_parity.md").write_text("\n".join(lines))
     print("\n".join(lines))
