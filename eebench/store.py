@@ -65,6 +65,9 @@ table / column                meaning
                               ``render`` (the look's label), run_id; UNIQUE on (policy_id,
                               exits_id, benchmark, task, V, A, D, mode, episode, seed, render,
                               step_limit), inserted with ``INSERT OR IGNORE`` so a re-run is idempotent
+``episodes`` (v3)             ``controller`` (canonical spec, ``static`` for a fixed budget; in the
+                              UNIQUE key), ``budget_counts`` JSON ``{"V,A,D": runs}``, ``chunk_budgets``, ``chunks``,
+                              ``controller_overhead_ms``: see :func:`migrate_v3_controllers`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
@@ -105,7 +108,7 @@ from eebench.provenance import collect, utc_now
 if TYPE_CHECKING:
     import pandas as pd
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers)
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
 RUN_KINDS = ("profile", "eval", "distil", "import")
@@ -205,6 +208,9 @@ CREATE TABLE IF NOT EXISTS distil_records (
 
 EPISODE_COLUMNS = ("run_id", "policy", "policy_id", "exits_id", "benchmark", "group", "task", "V", "A", "D", "mode",
                    "episode", "seed", "success", "steps", "step_limit", "reward", "latency_ms", "render")
+# schema v3 (controllers): the episodes' columns after EPISODE_COLUMNS; see migrate_v3_controllers
+STATIC_CONTROLLER = "static"
+CONTROLLER_COLUMNS = ("controller", "budget_counts", "chunk_budgets", "chunks", "controller_overhead_ms")
 PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dtype", "gflops_profiler", "gflops_full",
                    "breakdown", "latency_median_ms", "latency_p10_ms", "latency_p90_ms", "peak_memory_mb",
                    "params_added", "inputs", "inputs_hash", "mode")
@@ -244,6 +250,8 @@ def _render_label(benchmark: str, render: str | None) -> str:
     return render_label(benchmark, render)
 
 
+
+
 @dataclass(frozen=True)
 class EpisodeRecord:
     """One finished episode at one budget. ``latency_ms`` is the median inference time per chunk.
@@ -269,6 +277,12 @@ class EpisodeRecord:
     mode: str = DEFAULT_MODE
     step_limit: int | None = None
     policy_id: str | None = None
+    # schema v3 (controllers): see migrate_v3_controllers
+    controller: str = STATIC_CONTROLLER
+    budget_counts: dict[str, int] | None = None
+    chunk_budgets: list[str] | None = None
+    chunks: int | None = None
+    controller_overhead_ms: float | None = None
 
     def row(self, run_id: int) -> tuple:
         """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
@@ -280,6 +294,13 @@ class EpisodeRecord:
             int(self.seed), int(bool(self.success)), self.steps, int(step_limit), self.reward, self.latency_ms,
             _render_label(self.benchmark, self.render),
         )
+
+    def controller_row(self) -> tuple:
+        """The v3 columns in :data:`CONTROLLER_COLUMNS` order."""
+        return (self.controller or STATIC_CONTROLLER,
+                None if self.budget_counts is None else json.dumps(self.budget_counts, sort_keys=True),
+                None if self.chunk_budgets is None else json.dumps(self.chunk_budgets), self.chunks,
+                self.controller_overhead_ms)
 
 
 @dataclass(frozen=True)
@@ -411,6 +432,52 @@ def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
     return kept
 
 
+# ---- schema v3: controllers (helper `controllers`; stacks on v2, touches only `episodes`) ----------
+
+def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
+    """Episodes gain ``controller`` (in the UNIQUE key), ``budget_counts``, ``chunk_budgets``, ``chunks``, ``controller_overhead_ms``.
+
+    ``controller`` is the canonical controller spec (``static`` for a fixed budget, the rows of
+    every older version); ``budget_counts`` the JSON ``{"V,A,D": model runs}`` of a controller
+    episode (every run it paid for), whose own V, A, D are then 0; ``chunk_budgets`` the JSON list
+    of the budget executed at each chunk; ``chunks`` its action chunks; ``controller_overhead_ms``
+    the controller's own time per chunk. SQLite cannot alter a UNIQUE constraint, so the table is
+    rebuilt from its own CREATE statement (whatever earlier steps made of it) with the new columns
+    and ``controller`` appended to its key, and its rows copied.
+    """
+    import re
+
+    sql = cur.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'episodes'").fetchone()[0]
+    cols = [r[1] for r in cur.execute("PRAGMA table_info(episodes)")]
+    added = ("controller TEXT NOT NULL DEFAULT 'static', budget_counts TEXT, chunk_budgets TEXT, chunks INTEGER, "
+             "controller_overhead_ms REAL")
+    unique = re.search(r"UNIQUE\s*\(([^)]*)\)", sql)
+    new_sql = sql[: unique.start()] + f"{added},\n    UNIQUE ({unique.group(1).strip()}, controller)" + sql[unique.end():]
+    # after an earlier rebuild's RENAME, SQLite keeps the name quoted: CREATE TABLE "episodes" (...)
+    new_sql = re.sub(r'CREATE TABLE( IF NOT EXISTS)? ["`]?episodes["`]?', "CREATE TABLE episodes_v3", new_sql, count=1)
+    indexes = [r[0] for r in cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' AND sql IS NOT NULL")]
+    quoted = ", ".join(f'"{c}"' for c in cols)
+    cur.execute(new_sql)
+    cur.execute(f"INSERT INTO episodes_v3 ({quoted}) SELECT {quoted} FROM episodes")
+    cur.execute("DROP TABLE episodes")
+    cur.execute("ALTER TABLE episodes_v3 RENAME TO episodes")
+    for index in indexes:
+        cur.execute(index)
+
+
+# target version -> the step that makes it from the one before
+MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {2: migrate_v1, 3: migrate_v3_controllers}
+
+
+def upgrade(cur: sqlite3.Cursor, version: int) -> None:
+    """Every step from ``version`` to :data:`SCHEMA_VERSION`, inside the caller's transaction."""
+    for target in range(version + 1, SCHEMA_VERSION + 1):
+        MIGRATIONS[target](cur)
+        cur.execute("UPDATE schema_version SET version = ?", (target,))
+
+# ---- end of schema v3 ----------------------------------------------------------------------------
+
+
 def resolve_path(path: str | os.PathLike | None = None) -> Path:
     """The store path: ``path`` if given, else ``$EEBENCH_RESULTS``, else ``results/eebench.sqlite``."""
     if path:
@@ -491,10 +558,10 @@ class ResultsStore:
         return store
 
     def _check_version(self, version: int | None) -> None:
-        if version is not None and version not in (1, SCHEMA_VERSION):
+        if version is not None and not 1 <= version <= SCHEMA_VERSION:
             raise EEBenchError(
                 f"results store {self.path} has schema version {version}, this eebench reads "
-                f"1 and {SCHEMA_VERSION}; upgrade eebench or use a new --results file"
+                f"1 to {SCHEMA_VERSION}; upgrade eebench or use a new --results file"
             )
 
     def _setup_readonly(self) -> None:
@@ -504,17 +571,17 @@ class ResultsStore:
         if version is None:
             raise sqlite3.DatabaseError("no schema version")
         self._check_version(version)
-        if version == 1:
-            # Read a migrated copy: the reader sees v2, the file stays as it is.
+        if version < SCHEMA_VERSION:
+            # Read a migrated copy: the reader sees the current schema, the file stays as it is.
             memory = sqlite3.connect(":memory:", isolation_level=None)
             self._conn.backup(memory)
             self._conn.close()
             memory.row_factory = sqlite3.Row
             self._conn = memory
             with self._transaction() as cur:
-                migrate_v1(cur)
-            print(f"eebench: note: {self.path} is a schema-v1 results store, read through a migrated copy in memory; "
-                  "the next command that writes to it (eval, profile, distil, results import) migrates the file",
+                upgrade(cur, version)
+            print(f"eebench: note: {self.path} is a schema-v{version} results store, read through a migrated copy in "
+                  "memory; the next command that writes to it (eval, profile, distil, results import) migrates the file",
                   file=sys.stderr)
 
     def _setup(self) -> None:
@@ -531,15 +598,18 @@ class ResultsStore:
                 # Statement by statement: executescript() would COMMIT our transaction early.
                 cur.execute(_statements(_SCHEMA)[0])  # schema_version
                 row = cur.execute("SELECT version FROM schema_version").fetchone()
-                self._check_version(None if row is None else row[0])
-                if row is not None and row[0] == 1:
-                    # Inside the same write transaction as the version check: two processes
-                    # opening a v1 file at once migrate it once; a failure leaves it at v1.
-                    migrate_v1(cur)
+                version = None if row is None else row[0]
+                self._check_version(version)
+                if version is None:  # a new file: v2's tables, then the later steps
+                    for statement in _statements(_SCHEMA)[1:]:
+                        cur.execute(statement)
+                    cur.execute("INSERT INTO schema_version (version) VALUES (2)")
+                    version = 2
+                # Inside the same write transaction as the version check: two processes opening an
+                # old file at once migrate it once; a failure leaves it as it was.
+                upgrade(cur, version)
                 for statement in _statements(_SCHEMA)[1:]:
                     cur.execute(statement)
-                if row is None:
-                    cur.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION,))
 
         _retry(create)
 
@@ -633,11 +703,11 @@ class ResultsStore:
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
         """Store several episodes in one transaction (imports); returns how many were new."""
-        rows = [r.row(run_id) for r in recs]
+        rows = [r.row(run_id) + r.controller_row() for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
             before = self._conn.total_changes
-            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS, "INSERT OR IGNORE"), rows)
+            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS, "INSERT OR IGNORE"), rows)
             added = self._conn.total_changes - before
             self._beat(cur, run_id)
             return added
@@ -681,6 +751,7 @@ class ResultsStore:
         step_limit: int | None = None,
         policy_id: str | None = None,
         group: str = "",
+        controller: str = STATIC_CONTROLLER,
     ) -> set[tuple[int, int]]:
         """``{(episode, seed)}`` already stored under this key (skip these when resuming).
 
@@ -693,8 +764,8 @@ class ResultsStore:
         row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
         key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
         rows = self._conn.execute(
-            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" = ?' for k in key),
-            tuple(row[k] for k in key),
+            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" = ?' for k in (*key, "controller")),
+            tuple(row[k] for k in key) + (controller,),
         ).fetchall()
         return {(r[0], r[1]) for r in rows}
 
@@ -743,11 +814,16 @@ class ResultsStore:
         mode: str | None = DEFAULT_MODE,
         step_limit: int | None = None,
         policy_id: str | None = None,
+        controller: str | None = STATIC_CONTROLLER,
     ) -> pd.DataFrame:
-        """Episode rows of one mode (``mode=None``: every mode), optionally filtered; ``success`` as bool."""
+        """Episode rows of one mode (``mode=None``: every mode), optionally filtered; ``success`` as bool.
+
+        By default only fixed-budget rows (``controller='static'``); ``controller=None`` gives all.
+        """
         where, params = self._where(
             {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render,
-             "mode": None if mode is None else check_mode(mode), "step_limit": step_limit, "policy_id": policy_id}
+             "mode": None if mode is None else check_mode(mode), "step_limit": step_limit, "policy_id": policy_id,
+             "controller": controller}
         )
         df = self._frame(f"SELECT * FROM episodes{where} ORDER BY id", params)
         df["success"] = df["success"].astype(bool)

@@ -21,6 +21,15 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def plain(doc: Any) -> Any:
+    """A nested document (dicts, lists, scalars) made JSON-safe with :func:`_plain` at every leaf."""
+    if isinstance(doc, dict):
+        return {k: plain(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [plain(v) for v in doc]
+    return _plain(doc)
+
+
 def records(df: pd.DataFrame) -> list[dict[str, Any]]:
     """DataFrame rows as JSON-safe dicts."""
     return [{k: _plain(v) for k, v in row.items()} for row in df.to_dict("records")]
