@@ -186,3 +186,15 @@ def lines_color(axis):
     from eebench.plots.style import AXIS_STYLE
 
     return AXIS_STYLE[axis][0]
+
+
+def test_pareto_with_a_budget_that_never_succeeds(tmp_path):
+    """0/n and n/n rates sit exactly on their Wilson bounds: error bars are never negative."""
+    from analysis_data import FULL, make_store
+
+    cells = [((16, 16, 10), "exits"), ((4, 16, 10), "exits"), ((16, 16, 1), "exits")]
+    path = make_store(tmp_path / "s.sqlite", cells, profiles=cells,
+                      wins=lambda ti, b, mode, seed: b == FULL)  # full always wins, every other budget never
+    with ResultsStore.open(path, create=False) as store:
+        paths = pareto_plot(store, "metaworld", metric="flops", out_dir=tmp_path / "plots")
+    assert paths and paths[0].stat().st_size > 0
