@@ -275,7 +275,9 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
     if lacking:
         co.evaluate_joint(context, list(lacking), sorted(set().union(*lacking.values())), results,
                           show_progress=show_progress, workers=config.workers, batch_size=config.eval_batch)
-    return {**found.composition.to_json(), "evaluated": bool(lacking)}
+    joint = ",".join(map(str, found.composition.joint))
+    profiles = _profile_missing(results, checkpoint, exits, [joint], "exits", config)  # the table's joint cost
+    return {**found.composition.to_json(), "evaluated": bool(lacking), "profiles": profiles}
 
 
 # The analyses the report stage runs through the real CLI, each answering one JSON document:

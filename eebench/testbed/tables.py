@@ -68,8 +68,11 @@ def compose_markdown(doc: dict) -> str:
         r = doc[version]
         rows.append([version, _budget(r["budget"]), _sr(r), f"{r['successes']}/{r['n']}", _num(r["latency_ms"], ".2f"),
                      _num(r["gflops"], ".2f")])
+    def cut(pct) -> str:
+        return "-" if pct is None or pct != pct else f"-{pct:.1f}%"
+
     rows.append(["joint vs base", "-", _num(doc["delta_success_pp"], "+.1f") + " pp", "-",
-                 "-" + _num(doc["latency_reduction_pct"]) + "%", "-" + _num(doc["gflops_reduction_pct"]) + "%"])
+                 cut(doc["latency_reduction_pct"]), cut(doc["gflops_reduction_pct"])])
     points = ", ".join(f"{axis} -> {_budget(b)}" for axis, b in doc["points"].items())
     return (_table(["version", "(V,A,D)", "SR (%) [95% CI]", "episodes", "latency (ms)", "GFLOPs"], rows)
             + f"\n\nRule `{doc['rule']}`: {doc['rule_text']}; points: {points}. The joint success is in-sample "
