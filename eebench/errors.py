@@ -1,20 +1,90 @@
-"""User-facing errors: one line that names the problem and the fix.
+"""User-facing errors and interruptions: one line that names the problem and the fix.
 
-The CLI prints ``EEBenchError`` messages without a traceback; everything else is a bug.
+The CLI prints ``EEBenchError`` messages without a traceback (exit status 2); everything else is a
+bug. Ctrl-C and SIGTERM end a command with :class:`Interrupted`: one line saying what was kept and
+how to resume, exit status 130 (SIGINT) or 143 (SIGTERM).
 
     >>> from eebench.errors import did_you_mean
     >>> did_you_mean("smolvla-tinny", ["smolvla-tiny", "smolvla-libero"])
     " (did you mean 'smolvla-tiny'?)"
+    >>> str(Interrupted("3 episodes kept in results/eebench.sqlite", "run the same command again", signal.SIGTERM))
+    'interrupted by SIGTERM: 3 episodes kept in results/eebench.sqlite (run the same command again)'
 """
 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable
+import signal
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 
 
 class EEBenchError(Exception):
     """An error caused by the user's input or environment, explained in one line."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Python raises KeyboardInterrupt for SIGINT, so the same cleanup runs
+    (``except KeyboardInterrupt`` marks a run ``interrupted``)."""
+
+    signum = signal.SIGTERM
+
+
+class Interrupted(BaseException):
+    """A command stopped by Ctrl-C or SIGTERM after saving what it could.
+
+    A BaseException (not a KeyboardInterrupt) so that neither ``except Exception`` nor typer's
+    KeyboardInterrupt handling swallows the message on its way to the CLI's entry point.
+    """
+
+    def __init__(self, kept: str, resume: str, signum: int = signal.SIGINT):
+        super().__init__(kept, resume, signum)
+        self.kept, self.resume, self.signum = kept, resume, int(signum)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        return f"interrupted by {signal.Signals(self.signum).name}: {self.kept} ({self.resume})"
+
+
+def signum_of(err: BaseException) -> int:
+    """The signal behind a KeyboardInterrupt (SIGTERM for :class:`Terminated`, else SIGINT)."""
+    return int(getattr(err, "signum", signal.SIGINT))
+
+
+_received: list[int] = []  # SIGTERM once received: typer turns any KeyboardInterrupt into status 130
+
+
+def last_signal() -> int | None:
+    """SIGTERM if one was received in this process, else None (Ctrl-C is Python's own SIGINT)."""
+    return _received[-1] if _received else None
+
+
+def _raise_terminated(signum, frame) -> None:
+    _received.append(signum)
+    raise Terminated()
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt), so ``kill`` cleans up like Ctrl-C."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+@contextmanager
+def on_interrupt(describe: Callable[[], tuple[str, str]]) -> Iterator[None]:
+    """Turn Ctrl-C/SIGTERM inside the block into :class:`Interrupted` with ``describe()``'s
+    (what was kept, how to resume). An :class:`Interrupted` raised deeper passes unchanged.
+
+        >>> with on_interrupt(lambda: ("nothing", "run it again")):   # doctest: +SKIP
+        ...     long_work()
+    """
+    try:
+        yield
+    except KeyboardInterrupt as err:
+        kept, resume = describe()
+        raise Interrupted(kept, resume, signum_of(err)) from None
 
 
 def did_you_mean(name: str, choices: Iterable[str]) -> str:

@@ -44,24 +44,86 @@ def _root(
     """Benchmark and profile (V, A, D) compute budgets of flow-matching VLA policies."""
 
 
-def main() -> None:
-    """Entry point: user errors print one line (no traceback) and exit with status 2."""
-    from eebench.errors import EEBenchError
+def main(args: list[str] | None = None) -> None:
+    """Entry point; the one error path of every subcommand.
 
+    User errors (``EEBenchError``) and usage errors (typer's) print ``eebench: error: <what> (<fix>)``
+    on stderr and exit with status 2 (usage errors after typer's one-line usage). Ctrl-C and
+    SIGTERM print one line saying what was kept and how to resume, and exit 130 or 143.
+    """
+    from eebench.errors import EEBenchError, Interrupted, install_signal_handlers
+
+    install_signal_handlers()
     try:
-        app(standalone_mode=False)
+        status = app(args=args, prog_name="eebench", standalone_mode=False)
     except EEBenchError as err:
-        print(f"eebench: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except SystemExit:
-        raise
-    except Exception as err:  # click usage errors arrive here with standalone_mode=False
+        _fail(str(err))
+    except Interrupted as err:
+        print(f"eebench: {err}", file=sys.stderr)
+        raise SystemExit(err.exit_code) from None
+    except KeyboardInterrupt as err:  # before typer ran the command (imports)
+        _interrupted(err)
+    except Exception as err:
+        if not _is_click_error(err):
+            raise
+        _usage_error(err)
+    if status == 130:  # typer turned a KeyboardInterrupt no command described into Exit(130)
+        _interrupted(None)
+    if isinstance(status, int) and status:  # typer.Exit(n) is returned, not raised, here
+        raise SystemExit(status)
+
+
+def _fail(message: str) -> None:
+    print(f"eebench: error: {message}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
+def _interrupted(err: BaseException | None) -> None:
+    import signal
+
+    from eebench.errors import last_signal
+
+    signum = getattr(err, "signum", None) or last_signal() or signal.SIGINT
+    print(f"eebench: interrupted by {signal.Signals(signum).name} before anything was written "
+          "(run the command again)", file=sys.stderr)
+    raise SystemExit(128 + signum) from None
+
+
+def _is_click_error(err: BaseException) -> bool:
+    # typer 0.29 raises its own bundled copies of click's exceptions (typer._click); plain click's
+    # are accepted too, in case a dependency raises them.
+    from typer._click.exceptions import ClickException
+    from typer.exceptions import Abort
+
+    classes: tuple[type, ...] = (ClickException, Abort)
+    try:
         import click
 
-        if isinstance(err, click.exceptions.ClickException):
-            err.show()
-            raise SystemExit(err.exit_code) from None
-        if isinstance(err, click.exceptions.Abort):
-            print("eebench: aborted", file=sys.stderr)
-            raise SystemExit(130) from None
-        raise
+        classes += (click.ClickException, click.Abort)
+    except ImportError:
+        pass
+    return isinstance(err, classes)
+
+
+def _usage_error(err: Exception) -> None:
+    """typer's usage line (if any), then one ``eebench: error:`` line; exit 2."""
+    ctx = getattr(err, "ctx", None)
+    if type(err).__name__ == "NoArgsIsHelpError":  # `eebench` or `eebench results` alone
+        print(ctx.get_help())
+        names = sorted(getattr(ctx.command, "commands", {}) or {})
+        _fail(f"no command given (choose one of: {', '.join(names)}; "
+              f"`{ctx.command_path} COMMAND --help` explains each)")
+    if type(err).__name__ == "Abort":
+        _fail("aborted (nothing was written)")
+    message = err.format_message() if hasattr(err, "format_message") else str(err)
+    message = message.rstrip(".")
+    message = message[:1].lower() + message[1:]
+    commands = getattr(getattr(ctx, "command", None), "commands", None)
+    if commands and message.startswith("no such command"):
+        from eebench.errors import did_you_mean
+
+        message += did_you_mean(message.split("'")[1], commands)
+    if ctx is not None:
+        print(ctx.get_usage(), file=sys.stderr)
+        _fail(f"{message} (see `{ctx.command_path} --help`)")
+    _fail(message)
