@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, Interrupted, signum_of
 
 LOADER = "eebench.policies.exited:load_exited"
 
@@ -124,9 +124,10 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
                 skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
             )
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as err:
             store.finish_run(run, "interrupted")
-            raise
+            raise Interrupted(f"{summary['written']} new episodes of run {run} kept in {store.path}",
+                              "run the same command again: it skips the episodes already in", signum_of(err)) from None
         except BaseException:
             store.finish_run(run, "failed")
             raise
@@ -140,6 +141,8 @@ def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str
     if df.empty:
         return {}
     df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])]
+    asked = {(t, tuple(b.as_list())) for t, bs in budgets.items() for b in bs}  # only the budgets asked for
+    df = df[[(t, (v, a, d)) in asked for t, v, a, d in zip(df["task"], df["V"], df["A"], df["D"])]]
     out = {}
     for (v, a, d), rows in df.groupby(["V", "A", "D"]):
         out[f"({v},{a},{d})"] = {"episodes": len(rows), "success_rate": float(rows["success"].mean())}

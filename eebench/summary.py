@@ -139,7 +139,14 @@ def load_scope(
     else:
         chosen = _choose("exits id", exits_id, exit_ids, "--exits")
     df = df[df["exits_id"].isin({chosen, NO_EXITS})]
-    render = _choose("render", render, sorted(df["render"].unique()), "--render")
+    looks = sorted(df["render"].unique())
+    if render is not None and "@" not in render:  # eval's --render values (fast, faithful) name the look alone
+        same = [label for label in looks if label.split("@")[0] == render]
+        if len(same) > 1:
+            raise EEBenchError(f"the store holds the {render} look at several sizes ({', '.join(same)}); "
+                               f"choose one with --render {same[0]}")
+        render = same[0] if same else render
+    render = _choose("render", render, looks, "--render")
     df = df[df["render"] == render].copy()
     if full is None:
         full_t = (int(df["V"].max()), int(df["A"].max()), int(df["D"].max()))
