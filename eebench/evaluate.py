@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
+from eebench.envs.rollout import PolicySpec
 from eebench.errors import EEBenchError, Interrupted, signum_of
 
 LOADER = "eebench.policies.exited:load_exited"
@@ -41,6 +42,7 @@ class EvalRequest:
     videos_dir: str = "results/videos"
     device: str = "cpu"
     results: str | None = None
+    rename_map: dict[str, str] = field(default_factory=dict)  # observation key -> policy key (lerobot-eval's)
 
 
 def _benchmark(name: str):
@@ -48,6 +50,39 @@ def _benchmark(name: str):
     from eebench.envs.registry import benchmark_spec
 
     return benchmark_spec(name)
+
+
+def validate(req: EvalRequest) -> None:
+    """Everything checkable before a model or env is built: counts, seed, device, output paths, and
+    the policy's cameras against the benchmark's observations."""
+    from eebench.checks import check_device, check_results_path, check_seed
+    from eebench.envs.observations import check_inputs
+
+    if req.episodes < 1:
+        raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    if req.workers < 1:
+        raise EEBenchError(f"--workers {req.workers}: give at least 1")
+    if req.max_steps is not None and req.max_steps < 1:
+        raise EEBenchError(f"--max-steps {req.max_steps}: give at least 1")
+    check_seed(req.seed)
+    check_seed(req.seed + req.episodes - 1, "--seed + --episodes - 1")
+    check_device(req.device)
+    check_results_path(req.results)
+    check_inputs(req.policy, _benchmark(req.benchmark).name, req.rename_map)
+
+
+@dataclass(frozen=True)
+class RenamedPolicySpec(PolicySpec):
+    """A worker's policy recipe that also sets the preprocessor's rename map (``--rename-map``)."""
+
+    rename_map: tuple[tuple[str, str], ...] = ()
+
+    def __call__(self):
+        from eebench.envs.observations import apply_rename_map
+
+        handle = super().__call__()
+        apply_rename_map(handle.preprocessor, dict(self.rename_map))
+        return handle
 
 
 def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
@@ -67,18 +102,19 @@ def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
     from eebench.envs.progress import EpisodeBar
-    from eebench.envs.rollout import PolicySpec, run_tasks
+    from eebench.envs.observations import apply_rename_map
+    from eebench.envs.rollout import run_tasks
     from eebench.policies.exited import ExitedPolicy
     from eebench.store import EpisodeRecord, ResultsStore
 
-    if req.episodes < 1:
-        raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    validate(req)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     look = bench.look(req.render, req.image_size)
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
+    apply_rename_map(ep.loaded.preprocessor, req.rename_map)
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map)
     exits_id = ep.exits_id()
     render = str(look)
@@ -115,9 +151,12 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
             )
             summary["written"] += store.add_episode(run, record)
+            if result.video:
+                summary.setdefault("videos", []).append(str(result.video))
             bar(result)
 
-        handle = ep if req.workers == 1 else PolicySpec(req.policy, device=req.device, exits=req.exits, loader=LOADER)
+        handle = ep if req.workers == 1 else RenamedPolicySpec(req.policy, device=req.device, exits=req.exits,
+                                                               loader=LOADER, rename_map=tuple(req.rename_map.items()))
         try:
             run_tasks(
                 handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,

@@ -3,6 +3,8 @@
     $ eebench eval --policy smolvla-tiny --tasks reach-v3,door-open-v3 --vad 8,8,10 --vad 4,6,3 \\
           --episodes 2 --max-steps 30 --render fast
     $ eebench eval --policy ./ckpt --exits ./exits --tasks hard --budget-map results/budget_map.json
+    $ eebench eval --policy smolvla-libero-tiny -b metaworld --tasks reach-v3 \\
+          --rename-map '{"observation.image": "observation.images.image"}'
 """
 
 from __future__ import annotations
@@ -18,19 +20,23 @@ from eebench.cli.app import app
 
 @app.command("eval")
 def eval_command(
-    policy: options.Policy = "smolvla-tiny",
+    policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
-    benchmark: Annotated[str, typer.Option("--benchmark", "-b", help="metaworld or libero.")] = "metaworld",
+    benchmark: options.BenchOption = options.BenchmarkName.metaworld,
     tasks: Annotated[str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")] = "easy",
     vad: options.Vad = None,
     budget_map: Annotated[str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")] = None,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.")] = 10,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).")] = 1000,
-    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).")] = None,
-    render: Annotated[str, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")] = "faithful",
-    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).")] = None,
-    workers: Annotated[int, typer.Option("--workers", "-w", help="Processes running tasks in parallel.")] = 1,
-    videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.")] = 0,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.", min=1)] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).",
+                                      callback=options._seed)] = 1000,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).", min=1)] = None,
+    render: options.Look = options.LookMode.faithful,
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).", min=8)] = None,
+    rename_map: Annotated[str | None, typer.Option(
+        "--rename-map", help="JSON map of observation keys to the policy's (lerobot-eval's rename_map), "
+        """e.g. '{"observation.image": "observation.images.image"}'.""")] = None,
+    workers: options.Workers = 1,
+    videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.", min=0)] = 0,
     device: options.Device = "cpu",
     results: options.Results = None,
     as_json: options.Json = False,
@@ -39,21 +45,35 @@ def eval_command(
     from rich.console import Console
     from rich.table import Table
 
+    from eebench.envs.observations import parse_rename_map
     from eebench.evaluate import EvalRequest, evaluate
 
-    req = EvalRequest(policy=policy, benchmark=benchmark, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
-                      exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render,
-                      image_size=image_size, workers=workers, videos=videos, device=device, results=results)
-    summary = evaluate(req, show_progress=not as_json)
+    req = EvalRequest(policy=policy, benchmark=benchmark.value, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
+                      exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render.value,
+                      image_size=image_size, workers=workers, videos=videos, device=device, results=results,
+                      rename_map=parse_rename_map(rename_map))
+    summary = evaluate(req, show_progress=True)
     if as_json:
         print(json.dumps(summary))
         return
-    console = Console()
-    table = Table(title=f"eval {policy} on {benchmark} ({summary['render']}; exits {summary['exits_id']}): "
-                  f"{summary['written']} episodes written, {summary['skipped']} already in {summary['store']}")
-    table.add_column("(V,A,D)")
+    table = Table(title=f"{policy} on {benchmark.value}", caption=(
+        f"{summary['render']}; exits {summary['exits_id']}; {summary['written']} episodes written, "
+        f"{summary['skipped']} already in {summary['store']}"))
+    table.add_column("(V,A,D)", no_wrap=True)
     table.add_column("episodes", justify="right")
     table.add_column("success", justify="right")
     for budget, row in summary["success"].items():
         table.add_row(budget, str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
-    console.print(table)
+    Console().print(table)
+    for line in _announce_videos(summary.get("videos") or []):
+        print(line)
+
+
+def _announce_videos(paths: list[str]) -> list[str]:
+    """One line per written video, or one line for the folder when there are many."""
+    if len(paths) <= 5:
+        return [f"wrote {p}" for p in paths]
+    from pathlib import Path
+
+    folders = sorted({str(Path(p).parent) for p in paths})
+    return [f"wrote {len(paths)} videos under {', '.join(folders)}"]

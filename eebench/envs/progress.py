@@ -41,7 +41,9 @@ class RateColumn(ProgressColumn):
 
 def episode_progress(**kwargs) -> Progress:
     """A Progress on stderr: task, bar, done/total, note (success so far), rates, time left."""
-    kwargs.setdefault("console", Console(stderr=True))
+    console = kwargs.setdefault("console", Console(stderr=True))
+    if not console.is_terminal:  # piped or captured stderr: no frames of a bar in logs
+        kwargs["disable"] = True
     return Progress(
         SpinnerColumn(),
         TextColumn("[bold]{task.description}"),
