@@ -1,4 +1,4 @@
-"""``eebench profile``: JSON lines, the paper's figure, one-line errors."""
+"""``eebench profile``: one JSON document (or JSON lines with --jsonl), the paper's figure, one-line errors."""
 
 import json
 import os
@@ -21,7 +21,7 @@ def run_cli(*args, cwd=None):
 
 
 def records(stdout):
-    return [json.loads(line) for line in stdout.splitlines() if line.startswith("{")]
+    return json.loads(stdout)["records"]  # --json is one document
 
 
 def test_help_lists_profile_without_torch():
@@ -31,7 +31,7 @@ def test_help_lists_profile_without_torch():
     assert "profile" in run_cli("--help").stdout
 
 
-def test_tiny_real_json_lines_and_results_store(tmp_path):
+def test_tiny_real_json_and_results_store(tmp_path):
     out = tmp_path / "store.sqlite"
     p = run_cli("profile", "--policy", "smolvla-tiny", "--vad", "4,6,3", "--repeats", "2", "--warmup", "1",
                 "--json", "--results", str(out))
@@ -67,7 +67,8 @@ def test_metaworld_paper_figure_on_meta(tmp_path):
 @pytest.mark.slow
 def test_libero_default_on_meta_under_a_minute(tmp_path):
     t0 = time.time()
-    p = run_cli("profile", "--vad", "32,32,10", "--device", "meta", "--json", "--results", str(tmp_path / "p.sqlite"))
+    p = run_cli("profile", "--policy", "smolvla-libero", "--vad", "32,32,10", "--device", "meta", "--json",
+                "--results", str(tmp_path / "p.sqlite"))
     elapsed = time.time() - t0
     assert p.returncode == 0, p.stderr
     (rec,) = records(p.stdout)
@@ -95,8 +96,14 @@ def test_budget_beyond_depth_is_one_line():
 
 
 def test_bad_sweep_and_device_are_one_line():
-    _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--sweep", "x"), "unknown sweep")
+    _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--sweep", "x"), "--sweep", "'grid'")
     _one_line_error(run_cli("profile", "--policy", "smolvla-tiny", "--device", "tpu"), "unknown device")
+
+
+def test_jsonl_is_one_line_per_budget(tmp_path):
+    p = run_cli("profile", "--vad", "4,6,3", "--device", "meta", "--jsonl", "--results", str(tmp_path / "p.sqlite"))
+    assert p.returncode == 0, p.stderr
+    assert [json.loads(line)["vad"] for line in p.stdout.splitlines()] == [[8, 8, 10], [4, 6, 3]]
 
 
 def test_exits_for_another_model_are_one_line(tmp_path):

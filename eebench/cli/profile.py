@@ -10,7 +10,7 @@ Imports only typer and the standard library at module level.
 from __future__ import annotations
 
 import json
-import sys
+from enum import Enum
 from typing import Annotated
 
 import typer
@@ -18,33 +18,39 @@ import typer
 from eebench.cli import options
 from eebench.cli.app import app
 
-SWEEPS = ("v", "a", "d", "grid")
+class Sweep(str, Enum):
+    v = "v"
+    a = "a"
+    d = "d"
+    grid = "grid"
 
 
 @app.command("profile")
 def profile(
-    policy: options.Policy = "smolvla-libero",
+    policy: options.Policy = options.DEFAULT_POLICY,
     vad: options.Vad = None,
-    sweep: Annotated[str | None, typer.Option("--sweep", help="Also profile a sweep: v, a, d or grid.")] = None,
+    sweep: Annotated[Sweep | None, typer.Option("--sweep", help="Also profile a sweep along V, A, D, or a grid.")] = None,
     exits: options.Exits = None,
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:N, or meta (FLOPs only, no compute).")] = "cpu",
-    dtype: options.Dtype = "float32",
-    repeats: Annotated[int, typer.Option("--repeats", help="Timed calls per budget.")] = 10,
-    warmup: Annotated[int, typer.Option("--warmup", help="Untimed calls before timing.")] = 2,
+    device: options.DeviceOrMeta = "cpu",
+    dtype: options.Dtype = options.DtypeName.float32,
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed calls per budget.", min=1)] = 10,
+    warmup: Annotated[int, typer.Option("--warmup", help="Untimed calls before timing.", min=0)] = 2,
     lang_tokens: Annotated[
-        int | None, typer.Option("--lang-tokens", help="Prompt length in tokens (default: the preset's).")
+        int | None, typer.Option("--lang-tokens", help="Prompt length in tokens (default: the preset's).", min=1)
     ] = None,
     no_kv_synthesis: Annotated[
         bool, typer.Option("--no-kv-synthesis", help="Run backbone layers V < i <= A instead of synthesising their K/V.")
     ] = False,
     results: options.Results = None,
     as_json: options.Json = False,
+    as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
-    from eebench.errors import EEBenchError
+    from eebench.errors import EEBenchError, Interrupted, signum_of
 
-    if sweep is not None and sweep not in SWEEPS:
-        raise EEBenchError(f"unknown sweep {sweep!r}: choose {', '.join(SWEEPS)}")
+    _quiet_native_logs()
+    if as_json and as_jsonl:
+        raise EEBenchError("give --json (one document) or --jsonl (one line per budget), not both")
 
     from eebench.profiling.record import profile_budgets
     from eebench.store import ResultsStore
@@ -55,24 +61,71 @@ def profile(
     def emit(rec):  # each budget is stored as soon as it is measured
         if not run:
             where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})", extra={"dtype": dtype, "repeats": repeats, "warmup": warmup,
-                                                                 "exits": rec.exits, "machine": rec.machine}))
+            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})",
+                                       extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
+                                              "exits": rec.exits, "machine": rec.machine}))
         store.add_profile(run[0], rec.store_record())
-        if as_json:
+        if as_jsonl:
             print(rec.to_json(), flush=True)
 
     try:
-        records = profile_budgets(
-            policy, vads=vad, sweep=sweep, exits=exits, device=device, dtype=dtype, repeats=repeats, warmup=warmup,
-            lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis, on_record=emit,
-        )
+        with _quiet_third_party():
+            records = profile_budgets(
+                policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
+                repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis,
+                on_record=emit,
+            )
+    except KeyboardInterrupt as err:
+        if run:
+            store.finish_run(run[0], "interrupted")
+        kept = f"{_count(store, run)} measured budgets of run {run[0]} kept in {store.path}" if run else "nothing measured yet"
+        raise Interrupted(kept, "run the same command again: profiling measures every budget anew", signum_of(err)) from None
     except BaseException:
         if run:
             store.finish_run(run[0], "failed")
         raise
     store.finish_run(run[0], "ok")
-    if not as_json:
+    if as_json:
+        print(json.dumps({"store": str(store.path), "run_id": run[0], "records": [r.to_dict() for r in records]}))
+    elif not as_jsonl:
         print_table(records, str(store.path))
+
+
+def _count(store, run: list[int]) -> int:
+    df = store.runs("profile")
+    row = df[df["id"] == run[0]]
+    return int(row["n_profiles"].iloc[0]) if len(row) else 0
+
+
+def _quiet_native_logs() -> None:
+    """Before torch loads: no c10 warnings (``Failed to compute flops for op aten::conv2d``) and no
+    kineto ``gpuGetDeviceCount failed`` on CPU-only machines; both are known and harmless here."""
+    import os
+
+    os.environ.setdefault("TORCH_CPP_LOG_LEVEL", "ERROR")
+    os.environ.setdefault("KINETO_LOG_LEVEL", "5")
+
+
+def _quiet_third_party():
+    """Known harmless noise of a profile, silenced: torch's flop counter warns on every conv2d it
+    cannot count, and CPU-only machines log ``gpuGetDeviceCount failed`` through NVML."""
+    import contextlib
+    import logging
+    import warnings
+
+    @contextlib.contextmanager
+    def quiet():
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*conv2d.*")
+            warnings.filterwarnings("ignore", message=".*gpuGetDeviceCount.*")
+            previous = logging.root.manager.disable
+            logging.disable(logging.WARNING)
+            try:
+                yield
+            finally:
+                logging.disable(previous)
+
+    return quiet()
 
 
 def _fmt(x, spec=".1f", none="-"):
@@ -80,45 +133,53 @@ def _fmt(x, spec=".1f", none="-"):
 
 
 def print_table(records, out: str | None = None) -> None:
+    """Two tables that fit 80 columns (cost and ratios; GFLOPs and time per phase), cells never cut."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
     first = records[0]
     inp = first.inputs
-    title = (
+    console = Console()
+    console.print(
         f"{first.policy} on {first.device} ({first.dtype}); batch 1, cameras {len(inp['cameras'])} at "
         f"{inp['image_size']} px, {inp['lang_tokens']} language tokens, chunk {inp['chunk_size']}; "
         f"exits: {first.exits}; KV synthesis {'on' if first.kv_synthesis else 'off'}"
     )
-    table = Table(title=title, title_justify="left")
-    for name, justify in [
-        ("(V,A,D)", "left"), ("GFLOPs\nprofiler", "right"), ("GFLOPs\ncomplete", "right"), ("analytic", "right"),
-        ("ratio", "right"), ("vision", "right"), ("backbone", "right"), ("VLM exit", "right"),
-        ("KV synth", "right"), ("denoise\n/step", "right"), ("denoise\nall", "right"),
-        ("latency ms\nmedian [p10-p90]", "right"), ("lat.\nratio", "right"), ("vision/prefix/\ndenoise ms", "right"),
-        ("params\nadded", "right"),
-    ]:
-        table.add_column(name, justify=justify)
+
+    def table(title: str, columns: list[str]) -> Table:
+        # the budget never wraps; other cells fold (wrap) rather than end in an ellipsis
+        t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD)
+        for i, name in enumerate(columns):
+            t.add_column(name, justify="left" if i == 0 else "right", overflow="fold", no_wrap=i == 0)
+        return t
+
+    cost = table("cost per action chunk (* full budget)",
+                 ["(V,A,D)", "GFLOPs\nprofiler", "GFLOPs\ncomplete", "GFLOPs\nanalytic", "FLOP\nratio",
+                  "latency\nms", "lat.\nratio", "params\nadded"])
+    phases = table("GFLOPs per phase (profiler convention)",
+                   ["(V,A,D)", "vision", "backbone", "VLM exit", "KV synth", "denoise\n/step", "denoise\nall"])
+    times = table("latency (ms)", ["(V,A,D)", "median", "p10", "p90", "vision", "prefix", "denoise"])
     for r in records:
         b = r.gflops_breakdown["profiler"]
-        lat = r.latency_ms
-        lat_s = "-" if lat is None else f"{lat['median']:.1f} [{lat['p10']:.1f}-{lat['p90']:.1f}]"
-        ph = r.latency_phases_ms
-        ph_s = "-" if not ph else "/".join(f"{ph[k]['median']:.0f}" for k in ("vision", "prefix", "denoising"))
-        table.add_row(
-            f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + (" full" if r.is_full else ""),
-            f"{r.gflops_profiler:.2f}", f"{r.gflops_full:.2f}", _fmt(r.gflops_analytic, ".2f"),
-            f"{r.ratios['flops_profiler']:.3f}", f"{b['vision']:.1f}", f"{b['backbone_layers']:.1f}",
-            f"{b['vlm_exit']:.1f}", f"{b['kv_synthesis']:.2f}", f"{b['denoising']['per_step']:.2f}",
-            f"{b['denoising']['total']:.1f}", lat_s, _fmt(r.ratios["latency"], ".3f"), ph_s,
-            f"{r.params_added['budget_percent']:.2f}%",
-        )
-    console = Console(file=sys.stdout, width=max(200, Console().width))
-    console.print(table)
+        lat = r.latency_ms or {}
+        ph = r.latency_phases_ms or {}
+        label = f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + ("*" if r.is_full else "")
+        cost.add_row(label, f"{r.gflops_profiler:.2f}", f"{r.gflops_full:.2f}", _fmt(r.gflops_analytic, ".2f"),
+                     f"{r.ratios['flops_profiler']:.3f}", _fmt(lat.get("median")), _fmt(r.ratios["latency"], ".3f"),
+                     f"{r.params_added['budget_percent']:.2f}%")
+        phases.add_row(label, f"{b['vision']:.1f}", f"{b['backbone_layers']:.1f}", f"{b['vlm_exit']:.1f}",
+                       f"{b['kv_synthesis']:.2f}", f"{b['denoising']['per_step']:.2f}", f"{b['denoising']['total']:.1f}")
+        times.add_row(label, _fmt(lat.get("median")), _fmt(lat.get("p10")), _fmt(lat.get("p90")),
+                      *(_fmt((ph.get(k) or {}).get("median")) for k in ("vision", "prefix", "denoising")))
+    console.print(cost)
+    console.print(phases)
+    if any(r.latency_ms for r in records):
+        console.print(times)
     console.print(
-        "GFLOPs per phase in the profiler convention (torch.profiler with_flops: no SDPA, no conv); "
-        "'complete' = FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise). "
-        + (f"Records stored in {out}." if out else "")
+        "profiler GFLOPs: torch.profiler with_flops (no SDPA, no conv), the paper's convention; "
+        "complete: FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise)."
+        + (f" Records stored in {out}." if out else "")
     )
 
 
