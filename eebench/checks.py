@@ -62,11 +62,19 @@ def check_output_file(path: str | os.PathLike, flag: str) -> Path:
     return path
 
 
-def check_output_dir(path: str | os.PathLike, flag: str) -> Path:
-    """A folder the command will write into, created if missing; not a file, and writable."""
+def check_output_dir(path: str | os.PathLike, flag: str, create: bool = True) -> Path:
+    """A folder the command will write into: not a file, and writable; created if missing (with
+    ``create``), else only checked to be creatable (its nearest existing parent is a writable folder)."""
     path = Path(path).expanduser()
     if path.exists() and not path.is_dir():
         raise EEBenchError(f"{flag} {path} is a file, not a folder (choose a folder)")
+    if not create:
+        parent = path
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK):
+            raise EEBenchError(f"{flag} {path}: cannot create a folder under {parent} (choose another {flag})")
+        return path
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:

@@ -12,16 +12,16 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import BenchArgument, Json, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("best")
 def best_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     max_latency_ms: Annotated[float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")] = None,
     max_gflops: Annotated[float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", help="Write the task -> budget map JSON here (for eval --budget-map).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map).")] = None,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
@@ -35,11 +35,15 @@ def best_cmd(
     import pandas as pd
 
     from eebench.budget import Budget
-    from eebench.cli.render import print_json, print_table
+    from eebench.checks import check_output_file
+    from eebench.cli.render import budget_text, print_json, print_table
     from eebench.errors import EEBenchError
+
+    if out is not None:
+        check_output_file(out, "--out")
     from eebench.select import choose_best, selection_to_json, write_budget_map
     from eebench.store import ResultsStore
-    from eebench.summary import budget_label, cost_table, load_scope, rate_table
+    from eebench.summary import cost_table, load_scope, rate_table
 
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
@@ -63,7 +67,7 @@ def best_cmd(
     for task, b in sel.budgets.items():
         c = cost.loc[b] if cost is not None and b in cost.index else None
         rows.append({
-            "group": group[task], "task": task, "best": f"{budget_label(b, scope.full)} ({b[0]},{b[1]},{b[2]})",
+            "group": group[task], "task": task, "best": budget_text(b, scope.full),
             "rate": sel.rates[task], "full_success": sel.full_rates.get(task, float("nan")),
             "latency_ms": float(c["latency_ms"]) if c is not None else float("nan"),
             "gflops": float(c["gflops"]) if c is not None else float("nan"),
@@ -77,3 +81,4 @@ def best_cmd(
     )
     if out is not None:
         print(f"wrote {out}")
+

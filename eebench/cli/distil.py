@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
+from eebench.cli import options
 from eebench.cli.options import Device, Dtype, Json, Results
 
 
@@ -35,19 +36,19 @@ def distil(
     dataset: Annotated[str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")] = None,
     vlm_exits: Annotated[str | None, typer.Option("--vlm-exits", help="VLM exit depths, e.g. 4,8,12 (default: the preset's; 'none' for no VLM exits).")] = None,
     expert_exits: Annotated[str | None, typer.Option("--expert-exits", help="Expert exit depths, e.g. 4,8,12 (default: the preset's).")] = None,
-    steps: Annotated[int | None, typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).")] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step (paper: 8).")] = 8,
+    steps: Annotated[int | None, typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).", min=1)] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step (paper: 8).", min=1)] = 8,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (paper: 1e-4).")] = 1e-4,
     warmup: Annotated[int | None, typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO).")] = None,
-    out: Annotated[str | None, typer.Option("--out", help="Run directory: checkpoints, log.jsonl, report.json.")] = None,
+    out: Annotated[str | None, typer.Option("--out", "-o", help="Run directory: checkpoints, log.jsonl, report.json.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from checkpoints/last.")] = False,
     device: Device = "cpu",
-    dtype: Dtype = "float32",
+    dtype: Dtype = options.DtypeName.float32,
     val_frames: Annotated[int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.")] = 256,
     log_every: Annotated[int, typer.Option("--log-every", help="Log losses every N steps.")] = 10,
     save_every: Annotated[int, typer.Option("--save-every", help="Checkpoint every N steps (and at the end).")] = 1000,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the data order, noise and flow time.")] = 0,
-    num_workers: Annotated[int, typer.Option("--num-workers", help="DataLoader workers (the data order does not depend on it).")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the data order, noise and flow time.", callback=options._seed)] = 0,
+    workers: Annotated[int, typer.Option("--workers", "-w", help="DataLoader worker processes (the data order does not depend on it).", min=0)] = 0,
     report: Annotated[str | None, typer.Option("--report", help="Print the report of a finished run directory and exit.")] = None,
     json_out: Json = False,
     results: Results = None,
@@ -80,17 +81,33 @@ def distil(
         policy=policy, dataset=dataset, out=out, vlm_exits=_depths(vlm_exits, "--vlm-exits"),
         expert_exits=_depths(expert_exits, "--expert-exits"), steps=steps, batch_size=batch_size, lr=lr,
         warmup=warmup, seed=seed, val_frames=val_frames, log_every=log_every, save_every=save_every,
-        device=device, dtype=dtype, num_workers=num_workers,
+        device=device, dtype=dtype.value, num_workers=workers,
     )
     if resume:
         # Only what was given explicitly is checked against the saved run; the rest comes from it.
         cfg = _explicit_only(cfg, ctx)
-    rep = train(cfg, resume=resume, console=console)
+    from eebench.checks import check_output_dir
+    from eebench.errors import on_interrupt
+
+    check_output_dir(out, "--out", create=False)
+    with on_interrupt(lambda: _kept(out)):
+        rep = train(cfg, resume=resume, console=console)
     record_to_store(rep, results)
     if json_out:
         print(json.dumps(rep, indent=2))
     else:
         Console().print(report_table(rep))
+
+
+def _kept(out: str) -> tuple[str, str]:
+    """What an interrupted distillation left in its run directory, and how to go on."""
+    from pathlib import Path
+
+    from eebench.distil.trainer import checkpoints_dir
+
+    last = checkpoints_dir(Path(out)) / "last"
+    kept = f"checkpoint {last.resolve().name} kept in {last}" if last.exists() else f"no checkpoint yet in {out}"
+    return kept, f"continue with `eebench distil --out {out} --resume`"
 
 
 def _explicit_only(cfg, ctx):

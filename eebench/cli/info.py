@@ -14,7 +14,7 @@ from eebench.cli.app import app
 
 @app.command()
 def info(
-    policy: options.Policy = "smolvla-tiny",
+    policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     as_json: options.Json = False,
 ) -> None:
@@ -61,14 +61,17 @@ def info(
 @app.command()
 def presets() -> None:
     """The policies eebench builds locally, with no download."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
     from eebench.policies.presets import PRESETS
 
-    table = Table(title="presets (real architectures, random weights)")
+    table = Table(title="presets (real architectures, random weights)", box=box.SIMPLE_HEAD)
     for col in ("name", "family", "description", "VLM exits", "expert exits"):
-        table.add_column(col)
+        # the name is what users copy into --policy: never cut or wrapped; the description wraps
+        table.add_column(col, no_wrap=col != "description", overflow="fold")
     for name, p in sorted(PRESETS.items()):
-        table.add_row(name, p.family, p.description, str(list(p.vlm_exits)), str(list(p.expert_exits)))
+        table.add_row(name, p.family, p.description, ",".join(map(str, p.vlm_exits)) or "-",
+                      ",".join(map(str, p.expert_exits)) or "-")
     Console().print(table)

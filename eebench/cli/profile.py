@@ -155,7 +155,7 @@ def print_table(records, out: str | None = None) -> None:
         return t
 
     cost = table("cost per action chunk (* full budget)",
-                 ["(V,A,D)", "GFLOPs\nprofiler", "GFLOPs\ncomplete", "GFLOPs\nanalytic", "FLOP\nratio",
+                 ["(V,A,D)", "GFLOPs\nprofiler", "GFLOPs\ncomplete", "GFLOPs\nformula", "FLOP\nratio",
                   "latency\nms", "lat.\nratio", "params\nadded"])
     phases = table("GFLOPs per phase (profiler convention)",
                    ["(V,A,D)", "vision", "backbone", "VLM exit", "KV synth", "denoise\n/step", "denoise\nall"])

@@ -10,6 +10,10 @@ if TYPE_CHECKING:
     import pandas as pd
 
 
+# Cells people copy into the next command (names, ids, budgets): never wrapped; others fold.
+COPIED = {"task", "policy", "budget", "best", "benchmark", "render", "exits_id", "id", "kind", "status"}
+
+
 def _plain(value: Any) -> Any:
     """JSON-safe scalars: NaN -> None, numpy scalars -> Python, tuples -> lists."""
     if hasattr(value, "item") and not isinstance(value, (list, tuple, dict)):
@@ -24,6 +28,14 @@ def _plain(value: Any) -> Any:
 def records(df: pd.DataFrame) -> list[dict[str, Any]]:
     """DataFrame rows as JSON-safe dicts."""
     return [{k: _plain(v) for k, v in row.items()} for row in df.to_dict("records")]
+
+
+def budget_text(b: tuple[int, int, int], full: tuple[int, int, int]) -> str:
+    """``VLM8 (8,16,10)``, ``Full (16,16,10)``; a joint budget is its own label, written once."""
+    from eebench.summary import budget_label
+
+    label = budget_label(b, full)
+    return label if label.startswith("(") else f"{label} ({b[0]},{b[1]},{b[2]})"
 
 
 def print_json(doc: Any) -> None:
@@ -45,17 +57,18 @@ def _fmt(value: Any, col: str) -> str:
 
 def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] | None = None) -> None:
     """A rich table of ``df`` (selected ``columns``); rates shown as percentages."""
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
     columns = columns or list(df.columns)
-    table = Table(title=title, header_style="bold")
+    # No forced width: the table takes the terminal's (80 when unknown) and long cells fold onto
+    # a second line instead of being cut, so every name stays whole and copyable.
+    table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD)
     for col in columns:
-        table.add_column(col, justify="right" if df[col].dtype.kind in "iuf" else "left")
+        numeric = df[col].dtype.kind in "iuf"
+        table.add_column(col, justify="right" if numeric else "left", overflow="fold",
+                         no_wrap=numeric or col in COPIED)
     for row in df[columns].itertuples(index=False):
         table.add_row(*(_fmt(v, c) for v, c in zip(row, columns)))
-    console = Console()
-    if not console.is_terminal:
-        # piped or captured output has no width to respect; 80 columns would truncate every cell
-        console = Console(width=200)
-    console.print(table)
+    Console().print(table)

@@ -39,7 +39,8 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     """Success per budget (and group or task) with Wilson bounds, latency and GFLOPs where known."""
     from eebench.budget import Budget
     from eebench.errors import EEBenchError, unknown
-    from eebench.summary import BUDGET_COLS, axis_of, budget_label, cost_table, load_scope, order_budgets, rate_table
+    from eebench.cli.render import budget_text
+    from eebench.summary import BUDGET_COLS, axis_of, cost_table, load_scope, order_budgets, rate_table
 
     if by not in SUMMARY_BY:
         raise unknown("--by", by, SUMMARY_BY)
@@ -56,9 +57,7 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
     table.insert(len(keys), "budget", [
-        label if label.startswith("(") else f"{label} ({b[0]},{b[1]},{b[2]})"
-        for b, label in ((b, budget_label(b, scope.full)) for b in budgets)
-    ])
+        budget_text(b, scope.full) for b in budgets])
     table["axis"] = [axis_of(b, scope.full) for b in budgets]
     rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
     table["_rank"] = [rank[b] for b in budgets]
