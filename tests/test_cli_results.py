@@ -66,11 +66,11 @@ def test_import_then_summary_via_env(tmp_path):
 
 def test_plots_and_best(small_store, tmp_path):
     out_dir = tmp_path / "plots"
-    res = cli("pareto", "metaworld", "--metric", "latency", "--results", small_store, "--out-dir", out_dir)
-    printed = [Path(p) for p in res.stdout.split()]
+    res = cli("pareto", "metaworld", "--metric", "latency", "--results", small_store, "--out", out_dir)
+    printed = [Path(line.removeprefix("wrote ")) for line in res.stdout.splitlines()]  # every file announced
     assert [p.suffix for p in printed] == [".png", ".pdf"] and all(p.is_file() for p in printed)
-    res = cli("heatmap", "metaworld", "--results", small_store, "--out-dir", out_dir)
-    assert all(Path(p).is_file() for p in res.stdout.split())
+    res = cli("heatmap", "metaworld", "--results", small_store, "--out", out_dir)
+    assert all(Path(line.removeprefix("wrote ")).is_file() for line in res.stdout.splitlines())
     budget_map = tmp_path / "map.json"
     res = cli("best", "metaworld", "--results", small_store, "--out", budget_map)
     assert "per-task best" in res.stdout and budget_map.is_file()
@@ -112,7 +112,7 @@ def test_reading_commands_never_import_torch(small_store, tmp_path):
     code = (
         "import sys; from eebench.cli import app; from typer.testing import CliRunner; r = CliRunner();"
         f"r.invoke(app, ['best', 'metaworld', '--results', {str(small_store)!r}], catch_exceptions=False);"
-        f"r.invoke(app, ['pareto', 'metaworld', '--results', {str(small_store)!r}, '--out-dir', {str(tmp_path)!r}], catch_exceptions=False);"
+        f"r.invoke(app, ['pareto', 'metaworld', '--results', {str(small_store)!r}, '--out', {str(tmp_path)!r}], catch_exceptions=False);"
         "from eebench.store import ResultsStore; s = ResultsStore.open(%r); s.finish_run(s.start_run('eval'), 'ok');"
         "print('torch' in sys.modules, 'lerobot' in sys.modules)"
     ) % str(tmp_path / "w.sqlite")

@@ -13,7 +13,7 @@ import typer
 
 from eebench.cli.app import app
 from eebench.cli.options import BenchArgument, Json, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("best")
@@ -26,7 +26,7 @@ def best_cmd(
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
+    flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     results: Results = None,
     json_out: Json = False,
@@ -47,7 +47,7 @@ def best_cmd(
 
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+        costs = cost_table(store, scope.policy, scope.exits_id, device, flops.value).drop(columns=["device"])
     rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
     sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
     if not sel.budgets:

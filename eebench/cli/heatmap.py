@@ -11,14 +11,14 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Results
+from eebench.cli.options import BenchArgument, Results
 from eebench.cli.pareto import OutDir
 from eebench.cli.results import DeviceFilter, ExitsFilter, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("heatmap")
 def heatmap_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
@@ -29,10 +29,12 @@ def heatmap_cmd(
 ) -> None:
     """Per-task heatmap: full budget first, tasks grouped by difficulty/suite, best budget boxed."""
     from eebench.budget import Budget
+    from eebench.checks import check_output_dir
     from eebench.plots.heatmap import heatmap_plot
     from eebench.store import ResultsStore
 
+    check_output_dir(out_dir, "--out")
     with ResultsStore.open(results, create=False) as store:
         paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir)
     for path in paths:
-        print(path)
+        print(f"wrote {path}")

@@ -11,32 +11,42 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+from enum import Enum
 
-OutDir = Annotated[Path, typer.Option("--out-dir", help="Folder for the PNG and PDF.")]
+from eebench.cli.options import BenchArgument, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
+
+OutDir = Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNG and PDF (created if missing).")]
+
+
+class Metric(str, Enum):
+    latency = "latency"
+    flops = "flops"
+    both = "both"
 
 
 @app.command("pareto")
 def pareto_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
-    metric: Annotated[str, typer.Option("--metric", help="latency, flops or both.")] = "both",
+    benchmark: BenchArgument,
+    metric: Annotated[Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")] = Metric.both,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
+    flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     out_dir: OutDir = Path("results") / "plots",
     results: Results = None,
 ) -> None:
     """Pareto curves: success (95% Wilson bars) vs cost for V, A, D alone, joint budgets as stars."""
     from eebench.budget import Budget
+    from eebench.checks import check_output_dir
     from eebench.plots.pareto import pareto_plot
     from eebench.store import ResultsStore
 
+    check_output_dir(out_dir, "--out")
     with ResultsStore.open(results, create=False) as store:
-        paths = pareto_plot(store, benchmark, metric, policy, exits, render,
-                            Budget.parse(full) if full else None, device, flops, out_dir)
+        paths = pareto_plot(store, benchmark, metric.value, policy, exits, render,
+                            Budget.parse(full) if full else None, device, flops.value, out_dir)
     for path in paths:
-        print(path)
+        print(f"wrote {path}")

@@ -13,8 +13,10 @@ from typing import Annotated
 
 import typer
 
+from enum import Enum
+
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import BenchArgument, BenchmarkName, Json, Results
 
 results_app = typer.Typer(
     name="results",
@@ -25,14 +27,25 @@ app.add_typer(results_app, name="results")
 
 PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
 ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
-RenderFilter = Annotated[str | None, typer.Option("--render", help="Render mode (needed when episodes use several).")]
 DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
-Flops = Annotated[str, typer.Option("--flops", help="FLOP count: 'profiler' (the paper's convention) or 'full' (complete).")]
+class FlopCount(str, Enum):
+    """profiler: torch.profiler's count (the paper's convention); full: FlopCounterMode's complete count."""
+
+    profiler = "profiler"
+    full = "full"
+
+
+Flops = Annotated[FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")]
+RenderFilter = Annotated[str | None, typer.Option(
+    "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
 FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
 
-EXPORT_TABLES = ("episodes", "runs", "profiles", "distil", "summary")
-EXPORT_FORMATS = ("csv", "parquet", "json")
-SUMMARY_BY = ("budget", "group", "task")
+ExportTable = Enum("ExportTable", {n: n for n in ("episodes", "runs", "profiles", "distil", "summary")}, type=str)
+ExportFormat = Enum("ExportFormat", {n: n for n in ("csv", "parquet", "json")}, type=str)
+SummaryBy = Enum("SummaryBy", {n: n for n in ("budget", "group", "task")}, type=str)
+RunKind = Enum("RunKind", {n: n for n in ("profile", "eval", "distil", "import")}, type=str)
+EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
+SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
 def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None):
@@ -67,17 +80,16 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
 
 @results_app.command("runs")
 def runs_cmd(
-    kind: Annotated[str | None, typer.Option("--kind", help="profile, eval, distil or import.")] = None,
+    kind: Annotated[RunKind | None, typer.Option("--kind", help="Only runs of this kind.")] = None,
     results: Results = None,
     json_out: Json = False,
 ) -> None:
     """List the runs in the store with their provenance and row counts."""
     from eebench.cli.render import print_json, print_table, records
-    from eebench.errors import EEBenchError, unknown
-    from eebench.store import RUN_KINDS, ResultsStore
+    from eebench.errors import EEBenchError
+    from eebench.store import ResultsStore
 
-    if kind is not None and kind not in RUN_KINDS:
-        raise unknown("run kind", kind, RUN_KINDS)
+    kind = kind.value if kind is not None else None
     with ResultsStore.open(results, create=False) as store:
         df = store.runs(kind)
         if df.empty:
@@ -92,8 +104,8 @@ def runs_cmd(
 
 @results_app.command("summary")
 def summary_cmd(
-    benchmark: Annotated[str | None, typer.Argument(help="metaworld, libero, ... (default: every benchmark, no costs).")] = None,
-    by: Annotated[str, typer.Option("--by", help="budget, group or task.")] = "budget",
+    benchmark: Annotated[str | None, typer.Argument(metavar="[BENCH]", help="metaworld or libero (default: every benchmark, no costs).", show_default=False)] = None,
+    by: Annotated[SummaryBy, typer.Option("--by", help="Rows per budget, per group and budget, or per task and budget.")] = SummaryBy.budget,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
@@ -108,33 +120,35 @@ def summary_cmd(
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results, create=False) as store:
-        df = summary_frame(store, benchmark, by, policy, exits, render, device, flops, full)
+        df = summary_frame(store, benchmark, by.value, policy, exits, render, device, flops.value, full)
     if json_out:
         print_json(records(df))
         return
     shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms")] if benchmark else None
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by} (95% Wilson interval)", columns=shown)
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} (95% Wilson interval)", columns=shown)
 
 
 @results_app.command("export")
 def export_cmd(
-    out: Annotated[Path, typer.Argument(help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.")],
-    table: Annotated[str, typer.Option("--table", help="episodes, runs, profiles, distil or summary.")] = "episodes",
-    fmt: Annotated[str | None, typer.Option("--format", help="csv, parquet or json.")] = None,
-    benchmark: Annotated[str | None, typer.Option("--benchmark", help="Only this benchmark (episodes, summary).")] = None,
-    by: Annotated[str, typer.Option("--by", help="For --table summary: budget, group or task.")] = "task",
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.", show_default=False)],
+    table: Annotated[ExportTable, typer.Option("--table", help="Which table of the store, or a summary.")] = ExportTable.episodes,
+    fmt: Annotated[ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix).")] = None,
+    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")] = None,
+    by: Annotated[SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")] = SummaryBy.task,
     policy: PolicyFilter = None,
     results: Results = None,
 ) -> None:
     """Write one table of the store (or a summary) as CSV, Parquet or JSON."""
+    from eebench.checks import check_output_file
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
 
-    if table not in EXPORT_TABLES:
-        raise unknown("table", table, EXPORT_TABLES)
-    fmt = fmt or out.suffix.lstrip(".").lower()
+    table, by = table.value, by.value
+    benchmark = benchmark.value if benchmark is not None else None
+    fmt = fmt.value if fmt is not None else out.suffix.lstrip(".").lower()
     if fmt not in EXPORT_FORMATS:
         raise EEBenchError(f"cannot tell the export format of {out}: use a .csv, .parquet or .json name, or --format")
+    check_output_file(out, "OUT")
     with ResultsStore.open(results, create=False) as store:
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
@@ -150,7 +164,6 @@ def export_cmd(
             df = summary_frame(store, benchmark, by, policy)
     if df.empty:
         raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
-    out.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "csv":
         df.to_csv(out, index=False)
     elif fmt == "parquet":
@@ -165,7 +178,7 @@ def import_cmd(
     eval_info: Annotated[Path, typer.Argument(help="eval_info.json written by lerobot-eval.")],
     policy: Annotated[str, typer.Option("--policy", "-p", help="Policy id to file the episodes under (e.g. smolvla-metaworld).")],
     vad: Annotated[str, typer.Option("--vad", help="The budget lerobot ran at: the policy's full budget, e.g. 16,16,10.")],
-    benchmark: Annotated[str | None, typer.Option("--benchmark", help="metaworld or libero (default: guessed from task groups).")] = None,
+    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Benchmark of the episodes (default: guessed from task groups).")] = None,
     exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
     seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
     render: Annotated[str, typer.Option("--render", help="Render mode label for these episodes.")] = "lerobot",
@@ -181,7 +194,8 @@ def import_cmd(
 
     budget = Budget.parse(vad)
     with ResultsStore.open(results) as store:
-        run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark, exits, seed, render, revision)
+        run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark.value if benchmark else None,
+                                             exits, seed, render, revision)
         path = store.path
     if json_out:
         print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})
