@@ -15,7 +15,7 @@ def test_ci_build_produces_checkpoint_exits_rows_and_plots(tmp_path):
     env = {**cli_env(), "MUJOCO_GL": "egl"}
     store, plots = tmp_path / "store.sqlite", tmp_path / "plots"
     args = [*CLI, "testbed", "build", "--config", "ci", "--root", str(tmp_path / "tb"), "--results", str(store),
-            "--plots-dir", str(plots)]
+            "--out", str(plots)]
     result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=1200)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     manifest = json.loads((tmp_path / "tb" / "ci" / "build.json").read_text())

@@ -142,9 +142,16 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
         if len(have) >= len(config.budgets):
             return len(have)
         run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name})
-        records = profile_budgets(checkpoint, vads=list(config.budgets), exits=exits, device="cpu",
-                                  repeats=config.profile_repeats, warmup=1,
-                                  on_record=lambda rec: store.add_profile(run, rec.store_record()))
+        try:
+            records = profile_budgets(checkpoint, vads=list(config.budgets), exits=exits, device="cpu",
+                                      repeats=config.profile_repeats, warmup=1,
+                                      on_record=lambda rec: store.add_profile(run, rec.store_record()))
+        except KeyboardInterrupt:
+            store.finish_run(run, "interrupted")
+            raise
+        except BaseException:
+            store.finish_run(run, "failed")
+            raise
         store.finish_run(run, "ok")
         return len(records)
 
