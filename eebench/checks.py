@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from pathlib import Path
 
 from eebench.errors import EEBenchError
@@ -32,6 +33,8 @@ def check_device(device: str, allow_meta: bool = False) -> str:
     if not re.fullmatch(r"cuda(:\d+)?", device):
         choices = "cpu, cuda, cuda:N or meta" if allow_meta else "cpu, cuda or cuda:N"
         raise EEBenchError(f"unknown device {device!r} (choose {choices})")
+    if not _nvidia_driver():  # answers the common case without importing torch (seconds)
+        raise EEBenchError(f"--device {device}: no CUDA GPU is visible on this machine (use --device cpu)")
     import torch
 
     if not torch.cuda.is_available():
@@ -41,6 +44,14 @@ def check_device(device: str, allow_meta: bool = False) -> str:
         raise EEBenchError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s) "
                            f"(use cuda:0..cuda:{torch.cuda.device_count() - 1})")
     return device
+
+
+def _nvidia_driver() -> bool:
+    """Whether an NVIDIA driver is loaded (Linux: /proc/driver/nvidia or /dev/nvidia0); True
+    elsewhere, where torch decides."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return Path("/proc/driver/nvidia/version").exists() or Path("/dev/nvidia0").exists() or Path("/dev/nvidiactl").exists()
 
 
 def check_seed(seed: int, flag: str = "--seed") -> int:
@@ -84,14 +95,14 @@ def check_output_dir(path: str | os.PathLike, flag: str, create: bool = True) ->
     return path
 
 
-def check_results_path(path: str | os.PathLike | None) -> None:
-    """A results store given by --results or EEBENCH_RESULTS: its folder must exist (the default
-    results/ folder is created by the store)."""
+def check_results_path(path: str | os.PathLike | None, from_env: bool = False) -> None:
+    """A results store given by --results or EEBENCH_RESULTS (``from_env``): its folder must exist
+    (the default results/ folder is created by the store)."""
     given = path or os.environ.get(ENV_VAR)
     if not given:
         return
     p = Path(given).expanduser()
-    where = "--results" if path else ENV_VAR
+    where = ENV_VAR if from_env or not path else "--results"
     if p.is_dir():
         raise EEBenchError(f"{where} {p} is a folder (give a .sqlite file, e.g. {p / 'eebench.sqlite'})")
     if not p.parent.is_dir():

@@ -101,13 +101,13 @@ def plan_budgets(ep, refs, vads, budget_map) -> dict[str, list[Budget]]:
 
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
+    validate(req)  # before anything heavy is imported
     from eebench.envs.progress import EpisodeBar
     from eebench.envs.observations import apply_rename_map
     from eebench.envs.rollout import run_tasks
     from eebench.policies.exited import ExitedPolicy
     from eebench.store import EpisodeRecord, ResultsStore
 
-    validate(req)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     look = bench.look(req.render, req.image_size)

@@ -46,10 +46,11 @@ def _device_or_meta(value: str) -> str:
     return check_device(value, allow_meta=True)
 
 
-def _results(value: str | None) -> str | None:
+def _results(ctx: typer.Context, param: typer.CallbackParam, value: str | None) -> str | None:
     from eebench.checks import check_results_path
 
-    check_results_path(value)
+    source = ctx.get_parameter_source(param.name)
+    check_results_path(value, from_env=getattr(source, "name", "") == "ENVIRONMENT")
     return value
 
 
