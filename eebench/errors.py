@@ -5,7 +5,7 @@ bug. Ctrl-C and SIGTERM end a command with :class:`Interrupted`: one line saying
 how to resume, exit status 130 (SIGINT) or 143 (SIGTERM).
 
     >>> from eebench.errors import did_you_mean
-    >>> did_you_mean("smolvla-tinny", ["smolvla-tiny", "smolvla-libero"])
+    >>> did_you_mean("smolvla-tinny", ["smolvla-tiny", "pi05-tiny"])
     " (did you mean 'smolvla-tiny'?)"
     >>> str(Interrupted("3 episodes kept in results/eebench.sqlite", "run the same command again", signal.SIGTERM))
     'interrupted by SIGTERM: 3 episodes kept in results/eebench.sqlite (run the same command again)'

@@ -41,6 +41,7 @@ USAGE = [
     ("results-alone", ["results"], {}, ["no command given", "summary"]),
     ("render-choice", ["eval", "--render", "ugly"], {}, ["--render", "'fast'"]),
     ("benchmark-choice", ["eval", "-b", "mw"], {}, ["--benchmark", "'metaworld'"]),
+    ("benchmark-typo", ["eval", "-b", "metawrld"], {}, ["did you mean 'metaworld'"]),
     ("episodes-zero", ["eval", "--episodes", "0"], {}, ["--episodes", "greater than or equal to 1"]),
     ("workers-zero", ["eval", "--workers", "0"], {}, ["--workers", "greater than or equal to 1"]),
     ("sweep-choice", ["profile", "--sweep", "x"], {}, ["--sweep", "'grid'"]),
@@ -100,9 +101,6 @@ def counts(store: Path) -> dict[str, int]:
 def assert_one_line(res: subprocess.CompletedProcess, status: int, prefix: str = "eebench: error: ") -> str:
     assert "Traceback" not in res.stderr, res.stderr
     lines = [line for line in res.stderr.splitlines() if line.strip()]
-    # usage errors may bring typer's one-line usage first, nothing else
-    if len(lines) == 2 and lines[0].startswith("Usage: "):
-        lines = lines[1:]
     assert len(lines) == 1 and lines[0].startswith(prefix), res.stderr
     assert res.returncode == status, (res.returncode, res.stderr)
     return lines[0]
@@ -163,7 +161,7 @@ def test_interrupted_eval_says_what_was_kept(signum, status, tmp_path):
         (run_status,) = conn.execute("SELECT status FROM runs WHERE kind = 'eval'").fetchone()
         kept = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
     assert run_status == "interrupted" and 1 <= kept < 50
-    assert f"{kept} new episodes" in line or "new episodes" in line
+    assert "new episodes" in line
 
 
 def test_rename_map_reaches_lerobots_rename_step():

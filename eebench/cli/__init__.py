@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 
 from eebench.cli.app import app
@@ -48,7 +49,7 @@ def main(args: list[str] | None = None) -> None:
     """Entry point; the one error path of every subcommand.
 
     User errors (``EEBenchError``) and usage errors (typer's) print ``eebench: error: <what> (<fix>)``
-    on stderr and exit with status 2 (usage errors after typer's one-line usage). Ctrl-C and
+    on stderr and exit with status 2. Ctrl-C and
     SIGTERM print one line saying what was kept and how to resume, and exit 130 or 143.
     """
     from eebench.errors import EEBenchError, Interrupted, install_signal_handlers
@@ -106,7 +107,7 @@ def _is_click_error(err: BaseException) -> bool:
 
 
 def _usage_error(err: Exception) -> None:
-    """typer's usage line (if any), then one ``eebench: error:`` line; exit 2."""
+    """One ``eebench: error:`` line naming the option and pointing at ``--help``; exit 2."""
     ctx = getattr(err, "ctx", None)
     if type(err).__name__ == "NoArgsIsHelpError":  # `eebench` or `eebench results` alone
         print(ctx.get_help())
@@ -116,14 +117,18 @@ def _usage_error(err: Exception) -> None:
     if type(err).__name__ == "Abort":
         _fail("aborted (nothing was written)")
     message = err.format_message() if hasattr(err, "format_message") else str(err)
-    message = message.rstrip(".")
+    message = message.rstrip(".").replace("Value error, ", "")  # pydantic's prefix on enum values
     message = message[:1].lower() + message[1:]
     commands = getattr(getattr(ctx, "command", None), "commands", None)
     if commands and message.startswith("no such command"):
         from eebench.errors import did_you_mean
 
         message += did_you_mean(message.split("'")[1], commands)
-    if ctx is not None:
-        print(ctx.get_usage(), file=sys.stderr)
+    choice = re.search(r"'([^']*)' is not one of (.*)$", message)
+    if choice:  # an enum option: name the closest choice, as unknown names elsewhere do
+        from eebench.errors import did_you_mean
+
+        message += did_you_mean(choice.group(1), re.findall(r"'([^']*)'", choice.group(2)))
+    if ctx is not None:  # one line: the pointer to --help stands in for typer's usage line
         _fail(f"{message} (see `{ctx.command_path} --help`)")
     _fail(message)
