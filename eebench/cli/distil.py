@@ -97,6 +97,7 @@ def distil(
         print(json.dumps(rep, indent=2))
     else:
         Console().print(report_table(rep))
+        print(f"wrote {out}/report.json, {out}/log.jsonl and exits in {out}/checkpoints/last")
 
 
 def _kept(out: str) -> tuple[str, str]:

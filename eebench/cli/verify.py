@@ -17,10 +17,10 @@ from eebench.cli.app import app
 
 @app.command()
 def verify(
-    policy: options.Policy = "smolvla-tiny",
+    policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     device: options.Device = "cpu",
-    seed: Annotated[int, typer.Option(help="Seed of the sample input and noise.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the sample input and noise.", callback=options._seed)] = 0,
     as_json: options.Json = False,
 ) -> None:
     """Full budget == stock lerobot bit for bit; synthesised K/V == each layer's own; every budget runs."""
