@@ -10,7 +10,10 @@ if TYPE_CHECKING:
     import pandas as pd
 
 
-# Cells people copy into the next command (names, ids, budgets): never wrapped; others fold.
+# Short headers for wide columns, so a summary fits 80 columns (--json keeps the full names).
+SHORT_HEADERS = {"successes": "ok", "ci_low": "low", "ci_high": "high", "latency_ms": "ms", "gflops": "GFLOPs",
+                 "full_success": "full", "exits_id": "exits", "started_at": "started"}
+# Cells people copy into the next command: names, ids, budgets.
 COPIED = {"task", "policy", "budget", "best", "benchmark", "render", "exits_id", "id", "kind", "status"}
 
 
@@ -55,8 +58,10 @@ def _fmt(value: Any, col: str) -> str:
     return str(value)
 
 
-def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] | None = None) -> None:
-    """A rich table of ``df`` (selected ``columns``); rates shown as percentages."""
+def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] | None = None,
+                headers: dict[str, str] | None = None) -> None:
+    """A rich table of ``df`` (selected ``columns``, optionally shown under shorter ``headers``);
+    rates shown as percentages."""
     from rich import box
     from rich.console import Console
     from rich.table import Table
@@ -64,11 +69,14 @@ def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] |
     columns = columns or list(df.columns)
     # No forced width: the table takes the terminal's (80 when unknown) and long cells fold onto
     # a second line instead of being cut, so every name stays whole and copyable.
-    table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD)
+    table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD, pad_edge=False)
+    cells = [[_fmt(v, c) for v, c in zip(row, columns)] for row in df[columns].itertuples(index=False)]
     for col in columns:
         numeric = df[col].dtype.kind in "iuf"
-        table.add_column(col, justify="right" if numeric else "left", overflow="fold",
-                         no_wrap=numeric or col in COPIED)
-    for row in df[columns].itertuples(index=False):
-        table.add_row(*(_fmt(v, c) for v, c in zip(row, columns)))
+        # names, ids and budgets (what users copy) never wrap; numbers, headers and prose wrap
+        # or fold instead, so rich narrows them first and nothing ends in an ellipsis
+        table.add_column({**SHORT_HEADERS, **(headers or {})}.get(col, col), justify="right" if numeric else "left",
+                         overflow="fold", no_wrap=col in COPIED)
+    for row in cells:
+        table.add_row(*row)
     Console().print(table)

@@ -97,8 +97,11 @@ def runs_cmd(
         if json_out:
             print_json(records(df))
             return
-        cols = ["id", "kind", "status", "policy", "exits_id", "device", "started_at", "ended_at",
-                "git_revision", "n_episodes", "n_profiles", "n_distil"]
+        # what fits 80 columns; --json has every field (device, end time, git revision, extra)
+        cols = ["id", "kind", "status", "policy", "exits_id", "started_at", "rows"]
+        rows = [f"{e} episodes" if e else f"{p} profiles" if p else f"{d} metrics" if d else "0"
+                for e, p, d in zip(df["n_episodes"], df["n_profiles"], df["n_distil"])]
+        df = df.assign(started_at=df["started_at"].astype(str).str.slice(5, 16).str.replace("T", " "), rows=rows)
         print_table(df, title=f"runs in {store.path}", columns=cols)
 
 
@@ -125,7 +128,8 @@ def summary_cmd(
         print_json(records(df))
         return
     shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms")] if benchmark else None
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} (95% Wilson interval)", columns=shown)
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} (ok of n; 95% Wilson low-high)",
+                columns=shown)
 
 
 @results_app.command("export")
