@@ -30,8 +30,8 @@ def verify(
     from eebench.policies.exited import ExitedPolicy
     from eebench.verify import KV_TOLERANCE, verify as run_verify
 
-    console = Console(stderr=as_json)
-    with console.status(f"loading {policy}") as status:
+    console = Console()  # the verdict on stdout; the spinner on stderr, so piped output stays clean
+    with Console(stderr=True).status(f"loading {policy}") as status:
         ep = ExitedPolicy.load(policy, exits=exits, device=device)
         report = run_verify(ep, seed=seed, progress=lambda label: status.update(f"{policy}: {label}"))
     if as_json:
