@@ -167,6 +167,9 @@ def import_eval_info(
     )
     try:
         added = store.add_episodes(run, records)
+    except KeyboardInterrupt:  # one transaction: nothing of this import was kept
+        store.finish_run(run, "interrupted")
+        raise
     except BaseException:
         store.finish_run(run, "failed")
         raise
