@@ -65,6 +65,19 @@ class Selection:
         return sum(1 for b in self.budgets.values() if b == self.full)
 
 
+def budget_text(budget: tuple[int, int, int], full: tuple[int, int, int]) -> str:
+    """A budget's label with its (V, A, D), once: ``VLM8 (8,16,10)``, ``Full (16,16,10)``, ``(8,8,3)``.
+
+    >>> budget_text((8, 16, 10), (16, 16, 10)), budget_text((8, 8, 3), (16, 16, 10))
+    ('VLM8 (8,16,10)', '(8,8,3)')
+    """
+    from eebench.summary import budget_label
+
+    label = budget_label(budget, full)
+    V, A, D = budget
+    return label if label.startswith("(") else f"{label} ({V},{A},{D})"
+
+
 def _nan_inf(x: Any) -> float:
     return math.inf if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
 
@@ -113,6 +126,7 @@ class BudgetMap:
     benchmark: str
     budgets: dict[str, Budget]
     exits_id: str = "none"
+    mode: str = "exits"  # the run mode the budgets were chosen in
 
     def budget_for(self, task: str) -> Budget:
         """The budget chosen for ``task``; an EEBenchError naming the map's tasks if it has none."""
@@ -123,7 +137,8 @@ class BudgetMap:
         return self.budgets[task]
 
 
-def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str, render: str) -> dict[str, Any]:
+def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str, render: str,
+                      mode: str = "exits") -> dict[str, Any]:
     """The budget map document for a selection (also what ``best --json`` prints)."""
     return {
         "format": BUDGET_MAP_FORMAT,
@@ -131,6 +146,7 @@ def selection_to_json(sel: Selection, policy: str, benchmark: str, exits_id: str
         "benchmark": benchmark,
         "exits_id": exits_id,
         "render": render,
+        "mode": mode,
         "full": list(sel.full),
         "caps": sel.caps,
         "budgets": {t: list(b) for t, b in sel.budgets.items()},
@@ -173,4 +189,46 @@ def load_budget_map(path: str | Path) -> BudgetMap:
         if not (isinstance(value, list) and len(value) == 3 and all(isinstance(x, int) for x in value)):
             raise EEBenchError(f"budget map {path}: task {task!r} has {value!r}, expected [V, A, D] integers")
         budgets[task] = Budget(*value)
-    return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")))
+    return BudgetMap(str(doc["policy"]), str(doc["benchmark"]), budgets, str(doc.get("exits_id", "none")),
+                     str(doc.get("mode", "exits")))
+
+
+# ---- the oracle judged on episodes it did not choose on ---------------------------------------
+
+IN_SAMPLE_NOTE = "chosen and reported on the same episodes"
+
+
+def successes_at(episodes: pd.DataFrame, budgets: dict[str, tuple[int, int, int]]) -> tuple[int, int]:
+    """(successes, episodes) of every task at its budget in ``budgets``."""
+    chosen = {(t, *b) for t, b in budgets.items()}
+    rows = episodes[[k in chosen for k in zip(episodes["task"], episodes["V"], episodes["A"], episodes["D"])]]
+    return int(rows["success"].sum()), len(rows)
+
+
+def oracle_in_sample(episodes: pd.DataFrame, sel: Selection):
+    """The pooled success of every task at its chosen budget, on the episodes it was chosen on."""
+    from eebench.heldout import Estimate
+
+    return Estimate(*successes_at(episodes, sel.budgets))
+
+
+def oracle_cross_fit(
+    episodes: pd.DataFrame,
+    costs: pd.DataFrame,
+    full: tuple[int, int, int],
+    max_latency_ms: float | None = None,
+    max_gflops: float | None = None,
+):
+    """The per-task-best oracle in-sample and held out (two-fold by seed, :mod:`eebench.heldout`).
+
+    The figure is the pooled success of every task at its chosen budget (the mean over tasks
+    when every task ran the same episodes). Returns a :class:`eebench.heldout.CrossFit` whose
+    choices are task -> budget maps.
+    """
+    from eebench.heldout import cross_fit
+    from eebench.summary import rate_table
+
+    def select(ep: pd.DataFrame) -> dict[str, tuple[int, int, int]]:
+        return choose_best(rate_table(ep, ["task", "V", "A", "D"]), costs, full, max_latency_ms, max_gflops).budgets
+
+    return cross_fit(episodes, select, successes_at)

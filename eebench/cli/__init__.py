@@ -23,7 +23,11 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.pareto",
     "eebench.cli.heatmap",
     "eebench.cli.best",
+    "eebench.cli.ablation",
+    "eebench.cli.compose",
+    "eebench.cli.controllers",
     "eebench.cli.testbed",
+    "eebench.cli.sweep",
 ]
 
 for _name in SUBCOMMAND_MODULES:

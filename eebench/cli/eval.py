@@ -5,6 +5,7 @@
     $ eebench eval --policy ./ckpt --exits ./exits --tasks hard --budget-map results/budget_map.json
     $ eebench eval --policy smolvla-libero-tiny -b metaworld --tasks reach-v3 \\
           --rename-map '{"observation.image": "observation.images.image"}'
+    $ eebench eval --policy smolvla-tiny --tasks reach-v3 --controller adaptive-steps:threshold=0.05 --render fast
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ def eval_command(
     tasks: Annotated[str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")] = "easy",
     vad: options.Vad = None,
     budget_map: Annotated[str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")] = None,
+    controller: options.Controller = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.", min=1)] = 10,
     seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).",
                                       callback=options._seed)] = 1000,
@@ -36,8 +38,10 @@ def eval_command(
         "--rename-map", help="JSON map of observation keys to the policy's (lerobot-eval's rename_map), "
         """e.g. '{"observation.image": "observation.images.image"}'.""")] = None,
     workers: options.Workers = 1,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes of a task and budget stepped together (one policy call per step).", min=1)] = 1,
     videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.", min=0)] = 0,
     device: options.Device = "cpu",
+    mode: options.Mode = options.DEFAULT_MODE_CHOICE,
     results: options.Results = None,
     as_json: options.Json = False,
 ) -> None:
@@ -49,21 +53,22 @@ def eval_command(
     from eebench.evaluate import EvalRequest, evaluate
 
     req = EvalRequest(policy=policy, benchmark=benchmark.value, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
-                      exits=exits, episodes=episodes, seed=seed, max_steps=max_steps, render=render.value,
-                      image_size=image_size, workers=workers, videos=videos, device=device, results=results,
-                      rename_map=parse_rename_map(rename_map))
-    summary = evaluate(req, show_progress=True)
+                      controller=controller, exits=exits, episodes=episodes, seed=seed, max_steps=max_steps,
+                      render=render.value, image_size=image_size, workers=workers, batch_size=batch_size, videos=videos,
+                      device=device, results=results, mode=mode.value, rename_map=parse_rename_map(rename_map))
+    summary = evaluate(req, show_progress=True)  # progress goes to stderr, so stdout stays one JSON document
     if as_json:
         print(json.dumps(summary))
         return
     table = Table(title=f"{policy} on {benchmark.value}", caption=(
-        f"{summary['render']}; exits {summary['exits_id']}; {summary['written']} episodes written, "
+        f"{summary['render']}; {summary['mode']}; exits {summary['exits_id']}; {summary['written']} episodes written, "
         f"{summary['skipped']} already in {summary['store']}"))
     table.add_column("(V,A,D)", no_wrap=True)
     table.add_column("episodes", justify="right")
     table.add_column("success", justify="right")
     for budget, row in summary["success"].items():
-        table.add_row(budget, str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+        rate = row["success_rate"]
+        table.add_row(budget, str(row["episodes"]), "-" if rate is None else f"{100 * rate:.1f}%")
     Console().print(table)
     for line in _announce_videos(summary.get("videos") or []):
         print(line)

@@ -94,3 +94,41 @@ BenchArgument = Annotated[
     str, typer.Argument(metavar="BENCH", help="Benchmark in the store: metaworld or libero.", show_default=False)
 ]
 Look = Annotated[LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")]
+
+
+def _mode_choices():
+    import enum
+
+    from eebench.mode import MODES
+
+    return enum.Enum("ModeChoice", {m.replace("-", "_"): m for m in MODES}, type=str)
+
+
+# The run mode (eebench.mode) as an enum, so --help lists the choices; commands read `.value`.
+ModeChoice = _mode_choices()
+DEFAULT_MODE_CHOICE = ModeChoice("exits")
+Mode = Annotated[
+    ModeChoice,
+    typer.Option(
+        "--mode",
+        help="Run mode: exits (the paper's method), truncate (layer truncation, no exits), "
+        "no-kv-synthesis (exits, backbone layers V<i<=A run instead of synthesised).",
+    ),
+]
+ModeFilter = Annotated[
+    ModeChoice,
+    typer.Option("--mode", help="Only rows of this run mode: exits, truncate or no-kv-synthesis."),
+]
+HeldOut = Annotated[
+    bool,
+    typer.Option(
+        "--held-out",
+        help="Also judge the selection on episodes it did not choose on: each task's seeds split in two, "
+        "chosen on one half, reported on the other, both ways.",
+    ),
+]
+Controller = Annotated[
+    str | None,
+    typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
+                 "consistency-exit[:threshold=T] (see docs/controllers.md)."),
+]

@@ -13,7 +13,7 @@ import typer
 from eebench.cli.app import app
 from enum import Enum
 
-from eebench.cli.options import BenchArgument, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 OutDir = Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNG and PDF (created if missing).")]
@@ -36,6 +36,7 @@ def pareto_cmd(
     flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     out_dir: OutDir = Path("results") / "plots",
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
 ) -> None:
     """Pareto curves: success (95% Wilson bars) vs cost for V, A, D alone, joint budgets as stars."""
@@ -47,6 +48,6 @@ def pareto_cmd(
     check_output_dir(out_dir, "--out")
     with ResultsStore.open(results, create=False) as store:
         paths = pareto_plot(store, benchmark, metric.value, policy, exits, render,
-                            Budget.parse(full) if full else None, device, flops.value, out_dir)
+                            Budget.parse(full) if full else None, device, flops.value, out_dir, mode=mode.value)
     for path in paths:
         print(f"wrote {path}")

@@ -1,6 +1,6 @@
 """``eebench profile``: FLOPs, latency, memory and parameters of budgets beside the full policy.
 
-    $ eebench profile --vad 16,24,3                       # smolvla-libero, CPU
+    $ eebench profile --vad 8,8,3                         # smolvla-tiny, CPU
     $ eebench profile --policy smolvla-metaworld --vad 8,8,3 --device meta --json
     $ eebench profile --policy smolvla-tiny --sweep d
 
@@ -38,8 +38,9 @@ def profile(
     lang_tokens: Annotated[
         int | None, typer.Option("--lang-tokens", help="Prompt length in tokens (default: the preset's).", min=1)
     ] = None,
+    mode: options.Mode = options.DEFAULT_MODE_CHOICE,
     no_kv_synthesis: Annotated[
-        bool, typer.Option("--no-kv-synthesis", help="Run backbone layers V < i <= A instead of synthesising their K/V.")
+        bool, typer.Option("--no-kv-synthesis", help="Alias of --mode no-kv-synthesis.")
     ] = False,
     results: options.Results = None,
     as_json: options.Json = False,
@@ -51,6 +52,11 @@ def profile(
     _quiet_native_logs()
     if as_json and as_jsonl:
         raise EEBenchError("give --json (one document) or --jsonl (one line per budget), not both")
+    run_mode = mode.value
+    if no_kv_synthesis:
+        if run_mode not in ("exits", "no-kv-synthesis"):
+            raise EEBenchError(f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one")
+        run_mode = "no-kv-synthesis"
 
     from eebench.profiling.record import profile_budgets
     from eebench.store import ResultsStore
@@ -63,7 +69,7 @@ def profile(
             where = rec.machine.get("gpu") or rec.machine.get("processor")
             run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})",
                                        extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
-                                              "exits": rec.exits, "machine": rec.machine}))
+                                              "mode": run_mode, "exits": rec.exits, "machine": rec.machine}))
         store.add_profile(run[0], rec.store_record())
         if as_jsonl:
             print(rec.to_json(), flush=True)
@@ -72,8 +78,7 @@ def profile(
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
-                repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, kv_synthesis=not no_kv_synthesis,
-                on_record=emit,
+                repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
             )
     except KeyboardInterrupt as err:
         if run:
@@ -144,7 +149,7 @@ def print_table(records, out: str | None = None) -> None:
     console.print(
         f"{first.policy} on {first.device} ({first.dtype}); batch 1, cameras {len(inp['cameras'])} at "
         f"{inp['image_size']} px, {inp['lang_tokens']} language tokens, chunk {inp['chunk_size']}; "
-        f"exits: {first.exits}; KV synthesis {'on' if first.kv_synthesis else 'off'}"
+        f"exits: {first.exits}; mode {first.mode}"
     )
 
     def table(title: str, columns: list[str]) -> Table:

@@ -28,17 +28,18 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def plain(doc: Any) -> Any:
+    """A nested document (dicts, lists, scalars) made JSON-safe with :func:`_plain` at every leaf."""
+    if isinstance(doc, dict):
+        return {k: plain(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [plain(v) for v in doc]
+    return _plain(doc)
+
+
 def records(df: pd.DataFrame) -> list[dict[str, Any]]:
     """DataFrame rows as JSON-safe dicts."""
     return [{k: _plain(v) for k, v in row.items()} for row in df.to_dict("records")]
-
-
-def budget_text(b: tuple[int, int, int], full: tuple[int, int, int]) -> str:
-    """``VLM8 (8,16,10)``, ``Full (16,16,10)``; a joint budget is its own label, written once."""
-    from eebench.summary import budget_label
-
-    label = budget_label(b, full)
-    return label if label.startswith("(") else f"{label} ({b[0]},{b[1]},{b[2]})"
 
 
 def print_json(doc: Any) -> None:

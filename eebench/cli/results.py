@@ -4,6 +4,7 @@
     $ eebench results summary metaworld --by group
     $ eebench results export episodes.parquet --table episodes
     $ eebench results import outputs/eval/eval_info.json --policy smolvla-metaworld --vad 16,16,10
+    $ eebench results merge shard1.sqlite shard2.sqlite --into all.sqlite
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import typer
 from enum import Enum
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, BenchmarkName, Json, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, BenchmarkName, Json, ModeFilter, Results
 
 results_app = typer.Typer(
     name="results",
@@ -48,24 +49,26 @@ EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
 SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
-def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None):
-    """Success per budget (and group or task) with Wilson bounds, latency and GFLOPs where known."""
+def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None,
+                  mode="exits"):
+    """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs where known."""
     from eebench.budget import Budget
     from eebench.errors import EEBenchError, unknown
-    from eebench.cli.render import budget_text
+    from eebench.select import budget_text
     from eebench.summary import BUDGET_COLS, axis_of, cost_table, load_scope, order_budgets, rate_table
 
     if by not in SUMMARY_BY:
         raise unknown("--by", by, SUMMARY_BY)
     keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
     if benchmark is None:
-        ep = store.episodes()
+        ep = store.episodes(mode=mode)
         if ep.empty:
-            raise EEBenchError(f"no episodes in results store {store.path}: run `eebench eval` or `eebench results import` first")
-        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", *keys, *BUDGET_COLS])
-    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
+                               "or `eebench results import` first")
+        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
+    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode)
     table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops).drop(columns=["device"])
+    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
@@ -75,6 +78,8 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
     table["_rank"] = [rank[b] for b in budgets]
     table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
+    table["mode"] = scope.mode
+    table["step_limit"] = scope.step_limit
     return table.reset_index(drop=True)
 
 
@@ -97,8 +102,9 @@ def runs_cmd(
         if json_out:
             print_json(records(df))
             return
-        # what fits 80 columns; --json has every field (device, end time, git revision, extra)
-        cols = ["id", "kind", "status", "policy", "exits_id", "started_at", "rows"]
+        # what fits 80 columns; --json has every field (device, host, pid, end time, git revision, extra);
+        # state is the run's status, or 'stale' for a run left running by a process that is gone
+        cols = ["id", "kind", "state", "policy", "exits_id", "started_at", "rows"]
         rows = [f"{e} episodes" if e else f"{p} profiles" if p else f"{d} metrics" if d else "0"
                 for e, p, d in zip(df["n_episodes"], df["n_profiles"], df["n_distil"])]
         df = df.assign(started_at=df["started_at"].astype(str).str.slice(5, 16).str.replace("T", " "), rows=rows)
@@ -115,6 +121,7 @@ def summary_cmd(
     device: DeviceFilter = None,
     flops: Flops = "profiler",
     full: FullBudget = None,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
     json_out: Json = False,
 ) -> None:
@@ -123,12 +130,13 @@ def summary_cmd(
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results, create=False) as store:
-        df = summary_frame(store, benchmark, by.value, policy, exits, render, device, flops.value, full)
+        df = summary_frame(store, benchmark, by.value, policy, exits, render, device, flops.value, full, mode=mode.value)
     if json_out:
         print_json(records(df))
         return
-    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms")] if benchmark else None
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} (ok of n; 95% Wilson low-high)",
+    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit")] if benchmark else None
+    limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({mode.value}{limit}; ok of n; 95% Wilson low-high)",
                 columns=shown)
 
 
@@ -140,9 +148,10 @@ def export_cmd(
     benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")] = None,
     by: Annotated[SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")] = SummaryBy.task,
     policy: PolicyFilter = None,
+    mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
 ) -> None:
-    """Write one table of the store (or a summary) as CSV, Parquet or JSON."""
+    """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON."""
     from eebench.checks import check_output_file
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
@@ -157,15 +166,15 @@ def export_cmd(
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy)
+            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode.value, controller=None)  # controllers too
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":
-            df = store.profiles(policy=policy)
+            df = store.profiles(policy=policy, mode=mode.value)
         elif table == "distil":
             df = store.distil_metrics(policy=policy)
         else:
-            df = summary_frame(store, benchmark, by, policy)
+            df = summary_frame(store, benchmark, by, policy, mode=mode.value)
     if df.empty:
         raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
     if fmt == "csv":
@@ -185,7 +194,7 @@ def import_cmd(
     benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Benchmark of the episodes (default: guessed from task groups).")] = None,
     exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
     seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
-    render: Annotated[str, typer.Option("--render", help="Render mode label for these episodes.")] = "lerobot",
+    render: Annotated[str, typer.Option("--render", help="Look label for these episodes (default: the benchmark's stock look, faithful@<size>).")] = "faithful",
     revision: Annotated[str | None, typer.Option("--revision", help="Policy revision or weights hash.")] = None,
     results: Results = None,
     json_out: Json = False,
@@ -205,3 +214,23 @@ def import_cmd(
         print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})
     else:
         print(f"imported {added} new of {total} episodes from {eval_info} as run {run} in {path}")
+
+
+@results_app.command("merge")
+def merge_cmd(
+    stores: Annotated[list[Path], typer.Argument(help="Results stores to merge (e.g. the shards of one sweep).")],
+    into: Annotated[Path, typer.Option("--into", help="Store to merge into (created if missing).")],
+    as_json: Json = False,
+) -> None:
+    """Merge stores into one: the union of their episodes and profiles, runs copied with provenance; idempotent."""
+    import json
+
+    from eebench.merge import merge_stores
+
+    counts = merge_stores(stores, into)
+    if as_json:
+        print(json.dumps(counts | {"into": str(into)}))
+        return
+    added = ", ".join(f"{n} {t}" for t, n in counts.items() if t not in ("sources", "runs", "runs_known"))
+    print(f"merged {counts['sources']} stores into {into}: {counts['runs']} runs copied "
+          f"({counts['runs_known']} already there), new rows: {added or 'none'}")
