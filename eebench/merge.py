@@ -1,4 +1,4 @@
-"""Join results stores (``eebench results merge A.sqlite B.sqlite --into OUT``): the union of
+"""Join results stores (``eebench results merge A.sqlite B.sqlite --out OUT``): the union of
 their records, each run copied once with its provenance, record ids and run ids remapped.
 
 Written over the tables' own columns (``PRAGMA table_info``), so it follows the schema without
@@ -51,17 +51,26 @@ def _version(conn: sqlite3.Connection, schema: str) -> int | None:
     return None if row is None else row[0]
 
 
+def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> list[Path]:
+    """The stores to merge, each an existing file other than ``into``."""
+    into = Path(into)
+    paths = [Path(s) for s in sources]
+    for p in paths:
+        if p.is_dir():
+            raise EEBenchError(f"{p} is a folder, not a results store (give .sqlite files to merge)")
+        if not p.exists():
+            raise EEBenchError(f"results store {p} does not exist (give existing .sqlite files to merge)")
+        if p.resolve() == into.resolve():
+            raise EEBenchError(f"{p} is also --out (merge into a different file)")
+    return paths
+
+
 def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> dict:
     """Merge ``sources`` into the store ``into`` (created if missing); returns counts of new rows."""
     from eebench.store import ResultsStore
 
     into = Path(into)
-    paths = [Path(s) for s in sources]
-    for p in paths:
-        if not p.exists():
-            raise EEBenchError(f"results store {p} does not exist (give existing .sqlite files to merge)")
-        if p.resolve() == into.resolve():
-            raise EEBenchError(f"{p} is also --into: merge into a different file")
+    paths = check_sources(sources, into)
     ResultsStore.open(into).close()  # create OUT with the current schema (or check it)
     conn = sqlite3.connect(str(into), timeout=30.0, isolation_level=None, uri=True)
     counts = {"sources": len(paths), "runs": 0, "runs_known": 0}

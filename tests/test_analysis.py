@@ -133,18 +133,18 @@ def assert_one_line_error(proc, *needles):
 
 def test_ablation_truncation_cli(tmp_path):
     missing = make_store(tmp_path / "m.sqlite", [c for c in TRUNC_CELLS if c[1] != "truncate"])
-    proc = cli(missing, "ablation", "truncation", "metaworld", "--out-dir", str(tmp_path / "p"))
+    proc = cli(missing, "ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"))
     assert_one_line_error(proc, "truncate episodes", "eebench eval --policy smolvla-metaworld --benchmark metaworld",
                           "--vad 8,16,10 --vad 4,16,10", "--mode truncate", "--episodes 6 --seed 1000",
                           "--render fast --image-size 64")
     assert not (tmp_path / "p").exists()
     full = make_store(tmp_path / "f.sqlite", TRUNC_CELLS)
-    proc = cli(full, "ablation", "truncation", "metaworld", "--out-dir", str(tmp_path / "p"), "--json")
+    proc = cli(full, "ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"), "--json")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert [(r["axis"], r["depth"]) for r in doc["rows"]] == [("V", 4), ("V", 8), ("A", 8)]
     assert sorted(p.rsplit(".", 1)[1] for p in doc["files"]) == ["pdf", "png"]
-    text = cli(full, "ablation", "truncation", "metaworld", "--out-dir", str(tmp_path / "p"))
+    text = cli(full, "ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"))
     assert text.returncode == 0 and "gap_pp" in text.stdout
 
 

@@ -30,7 +30,8 @@ def _cuda() -> bool:
     return out.stdout.strip() == "True"
 
 
-# (id, args, extra env, words the line must contain); {store} is a populated store, {tmp} a fresh folder.
+# (id, args, extra env, words the line must contain); {store} is a populated store, {empty} a store
+# with no rows, {tmp} a fresh folder.
 USAGE = [
     ("no-command", [], {}, ["no command given", "eval"]),
     ("episodes-not-int", ["eval", "--episodes", "abc"], {}, ["--episodes", "integer"]),
@@ -48,6 +49,17 @@ USAGE = [
     ("runs-kind-choice", ["results", "runs", "--kind", "nope", "--results", "{store}"], {}, ["--kind", "'eval'"]),
     ("export-table-choice", ["results", "export", "{tmp}/x.csv", "--table", "nope", "--results", "{store}"], {},
      ["--table", "'episodes'"]),
+    ("ablation-alone", ["ablation"], {}, ["no command given", "truncation", "kv"]),
+    ("ablation-missing-bench", ["ablation", "kv"], {}, ["missing argument", "BENCH"]),
+    ("ablation-flops-choice", ["ablation", "kv", "metaworld", "--flops", "nope"], {}, ["--flops", "'profiler'"]),
+    ("compose-rule-choice", ["compose", "metaworld", "--rule", "nope"], {}, ["--rule", "'within-full-ci'"]),
+    ("controllers-k-zero", ["controllers", "metaworld", "--k", "0"], {}, ["--k", "greater than or equal to 1"]),
+    ("sweep-backend-choice", ["sweep", "smoke", "--backend", "slurm"], {}, ["--backend", "'ray'"]),
+    ("sweep-render-choice", ["sweep", "smoke", "--render", "ugly"], {}, ["--render", "'fast'"]),
+    ("sweep-workers-zero", ["sweep", "smoke", "--workers", "0"], {}, ["--workers", "greater than or equal to 1"]),
+    ("eval-mode-choice", ["eval", "--mode", "fast"], {}, ["--mode", "'truncate'"]),
+    ("eval-batch-size-zero", ["eval", "--batch-size", "0"], {}, ["--batch-size", "greater than or equal to 1"]),
+    ("merge-missing-argument", ["results", "merge", "--out", "{tmp}/all.sqlite"], {}, ["missing argument"]),
 ]
 VALIDATION = [
     ("eval-seed", ["eval", "--seed", "-5", "--results", "{store}"], {}, ["--seed -5", "4294967295"]),
@@ -85,6 +97,33 @@ VALIDATION = [
     ("distil-out-is-file", ["distil", "--out", "{store}", "--policy", "smolvla-tiny", "--dataset", "{tmp}"], {},
      ["--out", "is a file"]),
     ("profile-json-and-jsonl", ["profile", "--json", "--jsonl", "--results", "{store}"], {}, ["--json", "--jsonl"]),
+    ("ablation-out-is-file", ["ablation", "truncation", "metaworld", "--out", "{store}", "--results", "{store}"], {},
+     ["--out", "is a file"]),
+    ("ablation-empty-store", ["ablation", "truncation", "metaworld", "--out", "{tmp}/p", "--results", "{empty}"], {},
+     ["no episodes", "eebench eval"]),
+    ("compose-empty-store", ["compose", "metaworld", "--results", "{empty}"], {}, ["no episodes", "eebench eval"]),
+    ("compose-benchmark-typo", ["compose", "metaworl", "--results", "{store}"], {}, ["did you mean 'metaworld'"]),
+    ("controllers-empty-store-json", ["controllers", "metaworld", "--json", "--results", "{empty}"], {},
+     ["no episodes", "eebench eval"]),
+    ("controllers-out-is-file", ["controllers", "metaworld", "--out", "{store}", "--results", "{store}"], {},
+     ["--out", "is a file"]),
+    ("sweep-no-spec", ["sweep"], {}, ["give a sweep spec", "--list"]),
+    ("sweep-unknown-spec", ["sweep", "nosuchspec", "--results", "{store}"], {}, ["unknown sweep spec 'nosuchspec'", "smoke"]),
+    ("sweep-missing-toml", ["sweep", "{tmp}/nope.toml"], {}, ["does not exist", "--list"]),
+    ("sweep-address-without-ray", ["sweep", "smoke", "--address", "auto", "--results", "{store}"], {},
+     ["--address", "--backend ray"]),
+    ("sweep-cuda-typo", ["sweep", "smoke", "--device", "gpu"], {}, ["unknown device 'gpu'"]),
+    ("eval-unknown-controller", ["eval", "--controller", "nosuch", "--results", "{store}"], {},
+     ["unknown controller 'nosuch'", "adaptive-steps"]),
+    ("eval-controller-and-vad", ["eval", "--controller", "router", "--vad", "2,2,1", "--results", "{store}"], {},
+     ["--controller", "not both"]),
+    ("eval-controller-workers", ["eval", "--controller", "adaptive-steps", "--workers", "2", "--results", "{store}"], {},
+     ["--controller", "--workers"]),
+    ("merge-missing-file", ["results", "merge", "{tmp}/nope.sqlite", "--out", "{tmp}/all.sqlite"], {},
+     ["nope.sqlite does not exist"]),
+    ("merge-out-missing-folder", ["results", "merge", "{store}", "--out", "{tmp}/missing/all.sqlite"], {},
+     ["--out", "does not exist"]),
+    ("merge-into-itself", ["results", "merge", "{store}", "--out", "{store}"], {}, ["also --out"]),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
@@ -107,7 +146,13 @@ def assert_one_line(res: subprocess.CompletedProcess, status: int, prefix: str =
 
 
 def _fill(items, store: Path, tmp: Path):
-    return [str(x).replace("{store}", str(store)).replace("{tmp}", str(tmp)) for x in items]
+    items = [str(x) for x in items]
+    if any("{empty}" in x for x in items):  # an empty store of the current schema
+        from eebench.store import ResultsStore
+
+        ResultsStore.open(tmp / "empty.sqlite").close()
+    return [x.replace("{store}", str(store)).replace("{tmp}", str(tmp)).replace("{empty}", str(tmp / "empty.sqlite"))
+            for x in items]
 
 
 @pytest.mark.parametrize("args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + NO_GPU])
@@ -126,6 +171,9 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
         assert word in line, line
     assert counts(small_store) == before and small_store.stat().st_mtime_ns == stamp
     assert not (tmp_path / "missing").exists() and not (tmp_path / "results").exists()
+    assert not (tmp_path / "all.sqlite").exists() and not (tmp_path / "p").exists()
+    if (tmp_path / "empty.sqlite").exists():
+        assert counts(tmp_path / "empty.sqlite") == dict.fromkeys(TABLES, 0)
     assert time.monotonic() - t0 < 120  # validation, not work: no model or env was built
 
 
@@ -189,3 +237,68 @@ def test_usage_errors_need_no_torch():
             "except SystemExit as e:\n    print(e.code, 'torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env())
     assert out.stdout.split() == ["2", "False"], out.stderr
+
+
+@pytest.fixture(scope="module")
+def broken_checkpoints(tmp_path_factory) -> dict[str, tuple[Path, str]]:
+    """Checkpoint and exits directories each broken one way: name -> (directory, what the line names)."""
+    from safetensors.torch import load_file, save_file
+
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.policies.load import load_policy, save_checkpoint
+
+    root = tmp_path_factory.mktemp("broken")
+    ckpt = save_checkpoint(load_policy("smolvla-tiny"), root / "lacks-a-tensor")
+    state = load_file(str(ckpt / "model.safetensors"))
+    dropped = sorted(state)[-1]
+    del state[dropped]
+    save_file(state, str(ckpt / "model.safetensors"), metadata={"format": "pt"})
+    (root / "no-config").mkdir()
+    (root / "broken-config").mkdir()
+    (root / "broken-config" / "config.json").write_text('{"type": "smolvla", ')
+    (root / "no-weights").mkdir()
+    (root / "no-weights" / "config.json").write_text(json.dumps({"type": "smolvla"}))
+    tiny = ExitedPolicy.load("smolvla-tiny", meta=False)
+    for name in ("exits-bad-weights", "exits-bad-json"):
+        tiny.save_exits(root / name)
+    (root / "exits-bad-weights" / "exits.safetensors").write_bytes(b"\x00garbage")
+    (root / "exits-bad-json" / "exits.json").write_text("{not json")
+    return {"lacks-a-tensor": (ckpt, dropped), "no-config": (root / "no-config", "has no config.json"),
+            "broken-config": (root / "broken-config", "is not valid JSON"),
+            "no-weights": (root / "no-weights", "has no model.safetensors"),
+            "exits-bad-weights": (root / "exits-bad-weights", "cannot read exit weights"),
+            "exits-bad-json": (root / "exits-bad-json", "not valid JSON")}
+
+
+# (id, command, which broken directory): the policy cases through --policy, the exits ones through --exits
+CHECKPOINTS = [
+    ("info-checkpoint-lacks-a-tensor", "info", "lacks-a-tensor"),
+    ("eval-checkpoint-lacks-a-tensor", "eval", "lacks-a-tensor"),
+    ("info-checkpoint-without-config", "info", "no-config"),
+    ("eval-checkpoint-without-config", "eval", "no-config"),
+    ("info-checkpoint-broken-config", "info", "broken-config"),
+    ("info-checkpoint-without-weights", "info", "no-weights"),
+    ("info-corrupt-exits-safetensors", "info", "exits-bad-weights"),
+    ("eval-corrupt-exits-safetensors", "eval", "exits-bad-weights"),
+    ("info-corrupt-exits-json", "info", "exits-bad-json"),
+]
+
+
+@pytest.mark.parametrize("command, broken", [pytest.param(c, b, id=i) for i, c, b in CHECKPOINTS])
+def test_broken_checkpoint_is_one_line(command, broken, broken_checkpoints, small_store, tmp_path):
+    """A checkpoint lacking a tensor names it (never random weights); a missing or broken config.json
+    says so (not 'the hub is unreachable'); corrupt exits files are one error. Nothing is written."""
+    directory, words = broken_checkpoints[broken]
+    flag = "--exits" if broken.startswith("exits") else "--policy"
+    args = [command, flag, str(directory)]
+    if command == "eval":
+        args += ["--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5", "--render", "fast", "--image-size", "64",
+                 "--results", str(small_store)]
+    before = counts(small_store)
+    res = subprocess.run([*CLI, *args], capture_output=True, text=True, env={**cli_env(), "MUJOCO_GL": "egl"},
+                         cwd=tmp_path, timeout=300)
+    line = assert_one_line(res, 2)
+    assert words in line and "hub" not in line, line
+    if broken == "lacks-a-tensor":
+        assert "missing" in line
+    assert counts(small_store) == before and not (tmp_path / "results").exists()

@@ -160,7 +160,7 @@ def test_a_mode_never_leaks_into_another_modes_report(small_store, tmp_path):
     import pandas as pd
 
     assert set(pd.read_csv(out)["mode"]) == {"truncate"}
-    res = cli("pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out-dir", tmp_path)
+    res = cli("pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out", tmp_path)
     assert all("truncate" in Path(p).name for p in res.stdout.split())
 
 

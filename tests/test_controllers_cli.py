@@ -73,7 +73,7 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
     counts, per_chunk = json.loads(row["budget_counts"]), json.loads(row["chunk_budgets"])
     assert row["chunks"] == len(per_chunk) == 4 and (row["V"], row["A"], row["D"]) == (0, 0, 0)  # 20 steps, 5 per chunk
     assert set(per_chunk) <= {"8,8,2", "8,8,10"} and counts["8,8,1"] == counts["8,8,2"] == 4
-    p = run_cli("controllers", "metaworld", "--json", "--results", str(out), "--out-dir", str(tmp_path))
+    p = run_cli("controllers", "metaworld", "--json", "--results", str(out), "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
     rows = {r["name"]: r for r in doc["rows"]}

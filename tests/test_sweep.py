@@ -182,7 +182,7 @@ def test_merge_of_overlapping_stores_is_their_union(tmp_path):
     a = _store_with(tmp_path / "a.sqlite", range(0, 6))
     b = _store_with(tmp_path / "b.sqlite", range(3, 9), distil=True)
     out = tmp_path / "out.sqlite"
-    first = subprocess.run([*CLI, "results", "merge", str(a), str(b), "--into", str(out), "--json"],
+    first = subprocess.run([*CLI, "results", "merge", str(a), str(b), "--out", str(out), "--json"],
                            capture_output=True, text=True, env=cli_env())
     assert first.returncode == 0, first.stderr
     import json
@@ -201,7 +201,7 @@ def test_merge_of_overlapping_stores_is_their_union(tmp_path):
         # episodes 3-5 are in both: kept once, from the first store's run
         by_run = dict(zip(eps["episode"], eps["run_id"], strict=True))
         assert {by_run[i] for i in range(6)} == {runs["id"][0]} and {by_run[i] for i in (6, 7, 8)} == {runs["id"][1]}
-    bad = subprocess.run([*CLI, "results", "merge", str(tmp_path / "nope.sqlite"), "--into", str(out)],
+    bad = subprocess.run([*CLI, "results", "merge", str(tmp_path / "nope.sqlite"), "--out", str(out)],
                          capture_output=True, text=True, env=cli_env())
     assert bad.returncode == 2 and "does not exist" in bad.stderr
 

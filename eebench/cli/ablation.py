@@ -15,19 +15,18 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import Json, Results
+from eebench.cli.options import BenchArgument, Json, Results
 from eebench.cli.pareto import OutDir
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 ablation_app = typer.Typer(help="The paper's ablations: early exits vs layer truncation, KV-cache synthesis.",
                            no_args_is_help=True)
 app.add_typer(ablation_app, name="ablation")
-Benchmark = Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")]
 
 
 @ablation_app.command("truncation")
 def truncation_cmd(
-    benchmark: Benchmark,
+    benchmark: BenchArgument,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
@@ -44,8 +43,10 @@ def truncation_cmd(
     from eebench.cli.render import plain, print_json, print_table, records
     from eebench.plots import slug
     from eebench.plots.style import close, save, short_policy_name
+    from eebench.checks import check_output_dir
     from eebench.store import ResultsStore
 
+    check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(results, create=False) as store:
         ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
     ep, full_t = ms.episodes, ms.full
@@ -85,12 +86,12 @@ def _sr(rate: float, low: float, high: float) -> str:
 
 @ablation_app.command("kv")
 def kv_cmd(
-    benchmark: Benchmark,
+    benchmark: BenchArgument,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
+    flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     results: Results = None,
     json_out: Json = False,
@@ -103,11 +104,9 @@ def kv_cmd(
     from eebench.analysis.scope import load_mode_scope
     from eebench.budget import Budget
     from eebench.cli.render import plain, print_json, print_table, records
-    from eebench.errors import EEBenchError
     from eebench.store import ResultsStore
 
-    if flops not in ("profiler", "full"):
-        raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
+    flops = flops.value
     with ResultsStore.open(results, create=False) as store:
         ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device)
     gaps = kv.gaps(ms.episodes, ms.profiles, ms.full)

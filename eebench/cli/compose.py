@@ -13,8 +13,8 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import HeldOut, Json, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import BenchArgument, HeldOut, Json, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
 class RuleChoice(str, enum.Enum):
@@ -30,7 +30,7 @@ class CostChoice(str, enum.Enum):
 
 @app.command("compose")
 def compose_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: within-full-ci "
                     "(cheapest with success >= the lower end of full's 95% interval), at-least-full "
                     "(cheapest with success >= full's), best (highest success).")] = RuleChoice.within_full_ci,
@@ -40,7 +40,7 @@ def compose_cmd(
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
+    flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     held_out: HeldOut = False,
     results: Results = None,
@@ -56,6 +56,7 @@ def compose_cmd(
     from eebench.store import NO_EXITS, ResultsStore
     from eebench.summary import cost_table, load_scope
 
+    flops = flops.value
     full_b = Budget.parse(full) if full else None
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, full_b)
@@ -83,7 +84,7 @@ def compose_cmd(
             raise EEBenchError(f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
                                f"no episodes on {len(missing_tasks)} task(s) "
                                f"(evaluate it: {command}; or add --run)")
-        _evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=not json_out)
+        _evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=True)  # on stderr
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         with ResultsStore.open(results, create=False) as store:

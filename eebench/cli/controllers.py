@@ -16,23 +16,24 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, Json, ModeFilter, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, PolicyFilter, RenderFilter
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, Json, ModeFilter, Results
+from eebench.cli.pareto import OutDir
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, PolicyFilter, RenderFilter
 
 
 @app.command("controllers")
 def controllers_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
-    k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.")] = 1,
+    flops: Flops = FlopCount.profiler,
+    k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.", min=1)] = 1,
     mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    step_limit: Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).")] = None,
+    step_limit: Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)] = None,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Also draw the Pareto figure (PNG, PDF).")] = True,
-    out_dir: Annotated[Path, typer.Option("--out-dir", help="Folder for the figure.")] = Path("results") / "plots",
+    out_dir: OutDir = Path("results") / "plots",
     results: Results = None,
     json_out: Json = False,
 ) -> None:
@@ -41,14 +42,14 @@ def controllers_cmd(
 
     from eebench.cli.render import print_json, print_table
     from eebench.controllers.compare import compare
-    from eebench.errors import EEBenchError
     from eebench.plots.controllers import controllers_plot
+    from eebench.checks import check_output_dir
     from eebench.store import ResultsStore
 
-    if k < 1:
-        raise EEBenchError(f"--k {k}: give at least 1")
+    if plot:
+        check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(results, create=False) as store:
-        doc = compare(store, benchmark, policy, exits, render, device, flops, k, mode.value, step_limit)
+        doc = compare(store, benchmark, policy, exits, render, device, flops.value, k, mode.value, step_limit)
     paths = controllers_plot(doc, out_dir) if plot else []
     if json_out:
         print_json(doc | {"figures": [str(p) for p in paths]})
@@ -56,7 +57,7 @@ def controllers_cmd(
     short = {"no selection": "-", "leave-one-task-out": "LOTO", "training-free": "free"}
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
     table = pd.DataFrame([{
-        "name": r["name"] if len(r["name"]) <= 24 else r["name"][:23] + "~",
+        "name": r["name"],  # whole, so it can be copied (long names fold onto a second line)
         "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
         "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
         "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
@@ -67,4 +68,4 @@ def controllers_cmd(
           "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
           "costs per action chunk (a controller pays every run it makes, plus its own time)")
     for p in paths:
-        print(p)
+        print(f"wrote {p}")

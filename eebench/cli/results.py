@@ -4,7 +4,7 @@
     $ eebench results summary metaworld --by group
     $ eebench results export episodes.parquet --table episodes
     $ eebench results import outputs/eval/eval_info.json --policy smolvla-metaworld --vad 16,16,10
-    $ eebench results merge shard1.sqlite shard2.sqlite --into all.sqlite
+    $ eebench results merge shard1.sqlite shard2.sqlite --out all.sqlite
 """
 
 from __future__ import annotations
@@ -219,17 +219,19 @@ def import_cmd(
 @results_app.command("merge")
 def merge_cmd(
     stores: Annotated[list[Path], typer.Argument(help="Results stores to merge (e.g. the shards of one sweep).")],
-    into: Annotated[Path, typer.Option("--into", help="Store to merge into (created if missing).")],
+    into: Annotated[Path, typer.Option("--out", "-o", help="Store to merge into (created if missing).")],
     as_json: Json = False,
 ) -> None:
     """Merge stores into one: the union of their episodes and profiles, runs copied with provenance; idempotent."""
-    import json
+    from eebench.checks import check_output_file
+    from eebench.cli.render import print_json
+    from eebench.merge import check_sources, merge_stores
 
-    from eebench.merge import merge_stores
-
+    check_sources(stores, into)
+    check_output_file(into, "--out")
     counts = merge_stores(stores, into)
     if as_json:
-        print(json.dumps(counts | {"into": str(into)}))
+        print_json(counts | {"into": str(into)})
         return
     added = ", ".join(f"{n} {t}" for t, n in counts.items() if t not in ("sources", "runs", "runs_known"))
     print(f"merged {counts['sources']} stores into {into}: {counts['runs']} runs copied "

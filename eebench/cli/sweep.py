@@ -11,12 +11,20 @@ from __future__ import annotations
 
 import json
 import sys
+from enum import Enum
 from typing import Annotated
 
 import typer
 
 from eebench.cli import options
 from eebench.cli.app import app
+
+
+class Backend(str, Enum):
+    """Where the units run: processes on this machine, or actors of a Ray cluster."""
+
+    local = "local"
+    ray = "ray"
 
 
 def _fmt_seconds(s: float | None) -> str:
@@ -33,17 +41,18 @@ def sweep_command(
     policy: Annotated[str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).")] = None,
     exits: options.Exits = None,
     tasks: Annotated[str | None, typer.Option("--tasks", help="Tasks (overrides the spec's).")] = None,
-    episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.")] = None,
-    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps.")] = None,
-    render: Annotated[str | None, typer.Option("--render", help="faithful or fast (overrides the spec's).")] = None,
-    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.")] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.")] = 1,
-    workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.")] = 1,
-    backend: Annotated[str, typer.Option("--backend", help="local or ray.")] = "local",
+    episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.", min=1)] = None,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps.", min=1)] = None,
+    render: Annotated[options.LookMode | None, typer.Option(
+        "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's.")] = None,
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)] = 1,
+    workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.", min=1)] = 1,
+    backend: Annotated[Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")] = Backend.local,
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")] = None,
-    gpus_per_worker: Annotated[float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).")] = 0.0,
-    cpus_per_worker: Annotated[float, typer.Option("--cpus-per-worker", help="CPUs per Ray actor.")] = 1.0,
-    block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.")] = 10,
+    gpus_per_worker: Annotated[float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).", min=0)] = 0.0,
+    cpus_per_worker: Annotated[float, typer.Option("--cpus-per-worker", help="CPUs per Ray actor.", min=0)] = 1.0,
+    block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.", min=1)] = 10,
     shard: Annotated[str | None, typer.Option("--shard", help="K/N: run the K-th of N shares of the units.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")] = False,
     device: options.Device = "cpu",
@@ -51,7 +60,7 @@ def sweep_command(
     as_json: options.Json = False,
 ) -> None:
     """Run a declared sweep (budgets x modes x tasks x episodes) on this machine or a Ray cluster."""
-    from eebench.errors import EEBenchError
+    from eebench.errors import EEBenchError, Interrupted, signum_of
     from eebench.sweep import spec as specs
 
     if list_specs:
@@ -59,19 +68,17 @@ def sweep_command(
         return
     if spec is None:
         raise EEBenchError("give a sweep spec: a TOML file or a built-in name (`eebench sweep --list`)")
-    if backend not in ("local", "ray"):
-        from eebench.errors import unknown
-
-        raise unknown("sweep backend", backend, ["local", "ray"])
+    backend = backend.value
     if address is not None and backend != "ray":
-        raise EEBenchError("--address needs --backend ray")
+        raise EEBenchError("--address needs --backend ray (add --backend ray, or drop --address for this machine)")
     from eebench.sweep.run import SweepRequest, plan_sweep, run_sweep
     from eebench.sweep.units import parse_shard
 
     if shard is not None:
         parse_shard(shard)
     chosen = specs.resolve(spec).replace(policy=policy, exits=exits, tasks=tasks, episodes=episodes,
-                                         max_steps=max_steps, look=render, image_size=image_size)
+                                         max_steps=max_steps, look=render.value if render else None,
+                                         image_size=image_size)
     req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
                        address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
                        device=device, results=results)
@@ -83,13 +90,12 @@ def sweep_command(
             _print_plan(summary)
         return
     try:
-        summary = run_sweep(req, show_progress=not as_json)
-    except KeyboardInterrupt:
+        summary = run_sweep(req, show_progress=True)  # progress on stderr: stdout stays one JSON document
+    except KeyboardInterrupt as err:
         from eebench.store import resolve_path
 
-        print(f"eebench: interrupted: every finished episode is kept in {resolve_path(results)}; "
-              "run the same command again to resume", file=sys.stderr)
-        raise SystemExit(130) from None
+        raise Interrupted(f"every finished episode is kept in {resolve_path(results)}",
+                          "run the same command again: it runs only the units not yet stored", signum_of(err)) from None
     if as_json:
         print(json.dumps({k: v for k, v in summary.items() if k != "unit_labels"}))
         return

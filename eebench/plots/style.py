@@ -86,7 +86,7 @@ def save(fig, out_dir: str | Path, stem: str, formats: tuple[str, ...] = ("png",
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise EEBenchError(f"cannot write figures to {out_dir}: {err.strerror} (choose another --out-dir)") from None
+        raise EEBenchError(f"cannot write figures to {out_dir}: {err.strerror} (choose another --out)") from None
     paths = []
     for fmt in formats:
         path = out_dir / f"{stem}.{fmt}"
