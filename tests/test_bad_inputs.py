@@ -2,8 +2,8 @@
 right exit status, and a store left as it was.
 
 Every case runs ``python -m eebench`` in a subprocess. Validation happens before a model or env
-is built, so each takes about a second or two; the two interrupt cases run a real (tiny) eval and
-send it SIGINT or SIGTERM once its first episode is stored.
+is built, so each takes about a second or two; the interrupt cases run a real (tiny) eval, eval
+--controller or sweep and send it SIGINT or SIGTERM once its first episode is stored.
 """
 
 from __future__ import annotations
@@ -193,11 +193,21 @@ def _wait_for_episode(store: Path, proc: subprocess.Popen, timeout: float = 400)
     pytest.fail("no episode stored in time")
 
 
-@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
-def test_interrupted_eval_says_what_was_kept(signum, status, tmp_path):
+SHORT = ["--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "50", "--max-steps", "10", "--render", "fast",
+         "--image-size", "64"]
+# (id, the command's arguments before --results, signal, exit status): the long-running commands
+INTERRUPTS = [
+    ("eval-ctrl-c", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGINT, 130),
+    ("eval-sigterm", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGTERM, 143),
+    ("eval-controller-sigterm", ["eval", *SHORT, "--controller", "adaptive-steps"], signal.SIGTERM, 143),
+    ("sweep-ctrl-c", ["sweep", "smoke", *SHORT], signal.SIGINT, 130),
+]
+
+
+@pytest.mark.parametrize("args, signum, status", [pytest.param(a, s, c, id=i) for i, a, s, c in INTERRUPTS])
+def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
     store = tmp_path / "s.sqlite"
-    args = [*CLI, "eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "50", "--max-steps", "10",
-            "--render", "fast", "--image-size", "64", "--vad", "2,2,1", "--results", str(store)]
+    args = [*CLI, *args, "--results", str(store)]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path)
     _wait_for_episode(store, proc)

@@ -10,7 +10,6 @@ command that makes it (exit status 2).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
 
 import typer
 

@@ -6,9 +6,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
-
-import typer
 
 from eebench.cli.app import app
 from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results

@@ -5,14 +5,13 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from eebench.cli.app import app
-from enum import Enum
-
 from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results
 from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 

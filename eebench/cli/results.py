@@ -9,15 +9,14 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from enum import Enum
-
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, BenchmarkName, Json, ModeFilter, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchmarkName, Json, ModeFilter, Results
 
 results_app = typer.Typer(
     name="results",

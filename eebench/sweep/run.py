@@ -224,9 +224,13 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
 
         try:
             backend.run(job, plan.pending, on_episode)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as err:
+            from eebench.errors import Interrupted, signum_of
+
             store.finish_run(run, "interrupted")
-            raise
+            raise Interrupted(f"{summary['written']} new episodes of sweep {spec.name} (run {run}) kept in {store.path}",
+                              "run the same command again: it runs only the episodes not yet stored",
+                              signum_of(err)) from None
         except BaseException:
             store.finish_run(run, "failed")
             raise
