@@ -161,7 +161,8 @@ def test_a_mode_never_leaks_into_another_modes_report(small_store, tmp_path):
 
     assert set(pd.read_csv(out)["mode"]) == {"truncate"}
     res = cli("pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out", tmp_path)
-    assert all("truncate" in Path(p).name for p in res.stdout.split())
+    written = [line.removeprefix("wrote ") for line in res.stdout.splitlines() if line.startswith("wrote ")]
+    assert written and all("truncate" in Path(p).name for p in written)
 
 
 def test_results_runs_shows_stale_runs(tmp_path):
