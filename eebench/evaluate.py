@@ -19,7 +19,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError
+from eebench.envs.rollout import PolicySpec
+from eebench.errors import EEBenchError, Interrupted, signum_of
 from eebench.mode import DEFAULT_MODE
 
 LOADER = "eebench.policies.exited:load_exited"
@@ -46,6 +47,7 @@ class EvalRequest:
     device: str = "cpu"
     results: str | None = None
     mode: str = DEFAULT_MODE  # exits | truncate | no-kv-synthesis (eebench.mode)
+    rename_map: dict[str, str] = field(default_factory=dict)  # observation key -> policy key (lerobot-eval's)
 
 
 def _benchmark(name: str):
@@ -53,6 +55,43 @@ def _benchmark(name: str):
     from eebench.envs.registry import benchmark_spec
 
     return benchmark_spec(name)
+
+
+def validate(req: EvalRequest) -> None:
+    """Everything checkable before a model or env is built: counts, seed, device, output paths, the
+    run mode, the controller's spec, and the policy's cameras against the benchmark's observations."""
+    from eebench import mode as modes
+    from eebench.checks import check_device, check_results_path, check_seed
+    from eebench.envs.observations import check_inputs
+
+    if req.episodes < 1:
+        raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
+    if req.workers < 1:
+        raise EEBenchError(f"--workers {req.workers}: give at least 1")
+    if req.batch_size < 1:
+        raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
+    if req.max_steps is not None and req.max_steps < 1:
+        raise EEBenchError(f"--max-steps {req.max_steps}: give at least 1")
+    modes.check(req.mode)
+    check_seed(req.seed)
+    check_seed(req.seed + req.episodes - 1, "--seed + --episodes - 1")
+    check_device(req.device)
+    check_results_path(req.results)
+    check_inputs(req.policy, _benchmark(req.benchmark).name, req.rename_map)
+
+
+@dataclass(frozen=True)
+class RenamedPolicySpec(PolicySpec):
+    """A worker's policy recipe that also sets the preprocessor's rename map (``--rename-map``)."""
+
+    rename_map: tuple[tuple[str, str], ...] = ()
+
+    def __call__(self):
+        from eebench.envs.observations import apply_rename_map
+
+        handle = super().__call__()
+        apply_rename_map(handle.preprocessor, dict(self.rename_map))
+        return handle
 
 
 def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[str, list[Budget]]:
@@ -101,18 +140,16 @@ def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
 
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
+    validate(req)  # before anything heavy is imported
     import functools
 
     from eebench import mode as modes
+    from eebench.envs.observations import apply_rename_map
     from eebench.envs.progress import EpisodeBar
-    from eebench.envs.rollout import PolicySpec, mode_budget_context, run_tasks
+    from eebench.envs.rollout import mode_budget_context, run_tasks
     from eebench.policies.exited import ExitedPolicy
     from eebench.store import EpisodeRecord, ResultsStore
 
-    if req.episodes < 1:
-        raise EEBenchError(f"--episodes {req.episodes}: give at least 1")
-    if req.batch_size < 1:
-        raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
     mode = modes.check(req.mode)
     if req.controller is not None:
         from eebench.controllers.eval import evaluate_controller
@@ -125,6 +162,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
+    apply_rename_map(ep.loaded.preprocessor, req.rename_map)
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map, mode)
     exits_id = ep.exits_id()
     render = str(look)
@@ -166,9 +204,12 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 step_limit=limits[result.task], **key,
             )
             summary["written"] += store.add_episode(run, record)
+            if result.video:
+                summary.setdefault("videos", []).append(str(result.video))
             bar(result)
 
-        handle = ep if req.workers == 1 else PolicySpec(req.policy, device=req.device, exits=req.exits, loader=LOADER)
+        handle = ep if req.workers == 1 else RenamedPolicySpec(req.policy, device=req.device, exits=req.exits,
+                                                               loader=LOADER, rename_map=tuple(req.rename_map.items()))
         try:
             run_tasks(
                 handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
@@ -176,9 +217,10 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
                 skip=frozenset(skip), batch_size=req.batch_size, videos_dir=req.videos_dir if req.videos else None,
                 video_episodes=req.videos, budget_context=functools.partial(mode_budget_context, mode=mode),
             )
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as err:
             store.finish_run(run, "interrupted")
-            raise
+            raise Interrupted(f"{summary['written']} new episodes of run {run} kept in {store.path}",
+                              "run the same command again: it skips the episodes already in", signum_of(err)) from None
         except BaseException:
             store.finish_run(run, "failed")
             raise
@@ -193,8 +235,8 @@ def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str
         return {}
     df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])
             & (df["step_limit"] == df["task"].map(limits))]
-    wanted = {tuple(b.as_list()) for bs in budgets.values() for b in bs}
-    df = df[[(v, a, d) in wanted for v, a, d in zip(df["V"], df["A"], df["D"])]]
+    asked = {(t, tuple(b.as_list())) for t, bs in budgets.items() for b in bs}  # only the budgets asked for
+    df = df[[(t, (v, a, d)) in asked for t, v, a, d in zip(df["task"], df["V"], df["A"], df["D"])]]
     out = {}
     for (v, a, d), rows in df.groupby(["V", "A", "D"]):
         out[f"({v},{a},{d})"] = {"episodes": len(rows), "success_rate": float(rows["success"].mean())}

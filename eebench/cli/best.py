@@ -12,21 +12,21 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, HeldOut, Json, ModeFilter, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, HeldOut, Json, ModeFilter, Results
+from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("best")
 def best_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     max_latency_ms: Annotated[float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")] = None,
     max_gflops: Annotated[float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", help="Write the task -> budget map JSON here (for eval --budget-map).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map).")] = None,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
     device: DeviceFilter = None,
-    flops: Flops = "profiler",
+    flops: Flops = FlopCount.profiler,
     full: FullBudget = None,
     mode: ModeFilter = DEFAULT_MODE_CHOICE,
     results: Results = None,
@@ -41,8 +41,12 @@ def best_cmd(
     import pandas as pd
 
     from eebench.budget import Budget
+    from eebench.checks import check_output_file
     from eebench.cli.render import print_json, print_table
     from eebench.errors import EEBenchError
+
+    if out is not None:
+        check_output_file(out, "--out")
     from eebench.select import (
         IN_SAMPLE_NOTE,
         budget_text,
@@ -57,7 +61,7 @@ def best_cmd(
 
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode.value)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode.value).drop(columns=["device"])
+        costs = cost_table(store, scope.policy, scope.exits_id, device, flops.value, mode=mode.value).drop(columns=["device"])
     rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
     sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
     if not sel.budgets:
@@ -102,3 +106,4 @@ def best_cmd(
         print("(judge it on episodes it did not choose on with --held-out)")
     if out is not None:
         print(f"wrote {out}")
+

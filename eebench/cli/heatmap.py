@@ -6,19 +6,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
-
-import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, ModeFilter, Results
+from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results
 from eebench.cli.pareto import OutDir
 from eebench.cli.results import DeviceFilter, ExitsFilter, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("heatmap")
 def heatmap_cmd(
-    benchmark: Annotated[str, typer.Argument(help="Benchmark in the store, e.g. metaworld or libero.")],
+    benchmark: BenchArgument,
     policy: PolicyFilter = None,
     exits: ExitsFilter = None,
     render: RenderFilter = None,
@@ -30,11 +27,13 @@ def heatmap_cmd(
 ) -> None:
     """Per-task heatmap: full budget first, tasks grouped by difficulty/suite, best budget boxed."""
     from eebench.budget import Budget
+    from eebench.checks import check_output_dir
     from eebench.plots.heatmap import heatmap_plot
     from eebench.store import ResultsStore
 
+    check_output_dir(out_dir, "--out")
     with ResultsStore.open(results, create=False) as store:
         paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir,
                              mode=mode.value)
     for path in paths:
-        print(path)
+        print(f"wrote {path}")

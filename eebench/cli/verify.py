@@ -17,10 +17,10 @@ from eebench.cli.app import app
 
 @app.command()
 def verify(
-    policy: options.Policy = "smolvla-tiny",
+    policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     device: options.Device = "cpu",
-    seed: Annotated[int, typer.Option(help="Seed of the sample input and noise.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the sample input and noise.", callback=options._seed)] = 0,
     as_json: options.Json = False,
 ) -> None:
     """Full budget == stock lerobot bit for bit; synthesised K/V == each layer's own; every budget runs."""
@@ -30,8 +30,8 @@ def verify(
     from eebench.policies.exited import ExitedPolicy
     from eebench.verify import KV_TOLERANCE, verify as run_verify
 
-    console = Console(stderr=as_json)
-    with console.status(f"loading {policy}") as status:
+    console = Console()  # the verdict on stdout; the spinner on stderr, so piped output stays clean
+    with Console(stderr=True).status(f"loading {policy}") as status:
         ep = ExitedPolicy.load(policy, exits=exits, device=device)
         report = run_verify(ep, seed=seed, progress=lambda label: status.update(f"{policy}: {label}"))
     if as_json:

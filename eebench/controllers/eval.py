@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, Interrupted, signum_of
 
 
 def evaluate_controller(req, show_progress: bool = True) -> dict:
@@ -43,7 +43,10 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
 
     from eebench.policies.exited import ExitedPolicy
 
+    from eebench.envs.observations import apply_rename_map
+
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device)
+    apply_rename_map(ep.loaded.preprocessor, req.rename_map)
     exits_id = ep.exits_id()
     key = {"mode": mode, "policy_id": policy_id(ep)}
     one_limit = next(iter(set(limits.values()))) if len(set(limits.values())) == 1 else None
@@ -106,9 +109,10 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
                           budgets={r.name: [ControllerToken(r.name)] for r in refs}, budget_context=budget_context,
                           skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None,
                           video_episodes=req.videos)
-            except KeyboardInterrupt:
+            except KeyboardInterrupt as err:
                 store.finish_run(run, "interrupted")
-                raise
+                raise Interrupted(f"{summary['written']} new episodes of {spec} (run {run}) kept in {store.path}",
+                                  "run the same command again: it skips the episodes already in", signum_of(err)) from None
             except BaseException:
                 store.finish_run(run, "failed")
                 raise

@@ -303,7 +303,7 @@ def _analysis_reports(reports: Path, plots_dir, results, policy: str, exits_id: 
         args = [sys.executable, "-m", "eebench", *command, "metaworld", *options, "--policy", policy,
                 "--exits", exits_id, "--render", render, "--json"]
         if name == "truncation":
-            args += ["--out-dir", str(plots_dir)]
+            args += ["--out", str(plots_dir)]
         if results:
             args += ["--results", str(results)]
         done = subprocess.run(args, capture_output=True, text=True)
