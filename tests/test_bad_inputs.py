@@ -208,8 +208,11 @@ INTERRUPTS = [
 def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
     store = tmp_path / "s.sqlite"
     args = [*CLI, *args, "--results", str(store)]
+    # A shell's background job inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
+    # handler: give the child the default disposition, as a terminal's foreground process has.
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path)
+                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_for_episode(store, proc)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
