@@ -31,6 +31,8 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
         raise EEBenchError("give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)")
     if req.workers != 1:
         raise EEBenchError("--controller runs in one process: drop --workers (or give --workers 1)")
+    if req.batch_size != 1:  # a controller chooses per episode and chunk: one episode at a time
+        raise EEBenchError("--controller steps one episode at a time: drop --batch-size (or give --batch-size 1)")
     controller = parse_controller(req.controller)  # a bad spec fails before a model is built
     if controller.fitted:  # and a missing calibration store too
         ResultsStore.open(req.results, create=False).close()

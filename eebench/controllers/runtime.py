@@ -4,8 +4,8 @@
 ``policy.select_action`` keeps lerobot's action queue, and whenever the queue is empty it asks
 the controller for the next chunk. The controller runs the exit-enabled policy through its public
 API only (``ExitedPolicy.predict_action_chunk(batch, budget, noise=...)``), every run of one chunk
-with the same noise, drawn as lerobot's own ``sample_noise`` draws it (so ``static:B`` executes
-exactly the actions ``--vad B`` executes). The instruction is read from the observation the
+with the same noise: the episode's own (``EpisodeNoise``, which the rollout passes to
+``predict_action_chunk``), so ``static:B`` executes exactly the actions ``--vad B`` executes. The instruction is read from the observation the
 rollout hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
 
 Per episode (:attr:`ControlledHandle.episode_stats`): the chunks, the budgets run (counts, every
@@ -77,6 +77,11 @@ class _ControlledPolicy:
         self._owner.exited.policy.eval()
         return self
 
+    def predict_action_chunk(self, batch: dict, noise=None):
+        """One chunk at the budget the controller chooses; the rollout passes each episode's noise
+        (``EpisodeNoise``) here, as it does to a plain policy."""
+        return self._owner.next_chunk(batch, noise)
+
     def select_action(self, batch: dict):
         if not self._action_queue:
             chunk = self._owner.next_chunk(batch)
@@ -111,13 +116,13 @@ class ControlledHandle:
         self.controller.reset()
         self.episode_stats = EpisodeStats()
 
-    def next_chunk(self, observation: dict):
+    def next_chunk(self, observation: dict, noise=None):
         import torch
 
         stats = self.episode_stats
         device = next(self.exited.policy.parameters()).device
-        # lerobot's sample_noise: torch.normal(0, 1, size, float32, device) from the global RNG
-        noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(1), dtype=torch.float32, device=device)
+        if noise is None:  # lerobot's sample_noise: torch.normal(0, 1, size, float32, device), global RNG
+            noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(1), dtype=torch.float32, device=device)
         model_s = 0.0
 
         def run(budget: Budget):
