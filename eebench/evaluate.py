@@ -8,7 +8,7 @@
 
 One loaded policy serves every budget of a run (or one per worker process). Each episode is
 written to the results store as it ends; a re-run of the same command skips what the store
-already holds under the same key: the policy's weights (:func:`policy_id`, not the name typed),
+already holds under the same key: the policy's weights (``ExitedPolicy.policy_id``, not the name typed),
 exits, task, budget, run mode, episode, seed, look and step limit, so an interrupted evaluation
 resumes where it stopped and a run under other conditions writes new episodes. The protocol is lerobot-eval's (seeds
 ``seed + i``, stop at first success, lerobot's step limits): see :mod:`eebench.envs.rollout`.
@@ -110,21 +110,6 @@ def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[s
     return {ref.name: budgets for ref in refs}
 
 
-def policy_id(ep) -> str:
-    """The identity of ``ep``'s base weights, which keys its episodes.
-
-    A preset's fingerprint, a checkpoint directory's ``model.safetensors`` hash (so a checkpoint
-    retrained at the same path gets new episodes), else the hash of the loaded state dict; only a
-    policy loaded without weights (meta, for workers) and without either falls back to its name.
-    """
-    from eebench.store import name_policy_id
-
-    if ep.loaded.revision:
-        return ep.loaded.revision
-    weights = ep.base_identity()["base_weights_hash"]
-    return f"weights:{weights}" if weights else name_policy_id(ep.loaded.source)
-
-
 def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
     """Each task's effective step limit: ``--max-steps``, else the benchmark's own (checked against it)."""
     if max_steps is not None and max_steps < 1:
@@ -166,7 +151,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map, mode)
     exits_id = ep.exits_id()
     render = str(look)
-    pid = policy_id(ep)
+    pid = ep.policy_id()
     key = {"mode": mode, "policy_id": pid}
 
     store = ResultsStore.open(req.results)

@@ -28,13 +28,13 @@ Write API (what ``profile``, ``eval`` and ``distil`` call)::
 Resuming is the caller's job: before rolling out an episode, skip it when its ``(episode, seed)``
 is in :meth:`ResultsStore.finished_episodes` for the same key.
 
-Schema (version 2)
+Schema (version 4)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (2)
+``schema_version.version``    integer schema version of this file (4)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
@@ -51,8 +51,9 @@ table / column                meaning
 ``runs.lerobot_version`` ...  ``lerobot``, ``torch``, ``transformers`` versions (package metadata)
 ``runs.command``              the command line (``sys.argv``)
 ``runs.extra``                JSON object with anything else the command wants to keep
-``profile_records``           one row per (policy, exits_id, V, A, D, device, dtype, inputs_hash,
-                              mode): ``gflops_profiler`` (torch-profiler convention, the paper's),
+``profile_records``           one row per (policy_id, exits_id, V, A, D, device, dtype,
+                              inputs_hash, mode) (v4; ``policy`` is the display name, as in
+                              ``episodes``): ``gflops_profiler`` (torch-profiler convention, the paper's),
                               ``gflops_full`` (complete count), ``breakdown`` JSON,
                               ``latency_median_ms``/``latency_p10_ms``/``latency_p90_ms``,
                               ``peak_memory_mb``, ``params_added``, ``inputs`` JSON, ``mode``; a
@@ -108,7 +109,8 @@ from eebench.provenance import collect, utc_now
 if TYPE_CHECKING:
     import pandas as pd
 
-SCHEMA_VERSION = 3  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers)
+SCHEMA_VERSION = 4  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
+# 4: profiles keyed by policy_id (migrate_v4_profile_identity)
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
 RUN_KINDS = ("profile", "eval", "distil", "import")
@@ -214,6 +216,8 @@ CONTROLLER_COLUMNS = ("controller", "budget_counts", "chunk_budgets", "chunks", 
 PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dtype", "gflops_profiler", "gflops_full",
                    "breakdown", "latency_median_ms", "latency_p10_ms", "latency_p90_ms", "peak_memory_mb",
                    "params_added", "inputs", "inputs_hash", "mode")
+# schema v4: the profiles' column after PROFILE_COLUMNS; see migrate_v4_profile_identity
+PROFILE_IDENTITY_COLUMNS = ("policy_id",)
 
 
 def _statements(script: str) -> list[str]:
@@ -308,7 +312,9 @@ class ProfileRecord:
     """Cost of one action chunk at one budget on one device/dtype for given inputs, in one mode.
 
     ``inputs`` describes what was fed (cameras, resolution, token counts, batch); its hash is part
-    of the unique key so profiles of different inputs sit side by side, as is ``mode``.
+    of the unique key so profiles of different inputs sit side by side, as is ``mode``. Like an
+    episode, a profile is keyed by ``policy_id`` (the weights' identity, default
+    :func:`name_policy_id`), so the costs of a checkpoint join its episodes however its path was typed.
     """
 
     policy: str
@@ -326,6 +332,7 @@ class ProfileRecord:
     params_added: int | None = None
     inputs: dict[str, Any] = field(default_factory=dict)
     mode: str = DEFAULT_MODE
+    policy_id: str | None = None
 
     @property
     def inputs_hash(self) -> str:
@@ -341,6 +348,10 @@ class ProfileRecord:
             self.params_added, json.dumps(self.inputs, sort_keys=True, default=str), self.inputs_hash,
             check_mode(self.mode),
         )
+
+    def identity_row(self) -> tuple:
+        """The v4 columns in :data:`PROFILE_IDENTITY_COLUMNS` order."""
+        return (self.policy_id or name_policy_id(self.policy),)
 
 
 @dataclass(frozen=True)
@@ -465,8 +476,62 @@ def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
         cur.execute(index)
 
 
+# ---- schema v4: profiles keyed by the weights' identity ------------------------------------------
+
+def _profile_identities(cur: sqlite3.Cursor) -> dict[str, str]:
+    """policy string -> policy_id, for the strings the store ties to exactly one identity.
+
+    The evidence is what eval runs and episodes recorded (``runs.policy_revision``,
+    ``episodes.policy_id``); a string tied to several identities (weights retrained at the same
+    path) is left out.
+    """
+    seen: dict[str, set[str]] = {}
+    rows = cur.execute("SELECT policy, policy_revision FROM runs WHERE policy IS NOT NULL AND policy_revision IS NOT NULL "
+                       "UNION SELECT policy, policy_id FROM episodes").fetchall()
+    for policy, identity in rows:
+        seen.setdefault(policy, set()).add(identity)
+    return {policy: next(iter(ids)) for policy, ids in seen.items() if len(ids) == 1}
+
+
+def migrate_v4_profile_identity(cur: sqlite3.Cursor) -> None:
+    """Profiles gain ``policy_id``, which replaces ``policy`` in their UNIQUE key.
+
+    Before, profiles were keyed by the policy as typed, so a checkpoint profiled as
+    ``results/x/pretrained_model`` and evaluated as ``/abs/results/x/pretrained_model`` had costs
+    that never met its episodes. A row's ``policy_id`` is its run's ``policy_revision``, else the
+    one identity the store's eval runs and episodes give its policy string
+    (:func:`_profile_identities`), else ``name:<policy>`` (re-profile to join such a row). Rows the
+    new key makes identical keep the newest (a re-profile replaces, as it always did). The table
+    is rebuilt from its own CREATE statement.
+    """
+    import re
+
+    sql = cur.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'profile_records'").fetchone()[0]
+    unique = re.search(r"UNIQUE\s*\(([^)]*)\)", sql)
+    key = [c.strip() for c in unique.group(1).split(",")]
+    key[key.index("policy")] = "policy_id"
+    new_sql = (sql[: unique.start()] + "policy_id TEXT NOT NULL,\n    UNIQUE (" + ", ".join(key) + ")"
+               + sql[unique.end():])
+    new_sql = re.sub(r'CREATE TABLE( IF NOT EXISTS)? ["`]?profile_records["`]?', "CREATE TABLE profile_records_v4",
+                     new_sql, count=1)
+    identities = _profile_identities(cur)
+    columns = ("id", *PROFILE_COLUMNS)
+    rows = []
+    for r in cur.execute("SELECT " + ", ".join(f'p."{c}"' for c in columns) + ", r.policy_revision "
+                         "FROM profile_records p LEFT JOIN runs r ON r.id = p.run_id ORDER BY p.id").fetchall():
+        *values, revision = tuple(r)
+        policy = values[columns.index("policy")]
+        rows.append((*values, revision or identities.get(policy) or name_policy_id(policy)))
+    cur.execute(new_sql)
+    cur.executemany(_insert_sql("profile_records_v4", (*columns, *PROFILE_IDENTITY_COLUMNS), "INSERT OR REPLACE"), rows)
+    cur.execute("DROP TABLE profile_records")
+    cur.execute("ALTER TABLE profile_records_v4 RENAME TO profile_records")
+
+
 # target version -> the step that makes it from the one before
-MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {2: migrate_v1, 3: migrate_v3_controllers}
+MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
+    2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity,
+}
 
 
 def upgrade(cur: sqlite3.Cursor, version: int) -> None:
@@ -475,7 +540,7 @@ def upgrade(cur: sqlite3.Cursor, version: int) -> None:
         MIGRATIONS[target](cur)
         cur.execute("UPDATE schema_version SET version = ?", (target,))
 
-# ---- end of schema v3 ----------------------------------------------------------------------------
+# ---- end of the schema steps ----------------------------------------------------------------------------
 
 
 def resolve_path(path: str | os.PathLike | None = None) -> Path:
@@ -716,10 +781,10 @@ class ResultsStore:
 
     def add_profile(self, run_id: int, rec: ProfileRecord) -> None:
         """Store a profile; an existing row with the same key is replaced (newest measurement wins)."""
-        row = rec.row(run_id)
+        row = rec.row(run_id) + rec.identity_row()
 
         def insert(cur: sqlite3.Cursor) -> None:
-            cur.execute(_insert_sql("profile_records", PROFILE_COLUMNS, "INSERT OR REPLACE"), row)
+            cur.execute(_insert_sql("profile_records", PROFILE_COLUMNS + PROFILE_IDENTITY_COLUMNS, "INSERT OR REPLACE"), row)
             self._beat(cur, run_id)
 
         self._write(insert)
@@ -830,10 +895,10 @@ class ResultsStore:
         return df
 
     def profiles(self, policy: str | None = None, exits_id: str | None = None, device: str | None = None,
-                 mode: str | None = DEFAULT_MODE) -> pd.DataFrame:
+                 mode: str | None = DEFAULT_MODE, policy_id: str | None = None) -> pd.DataFrame:
         """Profile rows of one mode (``mode=None``: every mode); ``breakdown`` and ``inputs`` as JSON text."""
         where, params = self._where({"policy": policy, "exits_id": exits_id, "device": device,
-                                     "mode": None if mode is None else check_mode(mode)})
+                                     "mode": None if mode is None else check_mode(mode), "policy_id": policy_id})
         return self._frame(f"SELECT * FROM profile_records{where} ORDER BY id", params)
 
     def distil_metrics(self, policy: str | None = None, exits_id: str | None = None) -> pd.DataFrame:

@@ -14,7 +14,11 @@ from store query frames, so the four agree on what a budget's success and cost a
 Rules, chosen once here:
 
 * **Scope.** Plots and selection look at one run mode (default ``exits``; a mode's rows never
-  mix with another's), one policy, one exits id and one render at a time; the plain policy's
+  mix with another's), one policy, one exits id and one render at a time. A policy is its
+  weights (``policy_id``): rows of one checkpoint typed as a relative and as an absolute path
+  are one policy, and ``--policy`` accepts any spelling, an existing path to it, or the id; a
+  name that several weights were evaluated under (retrained in place) picks the newest, with a
+  note; the plain policy's
   rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. When the
   store holds several and none is chosen, the error lists them. Episodes cut at different step
   limits are never pooled: the scope takes the largest limit present (the benchmark's own,
@@ -25,7 +29,7 @@ Rules, chosen once here:
   that differs in two or more is *joint*.
 * **Success of a budget over a benchmark** pools all its episodes (k successes of n); with the
   same episodes per task this equals the mean over tasks.
-* **Cost.** From ``profile_records`` matched on (policy, exits id, mode, V, A, D), optionally on one
+* **Cost.** From ``profile_records`` matched on (policy_id, exits id, mode, V, A, D), optionally on one
   device; when several rows match, the newest. Latency is the profile's median, falling back to
   the median of the episodes' per-chunk latency; FLOPs are the profiler convention (the
   paper's), or the complete count with ``flops="full"``.
@@ -106,6 +110,7 @@ class Scope:
     episodes: pd.DataFrame  # the scope's episode rows
     mode: str = DEFAULT_MODE
     step_limit: int | None = None  # the step limit of the scope's episodes
+    policy_id: str = ""  # the weights' identity; ``policy`` is how the store's rows name them
 
     @property
     def full_budget(self) -> Budget:
@@ -147,8 +152,8 @@ def load_scope(
                                f"choose --mode {others[0]}, or run `eebench eval --mode {mode}`")
         raise unknown("benchmark", benchmark, store.benchmarks())
     df = store.episodes(benchmark=benchmark, mode=mode)
-    policy = _choose("policy", policy, sorted(df["policy"].unique()), "--policy")
-    df = df[df["policy"] == policy]
+    policy_id, policy = _choose_policy(df, policy)
+    df = df[df["policy_id"] == policy_id]
     exit_ids = sorted(set(df["exits_id"]) - {NO_EXITS}) or [NO_EXITS]
     if exits_id is not None and exits_id == NO_EXITS:
         chosen = NO_EXITS
@@ -176,7 +181,43 @@ def load_scope(
         full_t = tuple(full.as_list())
     df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
     df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
-    return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit)
+    return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit, policy_id)
+
+
+def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
+    """``(policy_id, name)`` of the policy ``wanted`` names among the episodes ``df``.
+
+    One policy is one ``policy_id``; its name is the spelling most of its rows carry. ``wanted``
+    matches an id, any spelling, or an existing path that resolves to a spelling's path.
+    """
+    import sys
+    from pathlib import Path
+
+    spellings = {pid: g["policy"].value_counts() for pid, g in df.groupby("policy_id", sort=True)}
+    name = {pid: counts.index[0] for pid, counts in spellings.items()}
+    newest = df.groupby("policy_id")["id"].max()
+    shown = sorted({n if list(name.values()).count(n) == 1 else f"{n} ({pid})" for pid, n in name.items()})
+    if wanted is None:
+        if len(name) > 1:
+            raise EEBenchError(f"the store holds several policies here ({', '.join(shown)}); choose one with --policy")
+        [pid] = name
+        return pid, name[pid]
+    target = Path(wanted).expanduser().resolve() if Path(wanted).expanduser().exists() else None
+
+    def names(pid: str) -> bool:
+        typed = list(spellings[pid].index)
+        return wanted == pid or wanted in typed or (
+            target is not None and any(Path(t).expanduser().resolve() == target for t in typed))
+
+    matches = [pid for pid in name if names(pid)]
+    if not matches:
+        raise unknown("policy", wanted, sorted(set(name.values())))
+    pid = max(matches, key=lambda p: newest[p])
+    if len(matches) > 1:
+        print(f"eebench: note: {wanted} names {len(matches)} different weights in the store ({', '.join(matches)}); "
+              f"using the newest, {pid}: pass --policy {matches[0] if matches[0] != pid else matches[1]} for another",
+              file=sys.stderr)
+    return pid, name[pid]
 
 
 def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
@@ -201,18 +242,16 @@ def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
     return out[[*by, "n", "successes", "rate", "ci_low", "ci_high", "episode_latency_ms"]]
 
 
-def cost_table(
-    store: ResultsStore, policy: str, exits_id: str, device: str | None = None, flops: str = "profiler",
-    mode: str = DEFAULT_MODE,
-) -> pd.DataFrame:
-    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest matching profile row of ``mode``."""
+def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flops: str = "profiler") -> pd.DataFrame:
+    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest profile row of the scope's policy, exits and mode."""
     import pandas as pd
 
     from eebench.store import NO_EXITS
 
     if flops not in ("profiler", "full"):
         raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
-    prof = store.profiles(policy=policy, device=device, mode=mode)
+    exits_id = scope.exits_id
+    prof = store.profiles(policy_id=scope.policy_id, device=device, mode=scope.mode)
     prof = prof[prof["exits_id"].isin({exits_id, NO_EXITS})]
     if prof.empty:
         return pd.DataFrame(columns=[*BUDGET_COLS, "latency_ms", "gflops", "device"])

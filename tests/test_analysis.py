@@ -192,16 +192,18 @@ def test_compose_run_evaluates_the_missing_joint_budget(tmp_path):
     """--run evaluates the joint budget with the stored episodes' conditions (policy, look, seeds,
     step limit), and the table then comes from the new episodes."""
     from eebench.budget import Budget
+    from eebench.policies.presets import get_preset
     from eebench.store import EpisodeRecord, ResultsStore
 
     path = tmp_path / "tiny.sqlite"
     full, point = (8, 8, 10), {(4, 8, 10), (8, 4, 10), (8, 8, 3)}
+    weights = get_preset("smolvla-tiny").fingerprint()  # the identity the --run evaluation records
     with ResultsStore.open(path) as store:
         run = store.start_run("eval", policy="smolvla-tiny", device="cpu", extra={"max_steps": 5},
                               argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"])
         store.add_episodes(run, [
             EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "reach-v3", Budget(*b), e, 1000 + e,
-                          True, 5, 0.0, 1.0, render="fast@32", step_limit=5)
+                          True, 5, 0.0, 1.0, render="fast@32", step_limit=5, policy_id=weights)
             for b in [full, *point] for e in range(2)])
         store.finish_run(run, "ok")
     proc = cli(path, "compose", "metaworld")

@@ -179,7 +179,7 @@ def test_chunk_cost_accounting_against_profile_records(tmp_path):
                                              controller_overhead_ms=oh))
     scope = load_scope(store, "metaworld")
     assert not (scope.episodes["V"] == 0).any()  # controller rows stay out of the static budgets
-    [row] = controller_rows(store, "metaworld", scope, cost_table(store, "p", "none").drop(columns=["device"]))
+    [row] = controller_rows(store, "metaworld", scope, cost_table(store, scope).drop(columns=["device"]))
     # by hand: GFLOPs (3*1 + 1*2 + 1*2) / 4 chunks; latency (3*10 + 20 + 20) / 4 + (3*1 + 1*2) / 4
     assert row.gflops == pytest.approx(7 / 4)
     assert row.latency_ms == pytest.approx(70 / 4 + 5 / 4)

@@ -48,7 +48,7 @@ def test_heatmap_fifty_tasks(tmp_path):
     path = populate(tmp_path / "mt50.sqlite", episodes=3)
     with ResultsStore.open(path, create=False) as store:
         scope = load_scope(store, "metaworld")
-        rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id))
+        rows, columns, spans, rates, best = heatmap_matrix(scope, cost_table(store, scope))
         paths = heatmap_plot(store, "metaworld", out_dir=tmp_path / "plots", formats=("png",))
     assert rows[0] == (16, 16, 10) and len(rows) == 8
     assert len(columns) == 50 and rates.shape == (8, 50) and not np.isnan(rates).any()

@@ -41,7 +41,7 @@ def select(path, **caps):
     store = ResultsStore.open(path, create=False)
     scope = load_scope(store, "metaworld")
     return choose_best(rate_table(scope.episodes, ["task", "V", "A", "D"]),
-                       cost_table(store, "p", "none").drop(columns=["device"]), scope.full, **caps)
+                       cost_table(store, scope).drop(columns=["device"]), scope.full, **caps)
 
 
 def test_best_without_cap(hand_store):

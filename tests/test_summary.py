@@ -52,14 +52,14 @@ def test_budget_table_joins_costs(small_store):
     store = ResultsStore.open(small_store, create=False)
     scope = load_scope(store, "metaworld")
     assert scope.full == (16, 16, 10) and scope.policy == "smolvla-metaworld"
-    table = budget_table(scope, cost_table(store, scope.policy, scope.exits_id))
+    table = budget_table(scope, cost_table(store, scope))
     assert len(table) == 8 and (table["n"] == 8 * 6).all()
     assert set(table["latency_source"]) == {"profile"}
     full = table[table["axis"] == "full"].iloc[0]
     assert full["latency_ms"] == pytest.approx(5 + 1.5 * 16 + 0.4 * 160)
     assert full["gflops"] == pytest.approx(160 + 1.2 * 160)
     assert full["ci_low"] <= full["rate"] <= full["ci_high"]
-    full_flops = budget_table(scope, cost_table(store, scope.policy, scope.exits_id, flops="full"))
+    full_flops = budget_table(scope, cost_table(store, scope, flops="full"))
     assert full_flops[full_flops["axis"] == "full"]["gflops"].iloc[0] == pytest.approx(full["gflops"] * 1.3)
 
 
@@ -68,7 +68,7 @@ def test_latency_falls_back_to_episodes(tmp_path):
 
     store = ResultsStore.open(populate(tmp_path / "noprof.sqlite", n_tasks=4, profile=False), create=False)
     scope = load_scope(store, "metaworld")
-    table = budget_table(scope, cost_table(store, scope.policy, scope.exits_id))
+    table = budget_table(scope, cost_table(store, scope))
     assert set(table["latency_source"]) == {"episodes"} and table["gflops"].isna().all()
 
 

@@ -190,6 +190,6 @@ def compose_in_store(
     from eebench.summary import cost_table, load_scope
 
     scope = load_scope(store, benchmark, policy, exits_id, render, full, step_limit=step_limit)
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops)
+    costs = cost_table(store, scope, device, flops)
     comp = compose_budget(pooled_rates(scope.episodes), scope.full, rule, costs, cost)
     return StoreComposition(scope, costs, eval_context(store, scope), comp)

@@ -62,7 +62,7 @@ def load_mode_scope(
     for m in modes:
         if m == "exits":
             continue
-        other = store.episodes(benchmark=benchmark, policy=base.policy, render=base.render, mode=m,
+        other = store.episodes(benchmark=benchmark, policy_id=base.policy_id, render=base.render, mode=m,
                                step_limit=base.step_limit)
         other = other[other["exits_id"].isin({base.exits_id, NO_EXITS})].copy()
         other["budget"] = list(zip(other["V"].astype(int), other["A"].astype(int), other["D"].astype(int)))
@@ -71,6 +71,6 @@ def load_mode_scope(
             frames.append(other)
     episodes = pd.concat(frames, ignore_index=True)
     scope = replace(base, episodes=episodes)
-    profiles = store.profiles(policy=base.policy, device=device, mode=None)
+    profiles = store.profiles(policy_id=base.policy_id, device=device, mode=None)
     profiles = profiles[profiles["exits_id"].isin({base.exits_id, NO_EXITS})]
     return ModeScope(scope, profiles, eval_context(store, base))

@@ -61,7 +61,7 @@ def best_cmd(
 
     with ResultsStore.open(results, create=False) as store:
         scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode.value)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops.value, mode=mode.value).drop(columns=["device"])
+        costs = cost_table(store, scope, device, flops.value).drop(columns=["device"])
     rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
     sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
     if not sel.budgets:

@@ -84,7 +84,7 @@ def compose_cmd(
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         with ResultsStore.open(results, create=False) as store:
-            ep = load_scope(store, benchmark, scope.policy, exits_id, scope.render, Budget(*scope.full)).episodes
+            ep = load_scope(store, benchmark, scope.policy_id, exits_id, scope.render, Budget(*scope.full)).episodes
     table = co.composition_table(ep, costs, scope.full, comp.joint)
 
     def score(frame, joint):

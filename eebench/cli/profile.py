@@ -67,7 +67,8 @@ def profile(
     def emit(rec):  # each budget is stored as soon as it is measured
         if not run:
             where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})",
+            run.append(store.start_run("profile", policy=policy, policy_revision=_revision(rec.policy_id),
+                                       device=f"{rec.device} ({where})",
                                        extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
                                               "mode": run_mode, "exits": rec.exits, "machine": rec.machine}))
         store.add_profile(run[0], rec.store_record())
@@ -94,6 +95,11 @@ def profile(
         print(json.dumps({"store": str(store.path), "run_id": run[0], "records": [r.to_dict() for r in records]}))
     elif not as_jsonl:
         print_table(records, str(store.path))
+
+
+def _revision(policy_id: str) -> str | None:
+    """The run's ``policy_revision``: the identity, unless it is only the name (no weights were seen)."""
+    return None if not policy_id or policy_id.startswith("name:") else policy_id  # name: see store.name_policy_id
 
 
 def _count(store, run: list[int]) -> int:

@@ -67,7 +67,7 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
         return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
     scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode)
     table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
+    costs = cost_table(store, scope, device, flops).drop(columns=["device"])
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))

@@ -109,7 +109,7 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
         raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
                            f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
     scope = load_scope(store, benchmark, policy, exits_id, render, mode=mode, step_limit=step_limit)
-    costs_df = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode)
+    costs_df = cost_table(store, scope, device, flops)
     devices = sorted(set(map(str, costs_df["device"].dropna())))
     costs_df = costs_df.drop(columns=["device"])
     costs = _cost_lookup(costs_df)
@@ -181,7 +181,7 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     from eebench.controllers.cost import chunk_costs
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
 
-    df = store.episodes(benchmark=benchmark, policy=scope.policy, render=scope.render, mode=scope.mode,
+    df = store.episodes(benchmark=benchmark, policy_id=scope.policy_id, render=scope.render, mode=scope.mode,
                         step_limit=scope.step_limit, controller=None)
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
     read = _seeds_read(store)

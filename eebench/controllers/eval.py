@@ -24,7 +24,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     from eebench.envs.progress import EpisodeBar
     from eebench.envs.rollout import run_tasks
     from eebench import mode as modes
-    from eebench.evaluate import _benchmark, policy_id, step_limits
+    from eebench.evaluate import _benchmark, step_limits
     from eebench.store import EpisodeRecord, ResultsStore
 
     if req.vads or req.budget_map:
@@ -50,7 +50,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device)
     apply_rename_map(ep.loaded.preprocessor, req.rename_map)
     exits_id = ep.exits_id()
-    key = {"mode": mode, "policy_id": policy_id(ep)}
+    key = {"mode": mode, "policy_id": ep.policy_id()}
     one_limit = next(iter(set(limits.values()))) if len(set(limits.values())) == 1 else None
     controller = controller.bind(ep, FitSource(req.results, bench.name, req.policy, exits_id, render, mode, one_limit))
     if hasattr(controller, "check_tasks"):

@@ -170,7 +170,7 @@ def load_calibration(source, fold: int, exclude: tuple[str, ...] = ()) -> Router
     with ResultsStore.open(source.store, create=False) as store:
         scope = load_scope(store, source.benchmark, source.policy, source.exits_id, source.render,
                            mode=source.mode, step_limit=source.step_limit)
-        costs = cost_table(store, scope.policy, scope.exits_id, mode=source.mode).drop(columns=["device"])
+        costs = cost_table(store, scope).drop(columns=["device"])
     episodes = in_fold(scope.episodes, fold)
     episodes = episodes[~episodes["task"].isin(exclude)]
     rates = rate_table(episodes, ["task", "V", "A", "D"])

@@ -156,7 +156,7 @@ def heatmap_figure(
     from eebench.summary import cost_table, load_scope
 
     scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
-    matrix = heatmap_matrix(scope, cost_table(store, scope.policy, scope.exits_id, device, mode=mode))
+    matrix = heatmap_matrix(scope, cost_table(store, scope, device))
     fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark, mode))
     return fig, matrix, scope
 

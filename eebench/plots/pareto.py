@@ -156,7 +156,7 @@ def pareto_figure(
     if metric not in ("latency", "flops", "both"):
         raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
     scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode)
+    costs = cost_table(store, scope, device, flops)
     table = budget_table(scope, costs)
     wanted = ["latency", "flops"] if metric == "both" else [metric]
     have = [m for m in wanted if table[METRICS[m][0]].notna().any()]

@@ -216,6 +216,20 @@ class ExitedPolicy:
             "base_weights_hash": None if meta_device else state_dict_hash(state),
         }
 
+    def policy_id(self) -> str:
+        """The identity of the base weights, which keys episodes and profiles in the results store.
+
+        A preset's fingerprint or a checkpoint directory's ``model.safetensors`` hash (so a
+        checkpoint retrained at the same path gets new rows), else the hash of the loaded state
+        dict; only a policy loaded without weights (meta) and without either falls back to its name.
+        """
+        from eebench.store import name_policy_id
+
+        if self.loaded.revision:
+            return self.loaded.revision
+        weights = self.base_identity()["base_weights_hash"]
+        return f"weights:{weights}" if weights else name_policy_id(self.loaded.source)
+
     def exits_id(self) -> str:
         """A short id for the attached exits: the checkpoint's content hash, or 'untrained'."""
         if self.exits_source is None:

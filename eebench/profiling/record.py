@@ -68,6 +68,7 @@ class BudgetProfile:
     torch_version: str = ""
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     mode: str = modes.DEFAULT_MODE
+    policy_id: str = ""  # the weights' identity (ExitedPolicy.policy_id), which keys the stored record
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,7 +95,7 @@ class BudgetProfile:
                        "analytic": self.gflops_analytic, "ratios": self.ratios, "peak_memory": self.peak_memory},
             latency_median_ms=lat.get("median"), latency_p10_ms=lat.get("p10"), latency_p90_ms=lat.get("p90"),
             peak_memory_mb=peak, params_added=self.params_added["budget"],
-            inputs={**self.inputs, "kv_synthesis": self.kv_synthesis}, mode=self.mode,
+            inputs={**self.inputs, "kv_synthesis": self.kv_synthesis}, mode=self.mode, policy_id=self.policy_id or None,
         )
 
 
@@ -201,6 +202,7 @@ def profile_budgets(
     meta = device == "meta"
     if ep is None:
         ep = ExitedPolicy.load(policy, exits=exits, device="cpu" if meta else device, meta=meta)
+    identity = ep.policy_id()  # before any cast: the identity is of the weights as stored
     if tdtype is not torch.float32:
         ep.adapter.cast(tdtype, ep.exits)
     budgets = resolve_budgets(ep, vads, sweep)  # validate everything before spending time
@@ -236,6 +238,7 @@ def profile_budgets(
             mem = latency.peak_memory(call, device=device)
         rec = BudgetProfile(
             policy=ep.loaded.source,
+            policy_id=identity,
             vad=budget.as_list(),
             device=device,
             dtype=dtype,

@@ -118,7 +118,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     """Resolve the spec against the policy's depths (meta device: no weights), cut it into units
     and find what the store already holds. Reads the store only."""
     from eebench.envs.registry import benchmark_spec
-    from eebench.evaluate import policy_id, step_limits
+    from eebench.evaluate import step_limits
     from eebench.store import ResultsStore
     from eebench.sweep.backends import SweepPolicy
 
@@ -152,7 +152,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     if own:
         store = ResultsStore.open(req.results)
     try:
-        ctx = {"policy": spec.policy, "policy_id": policy_id(ep), "exits_id": ep.exits_id(), "benchmark": bench.name,
+        ctx = {"policy": spec.policy, "policy_id": ep.policy_id(), "exits_id": ep.exits_id(), "benchmark": bench.name,
                "render": str(look), "seed": spec.seed}
         by_name = {r.name: r for r in refs}
         cache: dict = {}
