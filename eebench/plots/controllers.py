@@ -3,9 +3,11 @@
 Follows :mod:`eebench.plots.pareto` and :mod:`eebench.plots.style`: static budgets coloured by
 the axis they change (V, A, D; joint budgets purple stars), the full policy a black diamond with
 a dotted line at its success, the static budgets' Pareto frontier a dashed step line. Selections
-and controllers are larger labelled markers: filled when judged on episodes they did not choose
-on (held-out, leave-one-task-out, training-free), hollow when in-sample. Error bars are 95%
-Wilson intervals; the latency axis names the device of the profile records.
+and controllers are larger markers, each with its own entry in the legend below the panels
+(inline labels collide where the cheap budgets cluster): filled when judged on episodes they did
+not choose on (held-out, leave-one-task-out, training-free), hollow when in-sample. Costs are on
+log axes (a controller can cost several full budgets). Error bars are 95% Wilson intervals; the
+latency axis names the device of the profile records.
 """
 
 from __future__ import annotations
@@ -19,7 +21,28 @@ METRICS = {"flops": ("gflops_per_chunk", "GFLOPs per action chunk"),
            "latency": ("latency_ms_per_chunk", "Latency per action chunk (ms)")}
 MARKERS = {"best-static": "P", "oracle": "h", "router": "X", "controller": "*"}
 COLORS = {"best-static": "tab:brown", "oracle": "tab:red", "router": "tab:cyan", "controller": "tab:pink"}
+# controllers from `eval --controller` each get their own colour, in this order
+CONTROLLER_COLORS = ("tab:pink", "tab:olive", "tab:gray", "gold", "darkviolet", "teal")
 SHORT_JUDGED = {"in-sample": " (in-sample)", "held-out": " (held-out)", "leave-one-task-out": ""}
+
+
+def short_name(spec: str) -> str:
+    """A controller spec as a figure or table shows it: the name and its first parameter.
+
+    The first parameter is the one a user varies (a per-chunk controller's ``threshold``);
+    the full canonical spec stays in the JSON.
+
+    >>> short_name("adaptive-steps:threshold=0.15,steps=1-2-10,v=8,a=8")
+    'adaptive-steps t=0.15'
+    >>> short_name("router LOTO")
+    'router LOTO'
+    """
+    name, _, params = spec.partition(":")
+    first = params.split(",")[0]
+    if not first:
+        return name
+    key, _, value = first.partition("=")
+    return f"{name} {'t' if key == 'threshold' else key}={value}" if value else f"{name} {key}"
 
 
 def _points(rows: list[dict], col: str) -> list[dict]:
@@ -31,7 +54,25 @@ def _bars(r: dict) -> list[list[float]]:
     return [[max(0.0, 100 * (r["rate"] - r["ci_low"]))], [max(0.0, 100 * (r["ci_high"] - r["rate"]))]]
 
 
-def _panel(ax, doc: dict, col: str, xlabel: str) -> list[tuple[float, float, str, str]]:
+def _style(doc: dict) -> dict[str, tuple[str, str, str]]:
+    """Row name -> (marker, colour, legend label) for every selection and controller row."""
+    styles, controllers = {}, 0
+    for r in doc["rows"]:
+        if r["kind"] == "static":
+            continue
+        if r["kind"] == "controller":
+            color = CONTROLLER_COLORS[controllers % len(CONTROLLER_COLORS)]
+            controllers += 1
+        elif r["judged"] == "leave-one-task-out":  # beside the same selection held out: a darker shade
+            color = "darkcyan" if r["kind"] == "router" else COLORS[r["kind"]]
+        else:
+            color = COLORS[r["kind"]]
+        label = short_name(r["name"]) + SHORT_JUDGED.get(r["judged"], "")
+        styles[r["name"], r["judged"]] = (MARKERS[r["kind"]], color, label)
+    return styles
+
+
+def _panel(ax, doc: dict, col: str, xlabel: str, styles: dict) -> None:
     import pandas as pd
 
     from eebench.plots.pareto import pareto_front
@@ -40,7 +81,6 @@ def _panel(ax, doc: dict, col: str, xlabel: str) -> list[tuple[float, float, str
 
     full = tuple(doc["full"])
     static = _points([r for r in doc["rows"] if r["kind"] == "static"], col)
-    labels = []
     for r in static:
         axis = axis_of(tuple(r["budget"]), full)
         color, marker = {"full": (FULL_COLOR, "D"), "joint": ("tab:purple", "*")}.get(axis, AXIS_STYLE.get(axis, ("gray", "o"))[:2])
@@ -53,40 +93,46 @@ def _panel(ax, doc: dict, col: str, xlabel: str) -> list[tuple[float, float, str
         ax.step(front["cost"], front["rate"] * 100, where="post", color=FRONTIER_COLOR, ls="--", lw=2.0, alpha=0.9, zorder=4)
     chosen = _points([r for r in doc["rows"] if r["kind"] != "static"], col)
     for r in chosen:
-        color = COLORS[r["kind"]]
-        ax.errorbar([r[col]], [100 * r["rate"]], yerr=_bars(r), fmt=MARKERS[r["kind"]], ms=11, capsize=3, color=color,
+        marker, color, _ = styles[r["name"], r["judged"]]
+        ax.errorbar([r[col]], [100 * r["rate"]], yerr=_bars(r), fmt=marker, ms=10, capsize=3, color=color,
                     mfc=color if r["judged"] != "in-sample" else "none", zorder=5)
-        labels.append((r[col], 100 * r["rate"], r["name"].split(":")[0] + SHORT_JUDGED.get(r["judged"], ""), color))
     shown = static + chosen
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(*fit_percent_range([r["ci_low"] for r in shown], [r["ci_high"] for r in shown]))
-    xs = [r[col] for r in shown]
-    span = (max(xs) - min(xs)) or max(max(xs), 1.0)
-    ax.set_xlim(min(xs) - 0.08 * span, max(xs) + 0.25 * span)  # room for the labels
-    ax.grid(alpha=0.3)
-    return labels
+    xs = [r[col] for r in shown if r[col] > 0]
+    if xs:
+        ax.set_xscale("log")
+        ax.set_xlim(min(xs) / 1.25, max(xs) * 1.25)
+    ax.grid(alpha=0.3, which="both")
 
 
 def draw_controllers(doc: dict[str, Any], metrics: list[str]):
     """One panel per metric from a :func:`eebench.controllers.compare.compare` document."""
     from matplotlib.lines import Line2D
 
-    from eebench.plots.style import FRONTIER_COLOR, FULL_COLOR, figure, latency_axis_label, place_labels, short_policy_name
+    from eebench.plots.style import AXIS_STYLE, FRONTIER_COLOR, FULL_COLOR, figure, latency_axis_label, short_policy_name
 
     xlabels = {"latency": latency_axis_label(doc.get("latency_devices") or [])}
-    width = 5.6 * len(metrics)
-    with figure(nrows=1, ncols=len(metrics), figsize=(width, 4.8), squeeze=False) as (fig, axes):
-        fig.subplots_adjust(left=0.7 / width, right=1 - 0.2 / width, bottom=0.24, top=0.9, wspace=0.22)
+    styles = _style(doc)
+    handles = [Line2D([], [], color=FULL_COLOR, marker="D", ls="", label="full budget")]
+    handles += [Line2D([], [], color=color, marker=marker, ls="", label=name) for color, marker, name in AXIS_STYLE.values()]
+    handles += [Line2D([], [], color="tab:purple", marker="*", ls="", label="joint budget"),
+                Line2D([], [], color=FRONTIER_COLOR, ls="--", label="static Pareto frontier")]
+    handles += [Line2D([], [], color=color, marker=marker, ls="", ms=9, label=label,
+                       mfc=color if judged != "in-sample" else "none")
+                for (_, judged), (marker, color, label) in styles.items()]
+    ncol = 3
+    rows = -(-len(handles) // ncol)
+    width, legend_h = 5.6 * len(metrics), 0.25 * rows + 0.2
+    height = 4.2 + legend_h
+    with figure(nrows=1, ncols=len(metrics), figsize=(width, height), squeeze=False) as (fig, axes):
+        fig.subplots_adjust(left=0.7 / width, right=1 - 0.2 / width, bottom=(legend_h + 0.45) / height,
+                            top=1 - 0.45 / height, wspace=0.22)
         for ax, metric in zip(axes[0], metrics):
             col, default = METRICS[metric]
-            place_labels(ax, _panel(ax, doc, col, xlabels.get(metric, default)))
-        handles = [Line2D([], [], color=FULL_COLOR, marker="D", ls="", label="full budget"),
-                   Line2D([], [], color="gray", marker="o", ls="", label="static budgets"),
-                   Line2D([], [], color=FRONTIER_COLOR, ls="--", label="static Pareto frontier")]
-        handles += [Line2D([], [], color=COLORS[k], marker=m, ls="", ms=9, label=k) for k, m in MARKERS.items()]
-        handles.append(Line2D([], [], color="gray", marker="o", mfc="none", ls="", label="hollow: in-sample"))
-        fig.legend(handles=handles, loc="lower center", ncol=4, frameon=False, bbox_to_anchor=(0.5, 0.0))
+            _panel(ax, doc, col, xlabels.get(metric, default), styles)
+        fig.legend(handles=handles, loc="lower center", ncol=ncol, frameon=False, bbox_to_anchor=(0.5, 0.0))
         tag = "" if doc.get("mode", "exits") == "exits" else f" ({doc['mode']})"
         fig.suptitle(f"Controllers: {short_policy_name(doc['policy'])} on {doc['benchmark']}{tag}")
     return fig
