@@ -42,7 +42,7 @@ def controllers_cmd(
 
     from eebench.cli.render import print_json, print_table
     from eebench.controllers.compare import compare
-    from eebench.plots.controllers import controllers_plot
+    from eebench.plots.controllers import controllers_plot, short_name
     from eebench.checks import check_output_dir
     from eebench.store import ResultsStore
 
@@ -57,7 +57,7 @@ def controllers_cmd(
     short = {"no selection": "-", "leave-one-task-out": "LOTO", "training-free": "free"}
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
     table = pd.DataFrame([{
-        "name": r["name"],  # whole, so it can be copied (long names fold onto a second line)
+        "name": short_name(r["name"]) if r["kind"] == "controller" else r["name"],  # specs in full below
         "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
         "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
         "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
@@ -67,5 +67,8 @@ def controllers_cmd(
     print("held-out: chosen on one seed fold, scored on the other, both ways; LOTO: router fitted without\n"
           "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
           "costs per action chunk (a controller pays every run it makes, plus its own time)")
+    for r in doc["rows"]:
+        if r["kind"] == "controller":  # the canonical spec, to copy into `eval --controller`
+            print(f"{short_name(r['name'])}: {r['name']}")
     for p in paths:
         print(f"wrote {p}")
