@@ -9,6 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer
+from typer.testing import CliRunner
+
+from eebench.budget import Budget
+from eebench.cli.options import ScopeOptions, scope_options  # module level: typer resolves the annotations here
 
 EEBENCH = [sys.executable, "-m", "eebench"]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -26,6 +31,28 @@ def test_help_lists_subcommands_without_importing_torch():
     assert result.returncode == 0
     for name in ("verify", "info", "presets"):
         assert name in result.stdout
+
+
+def test_scope_options_reach_the_command_as_one_object():
+    """@scope_options adds each named option once (name, help, default) and hands them over as ScopeOptions."""
+    seen = []
+    app = typer.Typer()
+
+    @app.command()
+    @scope_options("policy", "flops", "full", "mode", "step_limit")
+    def report(bench: str, options: ScopeOptions = ScopeOptions(), json_out: bool = False) -> None:
+        seen.append((bench, options, json_out))
+
+    result = CliRunner().invoke(app, ["mw", "--policy", "p", "--flops", "full", "--full", "4,4,2", "--mode", "truncate",
+                                      "--step-limit", "30"])
+    assert result.exit_code == 0, result.output
+    assert seen == [("mw", ScopeOptions(policy="p", flops="full", full="4,4,2", mode="truncate", step_limit=30), False)]
+    assert seen[0][1].full_budget == Budget(4, 4, 2)
+    CliRunner().invoke(app, ["mw"])
+    assert seen[1][1] == ScopeOptions()  # the defaults, as plain values (enums unwrapped)
+    assert "--exits" not in CliRunner().invoke(app, ["--help"]).output  # only the named options
+    with pytest.raises(ValueError, match="not store-scope options"):
+        scope_options("polcy")
 
 
 def one_line_error(result) -> str:

@@ -14,9 +14,8 @@ from pathlib import Path
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, Json, Results
+from eebench.cli.options import BenchArgument, Json, ScopeOptions, scope_options
 from eebench.cli.pareto import OutDir
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
 
 ablation_app = typer.Typer(help="The paper's ablations: early exits vs layer truncation, KV-cache synthesis.",
                            no_args_is_help=True)
@@ -24,14 +23,11 @@ app.add_typer(ablation_app, name="ablation")
 
 
 @ablation_app.command("truncation")
+@scope_options("policy", "exits", "render", "full", "results")
 def truncation_cmd(
     benchmark: BenchArgument,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    full: FullBudget = None,
+    options: ScopeOptions = ScopeOptions(),
     out_dir: OutDir = Path("results") / "plots",
-    results: Results = None,
     json_out: Json = False,
 ) -> None:
     """Early exits vs layer truncation: mean success (95% Wilson bars) against exit depth, V and A."""
@@ -46,8 +42,8 @@ def truncation_cmd(
     from eebench.store import ResultsStore
 
     check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
-    with ResultsStore.open(results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None)
+    with ResultsStore.open(options.results, create=False) as store:
+        ms = load_mode_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget)
     ep, full_t = ms.episodes, ms.full
     gaps = tr.gaps(ep, full_t)
     if gaps:
@@ -84,15 +80,10 @@ def _sr(rate: float, low: float, high: float) -> str:
 
 
 @ablation_app.command("kv")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "results")
 def kv_cmd(
     benchmark: BenchArgument,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
-    full: FullBudget = None,
-    results: Results = None,
+    options: ScopeOptions = ScopeOptions(),
     json_out: Json = False,
 ) -> None:
     """KV-cache synthesis ablation per VLM exit V (expert at full): GFLOPs, latency, paired ΔSR."""
@@ -101,16 +92,16 @@ def kv_cmd(
     from eebench.analysis import kv
     from eebench.analysis.commands import missing_error
     from eebench.analysis.scope import load_mode_scope
-    from eebench.budget import Budget
     from eebench.cli.render import plain, print_json, print_table, records
     from eebench.store import ResultsStore
 
-    flops = flops.value
-    with ResultsStore.open(results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device)
+    flops = options.flops
+    with ResultsStore.open(options.results, create=False) as store:
+        ms = load_mode_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
+                             options.device)
     gaps = kv.gaps(ms.episodes, ms.profiles, ms.full)
     if gaps:
-        raise missing_error(gaps, ms.context, device or "cpu")
+        raise missing_error(gaps, ms.context, options.device or "cpu")
     table = kv.kv_table(ms.episodes, ms.profiles, ms.full, flops)
     if json_out:
         print_json(plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,

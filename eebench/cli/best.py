@@ -12,24 +12,17 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, HeldOut, Json, ModeFilter, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import BenchArgument, HeldOut, Json, ScopeOptions, scope_options
 
 
 @app.command("best")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def best_cmd(
     benchmark: BenchArgument,
     max_latency_ms: Annotated[float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")] = None,
     max_gflops: Annotated[float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map).")] = None,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
-    full: FullBudget = None,
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    results: Results = None,
+    options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
     json_out: Json = False,
 ) -> None:
@@ -59,9 +52,10 @@ def best_cmd(
     from eebench.store import ResultsStore
     from eebench.summary import cost_table, load_scope, rate_table
 
-    with ResultsStore.open(results, create=False) as store:
-        scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode.value)
-        costs = cost_table(store, scope.policy, scope.exits_id, device, flops.value, mode=mode.value).drop(columns=["device"])
+    mode = options.mode
+    with ResultsStore.open(options.results, create=False) as store:
+        scope = load_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget, mode=mode)
+        costs = cost_table(store, scope.policy, scope.exits_id, options.device, options.flops, mode=mode).drop(columns=["device"])
     rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
     sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
     if not sel.budgets:

@@ -13,8 +13,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, HeldOut, Json, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import BenchArgument, HeldOut, Json, ScopeOptions, scope_options
 
 
 class RuleChoice(str, enum.Enum):
@@ -29,6 +28,7 @@ class CostChoice(str, enum.Enum):
 
 
 @app.command("compose")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "results")
 def compose_cmd(
     benchmark: BenchArgument,
     rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: within-full-ci "
@@ -36,14 +36,8 @@ def compose_cmd(
                     "(cheapest with success >= full's), best (highest success).")] = RuleChoice.within_full_ci,
     cost: Annotated[CostChoice, typer.Option("--cost", help="What 'cheapest' means.")] = CostChoice.gflops,
     run: Annotated[bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")] = False,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
-    full: FullBudget = None,
+    options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
-    results: Results = None,
     json_out: Json = False,
 ) -> None:
     """Choose a point per axis by --rule, compose them, and compare the joint budget with the base."""
@@ -56,10 +50,10 @@ def compose_cmd(
     from eebench.store import NO_EXITS, ResultsStore
     from eebench.summary import load_scope
 
-    flops = flops.value
-    full_b = Budget.parse(full) if full else None
+    flops, results = options.flops, options.results
     with ResultsStore.open(results, create=False) as store:
-        found = co.compose_in_store(store, benchmark, policy, exits, render, full_b, rule.value, cost.value, device, flops)
+        found = co.compose_in_store(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
+                                    rule.value, cost.value, options.device, flops)
     scope, costs, context, comp = found.scope, found.costs, found.context, found.composition
     ep = scope.episodes
 

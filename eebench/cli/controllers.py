@@ -16,25 +16,18 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, Json, ModeFilter, Results
+from eebench.cli.options import BenchArgument, Json, ScopeOptions, scope_options
 from eebench.cli.pareto import OutDir
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, PolicyFilter, RenderFilter
 
 
 @app.command("controllers")
+@scope_options("policy", "exits", "render", "device", "flops", "mode", "step_limit", "results")
 def controllers_cmd(
     benchmark: BenchArgument,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
+    options: ScopeOptions = ScopeOptions(),
     k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.", min=1)] = 1,
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    step_limit: Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)] = None,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Also draw the Pareto figure (PNG, PDF).")] = True,
     out_dir: OutDir = Path("results") / "plots",
-    results: Results = None,
     json_out: Json = False,
 ) -> None:
     """Success (95% Wilson) and cost per chunk of controllers against the static budgets."""
@@ -48,8 +41,9 @@ def controllers_cmd(
 
     if plot:
         check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
-    with ResultsStore.open(results, create=False) as store:
-        doc = compare(store, benchmark, policy, exits, render, device, flops.value, k, mode.value, step_limit)
+    with ResultsStore.open(options.results, create=False) as store:
+        doc = compare(store, benchmark, options.policy, options.exits, options.render, options.device, options.flops, k,
+                      options.mode, options.step_limit)
     paths = controllers_plot(doc, out_dir) if plot else []
     if json_out:
         print_json(doc | {"figures": [str(p) for p in paths]})

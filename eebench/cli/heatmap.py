@@ -8,32 +8,25 @@ from __future__ import annotations
 from pathlib import Path
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results
+from eebench.cli.options import BenchArgument, ScopeOptions, scope_options
 from eebench.cli.pareto import OutDir
-from eebench.cli.results import DeviceFilter, ExitsFilter, FullBudget, PolicyFilter, RenderFilter
 
 
 @app.command("heatmap")
+@scope_options("policy", "exits", "render", "device", "full", "mode", "results")
 def heatmap_cmd(
     benchmark: BenchArgument,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    full: FullBudget = None,
+    options: ScopeOptions = ScopeOptions(),
     out_dir: OutDir = Path("results") / "plots",
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    results: Results = None,
 ) -> None:
     """Per-task heatmap: full budget first, tasks grouped by difficulty/suite, best budget boxed."""
-    from eebench.budget import Budget
     from eebench.checks import check_output_dir
     from eebench.plots.heatmap import heatmap_plot
     from eebench.store import ResultsStore
 
     check_output_dir(out_dir, "--out")
-    with ResultsStore.open(results, create=False) as store:
-        paths = heatmap_plot(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, device, out_dir,
-                             mode=mode.value)
+    with ResultsStore.open(options.results, create=False) as store:
+        paths = heatmap_plot(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
+                             options.device, out_dir, mode=options.mode)
     for path in paths:
         print(f"wrote {path}")

@@ -9,8 +9,11 @@ everywhere (reports also take a stored label such as ``fast@64``); process count
 
 from __future__ import annotations
 
+import functools
+import inspect
+from dataclasses import dataclass
 from enum import Enum
-from typing import Annotated
+from typing import Annotated, Any, Callable
 
 import typer
 
@@ -132,3 +135,103 @@ Controller = Annotated[
     typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
                  "consistency-exit[:threshold=T] (see docs/controllers.md)."),
 ]
+
+
+# ---- the store scope: which rows of the results store a report reads ----------------------------
+
+class FlopCount(str, Enum):
+    """profiler: torch.profiler's count (the paper's convention); full: FlopCounterMode's complete count."""
+
+    profiler = "profiler"
+    full = "full"
+
+
+PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
+ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
+RenderFilter = Annotated[str | None, typer.Option(
+    "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
+DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
+Flops = Annotated[FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")]
+FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
+StepLimitFilter = Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)]
+
+# name -> (annotation, default), in the order the options are listed in --help
+_SCOPE_OPTIONS: dict[str, tuple[Any, Any]] = {
+    "policy": (PolicyFilter, None),
+    "exits": (ExitsFilter, None),
+    "render": (RenderFilter, None),
+    "device": (DeviceFilter, None),
+    "flops": (Flops, FlopCount.profiler),
+    "full": (FullBudget, None),
+    "mode": (ModeFilter, DEFAULT_MODE_CHOICE),
+    "step_limit": (StepLimitFilter, None),
+    "results": (Results, None),
+}
+
+
+@dataclass(frozen=True)
+class ScopeOptions:
+    """The store-scope options of a report command, as plain values (an option it does not offer keeps its default)."""
+
+    policy: str | None = None
+    """--policy: only this policy; None: the store's only one."""
+    exits: str | None = None
+    """--exits: only this exits id; None: the policy's only one."""
+    render: str | None = None
+    """--render: only episodes of this look (faithful, fast, or a stored label such as fast@64)."""
+    device: str | None = None
+    """--device: only profile records of this device; None: any."""
+    flops: str = FlopCount.profiler.value
+    """--flops: which FLOP count, profiler or full."""
+    full: str | None = None
+    """--full: the full budget as typed, V,A,D; None: the largest V, A and D seen."""
+    mode: str = DEFAULT_MODE_CHOICE.value
+    """--mode: only rows of this run mode."""
+    step_limit: int | None = None
+    """--step-limit: only episodes of this step limit; None: the largest."""
+    results: str | None = None
+    """--results: the results store; None: results/eebench.sqlite."""
+
+    @property
+    def full_budget(self):
+        """``--full`` parsed (an ``eebench.budget.Budget``), or None when it was not given."""
+        from eebench.budget import Budget
+
+        return Budget.parse(self.full) if self.full else None
+
+
+def scope_options(*names: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Give a command the store-scope options ``names``; it receives them as one ``options: ScopeOptions``.
+
+    The options stand where the command's ``options`` parameter stands, in the order of
+    ``ScopeOptions``'s fields, so each option's name, help and default are written here only::
+
+        @app.command("heatmap")
+        @scope_options("policy", "exits", "render", "results")
+        def heatmap_cmd(benchmark: BenchArgument, options: ScopeOptions = ScopeOptions()) -> None: ...
+    """
+    unknown = [n for n in names if n not in _SCOPE_OPTIONS]
+    if unknown:
+        raise ValueError(f"not store-scope options: {unknown} (choose from {list(_SCOPE_OPTIONS)})")
+    chosen = [n for n in _SCOPE_OPTIONS if n in names]
+
+    def decorate(func: Callable[..., Any]) -> Callable[..., Any]:
+        signature = inspect.signature(func, eval_str=True)
+        params = list(signature.parameters.values())
+        at = [p.name for p in params].index("options")
+        added = [inspect.Parameter(n, inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=_SCOPE_OPTIONS[n][0],
+                                   default=_SCOPE_OPTIONS[n][1]) for n in chosen]
+
+        @functools.wraps(func)
+        def command(*args: Any, **kwargs: Any) -> Any:
+            values = {n: kwargs.pop(n) for n in chosen}
+            values = {n: v.value if isinstance(v, Enum) else v for n, v in values.items()}
+            return func(*args, options=ScopeOptions(**values), **kwargs)
+
+        # typer reads the options from the signature; the annotations are resolved already, so
+        # typer need not resolve `func`'s string annotations (from __future__) again
+        command.__signature__ = signature.replace(parameters=params[:at] + added + params[at + 1:])
+        command.__annotations__ = {p.name: p.annotation for p in command.__signature__.parameters.values()}
+        return command
+
+    return decorate

@@ -12,8 +12,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchArgument, ModeFilter, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import BenchArgument, ScopeOptions, scope_options
 
 OutDir = Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNG and PDF (created if missing).")]
 
@@ -25,28 +24,21 @@ class Metric(str, Enum):
 
 
 @app.command("pareto")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def pareto_cmd(
     benchmark: BenchArgument,
     metric: Annotated[Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")] = Metric.both,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
-    full: FullBudget = None,
+    options: ScopeOptions = ScopeOptions(),
     out_dir: OutDir = Path("results") / "plots",
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    results: Results = None,
 ) -> None:
     """Pareto curves: success (95% Wilson bars) vs cost for V, A, D alone, joint budgets as stars."""
-    from eebench.budget import Budget
     from eebench.checks import check_output_dir
     from eebench.plots.pareto import pareto_plot
     from eebench.store import ResultsStore
 
     check_output_dir(out_dir, "--out")
-    with ResultsStore.open(results, create=False) as store:
-        paths = pareto_plot(store, benchmark, metric.value, policy, exits, render,
-                            Budget.parse(full) if full else None, device, flops.value, out_dir, mode=mode.value)
+    with ResultsStore.open(options.results, create=False) as store:
+        paths = pareto_plot(store, benchmark, metric.value, options.policy, options.exits, options.render,
+                            options.full_budget, options.device, options.flops, out_dir, mode=options.mode)
     for path in paths:
         print(f"wrote {path}")

@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import DEFAULT_MODE_CHOICE, BenchmarkName, Json, ModeFilter, Results
+from eebench.cli.options import BenchmarkName, Json, Results, ScopeOptions, scope_options
 
 results_app = typer.Typer(
     name="results",
@@ -24,21 +24,6 @@ results_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(results_app, name="results")
-
-PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
-ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
-DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
-class FlopCount(str, Enum):
-    """profiler: torch.profiler's count (the paper's convention); full: FlopCounterMode's complete count."""
-
-    profiler = "profiler"
-    full = "full"
-
-
-Flops = Annotated[FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")]
-RenderFilter = Annotated[str | None, typer.Option(
-    "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
-FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
 
 ExportTable = Enum("ExportTable", {n: n for n in ("episodes", "runs", "profiles", "distil", "summary")}, type=str)
 ExportFormat = Enum("ExportFormat", {n: n for n in ("csv", "parquet", "json")}, type=str)
@@ -48,10 +33,8 @@ EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
 SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
-def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None, render=None, device=None, flops="profiler", full=None,
-                  mode="exits"):
+def summary_frame(store, benchmark: str | None, by: str, options: ScopeOptions):
     """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs where known."""
-    from eebench.budget import Budget
     from eebench.errors import EEBenchError, unknown
     from eebench.select import budget_text
     from eebench.summary import BUDGET_COLS, axis_of, cost_table, load_scope, order_budgets, rate_table
@@ -59,15 +42,16 @@ def summary_frame(store, benchmark: str | None, by: str, policy=None, exits=None
     if by not in SUMMARY_BY:
         raise unknown("--by", by, SUMMARY_BY)
     keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
+    mode = options.mode
     if benchmark is None:
         ep = store.episodes(mode=mode)
         if ep.empty:
             raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
                                "or `eebench results import` first")
         return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
-    scope = load_scope(store, benchmark, policy, exits, render, Budget.parse(full) if full else None, mode=mode)
+    scope = load_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget, mode=mode)
     table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
-    costs = cost_table(store, scope.policy, scope.exits_id, device, flops, mode=mode).drop(columns=["device"])
+    costs = cost_table(store, scope.policy, scope.exits_id, options.device, options.flops, mode=mode).drop(columns=["device"])
     table = table.merge(costs, on=BUDGET_COLS, how="left")
     table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
     budgets = list(zip(table["V"], table["A"], table["D"]))
@@ -111,44 +95,37 @@ def runs_cmd(
 
 
 @results_app.command("summary")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def summary_cmd(
     benchmark: Annotated[str | None, typer.Argument(metavar="[BENCH]", help="metaworld or libero (default: every benchmark, no costs).", show_default=False)] = None,
     by: Annotated[SummaryBy, typer.Option("--by", help="Rows per budget, per group and budget, or per task and budget.")] = SummaryBy.budget,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = "profiler",
-    full: FullBudget = None,
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    results: Results = None,
+    options: ScopeOptions = ScopeOptions(),
     json_out: Json = False,
 ) -> None:
     """Success rate per budget (and group or task) with 95% Wilson intervals, latency and GFLOPs."""
     from eebench.cli.render import print_json, print_table, records
     from eebench.store import ResultsStore
 
-    with ResultsStore.open(results, create=False) as store:
-        df = summary_frame(store, benchmark, by.value, policy, exits, render, device, flops.value, full, mode=mode.value)
+    with ResultsStore.open(options.results, create=False) as store:
+        df = summary_frame(store, benchmark, by.value, options)
     if json_out:
         print_json(records(df))
         return
     shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit")] if benchmark else None
     limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({mode.value}{limit}; ok of n; 95% Wilson low-high)",
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; 95% Wilson low-high)",
                 columns=shown)
 
 
 @results_app.command("export")
+@scope_options("policy", "mode", "results")
 def export_cmd(
     out: Annotated[Path, typer.Argument(metavar="OUT", help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.", show_default=False)],
     table: Annotated[ExportTable, typer.Option("--table", help="Which table of the store, or a summary.")] = ExportTable.episodes,
     fmt: Annotated[ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix).")] = None,
     benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")] = None,
     by: Annotated[SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")] = SummaryBy.task,
-    policy: PolicyFilter = None,
-    mode: ModeFilter = DEFAULT_MODE_CHOICE,
-    results: Results = None,
+    options: ScopeOptions = ScopeOptions(),
 ) -> None:
     """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON."""
     from eebench.checks import check_output_file
@@ -161,19 +138,20 @@ def export_cmd(
     if fmt not in EXPORT_FORMATS:
         raise EEBenchError(f"cannot tell the export format of {out}: use a .csv, .parquet or .json name, or --format")
     check_output_file(out, "OUT")
-    with ResultsStore.open(results, create=False) as store:
+    policy, mode = options.policy, options.mode
+    with ResultsStore.open(options.results, create=False) as store:
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode.value, controller=None)  # controllers too
+            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode, controller=None)  # controllers too
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":
-            df = store.profiles(policy=policy, mode=mode.value)
+            df = store.profiles(policy=policy, mode=mode)
         elif table == "distil":
             df = store.distil_metrics(policy=policy)
         else:
-            df = summary_frame(store, benchmark, by, policy, mode=mode.value)
+            df = summary_frame(store, benchmark, by, options)
     if df.empty:
         raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
     if fmt == "csv":
