@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
 from eebench.envs.rollout import PolicySpec
-from eebench.errors import EEBenchError, Interrupted, signum_of
+from eebench.errors import EEBenchError
 from eebench.mode import DEFAULT_MODE
 
 LOADER = "eebench.policies.exited:load_exited"
@@ -210,21 +210,14 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
 
         handle = ep if req.workers == 1 else RenamedPolicySpec(req.policy, device=req.device, exits=req.exits,
                                                                loader=LOADER, rename_map=tuple(req.rename_map.items()))
-        try:
+        with store.finishing(run, kept=lambda: f"{summary['written']} new episodes of run {run} kept in {store.path}",
+                             resume="run the same command again: it skips the episodes already in"):
             run_tasks(
                 handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
                 benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
                 skip=frozenset(skip), batch_size=req.batch_size, videos_dir=req.videos_dir if req.videos else None,
                 video_episodes=req.videos, budget_context=functools.partial(mode_budget_context, mode=mode),
             )
-        except KeyboardInterrupt as err:
-            store.finish_run(run, "interrupted")
-            raise Interrupted(f"{summary['written']} new episodes of run {run} kept in {store.path}",
-                              "run the same command again: it skips the episodes already in", signum_of(err)) from None
-        except BaseException:
-            store.finish_run(run, "failed")
-            raise
-    store.finish_run(run, "ok")
     return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets, limits, key)}
 
 

@@ -160,13 +160,6 @@ def import_eval_info(
         extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),
                "seed": seed, "overall": {k: v for k, v in info.get("overall", {}).items() if not isinstance(v, list)}},
     )
-    try:
+    with store.finishing(run):  # one transaction: an interrupted import kept nothing, so no `kept` line
         added = store.add_episodes(run, records)
-    except KeyboardInterrupt:  # one transaction: nothing of this import was kept
-        store.finish_run(run, "interrupted")
-        raise
-    except BaseException:
-        store.finish_run(run, "failed")
-        raise
-    store.finish_run(run, "ok")
     return run, added, len(records)

@@ -100,7 +100,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, Interrupted, signum_of
 from eebench.mode import DEFAULT_MODE, MODES
 from eebench.mode import check as check_mode
 from eebench.provenance import collect, utc_now
@@ -506,6 +506,14 @@ def _retry(fn: Callable[[], T]) -> T:
             delay = min(delay * 2, 1.0)
 
 
+@dataclass
+class OpenRun:
+    """The run a :meth:`ResultsStore.finishing` block finishes (``id`` None: not started yet)."""
+
+    id: int | None
+    """Run id from :meth:`ResultsStore.start_run`."""
+
+
 class ResultsStore:
     """A handle on one results file. One handle per thread (sqlite3 connections are not shared)."""
 
@@ -686,6 +694,42 @@ class ResultsStore:
             lambda cur: cur.execute("UPDATE runs SET status = ?, ended_at = ?, heartbeat_at = ? WHERE id = ?",
                                     (status, now, now, run_id))
         )
+
+    @contextmanager
+    def finishing(self, run_id: int | None, kept: Callable[[], str] | None = None, resume: str = "") -> Iterator[OpenRun]:
+        """Finish the run when the block ends: ``ok`` if it returns, ``failed`` if it raises, ``interrupted``
+        on Ctrl-C or SIGTERM.
+
+        With ``kept`` an interrupt becomes :class:`~eebench.errors.Interrupted` ("interrupted by SIGINT:
+        <kept()> (<resume>)", exit status 130/143); without, the KeyboardInterrupt goes on as it is. A run
+        started inside the block (on its first record, say) is named by setting the yielded handle's ``id``;
+        while it is None there is nothing to finish.
+
+            >>> import tempfile, os
+            >>> store = ResultsStore.open(os.path.join(tempfile.mkdtemp(), "r.sqlite"))
+            >>> run = store.start_run("eval")
+            >>> with store.finishing(run, kept=lambda: "3 new episodes kept", resume="run it again"):
+            ...     raise KeyboardInterrupt  # Ctrl-C during the rollouts
+            Traceback (most recent call last):
+            eebench.errors.Interrupted: interrupted by SIGINT: 3 new episodes kept (run it again)
+            >>> store.runs()["status"].tolist()
+            ['interrupted']
+        """
+        handle = OpenRun(run_id)
+        try:
+            yield handle
+        except KeyboardInterrupt as err:
+            if handle.id is not None:
+                self.finish_run(handle.id, "interrupted")
+            if kept is None:
+                raise
+            raise Interrupted(kept(), resume, signum_of(err)) from None
+        except BaseException:
+            if handle.id is not None:
+                self.finish_run(handle.id, "failed")
+            raise
+        if handle.id is not None:
+            self.finish_run(handle.id, "ok")
 
     def heartbeat(self, run_id: int) -> None:
         """Say the run is alive (records do this too): a long step without records should call it."""

@@ -59,6 +59,31 @@ def test_runs_carry_provenance(tmp_path):
         store.start_run("train")
 
 
+def test_finishing_marks_each_outcome(tmp_path):
+    """ok on return, failed on an error, interrupted on Ctrl-C/SIGTERM (with `kept`: one Interrupted line)."""
+    import doctest
+
+    import eebench.store
+    from eebench.errors import Interrupted, Terminated
+
+    store = ResultsStore.open(tmp_path / "s.sqlite")
+    runs = [store.start_run("eval") for _ in range(5)]
+    with store.finishing(runs[0]):
+        pass
+    with pytest.raises(ValueError), store.finishing(runs[1]):
+        raise ValueError("boom")
+    with pytest.raises(Interrupted) as caught, store.finishing(runs[2], kept=lambda: "2 episodes kept", resume="again"):
+        raise Terminated()
+    assert str(caught.value) == "interrupted by SIGTERM: 2 episodes kept (again)" and caught.value.exit_code == 143
+    with pytest.raises(KeyboardInterrupt), store.finishing(runs[3]):  # no `kept`: the interrupt goes on as it is
+        raise KeyboardInterrupt
+    with pytest.raises(Interrupted), store.finishing(runs[4], kept=lambda: "x", resume="y") as handle:
+        handle.id = None  # a run not started yet: nothing to finish
+        raise KeyboardInterrupt
+    assert store.runs()["status"].tolist() == ["ok", "failed", "interrupted", "interrupted", "running"]
+    assert doctest.testmod(eebench.store, optionflags=doctest.ELLIPSIS).failed == 0
+
+
 def test_profile_key_replaces_and_distil_rows(tmp_path):
     store = ResultsStore.open(tmp_path / "s.sqlite")
     run = store.start_run("profile", policy="p", device="cpu")

@@ -47,7 +47,7 @@ def profile(
     as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
-    from eebench.errors import EEBenchError, Interrupted, signum_of
+    from eebench.errors import EEBenchError
 
     _quiet_native_logs()
     if as_json and as_jsonl:
@@ -62,43 +62,38 @@ def profile(
     from eebench.store import ResultsStore
 
     store = ResultsStore.open(results)
-    run: list[int] = []  # the run starts with the first measured record: bad input leaves no run behind
+
+    def kept() -> str:
+        if run.id is None:
+            return "nothing measured yet"
+        return f"{_count(store, run.id)} measured budgets of run {run.id} kept in {store.path}"
 
     def emit(rec):  # each budget is stored as soon as it is measured
-        if not run:
+        if run.id is None:  # the run starts with the first measured record: bad input leaves no run behind
             where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.append(store.start_run("profile", policy=policy, device=f"{rec.device} ({where})",
-                                       extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
-                                              "mode": run_mode, "exits": rec.exits, "machine": rec.machine}))
-        store.add_profile(run[0], rec.store_record())
+            run.id = store.start_run("profile", policy=policy, device=f"{rec.device} ({where})",
+                                     extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
+                                            "mode": run_mode, "exits": rec.exits, "machine": rec.machine})
+        store.add_profile(run.id, rec.store_record())
         if as_jsonl:
             print(rec.to_json(), flush=True)
 
-    try:
+    # `run` (the handle emit and kept use) is bound before profiling starts
+    with store.finishing(None, kept=kept, resume="run the same command again: profiling measures every budget anew") as run:
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
                 repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
             )
-    except KeyboardInterrupt as err:
-        if run:
-            store.finish_run(run[0], "interrupted")
-        kept = f"{_count(store, run)} measured budgets of run {run[0]} kept in {store.path}" if run else "nothing measured yet"
-        raise Interrupted(kept, "run the same command again: profiling measures every budget anew", signum_of(err)) from None
-    except BaseException:
-        if run:
-            store.finish_run(run[0], "failed")
-        raise
-    store.finish_run(run[0], "ok")
     if as_json:
-        print(json.dumps({"store": str(store.path), "run_id": run[0], "records": [r.to_dict() for r in records]}))
+        print(json.dumps({"store": str(store.path), "run_id": run.id, "records": [r.to_dict() for r in records]}))
     elif not as_jsonl:
         print_table(records, str(store.path))
 
 
-def _count(store, run: list[int]) -> int:
+def _count(store, run_id: int) -> int:
     df = store.runs("profile")
-    row = df[df["id"] == run[0]]
+    row = df[df["id"] == run_id]
     return int(row["n_profiles"].iloc[0]) if len(row) else 0
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError, Interrupted, signum_of
+from eebench.errors import EEBenchError
 
 
 def evaluate_controller(req, show_progress: bool = True) -> dict:
@@ -105,20 +105,14 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
                 summary["written"] += store.add_episode(run, record)
                 bar(result)
 
-            try:
+            with store.finishing(run, kept=lambda: f"{summary['written']} new episodes of {spec} (run {run}) kept in "
+                                                   f"{store.path}",
+                                 resume="run the same command again: it skips the episodes already in"):
                 run_tasks(handle, [r for r in refs if todo[r.name]], req.episodes, progress=on_episode,
                           benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps,
                           budgets={r.name: [ControllerToken(r.name)] for r in refs}, budget_context=budget_context,
                           skip=frozenset(skip), videos_dir=req.videos_dir if req.videos else None,
                           video_episodes=req.videos)
-            except KeyboardInterrupt as err:
-                store.finish_run(run, "interrupted")
-                raise Interrupted(f"{summary['written']} new episodes of {spec} (run {run}) kept in {store.path}",
-                                  "run the same command again: it skips the episodes already in", signum_of(err)) from None
-            except BaseException:
-                store.finish_run(run, "failed")
-                raise
-        store.finish_run(run, "ok")
     rows = store.episodes(benchmark=bench.name, exits_id=exits_id, render=render, controller=spec, **key)
     rows = rows[rows["task"].isin([r.name for r in refs]) & rows["episode"].isin(list(episodes))
                 & (rows["step_limit"] == rows["task"].map(limits))]

@@ -222,19 +222,10 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
             if on_written is not None:
                 on_written(unit, result)
 
-        try:
+        with store.finishing(run, kept=lambda: f"{summary['written']} new episodes of sweep {spec.name} (run {run}) "
+                                               f"kept in {store.path}",
+                             resume="run the same command again: it runs only the episodes not yet stored"):
             backend.run(job, plan.pending, on_episode)
-        except KeyboardInterrupt as err:
-            from eebench.errors import Interrupted, signum_of
-
-            store.finish_run(run, "interrupted")
-            raise Interrupted(f"{summary['written']} new episodes of sweep {spec.name} (run {run}) kept in {store.path}",
-                              "run the same command again: it runs only the episodes not yet stored",
-                              signum_of(err)) from None
-        except BaseException:
-            store.finish_run(run, "failed")
-            raise
-    store.finish_run(run, "ok")
     return summary | {"success": _success(store, plan)}
 
 

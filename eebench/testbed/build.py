@@ -251,13 +251,9 @@ def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, c
     todo = [b for b in budgets if tuple(Budget.parse(b).as_list()) not in done]
     if todo:
         run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name, "mode": mode})
-        try:
+        with store.finishing(run):
             profile_budgets(checkpoint, vads=todo, exits=exits, device="cpu", repeats=config.profile_repeats, warmup=1,
                             mode=mode, on_record=lambda rec: store.add_profile(run, rec.store_record()))
-        except BaseException:
-            store.finish_run(run, "interrupted" if isinstance(sys.exc_info()[1], KeyboardInterrupt) else "failed")
-            raise
-        store.finish_run(run, "ok")
     return len(store.profiles(policy=checkpoint, mode=mode))
 
 
