@@ -32,25 +32,28 @@ def write_episodes(store: ResultsStore, cells, episodes: int = 6, seed: int = 10
     store.finish_run(run, "ok")
 
 
-def write_profiles(store: ResultsStore, cells) -> None:
-    """Profiles of ``(budget, mode)`` cells with a phase breakdown shaped like the profiler's."""
+def write_profiles(store: ResultsStore, cells, gflops_scale: float = 1.0) -> None:
+    """Profiles of ``(budget, mode)`` cells with a phase breakdown shaped like the profiler's; every GFLOPs
+    figure times ``gflops_scale`` (a tiny policy's are a few thousandths)."""
     run = store.start_run("profile", policy=POLICY, device="cpu")
     for (V, A, D), mode in cells:
         ran = A if mode == "no-kv-synthesis" else V  # backbone layers that run
         backbone = 2.0 * ran
         synth = 0.0 if mode == "no-kv-synthesis" or V == A else 0.1 * (A - V)
         total = 100.0 + backbone + synth + 3.0 * D
-        breakdown = {conv: {"vision": 100.0, "backbone_layers": backbone, "vlm_exit": 0.5 if V < FULL[0] else 0.0,
-                            "kv_synthesis": synth, "total": total} for conv in ("profiler", "full")}
-        store.add_profile(run, ProfileRecord(POLICY, "none", Budget(V, A, D), "cpu", "float32", gflops_profiler=total,
-                                             gflops_full=total * 1.1, breakdown=breakdown,
-                                             latency_median_ms=total / 10, mode=mode))
+        breakdown = {conv: {"vision": 100.0 * gflops_scale, "backbone_layers": backbone * gflops_scale,
+                            "vlm_exit": (0.5 if V < FULL[0] else 0.0) * gflops_scale,
+                            "kv_synthesis": synth * gflops_scale, "total": total * gflops_scale}
+                     for conv in ("profiler", "full")}
+        store.add_profile(run, ProfileRecord(POLICY, "none", Budget(V, A, D), "cpu", "float32",
+                                             gflops_profiler=total * gflops_scale, gflops_full=total * 1.1 * gflops_scale,
+                                             breakdown=breakdown, latency_median_ms=total / 10, mode=mode))
     store.finish_run(run, "ok")
 
 
-def make_store(path: Path, cells, profiles=(), episodes: int = 6, wins=outcome) -> Path:
+def make_store(path: Path, cells, profiles=(), episodes: int = 6, wins=outcome, gflops_scale: float = 1.0) -> Path:
     with ResultsStore.open(path) as store:
         write_episodes(store, cells, episodes, wins=wins)
         if profiles:
-            write_profiles(store, profiles)
+            write_profiles(store, profiles, gflops_scale)
     return path

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import subprocess
 import sys
 
@@ -168,6 +169,42 @@ def test_ablation_kv_cli(tmp_path):
         assert r["vla_saving_pct"] == pytest.approx((r["vla_gflops_without"] - r["vla_gflops_with"]) / r["vla_gflops_without"] * 100)
         assert r["pairs"] == 6 * len(TASKS)
     assert cli(store, "ablation", "kv", "metaworld").returncode == 0
+
+
+def test_tiny_costs_are_not_shown_as_zero(tmp_path):
+    """A tiny policy's GFLOPs (thousandths) keep 3 significant figures in every text table."""
+    from eebench.cli.render import gflops_text
+
+    scale = 1e-5  # the full budget: 162e-5 GFLOPs, "0.00" at two decimals
+    store = make_store(tmp_path / "s.sqlite", KV_CELLS, KV_PROFILES, gflops_scale=scale)
+    full = gflops_text((100 + 2 * 16 + 3 * 10) * scale)
+    assert full == "0.00162"
+    kv_text = cli(store, "ablation", "kv", "metaworld")
+    assert kv_text.returncode == 0, kv_text.stderr
+    # V=4: the VLM's 32e-5 -> 8e-5 GFLOPs; the whole call without synthesis (all 16 layers) -> with (4 run, 12 synthesised)
+    without, with_ = (100 + 32 + 30) * scale, (100 + 8 + 1.2 + 30) * scale
+    assert f"{gflops_text(32 * scale)}->{gflops_text(8 * scale)}" in kv_text.stdout
+    assert f"{gflops_text(without)}->{gflops_text(with_)}" in kv_text.stdout
+    assert not re.search(r"(?<![\d.])0(\.0+)?->0(\.0+)?(?![\d.])", kv_text.stdout)  # e.g. "0->0", "0.0->0.0"
+    for command in (["results", "summary", "metaworld"], ["best", "metaworld"], ["compose", "metaworld"],
+                    ["controllers", "metaworld", "--no-plot"]):
+        proc = cli(store, *command)
+        assert proc.returncode == 0, proc.stderr
+        assert full in proc.stdout, (command, proc.stdout)
+
+
+def test_compose_says_which_profile_is_missing(tmp_path):
+    """No profile of the joint budget: the reduction is unknown (not '-nan%') and the profile line is given."""
+    cells = [(FULL, "exits"), ((8, 16, 10), "exits"), ((16, 8, 10), "exits"), ((16, 16, 3), "exits")]
+    store = make_store(tmp_path / "s.sqlite", [*cells, ((8, 8, 3), "exits")], cells, episodes=4, wins=lambda *a: True)
+    proc = cli(store, "compose", "metaworld")
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [x for x in proc.stdout.splitlines() if x.startswith("joint vs base")]
+    assert line == ("joint vs base: success +0.0 pp, latency and GFLOPs reduction unknown: (8,8,3) has no profile "
+                    "(measure it: eebench profile --policy smolvla-metaworld --vad 8,8,3 --mode exits --device cpu)")
+    profiled = make_store(tmp_path / "p.sqlite", [*cells, ((8, 8, 3), "exits")], [*cells, ((8, 8, 3), "exits")],
+                          episodes=4, wins=lambda *a: True)
+    assert "joint vs base: success +0.0 pp, latency -" in cli(profiled, "compose", "metaworld").stdout
 
 
 def test_compose_cli(tmp_path):

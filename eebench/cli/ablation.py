@@ -92,6 +92,7 @@ def kv_cmd(
     from eebench.analysis import kv
     from eebench.analysis.commands import missing_error
     from eebench.analysis.scope import load_mode_scope
+    from eebench.cli.render import gflops_text as g
     from eebench.cli.render import plain, print_json, print_table, records
     from eebench.store import ResultsStore
 
@@ -112,9 +113,9 @@ def kv_cmd(
         return
     shown = pd.DataFrame({
         "V": table["V"],
-        "VLM GFLOPs w/o->w/": [f"{r.vlm_gflops_without:.1f}->{r.vlm_gflops_with:.1f} ({r.vlm_speedup_x:.1f}x)"
+        "VLM GFLOPs w/o->w/": [f"{g(r.vlm_gflops_without)}->{g(r.vlm_gflops_with)} ({r.vlm_speedup_x:.1f}x)"
                                for r in table.itertuples()],
-        "VLA GFLOPs w/o->w/": [f"{r.vla_gflops_without:.0f}->{r.vla_gflops_with:.0f} ({r.vla_saving_pct:+.1f}%)"
+        "VLA GFLOPs w/o->w/": [f"{g(r.vla_gflops_without)}->{g(r.vla_gflops_with)} ({r.vla_saving_pct:+.1f}%)"
                                for r in table.itertuples()],
         "ms w/o->w/": [f"{r.latency_ms_without:.1f}->{r.latency_ms_with:.1f}" for r in table.itertuples()],
         "dSR pp [95%]": [f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"

@@ -95,10 +95,39 @@ def compose_cmd(
     if json_out:
         print_json(plain(doc))
         return
-    _print_table(scope, comp, table, in_sample, fit)
+    _print_table(scope, comp, table, in_sample, fit, profile_hint(table, context, options.device))
 
 
-def _print_table(scope, comp, table, in_sample, fit) -> None:
+def profile_hint(table: dict, context, device: str | None) -> str:
+    """The joint's reductions against base (``latency -41.2%, GFLOPs -38.0%``); where a budget has no profile
+    (or one without latency, from the meta device), says the reduction is unknown and gives the
+    ``eebench profile`` line that measures it."""
+    import math
+
+    from eebench.analysis.commands import profile_command
+
+    known, unknown, unprofiled = [], [], []
+    for key, name in (("latency_ms", "latency"), ("gflops", "GFLOPs")):
+        pct = table[f"{key.removesuffix('_ms')}_reduction_pct"]
+        if not math.isnan(pct):
+            known.append(f"{name} {-pct:+.1f}%")
+            continue
+        unknown.append(name)
+        unprofiled += [tuple(table[v]["budget"]) for v in ("base", "joint")
+                       if math.isnan(table[v][key]) and tuple(table[v]["budget"]) not in unprofiled]
+    if not unknown:
+        return ", ".join(known)
+    what = " and ".join(unknown)
+    text = f"{what} reduction unknown"
+    if unprofiled:
+        budgets = " and ".join("({},{},{})".format(*b) for b in unprofiled)
+        lacks = "no profile" if len(unknown) == 2 else f"no profiled {what}"
+        text += (f": {budgets} ha{'ve' if len(unprofiled) > 1 else 's'} {lacks} "
+                 f"(measure it: {profile_command(context, unprofiled, 'exits', device or 'cpu')})")
+    return ", ".join([*known, text])
+
+
+def _print_table(scope, comp, table, in_sample, fit, reductions: str) -> None:
     import pandas as pd
 
     from eebench.analysis.compose import RULE_TEXT
@@ -113,8 +142,7 @@ def _print_table(scope, comp, table, in_sample, fit) -> None:
     print_table(pd.DataFrame(rows), title=f"base and joint budget: {scope.policy} on {scope.benchmark}")
     print(f"rule ({comp.rule}): {RULE_TEXT[comp.rule]}; points: "
           + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in comp.points.items()))
-    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, latency -{table['latency_reduction_pct']:.1f}%, "
-          f"GFLOPs -{table['gflops_reduction_pct']:.1f}%")
+    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, {reductions}")
     print(f"joint success, in-sample (chosen and reported on the same episodes): {in_sample.text()}")
     if fit:
         print("joint success, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "

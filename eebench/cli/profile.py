@@ -138,6 +138,8 @@ def print_table(records, out: str | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from eebench.cli.render import gflops_text as g
+
     first = records[0]
     inp = first.inputs
     console = Console()
@@ -165,11 +167,11 @@ def print_table(records, out: str | None = None) -> None:
         lat = r.latency_ms or {}
         ph = r.latency_phases_ms or {}
         label = f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + ("*" if r.is_full else "")
-        cost.add_row(label, f"{r.gflops_profiler:.2f}", f"{r.gflops_full:.2f}", _fmt(r.gflops_analytic, ".2f"),
+        cost.add_row(label, g(r.gflops_profiler), g(r.gflops_full), g(r.gflops_analytic),
                      f"{r.ratios['flops_profiler']:.3f}", _fmt(lat.get("median")), _fmt(r.ratios["latency"], ".3f"),
                      f"{r.params_added['budget_percent']:.2f}%")
-        phases.add_row(label, f"{b['vision']:.1f}", f"{b['backbone_layers']:.1f}", f"{b['vlm_exit']:.1f}",
-                       f"{b['kv_synthesis']:.2f}", f"{b['denoising']['per_step']:.2f}", f"{b['denoising']['total']:.1f}")
+        phases.add_row(label, g(b["vision"]), g(b["backbone_layers"]), g(b["vlm_exit"]), g(b["kv_synthesis"]),
+                       g(b["denoising"]["per_step"]), g(b["denoising"]["total"]))
         times.add_row(label, _fmt(lat.get("median")), _fmt(lat.get("p10")), _fmt(lat.get("p90")),
                       *(_fmt((ph.get(k) or {}).get("median")) for k in ("vision", "prefix", "denoising")))
     console.print(cost)

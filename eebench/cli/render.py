@@ -46,11 +46,29 @@ def print_json(doc: Any) -> None:
     print(json.dumps(doc, indent=2, default=str, allow_nan=False))
 
 
+def gflops_text(value: float | None) -> str:
+    """GFLOPs to 3 significant figures, never as an exponent, so a tiny policy's costs are not 0; '-' if unknown.
+
+        >>> [gflops_text(x) for x in (0.30712, 12.43, 91.94, 9.996, 999.7, 1234.4, 0.0042, 0.0, None, float("nan"))]
+        ['0.307', '12.4', '91.9', '10.0', '1000', '1234', '0.00420', '0', '-', '-']
+    """
+    if value is None or math.isnan(value):
+        return "-"
+    rounded = float(f"{value:.3g}")  # round first: 9.996 is 10.0, 999.7 is 1000
+    if rounded == 0:
+        return "0"
+    if abs(rounded) >= 1000:
+        return f"{value:.0f}"
+    return f"{rounded:.{2 - math.floor(math.log10(abs(rounded)))}f}"
+
+
 def _fmt(value: Any, col: str) -> str:
     value = _plain(value)
     if value is None:
         return "-"
     if isinstance(value, float):
+        if "gflops" in col.lower():
+            return gflops_text(value)
         if col in ("rate", "ci_low", "ci_high") or col.endswith("_success"):
             return f"{value * 100:.1f}%"
         return f"{value:.2f}"
