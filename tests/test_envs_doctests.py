@@ -6,7 +6,7 @@ import importlib
 import pytest
 
 
-@pytest.mark.parametrize("name", ["eebench.envs", "eebench.envs.metaworld", "eebench.envs.rollout", "eebench.envs.registry", "eebench.envs.libero", "eebench.testbed.demos",
+@pytest.mark.parametrize("name", ["eebench.envs", "eebench.envs.metaworld", "eebench.envs.gl", "eebench.envs.rollout", "eebench.envs.registry", "eebench.envs.libero", "eebench.testbed.demos",
                                   "eebench.envs.observations", "eebench.checks", "eebench.errors"])
 def test_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)

@@ -1,6 +1,7 @@
 """Meta-World registry, --tasks resolution and env construction on the real simulator."""
 
 import os
+import sqlite3
 import subprocess
 import sys
 
@@ -95,14 +96,31 @@ def test_several_envs_and_close_keep_rendering():
     assert not mw.is_blank(b.reset(seed=1000)[0]["pixels"])
 
 
-def test_missing_gl_backend_is_one_line():
+HEADLESS = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")
+
+
+def test_a_gl_backend_set_by_the_user_is_kept_and_a_bad_one_is_one_line():
     code = (
         "from eebench.envs.metaworld import make_env\n"
         "from eebench.errors import EEBenchError\n"
         "try:\n    make_env('reach-v3', 'fast')\nexcept EEBenchError as e:\n    print('ERR', e)\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    env = {k: v for k, v in os.environ.items() if k not in HEADLESS} | {"MUJOCO_GL": "nope"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("ERR")]
     assert line, out.stdout + out.stderr
-    assert "MUJOCO_GL=egl" in line[0]
+    assert "MUJOCO_GL=nope" in line[0] and "set MUJOCO_GL=egl" in line[0]
+
+
+def test_headless_eval_needs_no_mujoco_gl(tmp_path):
+    """MUJOCO_GL unset and no display: egl is picked before MuJoCo is imported (robosuite's convention)."""
+    from helpers import CLI, cli_env
+
+    env = {k: v for k, v in cli_env().items() if k not in HEADLESS}
+    store = tmp_path / "x.sqlite"
+    out = subprocess.run([*CLI, "eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "1",
+                          "--max-steps", "5", "--render", "fast", "--results", str(store)],
+                         capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    with sqlite3.connect(store) as conn:
+        assert conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] > 0

@@ -1,7 +1,7 @@
 """``eebench testbed``: a small trainable testbed: demos, training, and the whole build.
 
-    $ MUJOCO_GL=egl eebench testbed demos --tasks reach,push --episodes-per-task 50
-    $ MUJOCO_GL=egl eebench testbed demos --tasks medium --episodes-per-task 20 --image-size 96 --workers 4
+    $ eebench testbed demos --tasks reach,push --episodes-per-task 50
+    $ eebench testbed demos --tasks medium --episodes-per-task 20 --image-size 96 --workers 4
 """
 
 from __future__ import annotations

@@ -29,8 +29,10 @@ task sentence), subclassed only to choose the *look*:
     >>> obs["pixels"].shape, obs["agent_pos"].shape          # doctest: +SKIP
     ((64, 64, 3), (4,))
 
-Rendering needs an offscreen GL backend (``MUJOCO_GL=egl`` on a headless machine); without one
-the first render raises a one-line ``EEBenchError`` that says so.
+Rendering needs an offscreen GL backend on a headless machine: with ``MUJOCO_GL`` unset and no
+display, egl is chosen before MuJoCo is imported (robosuite's convention, :mod:`eebench.envs.gl`);
+a ``MUJOCO_GL`` that was set is kept, and if it cannot render, the first render raises a one-line
+``EEBenchError`` that says so.
 
 Gotcha (measured, root cause found here): gymnasium's MuJoCo renderer makes its GL context
 current only at creation, so with several envs in one process (or a new env after
@@ -165,6 +167,11 @@ class Look(looks.Look):
 
 def _import_lerobot_metaworld():
     """Import lerobot's Meta-World module; GL problems at import (bad MUJOCO_GL) become one line."""
+    from eebench.envs.gl import default_offscreen_gl
+
+    # MuJoCo picks its GL backend when first imported (here, through lerobot and metaworld): an
+    # unset MUJOCO_GL on a headless machine must become egl now, or nothing can render
+    default_offscreen_gl()
     try:
         from lerobot.envs import metaworld as lmw
     except ImportError as err:

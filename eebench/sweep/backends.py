@@ -34,7 +34,9 @@ from eebench.sweep.units import Unit
 
 OnEpisode = Callable[[Unit, Any], None]
 
-# Environment a Ray worker needs to behave as this process does (offscreen GL, offline hub).
+# Environment a Ray worker needs to behave as this process does (offscreen GL, offline hub). A
+# MUJOCO_GL this process lacks is left to each worker: its env module picks egl there when that
+# machine has no display (eebench.envs.gl).
 _WORKER_ENV = ("MUJOCO_GL", "HF_HUB_OFFLINE", "HF_HOME", "HF_LEROBOT_HOME", "PYOPENGL_PLATFORM")
 # On a local instance the workers also see this process's checkout and thread settings.
 _LOCAL_WORKER_ENV = ("PYTHONPATH", "OMP_NUM_THREADS")
