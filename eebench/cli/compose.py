@@ -13,8 +13,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, HeldOut, Json, Results
-from eebench.cli.results import DeviceFilter, ExitsFilter, FlopCount, Flops, FullBudget, PolicyFilter, RenderFilter
+from eebench.cli.options import BenchArgument, HeldOut, Json, ScopeOptions, scope_options
 
 
 class RuleChoice(str, enum.Enum):
@@ -29,6 +28,7 @@ class CostChoice(str, enum.Enum):
 
 
 @app.command("compose")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "results")
 def compose_cmd(
     benchmark: BenchArgument,
     rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: within-full-ci "
@@ -36,14 +36,8 @@ def compose_cmd(
                     "(cheapest with success >= full's), best (highest success).")] = RuleChoice.within_full_ci,
     cost: Annotated[CostChoice, typer.Option("--cost", help="What 'cheapest' means.")] = CostChoice.gflops,
     run: Annotated[bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")] = False,
-    policy: PolicyFilter = None,
-    exits: ExitsFilter = None,
-    render: RenderFilter = None,
-    device: DeviceFilter = None,
-    flops: Flops = FlopCount.profiler,
-    full: FullBudget = None,
+    options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
-    results: Results = None,
     json_out: Json = False,
 ) -> None:
     """Choose a point per axis by --rule, compose them, and compare the joint budget with the base."""
@@ -56,10 +50,10 @@ def compose_cmd(
     from eebench.store import NO_EXITS, ResultsStore
     from eebench.summary import load_scope
 
-    flops = flops.value
-    full_b = Budget.parse(full) if full else None
+    flops, results = options.flops, options.results
     with ResultsStore.open(results, create=False) as store:
-        found = co.compose_in_store(store, benchmark, policy, exits, render, full_b, rule.value, cost.value, device, flops)
+        found = co.compose_in_store(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
+                                    rule.value, cost.value, options.device, flops)
     scope, costs, context, comp = found.scope, found.costs, found.context, found.composition
     ep = scope.episodes
 
@@ -101,10 +95,39 @@ def compose_cmd(
     if json_out:
         print_json(plain(doc))
         return
-    _print_table(scope, comp, table, in_sample, fit)
+    _print_table(scope, comp, table, in_sample, fit, profile_hint(table, context, options.device))
 
 
-def _print_table(scope, comp, table, in_sample, fit) -> None:
+def profile_hint(table: dict, context, device: str | None) -> str:
+    """The joint's reductions against base (``latency -41.2%, GFLOPs -38.0%``); where a budget has no profile
+    (or one without latency, from the meta device), says the reduction is unknown and gives the
+    ``eebench profile`` line that measures it."""
+    import math
+
+    from eebench.analysis.commands import profile_command
+
+    known, unknown, unprofiled = [], [], []
+    for key, name in (("latency_ms", "latency"), ("gflops", "GFLOPs")):
+        pct = table[f"{key.removesuffix('_ms')}_reduction_pct"]
+        if not math.isnan(pct):
+            known.append(f"{name} {-pct:+.1f}%")
+            continue
+        unknown.append(name)
+        unprofiled += [tuple(table[v]["budget"]) for v in ("base", "joint")
+                       if math.isnan(table[v][key]) and tuple(table[v]["budget"]) not in unprofiled]
+    if not unknown:
+        return ", ".join(known)
+    what = " and ".join(unknown)
+    text = f"{what} reduction unknown"
+    if unprofiled:
+        budgets = " and ".join("({},{},{})".format(*b) for b in unprofiled)
+        lacks = "no profile" if len(unknown) == 2 else f"no profiled {what}"
+        text += (f": {budgets} ha{'ve' if len(unprofiled) > 1 else 's'} {lacks} "
+                 f"(measure it: {profile_command(context, unprofiled, 'exits', device or 'cpu')})")
+    return ", ".join([*known, text])
+
+
+def _print_table(scope, comp, table, in_sample, fit, reductions: str) -> None:
     import pandas as pd
 
     from eebench.analysis.compose import RULE_TEXT
@@ -119,8 +142,7 @@ def _print_table(scope, comp, table, in_sample, fit) -> None:
     print_table(pd.DataFrame(rows), title=f"base and joint budget: {scope.policy} on {scope.benchmark}")
     print(f"rule ({comp.rule}): {RULE_TEXT[comp.rule]}; points: "
           + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in comp.points.items()))
-    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, latency -{table['latency_reduction_pct']:.1f}%, "
-          f"GFLOPs -{table['gflops_reduction_pct']:.1f}%")
+    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, {reductions}")
     print(f"joint success, in-sample (chosen and reported on the same episodes): {in_sample.text()}")
     if fit:
         print("joint success, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "

@@ -47,7 +47,7 @@ def profile(
     as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
-    from eebench.errors import EEBenchError, Interrupted, signum_of
+    from eebench.errors import EEBenchError
 
     _quiet_native_logs()
     if as_json and as_jsonl:
@@ -62,37 +62,32 @@ def profile(
     from eebench.store import ResultsStore
 
     store = ResultsStore.open(results)
-    run: list[int] = []  # the run starts with the first measured record: bad input leaves no run behind
+
+    def kept() -> str:
+        if run.id is None:
+            return "nothing measured yet"
+        return f"{_count(store, run.id)} measured budgets of run {run.id} kept in {store.path}"
 
     def emit(rec):  # each budget is stored as soon as it is measured
-        if not run:
+        if run.id is None:  # the run starts with the first measured record: bad input leaves no run behind
             where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.append(store.start_run("profile", policy=policy, policy_revision=_revision(rec.policy_id),
-                                       device=f"{rec.device} ({where})",
-                                       extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
-                                              "mode": run_mode, "exits": rec.exits, "machine": rec.machine}))
-        store.add_profile(run[0], rec.store_record())
+            run.id = store.start_run("profile", policy=policy, policy_revision=_revision(rec.policy_id),
+                                     device=f"{rec.device} ({where})",
+                                     extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
+                                            "mode": run_mode, "exits": rec.exits, "machine": rec.machine})
+        store.add_profile(run.id, rec.store_record())
         if as_jsonl:
             print(rec.to_json(), flush=True)
 
-    try:
+    # `run` (the handle emit and kept use) is bound before profiling starts
+    with store.finishing(None, kept=kept, resume="run the same command again: profiling measures every budget anew") as run:
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
                 repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
             )
-    except KeyboardInterrupt as err:
-        if run:
-            store.finish_run(run[0], "interrupted")
-        kept = f"{_count(store, run)} measured budgets of run {run[0]} kept in {store.path}" if run else "nothing measured yet"
-        raise Interrupted(kept, "run the same command again: profiling measures every budget anew", signum_of(err)) from None
-    except BaseException:
-        if run:
-            store.finish_run(run[0], "failed")
-        raise
-    store.finish_run(run[0], "ok")
     if as_json:
-        print(json.dumps({"store": str(store.path), "run_id": run[0], "records": [r.to_dict() for r in records]}))
+        print(json.dumps({"store": str(store.path), "run_id": run.id, "records": [r.to_dict() for r in records]}))
     elif not as_jsonl:
         print_table(records, str(store.path))
 
@@ -102,9 +97,9 @@ def _revision(policy_id: str) -> str | None:
     return None if not policy_id or policy_id.startswith("name:") else policy_id  # name: see store.name_policy_id
 
 
-def _count(store, run: list[int]) -> int:
+def _count(store, run_id: int) -> int:
     df = store.runs("profile")
-    row = df[df["id"] == run[0]]
+    row = df[df["id"] == run_id]
     return int(row["n_profiles"].iloc[0]) if len(row) else 0
 
 
@@ -149,6 +144,8 @@ def print_table(records, out: str | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from eebench.cli.render import gflops_text as g
+
     first = records[0]
     inp = first.inputs
     console = Console()
@@ -176,11 +173,11 @@ def print_table(records, out: str | None = None) -> None:
         lat = r.latency_ms or {}
         ph = r.latency_phases_ms or {}
         label = f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + ("*" if r.is_full else "")
-        cost.add_row(label, f"{r.gflops_profiler:.2f}", f"{r.gflops_full:.2f}", _fmt(r.gflops_analytic, ".2f"),
+        cost.add_row(label, g(r.gflops_profiler), g(r.gflops_full), g(r.gflops_analytic),
                      f"{r.ratios['flops_profiler']:.3f}", _fmt(lat.get("median")), _fmt(r.ratios["latency"], ".3f"),
                      f"{r.params_added['budget_percent']:.2f}%")
-        phases.add_row(label, f"{b['vision']:.1f}", f"{b['backbone_layers']:.1f}", f"{b['vlm_exit']:.1f}",
-                       f"{b['kv_synthesis']:.2f}", f"{b['denoising']['per_step']:.2f}", f"{b['denoising']['total']:.1f}")
+        phases.add_row(label, g(b["vision"]), g(b["backbone_layers"]), g(b["vlm_exit"]), g(b["kv_synthesis"]),
+                       g(b["denoising"]["per_step"]), g(b["denoising"]["total"]))
         times.add_row(label, _fmt(lat.get("median")), _fmt(lat.get("p10")), _fmt(lat.get("p90")),
                       *(_fmt((ph.get(k) or {}).get("median")) for k in ("vision", "prefix", "denoising")))
     console.print(cost)
