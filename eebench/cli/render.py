@@ -88,7 +88,9 @@ def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] |
     columns = columns or list(df.columns)
     # No forced width: the table takes the terminal's (80 when unknown) and long cells fold onto
     # a second line instead of being cut, so every name stays whole and copyable.
-    table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD, pad_edge=False)
+    # collapse_padding: two spaces between columns, not three (the box's blank divider plus both
+    # cells' padding), so a seven-column report such as `best` fits 80 columns unfolded
+    table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
     cells = [[_fmt(v, c) for v, c in zip(row, columns)] for row in df[columns].itertuples(index=False)]
     for col in columns:
         numeric = df[col].dtype.kind in "iuf"
