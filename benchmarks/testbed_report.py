@@ -5,7 +5,7 @@
 
 Reads only ``results/testbed/<config>/build.json``, the results store and the report stage's
 tables (``results/testbed/<config>/report/*.md``: ``ablation truncation``, ``ablation kv``,
-``compose``, ``best --held-out``); writes ``results/testbed_<config>.md``, which the README quotes.
+``compose``, ``best --held-out``, ``controllers``); writes ``results/testbed_<config>.md``, which the README quotes.
 """
 
 from __future__ import annotations
@@ -108,6 +108,7 @@ SECTIONS = (
     ("compose", "Base and joint budget (RQ1)", "eebench compose metaworld"),
     ("best_held_out", "Each task at its own best budget, in-sample and held-out (RQ2)",
      "eebench best metaworld --held-out"),
+    ("controllers", "Compute controllers against static budgets and selections", "eebench controllers metaworld"),
 )
 
 
@@ -122,6 +123,8 @@ def analysis_sections(reports: Path, manifest: dict) -> list[str]:
                   table.read_text().rstrip()]
         if name == "truncation":
             lines += [""] + [f"![exits vs truncation]({f})" for f in manifest.get("plots", []) if "truncation_" in f]
+        if name == "controllers":
+            lines += [""] + [f"![controllers]({f})" for f in manifest.get("plots", []) if "controllers_" in f]
     return lines
 
 

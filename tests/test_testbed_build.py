@@ -31,7 +31,7 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     manifest = json.loads((tmp_path / "tb" / "ci" / "build.json").read_text())
     assert list(manifest["stages"]) == ["demos", "train", "distil", "profile", "eval", "truncation", "kv", "compose",
-                                        "plots"]
+                                        "controllers", "plots"]
     checkpoint = manifest["checkpoint"]
     assert (tmp_path / "tb" / "ci" / "train").exists() and checkpoint.endswith("pretrained_model")
     exits = json.loads((tmp_path / "tb" / "ci" / "distil" / "checkpoints" / "last" / "exits.json").read_text())
@@ -56,12 +56,24 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     truncation = json.loads((reports / "truncation.json").read_text())
     assert {(r["V"], r["A"], r["D"]) for r in truncation["rows"]} == AXIS
     assert json.loads((reports / "compose.json").read_text())["joint"]["budget"] == list(joint)
+    # the controller's episodes, and a profile of every budget it ran, so its cost per chunk is known
+    ran = db.episodes(benchmark="metaworld", policy=checkpoint, controller=None)
+    ran = ran[ran["controller"].str.startswith("adaptive-steps:")]
+    assert len(ran) == 2 and all(ran["chunks"] > 0)
+    budgets_run = {tuple(map(int, b.split(","))) for b in manifest["stages"]["controllers"]["output"]["budgets_run"]}
+    assert {(8, 8, 1), (8, 8, 2)} <= budgets_run <= {(8, 8, 1), (8, 8, 2), (8, 8, 10)}  # the ladder 1-2-10
+    have = db.profiles(policy=checkpoint, mode="exits")
+    assert budgets_run <= set(zip(have["V"], have["A"], have["D"]))
+    controllers = json.loads((reports / "controllers.json").read_text())
+    [row] = [r for r in controllers["rows"] if r["kind"] == "controller"]
+    assert row["episodes"] == 2 and row["gflops_per_chunk"] > 0
     best = json.loads((reports / "best_held_out.json").read_text())
     assert best["in_sample"]["n"] == best["held_out"]["n"] == 2
-    for name in ("truncation", "ablation_kv", "compose", "best_held_out"):
+    for name in ("truncation", "ablation_kv", "compose", "best_held_out", "controllers"):
         assert (reports / f"{name}.md").read_text().startswith("| ")
     names = [path.split("/")[-1] for path in manifest["plots"]]
     assert any(n.startswith("truncation_") for n in names) and any(n.startswith("heatmap_") for n in names)
+    assert any(n.startswith("controllers_") for n in names)
     for name in names:
         assert (plots / name).stat().st_size > 10_000
 
@@ -71,7 +83,8 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
                           cwd=ROOT, timeout=300)
     assert made.returncode == 0, made.stderr[-3000:]
     text = report.read_text()
-    for title in ("Early exits vs layer truncation", "KV-cache synthesis", "Base and joint budget", "held-out"):
+    for title in ("Early exits vs layer truncation", "KV-cache synthesis", "Base and joint budget", "held-out",
+                  "Compute controllers"):
         assert title in text
 
     # a second build finds every stage done and adds nothing

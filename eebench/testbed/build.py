@@ -1,5 +1,5 @@
 """The offline testbed, end to end: demos -> train -> distil -> profile -> eval, then the paper's
-three questions (truncation -> kv -> compose) -> plots and report tables.
+three questions (truncation -> kv -> compose), the compute controllers -> plots and report tables.
 
     $ eebench testbed build                 # the full testbed (each stage's time: build.json)
     $ eebench testbed build --config ci     # minutes-sized: the same pipeline on a sliver
@@ -14,9 +14,11 @@ Meta-World scripted-expert demos with lerobot's own trainer, then its exits are 
 the single-axis and joint budgets are evaluated on held-out seeds (1000 and up; demos use 0..999).
 With ``modes`` on, the ``truncation`` stage runs mode ``truncate`` at every exit depth on both
 axes, ``kv`` runs mode ``no-kv-synthesis`` (episodes and profiles) at every budget with V < A,
-``compose`` evaluates the joint budget of ``eebench compose``, and ``plots`` writes the
-exits-vs-truncation figure and the JSON and markdown tables of ``ablation truncation``,
-``ablation kv``, ``compose`` and ``best --held-out`` under ``<root>/<config>/report/``.
+``compose`` evaluates the joint budget of ``eebench compose``, ``controllers`` runs each
+per-chunk controller of the config (``eval --controller``) and profiles the budgets they ran, and
+``plots`` writes the exits-vs-truncation and controllers figures and the JSON and markdown tables
+of ``ablation truncation``, ``ablation kv``, ``compose``, ``best --held-out`` and ``controllers``
+under ``<root>/<config>/report/``.
 """
 
 from __future__ import annotations
@@ -90,6 +92,12 @@ class TestbedConfig:
     exit depth on both axes), the ``kv`` stage (mode ``no-kv-synthesis`` at every evaluated budget
     with V < A, episodes and profiles), the ``compose`` stage (the joint budget of ``eebench
     compose``) and, in ``plots``, their figure and tables."""
+    controllers: tuple[str, ...] = ("adaptive-steps", "adaptive-steps:threshold=0.15", "consistency-exit",
+                                     "consistency-exit:threshold=0.15")
+    """Controller specs the ``controllers`` stage evaluates (``eval --controller``, same tasks, seeds
+    and step limit as ``eval``); the router and task maps need no episodes of their own: ``eebench
+    controllers`` scores them on the static budgets' held-out seeds. Empty: no such stage. 0.15
+    besides the default 0.05: the 0.05 threshold lets almost no chunk stop early on this policy."""
     workers: int = 2
     """Processes for demos and evaluation."""
     profile_repeats: int = 5
@@ -105,7 +113,8 @@ CONFIGS = {
     # Its eval stage's budgets are few: the truncation stage adds every exit depth on both axes.
     "ci": TestbedConfig("ci", tasks="drawer-close", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
                         distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "8,8,2"),
-                        eval_episodes=2, eval_max_steps=5, workers=1, profile_repeats=1),
+                        eval_episodes=2, eval_max_steps=5, workers=1, profile_repeats=1,
+                        controllers=("adaptive-steps",)),
 }
 
 
@@ -176,7 +185,7 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
 
     def profile(budgets, mode: str) -> int:
         """Profile those of ``budgets`` the store has no ``mode`` record of; the store's record count."""
-        return _profile_missing(results, checkpoint, exits, budgets, mode, config)
+        return _profile_missing(results, checkpoint, scope.policy_id, exits, budgets, mode, config)
 
     stage("profile", lambda: profile(scope.exits_budgets, "exits"))
 
@@ -195,7 +204,11 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
                                      for mode in ("exits", "truncate")})
         stage("kv", lambda: {"episodes": run_eval(scope.kv_budgets, "no-kv-synthesis")["success"],
                              "profiles": profile(scope.kv_budgets, "no-kv-synthesis")})
-        stage("compose", lambda: _compose(results, checkpoint, exits, evaluation, config, show_progress))
+        stage("compose", lambda: _compose(results, checkpoint, exits, evaluation, config, show_progress,
+                                          profile=lambda budgets: profile(budgets, "exits")))
+    if config.controllers:
+        stage("controllers", lambda: _controllers(results, checkpoint, exits, config, show_progress,
+                                                  profile=lambda budgets: profile(budgets, "exits")))
     reports = root / "report"
 
     def run_plots() -> list[str]:
@@ -207,13 +220,13 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
         where = dict(policy=checkpoint, exits_id=evaluation["exits_id"], render=evaluation["render"])
         files = heatmap_plot(store, "metaworld", out_dir=plots_dir, **where)
         files += pareto_plot(store, "metaworld", metric="both", out_dir=plots_dir, **where)
-        if config.modes:
-            files += _analysis_reports(reports, plots_dir, results, **where)
+        if config.modes or config.controllers:
+            files += _analysis_reports(reports, plots_dir, results, config, **where)
         return [str(f) for f in files]
 
     plots = stage("plots", run_plots)
     manifest.update(checkpoint=checkpoint, exits=exits, plots=plots, success=evaluation.get("success"),
-                    reports=str(reports) if config.modes else None)
+                    reports=str(reports) if config.modes or config.controllers else None)
     manifest_path.write_text(json.dumps(manifest, indent=2, default=str))
     return manifest
 
@@ -225,6 +238,7 @@ class _PolicyBudgets:
     exits_budgets: tuple[str, ...]  # mode exits: the config's budgets, plus every axis depth with modes on
     axis_budgets: tuple[str, ...]  # every exit depth on the V and the A axis, the others at full
     kv_budgets: tuple[str, ...]  # the exits budgets with V < A (where K/V synthesis runs)
+    policy_id: str = ""  # the checkpoint's weights identity, which keys its profiles and episodes
 
     @classmethod
     def of(cls, checkpoint: str, exits: str, config: TestbedConfig) -> _PolicyBudgets:
@@ -237,16 +251,17 @@ class _PolicyBudgets:
         text = [",".join(map(str, b.as_list())) for b in axis]
         evaluated = list(dict.fromkeys([*config.budgets, *text]))
         kv = [b for b in evaluated if Budget.parse(b).V < Budget.parse(b).A] if config.modes else []
-        return cls(tuple(evaluated), tuple(text), tuple(kv))
+        return cls(tuple(evaluated), tuple(text), tuple(kv), ep.policy_id())
 
 
-def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, config: TestbedConfig) -> int:
+def _profile_missing(results, checkpoint: str, policy_id: str, exits: str, budgets, mode: str,
+                     config: TestbedConfig) -> int:
     from eebench.budget import Budget
     from eebench.profiling.record import profile_budgets
     from eebench.store import ResultsStore
 
     store = ResultsStore.open(results)
-    have = store.profiles(policy=checkpoint, mode=mode)
+    have = store.profiles(policy_id=policy_id, mode=mode)  # by the weights: a profile of any spelling counts
     done = set(zip(have["V"], have["A"], have["D"]))
     todo = [b for b in budgets if tuple(Budget.parse(b).as_list()) not in done]
     if todo:
@@ -254,10 +269,11 @@ def _profile_missing(results, checkpoint: str, exits: str, budgets, mode: str, c
         with store.finishing(run):
             profile_budgets(checkpoint, vads=todo, exits=exits, device="cpu", repeats=config.profile_repeats, warmup=1,
                             mode=mode, on_record=lambda rec: store.add_profile(run, rec.store_record()))
-    return len(store.profiles(policy=checkpoint, mode=mode))
+    return len(store.profiles(policy_id=policy_id, mode=mode))
 
 
-def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: TestbedConfig, show_progress: bool) -> dict:
+def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: TestbedConfig, show_progress: bool,
+             profile) -> dict:
     """``eebench compose`` (default rule) on the eval's scope; its joint budget evaluated if missing."""
     from eebench.analysis import compose as co
     from eebench.store import ResultsStore
@@ -272,33 +288,61 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
         co.evaluate_joint(context, list(lacking), sorted(set().union(*lacking.values())), results,
                           show_progress=show_progress, workers=config.workers, batch_size=config.eval_batch)
     joint = ",".join(map(str, found.composition.joint))
-    profiles = _profile_missing(results, checkpoint, exits, [joint], "exits", config)  # the table's joint cost
+    profiles = profile([joint])  # the table's joint cost
     return {**found.composition.to_json(), "evaluated": bool(lacking), "profiles": profiles}
 
 
+def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, show_progress: bool, profile) -> dict:
+    """Each controller of the config evaluated (resumable), then the budgets they ran profiled."""
+    from eebench.evaluate import EvalRequest, evaluate
+    from eebench.store import ResultsStore
+
+    success, ran, identity = {}, set(), None
+    for spec in config.controllers:
+        out = evaluate(EvalRequest(
+            policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
+            episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
+            image_size=config.image_size, results=results), show_progress=show_progress)
+        success.update(out["success"])  # keyed by the canonical spec
+        identity = out["policy_id"]
+    with ResultsStore.open(results) as store:  # by the weights: episodes of any spelling of the checkpoint
+        episodes = store.episodes(benchmark="metaworld", policy_id=identity, controller=None)
+    for spec, counts in zip(episodes["controller"], episodes["budget_counts"]):
+        if spec in success and counts:
+            ran |= set(json.loads(counts))
+    # a controller's cost per chunk is the profiled cost of every budget it ran
+    profiles = profile(sorted(ran))
+    return {"success": success, "budgets_run": sorted(ran), "profiles": profiles}
+
+
 # The analyses the report stage runs through the real CLI, each answering one JSON document:
-# name -> (the command's words, its options besides the scope and --json).
+# name -> (the command's words, its options besides the scope and --json, the stage it needs).
 REPORTS = {
-    "truncation": (["ablation", "truncation"], []),
-    "ablation_kv": (["ablation", "kv"], []),
-    "compose": (["compose"], []),
-    "best_held_out": (["best"], ["--held-out"]),
+    "truncation": (["ablation", "truncation"], [], "modes"),
+    "ablation_kv": (["ablation", "kv"], [], "modes"),
+    "compose": (["compose"], [], "modes"),
+    "best_held_out": (["best"], ["--held-out"], "modes"),
+    "controllers": (["controllers"], [], "controllers"),
 }
 
 
-def _analysis_reports(reports: Path, plots_dir, results, policy: str, exits_id: str, render: str) -> list[Path]:
-    """Run each of :data:`REPORTS` with ``--json`` on the build's scope; write ``<name>.json`` and
-    ``<name>.md`` under ``reports``. Returns the figures written (the truncation figure)."""
+def _analysis_reports(reports: Path, plots_dir, results, config: TestbedConfig, policy: str, exits_id: str,
+                      render: str) -> list[Path]:
+    """Run each of :data:`REPORTS` whose stage ran with ``--json`` on the build's scope; write
+    ``<name>.json`` and ``<name>.md`` under ``reports``. Returns the figures written (truncation,
+    controllers)."""
     import subprocess
 
     from eebench.testbed.tables import MARKDOWN
 
     reports.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
-    for name, (command, options) in REPORTS.items():
+    for name, (command, options, needs) in REPORTS.items():
+        if not getattr(config, needs):
+            continue
         args = [sys.executable, "-m", "eebench", *command, "metaworld", *options, "--policy", policy,
                 "--exits", exits_id, "--render", render, "--json"]
-        if name == "truncation":
+        if name in ("truncation", "controllers"):
             args += ["--out", str(plots_dir)]
         if results:
             args += ["--results", str(results)]
@@ -309,7 +353,7 @@ def _analysis_reports(reports: Path, plots_dir, results, policy: str, exits_id: 
         doc = json.loads(done.stdout)
         (reports / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
         (reports / f"{name}.md").write_text(MARKDOWN[name](doc) + "\n")
-        figures += [Path(f) for f in doc.get("files", []) if str(f).endswith(".png")]
+        figures += [Path(f) for f in doc.get("files", doc.get("figures", [])) if str(f).endswith(".png")]
     return figures
 
 

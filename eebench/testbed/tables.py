@@ -1,4 +1,4 @@
-"""Markdown tables of the analyses' JSON documents (``ablation truncation|kv``, ``compose``, ``best --held-out``).
+"""Markdown tables of the analyses' JSON documents (``ablation truncation|kv``, ``compose``, ``best --held-out``, ``controllers``).
 
 The testbed build's report stage writes each document and its table under
 ``results/testbed/<config>/report/``; ``benchmarks/testbed_report.py`` quotes the tables.
@@ -92,9 +92,22 @@ def best_markdown(doc: dict) -> str:
     return _table(["oracle (each task at its own best budget)", "success (%) [95% CI]", "episodes"], rows)
 
 
+def controllers_markdown(doc: dict) -> str:
+    """Controllers beside the static budgets and the selections (``eebench controllers``), costs per chunk."""
+    from eebench.plots.controllers import short_name
+
+    rows = [[short_name(r["name"]) if r["kind"] == "controller" else r["name"], r["judged"], _sr(r),
+             f"{r['successes']}/{r['episodes']}", _num(r["gflops_per_chunk"], ".3g"), _num(r["latency_ms_per_chunk"])]
+            for r in doc["rows"]]
+    specs = [f"`{short_name(r['name'])}` = `{r['name']}`" for r in doc["rows"] if r["kind"] == "controller"]
+    return (_table(["controller", "judged", "SR (%) [95% CI]", "episodes", "GFLOPs per chunk", "ms per chunk"], rows)
+            + ("\n\n" + "; ".join(specs) + "." if specs else ""))
+
+
 MARKDOWN: dict[str, Callable[[dict], str]] = {
     "truncation": truncation_markdown,
     "ablation_kv": kv_markdown,
     "compose": compose_markdown,
     "best_held_out": best_markdown,
+    "controllers": controllers_markdown,
 }
