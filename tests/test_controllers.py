@@ -173,10 +173,11 @@ def test_chunk_cost_accounting_against_profile_records(tmp_path):
     spec = "adaptive-steps:threshold=0.05,steps=1-2-10,v=8,a=8"
     # episode 0: 3 chunks, runs 3 x (4,8,10) + 1 x (8,8,10), overhead 1 ms/chunk;
     # episode 1: 1 chunk, runs 1 x (8,8,10), overhead 2 ms/chunk
+    executed = {0: ["4,8,10", "4,8,10", "8,8,10"], 1: ["8,8,10"]}  # the budget each chunk executed
     for e, counts, chunks, oh in [(0, {"4,8,10": 3, "8,8,10": 1}, 3, 1.0), (1, {"8,8,10": 1}, 1, 2.0)]:
         store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "door-open-v3", Budget(0, 0, 0), e,
                                              1000 + e, e == 0, controller=spec, budget_counts=counts, chunks=chunks,
-                                             controller_overhead_ms=oh))
+                                             chunk_budgets=executed[e], controller_overhead_ms=oh))
     scope = load_scope(store, "metaworld")
     assert not (scope.episodes["V"] == 0).any()  # controller rows stay out of the static budgets
     [row] = controller_rows(store, "metaworld", scope, cost_table(store, scope).drop(columns=["device"]))
@@ -184,6 +185,7 @@ def test_chunk_cost_accounting_against_profile_records(tmp_path):
     assert row.gflops == pytest.approx(7 / 4)
     assert row.latency_ms == pytest.approx(70 / 4 + 5 / 4)
     assert (row.n, row.successes, row.detail["chunks"]) == (2, 1, 4)
+    assert row.detail["executed"] == {"4,8,10": 0.5, "8,8,10": 0.5}  # where the 4 chunks stopped
     store.close()
 
 

@@ -35,7 +35,8 @@ def controllers_cmd(
 
     from eebench.cli.render import print_json, print_table
     from eebench.controllers.compare import compare
-    from eebench.plots.controllers import controllers_plot, short_name
+    from eebench.controllers.base import short_name
+    from eebench.plots.controllers import controllers_plot
     from eebench.checks import check_output_dir
     from eebench.store import ResultsStore
 
@@ -63,6 +64,7 @@ def controllers_cmd(
           "costs per action chunk (a controller pays every run it makes, plus its own time)")
     for r in doc["rows"]:
         if r["kind"] == "controller":  # the canonical spec, to copy into `eval --controller`
-            print(f"{short_name(r['name'])}: {r['name']}")
+            shares = ", ".join(f"{b} {100 * x:.0f}%" for b, x in r["executed"].items())
+            print(f"{short_name(r['name'])}: {r['name']}; chunks executed at {shares or '-'}")
     for p in paths:
         print(f"wrote {p}")

@@ -163,6 +163,25 @@ class PerTaskController(Controller):
         return run(budget), budget
 
 
+def short_name(spec: str) -> str:
+    """A controller spec as a figure or table shows it: the name and its first parameter.
+
+    The first parameter is the one a user varies (a per-chunk controller's ``threshold``);
+    the full canonical spec stays in the JSON.
+
+    >>> short_name("adaptive-steps:threshold=0.15,steps=1-2-10,v=8,a=8")
+    'adaptive-steps t=0.15'
+    >>> short_name("router LOTO")
+    'router LOTO'
+    """
+    name, _, params = spec.partition(":")
+    first = params.split(",")[0]
+    if not first:
+        return name
+    key, _, value = first.partition("=")
+    return f"{name} {'t' if key == 'threshold' else key}={value}" if value else f"{name} {key}"
+
+
 def rms_difference(a, b) -> float:
     """Root-mean-square difference of two action chunks (normalised action units)."""
     return float(((a - b) ** 2).mean().sqrt())

@@ -199,8 +199,19 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         cost = chunk_costs(eps.to_dict("records"), costs_df)
         rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
                         {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
-                         "unprofiled_budgets": [list(b) for b in cost.unprofiled]}))
+                         "unprofiled_budgets": [list(b) for b in cost.unprofiled],
+                         "executed": _executed_shares(eps["chunk_budgets"])}))
     return rows
+
+
+def _executed_shares(chunk_budgets) -> dict[str, float]:
+    """``{"V,A,D": share of chunks}``: where a controller's chunks stopped (the budget executed)."""
+    import json
+    from collections import Counter
+
+    executed = Counter(b for text in chunk_budgets if text for b in json.loads(text))
+    total = sum(executed.values())
+    return {b: n / total for b, n in sorted(executed.items())} if total else {}
 
 
 def _seeds_read(store) -> dict[int, set[int]]:

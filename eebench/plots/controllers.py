@@ -15,6 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from eebench.controllers.base import short_name
 from eebench.plots import DEFAULT_PLOT_DIR, slug
 
 METRICS = {"flops": ("gflops_per_chunk", "GFLOPs per action chunk"),
@@ -24,25 +25,6 @@ COLORS = {"best-static": "tab:brown", "oracle": "tab:red", "router": "tab:cyan",
 # controllers from `eval --controller` each get their own colour, in this order
 CONTROLLER_COLORS = ("tab:pink", "tab:olive", "tab:gray", "gold", "darkviolet", "teal")
 SHORT_JUDGED = {"in-sample": " (in-sample)", "held-out": " (held-out)", "leave-one-task-out": ""}
-
-
-def short_name(spec: str) -> str:
-    """A controller spec as a figure or table shows it: the name and its first parameter.
-
-    The first parameter is the one a user varies (a per-chunk controller's ``threshold``);
-    the full canonical spec stays in the JSON.
-
-    >>> short_name("adaptive-steps:threshold=0.15,steps=1-2-10,v=8,a=8")
-    'adaptive-steps t=0.15'
-    >>> short_name("router LOTO")
-    'router LOTO'
-    """
-    name, _, params = spec.partition(":")
-    first = params.split(",")[0]
-    if not first:
-        return name
-    key, _, value = first.partition("=")
-    return f"{name} {'t' if key == 'threshold' else key}={value}" if value else f"{name} {key}"
 
 
 def _points(rows: list[dict], col: str) -> list[dict]:

@@ -94,7 +94,7 @@ def best_markdown(doc: dict) -> str:
 
 def controllers_markdown(doc: dict) -> str:
     """Controllers beside the static budgets and the selections (``eebench controllers``), costs per chunk."""
-    from eebench.plots.controllers import short_name
+    from eebench.controllers.base import short_name
 
     rows = [[short_name(r["name"]) if r["kind"] == "controller" else r["name"], r["judged"], _sr(r),
              f"{r['successes']}/{r['episodes']}", _num(r["gflops_per_chunk"], ".3g"), _num(r["latency_ms_per_chunk"])]
