@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from eebench.policies.presets import Preset, register_preset
 
@@ -78,23 +78,15 @@ def _smolvla_tiny() -> Preset:
 
 @register_preset
 def _smolvla_libero_tiny() -> Preset:
-    return Preset(
+    return replace(
+        _smolvla_tiny(),
         name="smolvla-libero-tiny",
-        family="smolvla",
         description="smolvla-tiny with LIBERO's layout (2 cameras, 8-d state, 7-d action) for tests",
         cameras=("observation.images.image", "observation.images.image2"),
         state_dim=8,
         action_dim=7,
-        vlm_exits=(2, 4, 6),
-        expert_exits=(2, 4, 6),
         lang_tokens=13,
-        image_size=64,
-        chunk_size=10,
-        n_action_steps=5,
-        text=TINY_TEXT,
-        vision=TINY_VISION,
-        num_vlm_layers=8,
-        expert_width=0.75,
+        distil={},
     )
 
 
@@ -102,23 +94,13 @@ def _smolvla_libero_tiny() -> Preset:
 def _smolvla_testbed() -> Preset:
     # The offline testbed's policy (ground truth section 6): deep enough for exits to matter,
     # small enough to train on 2 CPU cores; 4 image tokens per 64 px camera.
-    return Preset(
+    return replace(
+        _smolvla_tiny(),
         name="smolvla-testbed",
-        family="smolvla",
         description="testbed SmolVLA trained from scratch on Meta-World demos: 8 x 128, 4 image tokens (2.8 M)",
-        cameras=("observation.image",),
-        state_dim=4,
-        action_dim=4,
-        vlm_exits=(2, 4, 6),
-        expert_exits=(2, 4, 6),
         lang_tokens=16,
-        image_size=64,
-        chunk_size=10,
-        n_action_steps=5,
-        text=TINY_TEXT,
         vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=4),
-        num_vlm_layers=8,
-        expert_width=0.75,
+        distil={},
     )
 
 
