@@ -204,12 +204,12 @@ def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
         return pid, name[pid]
     target = Path(wanted).expanduser().resolve() if Path(wanted).expanduser().exists() else None
 
-    def names(pid: str) -> bool:
+    def named(pid: str) -> bool:  # does wanted name this policy?
         typed = list(spellings[pid].index)
         return wanted == pid or wanted in typed or (
             target is not None and any(Path(t).expanduser().resolve() == target for t in typed))
 
-    matches = [pid for pid in name if names(pid)]
+    matches = [pid for pid in name if named(pid)]
     if not matches:
         raise unknown("policy", wanted, sorted(set(name.values())))
     pid = max(matches, key=lambda p: newest[p])
