@@ -202,12 +202,19 @@ def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
             raise EEBenchError(f"the store holds several policies here ({', '.join(shown)}); choose one with --policy")
         [pid] = name
         return pid, name[pid]
-    target = Path(wanted).expanduser().resolve() if Path(wanted).expanduser().exists() else None
+    def existing(text: str) -> Path | None:
+        """The resolved path ``text`` names, if it exists (``~user`` of no such user: none)."""
+        try:
+            path = Path(text).expanduser()
+            return path.resolve() if path.exists() else None
+        except (RuntimeError, OSError):
+            return None
+
+    target = existing(wanted)
 
     def named(pid: str) -> bool:  # does wanted name this policy?
         typed = list(spellings[pid].index)
-        return wanted == pid or wanted in typed or (
-            target is not None and any(Path(t).expanduser().resolve() == target for t in typed))
+        return wanted == pid or wanted in typed or (target is not None and target in map(existing, typed))
 
     matches = [pid for pid in name if named(pid)]
     if not matches:

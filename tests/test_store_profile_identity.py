@@ -86,6 +86,8 @@ def test_an_existing_path_names_its_spelling(tmp_path, monkeypatch):
         assert load_scope(store, "metaworld", policy=str(tmp_path / "ckpt")).policy_id == "sha256:bbb"
         with pytest.raises(EEBenchError, match="unknown policy"):
             load_scope(store, "metaworld", policy=str(tmp_path / "other"))
+        with pytest.raises(EEBenchError, match="unknown policy"):  # not a traceback from expanduser
+            load_scope(store, "metaworld", policy="~no-such-user-here/ckpt")
 
 
 def test_a_name_of_several_weights_picks_the_newest_and_says_so(tmp_path, capsys):
