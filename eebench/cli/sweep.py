@@ -46,6 +46,8 @@ def sweep_command(
     render: Annotated[options.LookMode | None, typer.Option(
         "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's.")] = None,
     image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
+    rename_map: Annotated[str | None, typer.Option(
+        "--rename-map", help="JSON map of observation keys to the policy's, as eval's (overrides the spec's).")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)] = 1,
     workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.", min=1)] = 1,
     backend: Annotated[Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")] = Backend.local,
@@ -71,6 +73,7 @@ def sweep_command(
     backend = backend.value
     if address is not None and backend != "ray":
         raise EEBenchError("--address needs --backend ray (add --backend ray, or drop --address for this machine)")
+    from eebench.envs.observations import parse_rename_map
     from eebench.sweep.run import SweepRequest, plan_sweep, run_sweep
     from eebench.sweep.units import parse_shard
 
@@ -78,7 +81,8 @@ def sweep_command(
         parse_shard(shard)
     chosen = specs.resolve(spec).replace(policy=policy, exits=exits, tasks=tasks, episodes=episodes,
                                          max_steps=max_steps, look=render.value if render else None,
-                                         image_size=image_size)
+                                         image_size=image_size,
+                                         rename_map=parse_rename_map(rename_map) if rename_map else None)
     req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
                        address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
                        device=device, results=results)

@@ -272,6 +272,12 @@ class ExitedPolicy:
                 f"not for {self.loaded.source!r}: its architecture differs; distil exits for this policy"
             )
         theirs_w, mine_w = meta.get("base_weights_hash"), mine["base_weights_hash"]
+        if theirs_w and mine_w is None and meta.get("base_revision") != self.loaded.revision:
+            # On the meta device there are no weights to hash: a preset's weights follow from its
+            # fingerprint, so only exits made elsewhere need the real weights built to compare.
+            from eebench.policies.load import load_policy
+
+            mine_w = load_policy(self.loaded.source).weights_hash()
         if theirs_w and mine_w and theirs_w != mine_w:
             raise EEBenchError(
                 f"exits in {directory} were made for {meta.get('base_policy')!r} (weights {theirs_w}), "

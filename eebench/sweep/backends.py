@@ -51,14 +51,18 @@ class SweepPolicy:
     exits: str | None = None
     vlm_exits: tuple[int, ...] | None = None
     expert_exits: tuple[int, ...] | None = None
+    rename_map: tuple[tuple[str, str], ...] = ()  # observation key -> policy key (eval's --rename-map)
 
     def __call__(self, meta: bool = False):
+        from eebench.envs.observations import apply_rename_map
         from eebench.policies.exited import ExitedPolicy
 
-        return ExitedPolicy.load(
+        ep = ExitedPolicy.load(
             self.source, exits=self.exits, device=self.device, meta=meta,
             vlm_exits=None if self.exits else self.vlm_exits, expert_exits=None if self.exits else self.expert_exits,
         )
+        apply_rename_map(ep.loaded.preprocessor, dict(self.rename_map))
+        return ep
 
 
 @dataclass(frozen=True)

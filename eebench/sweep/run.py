@@ -117,9 +117,11 @@ def _finished(store, key: dict, ref, budget, mode: str, step_limit: int) -> set[
 def plan_sweep(req: SweepRequest, store=None) -> Plan:
     """Resolve the spec against the policy's depths (meta device: no weights), cut it into units
     and find what the store already holds. Reads the store only."""
+    from eebench.checks import check_device
+    from eebench.envs.observations import check_inputs
     from eebench.envs.registry import benchmark_spec
     from eebench.evaluate import step_limits
-    from eebench.store import ResultsStore
+    from eebench.store import ResultsStore, resolve_path
     from eebench.sweep.backends import SweepPolicy
 
     spec = req.spec
@@ -129,11 +131,14 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
         raise EEBenchError(f"--batch-size {req.batch_size}: give at least 1")
     if req.workers < 1:
         raise EEBenchError(f"--workers {req.workers}: give at least 1")
+    check_device(req.device)  # eval's checks, before a model is built
+    check_inputs(spec.policy, spec.benchmark, spec.rename_map)
     bench = benchmark_spec(spec.benchmark)
     refs = bench.resolve_tasks(spec.tasks)
     look = bench.look(spec.look, spec.image_size)
     limits = step_limits(bench, refs, spec.max_steps)
-    recipe = SweepPolicy(spec.policy, device=req.device, exits=spec.exits)
+    renames = tuple(spec.rename_map.items())
+    recipe = SweepPolicy(spec.policy, device=req.device, exits=spec.exits, rename_map=renames)
     ep = recipe(meta=True)
     vlm, expert = _exit_depths(spec, ep)
     if spec.exits is not None:
@@ -142,15 +147,16 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
             raise EEBenchError(f"exits {spec.exits} have VLM exits {ep.vlm_exits} and expert exits {ep.expert_exits}, "
                                f"the sweep needs depths {missing} too (distil them, or exit_depths = \"attached\")")
     elif (vlm, expert) != (list(ep.vlm_exits), list(ep.expert_exits)):
-        recipe = SweepPolicy(spec.policy, device=req.device, vlm_exits=tuple(vlm), expert_exits=tuple(expert))
+        recipe = SweepPolicy(spec.policy, device=req.device, vlm_exits=tuple(vlm), expert_exits=tuple(expert),
+                             rename_map=renames)
         ep = recipe(meta=True)
     budgets = sweep_budgets(spec, ep)
     block = -(-req.block // req.batch_size) * req.batch_size
     units = shard(plan_units([r.name for r in refs], budgets, spec.modes, spec.episodes, block), req.shard)
 
     own = store is None
-    if own:
-        store = ResultsStore.open(req.results)
+    if own:  # a plan only reads: a missing store holds nothing and is not created
+        store = ResultsStore.open(req.results, create=False) if resolve_path(req.results).exists() else None
     try:
         ctx = {"policy": spec.policy, "policy_id": ep.policy_id(), "exits_id": ep.exits_id(), "benchmark": bench.name,
                "render": str(look), "seed": spec.seed}
@@ -160,18 +166,19 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
         for u in units:
             key = (u.task, u.budget, u.mode)
             if key not in cache:
-                cache[key] = _finished(store, ctx, by_name[u.task], u.budget, u.mode, limits[u.task])
+                cache[key] = set() if store is None else _finished(store, ctx, by_name[u.task], u.budget, u.mode,
+                                                                   limits[u.task])
             left = u.without(cache[key])
             if left is not None:
                 pending.append(left)
         stored = sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending)
-        sps = seconds_per_step(store, spec.policy)
+        sps = None if store is None else seconds_per_step(store, spec.policy)
         estimate = None
         if sps is not None:
             steps = {r.name: expected_steps(store, bench.name, r.name, limits[r.name]) for r in refs}
             estimate = sum(len(u.episodes) * steps[u.task] for u in pending) * sps / req.workers
     finally:
-        if own:
+        if own and store is not None:
             store.close()
     return Plan(req, recipe, ctx["policy_id"], ctx["exits_id"], ctx["render"], refs, budgets, limits, units, pending, stored,
                 vlm, expert, sps, estimate)
@@ -187,8 +194,8 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
     from eebench.store import EpisodeRecord, ResultsStore
     from eebench.sweep.backends import UnitJob, make_backend
 
+    plan = plan_sweep(req)  # before the store is opened for writing: a refused plan writes nothing
     store = ResultsStore.open(req.results)
-    plan = plan_sweep(req, store)
     spec = req.spec
     summary = plan.summary() | {"written": 0, "store": str(store.path), "backend": req.backend}
     if not plan.pending:

@@ -38,7 +38,8 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from types import UnionType
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import MODES, Mode
@@ -102,26 +103,54 @@ class SweepSpec:
     """Camera resolution; None: the benchmark's default for the look."""
     max_steps: int | None = None
     """Cut episodes at this many steps; None: lerobot's limit for the task."""
+    rename_map: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Observation keys to the policy's (as ``eval --rename-map``), e.g. a table
+    ``[rename_map]`` with ``"observation.image" = "observation.images.image"``."""
     description: str = ""
     """One line saying what the sweep reproduces (``--list``)."""
 
     def __post_init__(self):
-        _check_choice("benchmark", self.benchmark, get_args(BenchmarkName))
-        _check_choice("look", self.look, get_args(LookMode))
-        for axis in self.axes:
-            _check_choice("axis", axis, get_args(Axis))
-        for mode in self.modes:
-            _check_choice("mode", mode, MODES)
+        problems = self.problems()
+        if problems:
+            raise SpecError(f"sweep {self.name!r}", problems)
+
+    def problems(self) -> list[str]:
+        """What is wrong with this spec's values, one line each (empty: nothing)."""
+        from eebench.budget import Budget
+        from eebench.checks import MAX_SEED
+
+        out = [_choice("benchmark", self.benchmark, get_args(BenchmarkName)), _choice("look", self.look, get_args(LookMode))]
+        out += [_choice("axis", axis, get_args(Axis)) for axis in self.axes]
+        out += [_choice("mode", mode, MODES) for mode in self.modes]
         if isinstance(self.exit_depths, str):
-            _check_choice("exit_depths", self.exit_depths, get_args(ExitDepths))
+            out.append(_choice("exit_depths", self.exit_depths, get_args(ExitDepths)))
+        elif not self.exit_depths or any(d < 1 for d in self.exit_depths):
+            out.append(f"exit_depths = {list(self.exit_depths)}: give depths of at least 1, \"attached\" or \"paper\"")
         if not self.modes:
-            raise EEBenchError(f"sweep {self.name!r}: modes is empty (give at least one of {', '.join(MODES)})")
+            out.append(f"modes is empty (give at least one of {', '.join(MODES)})")
+        if not self.tasks.strip():
+            out.append("tasks is empty (give tasks or groups, e.g. tasks = \"reach,push\")")
         if self.episodes < 1:
-            raise EEBenchError(f"sweep {self.name!r}: episodes = {self.episodes} (give at least 1)")
+            out.append(f"episodes = {self.episodes}: give at least 1")
+        if not 0 <= self.seed <= MAX_SEED:
+            out.append(f"seed = {self.seed}: give a seed from 0 to {MAX_SEED}")
+        elif self.episodes >= 1 and self.seed + self.episodes - 1 > MAX_SEED:
+            out.append(f"seed + episodes - 1 = {self.seed + self.episodes - 1}: episode seeds go up to {MAX_SEED}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise EEBenchError(f"sweep {self.name!r}: max_steps = {self.max_steps} (give at least 1)")
-        if any(d < 1 for d in self.steps):
-            raise EEBenchError(f"sweep {self.name!r}: steps {list(self.steps)} must all be >= 1")
+            out.append(f"max_steps = {self.max_steps}: give at least 1")
+        if self.image_size is not None and self.image_size < 8:
+            out.append(f"image_size = {self.image_size}: give at least 8")
+        if not self.steps or any(d < 1 for d in self.steps):
+            out.append(f"steps = {list(self.steps)}: give D values of at least 1")
+        for text in self.budgets:
+            try:
+                b = Budget.parse(text)
+            except EEBenchError:
+                out.append(f"budgets entry {text!r} is not V,A,D (give three integers, e.g. \"8,8,10\")")
+                continue
+            if min(b.as_list()) < 1:
+                out.append(f"budgets entry {text!r}: V, A and D must each be at least 1")
+        return [p for p in out if p]
 
     def replace(self, **changes: Any) -> SweepSpec:
         """A copy with some fields changed (command-line overrides); None values change nothing."""
@@ -131,32 +160,98 @@ class SweepSpec:
         return dataclasses.asdict(self)
 
 
-def _check_choice(what: str, value: Any, choices: tuple) -> None:
-    if value not in choices:
-        raise unknown(f"sweep {what}", str(value), [str(c) for c in choices])
+class SpecError(EEBenchError):
+    """A spec's problems, each one line, reported together in one: ``sweep spec F: p1; p2``."""
+
+    def __init__(self, where: str, problems: list[str]):
+        super().__init__(f"{where}: {'; '.join(problems)} (fix the spec)")
+        self.where, self.problems = where, problems
 
 
-_TUPLE_FIELDS = {"axes", "budgets", "steps", "modes"}
+def _choice(what: str, value: Any, choices: tuple) -> str:
+    """'' when ``value`` is one of ``choices``, else the "unknown ..., did you mean" line."""
+    return "" if value in choices else str(unknown(f"sweep {what}", str(value), [str(c) for c in choices]))
 
 
-def from_dict(data: dict, name: str) -> SweepSpec:
-    """A spec from parsed TOML; unknown keys are answered with "did you mean"."""
-    names = {f.name for f in dataclasses.fields(SweepSpec)}
+def _conform(key: str, value: Any, hint: Any) -> tuple[Any, str]:
+    """``value`` read from TOML as the field's type ``hint`` (a list as a tuple, a lone item as a
+    one-item tuple); the problem is '' when it fits, else one line naming the field."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, UnionType):
+        problem = ""
+        for arm in (a for a in args if a is not type(None)):
+            conformed, problem = _conform(key, value, arm)
+            if not problem:
+                return conformed, ""
+        return value, problem if len(args) - (type(None) in args) == 1 else f"{key} = {_toml(value)}: give {_what(hint)}"
+    if origin is tuple:
+        items = list(value) if isinstance(value, list) else [value]
+        if isinstance(value, list) and not value:
+            return value, f"{key} = []: give at least one item, or leave {key} out"
+        out = []
+        for item in items:
+            conformed, problem = _conform(key, item, args[0])
+            if problem:
+                return value, f"{key} = {_toml(value)}: give {_what(hint)}"
+            out.append(conformed)
+        return tuple(out), ""
+    if origin is dict:
+        fits = isinstance(value, dict) and all(isinstance(v, str) for v in value.values())
+        return dict(value) if fits else value, "" if fits else f"{key} = {_toml(value)}: give {_what(hint)}"
+    if origin is Literal:
+        return value, "" if isinstance(value, str) else f"{key} = {_toml(value)}: give {_what(hint)}"
+    fits = isinstance(value, hint) and not (hint is int and isinstance(value, bool))
+    return value, "" if fits else f"{key} = {_toml(value)}: give {_what(hint)}"
+
+
+def _what(hint: Any) -> str:
+    """A field type in words: ``a list of integers``, ``a string``, ``"attached" or "paper"``."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, UnionType):
+        return " or ".join(_what(a) for a in args if a is not type(None))
+    if origin is tuple:
+        return "a list of " + {str: "strings", int: "integers"}.get(args[0], _what(args[0]) + " values")
+    if origin is dict:
+        return "a table of strings"
+    if origin is Literal:
+        return " or ".join(f'"{a}"' for a in args)
+    return {int: "an integer", str: "a string", bool: "true or false"}[hint]
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return str(value)
+
+
+def from_dict(data: dict, name: str, source: str | None = None) -> SweepSpec:
+    """A spec from parsed TOML, checked against :class:`SweepSpec`'s field types and ranges; every
+    problem (an unknown key answered with "did you mean", a wrong type, a value out of range) is
+    reported in one line naming the field and ``source`` (the file)."""
+    hints = get_type_hints(SweepSpec)
     values: dict[str, Any] = {"name": name}
+    problems = []
     for key, value in data.items():
-        if key not in names:
-            raise unknown("sweep spec key", key, names)
-        if key in _TUPLE_FIELDS:
-            value = (value,) if isinstance(value, str | int) else tuple(value)
-        if key == "axes" and value == ("grid",):
+        if key not in hints:
+            problems.append(str(unknown("sweep spec key", key, hints)))
+            continue
+        if key == "axes" and value in ("grid", ["grid"]):
             key, value = "grid", True
-        if key == "exit_depths" and not isinstance(value, str):
-            value = tuple(int(v) for v in value)
+        value, problem = _conform(key, value, hints[key])
+        if problem:
+            problems.append(problem)
         values[key] = value
+    where = f"sweep spec {source or repr(name)}"
+    if problems:
+        raise SpecError(where, problems)
     try:
         return SweepSpec(**values)
-    except TypeError as err:
-        raise EEBenchError(f"sweep spec {name!r}: {err}") from None
+    except SpecError as err:
+        raise SpecError(where, err.problems) from None
 
 
 def load_toml(path: str | Path) -> SweepSpec:
@@ -168,7 +263,7 @@ def load_toml(path: str | Path) -> SweepSpec:
         raise EEBenchError(f"sweep spec {path} does not exist (give a TOML file or a name from `eebench sweep --list`)") from None
     except tomllib.TOMLDecodeError as err:
         raise EEBenchError(f"sweep spec {path} is not valid TOML: {err} (fix the file)") from None
-    return from_dict(data, str(data.pop("name", path.stem)))
+    return from_dict(data, str(data.pop("name", path.stem)), source=str(path))
 
 
 # --- built-in specs -------------------------------------------------------------------------------
