@@ -180,6 +180,10 @@ def load_scope(
     else:
         full_t = tuple(full.as_list())
     df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
+    if full_t not in set(df["budget"]):  # a reference budget with no episodes compares nothing
+        stored = ", ".join("({},{},{})".format(*b) for b in sorted(set(df["budget"]), reverse=True))
+        raise EEBenchError(f"--full ({full_t[0]},{full_t[1]},{full_t[2]}): no episodes at this budget here; "
+                           f"the store holds {stored} (give one of them, or leave --full out)")
     df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
     return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit, policy_id)
 
@@ -258,6 +262,12 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
     if flops not in ("profiler", "full"):
         raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
     exits_id = scope.exits_id
+    if device is not None:
+        devices = sorted(set(store.profiles(policy_id=scope.policy_id, mode=scope.mode)["device"]))
+        if device not in devices:
+            raise EEBenchError(f"--device {device}: no profile records of this device for {scope.policy} "
+                               + (f"(the store has {', '.join(devices)}: choose one, or leave --device out)" if devices
+                                  else f"(the store has none: run `eebench profile --policy {scope.policy}`, or leave --device out)"))
     prof = store.profiles(policy_id=scope.policy_id, device=device, mode=scope.mode)
     prof = prof[prof["exits_id"].isin({exits_id, NO_EXITS})]
     if prof.empty:

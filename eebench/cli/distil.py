@@ -39,14 +39,14 @@ def distil(
     steps: Annotated[int | None, typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).", min=1)] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step (paper: 8).", min=1)] = 8,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (paper: 1e-4).")] = 1e-4,
-    warmup: Annotated[int | None, typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO).")] = None,
+    warmup: Annotated[int | None, typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO).", min=0)] = None,
     out: Annotated[str | None, typer.Option("--out", "-o", help="Run directory: checkpoints, log.jsonl, report.json.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from checkpoints/last.")] = False,
     device: Device = "cpu",
     dtype: Dtype = options.DtypeName.float32,
-    val_frames: Annotated[int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.")] = 256,
-    log_every: Annotated[int, typer.Option("--log-every", help="Log losses every N steps.")] = 10,
-    save_every: Annotated[int, typer.Option("--save-every", help="Checkpoint every N steps (and at the end).")] = 1000,
+    val_frames: Annotated[int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.", min=0)] = 256,
+    log_every: Annotated[int, typer.Option("--log-every", help="Log losses every N steps.", min=1)] = 10,
+    save_every: Annotated[int, typer.Option("--save-every", help="Checkpoint every N steps (and at the end).", min=1)] = 1000,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the data order, noise and flow time.", callback=options._seed)] = 0,
     workers: Annotated[int, typer.Option("--workers", "-w", help="DataLoader worker processes (the data order does not depend on it).", min=0)] = 0,
     report: Annotated[str | None, typer.Option("--report", help="Print the report of a finished run directory and exit.")] = None,
@@ -107,18 +107,21 @@ def _kept(out: str) -> tuple[str, str]:
     from eebench.distil.trainer import checkpoints_dir
 
     last = checkpoints_dir(Path(out)) / "last"
-    kept = f"checkpoint {last.resolve().name} kept in {last}" if last.exists() else f"no checkpoint yet in {out}"
-    return kept, f"continue with `eebench distil --out {out} --resume`"
+    if not last.exists():
+        return f"no checkpoint yet in {out}", "run the same command again: it starts over"
+    return (f"checkpoint {last.resolve().name} kept in {last}",
+            f"run the same command again, or `eebench distil --out {out} --resume`: it continues from there")
 
 
 def _explicit_only(cfg, ctx):
-    """For --resume: keep only the training options the user set on the command line (None elsewhere)."""
-    from eebench.distil.trainer import RESUME_MUTABLE
-
-    names = {"policy", "dataset", "vlm_exits", "expert_exits", "steps", "batch_size", "lr", "warmup", "seed",
-             "val_frames", "dtype"}
-    for name in names - RESUME_MUTABLE:
-        source = ctx.get_parameter_source(name)
+    """For --resume: keep only the options the user set on the command line (None elsewhere), so
+    the rest come from the saved run."""
+    params = {"policy": "policy", "dataset": "dataset", "vlm_exits": "vlm_exits", "expert_exits": "expert_exits",
+              "steps": "steps", "batch_size": "batch_size", "lr": "lr", "warmup": "warmup", "seed": "seed",
+              "val_frames": "val_frames", "dtype": "dtype", "log_every": "log_every", "save_every": "save_every",
+              "device": "device", "num_workers": "workers"}
+    for name, param in params.items():
+        source = ctx.get_parameter_source(param)
         if source is None or getattr(source, "name", str(source)) != "COMMANDLINE":
             setattr(cfg, name, None)
     return cfg

@@ -24,7 +24,7 @@ def heatmap_cmd(
     from eebench.plots.heatmap import heatmap_plot
     from eebench.store import ResultsStore
 
-    check_output_dir(out_dir, "--out")
+    check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
         paths = heatmap_plot(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
                              options.device, out_dir, mode=options.mode)

@@ -36,7 +36,7 @@ def pareto_cmd(
     from eebench.plots.pareto import pareto_plot
     from eebench.store import ResultsStore
 
-    check_output_dir(out_dir, "--out")
+    check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
         paths = pareto_plot(store, benchmark, metric.value, options.policy, options.exits, options.render,
                             options.full_budget, options.device, options.flops, out_dir, mode=options.mode)

@@ -44,6 +44,11 @@ def summary_frame(store, benchmark: str | None, by: str, options: ScopeOptions):
     keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
     mode = options.mode
     if benchmark is None:
+        given = [f for f, v in (("--full", options.full), ("--device", options.device)) if v is not None]
+        if given:  # every benchmark's table has no full budget and no costs to read them into
+            raise EEBenchError(f"{' and '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to one benchmark's table: give BENCH "
+                               f"(e.g. `eebench results summary {(store.benchmarks(mode=mode) or ['metaworld'])[0]}"
+                               f" {given[0]} ...`), or leave {' and '.join(given)} out")
         ep = store.episodes(mode=mode)
         if ep.empty:
             raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "

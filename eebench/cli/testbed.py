@@ -37,7 +37,10 @@ def demos(
     from eebench.errors import on_interrupt
     from eebench.testbed.demos import collect_demos
 
+    from eebench.checks import check_output_dir
+
     refs = resolve_tasks(tasks)  # bad names fail here, before any process starts
+    check_output_dir(out, "--out", create=False)
     look = Look.parse(render.value, image_size)
     with on_interrupt(lambda: (f"finished tasks' demos kept under {out}",
                                "run the same command again: finished tasks are not recorded twice")):
@@ -62,8 +65,11 @@ def train(
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in --out.")] = False,
 ) -> None:
     """Train the smolvla-testbed policy from scratch with lerobot-train; prints the checkpoint directory."""
+    from eebench.checks import check_output_dir
     from eebench.errors import on_interrupt
     from eebench.testbed.train import train_policy
+
+    check_output_dir(out, "--out", create=False)
 
     with on_interrupt(lambda: (f"lerobot-train's last checkpoint kept in {out}",
                                f"continue with `eebench testbed train --out {out} --resume`")):
@@ -88,6 +94,7 @@ def build(
 
     cfg = with_overrides(get_config(config), workers=workers)
     check_output_dir(out, "--out", create=False)
+    check_output_dir(root, "--root", create=False)
     _quiet_native_logs()
     with on_interrupt(lambda: (f"finished stages kept under {root}/{cfg.name}",
                                "run the same command again: every finished stage is skipped")):

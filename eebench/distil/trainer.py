@@ -27,6 +27,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -47,8 +48,10 @@ REPORT_FILE = "report.json"
 STATE_FILE = "training_state.pt"
 INITIAL_VAL_FILE = "val_initial.json"
 
-# May differ on --resume without changing the result (everything else must match the saved run).
-RESUME_MUTABLE = {"device", "log_every", "save_every", "num_workers", "out"}
+# How a run goes, not what it computes: on a resume each is the run's own unless the command line
+# gives another (applied with a note, and saved as the run's from then on). Everything else must
+# match the saved run.
+RESUME_MUTABLE = {"device", "log_every", "save_every", "num_workers"}
 
 
 @dataclass
@@ -78,8 +81,14 @@ class DistilConfig:
         d = PRESETS[self.policy].distil if self.policy in PRESETS else {}
         steps = self.steps if self.steps is not None else d.get("steps", DEFAULT_STEPS)
         warmup = self.warmup if self.warmup is not None else d.get("warmup", DEFAULT_WARMUP)
-        if steps < 1 or self.batch_size < 1 or warmup < 0 or self.lr <= 0:
-            raise EEBenchError(f"impossible training settings: steps {steps}, batch {self.batch_size}, warm-up {warmup}, lr {self.lr}")
+        problems = [f"{flag} {value}: give {what}" for flag, value, bad, what in (
+            ("--steps", steps, steps < 1, "at least 1"), ("--batch-size", self.batch_size, self.batch_size < 1, "at least 1"),
+            ("--warmup", warmup, warmup < 0, "0 or more"), ("--lr", self.lr, not self.lr > 0, "a rate above 0"),
+            ("--save-every", self.save_every, self.save_every < 1, "at least 1"),
+            ("--log-every", self.log_every, self.log_every < 1, "at least 1"),
+            ("--val-frames", self.val_frames, self.val_frames < 0, "0 or more")) if bad]
+        if problems:
+            raise EEBenchError("; ".join(problems))
         if self.dtype not in ("float32", "bfloat16"):
             raise EEBenchError(f"--dtype {self.dtype!r}: choose float32 or bfloat16")
         return DistilConfig(**{**asdict(self), "steps": steps, "warmup": warmup})
@@ -253,19 +262,29 @@ def save_checkpoint(out: Path, ep, step: int, optimizer, scheduler, sampler, cfg
     return d
 
 
-def _check_resume(saved: DistilConfig, given: DistilConfig | None) -> DistilConfig:
+def _check_resume(saved: DistilConfig, given: DistilConfig | None) -> tuple[DistilConfig, list[str]]:
+    """The saved run's config with ``given``'s settings (None: not given) where they may differ;
+    returns it and the notes saying which settings changed. A differing setting that changes the
+    result is refused in one line."""
     if given is None:
-        return saved
-    diffs = []
+        return saved, []
+    diffs, notes, changes = [], [], {}
     for f in fields(DistilConfig):
-        if f.name in RESUME_MUTABLE or f.name == "extra":
+        if f.name in ("out", "extra"):
             continue
         a, b = getattr(saved, f.name), getattr(given, f.name)
-        if b is not None and a != b:
-            diffs.append(f"{f.name} {b!r} (saved {a!r})")
+        if b is None or a == b:
+            continue
+        flag = "--" + f.name.replace("_", "-").replace("num-workers", "workers")
+        if f.name in RESUME_MUTABLE:
+            changes[f.name] = b
+            notes.append(f"{flag} {b} replaces the run's {a}")
+        else:
+            diffs.append(f"{flag} {b!r} (the run's: {a!r})")
     if diffs:
-        raise EEBenchError(f"--resume continues the saved run; these differ from it: {', '.join(diffs)}")
-    return DistilConfig.from_dict({**asdict(saved), **{k: getattr(given, k) for k in RESUME_MUTABLE}})
+        raise EEBenchError(f"{given.out} holds a distillation run with other settings: {', '.join(diffs)} "
+                           "(drop them to continue it, or give another --out)")
+    return DistilConfig.from_dict({**asdict(saved), **changes, "out": given.out}), notes
 
 
 # --- the loop -------------------------------------------------------------------------------------
@@ -285,16 +304,20 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
     from eebench.policies.exited import ExitedPolicy
 
     out = Path(cfg.out)
+    cfg_path = out / CONFIG_FILE
+    if resume and (not cfg_path.exists() or last_checkpoint(out) is None):
+        raise EEBenchError(f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)")
+    if not resume and cfg_path.exists() and last_checkpoint(out) is not None:
+        resume = True  # the same command again continues the run it started, as eval and sweep do
+        cfg = cfg.resolved()
     if resume:
-        cfg_path = out / CONFIG_FILE
-        ckpt = last_checkpoint(out)
-        if not cfg_path.exists() or ckpt is None:
-            raise EEBenchError(f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)")
-        cfg = _check_resume(DistilConfig.from_dict(json.loads(cfg_path.read_text())), cfg)
+        cfg, notes = _check_resume(DistilConfig.from_dict(json.loads(cfg_path.read_text())), cfg)
+        for note in notes:
+            print(f"eebench: note: {note} (saved as the run's setting)", file=sys.stderr)
+        if notes:
+            cfg_path.write_text(json.dumps(asdict(cfg), indent=2))
     else:
         cfg = cfg.resolved()
-        if last_checkpoint(out) is not None:
-            raise EEBenchError(f"{out} already holds a distillation run: pass --resume to continue it, or another --out")
 
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
