@@ -56,7 +56,7 @@ def main() -> None:
 
     from eebench.envs.metaworld import Look, env_processors, make_env, resolve_tasks
     from eebench.envs.rollout import run_task
-    from eebench.sweep.backends import LocalBackend, RayBackend, SweepPolicy, UnitJob
+    from eebench.backends import LocalBackend, PolicyRecipe, RayBackend, UnitJob
     from eebench.sweep.units import plan_units
 
     torch.set_num_threads(args.threads)
@@ -65,7 +65,7 @@ def main() -> None:
     skip = set(filter(None, args.skip.split(",")))
     look = Look.parse(args.render, args.image_size)
     [ref] = resolve_tasks(args.task)
-    recipe = SweepPolicy(policy)
+    recipe = PolicyRecipe(policy)
     ep = recipe()
     full = ep.full_budget
     E = args.episodes

@@ -5,8 +5,14 @@
     Budget(V=16, A=24, D=3)
     >>> Budget.full(32, 32, 10)
     Budget(V=32, A=32, D=10)
-    >>> str(b)
-    '(16,24,3)'
+    >>> str(b), b.key
+    ('(16,24,3)', '16,24,3')
+    >>> Budget.parse(str(b)) == Budget.parse(b.key) == b
+    True
+
+One object from the command line to the model: ``str(b)`` is its one string form (tables,
+summaries, labels), ``b.key`` its one key form (the ``"V,A,D"`` keys of stored JSON such as a
+controller episode's ``budget_counts``); :meth:`Budget.parse` reads both.
 
 Depths count layers from 1: V=16 runs backbone layers 1..16, then the exit attached at 16.
 """
@@ -63,7 +69,13 @@ class Budget:
         return self
 
     def as_list(self) -> list[int]:
+        """``[V, A, D]``, for JSON documents."""
         return [self.V, self.A, self.D]
+
+    @property
+    def key(self) -> str:
+        """``"V,A,D"``: the budget as a key of stored JSON (``budget_counts``, ``chunk_budgets``)."""
+        return f"{self.V},{self.A},{self.D}"
 
     def __str__(self) -> str:
         return f"({self.V},{self.A},{self.D})"

@@ -6,8 +6,8 @@
     >>> summary["written"]                                                          # doctest: +SKIP
     4
 
-One loaded policy serves every budget of a run (or one per worker process). Each episode is
-written to the results store as it ends; a re-run of the same command skips what the store
+One loaded policy serves every budget of a run (or one per worker process). Each episode goes
+through the episode pipeline (:mod:`eebench.episodes`): written to the results store as it ends; a re-run of the same command skips what the store
 already holds under the same key: the policy's weights (``ExitedPolicy.policy_id``, not the name typed),
 exits, task, budget, run mode, episode, seed, look and step limit, so an interrupted evaluation
 resumes where it stopped and a run under other conditions writes new episodes. The protocol is lerobot-eval's (seeds
@@ -19,11 +19,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from eebench.budget import Budget
-from eebench.envs.rollout import PolicySpec
 from eebench.errors import EEBenchError
 from eebench.mode import DEFAULT_MODE
-
-LOADER = "eebench.policies.exited:load_exited"
 
 
 @dataclass
@@ -80,20 +77,6 @@ def validate(req: EvalRequest) -> None:
     check_inputs(req.policy, _benchmark(req.benchmark).name, req.rename_map)
 
 
-@dataclass(frozen=True)
-class RenamedPolicySpec(PolicySpec):
-    """A worker's policy recipe that also sets the preprocessor's rename map (``--rename-map``)."""
-
-    rename_map: tuple[tuple[str, str], ...] = ()
-
-    def __call__(self):
-        from eebench.envs.observations import apply_rename_map
-
-        handle = super().__call__()
-        apply_rename_map(handle.preprocessor, dict(self.rename_map))
-        return handle
-
-
 def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[str, list[Budget]]:
     """Budgets per task: ``--vad`` budgets for every task, or each task's own from a budget map of ``mode``."""
     if budget_map is not None:
@@ -110,112 +93,41 @@ def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[s
     return {ref.name: budgets for ref in refs}
 
 
-def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
-    """Each task's effective step limit: ``--max-steps``, else the benchmark's own (checked against it)."""
-    if max_steps is not None and max_steps < 1:
-        raise EEBenchError(f"--max-steps {max_steps}: give at least 1")
-    out = {}
-    for ref in refs:
-        limit = bench.episode_limit(ref.group, ref.name)
-        if max_steps is not None and max_steps > limit:
-            raise EEBenchError(f"--max-steps {max_steps} exceeds {bench.title}'s episode limit {limit} for {ref.name}")
-        out[ref.name] = max_steps or limit
-    return out
-
-
 def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
     validate(req)  # before anything heavy is imported
-    import functools
-
-    from eebench import mode as modes
-    from eebench.envs.observations import apply_rename_map
-    from eebench.envs.progress import EpisodeBar
-    from eebench.envs.rollout import mode_budget_context, run_tasks
-    from eebench.policies.exited import ExitedPolicy
-    from eebench.store import EpisodeRecord, ResultsStore
-
-    mode = modes.check(req.mode)
     if req.controller is not None:
         from eebench.controllers.eval import evaluate_controller
 
         return evaluate_controller(req, show_progress)
+    from eebench import mode as modes
+    from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
+    from eebench.episodes import EpisodeLog, Identity, produce, step_limits
+    from eebench.store import ResultsStore
+
+    mode = modes.check(req.mode)
     bench = _benchmark(req.benchmark)
     refs = bench.resolve_tasks(req.tasks)
     limits = step_limits(bench, refs, req.max_steps)
     look = bench.look(req.render, req.image_size)
+    recipe = PolicyRecipe(req.policy, device=req.device, exits=req.exits, rename_map=tuple(req.rename_map.items()))
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
-    ep = ExitedPolicy.load(req.policy, exits=req.exits, device=req.device, meta=req.workers > 1)
-    apply_rename_map(ep.loaded.preprocessor, req.rename_map)
+    ep = recipe(meta=req.workers > 1)
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map, mode)
-    exits_id = ep.exits_id()
-    render = str(look)
-    pid = ep.policy_id()
-    key = {"mode": mode, "policy_id": pid}
-
-    store = ResultsStore.open(req.results)
-    skip, todo = set(), {}
-    for ref in refs:
-        todo[ref.name] = 0
-        for b in budgets[ref.name]:
-            done = store.finished_episodes(req.policy, exits_id, bench.name, ref.name, b, render=render, group=ref.group,
-                                           step_limit=limits[ref.name], **key)
-            for i in range(req.episodes):
-                if (i, req.seed + i) in done:
-                    skip.add((ref.name, tuple(b.as_list()), i))
-                else:
-                    todo[ref.name] += 1
-    summary = {"request": asdict(req), "exits_id": exits_id, "render": render, "mode": mode, "policy_id": pid,
-               "step_limits": limits, "written": 0, "skipped": len(skip), "store": str(store.path)}
-    if not sum(todo.values()):
-        return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets, limits, key)}
-
-    run = store.start_run(
-        "eval", policy=req.policy, policy_revision=ep.loaded.revision, exits_id=exits_id,
-        exits_hash=exits_id.removeprefix("exits:") if exits_id.startswith("exits:") else None, device=req.device,
-        extra={"benchmark": bench.name, "tasks": [r.name for r in refs], "episodes": req.episodes, "seed": req.seed,
-               "max_steps": req.max_steps, "step_limits": limits, "mode": mode, "policy_id": pid,
-               "render": render, "workers": req.workers, "batch_size": req.batch_size,
-               "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},
-    )
-    active = [r.name for r in refs if todo[r.name]]
-    with EpisodeBar(active, todo, disable=not show_progress) as bar:
-        def on_episode(result) -> None:
-            record = EpisodeRecord(
-                policy=req.policy, exits_id=exits_id, benchmark=bench.name, group=result.group, task=result.task,
-                budget=Budget(*result.budget), episode=result.episode, seed=result.seed, success=result.success,
-                steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
-                step_limit=limits[result.task], **key,
-            )
-            summary["written"] += store.add_episode(run, record)
-            if result.video:
-                summary.setdefault("videos", []).append(str(result.video))
-            bar(result)
-
-        handle = ep if req.workers == 1 else RenamedPolicySpec(req.policy, device=req.device, exits=req.exits,
-                                                               loader=LOADER, rename_map=tuple(req.rename_map.items()))
-        with store.finishing(run, kept=lambda: f"{summary['written']} new episodes of run {run} kept in {store.path}",
-                             resume="run the same command again: it skips the episodes already in"):
-            run_tasks(
-                handle, [r for r in refs if todo[r.name]], req.episodes, workers=req.workers, progress=on_episode,
-                benchmark=bench.name, look=look, start_seed=req.seed, max_steps=req.max_steps, budgets=budgets,
-                skip=frozenset(skip), batch_size=req.batch_size, videos_dir=req.videos_dir if req.videos else None,
-                video_episodes=req.videos, budget_context=functools.partial(mode_budget_context, mode=mode),
-            )
-    return summary | {"success": _success(store, req, bench.name, exits_id, render, budgets, limits, key)}
-
-
-def _success(store, req: EvalRequest, benchmark: str, exits_id: str, render: str, budgets, limits, key) -> dict:
-    """Success rate per budget over this request's tasks and episodes (what the store now holds)."""
-    df = store.episodes(benchmark=benchmark, exits_id=exits_id, render=render, **key)
-    if df.empty:
-        return {}
-    df = df[df["task"].isin(list(budgets)) & (df["episode"] < req.episodes) & (df["seed"] == req.seed + df["episode"])
-            & (df["step_limit"] == df["task"].map(limits))]
-    asked = {(t, tuple(b.as_list())) for t, bs in budgets.items() for b in bs}  # only the budgets asked for
-    df = df[[(t, (v, a, d)) in asked for t, v, a, d in zip(df["task"], df["V"], df["A"], df["D"])]]
-    out = {}
-    for (v, a, d), rows in df.groupby(["V", "A", "D"]):
-        out[f"({v},{a},{d})"] = {"episodes": len(rows), "success_rate": float(rows["success"].mean())}
-    return out
+    who = Identity.of(req.policy, ep, bench.name, str(look), req.seed)
+    units = [Unit(ref.name, b, mode, tuple(range(req.episodes))) for ref in refs for b in budgets[ref.name]]
+    job = UnitJob(recipe, bench.name, who.render, req.seed, req.max_steps, req.batch_size,
+                  videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos)
+    with ResultsStore.open(req.results) as store:
+        done = produce(
+            EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
+            LocalBackend(req.workers, handle=ep if req.workers == 1 else None), device=req.device,
+            extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
+                   "workers": req.workers, "batch_size": req.batch_size,
+                   "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},
+            show_progress=show_progress)
+    success = {str(row["budget"]): {"episodes": row["episodes"], "success_rate": row["success_rate"]}
+               for row in done.pop("success")}
+    return {"request": asdict(req), "exits_id": who.exits_id, "render": who.render, "mode": mode,
+            "policy_id": who.policy_id, "step_limits": limits, **done, "success": success}

@@ -84,6 +84,20 @@ def path_hash(path: str | Path, length: int = 16) -> str:
     return digest.hexdigest()[:length]
 
 
+def name_policy_id(policy: str) -> str:
+    """The identity of a policy whose weights gave none (no revision, no hash): its name, marked as such.
+
+    >>> name_policy_id("smolvla-tiny")
+    'name:smolvla-tiny'
+    """
+    return f"name:{policy}"
+
+
+def policy_identity(policy: str, revision: str | None) -> str:
+    """``policy_id`` of a policy: its revision / fingerprint / weights hash, else :func:`name_policy_id`."""
+    return revision or name_policy_id(policy)
+
+
 def collect(device: str | None = None, argv: list[str] | None = None) -> dict[str, str | None]:
     """Provenance fields common to every run (the caller adds policy, exits and times).
 

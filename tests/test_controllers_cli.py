@@ -20,15 +20,15 @@ def test_static_controller_executes_exactly_what_vad_executes(tiny):
     import numpy as np
 
     from eebench.controllers import parse_controller
-    from eebench.controllers.runtime import ControlledHandle, ControllerToken, budget_context
+    from eebench.controllers.runtime import ControlledHandle
     from eebench.envs.metaworld import Look
     from eebench.envs.rollout import run_task
 
     look, b = Look("fast", 64), Budget(4, 6, 3)
     [plain] = run_task(tiny, "reach-v3", 1, look=look, max_steps=12, budgets=[b], record_actions=True)
     handle = ControlledHandle(tiny, parse_controller("static:4,6,3").bind(tiny))
-    [ctl] = run_task(handle, "reach-v3", 1, look=look, max_steps=12, budgets={"reach-v3": [ControllerToken("reach-v3")]},
-                     budget_context=budget_context, record_actions=True)
+    handle.task = "reach-v3"
+    [ctl] = run_task(handle, "reach-v3", 1, look=look, max_steps=12, record_actions=True)
     np.testing.assert_array_equal(plain.actions, ctl.actions)
     stats = handle.episode_stats
     # smolvla-tiny executes 5 actions per chunk: 12 steps are 3 chunks

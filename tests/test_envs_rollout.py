@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from eebench.envs.metaworld import Look
-from eebench.envs.rollout import EpisodeResult, PolicySpec, run_task, run_tasks
+from eebench.envs.rollout import EpisodeResult, run_task
 from eebench.errors import EEBenchError
 
 
@@ -57,22 +57,27 @@ def test_two_short_episodes(tiny, tmp_path):
     np.testing.assert_array_equal(again[0].actions, res[0].actions)
 
 
-def test_budget_context_wraps_episodes(tiny):
+def test_budgets_run_inside_the_handles_use_budget(tiny):
+    """Each budget's episodes run inside the handle's own ``use_budget(budget, mode=...)``: the
+    mode reaches the policy once, as it is; a budget for a handle without use_budget is an error."""
     from contextlib import contextmanager
 
     from eebench.budget import Budget
 
     entered = []
 
-    @contextmanager
-    def ctx(handle, budget):
-        assert handle is tiny
-        entered.append(budget)
-        yield
+    class Budgeted:  # tiny's parts, with a use_budget that says what it was asked
+        policy, preprocessor, postprocessor = tiny.policy, tiny.preprocessor, tiny.postprocessor
 
-    res = run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=5, budgets=[Budget(4, 4, 3), Budget(8, 8, 10)], budget_context=ctx)
-    assert entered == [Budget(4, 4, 3), Budget(8, 8, 10)]
-    assert [r.budget for r in res] == [(4, 4, 3), (8, 8, 10)]
+        @contextmanager
+        def use_budget(self, budget, mode):
+            entered.append((budget, mode))
+            yield
+
+    budgets = [Budget(4, 4, 3), Budget(8, 8, 10)]
+    res = run_task(Budgeted(), "reach", 1, look=Look("fast", 64), max_steps=5, budgets=budgets, mode="truncate")
+    assert entered == [(Budget(4, 4, 3), "truncate"), (Budget(8, 8, 10), "truncate")]
+    assert [r.budget for r in res] == budgets
     assert res[0].row("x")["V"] == 4
     with pytest.raises(EEBenchError, match="use_budget"):
         run_task(tiny, "reach", 1, look=Look("fast", 64), max_steps=5, budgets=[Budget(4, 4, 3)])
@@ -131,18 +136,25 @@ def test_batch_of_four_equals_batch_of_one(tiny):
 
 
 def test_workers_equal_in_process(tiny):
+    """The one pool (eebench.backends.LocalBackend): two spawned workers, each rebuilding the policy
+    from its recipe, give the rows this process gives, every episode reported as it ends."""
+    from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
+
     kw = dict(look=Look("fast", 64), max_steps=10, record_actions=True)
-    here = run_tasks(tiny, "reach,door-open", 1, **kw)
+    here = [r for task in ("reach", "door-open") for r in run_task(tiny, task, 1, **kw)]
+    job = UnitJob(PolicyRecipe("smolvla-tiny"), "metaworld", "fast@64", 1000, 10, threads=1, record_actions=True)
+    units = [Unit("reach-v3", None, "exits", (0,)), Unit("door-open-v3", None, "exits", (0,))]
     events = []
-    there = run_tasks(PolicySpec("smolvla-tiny"), "reach,door-open", 1, workers=2, threads=1, progress=events.append, **kw)
+    LocalBackend(workers=2).run(job, units, lambda unit, result: events.append((unit, result)))
+    there = [r for u in units for v, r in events if v == u]
     assert [(r.task, r.seed) for r in there] == [("reach-v3", 1000), ("door-open-v3", 1000)]
-    assert sorted(e.task for e in events) == ["door-open-v3", "reach-v3"]
+    assert sorted(r.task for _, r in events) == ["door-open-v3", "reach-v3"]
     for a, b in zip(here, there, strict=True):
         assert (a.task, a.steps, a.success) == (b.task, b.steps, b.success)
         assert a.reward == pytest.approx(b.reward)
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
     with pytest.raises(EEBenchError, match="picklable"):
-        run_tasks(tiny, "reach,push", 1, workers=2, **kw)
+        LocalBackend(workers=2, handle=tiny).run(job, units, lambda unit, result: None)
 
 
 def test_episode_bar_counts(tiny):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from eebench.envs.registry import BENCHMARKS, benchmark_spec
-from eebench.envs.rollout import EpisodeResult, run_task, run_tasks
+from eebench.envs.rollout import EpisodeResult, run_task
 from eebench.errors import EEBenchError
 
 TASK, LIMIT = "libero_spatial:0", 10
@@ -112,11 +112,18 @@ def test_matches_lerobot_rollout(tiny, fast):
     assert not np.array_equal(ours[0].actions, ours[1].actions)  # different init state and seed
 
 
-def test_run_tasks_resolves_libero_specs(tiny, fast):
-    [r] = run_tasks(tiny, TASK, 1, look=fast, max_steps=3, benchmark="libero", skip={("nothing", None, 0)})
+def test_units_resolve_libero_specs(tiny, fast):
+    """A LIBERO task spec resolves in the rollout and in a unit of the pipeline's backend alike;
+    a unit runs only its own episodes."""
+    from eebench.backends import LocalBackend, Unit, UnitJob
+
+    [r] = run_task(tiny, TASK, 1, look=fast, max_steps=3, benchmark="libero")
     assert (r.group, r.steps, r.seed) == ("libero_spatial", 3, 1000)
     from eebench.envs.libero import resolve_tasks
 
     name = resolve_tasks(TASK)[0].name
-    assert run_tasks(tiny, TASK, 1, look=fast, max_steps=3, benchmark="libero", skip={(name, None, 0)}) == []
-    assert run_tasks(tiny, TASK, 1, look=fast, max_steps=3, benchmark="libero", budgets={"other": [None]}) == []
+    seen = []
+    LocalBackend(handle=tiny).run(UnitJob(None, "libero", str(fast), 1000, 3), [Unit(name, None, "exits", (1,))],
+                                  lambda unit, result: seen.append(result))
+    assert [(x.task, x.group, x.episode, x.seed, x.steps) for x in seen] == [(name, "libero_spatial", 1, 1001, 3)]
+    assert run_task(tiny, TASK, 1, look=fast, max_steps=3, benchmark="libero", episode_ids=[]) == []

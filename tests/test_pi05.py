@@ -139,7 +139,7 @@ def test_every_budget_runs_with_finite_actions(pi05, batch, noise):
         assert torch.isfinite(actions).all(), budget
         if budget.D == 10 and (budget.V, budget.A) != (6, 6):
             assert not torch.equal(actions, full), budget  # a shallower budget computes something else
-    for options in ({"kv_synthesis": False}, {"truncate": True}):
+    for options in ({"mode": "no-kv-synthesis"}, {"mode": "truncate"}):
         actions = pi05.predict_action_chunk(dict(batch), Budget(2, 4, 2), noise=noise.clone(), **options)
         assert actions.shape == (2, 10, 7) and torch.isfinite(actions).all()
 
@@ -147,8 +147,8 @@ def test_every_budget_runs_with_finite_actions(pi05, batch, noise):
 def test_ablations_differ_from_the_method(pi05, batch, noise):
     budget = Budget(2, 6, 3)
     ours = pi05.predict_action_chunk(dict(batch), budget, noise=noise.clone())
-    run = pi05.predict_action_chunk(dict(batch), budget, noise=noise.clone(), kv_synthesis=False)
-    truncated = pi05.predict_action_chunk(dict(batch), budget, noise=noise.clone(), truncate=True)
+    run = pi05.predict_action_chunk(dict(batch), budget, noise=noise.clone(), mode="no-kv-synthesis")
+    truncated = pi05.predict_action_chunk(dict(batch), budget, noise=noise.clone(), mode="truncate")
     assert not torch.equal(ours, run) and not torch.equal(ours, truncated)
 
 
@@ -272,7 +272,7 @@ def _count(setup, vad, kv_synthesis=True):
     from eebench.profiling import flops
 
     ep, batch, noise = setup
-    return flops.count_budget(ep, Budget.parse(vad), batch, noise, kv_synthesis=kv_synthesis)
+    return flops.count_budget(ep, Budget.parse(vad), batch, noise, mode="exits" if kv_synthesis else "no-kv-synthesis")
 
 
 def test_flop_breakdown_is_attributed_to_phases(tiny_meta):

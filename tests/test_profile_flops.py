@@ -27,7 +27,7 @@ def tiny_meta():
 
 def count(setup, vad, kv_synthesis=True):
     ep, batch, noise = setup
-    return flops.count_budget(ep, Budget.parse(vad), batch, noise, kv_synthesis=kv_synthesis)
+    return flops.count_budget(ep, Budget.parse(vad), batch, noise, mode="exits" if kv_synthesis else "no-kv-synthesis")
 
 
 def complete_only(setup, vad, kv_synthesis=True):
@@ -35,7 +35,7 @@ def complete_only(setup, vad, kv_synthesis=True):
     b = ep.budget(vad)
     ctx = flops.meta_device() if flops.on_meta(ep) else torch.no_grad()
     with ctx, torch.no_grad():
-        return flops.count_complete(flops.budget_call(ep, b, batch, noise, kv_synthesis), b.D)
+        return flops.count_complete(flops.budget_call(ep, b, batch, noise, "exits" if kv_synthesis else "no-kv-synthesis"), b.D)
 
 
 @pytest.mark.parametrize("vad", ["8,8,10", "4,6,3", "2,8,2"])

@@ -8,6 +8,7 @@ import subprocess
 import pytest
 from helpers import CLI, cli_env
 
+from eebench.budget import Budget
 from eebench.errors import EEBenchError
 from eebench.sweep.spec import SweepSpec, builtin, from_dict, load_toml
 from eebench.sweep.units import plan_units, shard
@@ -56,7 +57,7 @@ def test_toml_spec_and_its_errors(tmp_path):
 
 
 def test_units_blocks_and_shards():
-    units = plan_units(["a", "b"], [(8, 8, 10), (4, 8, 10)], ["exits", "truncate"], episodes=5, block=2)
+    units = plan_units(["a", "b"], [Budget(8, 8, 10), Budget(4, 8, 10)], ["exits", "truncate"], episodes=5, block=2)
     assert len(units) == 2 * 2 * 2 * 3 and units[0].episodes == (0, 1) and units[2].episodes == (4,)
     parts = [shard(units, f"{k}/3") for k in (1, 2, 3)]
     assert sorted(u for p in parts for u in p) == sorted(units)  # disjoint and complete
@@ -104,7 +105,7 @@ def ray_instance():
     pytest.importorskip("ray")
     import ray
 
-    from eebench.sweep.backends import RayBackend
+    from eebench.backends import RayBackend
 
     # A local 2-CPU instance with this process's env; both tests share its two actors (each
     # loads the policy once: most of these tests' time).
@@ -216,7 +217,7 @@ def test_dry_run_of_the_paper_heatmap_prints_units_and_an_estimate(local_store):
     assert "16500 episodes" in out.stdout and "estimate: " in out.stdout and "ms per env step" in out.stdout
 
 
-@pytest.mark.parametrize("name", ["eebench.sweep", "eebench.sweep.spec", "eebench.sweep.units", "eebench.sweep.backends",
+@pytest.mark.parametrize("name", ["eebench.sweep", "eebench.sweep.spec", "eebench.sweep.units", "eebench.backends", "eebench.episodes",
                                   "eebench.sweep.run", "eebench.merge"])
 def test_docstring_examples(name):
     import doctest

@@ -1,6 +1,7 @@
 """Running a controller inside lerobot-eval's rollout, and what each episode records.
 
-:class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task`: its
+:class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task` (the
+episode pipeline, :mod:`eebench.episodes`, runs it for ``eval --controller``): its
 ``policy.select_action`` keeps lerobot's action queue, and whenever the queue is empty it asks
 the controller for the next chunk. The controller runs the exit-enabled policy through its public
 API only (``ExitedPolicy.predict_action_chunk(batch, budget, noise=...)``), every run of one chunk
@@ -22,19 +23,7 @@ from typing import Any
 
 from eebench.budget import Budget
 from eebench.controllers.base import ChunkContext, Controller
-
-TOKEN_BUDGET = (0, 0, 0)  # what a controller episode stores as its (V, A, D): the budgets are in budget_counts
-
-
-@dataclass(frozen=True)
-class ControllerToken:
-    """Stands in for a budget in run_task's per-task budget lists: 'this task, under the controller'."""
-
-    task: str
-    V: int = 0
-    A: int = 0
-    D: int = 0
-
+from eebench.mode import DEFAULT_MODE, Mode
 
 @dataclass
 class EpisodeStats:
@@ -44,16 +33,21 @@ class EpisodeStats:
     overhead_s: float = 0.0
 
     def budget_counts(self) -> dict[str, int]:
-        """``{"V,A,D": runs}``: the JSON the store keeps."""
-        return {",".join(map(str, b.as_list())): n for b, n in sorted(self.runs.items())}
+        """``{"V,A,D": runs}`` (:attr:`Budget.key`): the JSON the store keeps."""
+        return {b.key: n for b, n in sorted(self.runs.items())}
 
     def chunk_budgets(self) -> list[str]:
-        """The budget executed at each chunk, as ``"V,A,D"``."""
-        return [",".join(map(str, b.as_list())) for b in self.executed]
+        """The budget executed at each chunk, as ``"V,A,D"`` (:attr:`Budget.key`)."""
+        return [b.key for b in self.executed]
 
     @property
     def overhead_ms_per_chunk(self) -> float | None:
         return 1000.0 * self.overhead_s / self.chunks if self.chunks else None
+
+    def report(self) -> dict:
+        """What the episode's stored record keeps of it (:class:`~eebench.store.EpisodeRecord`'s controller fields)."""
+        return {"budget_counts": self.budget_counts(), "chunk_budgets": self.chunk_budgets(), "chunks": self.chunks,
+                "controller_overhead_ms": self.overhead_ms_per_chunk}
 
 
 class _ControlledPolicy:
@@ -91,12 +85,13 @@ class _ControlledPolicy:
 
 
 class ControlledHandle:
-    """A rollout handle whose chunks a controller chooses. ``budget_context`` below sets the task."""
+    """A rollout handle whose chunks a controller chooses, every run in ``mode``; ``task`` (set by
+    whoever runs the episodes, before a task's episodes) is what the controller is told it runs."""
 
-    def __init__(self, exited, controller: Controller, kv_synthesis: bool = True, truncate: bool = False) -> None:
+    def __init__(self, exited, controller: Controller, mode: Mode = DEFAULT_MODE) -> None:
         self.exited = exited
         self.controller = controller
-        self.kv_synthesis, self.truncate = kv_synthesis, truncate
+        self.mode = mode
         self.policy = _ControlledPolicy(self)
         self.task: str | None = None
         self.instruction = ""
@@ -128,8 +123,7 @@ class ControlledHandle:
         def run(budget: Budget):
             nonlocal model_s
             t0 = time.perf_counter()
-            actions = self.exited.predict_action_chunk(observation, budget, noise=noise,
-                                                       kv_synthesis=self.kv_synthesis, truncate=self.truncate)
+            actions = self.exited.predict_action_chunk(observation, budget, noise=noise, mode=self.mode)
             if device.type == "cuda":
                 torch.cuda.synchronize()
             model_s += time.perf_counter() - t0
@@ -144,11 +138,3 @@ class ControlledHandle:
         stats.chunks += 1
         stats.executed.append(budget)
         return actions
-
-
-def budget_context(handle: ControlledHandle, token: ControllerToken):
-    """run_task's ``budget_context`` for controller runs: tell the handle which task runs next."""
-    import contextlib
-
-    handle.task = token.task
-    return contextlib.nullcontext()

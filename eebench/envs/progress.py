@@ -65,12 +65,13 @@ def start_at_first_episode(progress: Progress, row, wall_s: float) -> None:
 
 
 class EpisodeBar:
-    """A ``progress`` callback for :func:`eebench.envs.rollout.run_tasks`: one row per task plus a total,
+    """A ``progress`` callback for episodes as they end (:func:`eebench.envs.rollout.run_task`, the
+    episode pipeline): one row per task plus a total,
     with success so far, episodes/min and steps/s.
 
         >>> from eebench.envs.progress import EpisodeBar
         >>> with EpisodeBar(["reach-v3", "push-v3"], episodes_per_task=10) as bar:   # doctest: +SKIP
-        ...     results = run_tasks(spec, "reach,push", 10, workers=2, progress=bar)
+        ...     results = run_task(handle, "reach", 10, progress=bar)
     """
 
     def __init__(self, tasks: list[str], episodes_per_task: int | dict[str, int], disable: bool = False):

@@ -26,30 +26,34 @@ picture for videos) comes from one :class:`~eebench.envs.registry.Benchmark` per
 by ``benchmark=`` ("metaworld", the default, or "libero").
 
 Any lerobot policy works: pass anything with ``.policy``, ``.preprocessor``, ``.postprocessor``
-(a :class:`~eebench.policies.load.LoadedPolicy`). Budgets are applied by the caller's context
-manager around the episodes, e.g. ``budget_context=lambda handle, b: exited.use_budget(b)``;
-the policy's ordinary ``select_action`` then runs at that budget.
+(a :class:`~eebench.policies.load.LoadedPolicy`). A budget is applied by the handle itself:
+each budget's episodes run inside ``handle.use_budget(budget, mode=mode)`` (an
+:class:`~eebench.policies.exited.ExitedPolicy`'s), so the policy's ordinary ``select_action``
+runs at that budget in that run mode; budget ``None`` runs the policy as it is.
 
     >>> from eebench.envs.metaworld import Look
-    >>> from eebench.envs.rollout import PolicySpec, run_task
-    >>> results = run_task(PolicySpec("smolvla-tiny"), "reach", episodes=2, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
-    >>> [(r.seed, r.steps, r.success) for r in results]                                                       # doctest: +SKIP
+    >>> from eebench.envs.rollout import run_task
+    >>> from eebench.policies.load import load_policy
+    >>> results = run_task(load_policy("smolvla-tiny"), "reach", episodes=2, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
+    >>> [(r.seed, r.steps, r.success) for r in results]                                                         # doctest: +SKIP
     [(1000, 30, False), (1001, 30, False)]
 
 LIBERO (the libero extra), episodes 0 and 1 of task 0 of libero_spatial at init states 0 and 1:
 
     >>> from eebench.envs.libero import look
-    >>> results = run_task(PolicySpec("smolvla-libero-tiny"), "libero_spatial:0", 2, look=look("fast"), max_steps=10, benchmark="libero")  # doctest: +SKIP
-    >>> [(r.group, r.seed, r.steps) for r in results]                                                                                      # doctest: +SKIP
+    >>> results = run_task(load_policy("smolvla-libero-tiny"), "libero_spatial:0", 2, look=look("fast"), max_steps=10, benchmark="libero")  # doctest: +SKIP
+    >>> [(r.group, r.seed, r.steps) for r in results]                                                                                        # doctest: +SKIP
     [('libero_spatial', 1000, 10), ('libero_spatial', 1001, 10)]
 
-Several tasks in ``W`` worker processes (each rebuilds the policy from a picklable factory):
+Four episodes per vector env (the same rows as one at a time), at a budget in a run mode:
 
-    >>> results = run_tasks(PolicySpec("smolvla-tiny"), "reach,push", episodes=2, workers=2, max_steps=30)  # doctest: +SKIP
+    >>> from eebench import Budget
+    >>> from eebench.policies.exited import ExitedPolicy
+    >>> results = run_task(ExitedPolicy.load("smolvla-tiny"), "reach", 8, batch_size=4, budgets=[Budget(4, 6, 3)],
+    ...                    mode="truncate", look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
 
-Four episodes per vector env (the same rows as one at a time):
-
-    >>> results = run_task(PolicySpec("smolvla-tiny"), "reach", 8, batch_size=4, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
+Many tasks, budgets and worker processes (or Ray actors) are the episode pipeline's business:
+:mod:`eebench.episodes` and its backends (:mod:`eebench.backends`).
 
 Latency: ``latency_ms`` is the median wall time of the calls that ran the model (one action-chunk
 inference each, for the whole batch the episode ran in), with CUDA synchronised before the clock
@@ -60,21 +64,21 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 import importlib.util
-import os
 import statistics
 import time
-from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from eebench.budget import Budget
 from eebench.envs.look import Look
 from eebench.envs.metaworld import BENCHMARK
 from eebench.envs.registry import Benchmark, benchmark_spec
 from eebench.errors import EEBenchError
+from eebench.mode import DEFAULT_MODE, Mode
 
 START_SEED = 1000  # lerobot-eval's default `--seed`; episode i of every task uses START_SEED + i
 VIDEO_FPS = 80  # lerobot's MetaworldEnv and LiberoEnv metadata["render_fps"], when an env has none
@@ -87,8 +91,11 @@ VIDEO_FPS = 80  # lerobot's MetaworldEnv and LiberoEnv metadata["render_fps"], w
 class EpisodeResult:
     """One evaluated episode. ``render`` is the look label (``fast@64``, ``faithful@480``).
 
-    ``budget`` is the (V, A, D) the caller's context applied, or None for the policy as it is.
+    ``budget`` is the budget the handle ran, or None for the policy as it is.
     ``latency_ms`` is the median per action-chunk inference (None if the model never ran).
+    ``report`` is what the handle reported about the episode beyond the rollout's own measures
+    (a controller's chunks and budgets: ``ControlledHandle.episode_stats.report()``), set by the
+    caller that knows the handle; the rollout only carries it.
     """
 
     task: str
@@ -102,15 +109,16 @@ class EpisodeResult:
     render: str
     chunk_calls: int = 0
     wall_s: float = 0.0
-    budget: tuple[int, int, int] | None = None
+    budget: Budget | None = None
     video: str | None = None
+    report: dict | None = None
     actions: Any = field(default=None, repr=False, compare=False)  # (steps, action_dim) float32 when recorded
     frames: list | None = field(default=None, repr=False, compare=False)  # HxWx3 uint8 per observation
 
     def row(self, policy: str, exits_id: str | None = None, benchmark: str = BENCHMARK) -> dict:
         """The results-store row: policy, exits_id, benchmark, group, task, V, A, D, episode, seed,
         success, steps, reward, latency_ms, render."""
-        V, A, D = self.budget if self.budget is not None else (None, None, None)
+        V, A, D = self.budget.as_list() if self.budget is not None else (None, None, None)
         return {
             "policy": policy,
             "exits_id": exits_id,
@@ -130,78 +138,18 @@ class EpisodeResult:
         }
 
     def light(self) -> EpisodeResult:
-        """A copy without frames/actions (cheap to send between processes)."""
-        return dataclasses.replace(self, frames=None, actions=None)
+        """A copy without frames (cheap to send between processes; actions, when recorded, are small)."""
+        return dataclasses.replace(self, frames=None)
 
 
-def _budget_tuple(budget: Any) -> tuple[int, int, int] | None:
-    if budget is None:
-        return None
-    if all(hasattr(budget, k) for k in ("V", "A", "D")):
-        return (int(budget.V), int(budget.A), int(budget.D))
-    v, a, d = budget
-    return (int(v), int(a), int(d))
-
-
-# --- policies in worker processes ----------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    """A picklable recipe that rebuilds a policy in any process: ``PolicySpec(...)()`` -> handle.
-
-    ``source`` is what :func:`eebench.policies.load.load_policy` takes (preset, directory, hub id).
-    ``loader`` (``"module:function"``, called as ``fn(source=, device=, exits=)``) lets another
-    module build the handle instead, e.g. an exit-enabled policy from ``exits``; the handle needs
-    ``.policy``, ``.preprocessor``, ``.postprocessor`` and, for budgets, ``.use_budget(budget)``.
-
-        >>> PolicySpec("smolvla-tiny").label
-        'smolvla-tiny'
-    """
-
-    source: str
-    device: str = "cpu"
-    exits: str | None = None
-    loader: str | None = None
-
-    @property
-    def label(self) -> str:
-        return self.source if self.exits is None else f"{self.source}+{self.exits}"
-
-    def __call__(self) -> Any:
-        if self.loader is not None:
-            module, _, name = self.loader.partition(":")
-            fn = getattr(importlib.import_module(module), name)
-            return fn(source=self.source, device=self.device, exits=self.exits)
-        if self.exits is not None:
-            raise EEBenchError(
-                f"PolicySpec({self.source!r}, exits={self.exits!r}) needs a loader ('module:function') that attaches exits"
-            )
-        from eebench.policies.load import load_policy
-
-        return load_policy(self.source, device=self.device)
-
-
-def default_budget_context(handle: Any, budget: Any) -> AbstractContextManager:
-    """``handle.use_budget(budget)``; no budget: the policy as it is."""
-    return mode_budget_context(handle, budget)
-
-
-def mode_budget_context(handle: Any, budget: Any, mode: str = "exits") -> AbstractContextManager:
-    """``handle.use_budget(budget)`` run in ``mode`` (:mod:`eebench.mode`); no budget: the policy as it is.
-
-    Module-level, so ``functools.partial(mode_budget_context, mode=...)`` pickles for workers.
-    """
-    from eebench import mode as modes
-
+def at_budget(handle: Any, budget: Budget | None, mode: Mode = DEFAULT_MODE) -> AbstractContextManager:
+    """``handle.use_budget(budget, mode=mode)``; budget None: the policy as it is."""
     if budget is None:
         return contextlib.nullcontext()
     use = getattr(handle, "use_budget", None)
     if use is None:
         raise EEBenchError(f"budget {budget} requested but the policy handle {type(handle).__name__} has no use_budget()")
-    if mode == modes.DEFAULT_MODE:
-        return use(budget)
-    return use(budget, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode))
+    return use(budget, mode=mode)
 
 
 # --- one episode ---------------------------------------------------------------------------------
@@ -415,31 +363,24 @@ def run_episodes(
     ]
 
 
-def run_episode(env: Any, handle: Any, *, seed: int, **kwargs: Any) -> dict:
-    """One episode of lerobot-eval's rollout: :func:`run_episodes` with a batch of one env."""
-    record_frames = kwargs.pop("record_frames", False)
-    return run_episodes([env], handle, seeds=[seed], record_frames=[record_frames], **kwargs)[0]
-
-
 # --- one task ------------------------------------------------------------------------------------
 
 
 def run_task(
-    policy: Any,
+    handle: Any,
     task: str | Any,
     episodes: int,
     *,
     look: Look | None = None,
     start_seed: int = START_SEED,
     max_steps: int | None = None,
-    budgets: Sequence[Any] | Mapping[str, Sequence[Any]] = (None,),
-    budget_context: Callable[[Any, Any], AbstractContextManager] | None = None,
+    budgets: Sequence[Budget | None] = (None,),
+    mode: Mode = DEFAULT_MODE,
     videos_dir: str | Path | None = None,
     video_episodes: int = 0,
     record_actions: bool = False,
     keep_frames: bool = False,
     progress: Callable[[EpisodeResult], None] | None = None,
-    skip: Collection[tuple] = (),
     benchmark: str = BENCHMARK,
     batch_size: int = 1,
     episode_ids: Collection[int] | None = None,
@@ -451,11 +392,8 @@ def run_task(
     defaults to the benchmark's faithful look (Meta-World 480 px, LIBERO 256 px). Episode ``i``
     starts where lerobot-eval's would: seed ``start_seed + i`` and, on LIBERO, init state ``i``.
 
-    ``policy`` is a handle (``.policy/.preprocessor/.postprocessor``) or a zero-argument factory
-    returning one (e.g. :class:`PolicySpec`). Each budget's episodes run inside
-    ``budget_context(handle, budget)`` (default: ``handle.use_budget(budget)``; ``None`` = as is).
-    ``budgets`` may map task names to their own budgets (a per-task budget map).
-    ``skip`` holds ``(task, (V, A, D) or None, episode)`` already done (resume); they are not run.
+    ``handle`` is a policy handle (``.policy/.preprocessor/.postprocessor``). Each budget's episodes run
+    inside ``handle.use_budget(budget, mode=mode)`` (:func:`at_budget`; ``None`` = as is).
     The first ``video_episodes`` episodes per (task, budget) are saved as mp4 under ``videos_dir``.
     ``progress`` is called with each finished episode.
     ``batch_size`` episodes of a budget step together through one vector env
@@ -464,7 +402,6 @@ def run_task(
     ``wall_s`` is the block's wall time shared evenly by its episodes.
     """
     spec = benchmark_spec(benchmark)
-    handle = policy() if callable(policy) and not hasattr(policy, "policy") else policy
     ref = spec.resolve_tasks(task)[0] if isinstance(task, str) else task
     if episodes < 1:
         raise EEBenchError(f"--episodes {episodes}: give at least 1")
@@ -481,16 +418,10 @@ def run_task(
     if max_steps is not None and max_steps > limit:
         raise EEBenchError(f"--max-steps {max_steps} exceeds {spec.title}'s episode limit {limit} for {ref.name}")
     fps = int(getattr(env, "metadata", {}).get("render_fps", VIDEO_FPS))
-    ctx = budget_context or default_budget_context
-    if isinstance(budgets, Mapping):
-        budgets = budgets.get(ref.name, ())
     results: list[EpisodeResult] = []
-    wanted = range(episodes) if episode_ids is None else sorted(set(episode_ids))
+    todo = list(range(episodes)) if episode_ids is None else sorted(set(episode_ids))
     for budget in budgets:
-        todo = [i for i in wanted if (ref.name, _budget_tuple(budget), i) not in skip]
-        if not todo:
-            continue
-        with ctx(handle, budget):
+        with at_budget(handle, budget, mode):
             # Blocks of batch_size episodes in episode order; an episode's outcome depends only on
             # its own seed (EpisodeNoise), so how the episodes are blocked changes nothing stored.
             for block in (todo[k : k + batch_size] for k in range(0, len(todo), batch_size)):
@@ -520,7 +451,7 @@ def run_task(
                         render=str(look),
                         chunk_calls=len(lat),
                         wall_s=wall,
-                        budget=_budget_tuple(budget),
+                        budget=budget,
                         actions=ep["actions"],
                         frames=ep["frames"] if keep_frames else None,
                     )
@@ -533,7 +464,7 @@ def run_task(
 
 
 def _video_path(videos_dir: str | Path, task: str, r: EpisodeResult) -> Path:
-    b = "asis" if r.budget is None else "vad{}-{}-{}".format(*r.budget)
+    b = "asis" if r.budget is None else "vad{}-{}-{}".format(*r.budget.as_list())
     return Path(videos_dir) / task / b / f"episode_{r.episode:03d}_seed{r.seed}.mp4"
 
 
@@ -561,96 +492,3 @@ def write_mp4(path: str | Path, frames: Sequence, fps: int = VIDEO_FPS) -> Path:
     finally:
         writer.release()
     return path
-
-
-# --- many tasks, W processes ---------------------------------------------------------------------
-
-_WORKER: dict = {}
-
-
-def _worker_init(threads: int, queue: Any) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-    _WORKER["queue"] = queue
-
-
-def _worker_task(policy: Any, ref: Any, kwargs: dict) -> list[EpisodeResult]:
-    # One policy per worker process, built on first use and reused for its later tasks.
-    key = repr(policy)
-    if _WORKER.get("key") != key:
-        _WORKER["handle"], _WORKER["key"] = policy(), key
-    queue = _WORKER.get("queue")
-    progress = (lambda r: queue.put(r.light())) if queue is not None else None
-    results = run_task(_WORKER["handle"], ref, progress=progress, **kwargs)
-    return [dataclasses.replace(r, frames=None) for r in results]  # frames are big; videos are on disk
-
-
-def run_tasks(
-    policy: Callable[[], Any] | Any,
-    tasks: str | Iterable[Any],
-    episodes: int,
-    *,
-    workers: int = 1,
-    threads: int | None = None,
-    progress: Callable[[EpisodeResult], None] | None = None,
-    benchmark: str = BENCHMARK,
-    **task_kwargs: Any,
-) -> list[EpisodeResult]:
-    """Run :func:`run_task` for every task in ``tasks`` (a ``--tasks`` spec of ``benchmark`` or its task refs).
-
-    ``workers=1`` runs here (``policy`` may be a live handle). ``workers>1`` starts W spawned
-    processes, each rebuilding the policy once from ``policy``, which must then be a picklable
-    factory (:class:`PolicySpec`; so must ``budget_context`` be, e.g. a module-level function).
-    Each worker uses ``threads`` torch threads (default: CPU cores // W). Results come back in
-    task order; ``progress`` sees each episode as it finishes. Other keywords go to run_task.
-    """
-    refs = benchmark_spec(benchmark).resolve_tasks(tasks) if isinstance(tasks, str) else list(tasks)
-    task_kwargs["benchmark"] = benchmark
-    if workers < 1:
-        raise EEBenchError(f"--workers {workers}: give at least 1")
-    workers = min(workers, len(refs))
-    if workers == 1:
-        handle = policy() if callable(policy) and not hasattr(policy, "policy") else policy
-        out: list[EpisodeResult] = []
-        for ref in refs:
-            out += run_task(handle, ref, episodes, progress=progress, **task_kwargs)
-        return out
-    if hasattr(policy, "policy"):
-        raise EEBenchError("workers > 1 needs a picklable policy factory (PolicySpec), not a live policy")
-    import multiprocessing as mp
-    import queue as queue_mod
-    from concurrent.futures import ProcessPoolExecutor
-
-    # spawn, not fork: a forked child would inherit torch threads and a GL context it cannot use.
-    ctx = mp.get_context("spawn")
-    manager = ctx.Manager()
-    events = manager.Queue()
-    n_threads = threads or max(1, (os.cpu_count() or 1) // workers)
-    try:
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(n_threads, events)) as pool:
-            futures = [pool.submit(_worker_task, policy, ref, dict(task_kwargs, episodes=episodes)) for ref in refs]
-            pending = set(futures)
-            while pending:
-                try:
-                    event = events.get(timeout=0.2)
-                    if progress is not None:
-                        progress(event)
-                except queue_mod.Empty:
-                    pass
-                pending = {f for f in pending if not f.done()}
-                for f in futures:
-                    if f.done() and f.exception() is not None:
-                        for g in futures:
-                            g.cancel()
-                        raise f.exception()
-            while True:  # events that arrived after the last future finished
-                try:
-                    event = events.get_nowait()
-                except queue_mod.Empty:
-                    break
-                if progress is not None:
-                    progress(event)
-            return [r for f in futures for r in f.result()]
-    finally:
-        manager.shutdown()

@@ -29,9 +29,12 @@ from torch import nn
 
 from eebench import __version__
 from eebench.budget import Budget
+from eebench import mode as modes
+from eebench.mode import DEFAULT_MODE, Mode
 from eebench.errors import EEBenchError
 from eebench.policies.adapter import RunOptions, adapter_for
 from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
+from eebench.provenance import name_policy_id
 
 EXITS_WEIGHTS = "exits.safetensors"
 EXITS_META = "exits.json"
@@ -166,10 +169,11 @@ class ExitedPolicy:
 
     # --- running ---
     @contextlib.contextmanager
-    def use_budget(self, budget: str | Budget, kv_synthesis: bool = True, truncate: bool = False):
-        """Within the block, the lerobot policy's own inference runs at ``budget``."""
+    def use_budget(self, budget: str | Budget, mode: Mode = DEFAULT_MODE):
+        """Within the block, the lerobot policy's own inference runs at ``budget`` in ``mode``
+        (:mod:`eebench.mode`: ``exits``, ``truncate`` or ``no-kv-synthesis``)."""
         budget = self.budget(budget)
-        sampler = self.adapter.budget_sampler(budget, self.exits, RunOptions(kv_synthesis, truncate))
+        sampler = self.adapter.budget_sampler(budget, self.exits, run_options(mode))
         restore = self.adapter.install_sampler(sampler)
         try:
             yield budget
@@ -178,9 +182,9 @@ class ExitedPolicy:
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, budget: str | Budget | None = None, noise=None,
-                             kv_synthesis: bool = True, truncate: bool = False) -> torch.Tensor:
-        """One action chunk at ``budget`` (default: full) through lerobot's ``predict_action_chunk``."""
-        with self.use_budget(budget or self.full_budget, kv_synthesis=kv_synthesis, truncate=truncate):
+                             mode: Mode = DEFAULT_MODE) -> torch.Tensor:
+        """One action chunk at ``budget`` (default: full) in ``mode`` through lerobot's ``predict_action_chunk``."""
+        with self.use_budget(budget or self.full_budget, mode=mode):
             return self.policy.predict_action_chunk(batch, noise=noise)
 
     def sample_batch(self, batch_size: int = 1, lang_tokens: int | None = None, seed: int = 0) -> dict:
@@ -223,8 +227,6 @@ class ExitedPolicy:
         checkpoint retrained at the same path gets new rows), else the hash of the loaded state
         dict; only a policy loaded without weights (meta) and without either falls back to its name.
         """
-        from eebench.store import name_policy_id
-
         if self.loaded.revision:
             return self.loaded.revision
         weights = self.base_identity()["base_weights_hash"]
@@ -300,9 +302,13 @@ class ExitedPolicy:
                                    "distil the exits again or restore the checkpoint") from None
 
 
-def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
-    """Module-level constructor for worker processes: ``PolicySpec(loader="eebench.policies.exited:load_exited")``."""
-    return ExitedPolicy.load(source, exits=exits, device=device)
+def run_options(mode: Mode) -> RunOptions:
+    """What ``mode`` asks of the family's sampler: the one place a mode becomes the adapter's options.
+
+    >>> run_options("truncate")
+    RunOptions(kv_synthesis=True, truncate=True)
+    """
+    return RunOptions(kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode))
 
 
 def exits_weight_names(directory: str | Path) -> list[str]:

@@ -316,12 +316,12 @@ class FlopCount:
     complete: FlopBreakdown
 
 
-def budget_call(ep, budget, batch: dict, noise, kv_synthesis: bool = True, truncate: bool = False) -> Callable[[], object]:
-    """The measured call: one ``predict_action_chunk`` at ``budget`` with the adapter's phase hooks."""
+def budget_call(ep, budget, batch: dict, noise, mode: str = "exits") -> Callable[[], object]:
+    """The measured call: one ``predict_action_chunk`` at ``budget`` in ``mode`` with the adapter's phase hooks."""
 
     def call():
         with ep.adapter.phase_hooks():
-            return ep.predict_action_chunk(batch, budget, noise=noise, kv_synthesis=kv_synthesis, truncate=truncate)
+            return ep.predict_action_chunk(batch, budget, noise=noise, mode=mode)
 
     return call
 
@@ -337,7 +337,7 @@ def count_flops(fn: Callable[[], object], steps: int = 1, meta: bool = False) ->
     return FlopCount(profiler=profiler, complete=complete)
 
 
-def count_budget(ep, budget, batch: dict, noise, kv_synthesis: bool = True) -> FlopCount:
-    """FLOPs of one action-generation call of ``ep`` at ``budget`` (on ep's device, meta included)."""
+def count_budget(ep, budget, batch: dict, noise, mode: str = "exits") -> FlopCount:
+    """FLOPs of one action-generation call of ``ep`` at ``budget`` in ``mode`` (on ep's device, meta included)."""
     budget = ep.budget(budget)
-    return count_flops(budget_call(ep, budget, batch, noise, kv_synthesis), steps=budget.D, meta=on_meta(ep))
+    return count_flops(budget_call(ep, budget, batch, noise, mode), steps=budget.D, meta=on_meta(ep))

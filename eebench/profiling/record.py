@@ -226,7 +226,7 @@ def profile_budgets(
     records: list[BudgetProfile] = []
     full = None
     for budget in budgets:
-        call = flops.budget_call(ep, budget, batch, noise, kv_synthesis, truncate=truncate)
+        call = flops.budget_call(ep, budget, batch, noise, mode)
         count = flops.count_flops(call, steps=budget.D, meta=meta)
         ana = analytic.analytic_flops(ep, budget, n_lang, kv_synthesis)
         if ana is not None and truncate:  # the formula counts exits; truncation runs none

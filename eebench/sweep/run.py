@@ -20,9 +20,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from eebench.backends import PolicyRecipe, Unit
 from eebench.errors import EEBenchError
 from eebench.sweep.spec import SweepSpec, paper_exit_depths
-from eebench.sweep.units import Unit, expected_steps, plan_units, seconds_per_step, shard, sweep_budgets
+from eebench.sweep.units import expected_steps, plan_units, seconds_per_step, shard, sweep_budgets
 
 
 @dataclass
@@ -58,10 +59,8 @@ class SweepRequest:
 @dataclass
 class Plan:
     request: SweepRequest
-    policy: Any  # SweepPolicy
-    policy_id: str
-    exits_id: str
-    render: str
+    policy: PolicyRecipe
+    identity: Any  # eebench.episodes.Identity
     refs: list
     budgets: list
     limits: dict[str, int]
@@ -81,15 +80,16 @@ class Plan:
             rows[(u.budget, u.mode)] += len(u.episodes)
         for u in self.pending:
             todo[(u.budget, u.mode)] += len(u.episodes)
+        who = self.identity
         return {
-            "spec": spec.name, "policy": spec.policy, "policy_id": self.policy_id, "exits_id": self.exits_id, "benchmark": spec.benchmark,
-            "render": self.render, "step_limits": self.limits, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
+            "spec": spec.name, "policy": spec.policy, "policy_id": who.policy_id, "exits_id": who.exits_id,
+            "benchmark": spec.benchmark, "render": who.render, "step_limits": self.limits, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
             "expert_exits": self.expert_exits, "budgets": [b.as_list() for b in self.budgets], "modes": list(spec.modes),
             "units": len(self.units), "episodes": sum(len(u.episodes) for u in self.units), "stored": self.stored,
             "to_run": sum(len(u.episodes) for u in self.pending), "pending_units": len(self.pending),
             "shard": self.request.shard, "seconds_per_step": self.seconds_per_step, "estimate_s": self.estimate_s,
             "by_budget": [
-                {"budget": list(b), "mode": m, "episodes": n, "to_run": todo[(b, m)]} for (b, m), n in rows.items()
+                {"budget": b.as_list(), "mode": m, "episodes": n, "to_run": todo[(b, m)]} for (b, m), n in rows.items()
             ],
             "unit_labels": [u.label for u in self.pending],
         }
@@ -104,23 +104,12 @@ def _exit_depths(spec: SweepSpec, ep) -> tuple[list[int], list[int]]:
     return list(spec.exit_depths), list(spec.exit_depths)
 
 
-def _finished(store, key: dict, ref, budget, mode: str, step_limit: int) -> set[int]:
-    """Episode indices of (task, budget, mode) the store already holds at this sweep's full key."""
-    from eebench.budget import Budget
-
-    done = store.finished_episodes(key["policy"], key["exits_id"], key["benchmark"], ref.name, Budget(*budget),
-                                   render=key["render"], mode=mode, step_limit=step_limit,
-                                   policy_id=key["policy_id"], group=ref.group)
-    return {i for i, s in done if s == key["seed"] + i}
-
-
 def plan_sweep(req: SweepRequest, store=None) -> Plan:
     """Resolve the spec against the policy's depths (meta device: no weights), cut it into units
     and find what the store already holds. Reads the store only."""
     from eebench.envs.registry import benchmark_spec
-    from eebench.evaluate import step_limits
+    from eebench.episodes import EpisodeLog, Identity, step_limits
     from eebench.store import ResultsStore
-    from eebench.sweep.backends import SweepPolicy
 
     spec = req.spec
     if not spec.policy:
@@ -133,7 +122,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     refs = bench.resolve_tasks(spec.tasks)
     look = bench.look(spec.look, spec.image_size)
     limits = step_limits(bench, refs, spec.max_steps)
-    recipe = SweepPolicy(spec.policy, device=req.device, exits=spec.exits)
+    recipe = PolicyRecipe(spec.policy, device=req.device, exits=spec.exits)
     ep = recipe(meta=True)
     vlm, expert = _exit_depths(spec, ep)
     if spec.exits is not None:
@@ -142,28 +131,18 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
             raise EEBenchError(f"exits {spec.exits} have VLM exits {ep.vlm_exits} and expert exits {ep.expert_exits}, "
                                f"the sweep needs depths {missing} too (distil them, or exit_depths = \"attached\")")
     elif (vlm, expert) != (list(ep.vlm_exits), list(ep.expert_exits)):
-        recipe = SweepPolicy(spec.policy, device=req.device, vlm_exits=tuple(vlm), expert_exits=tuple(expert))
+        recipe = PolicyRecipe(spec.policy, device=req.device, vlm_exits=tuple(vlm), expert_exits=tuple(expert))
         ep = recipe(meta=True)
     budgets = sweep_budgets(spec, ep)
     block = -(-req.block // req.batch_size) * req.batch_size
     units = shard(plan_units([r.name for r in refs], budgets, spec.modes, spec.episodes, block), req.shard)
 
+    who = Identity.of(spec.policy, ep, bench.name, str(look), spec.seed)
     own = store is None
     if own:
         store = ResultsStore.open(req.results)
     try:
-        ctx = {"policy": spec.policy, "policy_id": ep.policy_id(), "exits_id": ep.exits_id(), "benchmark": bench.name,
-               "render": str(look), "seed": spec.seed}
-        by_name = {r.name: r for r in refs}
-        cache: dict = {}
-        pending = []
-        for u in units:
-            key = (u.task, u.budget, u.mode)
-            if key not in cache:
-                cache[key] = _finished(store, ctx, by_name[u.task], u.budget, u.mode, limits[u.task])
-            left = u.without(cache[key])
-            if left is not None:
-                pending.append(left)
+        pending = EpisodeLog(store, who, {r.name: r.group for r in refs}, limits).pending(units)
         stored = sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending)
         sps = seconds_per_step(store, spec.policy)
         estimate = None
@@ -173,8 +152,7 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     finally:
         if own:
             store.close()
-    return Plan(req, recipe, ctx["policy_id"], ctx["exits_id"], ctx["render"], refs, budgets, limits, units, pending, stored,
-                vlm, expert, sps, estimate)
+    return Plan(req, recipe, who, refs, budgets, limits, units, pending, stored, vlm, expert, sps, estimate)
 
 
 def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_written=None) -> dict:
@@ -182,67 +160,27 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
 
     ``backend`` overrides the one the request names (tests pass a backend they can reach into);
     ``on_written(unit, result)`` is called after each episode is stored."""
-    from eebench.budget import Budget
-    from eebench.envs.progress import EpisodeBar
-    from eebench.store import EpisodeRecord, ResultsStore
-    from eebench.sweep.backends import UnitJob, make_backend
+    from eebench.backends import UnitJob, make_backend
+    from eebench.episodes import EpisodeLog, produce
+    from eebench.store import ResultsStore
 
-    store = ResultsStore.open(req.results)
-    plan = plan_sweep(req, store)
     spec = req.spec
-    summary = plan.summary() | {"written": 0, "store": str(store.path), "backend": req.backend}
-    if not plan.pending:
-        return summary | {"success": _success(store, plan)}
-    backend = backend or make_backend(
-        req.backend, workers=req.workers, address=req.address, gpus_per_worker=req.gpus_per_worker,
-        cpus_per_worker=req.cpus_per_worker,
-    )
-    job = UnitJob(plan.policy, spec.benchmark, plan.render, spec.seed, spec.max_steps, req.batch_size, req.threads)
-    run = store.start_run(
-        "eval", policy=spec.policy, exits_id=plan.exits_id, device=req.device,
-        extra={"sweep": spec.as_dict(), "backend": req.backend, "workers": req.workers, "batch_size": req.batch_size,
-               "shard": req.shard, "benchmark": spec.benchmark, "render": plan.render, "policy_id": plan.policy_id,
-               "step_limits": plan.limits, "modes": list(spec.modes), "vlm_exits": plan.vlm_exits,
-               "expert_exits": plan.expert_exits, "budgets": [b.as_list() for b in plan.budgets]},
-    )
-    groups = {r.name: r.group for r in plan.refs}
-    todo = Counter()
-    for u in plan.pending:
-        todo[u.task] += len(u.episodes)
-    with EpisodeBar(list(todo), dict(todo), disable=not show_progress) as bar:
-        def on_episode(unit: Unit, result) -> None:
-            record = EpisodeRecord(
-                policy=spec.policy, exits_id=plan.exits_id, benchmark=spec.benchmark, group=groups[unit.task],
-                task=unit.task, budget=Budget(*unit.budget), episode=result.episode, seed=result.seed,
-                success=result.success, steps=result.steps, reward=result.reward, latency_ms=result.latency_ms,
-                render=result.render, mode=unit.mode, step_limit=plan.limits[unit.task], policy_id=plan.policy_id,
+    with ResultsStore.open(req.results) as store:
+        plan = plan_sweep(req, store)
+        if plan.pending:
+            backend = backend or make_backend(
+                req.backend, workers=req.workers, address=req.address, gpus_per_worker=req.gpus_per_worker,
+                cpus_per_worker=req.cpus_per_worker,
             )
-            summary["written"] += store.add_episode(run, record)
-            bar(result)
-            if on_written is not None:
-                on_written(unit, result)
-
-        with store.finishing(run, kept=lambda: f"{summary['written']} new episodes of sweep {spec.name} (run {run}) "
-                                               f"kept in {store.path}",
-                             resume="run the same command again: it runs only the episodes not yet stored"):
-            backend.run(job, plan.pending, on_episode)
-    return summary | {"success": _success(store, plan)}
-
-
-def _success(store, plan: Plan) -> list[dict]:
-    """Success rate per budget over this sweep's tasks and episodes (what the store now holds)."""
-    spec = plan.request.spec
-    df = store.episodes(benchmark=spec.benchmark, policy_id=plan.policy_id, exits_id=plan.exits_id,
-                        render=plan.render, mode=None)
-    if df.empty:
-        return []
-    df = df[df["task"].isin(list(plan.limits)) & (df["episode"] < spec.episodes)
-            & (df["seed"] == spec.seed + df["episode"]) & (df["step_limit"] == df["task"].map(plan.limits))
-            & df["mode"].isin(list(spec.modes))]
-    wanted = {tuple(b.as_list()) for b in plan.budgets}
-    out = []
-    for (v, a, d, mode), rows in df.groupby(["V", "A", "D", "mode"], sort=False):
-        if (int(v), int(a), int(d)) in wanted:
-            out.append({"budget": [int(v), int(a), int(d)], "mode": mode, "episodes": len(rows),
-                        "success_rate": float(rows["success"].mean())})
-    return out
+        job = UnitJob(plan.policy, spec.benchmark, plan.identity.render, spec.seed, spec.max_steps, req.batch_size,
+                      req.threads)
+        log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits)
+        done = produce(
+            log, plan.units, job, backend, device=req.device,
+            extra={"sweep": spec.as_dict(), "backend": req.backend, "workers": req.workers, "batch_size": req.batch_size,
+                   "shard": req.shard, "modes": list(spec.modes), "vlm_exits": plan.vlm_exits,
+                   "expert_exits": plan.expert_exits, "budgets": [b.as_list() for b in plan.budgets]},
+            what=f"sweep {spec.name}", show_progress=show_progress, on_written=on_written)
+    success = [{"budget": row["budget"].as_list(), "mode": row["mode"], "episodes": row["episodes"],
+                "success_rate": row["success_rate"]} for row in done.pop("success") if row["episodes"]]
+    return plan.summary() | {"backend": req.backend} | done | {"success": success}

@@ -1,12 +1,13 @@
 """A sweep spec planned against a policy: its budgets, its units, what the store already holds,
 and how long the rest should take.
 
-A unit is one (task, budget, mode) and a block of episode indices: the grain a backend hands to a
-worker. Units come in a fixed order for a spec and a policy, so ``--shard K/N`` (every N-th unit,
+A unit (:class:`eebench.backends.Unit`) is one (task, budget, mode) and a block of episode
+indices: the grain a backend hands to a worker. Units come in a fixed order for a spec and a policy, so ``--shard K/N`` (every N-th unit,
 starting at the K-th) splits the same sweep the same way on every machine of a job array.
 
-    >>> from eebench.sweep.units import Unit, plan_units, shard
-    >>> units = plan_units(["reach-v3"], [(8, 8, 10), (4, 8, 10)], ["exits"], episodes=5, block=2)
+    >>> from eebench import Budget
+    >>> from eebench.sweep.units import plan_units, shard
+    >>> units = plan_units(["reach-v3"], [Budget(8, 8, 10), Budget(4, 8, 10)], ["exits"], episodes=5, block=2)
     >>> [u.label for u in units[:3]]
     ['reach-v3 (8,8,10) exits ep 0-1', 'reach-v3 (8,8,10) exits ep 2-3', 'reach-v3 (8,8,10) exits ep 4']
     >>> len(shard(units, "1/2")), len(shard(units, "2/2"))
@@ -16,31 +17,11 @@ starting at the K-th) splits the same sweep the same way on every machine of a j
 from __future__ import annotations
 
 import statistics
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 
+from eebench.backends import Unit
+from eebench.budget import Budget
 from eebench.errors import EEBenchError
-
-@dataclass(frozen=True, order=True)
-class Unit:
-    """One task at one budget and run mode, for the episode indices ``episodes``."""
-
-    task: str
-    budget: tuple[int, int, int]
-    mode: str
-    episodes: tuple[int, ...]
-
-    @property
-    def label(self) -> str:
-        first, last = self.episodes[0], self.episodes[-1]
-        span = f"{first}" if first == last else f"{first}-{last}"
-        return f"{self.task} ({','.join(map(str, self.budget))}) {self.mode} ep {span}"
-
-    def without(self, done: Iterable[int]) -> Unit | None:
-        """This unit less the episodes in ``done``; None when nothing is left."""
-        done = set(done)
-        left = tuple(i for i in self.episodes if i not in done)
-        return Unit(self.task, self.budget, self.mode, left) if left else None
 
 
 def sweep_budgets(spec, policy) -> list:
@@ -55,16 +36,14 @@ def sweep_budgets(spec, policy) -> list:
     return list(dict.fromkeys(out))
 
 
-def plan_units(tasks: Sequence[str], budgets: Sequence, modes: Sequence[str], episodes: int, block: int) -> list[Unit]:
+def plan_units(tasks: Sequence[str], budgets: Sequence[Budget], modes: Sequence[str], episodes: int,
+               block: int) -> list[Unit]:
     """Every (task, budget, mode) with its episodes ``0..episodes-1`` cut into blocks of ``block``,
     task by task (a worker keeps one task's envs warm across its budgets)."""
     if block < 1:
         raise EEBenchError(f"--block {block}: give at least 1")
     blocks = [tuple(range(k, min(k + block, episodes))) for k in range(0, episodes, block)]
-    return [
-        Unit(task, tuple(int(x) for x in (b.as_list() if hasattr(b, "as_list") else b)), mode, eps)
-        for task in tasks for mode in modes for b in budgets for eps in blocks
-    ]
+    return [Unit(task, b, mode, eps) for task in tasks for mode in modes for b in budgets for eps in blocks]
 
 
 def parse_shard(text: str) -> tuple[int, int]:

@@ -1,19 +1,27 @@
-"""Where a sweep's units run: this process, local worker processes, or a Ray cluster.
+"""Where episodes run: this process, local worker processes, or a Ray cluster.
 
-Every backend takes the same :class:`UnitJob` (the policy recipe and what all units share) and the
-pending units, and calls ``on_episode(unit, result)`` in the driver process for each finished
+Every producer of episodes (``eval``, ``eval --controller``, ``sweep``; :mod:`eebench.episodes`)
+cuts its work into :class:`Unit` s (one task, one budget or controller, one run mode, a block of
+episode indices) and hands them, with the :class:`UnitJob` they share (the :class:`PolicyRecipe`
+each worker rebuilds its policy from, the benchmark, the look, seeds and limits), to a backend.
+Every backend calls ``on_episode(unit, result)`` in the driver process for each finished
 episode: the driver is the only writer to the results store and draws the one progress view.
 Rows do not depend on the backend: each episode's outcome depends on its own seed only.
 
-    >>> from eebench.sweep.backends import BACKENDS, make_backend
+    >>> from eebench.backends import BACKENDS, Unit, make_backend
     >>> sorted(BACKENDS)
     ['local', 'ray']
     >>> make_backend("rey")
     Traceback (most recent call last):
     ...
     eebench.errors.EEBenchError: unknown sweep backend 'rey' (did you mean 'ray'?); choose from: local, ray
+    >>> from eebench import Budget
+    >>> Unit("reach-v3", Budget(8, 8, 10), "exits", (0, 1, 2)).without([1]).label
+    'reach-v3 (8,8,10) exits ep 0-2'
 
-Ray (the ``ray`` extra): long-lived actors each load the policy once and take units one at a
+Local (:class:`LocalBackend`): ``workers=1`` runs every unit here on one loaded policy;
+``workers>1`` spawns processes that each rebuild the policy once and report every episode as it
+ends. Ray (the ``ray`` extra): long-lived actors each load the policy once and take units one at a
 time; a unit whose actor dies goes back in the queue for another actor (a replacement actor is
 started), up to ``max_retries`` times. ``address=None`` starts a local instance;
 ``"auto"`` or ``"HOST:PORT"`` joins a running cluster (``ray start --head`` on the head node).
@@ -24,15 +32,16 @@ from __future__ import annotations
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any
 
+from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
-from eebench.sweep.units import Unit
+from eebench.mode import Mode
+from eebench.store import STATIC_CONTROLLER
 
-OnEpisode = Callable[[Unit, Any], None]
+OnEpisode = Callable[["Unit", Any], None]
 
 # Environment a Ray worker needs to behave as this process does (offscreen GL, offline hub). A
 # MUJOCO_GL this process lacks is left to each worker: its env module picks egl there when that
@@ -42,51 +51,118 @@ _WORKER_ENV = ("MUJOCO_GL", "HF_HUB_OFFLINE", "HF_HOME", "HF_LEROBOT_HOME", "PYO
 _LOCAL_WORKER_ENV = ("PYTHONPATH", "OMP_NUM_THREADS")
 
 
+# --- what a worker runs -----------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
-class SweepPolicy:
-    """Picklable recipe for the sweep's exit-enabled policy, rebuilt once per worker."""
+class PolicyRecipe:
+    """The picklable recipe every worker rebuilds the exit-enabled policy from, once:
+    ``PolicyRecipe(...)()`` is an :class:`~eebench.policies.exited.ExitedPolicy`.
+
+        >>> PolicyRecipe("smolvla-tiny", rename_map=(("observation.image", "observation.images.image"),)).source
+        'smolvla-tiny'
+    """
 
     source: str
+    """What :meth:`ExitedPolicy.load` takes: a preset, a checkpoint directory or a hub id."""
     device: str = "cpu"
+    """Device the policy runs on."""
     exits: str | None = None
+    """An exits checkpoint directory; None: fresh (untrained) exits."""
     vlm_exits: tuple[int, ...] | None = None
+    """Depths of fresh VLM exits (without ``exits``); None: the policy's own."""
     expert_exits: tuple[int, ...] | None = None
+    """Depths of fresh expert exits (without ``exits``); None: the policy's own."""
+    rename_map: tuple[tuple[str, str], ...] = ()
+    """Observation key -> policy key pairs for the preprocessor (lerobot-eval's ``rename_map``)."""
 
     def __call__(self, meta: bool = False):
+        """The policy; ``meta``: depths and exits only, no weights (planning in the driver)."""
+        from eebench.envs.observations import apply_rename_map
         from eebench.policies.exited import ExitedPolicy
 
-        return ExitedPolicy.load(
+        ep = ExitedPolicy.load(
             self.source, exits=self.exits, device=self.device, meta=meta,
             vlm_exits=None if self.exits else self.vlm_exits, expert_exits=None if self.exits else self.expert_exits,
         )
+        apply_rename_map(ep.loaded.preprocessor, dict(self.rename_map))
+        return ep
+
+
+@dataclass(frozen=True, order=True)
+class Unit:
+    """One task at one budget (or under one controller) and run mode, for the episode indices
+    ``episodes``: the grain a backend hands to a worker, and the key of what the store holds."""
+
+    task: str
+    budget: Budget | None
+    """The fixed budget; None when a controller chooses each chunk's."""
+    mode: Mode
+    episodes: tuple[int, ...]
+    controller: str = STATIC_CONTROLLER
+    """The controller's canonical spec; ``static`` for a fixed budget."""
+
+    @property
+    def label(self) -> str:
+        first, last = self.episodes[0], self.episodes[-1]
+        span = f"{first}" if first == last else f"{first}-{last}"
+        what = self.controller if self.budget is None else str(self.budget)
+        return f"{self.task} {what} {self.mode} ep {span}"
+
+    def without(self, done: Iterable[int]) -> Unit | None:
+        """This unit less the episodes in ``done``; None when nothing is left."""
+        done = set(done)
+        left = tuple(i for i in self.episodes if i not in done)
+        return Unit(self.task, self.budget, self.mode, left, self.controller) if left else None
 
 
 @dataclass(frozen=True)
 class UnitJob:
-    """What every unit of one sweep shares."""
+    """What every unit of one run shares."""
 
-    policy: SweepPolicy
+    policy: PolicyRecipe
     benchmark: str
-    look: str  # label, e.g. "fast@64"
+    look: str
+    """The look's label, e.g. ``fast@64``."""
     seed: int
+    """Seed of episode 0 (episode ``i`` has ``seed + i``)."""
     max_steps: int | None
     batch_size: int = 1
-    threads: int | None = None  # torch threads per worker (None: leave as is)
+    threads: int | None = None
+    """Torch threads per worker (None: leave as is)."""
+    videos_dir: str | None = None
+    """Where the first ``video_episodes`` episodes of each (task, budget) are saved as mp4."""
+    video_episodes: int = 0
+    record_actions: bool = False
+    """Keep each episode's actions in its result (parity checks)."""
 
 
 def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], None] | None = None) -> list:
-    """Run one unit's episodes on a loaded policy; returns their :class:`EpisodeResult` (light)."""
-    from eebench.budget import Budget
+    """Run one unit's episodes on a loaded policy; returns their :class:`EpisodeResult` (without frames).
+
+    A controller's unit runs on its :class:`~eebench.controllers.runtime.ControlledHandle`: the
+    handle is told the task, and each episode's result carries the handle's report of it."""
     from eebench.envs.look import Look
     from eebench.envs.registry import benchmark_spec
-    from eebench.envs.rollout import mode_budget_context, run_task
+    from eebench.envs.rollout import run_task
 
     spec = benchmark_spec(job.benchmark)
     ref = next(r for r in spec.resolve_tasks(unit.task) if r.name == unit.task)
+    controlled = unit.controller != STATIC_CONTROLLER
+    if controlled:
+        handle.task = unit.task  # what the controller is told it runs (ChunkContext.task)
+
+    def report(result) -> None:
+        if controlled:
+            result.report = handle.episode_stats.report()
+        if progress is not None:
+            progress(result)
+
     results = run_task(
-        handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[Budget(*unit.budget)],
-        budget_context=partial(mode_budget_context, mode=unit.mode), look=Look.from_label(job.look), start_seed=job.seed,
-        max_steps=job.max_steps, batch_size=job.batch_size, benchmark=job.benchmark, progress=progress,
+        handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[unit.budget], mode=unit.mode,
+        look=Look.from_label(job.look), start_seed=job.seed, max_steps=job.max_steps, batch_size=job.batch_size,
+        benchmark=job.benchmark, progress=report, videos_dir=job.videos_dir, video_episodes=job.video_episodes,
+        record_actions=job.record_actions,
     )
     return [r.light() for r in results]
 
@@ -96,29 +172,34 @@ def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], No
 _WORKER: dict = {}
 
 
-def _init_worker(threads: int | None) -> None:
+def _init_worker(threads: int | None, events: Any = None) -> None:
     if threads:
         import torch
 
         torch.set_num_threads(threads)
+    _WORKER["events"] = events
 
 
-def _worker_unit(job: UnitJob, unit: Unit) -> list:
-    # One policy per worker process, loaded at its first unit and kept for the rest.
+def _worker_unit(job: UnitJob, unit: Unit, index: int) -> list:
+    # One policy per worker process, loaded at its first unit and kept for the rest; each episode
+    # goes to the driver as it ends (the unit's list comes back too, in case an event was lost).
     if _WORKER.get("policy") != job.policy:
         _WORKER["handle"], _WORKER["policy"] = job.policy(), job.policy
-    return run_unit(_WORKER["handle"], job, unit)
+    events = _WORKER.get("events")
+    progress = (lambda r: events.put((index, r.light()))) if events is not None else None
+    return run_unit(_WORKER["handle"], job, unit, progress)
 
 
 @dataclass
 class LocalBackend:
-    """``workers=1``: every unit here, episodes reported as they end. ``workers>1``: spawned
-    processes (one policy each), units reported as they end; a worker that dies (killed, out of
-    memory) breaks the pool, which is rebuilt and the unfinished units run again."""
+    """``workers=1``: every unit here, on ``handle`` (an already loaded policy, else one built
+    from the job). ``workers>1``: spawned processes (one policy each), every episode reported as it
+    ends; a worker that dies (killed, out of memory) breaks the pool, which is rebuilt and the
+    episodes not yet reported run again."""
 
     workers: int = 1
     max_retries: int = 2
-    handle: Any = None  # an already loaded policy for workers=1 (else built from the job)
+    handle: Any = None
 
     def run(self, job: UnitJob, units: Sequence[Unit], on_episode: OnEpisode) -> None:
         if self.workers < 1:
@@ -128,41 +209,73 @@ class LocalBackend:
             if job.threads:
                 _init_worker(job.threads)
             for unit in units:
-                run_unit(handle, job, unit, progress=partial(on_episode, unit))
+                run_unit(handle, job, unit, progress=lambda r, unit=unit: on_episode(unit, r))
             return
+        if self.handle is not None:
+            raise EEBenchError("workers > 1 rebuild the policy from its picklable recipe (PolicyRecipe), "
+                               "not from a live policy: give the backend no handle")
         self._run_pool(job, list(units), on_episode)
 
     def _run_pool(self, job: UnitJob, units: list[Unit], on_episode: OnEpisode) -> None:
         import multiprocessing as mp
+        import queue as queue_mod
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
         from concurrent.futures.process import BrokenProcessPool
 
         ctx = mp.get_context("spawn")  # a forked child would inherit torch threads and GL state
         threads = job.threads or max(1, (os.cpu_count() or 1) // self.workers)
-        todo, attempts = list(units), 0
-        while todo:
-            with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
-                futures = {pool.submit(_worker_unit, job, u): u for u in todo}
-                broken = False
-                while futures and not broken:
-                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        unit = futures.pop(fut)
-                        try:
-                            results = fut.result()
-                        except BrokenProcessPool:
-                            broken = True
-                            futures[fut] = unit  # not finished: run again
-                            continue
-                        todo.remove(unit)
-                        for r in results:
-                            on_episode(unit, r)
-            if todo:
-                attempts += 1
-                if attempts > self.max_retries:
-                    raise EEBenchError(
-                        f"local workers died {attempts} times; {len(todo)} units left (re-run the same command to resume)"
-                    )
+        reported: list[set[int]] = [set() for _ in units]
+
+        def report(index: int, result) -> None:
+            if result.episode not in reported[index]:  # once each, however it arrived
+                reported[index].add(result.episode)
+                on_episode(units[index], result)
+
+        def drain(events, timeout: float = 0.0) -> None:
+            while True:
+                try:
+                    index, result = events.get(timeout=timeout) if timeout else events.get_nowait()
+                except queue_mod.Empty:
+                    return
+                report(index, result)
+                timeout = 0.0
+
+        manager = ctx.Manager()
+        events = manager.Queue()
+        todo, attempts = list(range(len(units))), 0
+        try:
+            while todo:
+                with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                         initargs=(threads, events)) as pool:
+                    futures = {}
+                    for i in todo:
+                        left = units[i].without(reported[i])
+                        if left is not None:
+                            futures[pool.submit(_worker_unit, job, left, i)] = i
+                    todo = [i for i in todo if i in futures.values()]
+                    broken = False
+                    while futures and not broken:
+                        done, _ = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
+                        drain(events)
+                        for fut in done:
+                            i = futures.pop(fut)
+                            try:
+                                results = fut.result()
+                            except BrokenProcessPool:
+                                broken = True  # not finished: what it did not report runs again
+                                continue
+                            drain(events)
+                            for r in results:
+                                report(i, r)
+                            todo.remove(i)
+                drain(events)
+                if todo:
+                    attempts += 1
+                    if attempts > self.max_retries:
+                        raise EEBenchError(f"local workers died {attempts} times; {len(todo)} units left "
+                                           "(re-run the same command to resume)")
+        finally:
+            manager.shutdown()
 
 
 # --- Ray --------------------------------------------------------------------------------------------
