@@ -80,6 +80,7 @@ How to write one (version N to N+1)
 Readers need nothing more: a read-only handle migrates an older file in memory with the same steps.
 """
 
+from eebench.provenance import name_policy_id, policy_identity
 from eebench.store.migrations import (
     MIGRATIONS,
     migrate_v1,
@@ -92,8 +93,6 @@ from eebench.store.records import (
     EpisodeRecord,
     ProfileRecord,
     default_step_limit,
-    name_policy_id,
-    policy_identity,
 )
 from eebench.store.results_store import (
     BUSY_TIMEOUT_S,

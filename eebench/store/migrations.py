@@ -10,7 +10,8 @@ import sqlite3
 from collections.abc import Callable
 from typing import Any
 
-from eebench.store.records import _render_label, default_step_limit, name_policy_id, policy_identity
+from eebench.provenance import name_policy_id, policy_identity
+from eebench.store.records import _render_label, default_step_limit
 from eebench.store.schema import (
     _SCHEMA,
     EPISODE_COLUMNS,

@@ -10,17 +10,8 @@ from typing import Any
 from eebench.budget import Budget
 from eebench.mode import DEFAULT_MODE
 from eebench.mode import check as check_mode
+from eebench.provenance import name_policy_id
 from eebench.store.schema import NO_EXITS, STATIC_CONTROLLER, UNKNOWN_STEP_LIMIT
-
-
-def name_policy_id(policy: str) -> str:
-    """The identity of a policy whose weights gave none (no revision, no hash): its name, marked as such."""
-    return f"name:{policy}"
-
-
-def policy_identity(policy: str, revision: str | None) -> str:
-    """``policy_id`` of a policy: its revision / fingerprint / weights hash, else :func:`name_policy_id`."""
-    return revision or name_policy_id(policy)
 
 
 def default_step_limit(benchmark: str, group: str, task: str) -> int:
