@@ -107,3 +107,10 @@ def check_results_path(path: str | os.PathLike | None, from_env: bool = False) -
         raise EEBenchError(f"{where} {p} is a folder (give a .sqlite file, e.g. {p / 'eebench.sqlite'})")
     if not p.parent.is_dir():
         raise EEBenchError(f"{where} {p}: folder {p.parent} does not exist (create it, or point {where} elsewhere)")
+    if p.is_file():
+        from eebench.store.results_store import foreign
+
+        why = foreign(p)
+        if why:
+            raise EEBenchError(f"{where} {p} is not an eebench results store ({why}); point {where} at an eebench "
+                               "store, or at a new file to create one")

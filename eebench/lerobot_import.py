@@ -20,6 +20,7 @@ lerobot always runs the full policy, e.g. ``16,16,10`` for SmolVLA).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -138,8 +139,15 @@ def episodes_from_eval_info(
     return records
 
 
-def import_eval_info(
-    store: ResultsStore,
+@dataclass(frozen=True)
+class ImportBatch:
+    """A lerobot eval read and checked, ready to store (:func:`store_import`)."""
+
+    records: list[EpisodeRecord]
+    run: dict[str, Any]  # ResultsStore.start_run's keyword arguments
+
+
+def prepare_import(
     path: str | Path,
     policy: str,
     budget: Budget,
@@ -148,18 +156,28 @@ def import_eval_info(
     seed: int = LEROBOT_DEFAULT_SEED,
     render: str | None = None,
     policy_revision: str | None = None,
-) -> tuple[int, int, int]:
-    """Store a lerobot eval as a run of kind ``import``; returns (run id, new episodes, episodes in file)."""
+) -> ImportBatch:
+    """Read and check ``path``'s episodes without touching a store (a malformed file writes nothing)."""
     info = read_eval_info(path)
     benchmark = benchmark or guess_benchmark(info)
     if benchmark not in BENCHMARKS:
         raise unknown("benchmark", benchmark, BENCHMARKS)
     records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render, policy_revision)
-    run = store.start_run(
-        "import", policy=policy, policy_revision=policy_revision, exits_id=exits_id,
-        extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),
-               "seed": seed, "overall": {k: v for k, v in info.get("overall", {}).items() if not isinstance(v, list)}},
-    )
+    run = dict(policy=policy, policy_revision=policy_revision, exits_id=exits_id,
+               extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),
+                      "seed": seed, "overall": {k: v for k, v in info.get("overall", {}).items() if not isinstance(v, list)}})
+    return ImportBatch(records, run)
+
+
+def store_import(store: ResultsStore, batch: ImportBatch) -> tuple[int, int, int]:
+    """Store a prepared import as a run of kind ``import``; returns (run id, new episodes, episodes in file)."""
+    run = store.start_run("import", **batch.run)
     with store.finishing(run):  # one transaction: an interrupted import kept nothing, so no `kept` line
-        added = store.add_episodes(run, records)
-    return run, added, len(records)
+        added = store.add_episodes(run, batch.records)
+    return run, added, len(batch.records)
+
+
+def import_eval_info(store: ResultsStore, path: str | Path, *args: Any, **kwargs: Any) -> tuple[int, int, int]:
+    """Store a lerobot eval as a run of kind ``import`` (:func:`prepare_import`'s arguments after
+    ``store``); returns (run id, new episodes, episodes in file)."""
+    return store_import(store, prepare_import(path, *args, **kwargs))

@@ -52,9 +52,13 @@ def _version(conn: sqlite3.Connection, schema: str) -> int | None:
 
 
 def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> list[Path]:
-    """The stores to merge, each an existing file other than ``into``."""
+    """The stores to merge, each an existing, whole eebench store other than ``into`` and given
+    once; ``into`` is a new file or an eebench store. Reads only: nothing is created."""
+    from eebench.store.results_store import foreign
+
     into = Path(into)
     paths = [Path(s) for s in sources]
+    seen: dict[Path, Path] = {}
     for p in paths:
         if p.is_dir():
             raise EEBenchError(f"{p} is a folder, not a results store (give .sqlite files to merge)")
@@ -62,15 +66,53 @@ def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike)
             raise EEBenchError(f"results store {p} does not exist (give existing .sqlite files to merge)")
         if p.resolve() == into.resolve():
             raise EEBenchError(f"{p} is also --out (merge into a different file)")
+        if p.resolve() in seen:
+            raise EEBenchError(f"{p} is given twice (as {seen[p.resolve()]}): give each store once")
+        seen[p.resolve()] = p
+        why = foreign(p) or _damage(p)
+        if why:
+            raise EEBenchError(f"{p} is not an eebench results store ({why}); give eebench stores to merge")
+    if into.is_file():
+        why = foreign(into) or _damage(into)
+        if why:
+            raise EEBenchError(f"--out {into} is not an eebench results store ({why}); give a new file or an "
+                               "eebench store as --out")
     return paths
 
 
-def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> dict:
-    """Merge ``sources`` into the store ``into`` (created if missing); returns counts of new rows."""
-    from eebench.store import ResultsStore
+def _damage(path: Path) -> str:
+    """'' when SQLite finds the file whole, else what it found (a truncated or corrupt store)."""
+    try:
+        conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True)
+        try:
+            verdict = conn.execute("PRAGMA quick_check").fetchone()[0]
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as err:
+        return f"it is damaged: {err}"
+    return "" if verdict == "ok" else f"it is damaged: {verdict}"
 
+
+def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> dict:
+    """Merge ``sources`` into the store ``into`` (created if missing); returns counts of new rows.
+    Every source is checked before ``into`` is touched, and a new ``into`` that a failure leaves
+    incomplete is removed."""
     into = Path(into)
     paths = check_sources(sources, into)
+    created = not into.exists()
+    try:
+        counts = _merge_all(paths, into)
+    except BaseException:
+        if created:
+            for leftover in (into, into.with_name(into.name + "-wal"), into.with_name(into.name + "-shm")):
+                leftover.unlink(missing_ok=True)
+        raise
+    return counts
+
+
+def _merge_all(paths: list[Path], into: Path) -> dict:
+    from eebench.store import ResultsStore
+
     ResultsStore.open(into).close()  # create OUT with the current schema (or check it)
     conn = sqlite3.connect(str(into), timeout=30.0, isolation_level=None, uri=True)
     counts = {"sources": len(paths), "runs": 0, "runs_known": 0}

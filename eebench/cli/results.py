@@ -184,13 +184,14 @@ def import_cmd(
     """Import a lerobot-eval result as episodes of a run of kind 'import' (stock numbers beside eebench's)."""
     from eebench.budget import Budget
     from eebench.cli.render import print_json
-    from eebench.lerobot_import import import_eval_info
+    from eebench.lerobot_import import prepare_import, store_import
     from eebench.store import ResultsStore
 
     budget = Budget.parse(vad)
+    batch = prepare_import(eval_info, policy, budget, benchmark.value if benchmark else None, exits, seed, render,
+                           revision)  # before the store is opened: a malformed file writes nothing
     with ResultsStore.open(results) as store:
-        run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark.value if benchmark else None,
-                                             exits, seed, render, revision)
+        run, added, total = store_import(store, batch)
         path = store.path
     if json_out:
         print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})

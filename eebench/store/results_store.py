@@ -117,8 +117,13 @@ class ResultsStore:
                     "or `eebench results import`, or point --results / EEBENCH_RESULTS at a store"
                 )
             path.parent.mkdir(parents=True, exist_ok=True)
+            cls._create(path)
         elif path.is_dir():
             raise EEBenchError(f"results store {path} is a directory; give a .sqlite file path")
+        why = foreign(path)
+        if why:  # another program's file is left as it is: not migrated, not given eebench's tables
+            raise EEBenchError(f"{path} is not an eebench results store ({why}); point --results at an eebench "
+                               "store, or at a new file to create one")
         try:
             if readonly:
                 conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S,
@@ -135,11 +140,33 @@ class ResultsStore:
             store._setup_readonly() if readonly else store._setup()
         except sqlite3.DatabaseError as err:
             store.close()
-            raise EEBenchError(f"{path} is not an eebench results store: {err}") from None
+            raise EEBenchError(f"{path} is not an eebench results store ({err}); point --results at an eebench "
+                               "store, or at a new file to create one") from None
         except BaseException:
             store.close()
             raise
         return store
+
+    @classmethod
+    def _create(cls, path: Path) -> None:
+        """A new store at ``path``, made whole under a temporary name and then linked in place, so
+        an existing file is always a complete store (a writer racing this one opens the winner's)."""
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.new")
+        try:
+            store = cls(tmp, sqlite3.connect(str(tmp), timeout=BUSY_TIMEOUT_S, isolation_level=None))
+            try:
+                store._setup()
+            finally:
+                store.close()
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                pass
+        except OSError as err:
+            raise EEBenchError(f"cannot create results store {path}: {err.strerror} (choose another --results)") from None
+        finally:
+            for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
+                leftover.unlink(missing_ok=True)
 
     def _check_version(self, version: int | None) -> None:
         if version is not None and not 1 <= version <= SCHEMA_VERSION:
@@ -482,6 +509,24 @@ class ResultsStore:
     def integrity_ok(self) -> bool:
         """SQLite's own consistency check of the file."""
         return self._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def foreign(path: Path) -> str:
+    """Why the existing file ``path`` is not an eebench store ('' when it is one), read without writing."""
+    if path.stat().st_size == 0:
+        return "it is an empty file"
+    try:
+        conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S)
+        try:
+            tables = sorted(r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'"))
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as err:
+        return "not an SQLite database" if "not a database" in str(err) else f"it is damaged: {err}"
+    if "schema_version" not in tables:
+        shown = ", ".join(tables[:4]) + (f" and {len(tables) - 4} more" if len(tables) > 4 else "")
+        return f"an SQLite database of other tables: {shown}" if tables else "an SQLite database without tables"
+    return ""
 
 
 def run_state(status: str, pid: int | None, host: str | None, heartbeat_at: str | None, now: float | None = None) -> str:
