@@ -74,7 +74,53 @@ def validate(req: EvalRequest) -> None:
     check_seed(req.seed + req.episodes - 1, "--seed + --episodes - 1")
     check_device(req.device)
     check_results_path(req.results)
-    check_inputs(req.policy, _benchmark(req.benchmark).name, req.rename_map)
+    bench = _benchmark(req.benchmark)
+    check_inputs(req.policy, bench.name, req.rename_map)
+    for text in req.vads:  # the syntax here; the depths against the policy once it is loaded
+        if min(Budget.parse(text).as_list()) < 1:
+            raise EEBenchError(f"--vad {text}: V, A and D must each be at least 1")
+    if req.controller is not None:
+        from eebench.controllers import parse_controller
+
+        if req.vads or req.budget_map:
+            raise EEBenchError("give --controller, or --vad / --budget-map, not both "
+                               "(static budgets: --controller static:V,A,D)")
+        parse_controller(req.controller)
+    if req.budget_map is not None:
+        check_budget_map(req.budget_map, req.vads, req.policy, bench, bench.resolve_tasks(req.tasks), req.mode)
+
+
+def check_budget_map(path: str, vads, policy: str, bench, refs, mode: str):
+    """A budget map that fits this run: no --vad beside it, chosen for this policy, benchmark and
+    mode, a budget for every task; returns it."""
+    from eebench.select import load_budget_map
+
+    if vads:
+        raise EEBenchError("give --vad or --budget-map, not both")
+    bmap = load_budget_map(path)
+    if bmap.mode != mode:
+        raise EEBenchError(f"budget map {path} was chosen in mode {bmap.mode}: run it with --mode {bmap.mode}")
+    if bmap.benchmark != bench.name:
+        raise EEBenchError(f"budget map {path} was chosen on {bmap.benchmark}, not {bench.name}: "
+                           f"run it with --benchmark {bmap.benchmark}, or write one for {bench.name} with "
+                           f"`eebench best {bench.name} --out FILE`")
+    if not _same_policy(bmap.policy, policy):
+        raise EEBenchError(f"budget map {path} was chosen for policy {bmap.policy}, not {policy}: run it with "
+                           f"--policy {bmap.policy}, or write one for {policy} with `eebench best {bench.name} "
+                           f"--policy {policy} --out FILE`")
+    for ref in refs:
+        bmap.budget_for(ref.name)
+    return bmap
+
+
+def _same_policy(a: str, b: str) -> bool:
+    """The same name, or two spellings of one checkpoint directory."""
+    from pathlib import Path
+
+    if a == b:
+        return True
+    pa, pb = Path(a).expanduser(), Path(b).expanduser()
+    return pa.exists() and pb.exists() and pa.resolve() == pb.resolve()
 
 
 def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[str, list[Budget]]:

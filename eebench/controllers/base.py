@@ -278,9 +278,11 @@ class AgreementLadder(Controller):
 
     per_chunk = True
 
-    def bind(self, policy, fit=None):
+    def __post_init__(self):  # checked when the spec is parsed, before a model is built
         if self.threshold < 0:
-            raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0")
+            raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0 (e.g. {self.name}:threshold=0.05)")
+
+    def bind(self, policy, fit=None):
         bound = self.resolve(policy)
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):

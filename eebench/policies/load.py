@@ -150,7 +150,7 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
         raise
     except Exception as err:
         if local:
-            raise EEBenchError(f"cannot load checkpoint {source!r}: {_first_line(err)}") from None
+            raise EEBenchError(f"cannot load checkpoint {source!r}: {_state_dict_error(err) or _first_line(err)}") from None
         raise _hub_error(source, err) from None
     weights = _weights_file(path_or_id)
     loaded_count = check_weights_loaded(policy, weights, source)
@@ -221,6 +221,27 @@ def _file_revision(weights: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return "sha256:" + h.hexdigest()[:16]
+
+
+def _state_dict_error(err: Exception) -> str:
+    """torch's multi-line ``load_state_dict`` error as one line naming the tensors ('' for other errors)."""
+    import re
+
+    text = str(err)
+    if "Error(s) in loading state_dict" not in text:
+        return ""
+    sizes = re.findall(r"size mismatch for ([\w.]+): copying a param with shape torch.Size\((\[[^\]]*\])\) from "
+                       r"checkpoint, the shape in current model is torch.Size\((\[[^\]]*\])\)", text)
+    parts = [f"tensor {name} has shape {theirs}, the policy's is {mine}" for name, theirs, mine in sizes[:3]]
+    if len(sizes) > 3:
+        parts.append(f"and {len(sizes) - 3} more of another shape")
+    for kind in ("Missing key(s)", "Unexpected key(s)"):
+        found = re.search(kind + r" in state_dict: (.*?)\.\s*$", text, re.M)
+        if found:
+            names = [n.strip().strip('"') for n in found.group(1).split(",")]
+            parts.append(f"{kind.split()[0].lower()} tensors {_names(names, 3)}")
+    detail = "; ".join(parts) or text.splitlines()[0]
+    return f"its weights do not fit the policy its config.json describes ({detail}); restore the checkpoint's files"
 
 
 def _first_line(err: Exception) -> str:
