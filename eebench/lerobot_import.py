@@ -96,7 +96,7 @@ def read_eval_info(path: str | Path) -> dict[str, Any]:
     try:
         info = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise EEBenchError(f"{path} is not JSON: {err}") from None
+        raise EEBenchError(f"{path} is not JSON ({err}): give the eval_info.json lerobot-eval wrote") from None
     per_task = info.get("per_task") if isinstance(info, dict) else None
     if not isinstance(per_task, list) or not per_task:
         raise EEBenchError(f"{path} has no 'per_task' list: is it a lerobot-eval eval_info.json?")

@@ -124,6 +124,54 @@ VALIDATION = [
     ("merge-out-missing-folder", ["results", "merge", "{store}", "--out", "{tmp}/missing/all.sqlite"], {},
      ["--out", "does not exist"]),
     ("merge-into-itself", ["results", "merge", "{store}", "--out", "{store}"], {}, ["also --out"]),
+    # issue 23: other people's files are left alone; merge inputs are checked before --out is made
+    ("eval-results-foreign-sqlite", ["eval", "--tasks", "reach-v3", "--results", "{foreign}"], {},
+     ["not an eebench results store", "other tables: foo", "point --results"]),
+    ("eval-results-empty-file", ["eval", "--tasks", "reach-v3", "--results", "{zero}"], {}, ["empty file"]),
+    ("sweep-dry-run-foreign-sqlite", ["sweep", "smoke", "--dry-run", "--results", "{foreign}"], {},
+     ["not an eebench results store"]),
+    ("merge-out-foreign-sqlite", ["results", "merge", "{store}", "--out", "{foreign}"], {}, ["--out", "other tables: foo"]),
+    ("merge-input-foreign-sqlite", ["results", "merge", "{foreign}", "--out", "{tmp}/all.sqlite"], {}, ["other tables: foo"]),
+    ("merge-input-garbage", ["results", "merge", "{garbage}", "--out", "{tmp}/all.sqlite"], {}, ["not an SQLite database"]),
+    ("merge-input-truncated", ["results", "merge", "{truncated}", "--out", "{tmp}/all.sqlite"], {}, ["damaged"]),
+    ("merge-input-text", ["results", "merge", "{text}", "--out", "{tmp}/all.sqlite"], {}, ["not an SQLite database"]),
+    ("merge-input-empty-file", ["results", "merge", "{zero}", "--out", "{tmp}/all.sqlite"], {}, ["empty file"]),
+    ("merge-input-twice", ["results", "merge", "{store}", "{store}", "--out", "{tmp}/all.sqlite"], {}, ["given twice"]),
+    ("import-malformed-eval-info", ["results", "import", "{text}", "-p", "smolvla-tiny", "--vad", "16,16,10",
+                                    "--results", "{tmp}/new.sqlite"], {}, ["eval_info"]),
+    # sweep runs eval's input checks
+    ("sweep-policy-benchmark-mismatch", ["sweep", "smoke", "--policy", "smolvla-libero-tiny", "--results", "{tmp}/new.sqlite"],
+     {}, ["observation.images.image", "--rename-map"]),
+    # numeric ranges, and report options checked against the store
+    ("distil-save-every-zero", ["distil", "--save-every", "0", "--out", "{tmp}/d"], {}, ["--save-every"]),
+    ("distil-log-every-zero", ["distil", "--log-every", "0", "--out", "{tmp}/d"], {}, ["--log-every"]),
+    ("distil-val-frames-negative", ["distil", "--val-frames", "-5", "--out", "{tmp}/d"], {}, ["--val-frames"]),
+    ("distil-lr-zero", ["distil", "--lr", "0", "--out", "{tmp}/d", "--policy", "smolvla-tiny", "--dataset", "{tmp}"], {},
+     ["--lr", "above 0"]),
+    *[(f"{cmd[0]}{'-' + cmd[1] if cmd[0] == 'results' else ''}-full-{name}", [*cmd, "--full", full, "--results", "{store}"],
+       {}, ["--full", "(16,16,10)"])
+      for cmd in (["pareto", "metaworld", "--out", "{tmp}/p"], ["best", "metaworld"], ["heatmap", "metaworld", "--out", "{tmp}/p"],
+                  ["results", "summary", "metaworld"])
+      for name, full in (("deeper-than-the-policy", "99,99,99"), ("not-stored", "4,6,3"))],
+    ("summary-full-without-bench", ["results", "summary", "--full", "99,99,99", "--results", "{store}"], {},
+     ["--full", "give BENCH"]),
+    ("summary-device-not-stored", ["results", "summary", "metaworld", "--device", "tpu", "--results", "{store}"], {},
+     ["--device tpu", "cpu"]),
+    ("eval-budget-map-other-benchmark", ["eval", "--tasks", "reach-v3", "--budget-map", "{map:libero:smolvla-tiny}",
+                                         "--results", "{store}"], {}, ["chosen on libero", "--benchmark libero"]),
+    ("eval-budget-map-other-policy", ["eval", "--tasks", "reach-v3", "--budget-map", "{map:metaworld:other}",
+                                      "--results", "{store}"], {}, ["for policy other", "--policy other"]),
+    ("eval-budget-map-and-vad", ["eval", "--tasks", "reach-v3", "--vad", "2,2,1", "--budget-map",
+                                 "{map:metaworld:smolvla-tiny}", "--results", "{store}"], {}, ["not both"]),
+    ("eval-vad-syntax", ["eval", "--tasks", "reach-v3", "--vad", "4,4", "--results", "{store}"], {}, ["'4,4' is not V,A,D"]),
+    ("eval-controller-threshold", ["eval", "--tasks", "reach-v3", "--controller", "adaptive-steps:threshold=-1",
+                                   "--results", "{store}"], {}, ["threshold=-1.0 must be >= 0"]),
+    # folders a command writes are checked before work
+    ("testbed-demos-out-under-file", ["testbed", "demos", "--tasks", "reach", "--out", "{text}/x"], {},
+     ["--out", "cannot create a folder"]),
+    ("testbed-train-out-under-file", ["testbed", "train", "--out", "{text}/x"], {}, ["--out", "cannot create a folder"]),
+    ("testbed-build-root-under-file", ["testbed", "build", "--config", "ci", "--root", "{text}/x"], {},
+     ["--root", "cannot create a folder"]),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
@@ -145,14 +193,52 @@ def assert_one_line(res: subprocess.CompletedProcess, status: int, prefix: str =
     return lines[0]
 
 
+# Files that are not eebench stores, by placeholder: name -> how to make it (in the test's folder)
+def _foreign_sqlite(path: Path) -> None:
+    with sqlite3.connect(path) as conn:
+        conn.execute("CREATE TABLE foo (x)")
+        conn.execute("INSERT INTO foo VALUES (1)")
+    conn.close()
+
+
+NOT_STORES = {
+    "foreign": _foreign_sqlite,
+    "zero": lambda p: p.write_bytes(b""),
+    "garbage": lambda p: p.write_bytes(bytes(range(256)) * 20),
+    "text": lambda p: p.write_text("not a database\n"),
+}
+
+
+def _truncated(store: Path, path: Path) -> None:
+    """The first pages of a real store: its schema readable, its data cut off."""
+    with sqlite3.connect(store) as conn:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    conn.close()
+    path.write_bytes(store.read_bytes()[:20000])
+
+
 def _fill(items, store: Path, tmp: Path):
     items = [str(x) for x in items]
     if any("{empty}" in x for x in items):  # an empty store of the current schema
         from eebench.store import ResultsStore
 
         ResultsStore.open(tmp / "empty.sqlite").close()
-    return [x.replace("{store}", str(store)).replace("{tmp}", str(tmp)).replace("{empty}", str(tmp / "empty.sqlite"))
-            for x in items]
+    out = []
+    for x in items:
+        for name, make in NOT_STORES.items():
+            if "{" + name + "}" in x:
+                make(tmp / f"{name}.sqlite")
+                x = x.replace("{" + name + "}", str(tmp / f"{name}.sqlite"))
+        if "{truncated}" in x:
+            _truncated(store, tmp / "truncated.sqlite")
+            x = x.replace("{truncated}", str(tmp / "truncated.sqlite"))
+        if x.startswith("{map:"):  # a budget map chosen on BENCH for POLICY
+            bench, policy = x[5:-1].split(":")
+            path = tmp / f"map-{bench}-{policy}.json"
+            path.write_text(json.dumps({"policy": policy, "benchmark": bench, "budgets": {"reach-v3": [4, 4, 10]}}))
+            x = str(path)
+        out.append(x.replace("{store}", str(store)).replace("{tmp}", str(tmp)).replace("{empty}", str(tmp / "empty.sqlite")))
+    return out
 
 
 @pytest.mark.parametrize("args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + NO_GPU])
@@ -163,15 +249,19 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     stamp = small_store.stat().st_mtime_ns
     base = {k: v for k, v in cli_env().items() if k != "EEBENCH_RESULTS"}
     env = {**base, "MUJOCO_GL": "egl", **{k: _fill([v], small_store, tmp_path)[0] for k, v in env.items()}}
+    args = _fill(args, small_store, tmp_path)
+    made = {p: p.read_bytes() for p in tmp_path.glob("*.sqlite") if p.stem in NOT_STORES}
     t0 = time.monotonic()
-    res = subprocess.run([*CLI, *_fill(args, small_store, tmp_path)], capture_output=True, text=True, env=env,
-                         cwd=tmp_path, timeout=300)
+    res = subprocess.run([*CLI, *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     line = assert_one_line(res, 2)
     for word in words:
         assert word in line, line
     assert counts(small_store) == before and small_store.stat().st_mtime_ns == stamp
     assert not (tmp_path / "missing").exists() and not (tmp_path / "results").exists()
     assert not (tmp_path / "all.sqlite").exists() and not (tmp_path / "p").exists()
+    assert not (tmp_path / "new.sqlite").exists() and not (tmp_path / "d").exists()
+    assert {p: p.read_bytes() for p in made} == made  # another program's file: not a byte changed
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(("-wal", "-shm")) and p.stem.split(".")[0] in NOT_STORES]
     if (tmp_path / "empty.sqlite").exists():
         assert counts(tmp_path / "empty.sqlite") == dict.fromkeys(TABLES, 0)
     assert time.monotonic() - t0 < 120  # validation, not work: no model or env was built
@@ -255,6 +345,7 @@ def test_usage_errors_need_no_torch():
 @pytest.fixture(scope="module")
 def broken_checkpoints(tmp_path_factory) -> dict[str, tuple[Path, str]]:
     """Checkpoint and exits directories each broken one way: name -> (directory, what the line names)."""
+    import torch
     from safetensors.torch import load_file, save_file
 
     from eebench.policies.exited import ExitedPolicy
@@ -276,11 +367,21 @@ def broken_checkpoints(tmp_path_factory) -> dict[str, tuple[Path, str]]:
         tiny.save_exits(root / name)
     (root / "exits-bad-weights" / "exits.safetensors").write_bytes(b"\x00garbage")
     (root / "exits-bad-json" / "exits.json").write_text("{not json")
+    other = load_policy("smolvla-tiny")  # the same architecture with other weights
+    with torch.no_grad():
+        next(other.policy.parameters()).add_(1.0)
+    ExitedPolicy.load(str(save_checkpoint(other, root / "other-weights"))).save_exits(root / "exits-other-weights")
+    shape = save_checkpoint(load_policy("smolvla-tiny"), root / "wrong-shape")
+    state = load_file(str(shape / "model.safetensors"))
+    state[dropped] = torch.zeros(*[d + 1 for d in state[dropped].shape])
+    save_file(state, str(shape / "model.safetensors"), metadata={"format": "pt"})
     return {"lacks-a-tensor": (ckpt, dropped), "no-config": (root / "no-config", "has no config.json"),
             "broken-config": (root / "broken-config", "is not valid JSON"),
             "no-weights": (root / "no-weights", "has no model.safetensors"),
             "exits-bad-weights": (root / "exits-bad-weights", "cannot read exit weights"),
-            "exits-bad-json": (root / "exits-bad-json", "not valid JSON")}
+            "exits-bad-json": (root / "exits-bad-json", "not valid JSON"),
+            "exits-other-weights": (root / "exits-other-weights", "were made for"),
+            "wrong-shape": (shape, f"tensor {dropped} has shape")}
 
 
 # (id, command, which broken directory): the policy cases through --policy, the exits ones through --exits
@@ -294,6 +395,8 @@ CHECKPOINTS = [
     ("info-corrupt-exits-safetensors", "info", "exits-bad-weights"),
     ("eval-corrupt-exits-safetensors", "eval", "exits-bad-weights"),
     ("info-corrupt-exits-json", "info", "exits-bad-json"),
+    ("info-exits-for-other-weights", "info", "exits-other-weights"),
+    ("info-checkpoint-wrong-shape", "info", "wrong-shape"),
 ]
 
 
@@ -315,3 +418,32 @@ def test_broken_checkpoint_is_one_line(command, broken, broken_checkpoints, smal
     if broken == "lacks-a-tensor":
         assert "missing" in line
     assert counts(small_store) == before and not (tmp_path / "results").exists()
+
+
+# (id, the TOML line that breaks a runnable spec, words the line must contain)
+SPECS = [
+    ("episodes-bool", "episodes = true", ["episodes = true", "an integer"]),
+    ("budgets-empty", "budgets = []", ["budgets = []", "leave budgets out"]),
+    ("seed-negative", "seed = -1", ["seed = -1", "4294967295"]),
+    ("max-steps-string", 'max_steps = "x"', ['max_steps = "x"', "an integer"]),
+    ("max-steps-float", "max_steps = 2.5", ["max_steps = 2.5", "an integer"]),
+    ("tasks-int", "tasks = 3", ["tasks = 3", "a string"]),
+    ("budgets-ints", "budgets = [1, 2]", ["budgets = [1, 2]", "a list of strings"]),
+    ("budget-syntax", 'budgets = ["1,2"]', ["'1,2' is not V,A,D"]),
+    ("unknown-key", "episode = 3", ["'episode'", "did you mean 'episodes'"]),
+    ("mode-typo", 'modes = ["trunc"]', ["did you mean 'truncate'"]),
+]
+
+
+@pytest.mark.parametrize("line, words", [pytest.param(line, w, id=i) for i, line, w in SPECS])
+def test_bad_sweep_spec_is_one_line_naming_field_and_file(line, words, tmp_path):
+    """A TOML spec is checked against SweepSpec's field types and ranges before anything runs."""
+    key = line.split()[0]
+    base = {"policy": '"smolvla-tiny"', "tasks": '"reach"', "episodes": "1", "max_steps": "5", "look": '"fast"'}
+    body = "".join(f"{k} = {v}\n" for k, v in base.items() if k != key) + line + "\n"
+    (tmp_path / "my.toml").write_text(body)
+    res = subprocess.run([*CLI, "sweep", str(tmp_path / "my.toml"), "--dry-run", "--results", str(tmp_path / "s.sqlite")],
+                         capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=120)
+    line = assert_one_line(res, 2)
+    assert "my.toml" in line and all(w in line for w in words), line
+    assert not (tmp_path / "s.sqlite").exists()
