@@ -59,11 +59,6 @@ from eebench.store import STATIC_CONTROLLER, EpisodeRecord, ResultsStore
 
 __all__ = ["EpisodeLog", "Identity", "PolicyRecipe", "Recording", "Unit", "UnitJob", "produce", "step_limits"]
 
-# Until the store keeps a controller episode's V, A, D as NULL (it ran no one budget), its rows
-# hold this; only this module writes or reads it.
-_NO_BUDGET = Budget(0, 0, 0)
-
-
 @dataclass(frozen=True)
 class Identity:
     """What every episode of one producer shares in its stored key, and its run's provenance."""
@@ -146,7 +141,7 @@ class EpisodeLog:
         who = self.identity
         return EpisodeRecord(
             policy=who.policy, exits_id=who.exits_id, benchmark=who.benchmark, group=self.groups[unit.task],
-            task=unit.task, budget=unit.budget if unit.budget is not None else _NO_BUDGET, episode=result.episode,
+            task=unit.task, budget=unit.budget, episode=result.episode,
             seed=result.seed, success=result.success, steps=result.steps, reward=result.reward,
             latency_ms=result.latency_ms, render=who.render, mode=unit.mode, step_limit=self.limits[unit.task],
             policy_id=who.policy_id, controller=unit.controller, **(getattr(result, "report", None) or {}),
@@ -159,7 +154,7 @@ class EpisodeLog:
         if key not in self._stored:
             who = self.identity
             done = self.store.finished_episodes(
-                who.policy, who.exits_id, who.benchmark, unit.task, unit.budget if unit.budget is not None else _NO_BUDGET,
+                who.policy, who.exits_id, who.benchmark, unit.task, unit.budget,
                 render=who.render, mode=unit.mode, step_limit=self.limits[unit.task], policy_id=who.policy_id,
                 group=self.groups[unit.task], controller=unit.controller)
             self._stored[key] = {i for i, s in done if s == who.seed + i}

@@ -175,7 +175,7 @@ def test_chunk_cost_accounting_against_profile_records(tmp_path):
     # episode 1: 1 chunk, runs 1 x (8,8,10), overhead 2 ms/chunk
     executed = {0: ["4,8,10", "4,8,10", "8,8,10"], 1: ["8,8,10"]}  # the budget each chunk executed
     for e, counts, chunks, oh in [(0, {"4,8,10": 3, "8,8,10": 1}, 3, 1.0), (1, {"8,8,10": 1}, 1, 2.0)]:
-        store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "door-open-v3", Budget(0, 0, 0), e,
+        store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "door-open-v3", None, e,
                                              1000 + e, e == 0, controller=spec, budget_counts=counts, chunks=chunks,
                                              chunk_budgets=executed[e], controller_overhead_ms=oh))
     scope = load_scope(store, "metaworld")
@@ -227,7 +227,7 @@ def test_v1_and_v2_stores_migrate_to_v3_with_controller_in_the_key(tmp_path, sta
                             render=r["render"], mode=r["mode"], step_limit=int(r["step_limit"]), policy_id=r["policy_id"])
         run = store.start_run("eval", policy="p")
         assert not store.add_episode(run, rec)  # the same key: already there
-        assert store.add_episode(run, EpisodeRecord(**{**rec.__dict__, "controller": "adaptive-steps:x"}))
+        assert store.add_episode(run, EpisodeRecord(**{**rec.__dict__, "budget": None, "controller": "adaptive-steps:x"}))
 
 
 def test_figure_plots_the_table_values(tmp_path):

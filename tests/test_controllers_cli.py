@@ -71,7 +71,8 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
         [row] = store.episodes(controller=spec).to_dict("records")
         prof = store.profiles(policy="smolvla-tiny").set_index(["V", "A", "D"])
     counts, per_chunk = json.loads(row["budget_counts"]), json.loads(row["chunk_budgets"])
-    assert row["chunks"] == len(per_chunk) == 4 and (row["V"], row["A"], row["D"]) == (0, 0, 0)  # 20 steps, 5 per chunk
+    # 20 steps, 5 per chunk; the episode ran no one budget: its V, A, D are empty (schema v5), not a placeholder
+    assert row["chunks"] == len(per_chunk) == 4 and all(row[c] is None for c in ("V", "A", "D"))
     assert set(per_chunk) <= {"8,8,2", "8,8,10"} and counts["8,8,1"] == counts["8,8,2"] == 4
     p = run_cli("controllers", "metaworld", "--json", "--results", str(out), "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr

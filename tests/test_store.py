@@ -193,3 +193,24 @@ def test_write_waits_for_a_lock_held_by_another_connection(tmp_path):
     t0 = time.monotonic()
     assert store.add_episode(run, episode())
     assert time.monotonic() - t0 >= 0.4
+
+
+def test_the_stores_frozen_defaults_are_the_benchmarks_own():
+    """The store fills a record's missing look and step limit from its own frozen table (it imports
+    no benchmark code); they must be what each benchmark gives (a drift would need a migration)."""
+    from eebench.envs.libero import suite_step_limits
+    from eebench.envs.registry import BENCHMARKS, benchmark_spec
+    from eebench.store import records
+
+    assert set(records.STOCK_LOOKS) == set(records.STEP_LIMITS) == set(BENCHMARKS)
+    for name in BENCHMARKS:
+        spec = benchmark_spec(name)
+        assert records.STOCK_LOOKS[name] == str(spec.default_look())
+    assert records.STEP_LIMITS["libero"] == suite_step_limits()
+    assert records.STEP_LIMITS["metaworld"] == benchmark_spec("metaworld").episode_limit("easy", "reach-v3")
+    import subprocess
+    import sys
+
+    probe = "import sys, eebench.store; print(sorted(m for m in sys.modules if m.startswith('eebench.envs')))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"  # the store does not import the benchmarks

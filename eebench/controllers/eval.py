@@ -6,9 +6,10 @@
 
 Each episode row names the controller (its canonical spec, every parameter included) and keeps
 the budgets it ran (``budget_counts``), its chunks and the controller's own time per chunk; its
-V, A, D are 0. A re-run skips episodes already stored for the same controller spec. A fitted
-controller (``router``) runs only episodes whose seed it did not read when it was fitted (its
-calibration fold); the others are left out and counted in ``calibration_fold_skipped``.
+V, A, D are empty (NULL: it ran no one budget). A re-run skips episodes already stored for the
+same controller spec. A fitted controller (``router``) runs only episodes whose seed it did not
+read when it was fitted (its calibration fold); the others are left out and counted in
+``calibration_fold_skipped``.
 """
 
 from __future__ import annotations

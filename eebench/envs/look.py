@@ -13,11 +13,9 @@ Each benchmark subclasses :class:`Look` only to give its faithful size:
     >>> from eebench.envs.metaworld import Look
     >>> Look.parse("fast"), str(Look("faithful")), str(Look("fast", 224))
     (Look(mode='fast', image_size=64), 'faithful@480', 'fast@224')
-    >>> faithful_label("libero"), render_label("metaworld", "lerobot"), render_label("metaworld", "fast@64")
-    ('faithful@256', 'faithful@480', 'fast@64')
 
-Schema v1 stores called the stock look ``default`` (a record written without a look) or
-``lerobot`` (a ``lerobot-eval`` import); :func:`render_label` maps both to ``faithful@<size>``.
+The results store keeps its own copy of each benchmark's stock label, for records written
+without a look (``eebench.store.records.STOCK_LOOKS``, checked against these by the tests).
 """
 
 from __future__ import annotations
@@ -29,7 +27,6 @@ from eebench.errors import EEBenchError, did_you_mean
 
 RENDER_MODES = ("faithful", "fast")
 FAST_DEFAULT_SIZE = 64
-LEGACY_LABELS = ("default", "lerobot")  # schema v1's names for the stock (faithful) look
 
 
 @dataclass(frozen=True)
@@ -71,22 +68,6 @@ class Look:
 
     def as_dict(self) -> dict:
         return {"render": self.mode, "image_size": self.image_size}
-
-
-def faithful_label(benchmark: str) -> str:
-    """The stock look's label on ``benchmark`` (``faithful@480``); ``faithful`` for a benchmark eebench does not know."""
-    from eebench.envs.registry import BENCHMARKS, benchmark_spec
-
-    if benchmark not in BENCHMARKS:
-        return "faithful"
-    return str(benchmark_spec(benchmark).default_look())
-
-
-def render_label(benchmark: str, label: str | None) -> str:
-    """The stored label of a look: no look or a schema-v1 name of the stock look -> its faithful label."""
-    if label is None or label in LEGACY_LABELS or label == "faithful":
-        return faithful_label(benchmark)
-    return label
 
 
 def is_blank(frame) -> bool:

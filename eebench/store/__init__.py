@@ -86,6 +86,7 @@ from eebench.store.migrations import (
     migrate_v1,
     migrate_v3_controllers,
     migrate_v4_profile_identity,
+    migrate_v5_controller_budgets,
     upgrade,
 )
 from eebench.store.records import (
@@ -123,5 +124,5 @@ __all__ = [
     "PROFILE_COLUMNS", "PROFILE_IDENTITY_COLUMNS", "RETRY_FOR_S", "RUN_KINDS", "RUN_STATUSES", "SCHEMA_VERSION",
     "STALE_AFTER_S", "STATIC_CONTROLLER", "UNKNOWN_STEP_LIMIT", "DistilMetric", "EpisodeRecord", "OpenRun",
     "ProfileRecord", "ResultsStore", "default_step_limit", "migrate_v1", "migrate_v3_controllers",
-    "migrate_v4_profile_identity", "name_policy_id", "policy_identity", "resolve_path", "run_state", "upgrade",
+    "migrate_v4_profile_identity", "migrate_v5_controller_budgets", "name_policy_id", "policy_identity", "resolve_path", "run_state", "upgrade",
 ]

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from eebench.provenance import name_policy_id, policy_identity
-from eebench.store.records import _render_label, default_step_limit
+from eebench.store.records import default_step_limit, render_label
 from eebench.store.schema import (
     _SCHEMA,
     EPISODE_COLUMNS,
@@ -79,7 +79,7 @@ def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
          reward, latency, render) = tuple(r)
         episodes.append((id_, run, policy, policy_identity(policy, revision), exits, bench, group, task, V, A, D,
                          "exits", episode, seed, success, steps, _v1_step_limit(extra, bench, group, task),
-                         reward, latency, _render_label(bench, render)))
+                         reward, latency, render_label(bench, render)))
     profiles = [
         (*tuple(r)[:-1], _v1_profile_mode(r["inputs"]))
         for r in cur.execute(
@@ -182,9 +182,52 @@ def migrate_v4_profile_identity(cur: sqlite3.Cursor) -> None:
     cur.execute("ALTER TABLE profile_records_v4 RENAME TO profile_records")
 
 
+# ---- schema v5: a controller episode stores no budget ----------------------------------------------
+
+EPISODE_KEY_INDEX = "episodes_key"
+
+
+def migrate_v5_controller_budgets(cur: sqlite3.Cursor) -> None:
+    """A controller episode's V, A, D become NULL: it ran no one budget (the budgets it ran are in
+    ``budget_counts``, the one each chunk executed in ``chunk_budgets``).
+
+    Before, such rows held the placeholder (0, 0, 0). NULLs are distinct in a UNIQUE constraint,
+    so the key moves from the table's constraint to the unique index :data:`EPISODE_KEY_INDEX`
+    over the same columns with V, A, D read as ``IFNULL(V, -1)``: ``INSERT OR IGNORE`` keeps a
+    re-run idempotent as before. A ``CHECK`` keeps the two kinds apart: a ``static`` row has all
+    of V, A, D, any other controller none. The table is rebuilt from its own CREATE statement
+    (whatever earlier steps made of it), its rows copied with their ids, and its indexes remade.
+    """
+    import re
+
+    sql = cur.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'episodes'").fetchone()[0]
+    cols = [r[1] for r in cur.execute("PRAGMA table_info(episodes)")]
+    unique = re.search(r",\s*UNIQUE\s*\(([^)]*)\)", sql)
+    key = [c.strip().strip('"') for c in unique.group(1).split(",")]
+    check = ",\n    CHECK ((controller = 'static') = (V IS NOT NULL AND A IS NOT NULL AND D IS NOT NULL))"
+    new_sql = sql[: unique.start()] + check + sql[unique.end():]
+    for column in ("V", "A", "D"):
+        new_sql, n = re.subn(rf"\b{column} INTEGER NOT NULL", f"{column} INTEGER", new_sql, count=1)
+        assert n == 1, f"episodes.{column} is not 'INTEGER NOT NULL' in {sql!r}"
+    new_sql = re.sub(r'CREATE TABLE( IF NOT EXISTS)? ["`]?episodes["`]?', "CREATE TABLE episodes_v5", new_sql, count=1)
+    indexes = [r[0] for r in cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' "
+                                         "AND sql IS NOT NULL")]
+    quoted = ", ".join(f'"{c}"' for c in cols)
+    values = ", ".join(f"CASE WHEN controller = 'static' THEN \"{c}\" END" if c in ("V", "A", "D") else f'"{c}"'
+                       for c in cols)
+    cur.execute(new_sql)
+    cur.execute(f"INSERT INTO episodes_v5 ({quoted}) SELECT {values} FROM episodes")
+    cur.execute("DROP TABLE episodes")
+    cur.execute("ALTER TABLE episodes_v5 RENAME TO episodes")
+    for index in indexes:
+        cur.execute(index)
+    columns = ", ".join(f'IFNULL("{c}", -1)' if c in ("V", "A", "D") else f'"{c}"' for c in key)
+    cur.execute(f"CREATE UNIQUE INDEX {EPISODE_KEY_INDEX} ON episodes ({columns})")
+
+
 # target version -> the step that makes it from the one before
 MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
-    2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity,
+    2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity, 5: migrate_v5_controller_budgets,
 }
 
 

@@ -8,31 +8,65 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from eebench.budget import Budget
+from eebench.errors import EEBenchError
 from eebench.mode import DEFAULT_MODE
 from eebench.mode import check as check_mode
 from eebench.provenance import name_policy_id
 from eebench.store.schema import NO_EXITS, STATIC_CONTROLLER, UNKNOWN_STEP_LIMIT
 
 
+# The defaults a record's key columns get when left out, frozen here with the schema: a default
+# is part of every key it fills, so it may change only with a migration (see the package
+# docstring), never because a benchmark's own look or limit moved; and the store imports no
+# benchmark code. tests/test_store.py checks them against the benchmarks' own (eebench.envs).
+STOCK_LOOKS = {"metaworld": "faithful@480", "libero": "faithful@256"}
+"""Each benchmark's stock look label: the ``render`` of a record written without one."""
+LEGACY_LOOKS = ("default", "lerobot")
+"""Schema v1's names of the stock look (a record without one; a ``lerobot-eval`` import)."""
+STEP_LIMITS: dict[str, int | dict[str, int]] = {
+    "metaworld": 500,  # lerobot's MetaworldEnv
+    "libero": {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400},
+}
+"""Each benchmark's own episode limit (per LIBERO suite: lerobot's ``TASK_SUITE_MAX_STEPS``)."""
+
+
 def default_step_limit(benchmark: str, group: str, task: str) -> int:
-    """The benchmark's own episode limit for a task (lerobot's numbers); 0 for an unknown benchmark."""
-    from eebench.envs.registry import BENCHMARKS, benchmark_spec
+    """The benchmark's own episode limit for a task (lerobot's numbers); 0 for an unknown benchmark.
 
-    if benchmark not in BENCHMARKS:
+        >>> default_step_limit("metaworld", "easy", "reach-v3"), default_step_limit("libero", "libero_10", "libero_10:0")
+        (500, 520)
+    """
+    limits = STEP_LIMITS.get(benchmark)
+    if limits is None:
         return UNKNOWN_STEP_LIMIT
-    return int(benchmark_spec(benchmark).episode_limit(group, task))
+    if isinstance(limits, int):
+        return limits
+    if group not in limits:
+        raise EEBenchError(f"{benchmark} group {group!r} of task {task} has no episode limit ({', '.join(limits)}); "
+                           "give the record its step_limit")
+    return limits[group]
 
 
-def _render_label(benchmark: str, render: str | None) -> str:
-    from eebench.envs.look import render_label
+def render_label(benchmark: str, render: str | None) -> str:
+    """The stored label of a look: none, ``faithful`` or a schema-v1 name of the stock look -> the
+    benchmark's stock label (``faithful`` for a benchmark eebench does not know).
 
-    return render_label(benchmark, render)
-
+        >>> render_label("libero", None), render_label("metaworld", "lerobot"), render_label("metaworld", "fast@64")
+        ('faithful@256', 'faithful@480', 'fast@64')
+    """
+    if render is None or render in LEGACY_LOOKS or render == "faithful":
+        return STOCK_LOOKS.get(benchmark, "faithful")
+    return render
 
 
 @dataclass(frozen=True)
 class EpisodeRecord:
-    """One finished episode at one budget. ``latency_ms`` is the median inference time per chunk.
+    """One finished episode at one budget, or under one controller. ``latency_ms`` is the median
+    inference time per chunk.
+
+    ``budget`` is the fixed budget the episode ran (``controller`` ``static``), or None for a
+    controller's episode (``controller`` its canonical spec): it ran no one budget, the budgets it
+    ran are ``budget_counts`` and the one each chunk executed ``chunk_budgets``.
 
     ``policy`` is the name shown in reports; ``policy_id`` the weights' identity that keys the
     row (default :func:`name_policy_id`). ``render`` (default: the benchmark's stock look),
@@ -44,7 +78,7 @@ class EpisodeRecord:
     benchmark: str
     group: str
     task: str
-    budget: Budget
+    budget: Budget | None
     episode: int
     seed: int
     success: bool
@@ -62,15 +96,20 @@ class EpisodeRecord:
     chunks: int | None = None
     controller_overhead_ms: float | None = None
 
+    def __post_init__(self) -> None:
+        if (self.budget is None) != ((self.controller or STATIC_CONTROLLER) != STATIC_CONTROLLER):
+            raise ValueError(f"an episode has a budget or a controller, not both nor neither: budget {self.budget}, "
+                             f"controller {self.controller!r}")
+
     def row(self, run_id: int) -> tuple:
         """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
-        b = self.budget
+        V, A, D = self.budget.as_list() if self.budget is not None else (None, None, None)
         step_limit = self.step_limit if self.step_limit is not None else default_step_limit(self.benchmark, self.group, self.task)
         return (
             run_id, self.policy, self.policy_id or name_policy_id(self.policy), self.exits_id or NO_EXITS,
-            self.benchmark, self.group, self.task, b.V, b.A, b.D, check_mode(self.mode), int(self.episode),
+            self.benchmark, self.group, self.task, V, A, D, check_mode(self.mode), int(self.episode),
             int(self.seed), int(bool(self.success)), self.steps, int(step_limit), self.reward, self.latency_ms,
-            _render_label(self.benchmark, self.render),
+            render_label(self.benchmark, self.render),
         )
 
     def controller_row(self) -> tuple:

@@ -364,7 +364,7 @@ class ResultsStore:
         exits_id: str,
         benchmark: str,
         task: str,
-        budget: Budget,
+        budget: Budget | None,
         render: str | None = None,
         *,
         mode: str = DEFAULT_MODE,
@@ -377,14 +377,15 @@ class ResultsStore:
 
         The key is the episodes' UNIQUE key without (episode, seed); left out, ``policy_id``,
         ``render`` and ``step_limit`` take the defaults :class:`EpisodeRecord` gives them
-        (``group`` is needed for LIBERO's per-suite default limit).
+        (``group`` is needed for LIBERO's per-suite default limit). A controller's episodes have
+        ``budget`` None and ``controller`` its spec.
         """
         probe = EpisodeRecord(policy, exits_id, benchmark, group, task, budget, 0, 0, False, render=render, mode=mode,
-                              step_limit=step_limit, policy_id=policy_id)
+                              step_limit=step_limit, policy_id=policy_id, controller=controller)
         row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
         key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
-        rows = self._conn.execute(
-            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" = ?' for k in (*key, "controller")),
+        rows = self._conn.execute(  # IS: a controller's V, A, D are NULL
+            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" IS ?' for k in (*key, "controller")),
             tuple(row[k] for k in key) + (controller,),
         ).fetchall()
         return {(r[0], r[1]) for r in rows}

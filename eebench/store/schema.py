@@ -3,13 +3,13 @@
 Editing anything here changes files already on users' disks: see the package docstring
 (:mod:`eebench.store`) for which edits need a migration and how to write one.
 
-Schema (version 4)
+Schema (version 5)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (4)
+``schema_version.version``    integer schema version of this file (5)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
@@ -44,12 +44,16 @@ table / column                meaning
 ``episodes`` (v3)             ``controller`` (canonical spec, ``static`` for a fixed budget; in the
                               UNIQUE key), ``budget_counts`` JSON ``{"V,A,D": runs}``, ``chunk_budgets``, ``chunks``,
                               ``controller_overhead_ms``: see :func:`migrate_v3_controllers`
+``episodes`` (v5)             a controller episode's V, A, D are NULL (it ran no one budget); the
+                              key is the unique index ``episodes_key`` (V, A, D as ``IFNULL(V, -1)``)
+                              and a CHECK allows NULLs only there: see :func:`migrate_v5_controller_budgets`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
 
 Key columns are ``NOT NULL`` because SQLite treats NULLs as distinct in UNIQUE keys, which
-would defeat idempotency. A record that leaves them out gets: ``exits_id`` ``none``, ``mode``
+would defeat idempotency; V, A, D, NULL for a controller's episodes, enter the key as
+``IFNULL(V, -1)``. A record that leaves them out gets: ``exits_id`` ``none``, ``mode``
 ``exits``, ``render`` the benchmark's stock look (``faithful@480`` on Meta-World,
 ``faithful@256`` on LIBERO), ``step_limit`` the benchmark's own limit for the task (Meta-World
 500, LIBERO per suite; 0 for a benchmark eebench does not know), ``policy_id`` ``name:<policy>``.
@@ -57,8 +61,9 @@ would defeat idempotency. A record that leaves them out gets: ``exits_id`` ``non
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 4  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
-# 4: profiles keyed by policy_id (migrate_v4_profile_identity)
+SCHEMA_VERSION = 5  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
+# 4: profiles keyed by policy_id (migrate_v4_profile_identity); 5: controller episodes store no budget
+# (migrate_v5_controller_budgets)
 NO_EXITS = "none"
 STATIC_CONTROLLER = "static"  # the controller of a fixed-budget episode (schema v3)
 UNKNOWN_STEP_LIMIT = 0  # a benchmark eebench does not know: its own limit cannot be looked up
