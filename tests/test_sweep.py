@@ -97,6 +97,11 @@ def local_store(tmp_path_factory):
     assert truncated != exited  # the mode reached the policy
     again = run_sweep(req, show_progress=False)
     assert (again["written"], again["stored"], again["to_run"]) == (0, N, 0)
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(tmp / "local.sqlite", create=False) as store:
+        [run] = store.runs().to_dict("records")
+    assert run["policy_revision"] and run["policy_revision"] in set(rows["policy_id"])  # as eval records it
     return tmp / "local.sqlite"
 
 
