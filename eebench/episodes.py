@@ -16,7 +16,9 @@ their own loop when episodes arrive one at a time. This module owns the rest, on
 * success per budget (or controller) and mode over the episodes asked for (:meth:`EpisodeLog.success`).
 
 A producer with units and a backend calls :func:`produce`. A producer that gets its episodes one
-at a time (a server) opens a recording and records each as it ends:
+at a time (a server) opens a recording and records each as it ends; its :class:`Identity` comes
+from the loaded policy (``Identity.of(name, exited_policy, benchmark, render, seed)``), here
+written out:
 
     >>> import os, tempfile
     >>> from eebench import Budget
@@ -86,9 +88,6 @@ class Identity:
     def exits_hash(self) -> str | None:
         return self.exits_id.removeprefix("exits:") if self.exits_id.startswith("exits:") else None
 
-    def as_dict(self) -> dict:
-        return {"policy_id": self.policy_id, "exits_id": self.exits_id, "render": self.render}
-
 
 def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
     """Each task's effective step limit: ``--max-steps``, else the benchmark's own (checked against it)."""
@@ -108,6 +107,11 @@ def _arm(unit: Unit) -> Budget | str:
     return unit.budget if unit.controller == STATIC_CONTROLLER else unit.controller
 
 
+def _key(unit: Unit) -> tuple:
+    """A unit's stored key less its episodes."""
+    return unit.task, _arm(unit), unit.mode
+
+
 @dataclass
 class Recording:
     """An open run: :meth:`record` each episode as it ends. Made by :meth:`EpisodeLog.recording`."""
@@ -122,6 +126,7 @@ class Recording:
         """Store one finished episode (an :class:`~eebench.envs.rollout.EpisodeResult`) of ``unit``'s
         task, budget or controller, and mode; ``False`` when the store already had it."""
         new = self.log.store.add_episode(self.run_id, self.log.record_of(unit, result))
+        self.log._stored.pop(_key(unit), None)  # what the store holds of it changed
         self.written += new
         if getattr(result, "video", None):
             self.videos.append(str(result.video))
@@ -150,7 +155,7 @@ class EpisodeLog:
     def stored(self, unit: Unit) -> set[int]:
         """Episode indices of ``unit``'s task, budget or controller and mode that the store holds
         (at this identity's seeds: episode ``i`` with seed ``seed + i``)."""
-        key = (unit.task, _arm(unit), unit.mode)
+        key = _key(unit)
         if key not in self._stored:
             who = self.identity
             done = self.store.finished_episodes(
@@ -177,7 +182,6 @@ class EpisodeLog:
         ``extra``; finish it when the block ends (``ok``, ``failed``, or ``interrupted``, which says
         how many episodes of ``what`` were kept and ``resume``)."""
         who = self.identity
-        self._stored.clear()  # what this run writes is stored from now on
         run = self.store.start_run(
             "eval", policy=who.policy, policy_revision=who.policy_revision, exits_id=who.exits_id,
             exits_hash=who.exits_hash, device=device,
