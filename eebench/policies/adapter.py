@@ -69,10 +69,15 @@ def family_module(family: str, concept: str):
     return importlib.import_module(f"eebench.policies.{family}.{concept}")
 
 
-def adapter_for(family: str, policy) -> FamilyAdapter:
+def adapter_class(family: str) -> type[FamilyAdapter]:
+    """The adapter class registered for ``family`` (its module imported on demand)."""
     if family not in ADAPTERS:
         family_module(family, "adapter")
-    return ADAPTERS[family](policy)
+    return ADAPTERS[family]
+
+
+def adapter_for(family: str, policy) -> FamilyAdapter:
+    return adapter_class(family)(policy)
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,9 @@ class FamilyAdapter(abc.ABC):
     """Family-specific hooks on one frozen lerobot policy, and the budget's control flow over them."""
 
     family: ClassVar[str]
+    paper_exit_fractions: ClassVar[tuple[float, ...]]
+    """The paper's exit depths for this family (Table "Training hyperparameters"), as fractions of
+    the backbone's depth N, so they resolve on any size of the family (:meth:`paper_exit_depths`)."""
     prompt_padded: ClassVar[bool] = False  # sample prompts padded to tokenizer_max_length (lerobot's processor does)
     first_token_id: ClassVar[int] = 0  # sample language ids from here (past the special tokens)
 
@@ -164,6 +172,11 @@ class FamilyAdapter(abc.ABC):
         return len(self.expert_layers)
 
     # --- exits (hooks) ---
+    @classmethod
+    def paper_exit_depths(cls, depth: int) -> list[int]:
+        """The paper's exit depths for a policy of this family with ``depth`` layers (1..depth-1, distinct)."""
+        return sorted({min(depth - 1, max(1, round(f * depth))) for f in cls.paper_exit_fractions})
+
     def default_exit_depths(self, depth: int) -> tuple[int, ...]:
         """Exit depths for a checkpoint that names none: the paper's quarters (16 -> 4, 8, 12)."""
         return tuple(sorted({max(1, round(depth * q / 4)) for q in (1, 2, 3)} - {depth}))

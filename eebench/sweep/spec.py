@@ -16,8 +16,9 @@ A TOML spec names everything that changes a result (keys not given take the defa
     max_steps = 30
 
 Built-in specs reproduce the paper's grids; their exit depths are the paper's "Training
-hyperparameters" table, as fractions of the loaded policy's depth (SmolVLA quarters: 8/16/24 of
-32 layers, 4/8/12 of 16; pi0.5: 6/9/12/14/16 of 18), so they resolve on any size of policy:
+hyperparameters" table, which each family's adapter declares as fractions of its depth (SmolVLA
+quarters: 8/16/24 of 32 layers, 4/8/12 of 16; pi0.5, and pi0 with pi0.5's backbone: 6/9/12/14/16
+of 18), so they resolve on any size of policy:
 
     >>> from eebench.sweep.spec import builtin
     >>> spec = builtin("paper-metaworld-heatmap")
@@ -25,6 +26,8 @@ hyperparameters" table, as fractions of the loaded policy's depth (SmolVLA quart
     ('metaworld', 'all', ('v', 'a', 'd'), 30)
     >>> paper_exit_depths("smolvla", 32), paper_exit_depths("smolvla", 16), paper_exit_depths("pi05", 18)
     ([8, 16, 24], [4, 8, 12], [6, 9, 12, 14, 16])
+    >>> paper_exit_depths("pi0", 18), paper_exit_depths("pi0", 6)
+    ([6, 9, 12, 14, 16], [2, 3, 4, 5])
     >>> builtin("paper-metaworld-heatmp")
     Traceback (most recent call last):
     ...
@@ -48,19 +51,12 @@ ExitDepths = Literal["attached", "paper"]
 BenchmarkName = Literal["metaworld", "libero"]
 LookMode = Literal["faithful", "fast"]
 
-# The paper's Table "Training hyperparameters": exit depths per checkpoint family, as fractions of
-# the backbone depth N (SmolVLA N=32: {8,16,24}, N=16: {4,8,12}; pi0.5 N=18: {6,9,12,14,16}).
-PAPER_EXIT_FRACTIONS: dict[str, tuple[float, ...]] = {
-    "smolvla": (8 / 32, 16 / 32, 24 / 32),
-    "pi05": (6 / 18, 9 / 18, 12 / 18, 14 / 18, 16 / 18),
-}
-
-
 def paper_exit_depths(family: str, depth: int) -> list[int]:
-    """The paper's exit depths for a ``family`` policy of ``depth`` layers (1..depth-1, distinct)."""
-    if family not in PAPER_EXIT_FRACTIONS:
-        raise unknown("policy family for the paper's exit depths", family, PAPER_EXIT_FRACTIONS)
-    return sorted({min(depth - 1, max(1, round(f * depth))) for f in PAPER_EXIT_FRACTIONS[family]})
+    """The paper's exit depths for a ``family`` policy of ``depth`` layers, as its adapter declares
+    them (:meth:`~eebench.policies.adapter.FamilyAdapter.paper_exit_depths`)."""
+    from eebench.policies.adapter import adapter_class
+
+    return adapter_class(family).paper_exit_depths(depth)
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,16 @@ from __future__ import annotations
 
 from eebench.policies.adapter import Prefix, register_adapter
 from eebench.policies.gemma.adapter import GemmaFamilyAdapter
+from eebench.policies.gemma.geometry import PAPER_EXITS
 
 
 @register_adapter
 class PI0Adapter(GemmaFamilyAdapter):
     family = "pi0"
     family_label = "pi0"
+    # The paper trains no pi0 exits; pi0 has pi0.5's backbone and expert (PaliGemma gemma_2b +
+    # gemma_300m, 18 layers each), so its paper sweeps place exits where pi0.5's are.
+    paper_exit_fractions = tuple(d / 18 for d in PAPER_EXITS)
 
     def batch_prefix(self, batch: dict, state=None) -> Prefix:
         return super().batch_prefix(batch, state=self.policy.prepare_state(batch))

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from eebench.policies.adapter import Prefix, register_adapter
 from eebench.policies.gemma.adapter import GemmaFamilyAdapter
+from eebench.policies.gemma.geometry import PAPER_EXITS
 
 
 @register_adapter
 class PI05Adapter(GemmaFamilyAdapter):
     family = "pi05"
     family_label = "pi0.5"
+    paper_exit_fractions = tuple(d / 18 for d in PAPER_EXITS)  # the paper's pi0.5 rows: {6, 9, 12, 14, 16} of 18
 
     def denoise(self, prefix: Prefix, cache, x_t, timestep):
         return self.model.denoise_step(prefix_pad_masks=prefix.pad_masks, past_key_values=cache, x_t=x_t, timestep=timestep)

@@ -45,6 +45,8 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 @register_adapter
 class SmolVLAAdapter(FamilyAdapter):
     family = "smolvla"
+    # the paper's SmolVLA rows: {8, 16, 24} of 32 layers (LIBERO), {4, 8, 12} of 16 (Meta-World)
+    paper_exit_fractions = (8 / 32, 16 / 32, 24 / 32)
     first_token_id = 64  # past SmolVLM's special tokens
 
     def __init__(self, policy) -> None:
