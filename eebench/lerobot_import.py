@@ -2,15 +2,14 @@
 
 ``lerobot-eval`` writes ``{"per_task": [{"task_group", "task_id", "metrics": {"successes": [bool],
 "sum_rewards": [float], "max_rewards": [float], ...}}], "per_group": {...}, "overall": {...}}``:
-no task names, no seeds, no steps, no latency. Names are recovered the way lerobot assigned the ids:
+no task names, no seeds, no steps, no latency. Each benchmark module recovers names the way
+lerobot assigned the ids (its ``import_task``; :class:`~eebench.envs.registry.Benchmark`):
 
-* **Meta-World** (``lerobot/envs/metaworld.py``): ``task_group`` is a difficulty group of
-  ``DIFFICULTY_TO_TASKS`` in lerobot's ``metaworld_config.json`` and ``task_id`` the index in
-  that group's list; a ``task_group`` that is not a group is a single task (id 0), whose
-  difficulty is looked up in the same table.
-* **LIBERO** (``lerobot/envs/libero.py``): ``task_group`` is the suite and ``task_id`` the
-  suite's task index; names come from the ``libero`` package when it is installed, otherwise
-  ``"<suite>:<task_id>"``.
+* **Meta-World** (:func:`eebench.envs.metaworld.import_task`): ``task_group`` is a difficulty
+  group of ``DIFFICULTY_TO_TASKS`` and ``task_id`` the index in its list, or a single task.
+* **LIBERO** (:func:`eebench.envs.libero.import_task`): ``task_group`` is the suite and
+  ``task_id`` the suite's task index; names come from the ``libero`` package when it is
+  installed, otherwise ``"<suite>:<task_id>"``.
 
 Episode *i* of a task was seeded ``seed + i`` (lerobot restarts at ``--seed`` for every task;
 its default is 1000). The budget is whatever the policy ran at, given by the caller (stock
@@ -24,67 +23,32 @@ from pathlib import Path
 from typing import Any
 
 from eebench.budget import Budget
-from eebench.envs.registry import BENCHMARKS
+from eebench.envs.registry import BENCHMARKS, benchmark_spec
 from eebench.errors import EEBenchError, unknown
 from eebench.store import NO_EXITS, EpisodeRecord, ResultsStore, policy_identity
 
 LEROBOT_DEFAULT_SEED = 1000
 
 
-def metaworld_groups() -> dict[str, list[str]]:
-    """lerobot's Meta-World ``DIFFICULTY_TO_TASKS`` (the registry's, read from lerobot's JSON without importing lerobot)."""
-    from eebench.envs.metaworld import GROUPS
-
-    return GROUPS
-
-
-def libero_task_name(suite: str, task_id: int) -> str:
-    """The LIBERO task name lerobot used for ``(suite, task_id)``, or ``"<suite>:<id>"`` without libero."""
-    try:
-        from libero.libero import benchmark  # optional; only present where LIBERO is installed
-    except ImportError:
-        return f"{suite}:{task_id}"
-    suites = benchmark.get_benchmark_dict()
-    if suite not in suites:
-        raise unknown("LIBERO suite", suite, suites)
-    return suites[suite]().get_task(task_id).name
-
-
 def resolve_task(benchmark: str, task_group: str, task_id: int) -> tuple[str, str]:
-    """``(group, task)`` for a lerobot ``(task_group, task_id)`` pair.
+    """``(group, task)`` for a lerobot ``(task_group, task_id)`` pair, as the benchmark's module maps it.
 
     >>> resolve_task("metaworld", "easy", 0)
     ('easy', 'button-press-v3')
     >>> resolve_task("metaworld", "stick-push-v3", 0)
     ('very_hard', 'stick-push-v3')
     """
-    if benchmark == "metaworld":
-        groups = metaworld_groups()
-        if task_group in groups:
-            tasks = groups[task_group]
-            if not 0 <= task_id < len(tasks):
-                raise EEBenchError(f"Meta-World group {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}")
-            return task_group, tasks[task_id]
-        for group, tasks in groups.items():
-            if task_group in tasks:
-                return group, task_group
-        all_tasks = [t for ts in groups.values() for t in ts]
-        raise unknown("Meta-World task group", task_group, [*groups, *all_tasks])
-    if benchmark == "libero":
-        return task_group, libero_task_name(task_group, task_id)
-    raise unknown("benchmark", benchmark, BENCHMARKS)
+    return benchmark_spec(benchmark).import_task(task_group, task_id)
 
 
 def guess_benchmark(info: dict[str, Any]) -> str:
-    """``metaworld`` or ``libero`` from the task groups of an eval_info document."""
+    """The one benchmark that claims every task group of an eval_info document."""
     groups = {str(t.get("task_group")) for t in info.get("per_task", [])}
-    if groups and all(g.startswith("libero") for g in groups):
-        return "libero"
-    mw = metaworld_groups()
-    names = set(mw) | {t for ts in mw.values() for t in ts}
-    if groups and groups <= names:
-        return "metaworld"
-    raise EEBenchError(f"cannot tell the benchmark of task groups {sorted(groups)}; pass --benchmark metaworld|libero")
+    claimed = [b for b in BENCHMARKS if groups and all(benchmark_spec(b).claims_group(g) for g in groups)]
+    if len(claimed) != 1:
+        raise EEBenchError(f"cannot tell the benchmark of task groups {sorted(groups)}; "
+                           f"pass --benchmark {'|'.join(BENCHMARKS)}")
+    return claimed[0]
 
 
 def read_eval_info(path: str | Path) -> dict[str, Any]:

@@ -14,9 +14,9 @@ BUDGETS = [FULL, (8, 16, 10), (4, 16, 10), (16, 8, 10), (16, 4, 10), (16, 16, 5)
 
 
 def metaworld_groups() -> dict[str, list[str]]:
-    from eebench.lerobot_import import metaworld_groups as groups
+    from eebench.envs.metaworld import GROUPS
 
-    return groups()
+    return GROUPS
 
 
 def cost(b: tuple[int, int, int]) -> tuple[float, float]:

@@ -6,7 +6,7 @@ import pytest
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
-from eebench.lerobot_import import import_eval_info, libero_task_name, resolve_task
+from eebench.lerobot_import import import_eval_info, resolve_task
 from eebench.store import ResultsStore
 from storedata import write_eval_info
 
@@ -65,4 +65,4 @@ def test_import_errors(tmp_path):
     _, added, _ = import_eval_info(store, libero, "p", Budget(16, 16, 10))
     row = store.episodes(benchmark="libero").iloc[0]
     assert added == 1 and row["group"] == "libero_spatial"
-    assert row["task"] == libero_task_name("libero_spatial", 3)  # "libero_spatial:3" without the libero package
+    assert row["task"] == resolve_task("libero", "libero_spatial", 3)[1]  # "libero_spatial:3" without the libero package

@@ -17,12 +17,13 @@ from typing import Annotated, Any, Callable
 
 import typer
 
+from eebench.envs.registry import BENCHMARKS
+
 DEFAULT_POLICY = "smolvla-tiny"
 
 
-class BenchmarkName(str, Enum):
-    metaworld = "metaworld"
-    libero = "libero"
+# The benchmarks are the registry's (choices in --help): a benchmark module added there appears here.
+BenchmarkName = Enum("BenchmarkName", {name: name for name in BENCHMARKS}, type=str)
 
 
 class LookMode(str, Enum):
@@ -94,7 +95,7 @@ Results = Annotated[
 Workers = Annotated[int, typer.Option("--workers", "-w", help="Worker processes.", min=1)]
 BenchOption = Annotated[BenchmarkName, typer.Option("--benchmark", "-b", help="The benchmark.")]
 BenchArgument = Annotated[
-    str, typer.Argument(metavar="BENCH", help="Benchmark in the store: metaworld or libero.", show_default=False)
+    str, typer.Argument(metavar="BENCH", help=f"Benchmark in the store: {' or '.join(BENCHMARKS)}.", show_default=False)
 ]
 Look = Annotated[LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")]
 

@@ -526,6 +526,28 @@ def check_frame(image: Any, task: str) -> None:
     looks.check_frame(image, f"LIBERO {task} rendered a blank frame (lost GL context?); {_GL_HINT}")
 
 
+def _lerobot_config() -> Any:
+    # lerobot's config class alone (no LIBERO import): the layout is the same for every suite
+    from lerobot.envs.configs import LiberoEnv
+
+    return LiberoEnv(task="libero_spatial")
+
+
+def import_task(task_group: str, task_id: int) -> tuple[str, str]:
+    """``(group, task)`` of a lerobot-eval ``(task_group, task_id)``: the suite and its task's name
+    (``lerobot/envs/libero.py`` numbers a suite's tasks in LIBERO's order), or ``"<suite>:<id>"``
+    where LIBERO is not installed."""
+    try:
+        tasks = list_tasks(task_group)
+    except EEBenchError as err:
+        if "not installed" not in str(err):
+            raise
+        return task_group, f"{task_group}:{task_id}"
+    if not 0 <= task_id < len(tasks):
+        raise EEBenchError(f"LIBERO suite {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}")
+    return task_group, tasks[task_id].name
+
+
 def _spec() -> Any:
     from eebench.envs.registry import Benchmark
 
@@ -540,6 +562,12 @@ def _spec() -> Any:
         check_frame=check_frame,
         episode_limit=_episode_limit,
         groups=lambda: tuple(suite_step_limits()),  # lerobot's table order: spatial, object, goal, 10, 90
+        cameras=POLICY_CAMERAS,
+        state_dim=STATE_DIM,
+        action_dim=ACTION_DIM,
+        lerobot_config=_lerobot_config,
+        import_task=import_task,
+        claims_group=lambda task_group: task_group.startswith("libero"),
     )
 
 

@@ -61,6 +61,10 @@ BENCHMARK = "metaworld"
 EPISODE_STEPS = 500  # lerobot's MetaworldEnv: ``self._max_episode_steps = 500`` (MT1's max_path_length)
 FAITHFUL_SIZE = 480  # lerobot's MetaworldEnv renders at Meta-World's default 480x480
 GL_HINT = "set MUJOCO_GL=egl (headless GPU or Mesa) or MUJOCO_GL=osmesa"
+# What reaches the policy (lerobot's MetaworldEnv config's features; tests/test_benchmarks.py checks them)
+CAMERAS = ("observation.image",)
+STATE_DIM = 4  # agent_pos: the first 4 dims of the 39-d state
+ACTION_DIM = 4
 
 
 # --- registry (lerobot's metaworld_config.json, read without importing MuJoCo) --------------------
@@ -316,12 +320,45 @@ def make_vec_env(task: str, look: Look):
     return vec
 
 
+def env_config(task: str = "push-v3") -> Any:
+    """lerobot's ``MetaworldEnv`` env config for ``task``."""
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+
+    return MetaworldEnvConfig(task=canonical_task(task))
+
+
 def env_processors(task: str = "push-v3", policy_config: Any = None):
     """lerobot's env pre/post-processors for Meta-World (``make_env_pre_post_processors``)."""
-    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
     from lerobot.envs.factory import make_env_pre_post_processors
 
-    return make_env_pre_post_processors(MetaworldEnvConfig(task=canonical_task(task)), policy_config)
+    return make_env_pre_post_processors(env_config(task), policy_config)
+
+
+def import_task(task_group: str, task_id: int) -> tuple[str, str]:
+    """``(group, task)`` of a lerobot-eval ``(task_group, task_id)``, as ``lerobot/envs/metaworld.py`` numbers them.
+
+    ``task_group`` is a difficulty group of ``DIFFICULTY_TO_TASKS`` and ``task_id`` the index in
+    its list; a ``task_group`` that is not a group is a single task (id 0), whose difficulty is
+    looked up in the same table.
+
+        >>> import_task("easy", 0), import_task("stick-push-v3", 0)
+        (('easy', 'button-press-v3'), ('very_hard', 'stick-push-v3'))
+    """
+    if task_group in GROUPS:
+        tasks = GROUPS[task_group]
+        if not 0 <= task_id < len(tasks):
+            raise EEBenchError(f"Meta-World group {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}")
+        return task_group, tasks[task_id]
+    if task_group in TASK_GROUP:
+        return TASK_GROUP[task_group], task_group
+    from eebench.errors import unknown
+
+    raise unknown("Meta-World task group", task_group, [*GROUPS, *TASKS])
+
+
+def claims_group(task_group: str) -> bool:
+    """Whether a lerobot-eval ``task_group`` is Meta-World's (a difficulty group or a task)."""
+    return task_group in GROUPS or task_group in TASK_GROUP
 
 
 def check_frame(frame, task: str) -> None:
@@ -364,6 +401,12 @@ def _spec():
         check_frame=check_frame,
         episode_limit=lambda group, task: EPISODE_STEPS,
         groups=lambda: tuple(GROUPS),
+        cameras=CAMERAS,
+        state_dim=STATE_DIM,
+        action_dim=ACTION_DIM,
+        lerobot_config=env_config,
+        import_task=import_task,
+        claims_group=claims_group,
     )
 
 

@@ -26,33 +26,28 @@ from pathlib import Path
 from eebench.errors import EEBenchError
 
 
-# The camera keys each benchmark's observations carry when they reach the policy preprocessor,
-# written out so the check runs before lerobot (and torch) are imported; tests compare them with
-# lerobot's ``env_to_policy_features`` (:func:`lerobot_cameras`).
-BENCHMARK_CAMERAS = {
-    "metaworld": ("observation.image",),
-    "libero": ("observation.images.image", "observation.images.image2"),
-}
-BENCHMARK_ACTION_DIM = {"metaworld": 4, "libero": 7}  # lerobot's env configs' action features
-
-
 def benchmark_cameras(benchmark: str) -> set[str]:
-    """The camera keys a benchmark's observations carry when they reach the policy preprocessor."""
+    """The camera keys a benchmark's observations carry when they reach the policy preprocessor
+    (its module's ``cameras``, written out so this runs before lerobot is imported)."""
     from eebench.envs.registry import benchmark_spec
 
-    return set(BENCHMARK_CAMERAS[benchmark_spec(benchmark).name])
+    return set(benchmark_spec(benchmark).cameras)
+
+
+def lerobot_features(benchmark: str) -> dict:
+    """lerobot's ``env_to_policy_features`` of the benchmark's lerobot env config: the reference."""
+    from lerobot.envs.utils import env_to_policy_features
+
+    from eebench.envs.registry import benchmark_spec
+
+    return env_to_policy_features(benchmark_spec(benchmark).lerobot_config())
 
 
 def lerobot_cameras(benchmark: str) -> set[str]:
-    """The same keys from lerobot's env config (``env_to_policy_features``): the reference."""
+    """The camera keys of :func:`lerobot_features`."""
     from lerobot.configs.types import FeatureType
-    from lerobot.envs import configs
-    from lerobot.envs.utils import env_to_policy_features
 
-    # One task stands for the benchmark: the observation layout does not depend on the task.
-    cfg = {"metaworld": lambda: configs.MetaworldEnv(task="reach-v3"),
-           "libero": lambda: configs.LiberoEnv(task="libero_spatial")}[benchmark]()
-    return {k for k, f in env_to_policy_features(cfg).items() if f.type is FeatureType.VISUAL}
+    return {k for k, f in lerobot_features(benchmark).items() if f.type is FeatureType.VISUAL}
 
 
 def _policy_features(source: str) -> tuple[set[str], int | None] | None:
@@ -72,12 +67,6 @@ def _policy_features(source: str) -> tuple[set[str], int | None] | None:
     except (OSError, ValueError, AttributeError, KeyError, TypeError, IndexError):
         return None
     return cameras, dim
-
-
-def policy_cameras(source: str) -> set[str] | None:
-    """The camera keys a policy takes; None if its config cannot be read here."""
-    features = _policy_features(source)
-    return None if features is None else features[0]
 
 
 def parse_rename_map(text: str | None) -> dict[str, str]:
@@ -110,8 +99,10 @@ def check_inputs(source: str, benchmark: str, rename_map: dict[str, str] | None 
     renamed = {rename_map.get(k, k) for k in given}
     if not (not wanted or wanted <= renamed or renamed <= wanted):
         _camera_mismatch(source, benchmark, wanted, given, renamed, rename_map)
-    takes = BENCHMARK_ACTION_DIM.get(benchmark)
-    if action_dim is not None and takes is not None and action_dim != takes:
+    from eebench.envs.registry import benchmark_spec
+
+    takes = benchmark_spec(benchmark).action_dim
+    if action_dim is not None and action_dim != takes:
         raise EEBenchError(f"policy {source} outputs {action_dim}-d actions but {benchmark} takes {takes}-d ones "
                            f"(no key mapping changes that: evaluate a policy made for {benchmark})")
 

@@ -58,6 +58,18 @@ class Benchmark:
       no ``--max-steps`` cut it.
     * ``frame(observation)`` -> the HxWx3 uint8 picture of a batch-of-one observation (videos,
       blank-frame checks); ``check_frame(frame, task)`` raises a one-line error for a blank one.
+
+    What a policy must match, written out so inputs are checked before lerobot (and torch) is
+    imported; tests/test_benchmarks.py compares them with lerobot's ``env_to_policy_features`` of
+    ``lerobot_config()``:
+
+    * ``cameras`` -> the camera keys observations carry when they reach the policy preprocessor;
+      ``state_dim``/``action_dim`` -> the sizes of ``observation.state`` and of the action.
+    * ``lerobot_config()`` -> lerobot's env config standing for the benchmark (one task: the
+      observation layout does not depend on it).
+    * ``import_task(task_group, task_id)`` -> ``(group, task)`` of a lerobot-eval
+      ``eval_info.json`` entry; ``claims_group(task_group)``: whether such an entry is this
+      benchmark's (``results import`` without ``--benchmark``).
     """
 
     name: str
@@ -70,6 +82,12 @@ class Benchmark:
     check_frame: Callable[[Any, str], None]
     episode_limit: Callable[[str, str], int]
     groups: Callable[[], tuple[str, ...]]
+    cameras: tuple[str, ...]
+    state_dim: int
+    action_dim: int
+    lerobot_config: Callable[[], Any]
+    import_task: Callable[[str, int], tuple[str, str]]
+    claims_group: Callable[[str], bool]
     step_limit: Callable[[Any], int] = _lerobot_step_limit
     _processors: dict = field(default_factory=dict, repr=False, compare=False)
 

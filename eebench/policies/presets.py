@@ -24,6 +24,11 @@ from eebench.policies.local_files import building_directory, eebench_home  # noq
 
 PRESETS: dict[str, Preset] = {}
 
+# Fields every preset had when SmolVLA's geometry sat on the generic Preset, at the values the
+# other families' presets carried; hashed as before so their fingerprints (the stored results'
+# policy_id) do not change. A SmolVLAPreset's own values replace them.
+FORMER_FIELDS = {"text": None, "vision": None, "num_vlm_layers": 16, "expert_width": 0.75}
+
 
 def register_preset(factory: Callable[[], Preset]) -> Callable[[], Preset]:
     """Register a preset factory (decorator); the preset's ``name`` is its key, and must be new."""
@@ -42,8 +47,9 @@ def get_preset(name: str) -> Preset:
 
 @dataclass(frozen=True)
 class Preset:
-    """A policy built locally. ``family`` picks the adapter; geometry fields are family-specific
-    (``text``/``vision``/``num_vlm_layers``/``expert_width``: SmolVLA; ``extra["geometry"]``: the Gemma families)."""
+    """A policy built locally. ``family`` picks the adapter. What only one family has lives with
+    the family: SmolVLA's geometry in :class:`~eebench.policies.smolvla.presets.SmolVLAPreset`, the
+    Gemma families' in ``extra["geometry"]``."""
 
     name: str
     family: str
@@ -59,10 +65,6 @@ class Preset:
     n_action_steps: int = 50
     num_steps: int = 10
     seed: int = 0
-    text: object | None = None  # SmolVLA: eebench.policies.smolvla.presets.TextGeometry
-    vision: object | None = None  # SmolVLA: eebench.policies.smolvla.presets.VisionGeometry
-    num_vlm_layers: int = 16
-    expert_width: float = 0.75
     pad_language_to: str = "longest"
     tokenizer_max_length: int = 48
     extra: dict = field(default_factory=dict, hash=False, compare=False)
@@ -71,7 +73,8 @@ class Preset:
     distil: dict = field(default_factory=dict, hash=False, compare=False)
 
     def fingerprint(self) -> str:
-        fields = asdict(self)
+        """12 hex digits over every field but ``distil``: the ``policy_id`` a preset's results are stored under."""
+        fields = {**FORMER_FIELDS, **asdict(self)}
         del fields["distil"]
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 

@@ -43,12 +43,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from eebench.envs.registry import BENCHMARKS
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import MODES, Mode
 
 Axis = Literal["v", "a", "d"]
 ExitDepths = Literal["attached", "paper"]
-BenchmarkName = Literal["metaworld", "libero"]
 LookMode = Literal["faithful", "fast"]
 
 def paper_exit_depths(family: str, depth: int) -> list[int]:
@@ -69,8 +69,8 @@ class SweepSpec:
     """Policy source (preset, hub id, checkpoint directory); ``--policy`` overrides it."""
     exits: str | None = None
     """Exits checkpoint from ``eebench distil``; None: fresh (untrained) exits at ``exit_depths``."""
-    benchmark: BenchmarkName = "metaworld"
-    """Benchmark the tasks come from."""
+    benchmark: str = "metaworld"
+    """Benchmark the tasks come from (one of :data:`eebench.envs.registry.BENCHMARKS`)."""
     tasks: str = "easy"
     """Tasks, groups (easy, hard, all, ...) or LIBERO suites, comma-separated, as ``eval --tasks``."""
     axes: tuple[Axis, ...] = ()
@@ -102,7 +102,7 @@ class SweepSpec:
     """One line saying what the sweep reproduces (``--list``)."""
 
     def __post_init__(self):
-        _check_choice("benchmark", self.benchmark, get_args(BenchmarkName))
+        _check_choice("benchmark", self.benchmark, BENCHMARKS)
         _check_choice("look", self.look, get_args(LookMode))
         for axis in self.axes:
             _check_choice("axis", axis, get_args(Axis))

@@ -43,6 +43,20 @@ class VisionGeometry:
         return (self.image_size // self.patch_size) ** 2 // self.scale_factor**2
 
 
+@dataclass(frozen=True)
+class SmolVLAPreset(Preset):
+    """A SmolVLA preset: the generic fields and SmolVLM's geometry (lerobot's ``SmolVLAConfig``)."""
+
+    text: TextGeometry | None = None
+    """The SmolVLM text model (the backbone)."""
+    vision: VisionGeometry | None = None
+    """The SigLIP vision tower and connector."""
+    num_vlm_layers: int = 16
+    """Backbone layers kept (lerobot's ``num_vlm_layers``); the expert has as many."""
+    expert_width: float = 0.75
+    """The expert's width as a fraction of the backbone's (lerobot's ``expert_width_multiplier``)."""
+
+
 SMOLVLM2_500M_TEXT = TextGeometry(hidden=960, layers=32, heads=15, kv_heads=5, head_dim=64, intermediate=2560, vocab=49280)
 SMOLVLM2_500M_VISION = VisionGeometry(
     hidden=768, layers=12, heads=12, intermediate=3072, image_size=512, patch_size=16, scale_factor=4
@@ -55,7 +69,7 @@ TINY_VISION = VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, ima
 
 @register_preset
 def _smolvla_tiny() -> Preset:
-    return Preset(
+    return SmolVLAPreset(
         name="smolvla-tiny",
         family="smolvla",
         description="8-layer 128-wide SmolVLA for tests (2.4 M parameters)",
@@ -106,7 +120,7 @@ def _smolvla_testbed() -> Preset:
 
 @register_preset
 def _smolvla_metaworld() -> Preset:
-    return Preset(
+    return SmolVLAPreset(
         name="smolvla-metaworld",
         family="smolvla",
         description="lerobot/smolvla_metaworld geometry: SmolVLM2-500M, 16 layers, expert width 0.75, 1 camera",
@@ -128,7 +142,7 @@ def _smolvla_metaworld() -> Preset:
 
 @register_preset
 def _smolvla_libero() -> Preset:
-    return Preset(
+    return SmolVLAPreset(
         name="smolvla-libero",
         family="smolvla",
         description="HuggingFaceVLA/smolvla_libero geometry: SmolVLM2-500M, 32 layers, expert width 0.5, 2 cameras",
