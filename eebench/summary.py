@@ -37,6 +37,7 @@ Rules, chosen once here:
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -49,6 +50,8 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from eebench.store import ResultsStore
+
+log = logging.getLogger(__name__)
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 BUDGET_COLS = ["V", "A", "D"]
@@ -190,7 +193,6 @@ def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
     One policy is one ``policy_id``; its name is the spelling most of its rows carry. ``wanted``
     matches an id, any spelling, or an existing path that resolves to a spelling's path.
     """
-    import sys
     from pathlib import Path
 
     spellings = {pid: g["policy"].value_counts() for pid, g in df.groupby("policy_id", sort=True)}
@@ -221,9 +223,8 @@ def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
         raise unknown("policy", wanted, sorted(set(name.values())))
     pid = max(matches, key=lambda p: newest[p])
     if len(matches) > 1:
-        print(f"eebench: note: {wanted} names {len(matches)} different weights in the store ({', '.join(matches)}); "
-              f"using the newest, {pid}: pass --policy {matches[0] if matches[0] != pid else matches[1]} for another",
-              file=sys.stderr)
+        log.info("%s names %d different weights in the store (%s); using the newest, %s: pass --policy %s for another",
+                 wanted, len(matches), ", ".join(matches), pid, matches[0] if matches[0] != pid else matches[1])
     return pid, name[pid]
 
 

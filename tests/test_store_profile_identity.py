@@ -90,12 +90,12 @@ def test_an_existing_path_names_its_spelling(tmp_path, monkeypatch):
             load_scope(store, "metaworld", policy="~no-such-user-here/ckpt")
 
 
-def test_a_name_of_several_weights_picks_the_newest_and_says_so(tmp_path, capsys):
+def test_a_name_of_several_weights_picks_the_newest_and_says_so(tmp_path, caplog):
     path = v3_copy(tmp_path)
-    with ResultsStore.open(path, create=False) as store:
+    with ResultsStore.open(path, create=False) as store, caplog.at_level("INFO", logger="eebench"):
         scope = load_scope(store, "metaworld", policy="ckpt/retrained")
         assert scope.policy_id == "r2"
-        assert "names 2 different weights" in capsys.readouterr().err
+        assert "names 2 different weights" in caplog.text  # the CLI shows it as an "eebench: note:" line
         assert load_scope(store, "metaworld", policy="r1").policy_id == "r1"
         with pytest.raises(EEBenchError, match=r"several policies .*ckpt/retrained \(r1\)"):
             load_scope(store, "metaworld")

@@ -45,8 +45,17 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: bool = __import__("typer").Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+    quiet: bool = __import__("typer").Option(False, "--quiet", "-q", help="Show only warnings and errors on stderr (no eebench notes)."),
+    verbose: bool = __import__("typer").Option(False, "--verbose", "-v", help="Show every log record, third parties' included."),
 ) -> None:
     """Benchmark and profile (V, A, D) compute budgets of flow-matching VLA policies."""
+    from eebench import logs
+
+    if quiet and verbose:
+        from eebench.errors import EEBenchError
+
+        raise EEBenchError("--quiet and --verbose contradict each other: give one")
+    logs.configure("quiet" if quiet else "verbose" if verbose else "normal")
 
 
 def main(args: list[str] | None = None) -> None:
@@ -56,9 +65,11 @@ def main(args: list[str] | None = None) -> None:
     on stderr and exit with status 2. Ctrl-C and
     SIGTERM print one line saying what was kept and how to resume, and exit 130 or 143.
     """
+    from eebench import logs
     from eebench.errors import EEBenchError, Interrupted, install_signal_handlers
 
     install_signal_handlers()
+    logs.configure()  # before any subcommand imports a library that logs; --quiet/--verbose adjust it
     try:
         status = app(args=args, prog_name="eebench", standalone_mode=False)
     except EEBenchError as err:

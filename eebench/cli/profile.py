@@ -116,22 +116,18 @@ def _quiet_third_party():
     """Known harmless noise of a profile, silenced: torch's flop counter warns on every conv2d it
     cannot count, and CPU-only machines log ``gpuGetDeviceCount failed`` through NVML."""
     import contextlib
-    import logging
     import warnings
 
+    from eebench.logs import quiet
+
     @contextlib.contextmanager
-    def quiet():
-        with warnings.catch_warnings():
+    def quieted():
+        with warnings.catch_warnings(), quiet(("torch", "lerobot", "transformers")):
             warnings.filterwarnings("ignore", message=".*conv2d.*")
             warnings.filterwarnings("ignore", message=".*gpuGetDeviceCount.*")
-            previous = logging.root.manager.disable
-            logging.disable(logging.WARNING)
-            try:
-                yield
-            finally:
-                logging.disable(previous)
+            yield
 
-    return quiet()
+    return quieted()
 
 
 def _fmt(x, spec=".1f", none="-"):

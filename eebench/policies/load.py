@@ -242,21 +242,20 @@ def _hub_error(source: str, err: Exception) -> EEBenchError:
 
 class quiet_lerobot:
     """lerobot prints 'Reducing the number of VLM layers ...' on every build and logs warnings about
-    the keys it loads (which ``check_weights_loaded`` turns into one error): keep stdout and stderr clean."""
+    the keys it loads (which ``check_weights_loaded`` turns into one error): keep stdout clean and
+    drop lerobot's and transformers' records below ERROR (:func:`eebench.logs.quiet`; eebench's own
+    records still pass)."""
 
     def __enter__(self):
         import contextlib
         import io
-        import logging
 
-        self._redirect = contextlib.redirect_stdout(io.StringIO())
-        self._redirect.__enter__()
-        self._level = logging.root.manager.disable
-        logging.disable(logging.WARNING)
+        from eebench.logs import quiet
+
+        self._stack = contextlib.ExitStack()
+        self._stack.enter_context(contextlib.redirect_stdout(io.StringIO()))
+        self._stack.enter_context(quiet(("lerobot", "transformers")))
         return self
 
     def __exit__(self, *exc):
-        import logging
-
-        logging.disable(self._level)
-        return self._redirect.__exit__(*exc)
+        return self._stack.__exit__(*exc)

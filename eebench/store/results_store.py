@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import socket
 import sqlite3
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -37,6 +37,8 @@ from eebench.store.schema import (
 
 if TYPE_CHECKING:
     import pandas as pd
+
+log = logging.getLogger(__name__)
 
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
@@ -164,9 +166,8 @@ class ResultsStore:
             self._conn = memory
             with self._transaction() as cur:
                 upgrade(cur, version)
-            print(f"eebench: note: {self.path} is a schema-v{version} results store, read through a migrated copy in "
-                  "memory; the next command that writes to it (eval, profile, distil, results import) migrates the file",
-                  file=sys.stderr)
+            log.info("%s is a schema-v%d results store, read through a migrated copy in memory; the next command "
+                     "that writes to it (eval, profile, distil, results import) migrates the file", self.path, version)
 
     def _setup(self) -> None:
         self._conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")

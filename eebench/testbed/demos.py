@@ -24,6 +24,7 @@ Running again with the same arguments on a complete dataset is a no-op.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import time
@@ -34,6 +35,8 @@ from typing import Any
 
 from eebench.envs.metaworld import BENCHMARK, Look, TaskRef, cached_env, check_frame, resolve_tasks
 from eebench.errors import EEBenchError
+
+log = logging.getLogger(__name__)
 
 DEFAULT_OUT = "results/testbed/demos"
 MAX_SEED = 999  # evaluation seeds start at 1000
@@ -223,7 +226,8 @@ def collect_demos(
         side = out / SIDE_CAR
         have = json.loads(side.read_text()) if side.exists() else None
         if have is not None and have.get("complete") and _same_request(have, want) and not overwrite:
-            print(f"{out}: complete demos dataset with these settings already exists ({have['episodes']} episodes); nothing to do")
+            log.info("%s: complete demos dataset with these settings already exists (%d episodes); nothing to do",
+                     out, have["episodes"])
             return have | {"skipped": True}
         if not overwrite:
             what = "a different demos dataset" if have else "something that is not an eebench demos dataset"
