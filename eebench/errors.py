@@ -77,8 +77,10 @@ def on_interrupt(describe: Callable[[], tuple[str, str]]) -> Iterator[None]:
     """Turn Ctrl-C/SIGTERM inside the block into :class:`Interrupted` with ``describe()``'s
     (what was kept, how to resume). An :class:`Interrupted` raised deeper passes unchanged.
 
-        >>> with on_interrupt(lambda: ("nothing", "run it again")):   # doctest: +SKIP
-        ...     long_work()
+        >>> with on_interrupt(lambda: ("3 episodes kept", "run it again")):
+        ...     raise KeyboardInterrupt  # Ctrl-C during the long work
+        Traceback (most recent call last):
+        eebench.errors.Interrupted: interrupted by SIGINT: 3 episodes kept (run it again)
     """
     try:
         yield

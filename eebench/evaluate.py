@@ -6,6 +6,8 @@
     >>> summary["written"]                                                          # doctest: +SKIP
     4
 
+(Not a doctest: it rolls out in the Meta-World simulator; tests/test_eval.py runs it.)
+
 One loaded policy serves every budget of a run (or one per worker process). Each episode goes
 through the episode pipeline (:mod:`eebench.episodes`): written to the results store as it ends; a re-run of the same command skips what the store
 already holds under the same key: the policy's weights (``ExitedPolicy.policy_id``, not the name typed),

@@ -14,9 +14,20 @@ listing it: every table with a ``run_id`` column is a record table. Merging is i
 A copied run's ``extra`` gains ``merged_from`` (source path and its run id there). Each source is
 merged in one transaction; the sources are opened read-only and must have OUT's schema version.
 
+    >>> import os, tempfile
+    >>> from eebench.budget import Budget
     >>> from eebench.merge import merge_stores
-    >>> merge_stores(["a.sqlite", "b.sqlite"], "all.sqlite")   # doctest: +SKIP
-    {'sources': 2, 'runs': 5, 'runs_known': 0, 'episodes': 120, ...}
+    >>> from eebench.store import EpisodeRecord, ResultsStore
+    >>> tmp = tempfile.mkdtemp()
+    >>> for name, episodes in (("a", [0, 1]), ("b", [1, 2])):
+    ...     with ResultsStore.open(os.path.join(tmp, f"{name}.sqlite")) as store:
+    ...         run = store.start_run("eval", policy="p")
+    ...         for i in episodes:
+    ...             _ = store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3",
+    ...                                                      Budget(8, 8, 10), i, 1000 + i, True))
+    >>> summary = merge_stores([os.path.join(tmp, "a.sqlite"), os.path.join(tmp, "b.sqlite")], os.path.join(tmp, "all.sqlite"))
+    >>> summary["sources"], summary["episodes"]   # episode 1 is in both: stored once
+    (2, 3)
 """
 
 from __future__ import annotations

@@ -56,12 +56,9 @@ def test_scope_options_reach_the_command_as_one_object():
 
 
 def test_gflops_keep_three_significant_figures():
-    """A tiny policy's sub-GFLOP costs read as numbers, not 0 (the docstring's examples are the cases)."""
-    import doctest
-
+    """A tiny policy's sub-GFLOP costs read as numbers, not 0 (the docstring's examples, run in test_doctests.py, are the cases)."""
     import eebench.cli.render
 
-    assert doctest.testmod(eebench.cli.render).failed == 0
     assert eebench.cli.render._fmt(0.00162, "gflops_per_chunk") == "0.00162"
 
 

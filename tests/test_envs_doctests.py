@@ -1,16 +1,4 @@
-"""The runnable examples in the envs/testbed docstrings stay true."""
-
-import doctest
-import importlib
-
-import pytest
-
-
-@pytest.mark.parametrize("name", ["eebench.envs", "eebench.envs.metaworld", "eebench.envs.gl", "eebench.envs.rollout", "eebench.envs.registry", "eebench.envs.libero", "eebench.testbed.demos",
-                                  "eebench.envs.observations", "eebench.checks", "eebench.errors"])
-def test_docstring_examples(name):
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.failed == 0
+"""The CLI imports no simulator or torch (the envs' doctests run in tests/test_doctests.py, with every module's)."""
 
 
 def test_cli_import_stays_light():

@@ -1,19 +1,8 @@
-"""The runnable examples in the torch-free policy modules (registries, presets, geometry) stay true."""
+"""The policy registries refuse duplicates (the policy modules' doctests run in tests/test_doctests.py)."""
 
-import doctest
 import importlib
 
 import pytest
-
-
-@pytest.mark.parametrize("name", [
-    "eebench.policies.adapter", "eebench.policies.presets", "eebench.policies.local_files",
-    "eebench.policies.gemma.geometry", "eebench.policies.gemma.layouts",
-    "eebench.policies.smolvla.presets", "eebench.policies.pi05.presets", "eebench.policies.pi0.presets",
-])
-def test_docstring_examples(name):
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
 
 
 def test_registries_refuse_a_duplicate_name():

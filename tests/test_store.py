@@ -61,9 +61,6 @@ def test_runs_carry_provenance(tmp_path):
 
 def test_finishing_marks_each_outcome(tmp_path):
     """ok on return, failed on an error, interrupted on Ctrl-C/SIGTERM (with `kept`: one Interrupted line)."""
-    import doctest
-
-    import eebench.store
     from eebench.errors import Interrupted, Terminated
 
     store = ResultsStore.open(tmp_path / "s.sqlite")
@@ -81,7 +78,6 @@ def test_finishing_marks_each_outcome(tmp_path):
         handle.id = None  # a run not started yet: nothing to finish
         raise KeyboardInterrupt
     assert store.runs()["status"].tolist() == ["ok", "failed", "interrupted", "interrupted", "running"]
-    assert doctest.testmod(eebench.store, optionflags=doctest.ELLIPSIS).failed == 0
 
 
 def test_profile_key_replaces_and_distil_rows(tmp_path):

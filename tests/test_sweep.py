@@ -215,12 +215,3 @@ def test_dry_run_of_the_paper_heatmap_prints_units_and_an_estimate(local_store):
     assert "50 tasks, exits V [2, 4, 6] A [2, 4, 6]" in " ".join(out.stdout.split())
     assert "(2,8,10)" in out.stdout and "(8,8,1)" in out.stdout
     assert "16500 episodes" in out.stdout and "estimate: " in out.stdout and "ms per env step" in out.stdout
-
-
-@pytest.mark.parametrize("name", ["eebench.sweep", "eebench.sweep.spec", "eebench.sweep.units", "eebench.backends", "eebench.episodes",
-                                  "eebench.sweep.run", "eebench.merge"])
-def test_docstring_examples(name):
-    import doctest
-    import importlib
-
-    assert doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS).failed == 0

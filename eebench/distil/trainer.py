@@ -1,7 +1,9 @@
 """Distillation of the Exit Transformers against the frozen policy (paper, Method, "Training").
 
     >>> from eebench.distil.trainer import DistilConfig, train
-    >>> report = train(DistilConfig(policy="smolvla-tiny", dataset="/data/my_lerobot_dataset", out="runs/d1"))
+    >>> report = train(DistilConfig(policy="smolvla-tiny", dataset="/data/my_lerobot_dataset", out="runs/d1"))  # doctest: +SKIP
+
+(Not a doctest: it needs a LeRobotDataset and minutes of training; tests/test_distil.py trains on a local one.)
 
 Per step: a batch of frames (``StepSampler``: a pure function of seed and step) through the policy's
 own preprocessor; eps and tau from the lerobot model's ``sample_noise`` / ``sample_time`` (global RNG

@@ -5,7 +5,7 @@ wall time when it reports), so the first update reads a real rate, not episodes 
 milliseconds since the bar learned of them. The bar draws on stderr: piped stdout stays clean.
 
     >>> from eebench.envs.progress import episode_progress
-    >>> with episode_progress() as bar:                  # doctest: +SKIP
+    >>> with episode_progress() as bar:
     ...     job = bar.add_task("reach-v3", total=10, steps=0, note="")
     ...     bar.update(job, advance=1, steps=76)
 """
@@ -71,7 +71,7 @@ class EpisodeBar:
 
         >>> from eebench.envs.progress import EpisodeBar
         >>> with EpisodeBar(["reach-v3", "push-v3"], episodes_per_task=10) as bar:   # doctest: +SKIP
-        ...     results = run_task(handle, "reach", 10, progress=bar)
+        ...     results = run_task(handle, "reach", 10, progress=bar)  # (skipped: rolls out in the simulator)
     """
 
     def __init__(self, tasks: list[str], episodes_per_task: int | dict[str, int], disable: bool = False):

@@ -29,7 +29,8 @@ Any lerobot policy works: pass anything with ``.policy``, ``.preprocessor``, ``.
 (a :class:`~eebench.policies.load.LoadedPolicy`). A budget is applied by the handle itself:
 each budget's episodes run inside ``handle.use_budget(budget, mode=mode)`` (an
 :class:`~eebench.policies.exited.ExitedPolicy`'s), so the policy's ordinary ``select_action``
-runs at that budget in that run mode; budget ``None`` runs the policy as it is.
+runs at that budget in that run mode; budget ``None`` runs the policy as it is. (The examples
+are skipped as doctests: they roll out in the simulators; tests/test_envs_rollout*.py run them.)
 
     >>> from eebench.envs.metaworld import Look
     >>> from eebench.envs.rollout import run_task

@@ -1,8 +1,8 @@
 """Profile budgets of one policy: the measurement and the runner behind ``eebench profile``.
 
     >>> from eebench.profiling.record import profile_budgets
-    >>> recs = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta", mode="truncate")   # doctest: +SKIP
-    >>> recs[0].vad, recs[1].vad, recs[1].params_added["budget"]                           # doctest: +SKIP
+    >>> recs = profile_budgets("smolvla-tiny", ["4,6,3"], device="meta", mode="truncate")
+    >>> recs[0].vad, recs[1].vad, recs[1].params_added["budget"]
     ([8, 8, 10], [4, 6, 3], 0)
 
 A :class:`BudgetProfile` is everything one budget's measurement found (for the table and

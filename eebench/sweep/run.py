@@ -1,13 +1,17 @@
 """Plan and run a sweep: the driver. It loads only the policy's depths to plan, hands the pending
 units to a backend, and is the single writer of every finished episode to the results store.
 
+    >>> import os, tempfile
     >>> from eebench.sweep.run import SweepRequest, plan_sweep, run_sweep
     >>> from eebench.sweep.spec import builtin
-    >>> req = SweepRequest(builtin("smoke").replace(policy="smolvla-tiny"), results="/tmp/s.sqlite")  # doctest: +SKIP
-    >>> plan_sweep(req).summary()["to_run"]                                                          # doctest: +SKIP
+    >>> results = os.path.join(tempfile.mkdtemp(), "s.sqlite")
+    >>> req = SweepRequest(builtin("smoke").replace(policy="smolvla-tiny"), results=results)
+    >>> plan_sweep(req).summary()["to_run"]
     8
-    >>> run_sweep(req)["written"]                                                                    # doctest: +SKIP
+    >>> run_sweep(req)["written"]            # doctest: +SKIP
     8
+
+(The run is not a doctest: it rolls out 8 episodes in the Meta-World simulator.)
 
 A re-run of the same request skips what the store holds (same policy weights, exits, task,
 budget, mode, episode, seed, look and step limit), so an interrupted sweep resumes where it stopped; shards of

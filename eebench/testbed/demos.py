@@ -13,6 +13,8 @@ episodes are kept (an episode ends at its first success, as in evaluation). Seed
     >>> info["episodes"], info["look"]                                                                  # doctest: +SKIP
     (4, 'fast@64')
 
+(Not a doctest: the scripted experts run in the Meta-World simulator; tests/test_testbed_demos.py runs it.)
+
 Layout of ``out``: a LeRobotDataset (``meta/``, ``data/``; images stored as PNG in parquet) plus
 ``eebench.json`` (render mode, image size, tasks, seeds used, expert success counts) so that
 evaluation can render the same look (:func:`dataset_look`). Collection is resumable: each task's

@@ -3,6 +3,8 @@
     >>> from eebench.testbed.train import train_policy
     >>> ckpt = train_policy("results/testbed/demos", "results/testbed/train", steps=100)  # doctest: +SKIP
 
+(Not a doctest: it needs a demos dataset and minutes of training; ``testbed build --config ci`` in tests/test_testbed_build.py trains one.)
+
 ``lerobot-train`` runs as a subprocess with the ``smolvla-testbed`` geometry passed as ordinary
 ``--policy.*`` flags, exactly as a user would type them, so the model, loss, optimiser, data order
 and checkpoint format are lerobot's. eebench adds a progress bar (read from lerobot's log lines),
