@@ -47,10 +47,3 @@ def kv_synthesis(m: str) -> bool:
 def truncate(m: str) -> bool:
     """``truncate=`` for ``ExitedPolicy.use_budget``: on only in ``truncate``."""
     return check(m) == "truncate"
-
-
-def from_flags(kv_synthesis: bool = True, truncate: bool = False) -> Mode:
-    """The mode of ``use_budget``'s two booleans (truncation synthesises K/V from the raw state)."""
-    if truncate:
-        return "truncate"
-    return "exits" if kv_synthesis else "no-kv-synthesis"

@@ -14,7 +14,6 @@ installed package metadata, the revision from ``git`` on eebench's own source tr
 
 from __future__ import annotations
 
-import hashlib
 import subprocess
 import sys
 from datetime import UTC, datetime
@@ -63,25 +62,6 @@ def git_revision() -> str:
         return "unknown"
     dirty = "+dirty" if status.returncode == 0 and status.stdout.strip() else ""
     return rev.stdout.strip() + dirty
-
-
-def path_hash(path: str | Path, length: int = 16) -> str:
-    """A short sha256 of a file or of a directory's files (names and contents), for weights or exits.
-
-    >>> import tempfile, os
-    >>> d = tempfile.mkdtemp(); _ = open(os.path.join(d, "w.bin"), "wb").write(b"abc")
-    >>> path_hash(d) == path_hash(d)
-    True
-    """
-    path = Path(path)
-    digest = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for file in files:
-        digest.update(str(file.relative_to(path) if file != path else file.name).encode())
-        with open(file, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
-    return digest.hexdigest()[:length]
 
 
 def name_policy_id(policy: str) -> str:

@@ -81,7 +81,6 @@ DeviceOrMeta = Annotated[
     str, typer.Option("--device", help="cpu, cuda, cuda:N, or meta (FLOPs only, no compute).", callback=_device_or_meta)
 ]
 Dtype = Annotated[DtypeName, typer.Option("--dtype", help="Weights and activations dtype.")]
-Seed = Annotated[int, typer.Option("--seed", help="Seed (0 to 2**32-1).", callback=_seed)]
 Json = Annotated[bool, typer.Option("--json", help="One machine-readable JSON document instead of a table.")]
 Vad = Annotated[
     list[str] | None,

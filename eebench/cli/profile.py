@@ -185,7 +185,3 @@ def print_table(records, out: str | None = None) -> None:
         "complete: FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise)."
         + (f" Records stored in {out}." if out else "")
     )
-
-
-def _dump(records) -> str:  # for tests
-    return "\n".join(json.dumps(r.to_dict()) for r in records)

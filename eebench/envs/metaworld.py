@@ -311,15 +311,6 @@ def cached_env(task: str, look: Look, slot: int = 0):
     return _ENV_CACHE[key]
 
 
-def make_vec_env(task: str, look: Look):
-    """``gym.vector.SyncVectorEnv`` of one env: the batch-of-1 shape lerobot-eval's ``rollout`` drives."""
-    import gymnasium as gym
-
-    env = cached_env(task, look)
-    vec = gym.vector.SyncVectorEnv([lambda: env])
-    return vec
-
-
 def env_config(task: str = "push-v3") -> Any:
     """lerobot's ``MetaworldEnv`` env config for ``task``."""
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig

@@ -308,10 +308,6 @@ class ResultsStore:
         if handle.id is not None:
             self.finish_run(handle.id, "ok")
 
-    def heartbeat(self, run_id: int) -> None:
-        """Say the run is alive (records do this too): a long step without records should call it."""
-        self._write(lambda cur: self._beat(cur, run_id))
-
     @staticmethod
     def _beat(cur: sqlite3.Cursor, run_id: int) -> None:
         cur.execute("UPDATE runs SET heartbeat_at = ? WHERE id = ?", (utc_now(), run_id))
