@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import socket
 import sqlite3
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -37,6 +37,8 @@ from eebench.store.schema import (
 
 if TYPE_CHECKING:
     import pandas as pd
+
+log = logging.getLogger(__name__)
 
 DEFAULT_PATH = Path("results") / "eebench.sqlite"
 ENV_VAR = "EEBENCH_RESULTS"
@@ -191,9 +193,8 @@ class ResultsStore:
             self._conn = memory
             with self._transaction() as cur:
                 upgrade(cur, version)
-            print(f"eebench: note: {self.path} is a schema-v{version} results store, read through a migrated copy in "
-                  "memory; the next command that writes to it (eval, profile, distil, results import) migrates the file",
-                  file=sys.stderr)
+            log.info("%s is a schema-v%d results store, read through a migrated copy in memory; the next command "
+                     "that writes to it (eval, profile, distil, results import) migrates the file", self.path, version)
 
     def _setup(self) -> None:
         self._conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
@@ -334,10 +335,6 @@ class ResultsStore:
         if handle.id is not None:
             self.finish_run(handle.id, "ok")
 
-    def heartbeat(self, run_id: int) -> None:
-        """Say the run is alive (records do this too): a long step without records should call it."""
-        self._write(lambda cur: self._beat(cur, run_id))
-
     @staticmethod
     def _beat(cur: sqlite3.Cursor, run_id: int) -> None:
         cur.execute("UPDATE runs SET heartbeat_at = ? WHERE id = ?", (utc_now(), run_id))
@@ -391,7 +388,7 @@ class ResultsStore:
         exits_id: str,
         benchmark: str,
         task: str,
-        budget: Budget,
+        budget: Budget | None,
         render: str | None = None,
         *,
         mode: str = DEFAULT_MODE,
@@ -404,14 +401,15 @@ class ResultsStore:
 
         The key is the episodes' UNIQUE key without (episode, seed); left out, ``policy_id``,
         ``render`` and ``step_limit`` take the defaults :class:`EpisodeRecord` gives them
-        (``group`` is needed for LIBERO's per-suite default limit).
+        (``group`` is needed for LIBERO's per-suite default limit). A controller's episodes have
+        ``budget`` None and ``controller`` its spec.
         """
         probe = EpisodeRecord(policy, exits_id, benchmark, group, task, budget, 0, 0, False, render=render, mode=mode,
-                              step_limit=step_limit, policy_id=policy_id)
+                              step_limit=step_limit, policy_id=policy_id, controller=controller)
         row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
         key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
-        rows = self._conn.execute(
-            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" = ?' for k in (*key, "controller")),
+        rows = self._conn.execute(  # IS: a controller's V, A, D are NULL
+            "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" IS ?' for k in (*key, "controller")),
             tuple(row[k] for k in key) + (controller,),
         ).fetchall()
         return {(r[0], r[1]) for r in rows}
