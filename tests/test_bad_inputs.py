@@ -447,3 +447,67 @@ def test_bad_sweep_spec_is_one_line_naming_field_and_file(line, words, tmp_path)
     line = assert_one_line(res, 2)
     assert "my.toml" in line and all(w in line for w in words), line
     assert not (tmp_path / "s.sqlite").exists()
+
+
+def test_compose_run_again_evaluates_the_joint_episodes_an_interrupt_left(tmp_path):
+    """After an interrupted `compose --run` (1 of the base's 2 episodes at the joint budget), compose
+    says the joint has fewer episodes than the base, and `compose --run` again evaluates the rest."""
+    from eebench.budget import Budget
+    from eebench.policies.presets import get_preset
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path = tmp_path / "tiny.sqlite"
+    full, points, joint = (8, 8, 10), [(4, 8, 10), (8, 4, 10), (8, 8, 3)], (4, 4, 3)
+    weights = get_preset("smolvla-tiny").fingerprint()
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="smolvla-tiny", device="cpu", extra={"max_steps": 5},
+                              argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"])
+        cell = [(b, e) for b in [full, *points] for e in range(2)] + [(joint, 0)]  # the interrupt kept episode 0
+        store.add_episodes(run, [EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "reach-v3", Budget(*b), e,
+                                               1000 + e, True, 5, 0.0, 1.0, render="fast@32", step_limit=5,
+                                               policy_id=weights) for b, e in cell])
+        store.finish_run(run, "ok")
+    args = [*CLI, "compose", "metaworld", "--results", str(path)]
+    res = subprocess.run(args, capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=300)
+    line = assert_one_line(res, 2)
+    assert "(4,4,3) has fewer episodes than the base on 1 task(s)" in line and "--run" in line
+    res = subprocess.run([*args, "--run", "--json"], capture_output=True, text=True, env=cli_env(), cwd=tmp_path,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["joint"]["budget"] == list(joint) and doc["joint"]["n"] == doc["base"]["n"] == 2
+
+
+def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(tiny_dataset, tmp_path):
+    """SIGTERM of distil: the run is `interrupted` in the store and the line says the same command
+    resumes; `--resume` then logs and saves at the run's own intervals (not the option defaults), and
+    the same command again continues the finished run instead of refusing it."""
+    out, store = tmp_path / "run", tmp_path / "s.sqlite"
+    cmd = [*CLI, "distil", "--policy", "smolvla-tiny", "--dataset", str(tiny_dataset), "--out", str(out), "--steps", "8",
+           "--save-every", "2", "--log-every", "1", "--val-frames", "0", "--batch-size", "2", "--results", str(store)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env(), cwd=tmp_path)
+    deadline = time.monotonic() + 400
+    while not (out / "checkpoints" / "000002").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    res = subprocess.CompletedProcess(cmd, proc.wait(timeout=120), *proc.communicate())
+    line = assert_one_line(res, 143, "eebench: interrupted")
+    assert "SIGTERM" in line and "run the same command again" in line
+    with sqlite3.connect(store) as conn:
+        assert conn.execute("SELECT status FROM runs WHERE kind = 'distil'").fetchall() == [("interrupted",)]
+    stopped = int((out / "checkpoints" / "last").resolve().name)
+    assert stopped < 8, "the run ended before it could be interrupted"
+
+    resumed = subprocess.run([*CLI, "distil", "--out", str(out), "--resume", "--results", str(store)],
+                             capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    logged = [r["step"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if "loss" in r]
+    assert set(range(stopped + 1, 9)) <= set(logged)  # --log-every 1, the run's own (the default is 10)
+    saved = {int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()}
+    assert set(range(2, 9, 2)) <= saved  # --save-every 2, the run's own (the default is 1000)
+
+    again = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=400)
+    assert again.returncode == 0, again.stderr[-2000:]
+    with sqlite3.connect(store) as conn:
+        statuses = [s for (s,) in conn.execute("SELECT status FROM runs WHERE kind = 'distil' ORDER BY id")]
+    assert statuses == ["interrupted", "ok", "ok"]

@@ -143,14 +143,17 @@ def composition_table(episodes: pd.DataFrame, costs: pd.DataFrame | None, full, 
 
 
 def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int, int], list[str]]:
-    """Per budget of ``budgets``: the tasks with full-budget episodes but none at that budget (only budgets lacking some)."""
+    """Per budget of ``budgets``: the tasks with fewer of the full budget's episodes (task, seed) at
+    that budget than at full, e.g. none at all, or 1 of 6 after an interrupted ``--run`` (only
+    budgets lacking some)."""
     full = tuple(int(x) for x in full)
     at = list(zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int)))
-    by_budget: dict[tuple, set] = {}
-    for b, task in zip(at, episodes["task"]):
-        by_budget.setdefault(b, set()).add(task)
-    tasks = by_budget.get(full, set())
-    lacking = {tuple(b): sorted(tasks - by_budget.get(tuple(b), set())) for b in budgets}
+    seeds: dict[tuple, dict[str, set]] = {}
+    for b, task, seed in zip(at, episodes["task"], episodes["seed"]):
+        seeds.setdefault(b, {}).setdefault(task, set()).add(int(seed))
+    base = seeds.get(full, {})
+    lacking = {tuple(b): sorted(t for t, s in base.items() if not s <= seeds.get(tuple(b), {}).get(t, set()))
+               for b in budgets}
     return {b: t for b, t in lacking.items() if t}
 
 

@@ -71,8 +71,10 @@ def compose_cmd(
         command = eval_command(context, list(lacking), "exits", missing_tasks)
         if not run:
             names = ", ".join(str(Budget(*b)) for b in lacking)
+            some = ep[ep["task"].isin(missing_tasks) & ep["budget"].isin(list(lacking))]  # an interrupted --run's
+            what = "fewer episodes than the base" if len(some) else "no episodes"
             raise EEBenchError(f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
-                               f"no episodes on {len(missing_tasks)} task(s) "
+                               f"{what} on {len(missing_tasks)} task(s) "
                                f"(evaluate it: {command}; or add --run)")
         co.evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=True)  # on stderr
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)

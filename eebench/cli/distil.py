@@ -90,9 +90,22 @@ def distil(
     from eebench.errors import on_interrupt
 
     check_output_dir(out, "--out", create=False)
-    with on_interrupt(lambda: _kept(out)):
-        rep = train(cfg, resume=resume, console=console)
-    record_to_store(rep, results)
+    from contextlib import ExitStack
+
+    from eebench.store import ResultsStore
+
+    opened: dict = {}
+
+    def start(stack: ExitStack, cfg) -> None:  # once the policy and data are loaded: the run goes in the store
+        store = stack.enter_context(ResultsStore.open(results))
+        run = store.start_run("distil", policy=cfg.policy, device=cfg.device,
+                              extra={"dataset": cfg.dataset, "out": out, "steps": cfg.steps})
+        stack.enter_context(store.finishing(run))  # ok, failed, or interrupted (Ctrl-C, SIGTERM)
+        opened.update(store=store, run=run)
+
+    with on_interrupt(lambda: _kept(out)), ExitStack() as stack:
+        rep = train(cfg, resume=resume, console=console, on_start=lambda c: start(stack, c))
+        record_to_store(rep, store=opened["store"], run=opened["run"])
     if json_out:
         print(json.dumps(rep, indent=2))
     else:

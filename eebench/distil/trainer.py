@@ -298,8 +298,10 @@ def _fmt_losses(terms: dict) -> str:
     return " ".join(parts)
 
 
-def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool | None = None) -> dict:
-    """Distil the exits of ``cfg.policy`` on ``cfg.dataset``; return the report (also ``<out>/report.json``)."""
+def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool | None = None,
+          on_start=None) -> dict:
+    """Distil the exits of ``cfg.policy`` on ``cfg.dataset``; return the report (also ``<out>/report.json``).
+    ``on_start(cfg)`` is called once the policy and data are loaded, before the first step."""
     import torch
 
     from eebench.distil.data import StepSampler, loader, open_dataset, split_frames
@@ -368,6 +370,8 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
             (out / INITIAL_VAL_FILE).write_text(json.dumps(initial, indent=2))
             write_log({"event": "val", "step": 0, **initial})
 
+    if on_start is not None:
+        on_start(cfg)
     ep.exits.train()
     show = progress if progress is not None else (console is not None and console.is_terminal)
     bar, task = _progress(console, show, cfg, start)
@@ -517,20 +521,26 @@ def report_table(report: dict):
     return table
 
 
-def record_to_store(report: dict, results: str | Path | None = None) -> int:
-    """Record a distillation report in the results store (one run, one metric row per exit); the run id."""
+def record_to_store(report: dict, results: str | Path | None = None, store=None, run: int | None = None) -> int:
+    """Record a distillation report in the results store (one metric row per exit) under ``run``
+    (started by the caller on ``store``, finished by it), or a new finished run; the run id."""
     from eebench.store import DistilMetric, ResultsStore
 
-    store = ResultsStore.open(results)
+    own = store is None
+    store = store or ResultsStore.open(results)
     exits_id = "exits:" + report["exits_hash"]
-    run = store.start_run("distil", policy=report["policy"], policy_revision=report["base_weights_hash"],
-                          exits_id=exits_id, exits_hash=report["exits_hash"], device=report["config"].get("device"),
-                          extra={"dataset": report["dataset"], "out": report["out"], "step": report["step"],
-                                 "train": report["train"]})
+    about = dict(policy=report["policy"], policy_revision=report["base_weights_hash"], exits_id=exits_id,
+                 exits_hash=report["exits_hash"],
+                 extra={"dataset": report["dataset"], "out": report["out"], "step": report["step"], "train": report["train"]})
+    if run is None:
+        run = store.start_run("distil", device=report["config"].get("device"), **about)
+    else:
+        store.describe_run(run, **about)
     for row in report["val"]["exits"]:
         for metric in ("mse_exit", "mse_truncation", "mse_untrained"):
             if row.get(metric) is not None:
                 store.add_distil_metric(run, DistilMetric(report["policy"], exits_id, row["axis"], row["depth"],
                                                           f"val_{metric}", float(row[metric]), report["step"]))
-    store.finish_run(run, "ok")
+    if own:
+        store.finish_run(run, "ok")
     return run

@@ -289,6 +289,16 @@ class ResultsStore:
         marks = ", ".join("?" for _ in row)
         return self._write(lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid)
 
+    def describe_run(self, run_id: int, *, policy: str | None = None, policy_revision: str | None = None,
+                     exits_id: str | None = None, exits_hash: str | None = None, extra: dict | None = None) -> None:
+        """Fill in what a run learnt about itself once it ran (a distillation's exits); None keeps a column."""
+        row = {"policy": policy, "policy_revision": policy_revision, "exits_id": exits_id, "exits_hash": exits_hash,
+               "extra": None if extra is None else json.dumps(extra, sort_keys=True, default=str)}
+        row = {k: v for k, v in row.items() if v is not None}
+        if row:
+            sets = ", ".join(f"{k} = ?" for k in row)
+            self._write(lambda cur: cur.execute(f"UPDATE runs SET {sets} WHERE id = ?", [*row.values(), run_id]))
+
     def finish_run(self, run_id: int, status: str = "ok") -> None:
         """Mark a run ``ok``, ``failed`` or ``interrupted`` and stamp its end time."""
         if status not in RUN_STATUSES:
