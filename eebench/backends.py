@@ -324,11 +324,18 @@ class RayBackend:
             kwargs = dict(include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
             if self.address is None:
                 kwargs["num_cpus"] = self.num_cpus
+            import signal
+
+            ours = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
             try:
                 ray.init(address=self.address, **kwargs)
             except ConnectionError as err:
                 raise EEBenchError(f"cannot reach a Ray cluster at {self.address!r}: {err} "
                                    "(start one with `ray start --head`, or leave out --address)") from None
+            finally:  # Ray's driver installs its own handlers (SIGTERM aborts it): ours end the run cleanly
+                for signum, handler in ours.items():
+                    if handler is not None:
+                        signal.signal(signum, handler)
             self.startup_s = time.perf_counter() - t0
         return ray
 

@@ -62,14 +62,53 @@ def last_signal() -> int | None:
     return _received[-1] if _received else None
 
 
-def _raise_terminated(signum, frame) -> None:
-    _received.append(signum)
-    raise Terminated()
+_pending: list[int] = []  # a signal that arrived during an import, raised once the import is done
+RETRY_S = 0.05
+
+
+def _importing(frame) -> bool:
+    """Whether the main thread is inside an import (a native extension's initialiser among others)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _raise_for(signum: int) -> None:
+    if signum == signal.SIGTERM:
+        _received.append(signum)
+        raise Terminated()
+    raise KeyboardInterrupt()
+
+
+def _on_signal(signum, frame) -> None:
+    # An exception raised while a C++ extension is being imported can abort the process
+    # (pybind11's error_already_set thrown through its initialiser): wait for the import to end.
+    if _importing(frame):
+        _pending.append(signum)
+        signal.signal(signal.SIGALRM, _on_retry)
+        signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+        return
+    _raise_for(signum)
+
+
+def _on_retry(signum, frame) -> None:
+    if not _pending:
+        return
+    if _importing(frame):
+        signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+        return
+    _raise_for(_pending.pop())
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt), so ``kill`` cleans up like Ctrl-C."""
-    signal.signal(signal.SIGTERM, _raise_terminated)
+    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt), so ``kill`` cleans up like Ctrl-C;
+    both wait for an import under way to finish (never an abort during start-up). A SIGINT the
+    process was told to ignore (a background job) stays ignored."""
+    signal.signal(signal.SIGTERM, _on_signal)
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, _on_signal)
 
 
 @contextmanager

@@ -291,11 +291,15 @@ INTERRUPTS = [
     ("eval-sigterm", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGTERM, 143),
     ("eval-controller-sigterm", ["eval", *SHORT, "--controller", "adaptive-steps"], signal.SIGTERM, 143),
     ("sweep-ctrl-c", ["sweep", "smoke", *SHORT], signal.SIGINT, 130),
+    # a local Ray instance: the driver's handlers stay eebench's, so SIGTERM stops the actors and the run
+    ("sweep-ray-sigterm", ["sweep", "smoke", *SHORT, "--backend", "ray", "--workers", "1"], signal.SIGTERM, 143),
 ]
 
 
 @pytest.mark.parametrize("args, signum, status", [pytest.param(a, s, c, id=i) for i, a, s, c in INTERRUPTS])
 def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
+    if "ray" in args:
+        pytest.importorskip("ray")
     store = tmp_path / "s.sqlite"
     args = [*CLI, *args, "--results", str(store)]
     # A shell's background job inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
@@ -463,9 +467,10 @@ def test_compose_run_again_evaluates_the_joint_episodes_an_interrupt_left(tmp_pa
         run = store.start_run("eval", policy="smolvla-tiny", device="cpu", extra={"max_steps": 5},
                               argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"])
         cell = [(b, e) for b in [full, *points] for e in range(2)] + [(joint, 0)]  # the interrupt kept episode 0
-        store.add_episodes(run, [EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "reach-v3", Budget(*b), e,
-                                               1000 + e, True, 5, 0.0, 1.0, render="fast@32", step_limit=5,
-                                               policy_id=weights) for b, e in cell])
+        # the joint's episode as `compose --run` stores it: the eval runs the (untrained) exits
+        store.add_episodes(run, [EpisodeRecord("smolvla-tiny", "untrained" if b == joint else "none", "metaworld", "easy",
+                                               "reach-v3", Budget(*b), e, 1000 + e, True, 5, 0.0, 1.0, render="fast@32",
+                                               step_limit=5, policy_id=weights) for b, e in cell])
         store.finish_run(run, "ok")
     args = [*CLI, "compose", "metaworld", "--results", str(path)]
     res = subprocess.run(args, capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=300)
@@ -487,12 +492,13 @@ def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(ti
            "--save-every", "2", "--log-every", "1", "--val-frames", "0", "--batch-size", "2", "--results", str(store)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env(), cwd=tmp_path)
     deadline = time.monotonic() + 400
-    while not (out / "checkpoints" / "000002").exists() and proc.poll() is None and time.monotonic() < deadline:
+    while not (out / "checkpoints" / "last").exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
-    res = subprocess.CompletedProcess(cmd, proc.wait(timeout=120), *proc.communicate())
-    line = assert_one_line(res, 143, "eebench: interrupted")
-    assert "SIGTERM" in line and "run the same command again" in line
+    _, err = proc.communicate(timeout=120)
+    line = err.strip().splitlines()[-1]  # after distil's progress lines on stderr
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert line.startswith("eebench: interrupted by SIGTERM") and "run the same command again" in line, line
     with sqlite3.connect(store) as conn:
         assert conn.execute("SELECT status FROM runs WHERE kind = 'distil'").fetchall() == [("interrupted",)]
     stopped = int((out / "checkpoints" / "last").resolve().name)
@@ -511,3 +517,18 @@ def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(ti
     with sqlite3.connect(store) as conn:
         statuses = [s for (s,) in conn.execute("SELECT status FROM runs WHERE kind = 'distil' ORDER BY id")]
     assert statuses == ["interrupted", "ok", "ok"]
+
+
+@pytest.mark.parametrize("delay", [0.5, 1.5, 3.0])
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
+def test_signal_during_start_up_is_the_interrupt_line(delay, signum, status, tmp_path):
+    """Ctrl-C or SIGTERM while eval imports torch and lerobot and builds the model: the one-line
+    interrupt message and 130/143, never an abort from a native extension's initialiser."""
+    args = [*CLI, "eval", *SHORT, "--vad", "2,2,1", "--results", str(tmp_path / "s.sqlite")]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(delay)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=300)
+    assert_one_line(subprocess.CompletedProcess(args, proc.returncode, out, err), status, "eebench: interrupted")
