@@ -321,7 +321,9 @@ class RayBackend:
         env = {k: os.environ[k] for k in keys if k in os.environ}
         if not ray.is_initialized():
             t0 = time.perf_counter()
-            kwargs = dict(include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+            # logging_level: Ray's start-up notices would break the one-line error and interrupt path
+            kwargs = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                          runtime_env={"env_vars": env})
             if self.address is None:
                 kwargs["num_cpus"] = self.num_cpus
             import signal

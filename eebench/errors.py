@@ -50,8 +50,9 @@ class Interrupted(BaseException):
 
 
 def signum_of(err: BaseException) -> int:
-    """The signal behind a KeyboardInterrupt (SIGTERM for :class:`Terminated`, else SIGINT)."""
-    return int(getattr(err, "signum", signal.SIGINT))
+    """The signal behind a KeyboardInterrupt: SIGTERM for :class:`Terminated`, or once one was
+    received (a library, Ray's driver among them, may raise its own KeyboardInterrupt), else SIGINT."""
+    return int(getattr(err, "signum", None) or last_signal() or signal.SIGINT)
 
 
 _received: list[int] = []  # SIGTERM once received: typer turns any KeyboardInterrupt into status 130
