@@ -41,6 +41,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from eebench.analysis.stats import Z95, wilson_interval  # noqa: F401 (the summary's interval, used from here)
 from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import DEFAULT_MODE
@@ -50,23 +51,7 @@ if TYPE_CHECKING:
 
     from eebench.store import ResultsStore
 
-Z95 = 1.959963984540054  # two-sided 95% normal quantile
 BUDGET_COLS = ["V", "A", "D"]
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion (stays inside [0, 1], sane at 0/n and n/n)."""
-    if n <= 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    # At 0/n and n/n the bound is exactly 0 or 1; computed, it can miss by the last bit and put
-    # the rate outside its own interval (negative error bars).
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == n else min(1.0, centre + half)
-    return (low, high)
 
 
 def axis_of(budget: tuple[int, int, int] | Budget, full: tuple[int, int, int] | Budget) -> str:

@@ -10,12 +10,7 @@ K/V synthesised from the VLM exit):
 * whole-call (VLA) GFLOPs w/o and w/, and the saving (w/o - w/) / w/o (%);
 * latency (profiled median) w/o and w/;
 * ΔSR = SR(w/) - SR(w/o), paired on the same (task, seed), with Newcombe's 95% interval for a
-  difference of paired proportions (method 10: Wilson intervals of the two rates combined with
-  the pairs' correlation).
-
-    >>> lo, hi = paired_difference_interval(both=59, only_first=6, only_second=16, neither=80)
-    >>> round(lo, 4), round(hi, 4)  # Fagerland et al.'s Cavo example: -0.1186 to -0.0046
-    (-0.1186, -0.0046)
+  difference of paired proportions (:func:`eebench.analysis.stats.paired_difference_interval`).
 """
 
 from __future__ import annotations
@@ -25,36 +20,12 @@ import math
 from typing import TYPE_CHECKING
 
 from eebench.analysis.commands import Gap
+from eebench.analysis.stats import paired_difference_interval
 
 if TYPE_CHECKING:
     import pandas as pd
 
 WITH, WITHOUT = "exits", "no-kv-synthesis"
-
-
-def paired_difference_interval(both: int, only_first: int, only_second: int, neither: int) -> tuple[float, float]:
-    """95% interval of p1 - p2 from paired binary outcomes (Newcombe 1998, method 10).
-
-    ``only_first``: pairs where the first succeeded and the second failed, and so on.
-    """
-    from eebench.summary import wilson_interval
-
-    n = both + only_first + only_second + neither
-    if n == 0:
-        return (math.nan, math.nan)
-    p1, p2 = (both + only_first) / n, (both + only_second) / n
-    l1, u1 = wilson_interval(both + only_first, n)
-    l2, u2 = wilson_interval(both + only_second, n)
-    margins = (both + only_first, only_second + neither, both + only_second, only_first + neither)
-    # the pairs' correlation, with Newcombe's continuity correction of a positive cross product
-    cross = both * neither - only_first * only_second
-    phi = 0.0
-    if min(margins) > 0 and (cross > n / 2 or cross < 0):
-        phi = (cross - n / 2 if cross > 0 else cross) / math.sqrt(math.prod(margins))
-    delta = p1 - p2
-    low = delta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
-    high = delta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
-    return (max(-1.0, low), min(1.0, high))
 
 
 def paired_delta(episodes: pd.DataFrame, budget) -> dict:
