@@ -218,17 +218,99 @@ def oracle_cross_fit(
     full: tuple[int, int, int],
     max_latency_ms: float | None = None,
     max_gflops: float | None = None,
+    scheme=None,
 ):
-    """The per-task-best oracle in-sample and held out (two-fold by seed, :mod:`eebench.heldout`).
+    """The per-task-best oracle in-sample and held out (K folds by seed, repeated: :mod:`eebench.heldout`;
+    default the two-fold parity split).
 
     The figure is the pooled success of every task at its chosen budget (the mean over tasks
     when every task ran the same episodes). Returns a :class:`eebench.heldout.CrossFit` whose
     choices are task -> budget maps.
     """
-    from eebench.heldout import cross_fit
+    from eebench.heldout import PARITY, cross_fit
     from eebench.summary import rate_table
 
     def select(ep: pd.DataFrame) -> dict[str, tuple[int, int, int]]:
         return choose_best(rate_table(ep, ["task", "V", "A", "D"]), costs, full, max_latency_ms, max_gflops).budgets
 
-    return cross_fit(episodes, select, successes_at)
+    return cross_fit(episodes, select, successes_at, scheme or PARITY)
+
+
+def _outcomes(episodes: pd.DataFrame, budgets: dict) -> dict[tuple, bool]:
+    """(task, seed) -> success of every task's episodes at its budget in ``budgets``."""
+    chosen = {(t, *b) for t, b in budgets.items()}
+    keys = zip(episodes["task"], episodes["V"], episodes["A"], episodes["D"])
+    rows = episodes[[k in chosen for k in keys]]
+    return {(t, s): bool(x) for t, s, x in zip(rows["task"], rows["seed"], rows["success"])}
+
+
+def paired_vs_full(episodes: pd.DataFrame, budgets: dict, full: tuple[int, int, int]):
+    """The chosen budgets against the full budget on the (task, seed) episodes both ran
+    (:class:`eebench.analysis.stats.Paired`, first: the choice)."""
+    from eebench.analysis.stats import Paired
+
+    chosen = _outcomes(episodes, budgets)
+    base = _outcomes(episodes, {t: tuple(full) for t in budgets})
+    keys = sorted(set(chosen) & set(base))
+    return Paired.of([chosen[k] for k in keys], [base[k] for k in keys])
+
+
+def held_out_vs_full(episodes: pd.DataFrame, fit, full: tuple[int, int, int]):
+    """The held-out choices against the full budget, paired per (task, seed): per repeat, each
+    fold's choice on that fold's episodes; the counts averaged over repeats (:meth:`Paired.mean`)."""
+    from eebench.analysis.stats import Paired
+
+    per_repeat: dict[int, list] = {}
+    for part in fit.parts:
+        scored = episodes.loc[part.scored]
+        chosen = _outcomes(scored, part.choice)
+        base = _outcomes(scored, {t: tuple(full) for t in part.choice})
+        keys = sorted(set(chosen) & set(base))
+        acc = per_repeat.setdefault(part.repeat, [[], []])
+        acc[0] += [chosen[k] for k in keys]
+        acc[1] += [base[k] for k in keys]
+    return Paired.mean([Paired.of(a, b) for a, b in per_repeat.values()])
+
+
+# ---- the document of `eebench best` ----------------------------------------------------------
+
+def best_document(store, benchmark: str, options, max_latency_ms: float | None = None,
+                  max_gflops: float | None = None, scheme=None) -> dict[str, Any]:
+    """What ``eebench best`` prints (``--json``) and writes (``--out``): the budget map, each task's
+    row, the oracle in-sample and, with a fold ``scheme``, held out; each against the full budget paired
+    on the same (task, seed), with the smallest difference the pairs could detect."""
+    from eebench.errors import EEBenchError
+    from eebench.summary import cost_table, rate_table
+
+    scope = options.load(store, benchmark)
+    costs = cost_table(store, scope, options.device, options.flops).drop(columns=["device"])
+    rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
+    sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
+    if not sel.budgets:
+        raise EEBenchError(
+            "no budget fits the cost cap on any task (budgets without profiled cost cannot be shown to fit: "
+            "run `eebench profile`)"
+        )
+    doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render, mode=scope.mode)
+    fit = oracle_cross_fit(scope.episodes, costs, scope.full, max_latency_ms, max_gflops, scheme) if scheme else None
+    in_sample = fit.in_sample if fit else oracle_in_sample(scope.episodes, sel)
+    doc["in_sample"] = {**in_sample.to_json(), "note": IN_SAMPLE_NOTE,
+                        "vs_full": paired_vs_full(scope.episodes, sel.budgets, scope.full).to_json()}
+    if fit:
+        doc["held_out"] = fit.to_json(lambda budgets: {t: list(b) for t, b in budgets.items()})["held_out"]
+        doc["held_out"]["vs_full"] = held_out_vs_full(scope.episodes, fit, scope.full).to_json()
+        doc["held_out"]["text"] = fit.held_out.text()
+        doc["held_out"]["how"] = scheme.text()
+    doc["in_sample"]["text"] = in_sample.text()
+    group = scope.episodes.groupby("task")["group"].first()
+    cost = costs.set_index(["V", "A", "D"]) if not costs.empty else None
+    rows = []
+    for task, b in sel.budgets.items():
+        c = cost.loc[b] if cost is not None and b in cost.index else None
+        rows.append({"group": str(group[task]), "task": task, "best": budget_text(b, scope.full),
+                     "rate": sel.rates[task], "full_success": sel.full_rates.get(task, math.nan),
+                     "latency_ms": float(c["latency_ms"]) if c is not None else math.nan,
+                     "gflops": float(c["gflops"]) if c is not None else math.nan})
+    doc["rows"] = rows
+    doc["full_is_best"] = sel.full_is_best
+    return doc

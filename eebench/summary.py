@@ -297,3 +297,77 @@ def order_budgets(budgets: list[tuple[int, int, int]], full: tuple[int, int, int
         return (rank[axis], *(-x for x in b))
 
     return sorted(set(budgets), key=key)
+
+
+SUMMARY_BY = ("budget", "group", "task")
+
+
+def summary_table(store: ResultsStore, benchmark: str | None, by: str, options, vs: str | None = None) -> pd.DataFrame:
+    """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs
+    where known (what ``eebench results summary`` prints); ``options`` an
+    :class:`eebench.analysis.scope.ScopeOptions`.
+
+    ``vs`` (``"full"`` or ``"V,A,D"``) adds each row's success minus that budget's, paired on the
+    same (task, seed) episodes of the row: ``vs_diff``, its Newcombe 95% bounds ``vs_low`` and
+    ``vs_high``, McNemar's exact ``vs_p``, ``vs_pairs`` and ``vs_detectable`` (the smallest
+    difference the pairs detect at 80% power).
+    """
+    from eebench.errors import unknown
+    from eebench.select import budget_text
+
+    if by not in SUMMARY_BY:
+        raise unknown("--by", by, SUMMARY_BY)
+    keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
+    mode = options.mode
+    if benchmark is None:
+        ep = store.episodes(mode=mode)
+        if ep.empty:
+            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
+                               "or `eebench results import` first")
+        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
+    scope = options.load(store, benchmark)
+    table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
+    costs = cost_table(store, scope, options.device, options.flops).drop(columns=["device"])
+    table = table.merge(costs, on=BUDGET_COLS, how="left")
+    table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
+    budgets = list(zip(table["V"], table["A"], table["D"]))
+    table.insert(len(keys), "budget", [budget_text(b, scope.full) for b in budgets])
+    table["axis"] = [axis_of(b, scope.full) for b in budgets]
+    rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
+    table["_rank"] = [rank[b] for b in budgets]
+    table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
+    table["mode"] = scope.mode
+    table["step_limit"] = scope.step_limit
+    if vs is not None:
+        table = _with_paired(table, scope, keys, vs)
+    return table.reset_index(drop=True)
+
+
+def _with_paired(table: pd.DataFrame, scope: Scope, keys: list[str], vs: str) -> pd.DataFrame:
+    """``table`` with the paired columns against budget ``vs`` (see :func:`summary_table`)."""
+    from eebench.analysis.stats import Paired
+
+    ref = scope.full if vs == "full" else tuple(Budget.parse(vs).as_list())
+    ep = scope.episodes
+    at = {b: g.groupby([*keys, "task", "seed"] if "task" not in keys else [*keys, "seed"])["success"].first()
+          for b, g in ep.groupby("budget")}
+    if ref not in at:
+        raise EEBenchError(f"--vs {vs}: no episodes at {Budget(*ref)} in this scope "
+                           f"(choose one of: full, {', '.join(str(Budget(*b)) for b in sorted(at))})")
+    base = at[ref]
+    cols: dict[str, list] = {c: [] for c in ("vs_pairs", "vs_diff", "vs_low", "vs_high", "vs_p", "vs_detectable")}
+    for row in table.itertuples(index=False):
+        if (int(row.V), int(row.A), int(row.D)) == ref:  # the reference itself: nothing to compare
+            for c in cols:
+                cols[c].append(math.nan)
+            continue
+        mine = at[(int(row.V), int(row.A), int(row.D))]
+        if keys:  # the row's group (and task) only
+            where = tuple(getattr(row, k) for k in keys)
+            mine = mine.xs(where, level=list(range(len(keys))), drop_level=False) if len(mine) else mine
+        shared = mine.index.intersection(base.index)
+        pair = Paired.of(mine.loc[shared].astype(bool), base.loc[shared].astype(bool))
+        low, high = pair.interval
+        for c, v in zip(cols, (pair.n, pair.difference, low, high, pair.p_value, pair.detectable)):
+            cols[c].append(v)
+    return table.assign(vs=str(Budget(*ref)), **cols)

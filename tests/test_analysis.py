@@ -204,14 +204,14 @@ def test_compose_says_which_profile_is_missing(tmp_path):
                     "(measure it: eebench profile --policy smolvla-metaworld --vad 8,8,3 --mode exits --device cpu)")
     profiled = make_store(tmp_path / "p.sqlite", [*cells, ((8, 8, 3), "exits")], [*cells, ((8, 8, 3), "exits")],
                           episodes=4, wins=lambda *a: True)
-    assert "joint vs base: success +0.0 pp, latency -" in cli(profiled, "compose", "metaworld").stdout
+    assert "joint vs base: success +0.0 pp, latency -" in cli(profiled, "compose", "metaworld", "--rule", "within-full-ci").stdout
 
 
 def test_compose_cli(tmp_path):
     cells = [(FULL, "exits"), ((8, 16, 10), "exits"), ((16, 8, 10), "exits"), ((16, 16, 3), "exits")]
     # every point as good as full: each axis takes its cheapest point, and (8,8,3) was never evaluated
     store = make_store(tmp_path / "s.sqlite", cells, episodes=8, wins=lambda *a: True)
-    assert_one_line_error(cli(store, "compose", "metaworld"), "(8,8,3) has no episodes on 3 task(s)",
+    assert_one_line_error(cli(store, "compose", "metaworld", "--rule", "within-full-ci"), "(8,8,3) has no episodes on 3 task(s)",
                           "eebench eval --policy smolvla-metaworld --benchmark metaworld", "--vad 8,8,3 --mode exits",
                           "--episodes 8 --seed 1000", "--run")
     joint_store = make_store(tmp_path / "j.sqlite", [*cells, *(((v, a, d), "exits") for v in (8, 16) for a in (8, 16)
@@ -243,9 +243,9 @@ def test_compose_run_evaluates_the_missing_joint_budget(tmp_path):
                           True, 5, 0.0, 1.0, render="fast@32", step_limit=5, policy_id=weights)
             for b in [full, *point] for e in range(2)])
         store.finish_run(run, "ok")
-    proc = cli(path, "compose", "metaworld")
+    proc = cli(path, "compose", "metaworld", "--rule", "within-full-ci")
     assert_one_line_error(proc, "(4,4,3)", "--vad 4,4,3", "--max-steps 5", "--render fast --image-size 32", "--run")
-    proc = cli(path, "compose", "metaworld", "--run", "--json")
+    proc = cli(path, "compose", "metaworld", "--rule", "within-full-ci", "--run", "--json")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["joint"]["budget"] == [4, 4, 3] and doc["joint"]["n"] == 2

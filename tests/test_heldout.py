@@ -43,8 +43,10 @@ def test_oracle_cross_fit_matches_hand_computation():
     fit = oracle_cross_fit(hand_episodes(), COSTS, FULL)
     assert fit.choice == {"t1": CHEAP, "t2": FULL}
     assert (fit.in_sample.successes, fit.in_sample.n) == (6, 8)
-    assert fit.fold_choices == [{"t1": FULL, "t2": FULL}, {"t1": CHEAP, "t2": CHEAP}]
-    assert [(r.successes, r.n) for r in fit.fold_reports] == [(2, 4), (1, 4)]
+    # part k is judged on fold k and chosen on the other: the choice made on fold 0 is judged on fold 1
+    chosen_on = {1 - p.fold: (p.choice, (p.report.successes, p.report.n)) for p in fit.parts}
+    assert [chosen_on[k][0] for k in (0, 1)] == [{"t1": FULL, "t2": FULL}, {"t1": CHEAP, "t2": CHEAP}]
+    assert [chosen_on[k][1] for k in (0, 1)] == [(2, 4), (1, 4)]
     assert (fit.held_out.successes, fit.held_out.n) == (3, 8)
     doc = fit.to_json(lambda m: {t: list(b) for t, b in m.items()})
     assert set(doc) == {"in_sample", "held_out"} and doc["held_out"]["success"] == 3 / 8

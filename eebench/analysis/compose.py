@@ -8,8 +8,12 @@ axis value (fewer layers or steps) breaking ties and standing in where a point h
 
 Rules (:data:`RULES`):
 
-* ``within-full-ci`` (default): the cheapest point whose success is at least the lower end of
-  the full budget's 95% Wilson interval (lies within it, or above it);
+* ``paired-non-inferior`` (the command's default, :data:`DEFAULT_RULE`): the cheapest point shown
+  non-inferior to the full budget on the same (task, seed) episodes: the lower end of the paired
+  95% interval of its success minus full's (Newcombe, :mod:`eebench.analysis.stats`) is at least
+  ``-margin`` (:data:`DEFAULT_MARGIN`, 5 percentage points); none shown: the full budget;
+* ``within-full-ci`` (the rule before paired comparisons): the cheapest point whose success is at
+  least the lower end of the full budget's 95% Wilson interval (lies within it, or above it);
 * ``at-least-full``: the cheapest point whose success is at least the full budget's;
 * ``best``: the point with the highest success (ties: the cheapest).
 
@@ -25,7 +29,7 @@ Rules (:data:`RULES`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Literal, get_args
 
 from eebench.errors import unknown
@@ -37,10 +41,13 @@ if TYPE_CHECKING:
     from eebench.store import ResultsStore
     from eebench.summary import Scope
 
-Rule = Literal["within-full-ci", "at-least-full", "best"]
+Rule = Literal["paired-non-inferior", "within-full-ci", "at-least-full", "best"]
 RULES: tuple[str, ...] = get_args(Rule)
-DEFAULT_RULE: Rule = "within-full-ci"
+DEFAULT_RULE: Rule = "paired-non-inferior"
+DEFAULT_MARGIN = 0.05  # non-inferiority margin: 5 percentage points of success
 RULE_TEXT = {
+    "paired-non-inferior": "on each axis, the cheapest point whose paired 95% interval of success minus full's, "
+                           "on the same (task, seed) episodes, has its lower end at least -margin",
     "within-full-ci": "on each axis, the cheapest point whose success is at least the lower end of the full budget's 95% Wilson interval",
     "at-least-full": "on each axis, the cheapest point whose success is at least the full budget's",
     "best": "on each axis, the point with the highest success (ties: the cheapest)",
@@ -56,10 +63,25 @@ class Composition:
     rule: str
     points: dict[str, tuple[int, int, int]]  # axis -> chosen budget on that axis
     joint: tuple[int, int, int]
+    margin: float | None = None  # the paired rule's non-inferiority margin
 
     def to_json(self) -> dict:
-        return {"rule": self.rule, "rule_text": RULE_TEXT[self.rule],
+        text = RULE_TEXT[self.rule].replace("-margin", f"-{self.margin * 100:g} pp") if self.margin is not None else RULE_TEXT[self.rule]
+        return {"rule": self.rule, "rule_text": text, "margin": self.margin,
                 "points": {a: list(b) for a, b in self.points.items()}, "joint": list(self.joint)}
+
+
+def paired_to_full(episodes: pd.DataFrame, budget, full):
+    """``budget`` against ``full`` on the (task, seed) episodes both ran (:class:`eebench.analysis.stats.Paired`)."""
+    from eebench.analysis.stats import Paired
+
+    def outcomes(b):
+        rows = episodes[(episodes["V"] == b[0]) & (episodes["A"] == b[1]) & (episodes["D"] == b[2])]
+        return rows.groupby(["task", "seed"])["success"].first()
+
+    mine, base = outcomes(budget), outcomes(full)
+    keys = mine.index.intersection(base.index)
+    return Paired.of(mine.loc[keys].astype(bool), base.loc[keys].astype(bool))
 
 
 def pooled_rates(episodes: pd.DataFrame) -> pd.DataFrame:
@@ -70,9 +92,13 @@ def pooled_rates(episodes: pd.DataFrame) -> pd.DataFrame:
 
 
 def compose_budget(
-    rates: pd.DataFrame, full, rule: str = DEFAULT_RULE, costs: pd.DataFrame | None = None, cost: str = "gflops"
+    rates: pd.DataFrame, full, rule: str = "within-full-ci", costs: pd.DataFrame | None = None, cost: str = "gflops",
+    episodes: pd.DataFrame | None = None, margin: float = DEFAULT_MARGIN,
 ) -> Composition:
-    """Choose a point per axis from pooled ``rates`` (V, A, D, n, successes) and compose them."""
+    """Choose a point per axis from pooled ``rates`` (V, A, D, n, successes) and compose them.
+
+    The paired rule reads the ``episodes`` the rates pool (task, seed, V, A, D, success).
+    """
     from eebench.summary import axis_of, wilson_interval
 
     if rule not in RULES:
@@ -104,13 +130,18 @@ def compose_budget(
         rows = list(cands.itertuples(index=False))
         if rule == "best":
             chosen = min(rows, key=lambda r: (-r.rate, *cheap(r)))
+        elif rule == "paired-non-inferior":
+            if episodes is None:
+                raise ValueError("the paired rule needs the episodes the rates pool")
+            ok = [r for r in rows if r.axis == "full" or paired_to_full(episodes, r.budget, full).interval[0] >= -margin - 1e-12]
+            chosen = min(ok, key=cheap)
         else:
             floor = full_low if rule == "within-full-ci" else full_rate
             ok = [r for r in rows if r.rate >= floor - 1e-12] or [r for r in rows if r.axis == "full"]
             chosen = min(ok, key=cheap)
         points[axis] = chosen.budget
     joint = (points["V"][0], points["A"][1], points["D"][2])
-    return Composition(rule, points, joint)
+    return Composition(rule, points, joint, margin if rule == "paired-non-inferior" else None)
 
 
 def budget_figures(episodes: pd.DataFrame, costs: pd.DataFrame | None, budget) -> dict:
@@ -131,7 +162,8 @@ def budget_figures(episodes: pd.DataFrame, costs: pd.DataFrame | None, budget) -
 
 
 def composition_table(episodes: pd.DataFrame, costs: pd.DataFrame | None, full, joint) -> dict:
-    """The paper's table: base (full) and joint figures, and the joint's reductions against base."""
+    """The paper's table: base (full) and joint figures, the joint's reductions against base, and the
+    joint against base paired on the same (task, seed) episodes (``paired``)."""
     base = budget_figures(episodes, costs, full)
     comp = budget_figures(episodes, costs, joint)
 
@@ -139,7 +171,8 @@ def composition_table(episodes: pd.DataFrame, costs: pd.DataFrame | None, full, 
         return (base[key] - comp[key]) / base[key] * 100 if base[key] else math.nan
 
     return {"base": base, "joint": comp, "delta_success_pp": (comp["success"] - base["success"]) * 100,
-            "latency_reduction_pct": reduction("latency_ms"), "gflops_reduction_pct": reduction("gflops")}
+            "latency_reduction_pct": reduction("latency_ms"), "gflops_reduction_pct": reduction("gflops"),
+            "paired": paired_to_full(episodes, joint, full).to_json()}
 
 
 def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int, int], list[str]]:
@@ -181,15 +214,61 @@ class StoreComposition:
 
 
 def compose_in_store(
-    store: ResultsStore, benchmark: str, policy: str | None = None, exits_id: str | None = None,
-    render: str | None = None, full=None, rule: str = DEFAULT_RULE, cost: str = "gflops",
-    device: str | None = None, flops: str = "profiler", step_limit: int | None = None,
+    store: ResultsStore, benchmark: str, options=None, rule: str = DEFAULT_RULE, cost: str = "gflops",
+    margin: float = DEFAULT_MARGIN,
 ) -> StoreComposition:
-    """What ``eebench compose`` chooses: the scope's exits episodes and profiled costs, composed by ``rule``."""
+    """What ``eebench compose`` chooses: the scope's exits episodes and profiled costs, composed by ``rule``
+    (``options``: an :class:`eebench.analysis.scope.ScopeOptions`; its mode is ignored: composition reads exits)."""
     from eebench.analysis.commands import eval_context
-    from eebench.summary import cost_table, load_scope
+    from eebench.analysis.scope import ScopeOptions
+    from eebench.summary import cost_table
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full, step_limit=step_limit)
-    costs = cost_table(store, scope, device, flops)
-    comp = compose_budget(pooled_rates(scope.episodes), scope.full, rule, costs, cost)
+    options = options or ScopeOptions()
+    scope = options.load(store, benchmark, mode="exits")
+    costs = cost_table(store, scope, options.device, options.flops)
+    comp = compose_budget(pooled_rates(scope.episodes), scope.full, rule, costs, cost, scope.episodes, margin)
     return StoreComposition(scope, costs, eval_context(store, scope), comp)
+
+
+def selector(found: StoreComposition, rule: str, cost: str, margin: float = DEFAULT_MARGIN):
+    """The joint budget ``rule`` composes on an episodes frame (what held-out selection re-runs per fold)."""
+    scope, costs = found.scope, found.costs
+
+    def select(frame: pd.DataFrame):
+        return compose_budget(pooled_rates(frame), scope.full, rule, costs, cost, frame, margin).joint
+
+    return select
+
+
+def joint_score(frame: pd.DataFrame, joint) -> tuple[int, int]:
+    """(successes, episodes) of ``joint`` in ``frame``."""
+    rows = frame[frame["budget"] == tuple(joint)]
+    return int(rows["success"].sum()), len(rows)
+
+
+def compose_document(found: StoreComposition, episodes: pd.DataFrame, cost: str, flops: str, scheme=None,
+                     margin: float = DEFAULT_MARGIN) -> dict:
+    """What ``eebench compose`` prints (``--json``): the rule's points and joint budget, the base and
+    joint table (``episodes``: the scope's, with the joint's), in-sample and, with a fold ``scheme``,
+    held out, each against the full budget paired on the same (task, seed)."""
+    from eebench.heldout import Estimate, cross_fit
+    from eebench.select import IN_SAMPLE_NOTE, held_out_vs_full
+
+    scope, comp = found.scope, found.composition
+    table = composition_table(episodes, found.costs, scope.full, comp.joint)
+    fit = cross_fit(episodes, selector(found, comp.rule, cost, margin), joint_score, scheme) if scheme else None
+    in_sample = fit.in_sample if fit else Estimate(*joint_score(episodes, comp.joint))
+    doc = {"policy": scope.policy, "benchmark": scope.benchmark, "exits_id": scope.exits_id, "render": scope.render,
+           "full": list(scope.full), **comp.to_json(), "cost": cost, "flops": flops, **table,
+           "in_sample": {**in_sample.to_json(), "note": IN_SAMPLE_NOTE, "text": in_sample.text()}}
+    if fit:
+        tasks = sorted(set(episodes["task"]))
+        held = fit.to_json(list)["held_out"]
+        as_map = type(fit)(fit.in_sample, fit.choice, fit.scheme,
+                           tuple(replace(p, choice={t: tuple(p.choice) for t in tasks}) for p in fit.parts))
+        held["vs_full"] = held_out_vs_full(episodes, as_map, scope.full).to_json()
+        held["text"] = fit.held_out.text()
+        held["how"] = fit.scheme.text()
+        held["joints"] = [list(c) for c in fit.choices]
+        doc["held_out"] = held
+    return doc

@@ -26,6 +26,8 @@ separate Wilson intervals at the same cost.
     >>> d = Paired.of([True, True, False, True], [True, False, False, False])
     >>> d.difference, d.only_first, d.only_second, d.n
     (0.5, 2, 0, 4)
+    >>> Paired.mean([Paired(1, 2, 0, 1), Paired(2, 1, 1, 0)]).only_first
+    1.5
     >>> round(paired_detectable_difference(100, discordance=0.3) * 100, 1)  # pp, 100 pairs, 30% discordant
     15.2
     >>> pairs_needed(0.152, discordance=0.3)
@@ -136,10 +138,10 @@ def planning_discordance(rate: float, d: float) -> float:
 class Paired:
     """Paired outcomes of a first and a second arm over the same episodes, and what they support."""
 
-    both: int
-    only_first: int
-    only_second: int
-    neither: int
+    both: float  # counts of pairs (means over repeats may be fractional: :meth:`mean`)
+    only_first: float
+    only_second: float
+    neither: float
 
     @classmethod
     def of(cls, first: Iterable[Any], second: Iterable[Any]) -> Paired:
@@ -149,9 +151,18 @@ class Paired:
             counts[(0 if a else 2) + (0 if b else 1)] += 1
         return cls(*counts)
 
+    @classmethod
+    def mean(cls, tables: list[Paired]) -> Paired:
+        """The four counts averaged over ``tables`` (repeats of one comparison): the interval and
+        the detectable difference read the mean counts, McNemar's p the rounded discordant ones."""
+        if len(tables) == 1:
+            return tables[0]
+        m = len(tables)
+        return cls(*(sum(getattr(t, f) for t in tables) / m for f in ("both", "only_first", "only_second", "neither")))
+
     @property
     def n(self) -> int:
-        return self.both + self.only_first + self.only_second + self.neither
+        return round(self.both + self.only_first + self.only_second + self.neither)
 
     @property
     def first_rate(self) -> float:
@@ -172,7 +183,7 @@ class Paired:
 
     @property
     def p_value(self) -> float:
-        return mcnemar_exact_p(self.only_first, self.only_second) if self.n else math.nan
+        return mcnemar_exact_p(round(self.only_first), round(self.only_second)) if self.n else math.nan
 
     @property
     def discordance(self) -> float:

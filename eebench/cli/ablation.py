@@ -43,7 +43,7 @@ def truncation_cmd(
 
     check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget)
+        ms = load_mode_scope(store, benchmark, options)
     ep, full_t = ms.episodes, ms.full
     gaps = tr.gaps(ep, full_t)
     if gaps:
@@ -98,8 +98,7 @@ def kv_cmd(
 
     flops = options.flops
     with ResultsStore.open(options.results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
-                             options.device)
+        ms = load_mode_scope(store, benchmark, options)
     gaps = kv.gaps(ms.episodes, ms.profiles, ms.full)
     if gaps:
         raise missing_error(gaps, ms.context, options.device or "cpu")

@@ -1,6 +1,8 @@
 """``eebench best BENCHMARK``: the best budget per task under a cost cap, and the oracle mean.
 
     $ eebench best metaworld --max-latency-ms 200 --out results/budget_map.json
+    $ eebench best metaworld --held-out                       # 5 folds x 20 repeats
+    $ eebench best metaworld --held-out --folds 2 --repeats 1 # the two-fold parity split
     $ eebench eval ... --budget-map results/budget_map.json
 """
 
@@ -12,7 +14,17 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, HeldOut, Json, ScopeOptions, scope_options
+from eebench.cli.options import (
+    FOLDS_DEFAULT,
+    REPEATS_DEFAULT,
+    BenchArgument,
+    Folds,
+    HeldOut,
+    Json,
+    Repeats,
+    ScopeOptions,
+    scope_options,
+)
 
 
 @app.command("best")
@@ -24,80 +36,57 @@ def best_cmd(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map).")] = None,
     options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
+    folds: Folds = FOLDS_DEFAULT,
+    repeats: Repeats = REPEATS_DEFAULT,
     json_out: Json = False,
 ) -> None:
     """Best budget per task (ties: cheaper wins) and mean success if each task uses its own best.
 
     That mean is in-sample (chosen and reported on the same episodes); --held-out also reports it
-    on episodes the choice did not see (two-fold split by seed).
+    on episodes the choice did not see (K folds by seed within each task, over seeded repeats).
     """
     import pandas as pd
 
+    from eebench.analysis.stats import POWER_NOTE
     from eebench.budget import Budget
     from eebench.checks import check_output_file
-    from eebench.cli.render import print_json, print_table
-    from eebench.errors import EEBenchError
+    from eebench.cli.render import plain, print_json, print_table
+    from eebench.heldout import FoldScheme
+    from eebench.select import IN_SAMPLE_NOTE, best_document, write_budget_map
+    from eebench.store import ResultsStore
 
     if out is not None:
         check_output_file(out, "--out")
-    from eebench.select import (
-        IN_SAMPLE_NOTE,
-        budget_text,
-        choose_best,
-        oracle_cross_fit,
-        oracle_in_sample,
-        selection_to_json,
-        write_budget_map,
-    )
-    from eebench.store import ResultsStore
-    from eebench.summary import cost_table, load_scope, rate_table
-
-    mode = options.mode
+    scheme = FoldScheme(folds, repeats) if held_out else None
     with ResultsStore.open(options.results, create=False) as store:
-        scope = load_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget, mode=mode)
-        costs = cost_table(store, scope, options.device, options.flops).drop(columns=["device"])
-    rates = rate_table(scope.episodes, ["task", "V", "A", "D"])
-    sel = choose_best(rates, costs, scope.full, max_latency_ms, max_gflops)
-    if not sel.budgets:
-        raise EEBenchError(
-            "no budget fits the cost cap on any task (budgets without profiled cost cannot be shown to fit: "
-            "run `eebench profile`)"
-        )
-    doc = selection_to_json(sel, scope.policy, benchmark, scope.exits_id, scope.render, mode=scope.mode)
-    fit = oracle_cross_fit(scope.episodes, costs, scope.full, max_latency_ms, max_gflops) if held_out else None
-    in_sample = fit.in_sample if fit else oracle_in_sample(scope.episodes, sel)
-    doc["in_sample"] = {**in_sample.to_json(), "note": IN_SAMPLE_NOTE}
-    if fit:
-        doc["held_out"] = fit.to_json(lambda budgets: {t: list(b) for t, b in budgets.items()})["held_out"]
+        doc = plain(best_document(store, benchmark, options, max_latency_ms, max_gflops, scheme))
     if out is not None:
         write_budget_map(out, doc)
     if json_out:
         print_json(doc | ({"written": str(out)} if out else {}))
         return
-    group = scope.episodes.groupby("task")["group"].first()
-    cost = costs.set_index(["V", "A", "D"]) if not costs.empty else None
-    rows = []
-    for task, b in sel.budgets.items():
-        c = cost.loc[b] if cost is not None and b in cost.index else None
-        rows.append({
-            "group": group[task], "task": task, "best": budget_text(b, scope.full),
-            "rate": sel.rates[task], "full_success": sel.full_rates.get(task, float("nan")),
-            "latency_ms": float(c["latency_ms"]) if c is not None else float("nan"),
-            "gflops": float(c["gflops"]) if c is not None else float("nan"),
-        })
-    print_table(pd.DataFrame(rows), title=f"best budget per task: {scope.policy} on {benchmark} ({scope.mode})")
-    caps = ", ".join(f"{k}={v:g}" for k, v in sel.caps.items()) or "no cost cap"
+    print_table(pd.DataFrame(doc["rows"]), title=f"best budget per task: {doc['policy']} on {benchmark} ({doc['mode']})")
+    caps = ", ".join(f"{k}={v:g}" for k, v in doc["caps"].items()) or "no cost cap"
+    skipped = doc["tasks_without_budget"]
     print(
-        f"mean success: full {Budget(*scope.full)} {sel.full_mean * 100:.1f}% -> per-task best {sel.oracle_mean * 100:.1f}% "
-        f"({caps}; full is best on {sel.full_is_best}/{len(sel.budgets)} tasks"
-        + (f"; no budget fits on {len(sel.skipped)} tasks" if sel.skipped else "") + ")"
+        f"mean success: full {Budget(*doc['full'])} {doc['full_mean_success'] * 100:.1f}% -> per-task best "
+        f"{doc['oracle_mean_success'] * 100:.1f}% ({caps}; full is best on {doc['full_is_best']}/{len(doc['budgets'])} tasks"
+        + (f"; no budget fits on {len(skipped)} tasks" if skipped else "") + ")"
     )
-    print(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {in_sample.text()}")
-    if fit:
-        print(f"per-task best, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "
-              f"{fit.held_out.text()}")
+    print(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {doc['in_sample']['text']}; "
+          f"vs full, paired: {_paired_text(doc['in_sample']['vs_full'])}")
+    if held_out:
+        ho = doc["held_out"]
+        print(f"per-task best, held-out ({ho['how']}): {ho['text']}; vs full, paired: {_paired_text(ho['vs_full'])}")
+        print(f"({POWER_NOTE})")
     else:
         print("(judge it on episodes it did not choose on with --held-out)")
     if out is not None:
         print(f"wrote {out}")
 
+
+def _paired_text(doc: dict) -> str:
+    """A paired comparison document (``Paired.to_json``) as one phrase."""
+    from eebench.analysis.stats import Paired
+
+    return Paired(doc["both"], doc["only_first"], doc["only_second"], doc["neither"]).text()

@@ -1,6 +1,7 @@
 """``eebench compose BENCHMARK``: one operating point per axis, composed into a joint budget (RQ1).
 
-    $ eebench compose metaworld                         # the base/joint table
+    $ eebench compose metaworld                         # the base/joint table (paired non-inferiority, 5 pp)
+    $ eebench compose metaworld --rule within-full-ci   # the rule before paired comparisons
     $ eebench compose metaworld --rule best --held-out  # judge the choice on other episodes
     $ eebench compose metaworld --run                   # evaluate the joint budget if it is missing
 """
@@ -13,13 +14,21 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, HeldOut, Json, ScopeOptions, scope_options
+from eebench.cli.options import (
+    FOLDS_DEFAULT,
+    REPEATS_DEFAULT,
+    BenchArgument,
+    Folds,
+    HeldOut,
+    Json,
+    Repeats,
+    ScopeOptions,
+    scope_options,
+)
 
 
-class RuleChoice(str, enum.Enum):
-    within_full_ci = "within-full-ci"
-    at_least_full = "at-least-full"
-    best = "best"
+RuleChoice = enum.Enum("RuleChoice", {r.replace("-", "_"): r for r in
+                                      ("paired-non-inferior", "within-full-ci", "at-least-full", "best")}, type=str)
 
 
 class CostChoice(str, enum.Enum):
@@ -31,40 +40,44 @@ class CostChoice(str, enum.Enum):
 @scope_options("policy", "exits", "render", "device", "flops", "full", "results")
 def compose_cmd(
     benchmark: BenchArgument,
-    rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: within-full-ci "
+    rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: paired-non-inferior "
+                    "(cheapest whose paired 95% interval of success minus full's is above -margin), within-full-ci "
                     "(cheapest with success >= the lower end of full's 95% interval), at-least-full "
-                    "(cheapest with success >= full's), best (highest success).")] = RuleChoice.within_full_ci,
+                    "(cheapest with success >= full's), best (highest success).")] = RuleChoice("paired-non-inferior"),
+    margin: Annotated[float, typer.Option("--margin", help="paired-non-inferior: the margin in percentage points.",
+                                          min=0, max=100)] = 5.0,
     cost: Annotated[CostChoice, typer.Option("--cost", help="What 'cheapest' means.")] = CostChoice.gflops,
     run: Annotated[bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")] = False,
     options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
+    folds: Folds = FOLDS_DEFAULT,
+    repeats: Repeats = REPEATS_DEFAULT,
     json_out: Json = False,
 ) -> None:
     """Choose a point per axis by --rule, compose them, and compare the joint budget with the base."""
+    from dataclasses import replace
+
     from eebench.analysis import compose as co
     from eebench.analysis.commands import eval_command
     from eebench.budget import Budget
     from eebench.cli.render import plain, print_json
     from eebench.errors import EEBenchError
-    from eebench.heldout import FOLDS, Estimate, cross_fit, seed_folds
+    from eebench.heldout import FoldScheme, training_sets
     from eebench.store import NO_EXITS, ResultsStore
-    from eebench.summary import load_scope
 
-    flops, results = options.flops, options.results
+    scheme = FoldScheme(folds, repeats) if held_out else None
+    results, share = options.results, margin / 100
     with ResultsStore.open(results, create=False) as store:
-        found = co.compose_in_store(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
-                                    rule.value, cost.value, options.device, flops)
-    scope, costs, context, comp = found.scope, found.costs, found.context, found.composition
+        found = co.compose_in_store(store, benchmark, options, rule.value, cost.value, share)
+    scope, context, comp = found.scope, found.context, found.composition
     ep = scope.episodes
-
-    def select(frame):
-        return co.compose_budget(co.pooled_rates(frame), scope.full, rule.value, costs, cost.value).joint
+    select = co.selector(found, rule.value, cost.value, share)
 
     # the joint budget, and with --held-out each fold's joint, must have episodes on every task
     needed = [comp.joint]
-    if held_out:
-        folds = seed_folds(ep)
-        needed += [j for j in (select(ep[folds == k]) for k in FOLDS) if j not in needed]
+    if scheme:
+        needed += [j for j in dict.fromkeys(select(ep[~scored]) for _, _, scored in training_sets(ep, scheme))
+                   if j not in needed]
     lacking = co.tasks_lacking(ep, scope.full, needed)
     if lacking:
         missing_tasks = sorted(set().union(*lacking.values()))
@@ -77,25 +90,15 @@ def compose_cmd(
         co.evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=True)  # on stderr
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
+        again = replace(options, policy=scope.policy_id, exits=exits_id, render=scope.render,
+                        full=",".join(map(str, scope.full)))
         with ResultsStore.open(results, create=False) as store:
-            ep = load_scope(store, benchmark, scope.policy_id, exits_id, scope.render, Budget(*scope.full)).episodes
-    table = co.composition_table(ep, costs, scope.full, comp.joint)
-
-    def score(frame, joint):
-        rows = frame[frame["budget"] == joint]
-        return int(rows["success"].sum()), len(rows)
-
-    fit = cross_fit(ep, select, score) if held_out else None
-    in_sample = fit.in_sample if fit else Estimate(*score(ep, comp.joint))
-    doc = {"policy": scope.policy, "benchmark": benchmark, "exits_id": scope.exits_id, "render": scope.render,
-           "full": list(scope.full), **comp.to_json(), "cost": cost.value, "flops": flops, **table,
-           "in_sample": {**in_sample.to_json(), "note": "chosen and reported on the same episodes"}}
-    if fit:
-        doc["held_out"] = fit.to_json(list)["held_out"]
+            ep = again.load(store, benchmark, mode="exits").episodes
+    doc = co.compose_document(found, ep, cost.value, options.flops, scheme, share)
     if json_out:
         print_json(plain(doc))
         return
-    _print_table(scope, comp, table, in_sample, fit, profile_hint(table, context, options.device))
+    _print_table(doc, profile_hint(doc, context, options.device))
 
 
 def profile_hint(table: dict, context, device: str | None) -> str:
@@ -127,25 +130,32 @@ def profile_hint(table: dict, context, device: str | None) -> str:
     return ", ".join([*known, text])
 
 
-def _print_table(scope, comp, table, in_sample, fit, reductions: str) -> None:
+def _print_table(doc: dict, reductions: str) -> None:
     import pandas as pd
 
-    from eebench.analysis.compose import RULE_TEXT
+    from eebench.analysis.stats import POWER_NOTE, Paired
     from eebench.cli.render import print_table
 
     rows = []
     for version in ("base", "joint"):
-        r = table[version]
+        r = doc[version]
         rows.append({"version": version.capitalize(), "(V,A,D)": "({},{},{})".format(*r["budget"]),
                      "SR (%)": f"{r['success'] * 100:.1f} [{r['ci_low'] * 100:.1f}, {r['ci_high'] * 100:.1f}]",
                      "latency (ms)": r["latency_ms"], "GFLOPs": r["gflops"]})
-    print_table(pd.DataFrame(rows), title=f"base and joint budget: {scope.policy} on {scope.benchmark}")
-    print(f"rule ({comp.rule}): {RULE_TEXT[comp.rule]}; points: "
-          + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in comp.points.items()))
-    print(f"joint vs base: success {table['delta_success_pp']:+.1f} pp, {reductions}")
-    print(f"joint success, in-sample (chosen and reported on the same episodes): {in_sample.text()}")
-    if fit:
-        print("joint success, held-out (chosen on one half of each task's seeds, judged on the other, both ways): "
-              f"{fit.held_out.text()}; joint chosen per fold: " + ", ".join(str(tuple(c)) for c in fit.fold_choices))
+    print_table(pd.DataFrame(rows), title=f"base and joint budget: {doc['policy']} on {doc['benchmark']}")
+
+    def paired(d: dict) -> str:
+        return Paired(d["both"], d["only_first"], d["only_second"], d["neither"]).text()
+
+    print(f"rule ({doc['rule']}): {doc['rule_text']}; points: "
+          + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in doc["points"].items()))
+    print(f"joint vs base: success {doc['delta_success_pp']:+.1f} pp, {reductions}")
+    print(f"joint vs base, paired on the same (task, seed): {paired(doc['paired'])}")
+    print(f"joint success, in-sample (chosen and reported on the same episodes): {doc['in_sample']['text']}")
+    if "held_out" in doc:
+        ho = doc["held_out"]
+        print(f"joint success, held-out ({ho['how']}): {ho['text']}; vs base, paired: {paired(ho['vs_full'])}; "
+              "joint chosen per fold: " + ", ".join(str(tuple(c)) for c in ho["joints"]))
     else:
         print("(judge the choice on episodes it did not choose on with --held-out)")
+    print(f"({POWER_NOTE})")

@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import BenchArgument, Json, ScopeOptions, scope_options
+from eebench.cli.options import FOLDS_DEFAULT, REPEATS_DEFAULT, BenchArgument, Folds, Json, Repeats, ScopeOptions, scope_options
 from eebench.cli.pareto import OutDir
 
 
@@ -26,6 +26,8 @@ def controllers_cmd(
     benchmark: BenchArgument,
     options: ScopeOptions = ScopeOptions(),
     k: Annotated[int, typer.Option("--k", help="Router: neighbours whose success is averaged.", min=1)] = 1,
+    folds: Folds = FOLDS_DEFAULT,
+    repeats: Repeats = REPEATS_DEFAULT,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Also draw the Pareto figure (PNG, PDF).")] = True,
     out_dir: OutDir = Path("results") / "plots",
     json_out: Json = False,
@@ -38,30 +40,46 @@ def controllers_cmd(
     from eebench.controllers.base import short_name
     from eebench.plots.controllers import controllers_plot
     from eebench.checks import check_output_dir
+    from eebench.heldout import FoldScheme
     from eebench.store import ResultsStore
 
+    scheme = FoldScheme(folds, repeats)
     if plot:
         check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
-        doc = compare(store, benchmark, options.policy, options.exits, options.render, options.device, options.flops, k,
-                      options.mode, options.step_limit)
+        doc = compare(store, benchmark, options, k, scheme)
     paths = controllers_plot(doc, out_dir) if plot else []
     if json_out:
         print_json(doc | {"figures": [str(p) for p in paths]})
         return
-    short = {"no selection": "-", "leave-one-task-out": "LOTO", "training-free": "free"}
+    short = {"no selection": "-", "leave-one-task-out": "LOTO", "leave-one-instruction-out": "LOIO",
+             "training-free": "free"}
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+
+    def delta(r) -> str:
+        d = r.get("vs_best_static")
+        if not d or d["difference"] is None:
+            return "-"
+        return f"{100 * d['difference']:+.0f} [{100 * d['ci_low']:+.0f},{100 * d['ci_high']:+.0f}]"
+
     table = pd.DataFrame([{
         "name": short_name(r["name"]) if r["kind"] == "controller" else r["name"],  # specs in full below
         "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
-        "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
-        "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
+        "SR % [95%]": "-" if r["rate"] is None else f"{100 * r['rate']:.1f} [{pct(r['ci_low'])},{pct(r['ci_high'])}]",
+        "Δ pp [95%]": delta(r),
         "GFLOPs": r["gflops_per_chunk"], "ms": r["latency_ms_per_chunk"],
     } for r in doc["rows"]])
     print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})")
-    print("held-out: chosen on one seed fold, scored on the other, both ways; LOTO: router fitted without\n"
-          "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
-          "costs per action chunk (a controller pays every run it makes, plus its own time)")
+    detect = [r["vs_best_static"]["detectable"] for r in doc["rows"] if r.get("vs_best_static", {}).get("detectable")]
+    print(f"held-out: {scheme.text()};\nLOTO/LOIO: router fitted without the task scored (LOIO: nor the tasks sharing\n"
+          "its instruction); in-sample: chosen on the episodes shown; free: training-free controller;\n"
+          "costs per action chunk (a controller pays every run it makes, plus its own time);\n"
+          f"Δ: success minus {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed)"
+          + (f";\nthese pairs detect {100 * min(detect):.0f}-{100 * max(detect):.0f} pp at 80% power (two-sided 5%)"
+             if detect else ""))
+    if doc["instruction_groups"]:
+        print("tasks sharing an instruction, left out together: "
+              + "; ".join(", ".join(g) for g in doc["instruction_groups"]))
     for r in doc["rows"]:
         if r["kind"] == "controller":  # the canonical spec, to copy into `eval --controller`
             shares = ", ".join(f"{b} {100 * x:.0f}%" for b, x in r["executed"].items())

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-from dataclasses import dataclass
 from enum import Enum
 from typing import Annotated, Any, Callable
 
@@ -126,10 +125,14 @@ HeldOut = Annotated[
     bool,
     typer.Option(
         "--held-out",
-        help="Also judge the selection on episodes it did not choose on: each task's seeds split in two, "
-        "chosen on one half, reported on the other, both ways.",
+        help="Also judge the selection on episodes it did not choose on: each task's seeds dealt into "
+        "--folds folds, chosen on all but one and reported on that one, every fold in turn, over --repeats dealings.",
     ),
 ]
+Folds = Annotated[int, typer.Option("--folds", help="--held-out: folds per task (seeds dealt in turn; 2: the parity split).")]
+Repeats = Annotated[int, typer.Option("--repeats", help="--held-out: seeded dealings of the seeds averaged "
+                                      "(1: the sorted seeds only).")]
+FOLDS_DEFAULT, REPEATS_DEFAULT = 5, 20
 Controller = Annotated[
     str | None,
     typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
@@ -169,35 +172,8 @@ _SCOPE_OPTIONS: dict[str, tuple[Any, Any]] = {
 }
 
 
-@dataclass(frozen=True)
-class ScopeOptions:
-    """The store-scope options of a report command, as plain values (an option it does not offer keeps its default)."""
-
-    policy: str | None = None
-    """--policy: only this policy; None: the store's only one."""
-    exits: str | None = None
-    """--exits: only this exits id; None: the policy's only one."""
-    render: str | None = None
-    """--render: only episodes of this look (faithful, fast, or a stored label such as fast@64)."""
-    device: str | None = None
-    """--device: only profile records of this device; None: any."""
-    flops: str = FlopCount.profiler.value
-    """--flops: which FLOP count, profiler or full."""
-    full: str | None = None
-    """--full: the full budget as typed, V,A,D; None: the largest V, A and D seen."""
-    mode: str = DEFAULT_MODE_CHOICE.value
-    """--mode: only rows of this run mode."""
-    step_limit: int | None = None
-    """--step-limit: only episodes of this step limit; None: the largest."""
-    results: str | None = None
-    """--results: the results store; None: results/eebench.sqlite."""
-
-    @property
-    def full_budget(self):
-        """``--full`` parsed (an ``eebench.budget.Budget``), or None when it was not given."""
-        from eebench.budget import Budget
-
-        return Budget.parse(self.full) if self.full else None
+# the options as one object, passed whole to summaries, analyses and plots
+from eebench.analysis.scope import ScopeOptions  # noqa: E402
 
 
 def scope_options(*names: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:

@@ -33,39 +33,6 @@ EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
 SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
-def summary_frame(store, benchmark: str | None, by: str, options: ScopeOptions):
-    """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs where known."""
-    from eebench.errors import EEBenchError, unknown
-    from eebench.select import budget_text
-    from eebench.summary import BUDGET_COLS, axis_of, cost_table, load_scope, order_budgets, rate_table
-
-    if by not in SUMMARY_BY:
-        raise unknown("--by", by, SUMMARY_BY)
-    keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
-    mode = options.mode
-    if benchmark is None:
-        ep = store.episodes(mode=mode)
-        if ep.empty:
-            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
-                               "or `eebench results import` first")
-        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
-    scope = load_scope(store, benchmark, options.policy, options.exits, options.render, options.full_budget, mode=mode)
-    table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
-    costs = cost_table(store, scope, options.device, options.flops).drop(columns=["device"])
-    table = table.merge(costs, on=BUDGET_COLS, how="left")
-    table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
-    budgets = list(zip(table["V"], table["A"], table["D"]))
-    table.insert(len(keys), "budget", [
-        budget_text(b, scope.full) for b in budgets])
-    table["axis"] = [axis_of(b, scope.full) for b in budgets]
-    rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
-    table["_rank"] = [rank[b] for b in budgets]
-    table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
-    table["mode"] = scope.mode
-    table["step_limit"] = scope.step_limit
-    return table.reset_index(drop=True)
-
-
 @results_app.command("runs")
 def runs_cmd(
     kind: Annotated[RunKind | None, typer.Option("--kind", help="Only runs of this kind.")] = None,
@@ -99,22 +66,47 @@ def runs_cmd(
 def summary_cmd(
     benchmark: Annotated[str | None, typer.Argument(metavar="[BENCH]", help="metaworld or libero (default: every benchmark, no costs).", show_default=False)] = None,
     by: Annotated[SummaryBy, typer.Option("--by", help="Rows per budget, per group and budget, or per task and budget.")] = SummaryBy.budget,
+    vs: Annotated[str | None, typer.Option("--vs", help="Add each budget's success minus this budget's (full, or V,A,D), "
+                                           "paired on the same (task, seed): 95% Newcombe interval, McNemar p, and the "
+                                           "difference the pairs could detect.")] = None,
     options: ScopeOptions = ScopeOptions(),
     json_out: Json = False,
 ) -> None:
     """Success rate per budget (and group or task) with 95% Wilson intervals, latency and GFLOPs."""
+    from eebench.analysis.stats import POWER_NOTE
     from eebench.cli.render import print_json, print_table, records
+    from eebench.errors import EEBenchError
     from eebench.store import ResultsStore
+    from eebench.summary import summary_table
+
+    if vs is not None and benchmark is None:
+        raise EEBenchError("--vs compares budgets within one benchmark: name it (e.g. `eebench results summary metaworld --vs full`)")
+    if vs is not None and vs != "full":
+        from eebench.budget import Budget
+
+        Budget.parse(vs)  # a bad budget fails before the store is read
 
     with ResultsStore.open(options.results, create=False) as store:
-        df = summary_frame(store, benchmark, by.value, options)
+        df = summary_table(store, benchmark, by.value, options, vs)
     if json_out:
         print_json(records(df))
         return
-    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit")] if benchmark else None
+    hidden = ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit", "vs", "vs_pairs", "vs_diff", "vs_low",
+              "vs_high", "vs_p", "vs_detectable", "low", "high")
+    if vs is not None:  # the paired column replaces the Wilson bounds, so the table keeps to 80 columns
+        df = df.assign(**{"Δ pp [95%]": [
+            "-" if d != d else f"{d * 100:+.0f} [{lo * 100:+.0f},{hi * 100:+.0f}]"
+            for d, lo, hi in zip(df["vs_diff"], df["vs_low"], df["vs_high"])],
+            "p": [f"{p:.2g}" if p == p else "-" for p in df["vs_p"]],
+            "detects": [f"{d * 100:.0f}" if d == d else "-" for d in df["vs_detectable"]]})
+        hidden += ("ci_low", "ci_high") + (("latency_ms", "gflops") if by.value != "budget" else ())
+    shown = [c for c in df.columns if c not in hidden] if benchmark else None
     limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; 95% Wilson low-high)",
-                columns=shown)
+    what = (f"Δ vs {df['vs'].iloc[0]} paired, McNemar p, detects (pp)" if vs is not None else "95% Wilson low-high")
+    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; {what})",
+                columns=shown, headers={"detects": "detect"})
+    if vs is not None:
+        print(f"(Δ: success minus {df['vs'].iloc[0]}'s on the same (task, seed) episodes, Newcombe 95% interval; {POWER_NOTE})")
 
 
 @results_app.command("export")
@@ -151,7 +143,7 @@ def export_cmd(
         elif table == "distil":
             df = store.distil_metrics(policy=policy)
         else:
-            df = summary_frame(store, benchmark, by, options)
+            df = summary_table(store, benchmark, by, options)
     if df.empty:
         raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
     if fmt == "csv":

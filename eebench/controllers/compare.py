@@ -43,14 +43,17 @@ class Row:
     gflops: float
     latency_ms: float
     detail: dict
+    mean_rate: float | None = None  # held out over several repeats: the mean rate (successes rounded)
+    outcomes: tuple = ()  # ((task, seed), success) of a controller's episodes, for the paired column
 
     def doc(self) -> dict[str, Any]:
         from eebench.summary import wilson_interval
 
-        lo, hi = wilson_interval(self.successes, self.n)
+        rate = self.mean_rate if self.mean_rate is not None else (self.successes / self.n if self.n else math.nan)
+        lo, hi = wilson_interval(rate * self.n, self.n) if self.n else (math.nan, math.nan)
         nan = lambda x: None if x is None or (isinstance(x, float) and math.isnan(x)) else x  # noqa: E731
         return {"name": self.name, "kind": self.kind, "judged": self.judged, "episodes": self.n,
-                "successes": self.successes, "rate": nan(self.successes / self.n if self.n else math.nan),
+                "successes": self.successes, "rate": nan(rate),
                 "ci_low": nan(lo), "ci_high": nan(hi), "gflops_per_chunk": nan(self.gflops),
                 "latency_ms_per_chunk": nan(self.latency_ms), **self.detail}
 
@@ -98,81 +101,160 @@ def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple) -> Assignme
     return choose_best(rate_table(episodes, ["task", "V", "A", "D"]), costs, full).budgets
 
 
-def compare(store, benchmark: str, policy=None, exits_id=None, render=None, device=None, flops="profiler",
-            k: int = 1, mode: str = "exits", step_limit: int | None = None) -> dict[str, Any]:
-    """The comparison document (what ``eebench controllers --json`` prints)."""
-    from eebench.controllers.router import RouterFit, instruction_of
-    from eebench.heldout import cross_fit, seed_folds
-    from eebench.summary import budget_label, cost_table, load_scope, order_budgets, rate_table
+def _outcomes(episodes: pd.DataFrame, assign: Assignment) -> dict[tuple, bool]:
+    """(task, seed) -> success of the episodes ``assign`` (task -> budget) runs."""
+    hit = episodes[[assign.get(t) == b for t, b in zip(episodes["task"], episodes["budget"])]]
+    return {(t, int(s)): bool(x) for t, s, x in zip(hit["task"], hit["seed"], hit["success"])}
 
+
+def _paired(row: list[dict], ref: list[dict]):
+    """A row's outcomes against the reference's, paired per (task, seed): repeat r against repeat r
+    (the same dealing of seeds), a single outcome set against every repeat; counts averaged."""
+    from eebench.analysis.stats import Paired
+
+    tables = []
+    for r in range(max(len(row), len(ref))):
+        a, b = row[min(r, len(row) - 1)], ref[min(r, len(ref) - 1)]
+        keys = sorted(set(a) & set(b))
+        tables.append(Paired.of([a[k] for k in keys], [b[k] for k in keys]))
+    return Paired.mean(tables)
+
+
+def instruction_groups(instructions: dict[str, str]) -> list[list[str]]:
+    """Tasks grouped by instruction text (only groups of two or more): routed as one unseen instruction.
+
+    >>> instruction_groups({"push-v3": "Push the puck to a goal", "push-back-v3": "Push the puck to a goal", "reach-v3": "Reach"})
+    [['push-back-v3', 'push-v3']]
+    """
+    by: dict[str, list[str]] = {}
+    for task, text in instructions.items():
+        by.setdefault(" ".join(text.lower().split()), []).append(task)
+    return sorted(sorted(ts) for ts in by.values() if len(ts) > 1)
+
+
+def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dict[str, Any]:
+    """The comparison document (what ``eebench controllers --json`` prints).
+
+    ``options``: an :class:`eebench.analysis.scope.ScopeOptions`; ``scheme``: the held-out
+    :class:`eebench.heldout.FoldScheme` (default the two-fold parity split, which the router's
+    ``fold=`` calibration uses too).
+    """
+    from eebench.analysis.scope import ScopeOptions
+    from eebench.analysis.stats import POWER_NOTE
+    from eebench.controllers.router import RouterFit, instruction_of
+    from eebench.heldout import PARITY, cross_fit, seed_folds
+    from eebench.summary import budget_label, cost_table, order_budgets, rate_table
+
+    options = options or ScopeOptions()
+    scheme = scheme or PARITY
+    mode = options.mode
     if benchmark in store.benchmarks() and store.episodes(benchmark=benchmark, mode=mode).empty:
         raise EEBenchError(f"no fixed-budget episodes for {benchmark} in {store.path}: controllers are compared with "
                            f"static budgets; run `eebench eval -b {benchmark} --vad V,A,D ...` first")
-    scope = load_scope(store, benchmark, policy, exits_id, render, mode=mode, step_limit=step_limit)
-    costs_df = cost_table(store, scope, device, flops)
+    scope = options.load(store, benchmark)
+    costs_df = cost_table(store, scope, options.device, options.flops)
     devices = sorted(set(map(str, costs_df["device"].dropna())))
     costs_df = costs_df.drop(columns=["device"])
     costs = _cost_lookup(costs_df)
     eps = scope.episodes
     full = scope.full
     rows: list[Row] = []
+    outcomes: dict[int, list[dict]] = {}  # row index -> its outcomes per repeat, for the paired column
     everything = {t: None for t in eps["task"].unique()}
 
     for b in order_budgets(list(eps["budget"]), full):
+        assign = {t: b for t in everything}
+        outcomes[len(rows)] = [_outcomes(eps, assign)]
         rows.append(score_assignment(f"static {budget_label(b, full)} {b[0]},{b[1]},{b[2]}", "static", "no selection",
-                                     eps, {t: b for t in everything}, costs, {"budget": list(b)}))
+                                     eps, assign, costs, {"budget": list(b)}))
 
-    # Selections, each in-sample and held-out by eebench.heldout's two-fold cross-fitting
+    # Selections, each in-sample and held-out by eebench.heldout's repeated K-fold cross-fitting
     instructions = {t: instruction_of(benchmark, t) for t in everything}
+    groups = instruction_groups(instructions)
+    unseen = {t: {t} for t in everything}
+    for group in groups:  # a task sharing its instruction is routed by a router that saw none of them
+        for t in group:
+            unseen[t] = set(group)
 
     def route_all(df):
         fit = RouterFit.build(rate_table(df, ["task", "V", "A", "D"]), costs_df, instructions)
         return {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}
 
-    def route_unseen(df):  # each task routed by a router fitted without it
+    def route_unseen(df):  # each task routed by a router fitted without it (and its instruction's other tasks)
         rates = rate_table(df, ["task", "V", "A", "D"])
-        return {t: tuple(RouterFit.build(rates[rates["task"] != t], costs_df, instructions).route(instructions[t], k).as_list())
-                for t in everything if (rates["task"] != t).any()}
+        out = {}
+        for t in everything:
+            others = rates[~rates["task"].isin(unseen[t])]
+            if len(others):
+                out[t] = tuple(RouterFit.build(others, costs_df, instructions).route(instructions[t], k).as_list())
+        return out
 
     def one_budget(df):
         b = best_static(df, costs)
         return {t: b for t in everything} if b is not None else {}
 
+    unseen_name, unseen_judged = (("router LOIO", "leave-one-instruction-out") if groups
+                                  else ("router LOTO", "leave-one-task-out"))
     selections = [("best static", "best-static", one_budget, True), ("oracle per task", "oracle",
                   lambda df: oracle(df, costs_df, full), True), ("router", "router", route_all, True),
-                  ("router LOTO", "router", route_unseen, False)]
+                  (unseen_name, "router", route_unseen, False)]
     folds = seed_folds(eps)
     checks = [{"fold": f, "fit_seeds": sorted(map(int, eps[folds == f]["seed"].unique())),
                "scored_seeds": sorted(map(int, eps[folds != f]["seed"].unique())),
                "disjoint_per_task": all(not set(g[folds[g.index] == f]["seed"]) & set(g[folds[g.index] != f]["seed"])
-                                        for _, g in eps.groupby("task"))} for f in (0, 1)]
+                                        for _, g in eps.groupby("task"))} for f in (0, 1)] if scheme == PARITY else []
     notes = []
+    reference = None  # the held-out best static budget's row: the paired column's reference
     for name, kind, select, report_in_sample in selections:
         def score(df, assign, name=name, kind=kind):
             r = score_assignment(name, kind, "", df, assign, costs)
             return r.successes, r.n
         try:
-            fit = cross_fit(eps, select, score)
+            fit = cross_fit(eps, select, score, scheme)
         except EEBenchError as err:
             notes.append(f"{name}: no held-out figure ({err})")
             fit = None
         if report_in_sample:
             choice = fit.choice if fit else select(eps)
+            outcomes[len(rows)] = [_outcomes(eps, choice)]
             rows.append(score_assignment(name, kind, "in-sample", eps, choice, costs, _budget_detail(choice)))
         if fit is None:
             continue
-        parts = [score_assignment(name, kind, "", eps[folds != f], c, costs) for f, c in enumerate(fit.fold_choices)]
+        parts = [score_assignment(name, kind, "", eps.loc[p.scored], p.choice, costs) for p in fit.parts]
+        per_repeat: dict[int, dict] = {}
+        for p in fit.parts:
+            per_repeat.setdefault(p.repeat, {}).update(_outcomes(eps.loc[p.scored], p.choice))
         n = sum(r.n for r in parts)
         wmean = lambda xs: sum(x * r.n for x, r in zip(xs, parts)) / n if n else math.nan  # noqa: E731
-        rows.append(Row(name, kind, "leave-one-task-out" if name.endswith("LOTO") else "held-out",
-                        fit.held_out.n, fit.held_out.successes, wmean([r.gflops for r in parts]),
-                        wmean([r.latency_ms for r in parts]), {"k": k} if kind == "router" else {}))
+        held = fit.held_out
+        if kind == "best-static":
+            reference = len(rows)
+        outcomes[len(rows)] = list(per_repeat.values())
+        detail = {"k": k} if kind == "router" else {}
+        if name == unseen_name and groups:
+            detail["instruction_groups"] = groups
+        if held.repeats > 1:
+            detail |= {"repeats": held.repeats, "sd": held.sd}
+        rows.append(Row(name, kind, unseen_judged if name == unseen_name else "held-out",
+                        held.n, round(held.successes), wmean([r.gflops for r in parts]),
+                        wmean([r.latency_ms for r in parts]), detail, held.rate))
 
-    rows += controller_rows(store, benchmark, scope, costs_df)
+    for row in controller_rows(store, benchmark, scope, costs_df):
+        outcomes[len(rows)] = [dict(row.outcomes)]
+        rows.append(row)
+    docs = [r.doc() for r in rows]
+    if reference is not None:
+        for i, d in enumerate(docs):
+            if i != reference:
+                d["vs_best_static"] = _paired(outcomes[i], outcomes[reference]).to_json()
     return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
-            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "latency_devices": devices,
-            "split": "eebench.heldout: per task, seeds sorted and alternating between two folds",
-            "folds": checks, "notes": notes, "rows": [r.doc() for r in rows]}
+            "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": options.flops,
+            "device": options.device, "latency_devices": devices,
+            "split": scheme.to_json()["split"], "scheme": scheme.to_json(),
+            "reference": docs[reference]["name"] + " (held-out)" if reference is not None else None,
+            "paired": "vs_best_static: success minus the held-out best static budget's, paired per (task, seed); "
+                      + POWER_NOTE,
+            "instruction_groups": groups, "folds": checks, "notes": notes, "rows": docs}
 
 
 def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
@@ -200,7 +282,8 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
                         {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
                          "unprofiled_budgets": [list(b) for b in cost.unprofiled],
-                         "executed": _executed_shares(eps["chunk_budgets"])}))
+                         "executed": _executed_shares(eps["chunk_budgets"])},
+                        outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"]))))
     return rows
 
 

@@ -276,11 +276,13 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
              profile) -> dict:
     """``eebench compose`` (default rule) on the eval's scope; its joint budget evaluated if missing."""
     from eebench.analysis import compose as co
+    from eebench.analysis.scope import ScopeOptions
     from eebench.store import ResultsStore
 
     with ResultsStore.open(results) as store:
-        found = co.compose_in_store(store, "metaworld", checkpoint, evaluation["exits_id"], evaluation["render"],
-                                    step_limit=config.eval_max_steps)
+        found = co.compose_in_store(store, "metaworld", ScopeOptions(policy=checkpoint, exits=evaluation["exits_id"],
+                                                                     render=evaluation["render"],
+                                                                     step_limit=config.eval_max_steps))
     # the context reads --exits off the eval runs' command lines, which here were `testbed build`
     context = replace(found.context, exits=exits)
     lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
