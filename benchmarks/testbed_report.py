@@ -101,7 +101,7 @@ def main() -> None:
     print(out.read_text())
 
 
-# The report stage's tables (eebench/testbed/tables.py), in the paper's order, and the command behind each.
+# The report stage's tables (eebench/analysis/tables.py), in the paper's order, and the command behind each.
 SECTIONS = (
     ("truncation", "Early exits vs layer truncation (RQ3)", "eebench ablation truncation metaworld"),
     ("ablation_kv", "KV-cache synthesis ablation", "eebench ablation kv metaworld"),

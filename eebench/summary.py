@@ -19,7 +19,10 @@ Rules, chosen once here:
   are one policy, and ``--policy`` accepts any spelling, an existing path to it, or the id; a
   name that several weights were evaluated under (retrained in place) picks the newest, with a
   note; the plain policy's
-  rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. When the
+  rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. An episode
+  is counted once per (policy weights, task, budget, mode, seed, look, step limit): when the same
+  one is stored under the plain policy and under the chosen exits id, the exits id's row is kept
+  (:func:`counted_once`). When the
   store holds several and none is chosen, the error lists them. Episodes cut at different step
   limits are never pooled: the scope takes the largest limit present (the benchmark's own,
   when any episode ran to it) unless one is chosen.
@@ -144,7 +147,7 @@ def load_scope(
         chosen = NO_EXITS
     else:
         chosen = _choose("exits id", exits_id, exit_ids, "--exits")
-    df = df[df["exits_id"].isin({chosen, NO_EXITS})]
+    df = counted_once(df[df["exits_id"].isin({chosen, NO_EXITS})], chosen)
     looks = sorted(df["render"].unique())
     if render is not None and "@" not in render:  # eval's --render values (fast, faithful) name the look alone
         same = [label for label in looks if label.split("@")[0] == render]
@@ -167,6 +170,29 @@ def load_scope(
     df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
     df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
     return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit, policy_id)
+
+
+EPISODE_KEY = ["policy_id", "task", "V", "A", "D", "mode", "seed", "render", "step_limit"]
+
+
+def counted_once(episodes: pd.DataFrame, exits_id: str, also: list[str] = ()) -> pd.DataFrame:
+    """``episodes`` with each (policy weights, task, budget, mode, seed, look, step limit) once: a row
+    stored under ``exits_id`` wins over the same episode stored under the plain policy (``none``);
+    ``also``: further key columns (a controller's spec).
+
+        >>> import pandas as pd
+        >>> ep = pd.DataFrame({"policy_id": ["p"] * 3, "task": ["t"] * 3, "V": [16] * 3, "A": [16] * 3, "D": [10] * 3,
+        ...                    "mode": ["exits"] * 3, "seed": [0, 0, 1], "render": ["fast@64"] * 3, "step_limit": [5] * 3,
+        ...                    "exits_id": ["none", "e1", "none"], "id": [1, 2, 3]})
+        >>> counted_once(ep, "e1")[["seed", "exits_id"]].values.tolist()
+        [[0, 'e1'], [1, 'none']]
+    """
+    if episodes.empty:
+        return episodes
+    own = (episodes["exits_id"] == exits_id).astype(int)
+    keep = episodes.assign(_own=own).sort_values(["_own", "id"], ascending=[False, True], kind="stable")
+    keep = keep.drop_duplicates([*EPISODE_KEY, *also], keep="first").drop(columns="_own")
+    return episodes[episodes.index.isin(keep.index)]
 
 
 def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:

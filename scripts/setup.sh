@@ -18,4 +18,14 @@ PY=$(find_python) || { echo "eebench setup: Python 3.12 not found; install it (e
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e ".[test,libero,ray]"
+# Headless Chromium renders `eebench report`'s page in tests/test_report.py: Debian's package (no
+# browser download is possible here, so Playwright's own browsers are not an option).
+if ! command -v chromium >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium >/dev/null
+  else
+    echo "eebench setup: install Chromium (tests/test_report.py renders the report page in it)" >&2
+  fi
+fi
 echo "eebench installed: $(.venv/bin/eebench --version)"

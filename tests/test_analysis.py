@@ -197,7 +197,7 @@ def test_compose_says_which_profile_is_missing(tmp_path):
     """No profile of the joint budget: the reduction is unknown (not '-nan%') and the profile line is given."""
     cells = [(FULL, "exits"), ((8, 16, 10), "exits"), ((16, 8, 10), "exits"), ((16, 16, 3), "exits")]
     store = make_store(tmp_path / "s.sqlite", [*cells, ((8, 8, 3), "exits")], cells, episodes=4, wins=lambda *a: True)
-    proc = cli(store, "compose", "metaworld")
+    proc = cli(store, "compose", "metaworld", "--rule", "within-full-ci")  # the rule whose joint lacks a profile
     assert proc.returncode == 0, proc.stderr
     (line,) = [x for x in proc.stdout.splitlines() if x.startswith("joint vs base")]
     assert line == ("joint vs base: success +0.0 pp, latency and GFLOPs reduction unknown: (8,8,3) has no profile "

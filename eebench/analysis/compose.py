@@ -71,17 +71,31 @@ class Composition:
                 "points": {a: list(b) for a, b in self.points.items()}, "joint": list(self.joint)}
 
 
-def paired_to_full(episodes: pd.DataFrame, budget, full):
-    """``budget`` against ``full`` on the (task, seed) episodes both ran (:class:`eebench.analysis.stats.Paired`)."""
+def paired_to_full(episodes: pd.DataFrame, budget, full, table: pd.DataFrame | None = None):
+    """``budget`` against ``full`` on the (task, seed) episodes both ran (:class:`eebench.analysis.stats.Paired`);
+    ``table``: :func:`outcome_table` of ``episodes``, when already made."""
     from eebench.analysis.stats import Paired
 
-    def outcomes(b):
-        rows = episodes[(episodes["V"] == b[0]) & (episodes["A"] == b[1]) & (episodes["D"] == b[2])]
-        return rows.groupby(["task", "seed"])["success"].first()
+    table = outcome_table(episodes) if table is None else table
+    budget, full = ",".join(str(int(x)) for x in budget), ",".join(str(int(x)) for x in full)
+    if budget not in table or full not in table:
+        return Paired(0, 0, 0, 0)
+    both = table[[budget, full]].dropna()
+    a, b = both[budget].to_numpy(dtype=bool), both[full].to_numpy(dtype=bool)
+    return Paired(int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
 
-    mine, base = outcomes(budget), outcomes(full)
-    keys = mine.index.intersection(base.index)
-    return Paired.of(mine.loc[keys].astype(bool), base.loc[keys].astype(bool))
+
+def outcome_table(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Success per (task, seed) row and ``"V,A,D"`` column (NaN where a budget did not run that episode)."""
+    import pandas as pd
+
+    if episodes.empty:
+        return pd.DataFrame()
+    keys = [f"{v},{a},{d}" for v, a, d in zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int))]
+    frame = pd.DataFrame({"task": episodes["task"].to_numpy(), "seed": episodes["seed"].to_numpy(),
+                          "budget": keys, "success": episodes["success"].astype(float).to_numpy()})
+    return frame.drop_duplicates(["task", "seed", "budget"]).pivot(index=["task", "seed"], columns="budget",
+                                                                    values="success")
 
 
 def pooled_rates(episodes: pd.DataFrame) -> pd.DataFrame:
@@ -120,6 +134,7 @@ def compose_budget(
     k, n = int(full_row["successes"].iloc[0]), int(full_row["n"].iloc[0])
     full_rate, (full_low, _) = k / n, wilson_interval(k, n)
     points = {}
+    outcomes = outcome_table(episodes) if rule == "paired-non-inferior" and episodes is not None else None
     for i, axis in enumerate(AXES):
         cands = table[table["axis"].isin([axis, "full"])]
 
@@ -133,7 +148,8 @@ def compose_budget(
         elif rule == "paired-non-inferior":
             if episodes is None:
                 raise ValueError("the paired rule needs the episodes the rates pool")
-            ok = [r for r in rows if r.axis == "full" or paired_to_full(episodes, r.budget, full).interval[0] >= -margin - 1e-12]
+            ok = [r for r in rows if r.axis == "full"
+                  or paired_to_full(episodes, r.budget, full, outcomes).interval[0] >= -margin - 1e-12]
             chosen = min(ok, key=cheap)
         else:
             floor = full_low if rule == "within-full-ci" else full_rate
@@ -233,9 +249,13 @@ def compose_in_store(
 def selector(found: StoreComposition, rule: str, cost: str, margin: float = DEFAULT_MARGIN):
     """The joint budget ``rule`` composes on an episodes frame (what held-out selection re-runs per fold)."""
     scope, costs = found.scope, found.costs
+    made: dict[tuple, tuple] = {}  # the folds' choices, checked before they are judged: made once
 
     def select(frame: pd.DataFrame):
-        return compose_budget(pooled_rates(frame), scope.full, rule, costs, cost, frame, margin).joint
+        key = tuple(frame.index)
+        if key not in made:
+            made[key] = compose_budget(pooled_rates(frame), scope.full, rule, costs, cost, frame, margin).joint
+        return made[key]
 
     return select
 
@@ -247,16 +267,18 @@ def joint_score(frame: pd.DataFrame, joint) -> tuple[int, int]:
 
 
 def compose_document(found: StoreComposition, episodes: pd.DataFrame, cost: str, flops: str, scheme=None,
-                     margin: float = DEFAULT_MARGIN) -> dict:
+                     margin: float = DEFAULT_MARGIN, select=None) -> dict:
     """What ``eebench compose`` prints (``--json``): the rule's points and joint budget, the base and
     joint table (``episodes``: the scope's, with the joint's), in-sample and, with a fold ``scheme``,
-    held out, each against the full budget paired on the same (task, seed)."""
+    held out, each against the full budget paired on the same (task, seed); ``select``: the
+    :func:`selector` the folds' choices were checked with (their choices are not made again)."""
     from eebench.heldout import Estimate, cross_fit
     from eebench.select import IN_SAMPLE_NOTE, held_out_vs_full
 
     scope, comp = found.scope, found.composition
     table = composition_table(episodes, found.costs, scope.full, comp.joint)
-    fit = cross_fit(episodes, selector(found, comp.rule, cost, margin), joint_score, scheme) if scheme else None
+    select = select or selector(found, comp.rule, cost, margin)
+    fit = cross_fit(episodes, select, joint_score, scheme) if scheme else None
     in_sample = fit.in_sample if fit else Estimate(*joint_score(episodes, comp.joint))
     doc = {"policy": scope.policy, "benchmark": scope.benchmark, "exits_id": scope.exits_id, "render": scope.render,
            "full": list(scope.full), **comp.to_json(), "cost": cost, "flops": flops, **table,

@@ -20,7 +20,7 @@ import math
 from typing import TYPE_CHECKING
 
 from eebench.analysis.commands import Gap
-from eebench.analysis.stats import paired_difference_interval
+from eebench.analysis.stats import Paired, paired_difference_interval
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -40,9 +40,11 @@ def paired_delta(episodes: pd.DataFrame, budget) -> dict:
                   only_second=int((~s_w & s_wo).sum()), neither=int((~s_w & ~s_wo).sum()))
     n = len(pairs)
     low, high = paired_difference_interval(**counts)
+    pair = Paired(**counts)
     return {"pairs": n, "sr_with": s_w.mean() if n else math.nan, "sr_without": s_wo.mean() if n else math.nan,
             "delta_sr": (counts["only_first"] - counts["only_second"]) / n if n else math.nan,
-            "delta_ci_low": low, "delta_ci_high": high, **counts}
+            "delta_ci_low": low, "delta_ci_high": high, "mcnemar_p": pair.p_value, "detectable": pair.detectable,
+            **counts}
 
 
 def _newest_profile(profiles: pd.DataFrame, budget, mode: str):
@@ -117,3 +119,24 @@ def gaps(episodes: pd.DataFrame, profiles: pd.DataFrame, full) -> list[Gap]:
             if budgets:
                 out.append(Gap(mode, tuple(budgets), tuple(sorted(lacking)), kind))
     return out
+
+
+def kv_document(store, benchmark: str, options) -> dict:
+    """What ``eebench ablation kv --json`` prints; an EEBenchError naming the eval and profile commands
+    when the store lacks episodes or profiles."""
+    from eebench.analysis.commands import missing_error
+    from eebench.analysis.scope import load_mode_scope
+    from eebench.analysis.stats import POWER_NOTE
+    from eebench.analysis.document import plain, records
+
+    ms = load_mode_scope(store, benchmark, options)
+    missing = gaps(ms.episodes, ms.profiles, ms.full)
+    if missing:
+        raise missing_error(missing, ms.context, options.device or "cpu")
+    table = kv_table(ms.episodes, ms.profiles, ms.full, options.flops)
+    return plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                  "render": ms.scope.render, "full": list(ms.full), "flops": options.flops,
+                  "vlm_gflops": "backbone decoder layers that run (profile breakdown: backbone_layers)",
+                  "delta_sr": "SR(exits) - SR(no-kv-synthesis) on the same (task, seed); Newcombe 95% interval; "
+                              "McNemar p (mcnemar_p); " + POWER_NOTE + " (detectable)",
+                  "rows": records(table)})

@@ -96,7 +96,7 @@ def load_mode_scope(
 
     from eebench.analysis.commands import eval_context
     from eebench.store import NO_EXITS
-    from eebench.summary import axis_of
+    from eebench.summary import axis_of, counted_once
 
     base = options.load(store, benchmark, mode="exits")
     frames = [base.episodes]
@@ -105,7 +105,7 @@ def load_mode_scope(
             continue
         other = store.episodes(benchmark=benchmark, policy_id=base.policy_id, render=base.render, mode=m,
                                step_limit=base.step_limit)
-        other = other[other["exits_id"].isin({base.exits_id, NO_EXITS})].copy()
+        other = counted_once(other[other["exits_id"].isin({base.exits_id, NO_EXITS})], base.exits_id).copy()
         other["budget"] = list(zip(other["V"].astype(int), other["A"].astype(int), other["D"].astype(int)))
         other["axis"] = [axis_of(b, base.full) for b in other["budget"]]
         if len(other):  # (concatenating an empty frame would blur the column dtypes)

@@ -134,6 +134,41 @@ def planning_discordance(rate: float, d: float) -> float:
     return rate * (1 - other) + other * (1 - rate)
 
 
+def design_power(detect: float, tasks: int, episodes: int, rate: float = 0.5) -> dict[str, Any]:
+    """What a grid of ``episodes`` per task and budget over ``tasks`` tasks can tell two budgets apart by,
+    and the episodes per cell it needs to detect ``detect`` (a share: 0.1 is 10 pp) at 80% power.
+
+    Paired on the same (task, seed) and pooled over tasks; the two budgets' outcomes are assumed
+    independent at ``rate`` and ``rate - detect`` (the most discordance, so the most episodes, that
+    budgets of one policy need: their outcomes correlate positively).
+
+        >>> d = design_power(0.10, tasks=10, episodes=10)
+        >>> d["pairs_needed"], d["episodes_per_cell_needed"], round(d["detectable_now"] * 100, 1)
+        (391, 40, 19.6)
+    """
+    if not 0 < detect <= 1:
+        raise ValueError(f"a difference in (0, 1] is needed, not {detect}")
+    need = pairs_needed(detect, planning_discordance(rate, detect))
+    have = tasks * episodes
+
+    def now(d: float) -> float:  # the detectable difference at this design, with the discordance it implies
+        return paired_detectable_difference(have, planning_discordance(rate, d)) - d
+
+    lo, hi = 1e-6, 1.0
+    if now(hi) > 0:
+        lo = hi = math.inf
+    for _ in range(60):
+        if not math.isfinite(hi):
+            break
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if now(mid) > 0 else (lo, mid)
+    return {"detect": detect, "rate": rate, "tasks": tasks, "episodes_per_cell": episodes, "pairs": have,
+            "pairs_needed": need, "episodes_per_cell_needed": math.ceil(need / tasks), "detectable_now": hi,
+            "assumption": f"paired per (task, seed) and pooled over tasks; outcomes of the two budgets independent at "
+                          f"{rate:.0%} and {rate - detect:.0%} success (budgets of one policy correlate, so need fewer); "
+                          "two-sided 5% McNemar test, 80% power"}
+
+
 @dataclass(frozen=True)
 class Paired:
     """Paired outcomes of a first and a second arm over the same episodes, and what they support."""

@@ -3,8 +3,10 @@
 For each exit depth on the VLM axis (V, with A and D at full) and on the expert axis (A, with V
 and D at full): mean success over tasks of the ``exits`` episodes and of the ``truncate``
 episodes, each with its 95% Wilson interval (pooled successes over the tasks, which is the mean
-over tasks when every task ran the same episodes), and the gap exits - truncation. The full
-policy (both modes coincide there) is the reference.
+over tasks when every task ran the same episodes), and the gap exits - truncation, also paired on
+the (task, seed) episodes both modes ran (Newcombe's interval, McNemar's p and the difference the
+pairs detect at 80% power: :mod:`eebench.analysis.stats`). The full policy (both modes coincide
+there) is the reference.
 
     >>> import pandas as pd
     >>> rows = []
@@ -91,9 +93,26 @@ def truncation_table(episodes: pd.DataFrame, full) -> pd.DataFrame:
                 stats = _pooled(on_axis[(on_axis[axis] == depth) & (on_axis["mode"] == mode)])
                 row |= {f"{mode}_{k}": v for k, v in stats.items()}
             row["gap"] = row["exits_rate"] - row["truncate_rate"]
+            row |= _paired_gap(on_axis[on_axis[axis] == depth])
             rows.append(row)
-    columns = ["axis", "depth", "V", "A", "D", *(f"{m}_{k}" for m in MODES for k in ("n", "successes", "rate", "ci_low", "ci_high")), "gap"]
+    columns = ["axis", "depth", "V", "A", "D", *(f"{m}_{k}" for m in MODES for k in ("n", "successes", "rate", "ci_low", "ci_high")),
+               "gap", *PAIRED_COLUMNS]
     return pd.DataFrame(rows, columns=columns)
+
+
+PAIRED_COLUMNS = ("pairs", "gap_paired", "gap_ci_low", "gap_ci_high", "gap_p", "gap_detectable")
+
+
+def _paired_gap(at: pd.DataFrame) -> dict:
+    """Exits minus truncation at one budget, paired on the (task, seed) episodes both modes ran."""
+    from eebench.analysis.stats import Paired
+
+    ex = at[at["mode"] == "exits"].groupby(["task", "seed"])["success"].first()
+    tr = at[at["mode"] == "truncate"].groupby(["task", "seed"])["success"].first()
+    keys = ex.index.intersection(tr.index)
+    pair = Paired.of(ex.loc[keys].astype(bool), tr.loc[keys].astype(bool))
+    low, high = pair.interval
+    return dict(zip(PAIRED_COLUMNS, (pair.n, pair.difference, low, high, pair.p_value, pair.detectable)))
 
 
 def gaps(episodes: pd.DataFrame, full) -> list[Gap]:
@@ -167,3 +186,33 @@ def draw_truncation(table: pd.DataFrame, full_ref: dict, full, title: str):
         fig.legend(handles, names, loc="lower center", ncol=len(names), frameon=False, bbox_to_anchor=(0.5, 0.0))
         fig.suptitle(title)
     return fig
+
+
+def truncation_document(store, benchmark: str, options, out_dir, formats: tuple[str, ...] = ("png", "pdf")) -> dict:
+    """What ``eebench ablation truncation --json`` prints: the table, the full reference and the figure
+    written under ``out_dir``; an EEBenchError naming the eval commands when the store lacks episodes."""
+    from eebench.analysis.commands import missing_error
+    from eebench.analysis.scope import load_mode_scope
+    from eebench.analysis.stats import POWER_NOTE
+    from eebench.analysis.document import plain, records
+    from eebench.plots import slug
+    from eebench.plots.style import close, save, short_policy_name
+
+    ms = load_mode_scope(store, benchmark, options)
+    ep, full = ms.episodes, ms.full
+    missing = gaps(ep, full)
+    if missing:
+        raise missing_error(missing, ms.context)
+    table = truncation_table(ep, full)
+    ref = full_reference(ep, full)
+    name = short_policy_name(ms.scope.policy)
+    fig = draw_truncation(table, ref, full, f"{name} on {benchmark}: early exits vs layer truncation")
+    try:
+        files = save(fig, out_dir, f"truncation_{slug(benchmark)}_{slug(name)}", formats)
+    finally:
+        close(fig)
+    return plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
+                  "render": ms.scope.render, "full": {"budget": list(full), **ref}, "rows": records(table),
+                  "paired": "gap_paired: exits minus truncation on the same (task, seed), Newcombe 95% interval "
+                            "(gap_ci_low, gap_ci_high), McNemar p (gap_p); " + POWER_NOTE + " (gap_detectable)",
+                  "files": [str(f) for f in files]})

@@ -31,46 +31,38 @@ def truncation_cmd(
     json_out: Json = False,
 ) -> None:
     """Early exits vs layer truncation: mean success (95% Wilson bars) against exit depth, V and A."""
-    from eebench.analysis import truncation as tr
-    from eebench.analysis.commands import missing_error
-    from eebench.analysis.scope import load_mode_scope
+    import pandas as pd
+
+    from eebench.analysis.truncation import truncation_document
     from eebench.budget import Budget
-    from eebench.cli.render import plain, print_json, print_table, records
-    from eebench.plots import slug
-    from eebench.plots.style import close, save, short_policy_name
     from eebench.checks import check_output_dir
+    from eebench.cli.render import print_json, print_table
+    from eebench.plots.style import short_policy_name
     from eebench.store import ResultsStore
 
     check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, options)
-    ep, full_t = ms.episodes, ms.full
-    gaps = tr.gaps(ep, full_t)
-    if gaps:
-        raise missing_error(gaps, ms.context)
-    table = tr.truncation_table(ep, full_t)
-    ref = tr.full_reference(ep, full_t)
-    name = short_policy_name(ms.scope.policy)
-    fig = tr.draw_truncation(table, ref, full_t, f"{name} on {benchmark}: early exits vs layer truncation")
-    try:
-        files = save(fig, out_dir, f"truncation_{slug(benchmark)}_{slug(name)}")
-    finally:
-        close(fig)
+        doc = truncation_document(store, benchmark, options, out_dir)
     if json_out:
-        print_json(plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
-                          "render": ms.scope.render, "full": {"budget": list(full_t), **ref},
-                          "rows": records(table), "files": [str(f) for f in files]}))
+        print_json(doc)
         return
+    table, ref, full_t = pd.DataFrame(doc["rows"]), doc["full"], doc["full"]["budget"]
+    name = short_policy_name(doc["policy"])
+    table = table.fillna(float("nan"))
     shown = table.assign(
         budget=[f"({r.V},{r.A},{r.D})" for r in table.itertuples()],
         exits=[_sr(r.exits_rate, r.exits_ci_low, r.exits_ci_high) for r in table.itertuples()],
         truncation=[_sr(r.truncate_rate, r.truncate_ci_low, r.truncate_ci_high) for r in table.itertuples()],
-        gap_pp=table["gap"] * 100,
+        gap_pp=[f"{100 * r.gap_paired:+.0f} [{100 * r.gap_ci_low:+.0f},{100 * r.gap_ci_high:+.0f}]"
+                if r.pairs else "-" for r in table.itertuples()],
+        detects=[f"{100 * d:.0f}" if d == d else "-" for d in table["gap_detectable"]],
     )
     print_table(shown, title=f"exits vs truncation: {name} on {benchmark}",
-                columns=["axis", "depth", "budget", "exits", "truncation", "gap_pp"])
-    print(f"full {Budget(*full_t)}: {_sr(ref['rate'], ref['ci_low'], ref['ci_high'])} ({ref['successes']}/{ref['n']})")
-    for path in files:
+                columns=["axis", "depth", "budget", "exits", "truncation", "gap_pp", "detects"])
+    print(f"full {Budget(*full_t)}: {_sr(ref['rate'], ref['ci_low'], ref['ci_high'])} ({ref['successes']}/{ref['n']}); "
+          "gap_pp: exits - truncation [95%], paired on the same (task, seed);\n"
+          "detects: the smallest gap these pairs find at 80% power (two-sided 5%)")
+    for path in doc["files"]:
         print(f"wrote {path}")
 
 
@@ -89,27 +81,19 @@ def kv_cmd(
     """KV-cache synthesis ablation per VLM exit V (expert at full): GFLOPs, latency, paired ΔSR."""
     import pandas as pd
 
-    from eebench.analysis import kv
-    from eebench.analysis.commands import missing_error
-    from eebench.analysis.scope import load_mode_scope
+    from eebench.analysis.kv import kv_document
     from eebench.cli.render import gflops_text as g
-    from eebench.cli.render import plain, print_json, print_table, records
+    from eebench.cli.render import print_json, print_table
     from eebench.store import ResultsStore
 
     flops = options.flops
     with ResultsStore.open(options.results, create=False) as store:
-        ms = load_mode_scope(store, benchmark, options)
-    gaps = kv.gaps(ms.episodes, ms.profiles, ms.full)
-    if gaps:
-        raise missing_error(gaps, ms.context, options.device or "cpu")
-    table = kv.kv_table(ms.episodes, ms.profiles, ms.full, flops)
+        doc = kv_document(store, benchmark, options)
     if json_out:
-        print_json(plain({"policy": ms.scope.policy, "benchmark": benchmark, "exits_id": ms.scope.exits_id,
-                          "render": ms.scope.render, "full": list(ms.full), "flops": flops,
-                          "vlm_gflops": "backbone decoder layers that run (profile breakdown: backbone_layers)",
-                          "delta_sr": "SR(exits) - SR(no-kv-synthesis) on the same (task, seed); Newcombe 95% interval",
-                          "rows": records(table)}))
+        print_json(doc)
         return
+    table = pd.DataFrame(doc["rows"]).fillna(float("nan"))
+    full = doc["full"]
     shown = pd.DataFrame({
         "V": table["V"],
         "VLM GFLOPs w/o->w/": [f"{g(r.vlm_gflops_without)}->{g(r.vlm_gflops_with)} ({r.vlm_speedup_x:.1f}x)"
@@ -120,7 +104,8 @@ def kv_cmd(
         "dSR pp [95%]": [f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"
                          for r in table.itertuples()],
     })
-    print_table(shown, title=f"KV-cache synthesis: {ms.scope.policy} on {benchmark}, A={ms.full[1]}, D={ms.full[2]}")
+    print_table(shown, title=f"KV-cache synthesis: {doc['policy']} on {benchmark}, A={full[1]}, D={full[2]}")
     print(f"w/o: mode no-kv-synthesis, w/: mode exits. VLM: backbone decoder layers that run; VLA: the whole "
           f"call ({flops} FLOP count); saving (w/o - w/) / w/o; ms: profiled median latency; dSR: w/ - w/o, paired "
-          "on the same (task, seed), 95% Newcombe interval")
+          "on the same (task, seed), 95% Newcombe interval; these pairs detect "
+          + ", ".join(f"{100 * d:.0f}" if d == d else "-" for d in table["detectable"]) + " pp at 80% power")

@@ -94,7 +94,7 @@ def compose_cmd(
                         full=",".join(map(str, scope.full)))
         with ResultsStore.open(results, create=False) as store:
             ep = again.load(store, benchmark, mode="exits").episodes
-    doc = co.compose_document(found, ep, cost.value, options.flops, scheme, share)
+    doc = co.compose_document(found, ep, cost.value, options.flops, scheme, share, select if ep is scope.episodes else None)
     if json_out:
         print_json(plain(doc))
         return
@@ -150,7 +150,7 @@ def _print_table(doc: dict, reductions: str) -> None:
     print(f"rule ({doc['rule']}): {doc['rule_text']}; points: "
           + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in doc["points"].items()))
     print(f"joint vs base: success {doc['delta_success_pp']:+.1f} pp, {reductions}")
-    print(f"joint vs base, paired on the same (task, seed): {paired(doc['paired'])}")
+    print(f"paired on the same (task, seed), joint - base: {paired(doc['paired'])}")
     print(f"joint success, in-sample (chosen and reported on the same episodes): {doc['in_sample']['text']}")
     if "held_out" in doc:
         ho = doc["held_out"]

@@ -26,7 +26,6 @@ def heatmap_cmd(
 
     check_output_dir(out_dir, "--out")
     with ResultsStore.open(options.results, create=False) as store:
-        paths = heatmap_plot(store, benchmark, options.policy, options.exits, options.render, options.full_budget,
-                             options.device, out_dir, mode=options.mode)
+        paths = heatmap_plot(store, benchmark, options, out_dir)
     for path in paths:
         print(f"wrote {path}")

@@ -38,7 +38,6 @@ def pareto_cmd(
 
     check_output_dir(out_dir, "--out")
     with ResultsStore.open(options.results, create=False) as store:
-        paths = pareto_plot(store, benchmark, metric.value, options.policy, options.exits, options.render,
-                            options.full_budget, options.device, options.flops, out_dir, mode=options.mode)
+        paths = pareto_plot(store, benchmark, metric.value, options, out_dir)
     for path in paths:
         print(f"wrote {path}")

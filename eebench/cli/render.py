@@ -6,6 +6,8 @@ import json
 import math
 from typing import TYPE_CHECKING, Any
 
+from eebench.analysis.document import _plain, plain, records  # noqa: F401 (the CLI prints the library's documents)
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -15,31 +17,6 @@ SHORT_HEADERS = {"successes": "ok", "ci_low": "low", "ci_high": "high", "latency
                  "full_success": "full", "exits_id": "exits", "started_at": "started"}
 # Cells people copy into the next command: names, ids, budgets.
 COPIED = {"task", "policy", "budget", "best", "benchmark", "render", "exits_id", "id", "kind", "status"}
-
-
-def _plain(value: Any) -> Any:
-    """JSON-safe scalars: NaN -> None, numpy scalars -> Python, tuples -> lists."""
-    if hasattr(value, "item") and not isinstance(value, (list, tuple, dict)):
-        value = value.item()
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    return value
-
-
-def plain(doc: Any) -> Any:
-    """A nested document (dicts, lists, scalars) made JSON-safe with :func:`_plain` at every leaf."""
-    if isinstance(doc, dict):
-        return {k: plain(v) for k, v in doc.items()}
-    if isinstance(doc, (list, tuple)):
-        return [plain(v) for v in doc]
-    return _plain(doc)
-
-
-def records(df: pd.DataFrame) -> list[dict[str, Any]]:
-    """DataFrame rows as JSON-safe dicts."""
-    return [{k: _plain(v) for k, v in row.items()} for row in df.to_dict("records")]
 
 
 def print_json(doc: Any) -> None:

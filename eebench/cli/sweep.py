@@ -55,6 +55,9 @@ def sweep_command(
     block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.", min=1)] = 10,
     shard: Annotated[str | None, typer.Option("--shard", help="K/N: run the K-th of N shares of the units.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")] = False,
+    detect: Annotated[float | None, typer.Option("--detect", help="With --dry-run: the episodes per cell needed to detect "
+                                                 "this many percentage points between two budgets (paired, 80% power).",
+                                                 min=0.1, max=100)] = None,
     device: options.Device = "cpu",
     results: options.Results = None,
     as_json: options.Json = False,
@@ -82,8 +85,15 @@ def sweep_command(
     req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
                        address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
                        device=device, results=results)
+    if detect is not None and not dry_run:
+        raise EEBenchError("--detect sizes a grid before it runs: add --dry-run")
     if dry_run:
         summary = plan_sweep(req).summary()
+        if detect is not None:
+            from eebench.analysis.stats import design_power
+
+            per_cell = max(row["episodes"] for row in summary["by_budget"]) // max(1, summary["tasks"])
+            summary["detect"] = design_power(detect / 100, summary["tasks"], per_cell)
         if as_json:
             print(json.dumps(summary))
         else:
@@ -133,6 +143,12 @@ def _print_plan(s: dict) -> None:
     sps = s["seconds_per_step"]
     est = _fmt_seconds(s["estimate_s"])
     print(f"estimate: {est}" + (f" ({sps * 1000:.1f} ms per env step, measured in the store)" if sps else ""))
+    if "detect" in s:
+        d = s["detect"]
+        print(f"power: to detect {100 * d['detect']:g} pp between two budgets needs {d['pairs_needed']} pairs, "
+              f"{d['episodes_per_cell_needed']} episodes per task and budget over {d['tasks']} tasks; "
+              f"this grid ({d['episodes_per_cell']} per cell) detects {100 * d['detectable_now']:.1f} pp\n"
+              f"({d['assumption']})")
     sys.stdout.flush()
 
 

@@ -94,11 +94,13 @@ def best_static(episodes: pd.DataFrame, costs: dict) -> tuple | None:
     return min(candidates, key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)))
 
 
-def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple) -> Assignment:
+def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple, rates: pd.DataFrame | None = None) -> Assignment:
+    """Each task's best budget (``eebench best``) on ``episodes`` (``rates``: their rate table, when made)."""
     from eebench.select import choose_best
     from eebench.summary import rate_table
 
-    return choose_best(rate_table(episodes, ["task", "V", "A", "D"]), costs, full).budgets
+    rates = rate_table(episodes, ["task", "V", "A", "D"]) if rates is None else rates
+    return choose_best(rates, costs, full).budgets
 
 
 def _outcomes(episodes: pd.DataFrame, assign: Assignment) -> dict[tuple, bool]:
@@ -176,12 +178,20 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
         for t in group:
             unseen[t] = set(group)
 
+    made: dict[tuple, Any] = {}
+
+    def rates_of(df):  # each fold's rates, read by three selections: made once
+        key = tuple(df.index)
+        if key not in made:
+            made[key] = rate_table(df, ["task", "V", "A", "D"])
+        return made[key]
+
     def route_all(df):
-        fit = RouterFit.build(rate_table(df, ["task", "V", "A", "D"]), costs_df, instructions)
+        fit = RouterFit.build(rates_of(df), costs_df, instructions)
         return {t: tuple(fit.route(instructions[t], k).as_list()) for t in everything}
 
     def route_unseen(df):  # each task routed by a router fitted without it (and its instruction's other tasks)
-        rates = rate_table(df, ["task", "V", "A", "D"])
+        rates = rates_of(df)
         out = {}
         for t in everything:
             others = rates[~rates["task"].isin(unseen[t])]
@@ -196,7 +206,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
     unseen_name, unseen_judged = (("router LOIO", "leave-one-instruction-out") if groups
                                   else ("router LOTO", "leave-one-task-out"))
     selections = [("best static", "best-static", one_budget, True), ("oracle per task", "oracle",
-                  lambda df: oracle(df, costs_df, full), True), ("router", "router", route_all, True),
+                  lambda df: oracle(df, costs_df, full, rates_of(df)), True), ("router", "router", route_all, True),
                   (unseen_name, "router", route_unseen, False)]
     folds = seed_folds(eps)
     checks = [{"fold": f, "fit_seeds": sorted(map(int, eps[folds == f]["seed"].unique())),
@@ -262,10 +272,12 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     from eebench.controllers.base import controller_class
     from eebench.controllers.cost import chunk_costs
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
+    from eebench.summary import counted_once
 
     df = store.episodes(benchmark=benchmark, policy_id=scope.policy_id, render=scope.render, mode=scope.mode,
                         step_limit=scope.step_limit, controller=None)
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
+    df = counted_once(df, scope.exits_id, also=["controller"])
     read = _seeds_read(store)
     rows = []
     for spec, eps in df.groupby("controller", sort=True):

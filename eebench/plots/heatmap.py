@@ -142,41 +142,31 @@ def heatmap_title(policy: str, benchmark: str, mode: str = "exits") -> str:
     return f"{short_policy_name(policy)} on {benchmark}{tag}: success per budget and task (best boxed)"
 
 
-def heatmap_figure(
-    store: ResultsStore,
-    benchmark: str,
-    policy: str | None = None,
-    exits_id: str | None = None,
-    render: str | None = None,
-    full=None,
-    device: str | None = None,
-    mode: str = "exits",
-):
-    """``(figure, (rows, columns, spans, rates, best), scope)`` for one benchmark/policy/mode from the store."""
-    from eebench.summary import cost_table, load_scope
+def heatmap_figure(store: ResultsStore, benchmark: str, options=None):
+    """``(figure, (rows, columns, spans, rates, best), scope)`` for one benchmark and the store scope
+    ``options`` (an :class:`eebench.analysis.scope.ScopeOptions`)."""
+    from eebench.analysis.scope import ScopeOptions
+    from eebench.summary import cost_table
 
-    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
-    matrix = heatmap_matrix(scope, cost_table(store, scope, device))
-    fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark, mode))
+    options = options or ScopeOptions()
+    scope = options.load(store, benchmark)
+    matrix = heatmap_matrix(scope, cost_table(store, scope, options.device))
+    fig = draw_heatmap(*matrix, scope.full, heatmap_title(scope.policy, benchmark, scope.mode))
     return fig, matrix, scope
 
 
 def heatmap_plot(
     store: ResultsStore,
     benchmark: str,
-    policy: str | None = None,
-    exits_id: str | None = None,
-    render: str | None = None,
-    full=None,
-    device: str | None = None,
+    options=None,
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
-    mode: str = "exits",
 ) -> list[Path]:
-    """Draw and save the per-task heatmap for one benchmark/policy from the store; returns the files."""
+    """Draw and save the per-task heatmap for one benchmark and store scope ``options``; returns the files."""
     from eebench.plots.style import close, save, short_policy_name
 
-    fig, _matrix, scope = heatmap_figure(store, benchmark, policy, exits_id, render, full, device, mode)
+    fig, _matrix, scope = heatmap_figure(store, benchmark, options)
+    mode = scope.mode
     try:
         suffix = "" if mode == "exits" else f"_{slug(mode)}"
         return save(fig, out_dir, f"heatmap_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}{suffix}", formats)

@@ -138,25 +138,18 @@ def pareto_title(policy: str, benchmark: str, exits_id: str, full, mode: str = "
     return f"{short_policy_name(policy)} on {benchmark}{tag}{exits}, full ({V},{A},{D})"
 
 
-def pareto_figure(
-    store: ResultsStore,
-    benchmark: str,
-    metric: str = "both",
-    policy: str | None = None,
-    exits_id: str | None = None,
-    render: str | None = None,
-    full=None,
-    device: str | None = None,
-    flops: str = "profiler",
-    mode: str = "exits",
-):
-    """``(figure, budget table, metrics drawn, scope)`` for one benchmark/policy/mode from the store."""
-    from eebench.summary import budget_table, cost_table, load_scope
+def pareto_figure(store: ResultsStore, benchmark: str, metric: str = "both", options=None):
+    """``(figure, budget table, metrics drawn, scope)`` for one benchmark and the store scope ``options``
+    (an :class:`eebench.analysis.scope.ScopeOptions`)."""
+    from eebench.analysis.scope import ScopeOptions
+    from eebench.summary import budget_table, cost_table
 
     if metric not in ("latency", "flops", "both"):
         raise EEBenchError(f"--metric must be latency, flops or both, not {metric!r}")
-    scope = load_scope(store, benchmark, policy, exits_id, render, full, mode=mode)
-    costs = cost_table(store, scope, device, flops)
+    options = options or ScopeOptions()
+    mode = options.mode
+    scope = options.load(store, benchmark)
+    costs = cost_table(store, scope, options.device, options.flops)
     table = budget_table(scope, costs)
     wanted = ["latency", "flops"] if metric == "both" else [metric]
     have = [m for m in wanted if table[METRICS[m][0]].notna().any()]
@@ -176,20 +169,15 @@ def pareto_plot(
     store: ResultsStore,
     benchmark: str,
     metric: str = "both",
-    policy: str | None = None,
-    exits_id: str | None = None,
-    render: str | None = None,
-    full=None,
-    device: str | None = None,
-    flops: str = "profiler",
+    options=None,
     out_dir: str | Path = DEFAULT_PLOT_DIR,
     formats: tuple[str, ...] = ("png", "pdf"),
-    mode: str = "exits",
 ) -> list[Path]:
-    """Draw and save the Pareto figure for one benchmark/policy from the store; returns the files."""
+    """Draw and save the Pareto figure for one benchmark and store scope ``options``; returns the files."""
     from eebench.plots.style import close, save, short_policy_name
 
-    fig, _table, have, scope = pareto_figure(store, benchmark, metric, policy, exits_id, render, full, device, flops, mode)
+    fig, _table, have, scope = pareto_figure(store, benchmark, metric, options)
+    mode = scope.mode
     stem = f"pareto_{slug(benchmark)}_{slug(short_policy_name(scope.policy))}_{'_'.join(have)}" + (
         "" if mode == "exits" else f"_{slug(mode)}")
     try:

@@ -16,15 +16,15 @@ With ``modes`` on, the ``truncation`` stage runs mode ``truncate`` at every exit
 axes, ``kv`` runs mode ``no-kv-synthesis`` (episodes and profiles) at every budget with V < A,
 ``compose`` evaluates the joint budget of ``eebench compose``, ``controllers`` runs each
 per-chunk controller of the config (``eval --controller``) and profiles the budgets they ran, and
-``plots`` writes the exits-vs-truncation and controllers figures and the JSON and markdown tables
-of ``ablation truncation``, ``ablation kv``, ``compose``, ``best --held-out`` and ``controllers``
-under ``<root>/<config>/report/``.
+``plots`` writes the report of ``eebench report`` (:mod:`eebench.analysis.report`: every figure,
+``report.html`` and ``report.md``, and the JSON and markdown table of each part: ``results summary
+--vs full``, ``ablation truncation``, ``ablation kv``, ``compose``, ``best --held-out`` and
+``controllers``) under ``<root>/<config>/report/``, its figures under the plots folder.
 """
 
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -212,21 +212,21 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
     reports = root / "report"
 
     def run_plots() -> list[str]:
-        from eebench.plots.heatmap import heatmap_plot
-        from eebench.plots.pareto import pareto_plot
+        from eebench.analysis.report import build_report, write_report
+        from eebench.analysis.scope import ScopeOptions
         from eebench.store import ResultsStore
 
-        store = ResultsStore.open(results)
-        where = dict(policy=checkpoint, exits_id=evaluation["exits_id"], render=evaluation["render"])
-        files = heatmap_plot(store, "metaworld", out_dir=plots_dir, **where)
-        files += pareto_plot(store, "metaworld", metric="both", out_dir=plots_dir, **where)
-        if config.modes or config.controllers:
-            files += _analysis_reports(reports, plots_dir, results, config, **where)
+        options = ScopeOptions(policy=checkpoint, exits=evaluation["exits_id"], render=evaluation["render"],
+                               step_limit=config.eval_max_steps, results=str(results) if results else None)
+        with ResultsStore.open(results) as store:
+            report = build_report(store, "metaworld", options, Path(plots_dir))
+        write_report(report, reports)
+        files = [f for part in report.parts if part.doc for f in part.doc.get("files", part.doc.get("figures", []))]
         return [str(f) for f in files]
 
     plots = stage("plots", run_plots)
     manifest.update(checkpoint=checkpoint, exits=exits, plots=plots, success=evaluation.get("success"),
-                    reports=str(reports) if config.modes or config.controllers else None)
+                    reports=str(reports), report=str(reports / "report.html"))
     manifest_path.write_text(json.dumps(manifest, indent=2, default=str))
     return manifest
 
@@ -315,48 +315,6 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
     # a controller's cost per chunk is the profiled cost of every budget it ran
     profiles = profile(sorted(ran))
     return {"success": success, "budgets_run": sorted(ran), "profiles": profiles}
-
-
-# The analyses the report stage runs through the real CLI, each answering one JSON document:
-# name -> (the command's words, its options besides the scope and --json, the stage it needs).
-REPORTS = {
-    "truncation": (["ablation", "truncation"], [], "modes"),
-    "ablation_kv": (["ablation", "kv"], [], "modes"),
-    "compose": (["compose"], [], "modes"),
-    "best_held_out": (["best"], ["--held-out"], "modes"),
-    "controllers": (["controllers"], [], "controllers"),
-}
-
-
-def _analysis_reports(reports: Path, plots_dir, results, config: TestbedConfig, policy: str, exits_id: str,
-                      render: str) -> list[Path]:
-    """Run each of :data:`REPORTS` whose stage ran with ``--json`` on the build's scope; write
-    ``<name>.json`` and ``<name>.md`` under ``reports``. Returns the figures written (truncation,
-    controllers)."""
-    import subprocess
-
-    from eebench.testbed.tables import MARKDOWN
-
-    reports.mkdir(parents=True, exist_ok=True)
-    figures: list[Path] = []
-    for name, (command, options, needs) in REPORTS.items():
-        if not getattr(config, needs):
-            continue
-        args = [sys.executable, "-m", "eebench", *command, "metaworld", *options, "--policy", policy,
-                "--exits", exits_id, "--render", render, "--json"]
-        if name in ("truncation", "controllers"):
-            args += ["--out", str(plots_dir)]
-        if results:
-            args += ["--results", str(results)]
-        done = subprocess.run(args, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise EEBenchError(f"`eebench {' '.join(command)}` failed in the report stage: "
-                               f"{done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode}")
-        doc = json.loads(done.stdout)
-        (reports / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
-        (reports / f"{name}.md").write_text(MARKDOWN[name](doc) + "\n")
-        figures += [Path(f) for f in doc.get("files", doc.get("figures", [])) if str(f).endswith(".png")]
-    return figures
 
 
 def with_overrides(config: TestbedConfig, **overrides) -> TestbedConfig:

@@ -1,7 +1,10 @@
-"""Markdown tables of the analyses' JSON documents (``ablation truncation|kv``, ``compose``, ``best --held-out``, ``controllers``).
+"""Markdown tables of the analyses' JSON documents (``results summary --vs full``, ``ablation truncation|kv``,
+``compose``, ``best --held-out``, ``controllers``), each comparison with its paired difference and the
+smallest difference its pairs detect.
 
-The testbed build's report stage writes each document and its table under
-``results/testbed/<config>/report/``; ``benchmarks/testbed_report.py`` quotes the tables.
+``eebench report`` (:mod:`eebench.analysis.report`) writes each document and its table; the testbed
+build's report stage writes them under ``results/testbed/<config>/report/``;
+``benchmarks/testbed_report.py`` quotes the tables.
 
     >>> ci = lambda r: {"success": r, "ci_low": r - 0.1, "ci_high": r + 0.1, "successes": 9, "n": 20}
     >>> print(best_markdown({"full": [8, 8, 10], "full_mean_success": 0.4, "in_sample": ci(0.45), "held_out": ci(0.35)}))
@@ -39,13 +42,35 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
                      + ["| " + " | ".join(r) + " |" for r in rows])
 
 
+def _delta(d: dict | None, diff: str = "difference", low: str = "ci_low", high: str = "ci_high") -> str:
+    """A paired difference in pp with its interval: ``+5.0 [-2.1, +12.0]`` (``-`` without pairs)."""
+    if not d or d.get(diff) is None:
+        return "-"
+    return f"{_num(d[diff], '+.1f', 100)} [{_num(d[low], '+.1f', 100)}, {_num(d[high], '+.1f', 100)}]"
+
+
+def _p(value) -> str:
+    return "-" if value is None or value != value else f"{value:.2g}"
+
+
+def summary_markdown(rows: list[dict]) -> str:
+    """Success per budget with its paired difference to the full budget (``eebench results summary --vs full``)."""
+    out = [[r["budget"], f"{_sr(r)}", f"{r['successes']}/{r['n']}",
+            _delta(r, "vs_diff", "vs_low", "vs_high"), _p(r.get("vs_p")), _num(r.get("vs_detectable"), ".1f", 100),
+            _num(r.get("latency_ms"), ".2f"), _num(r.get("gflops"), ".3g")] for r in rows]
+    return _table(["budget", "SR (%) [95% CI]", "episodes", "Δ vs full (pp) [95%]", "McNemar p", "detects (pp)",
+                   "latency (ms)", "GFLOPs"], out)
+
+
 def truncation_markdown(doc: dict) -> str:
     """Exits against truncation at every exit depth, with the gap (``eebench ablation truncation``)."""
     full = doc["full"]
     rows = [[r["axis"], str(r["depth"]), _budget((r["V"], r["A"], r["D"])), _sr(r, "exits_"), _sr(r, "truncate_"),
-             _num(r["gap"], "+.1f", 100)] for r in doc["rows"]]
-    rows.append(["full", "-", _budget(full["budget"]), _sr(full), _sr(full), "0.0"])
-    return _table(["axis", "depth", "(V,A,D)", "exits SR (%)", "truncation SR (%)", "gap (pp)"], rows)
+             _num(r["gap"], "+.1f", 100), _delta(r, "gap_paired", "gap_ci_low", "gap_ci_high"), _p(r.get("gap_p")),
+             _num(r.get("gap_detectable"), ".1f", 100)] for r in doc["rows"]]
+    rows.append(["full", "-", _budget(full["budget"]), _sr(full), _sr(full), "0.0", "-", "-", "-"])
+    return _table(["axis", "depth", "(V,A,D)", "exits SR (%)", "truncation SR (%)", "gap (pp)", "paired gap (pp) [95%]",
+                   "McNemar p", "detects (pp)"], rows)
 
 
 def kv_markdown(doc: dict) -> str:
@@ -56,9 +81,10 @@ def kv_markdown(doc: dict) -> str:
              _num(r["vla_saving_pct"], ".1f") + "%",
              f"{_num(r['latency_ms_without'])} -> {_num(r['latency_ms_with'])}",
              f"{_num(r['delta_sr'], '+.1f', 100)} [{_num(r['delta_ci_low'], '+.1f', 100)}, "
-             f"{_num(r['delta_ci_high'], '+.1f', 100)}]", str(r["pairs"])] for r in doc["rows"]]
+             f"{_num(r['delta_ci_high'], '+.1f', 100)}]", str(r["pairs"]), _num(r.get("detectable"), ".1f", 100)]
+            for r in doc["rows"]]
     return _table(["V", "VLM GFLOPs w/o -> w/", "speedup", "VLA GFLOPs w/o -> w/", "saving", "latency ms w/o -> w/",
-                   "ΔSR pp [95%]", "pairs"], rows)
+                   "ΔSR pp [95%]", "pairs", "detects (pp)"], rows)
 
 
 def compose_markdown(doc: dict) -> str:
@@ -73,23 +99,36 @@ def compose_markdown(doc: dict) -> str:
 
     rows.append(["joint vs base", "-", _num(doc["delta_success_pp"], "+.1f") + " pp", "-",
                  cut(doc["latency_reduction_pct"]), cut(doc["gflops_reduction_pct"])])
+    paired = doc.get("paired")
+    if paired:
+        rows.append(["joint - base, paired", "-", _delta(paired) + " pp", f"{paired['pairs']} pairs",
+                     f"McNemar p {_p(paired['mcnemar_p'])}", f"detects {_num(paired['detectable'], '.1f', 100)} pp"])
     points = ", ".join(f"{axis} -> {_budget(b)}" for axis, b in doc["points"].items())
+    held = doc.get("held_out")
+    held_text = (f" Held out ({held['how']}): {held['text']}; joint - base paired {_delta(held['vs_full'])} pp, "
+                 f"detects {_num(held['vs_full']['detectable'], '.1f', 100)} pp." if held and "how" in held else "")
     return (_table(["version", "(V,A,D)", "SR (%) [95% CI]", "episodes", "latency (ms)", "GFLOPs"], rows)
             + f"\n\nRule `{doc['rule']}`: {doc['rule_text']}; points: {points}. The joint success is in-sample "
-            "(chosen and reported on the same episodes).")
+            "(chosen and reported on the same episodes)." + held_text)
 
 
 def best_markdown(doc: dict) -> str:
     """The per-task oracle in-sample beside held-out (``eebench best --held-out``)."""
     def row(name: str, r: dict) -> list[str]:
-        return [name, _sr(r), f"{r['successes']}/{r['n']}"]
+        vs = r.get("vs_full")
+        n = f"{r['successes']}/{r['n']}" if isinstance(r["successes"], int) else f"{r['successes']:.1f}/{r['n']} (mean)"
+        extra = [_delta(vs), _num(vs["detectable"], ".1f", 100)] if vs else []
+        return [name, _sr(r), n, *extra]
 
-    rows = [[f"full budget {_budget(doc['full'])}, no selection", _num(doc["full_mean_success"], scale=100), "-"],
+    paired = "vs_full" in doc["in_sample"]
+    rows = [[f"full budget {_budget(doc['full'])}, no selection", _num(doc["full_mean_success"], scale=100), "-",
+             *(["-", "-"] if paired else [])],
             row("in-sample (chosen and reported on the same episodes)", doc["in_sample"])]
     if "held_out" in doc:
-        rows.append(row("held-out (chosen on one half of each task's seeds, judged on the other, both ways)",
-                        doc["held_out"]))
-    return _table(["oracle (each task at its own best budget)", "success (%) [95% CI]", "episodes"], rows)
+        how = doc["held_out"].get("how", "chosen on one half of each task's seeds, judged on the other, both ways")
+        rows.append(row(f"held-out ({how})", doc["held_out"]))
+    extra = ["vs full, paired (pp) [95%]", "detects (pp)"] if paired else []
+    return _table(["oracle (each task at its own best budget)", "success (%) [95% CI]", "episodes", *extra], rows)
 
 
 def controllers_markdown(doc: dict) -> str:
@@ -97,14 +136,19 @@ def controllers_markdown(doc: dict) -> str:
     from eebench.controllers.base import short_name
 
     rows = [[short_name(r["name"]) if r["kind"] == "controller" else r["name"], r["judged"], _sr(r),
-             f"{r['successes']}/{r['episodes']}", _num(r["gflops_per_chunk"], ".3g"), _num(r["latency_ms_per_chunk"])]
+             f"{r['successes']}/{r['episodes']}", _delta(r.get("vs_best_static")),
+             _num((r.get("vs_best_static") or {}).get("detectable"), ".1f", 100),
+             _num(r["gflops_per_chunk"], ".3g"), _num(r["latency_ms_per_chunk"])]
             for r in doc["rows"]]
     specs = [f"`{short_name(r['name'])}` = `{r['name']}`" for r in doc["rows"] if r["kind"] == "controller"]
-    return (_table(["controller", "judged", "SR (%) [95% CI]", "episodes", "GFLOPs per chunk", "ms per chunk"], rows)
+    reference = doc.get("reference") or "the held-out best static budget"
+    return (_table(["controller", "judged", "SR (%) [95% CI]", "episodes", f"Δ vs {reference} (pp) [95%]",
+                    "detects (pp)", "GFLOPs per chunk", "ms per chunk"], rows)
             + ("\n\n" + "; ".join(specs) + "." if specs else ""))
 
 
 MARKDOWN: dict[str, Callable[[dict], str]] = {
+    "summary": lambda doc: summary_markdown(doc["rows"]),
     "truncation": truncation_markdown,
     "ablation_kv": kv_markdown,
     "compose": compose_markdown,

@@ -1,0 +1,91 @@
+"""``eebench report``: one self-contained page and its markdown twin, rendered in headless Chromium."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+
+from analysis_data import FULL, make_store
+from browser import chromium, render
+
+AXIS = [(8, 16, 10), (4, 16, 10), (16, 8, 10), (16, 4, 10)]
+CELLS = [(FULL, "exits"), *((b, "exits") for b in AXIS), *((b, "truncate") for b in AXIS),
+         ((8, 16, 10), "no-kv-synthesis"), ((4, 16, 10), "no-kv-synthesis"), ((16, 16, 5), "exits"), ((16, 16, 2), "exits")]
+PROFILES = [(FULL, "exits"), *((b, "exits") for b in AXIS), ((16, 16, 5), "exits"), ((16, 16, 2), "exits"),
+            ((8, 16, 10), "no-kv-synthesis"), ((4, 16, 10), "no-kv-synthesis")]
+PARTS = ["summary", "heatmap", "pareto", "truncation", "ablation_kv", "compose", "best_held_out", "controllers"]
+
+
+def report(store, out, *extra):
+    return subprocess.run([sys.executable, "-m", "eebench", "report", "metaworld", "-o", str(out), "--repeats", "2",
+                           "--results", str(store), *extra], capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    store = make_store(root / "r.sqlite", CELLS, PROFILES, episodes=6)
+    proc = report(store, root / "out")
+    assert proc.returncode == 0, proc.stderr
+    return root / "out", proc
+
+
+def test_report_fills_every_part_with_command_runs_and_power(written):
+    out, proc = written
+    assert "8 of 8 parts filled" in proc.stdout
+    md = (out / "report.md").read_text()
+    page = (out / "report.html").read_text()
+    for key in PARTS:
+        assert (out / f"{key}.json").exists()
+        assert f'id="{key}"' in page
+    assert md.count("Command: `eebench ") == len(PARTS) and md.count("*Power*: ") == len(PARTS)
+    assert md.count("Runs behind it:") == len(PARTS) and "| 1 | eval |" in md  # the run, its revision and date
+    assert re.search(r"\| 1 \| eval \| \d{4}-\d\d-\d\d \d\d:\d\d:\d\d \| [0-9a-f-]+ \|", md)
+    assert "detects" in md and "pp at 80% power" in md
+    # the markdown twin's figures lie beside it; the page embeds them and loads nothing else
+    for name in re.findall(r"\]\(figures/([^)]+)\)", md):
+        assert (out / "figures" / name).stat().st_size > 5_000
+    sources = re.findall(r'(?:src|href)="([^"]*)"', page)
+    assert sources and all(s.startswith("data:") for s in sources)
+    assert "<script" not in page
+    doc = json.loads((out / "best_held_out.json").read_text())
+    assert doc["held_out"]["scheme"]["repeats"] == 2 and doc["held_out"]["vs_full"]["detectable"] > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert {r["vs"] for r in summary["rows"]} == {"(16,16,10)"}
+
+
+def test_report_renders_in_headless_chromium(written):
+    from PIL import Image
+
+    if chromium() is None:
+        pytest.fail("headless Chromium is not installed: run `bash scripts/setup.sh` (installs Debian's chromium)")
+    out, _ = written
+    page = render(out / "report.html")
+    assert page.errors == []
+    n_img = (out / "report.html").read_text().count("<img ")
+    assert n_img == 4 and len(page.images) == n_img  # heatmap, Pareto, truncation, controllers
+    assert all(i["complete"] and i["width"] > 100 for i in page.images), page.images
+    shot = Image.open(io.BytesIO(page.screenshot)).convert("L")
+    low, high = shot.getextrema()
+    assert shot.size[0] == 1280 and shot.size[1] > 2000 and high - low > 200
+    histogram = shot.histogram()
+    assert sum(histogram[:200]) > 0.02 * sum(histogram)  # ink: text, tables and figures, not a blank page
+
+
+def test_a_part_the_store_cannot_fill_names_the_command(tmp_path):
+    exits_only = [(FULL, "exits"), *((b, "exits") for b in AXIS)]
+    store = make_store(tmp_path / "e.sqlite", exits_only, exits_only, episodes=4)
+    proc = report(store, tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    md = (tmp_path / "out" / "report.md").read_text()
+    [truncation] = [s for s in md.split("\n## ") if s.startswith("Early exits against layer truncation")]
+    assert "Not in the store yet" in truncation and "eebench eval" in truncation and "--mode truncate" in truncation
+    [kv] = [s for s in md.split("\n## ") if s.startswith("KV-cache synthesis")]
+    assert "Not in the store yet" in kv and "no-kv-synthesis" in kv and "eebench " in kv
+    assert not (tmp_path / "out" / "truncation.json").exists() and (tmp_path / "out" / "summary.json").exists()
+    assert "truncation: the store lacks" in proc.stdout
