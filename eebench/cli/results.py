@@ -27,10 +27,9 @@ app.add_typer(results_app, name="results")
 
 ExportTable = Enum("ExportTable", {n: n for n in ("episodes", "runs", "profiles", "distil", "summary")}, type=str)
 ExportFormat = Enum("ExportFormat", {n: n for n in ("csv", "parquet", "json")}, type=str)
-SummaryBy = Enum("SummaryBy", {n: n for n in ("budget", "group", "task")}, type=str)
+SummaryBy = Enum("SummaryBy", {n: n for n in ("budget", "group", "task")}, type=str)  # eebench.summary.SUMMARY_BY
 RunKind = Enum("RunKind", {n: n for n in ("profile", "eval", "distil", "import")}, type=str)
 EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
-SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
 @results_app.command("runs")
@@ -123,6 +122,7 @@ def export_cmd(
     from eebench.checks import check_output_file
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
+    from eebench.summary import summary_table
 
     table, by = table.value, by.value
     benchmark = benchmark.value if benchmark is not None else None
