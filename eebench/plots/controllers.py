@@ -24,7 +24,8 @@ MARKERS = {"best-static": "P", "oracle": "h", "router": "X", "controller": "*"}
 COLORS = {"best-static": "tab:brown", "oracle": "tab:red", "router": "tab:cyan", "controller": "tab:pink"}
 # controllers from `eval --controller` each get their own colour, in this order
 CONTROLLER_COLORS = ("tab:pink", "tab:olive", "tab:gray", "gold", "darkviolet", "teal")
-SHORT_JUDGED = {"in-sample": " (in-sample)", "held-out": " (held-out)", "leave-one-task-out": ""}
+SHORT_JUDGED = {"in-sample": " (in-sample)", "held-out": " (held-out)", "leave-one-task-out": "",
+                "leave-one-instruction-out": ""}
 
 
 def _points(rows: list[dict], col: str) -> list[dict]:
@@ -45,7 +46,7 @@ def _style(doc: dict) -> dict[str, tuple[str, str, str]]:
         if r["kind"] == "controller":
             color = CONTROLLER_COLORS[controllers % len(CONTROLLER_COLORS)]
             controllers += 1
-        elif r["judged"] == "leave-one-task-out":  # beside the same selection held out: a darker shade
+        elif r["judged"] in ("leave-one-task-out", "leave-one-instruction-out"):  # beside the same selection held out: a darker shade
             color = "darkcyan" if r["kind"] == "router" else COLORS[r["kind"]]
         else:
             color = COLORS[r["kind"]]
