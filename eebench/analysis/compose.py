@@ -80,7 +80,7 @@ def paired_to_full(episodes: pd.DataFrame, budget, full, table: pd.DataFrame | N
     budget, full = ",".join(str(int(x)) for x in budget), ",".join(str(int(x)) for x in full)
     if budget not in table or full not in table:
         return Paired(0, 0, 0, 0)
-    both = table[[budget, full]].dropna()
+    both = table[list(dict.fromkeys([budget, full]))].dropna()  # the joint may be the full budget itself
     a, b = both[budget].to_numpy(dtype=bool), both[full].to_numpy(dtype=bool)
     return Paired(int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
 
