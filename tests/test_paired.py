@@ -252,3 +252,17 @@ def test_sweep_dry_run_says_the_episodes_a_difference_needs(tmp_path):
     assert again["episodes_per_cell_needed"] in (30, 31)
     bad = _cli(tmp_path / "none.sqlite", "sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--detect", "10")
     assert bad.returncode == 2 and "add --dry-run" in bad.stderr
+
+
+@pytest.mark.parametrize("args,words", [
+    (["best", "metaworld", "--held-out", "--folds", "1"], ["--folds must be at least 2"]),
+    (["compose", "metaworld", "--held-out", "--repeats", "0"], ["--repeats must be at least 1"]),
+    (["results", "summary", "metaworld", "--vs", "3,3,3"], ["--vs 3,3,3", "no episodes at (3,3,3)", "full"]),
+    (["results", "summary", "--vs", "full"], ["--vs compares budgets within one benchmark"]),
+    (["report", "metaworld", "--repeats", "0"], ["--repeats must be at least 1"]),
+])
+def test_bad_paired_options_are_one_line(parity_stores, args, words):
+    proc = _cli(parity_stores["b"], *args)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("eebench: error: ") and all(w in line for w in words), line
