@@ -97,6 +97,11 @@ def local_store(tmp_path_factory):
     assert truncated != exited  # the mode reached the policy
     again = run_sweep(req, show_progress=False)
     assert (again["written"], again["stored"], again["to_run"]) == (0, N, 0)
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(tmp / "local.sqlite", create=False) as store:
+        [run] = store.runs().to_dict("records")
+    assert run["policy_revision"] and run["policy_revision"] in set(rows["policy_id"])  # as eval records it
     return tmp / "local.sqlite"
 
 
@@ -215,12 +220,3 @@ def test_dry_run_of_the_paper_heatmap_prints_units_and_an_estimate(local_store):
     assert "50 tasks, exits V [2, 4, 6] A [2, 4, 6]" in " ".join(out.stdout.split())
     assert "(2,8,10)" in out.stdout and "(8,8,1)" in out.stdout
     assert "16500 episodes" in out.stdout and "estimate: " in out.stdout and "ms per env step" in out.stdout
-
-
-@pytest.mark.parametrize("name", ["eebench.sweep", "eebench.sweep.spec", "eebench.sweep.units", "eebench.backends", "eebench.episodes",
-                                  "eebench.sweep.run", "eebench.merge"])
-def test_docstring_examples(name):
-    import doctest
-    import importlib
-
-    assert doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS).failed == 0

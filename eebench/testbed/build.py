@@ -29,7 +29,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from eebench.errors import EEBenchError, unknown
+from eebench.errors import unknown
 
 # Easy, medium and hard tasks; two hard ones that a small policy can learn from demonstrations.
 TESTBED_TASKS = (
