@@ -19,7 +19,10 @@ Rules, chosen once here:
   are one policy, and ``--policy`` accepts any spelling, an existing path to it, or the id; a
   name that several weights were evaluated under (retrained in place) picks the newest, with a
   note; the plain policy's
-  rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. When the
+  rows (exits id ``none``) join any exits id, since full-depth budgets use no exit. An episode
+  is counted once per (policy weights, task, budget, mode, seed, look, step limit): when the same
+  one is stored under the plain policy and under the chosen exits id, the exits id's row is kept
+  (:func:`counted_once`). When the
   store holds several and none is chosen, the error lists them. Episodes cut at different step
   limits are never pooled: the scope takes the largest limit present (the benchmark's own,
   when any episode ran to it) unless one is chosen.
@@ -42,6 +45,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from eebench.analysis.stats import Z95, wilson_interval  # noqa: F401 (the summary's interval, used from here)
 from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import DEFAULT_MODE
@@ -53,23 +57,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-Z95 = 1.959963984540054  # two-sided 95% normal quantile
 BUDGET_COLS = ["V", "A", "D"]
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion (stays inside [0, 1], sane at 0/n and n/n)."""
-    if n <= 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    # At 0/n and n/n the bound is exactly 0 or 1; computed, it can miss by the last bit and put
-    # the rate outside its own interval (negative error bars).
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == n else min(1.0, centre + half)
-    return (low, high)
 
 
 def axis_of(budget: tuple[int, int, int] | Budget, full: tuple[int, int, int] | Budget) -> str:
@@ -162,7 +150,7 @@ def load_scope(
         chosen = NO_EXITS
     else:
         chosen = _choose("exits id", exits_id, exit_ids, "--exits")
-    df = df[df["exits_id"].isin({chosen, NO_EXITS})]
+    df = counted_once(df[df["exits_id"].isin({chosen, NO_EXITS})], chosen)
     looks = sorted(df["render"].unique())
     if render is not None and "@" not in render:  # eval's --render values (fast, faithful) name the look alone
         same = [label for label in looks if label.split("@")[0] == render]
@@ -185,6 +173,29 @@ def load_scope(
     df["budget"] = list(zip(df["V"].astype(int), df["A"].astype(int), df["D"].astype(int)))
     df["axis"] = [axis_of(b, full_t) for b in df["budget"]]
     return Scope(benchmark, policy, chosen, render, full_t, df, mode, step_limit, policy_id)
+
+
+EPISODE_KEY = ["policy_id", "task", "V", "A", "D", "mode", "seed", "render", "step_limit"]
+
+
+def counted_once(episodes: pd.DataFrame, exits_id: str, also: list[str] = ()) -> pd.DataFrame:
+    """``episodes`` with each (policy weights, task, budget, mode, seed, look, step limit) once: a row
+    stored under ``exits_id`` wins over the same episode stored under the plain policy (``none``);
+    ``also``: further key columns (a controller's spec).
+
+        >>> import pandas as pd
+        >>> ep = pd.DataFrame({"policy_id": ["p"] * 3, "task": ["t"] * 3, "V": [16] * 3, "A": [16] * 3, "D": [10] * 3,
+        ...                    "mode": ["exits"] * 3, "seed": [0, 0, 1], "render": ["fast@64"] * 3, "step_limit": [5] * 3,
+        ...                    "exits_id": ["none", "e1", "none"], "id": [1, 2, 3]})
+        >>> counted_once(ep, "e1")[["seed", "exits_id"]].values.tolist()
+        [[0, 'e1'], [1, 'none']]
+    """
+    if episodes.empty:
+        return episodes
+    own = (episodes["exits_id"] == exits_id).astype(int)
+    keep = episodes.assign(_own=own).sort_values(["_own", "id"], ascending=[False, True], kind="stable")
+    keep = keep.drop_duplicates([*EPISODE_KEY, *also], keep="first").drop(columns="_own")
+    return episodes[episodes.index.isin(keep.index)]
 
 
 def _choose_policy(df: pd.DataFrame, wanted: str | None) -> tuple[str, str]:
@@ -313,3 +324,77 @@ def order_budgets(budgets: list[tuple[int, int, int]], full: tuple[int, int, int
         return (rank[axis], *(-x for x in b))
 
     return sorted(set(budgets), key=key)
+
+
+SUMMARY_BY = ("budget", "group", "task")
+
+
+def summary_table(store: ResultsStore, benchmark: str | None, by: str, options, vs: str | None = None) -> pd.DataFrame:
+    """Success per budget (and group or task) of one run mode with Wilson bounds, latency and GFLOPs
+    where known (what ``eebench results summary`` prints); ``options`` an
+    :class:`eebench.analysis.scope.ScopeOptions`.
+
+    ``vs`` (``"full"`` or ``"V,A,D"``) adds each row's success minus that budget's, paired on the
+    same (task, seed) episodes of the row: ``vs_diff``, its Newcombe 95% bounds ``vs_low`` and
+    ``vs_high``, McNemar's exact ``vs_p``, ``vs_pairs`` and ``vs_detectable`` (the smallest
+    difference the pairs detect at 80% power).
+    """
+    from eebench.errors import unknown
+    from eebench.select import budget_text
+
+    if by not in SUMMARY_BY:
+        raise unknown("--by", by, SUMMARY_BY)
+    keys = {"budget": [], "group": ["group"], "task": ["group", "task"]}[by]
+    mode = options.mode
+    if benchmark is None:
+        ep = store.episodes(mode=mode)
+        if ep.empty:
+            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
+                               "or `eebench results import` first")
+        return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
+    scope = options.load(store, benchmark)
+    table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
+    costs = cost_table(store, scope, options.device, options.flops).drop(columns=["device"])
+    table = table.merge(costs, on=BUDGET_COLS, how="left")
+    table["latency_ms"] = table["latency_ms"].where(table["latency_ms"].notna(), table["episode_latency_ms"])
+    budgets = list(zip(table["V"], table["A"], table["D"]))
+    table.insert(len(keys), "budget", [budget_text(b, scope.full) for b in budgets])
+    table["axis"] = [axis_of(b, scope.full) for b in budgets]
+    rank = {b: i for i, b in enumerate(order_budgets(budgets, scope.full))}
+    table["_rank"] = [rank[b] for b in budgets]
+    table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
+    table["mode"] = scope.mode
+    table["step_limit"] = scope.step_limit
+    if vs is not None:
+        table = _with_paired(table, scope, keys, vs)
+    return table.reset_index(drop=True)
+
+
+def _with_paired(table: pd.DataFrame, scope: Scope, keys: list[str], vs: str) -> pd.DataFrame:
+    """``table`` with the paired columns against budget ``vs`` (see :func:`summary_table`)."""
+    from eebench.analysis.stats import Paired
+
+    ref = scope.full if vs == "full" else tuple(Budget.parse(vs).as_list())
+    ep = scope.episodes
+    at = {b: g.groupby([*keys, "task", "seed"] if "task" not in keys else [*keys, "seed"])["success"].first()
+          for b, g in ep.groupby("budget")}
+    if ref not in at:
+        raise EEBenchError(f"--vs {vs}: no episodes at {Budget(*ref)} in this scope "
+                           f"(choose one of: full, {', '.join(str(Budget(*b)) for b in sorted(at))})")
+    base = at[ref]
+    cols: dict[str, list] = {c: [] for c in ("vs_pairs", "vs_diff", "vs_low", "vs_high", "vs_p", "vs_detectable")}
+    for row in table.itertuples(index=False):
+        if (int(row.V), int(row.A), int(row.D)) == ref:  # the reference itself: nothing to compare
+            for c in cols:
+                cols[c].append(math.nan)
+            continue
+        mine = at[(int(row.V), int(row.A), int(row.D))]
+        if keys:  # the row's group (and task) only
+            where = tuple(getattr(row, k) for k in keys)
+            mine = mine.xs(where, level=list(range(len(keys))), drop_level=False) if len(mine) else mine
+        shared = mine.index.intersection(base.index)
+        pair = Paired.of(mine.loc[shared].astype(bool), base.loc[shared].astype(bool))
+        low, high = pair.interval
+        for c, v in zip(cols, (pair.n, pair.difference, low, high, pair.p_value, pair.detectable)):
+            cols[c].append(v)
+    return table.assign(vs=str(Budget(*ref)), **cols)
