@@ -54,9 +54,9 @@ def main() -> None:
     import torch
     from lerobot.scripts.lerobot_eval import eval_policy
 
+    from eebench.backends import LocalBackend, PolicyRecipe, RayBackend, UnitJob
     from eebench.envs.metaworld import Look, env_processors, make_env, resolve_tasks
     from eebench.envs.rollout import run_task
-    from eebench.backends import LocalBackend, PolicyRecipe, RayBackend, UnitJob
     from eebench.sweep.units import plan_units
 
     torch.set_num_threads(args.threads)

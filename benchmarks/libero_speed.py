@@ -33,8 +33,17 @@ t = time.perf_counter()
 for _ in range(a.steps):
     env.step(np.zeros(L.ACTION_DIM, dtype=np.float32))
 step = (time.perf_counter() - t) / a.steps
-line = json.dumps({"task": a.task, "size": a.size, "look": "fast" if a.fast else "lerobot", "first_reset_s": round(first, 2),
-                   "reset_s": round(float(np.mean(resets)), 2), "step_s": round(step, 3), "load1": os.getloadavg()[0]})
+line = json.dumps(
+    {
+        "task": a.task,
+        "size": a.size,
+        "look": "fast" if a.fast else "lerobot",
+        "first_reset_s": round(first, 2),
+        "reset_s": round(float(np.mean(resets)), 2),
+        "step_s": round(step, 3),
+        "load1": os.getloadavg()[0],
+    }
+)
 print(line)
 os.makedirs("results/benchmarks", exist_ok=True)
 with open("results/benchmarks/libero_speed.jsonl", "a") as f:

@@ -7,8 +7,8 @@ Prints the measurements and writes them to ``results/benchmarks/metaworld_speed.
 
 import json
 import os
-from pathlib import Path
 import time
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -40,13 +40,18 @@ def main() -> None:
         n += len(r["demos"])
         steps += sum(len(d.actions) for d in r["demos"])
     dt = time.perf_counter() - t
-    print(f"expert demos fast@64, 1 process: {n / dt * 60:.1f} episodes/min, {dt / steps * 1000:.1f} ms per step, {steps / n:.0f} steps/episode")
+    print(
+        f"expert demos fast@64, 1 process: {n / dt * 60:.1f} episodes/min, {dt / steps * 1000:.1f} ms per step, "
+        f"{steps / n:.0f} steps/episode"
+    )
     tiny = load_policy("smolvla-tiny")
     res = run_task(tiny, "push", 3, look=Look("fast", 64), max_steps=100)
     lat = np.median([r.latency_ms for r in res])
     per_step = sum(r.wall_s for r in res) / sum(r.steps for r in res) * 1000
-    print(f"smolvla-tiny rollout fast@64: {lat:.0f} ms per chunk (median), {per_step:.1f} ms per env step incl. policy, "
-          f"{len(res) / sum(r.wall_s for r in res) * 60:.1f} episodes/min at 100 steps")
+    print(
+        f"smolvla-tiny rollout fast@64: {lat:.0f} ms per chunk (median), {per_step:.1f} ms per env step incl. policy, "
+        f"{len(res) / sum(r.wall_s for r in res) * 60:.1f} episodes/min at 100 steps"
+    )
     out.update(expert_episodes_per_min=n / dt * 60, expert_ms_per_step=dt / steps * 1000, tiny_policy_ms_per_chunk=lat,
                tiny_rollout_ms_per_step=per_step)
     path = Path("results/benchmarks/metaworld_speed.json")

@@ -105,9 +105,12 @@ def main() -> None:
                "At the 5% level, no test finds a difference between the two noise schemes' success or reward.")
 
     def line(name, c):
-        return (f"| {name} | {c['episodes']} | {c['eebench_success']} [{c['eebench_ci'][0]:.2f}, {c['eebench_ci'][1]:.2f}] | "
-                f"{c['lerobot_success']} [{c['lerobot_ci'][0]:.2f}, {c['lerobot_ci'][1]:.2f}] | {c['fisher_p']:.2f} | "
-                f"{c['eebench_reward_mean']:.1f} | {c['lerobot_reward_mean']:.1f} | {c['mannwhitney_p']:.2f} |")
+        return (
+            f"| {name} | {c['episodes']} | {c['eebench_success']} [{c['eebench_ci'][0]:.2f}, "
+            f"{c['eebench_ci'][1]:.2f}] | "
+            f"{c['lerobot_success']} [{c['lerobot_ci'][0]:.2f}, {c['lerobot_ci'][1]:.2f}] | {c['fisher_p']:.2f} | "
+            f"{c['eebench_reward_mean']:.1f} | {c['lerobot_reward_mean']:.1f} | {c['mannwhitney_p']:.2f} |"
+        )
 
     lines = [
         "# Per-episode noise (eebench) vs one global stream (lerobot-eval), in distribution", "",

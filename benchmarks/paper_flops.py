@@ -61,7 +61,9 @@ def run(policies) -> dict:
             wanted = vads if kv else [f"{v},{abl[0]},{abl[1]}" for v in abl[2]]
             recs = profile_budgets(policy, vads=wanted, device="meta", mode="exits" if kv else "no-kv-synthesis")
             out[policy][setting] = {_key(r.vad): r.to_dict() for r in recs}
-            print(f"{policy} kv_synthesis={kv}: {len(recs)} budgets in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+            print(
+                f"{policy} kv_synthesis={kv}: {len(recs)} budgets in {time.perf_counter() - t0:.0f} s", file=sys.stderr
+            )
     return out
 
 
@@ -74,7 +76,8 @@ def _g(rec, conv, *path):
 
 def joint_table(data) -> list[str]:
     lines = [
-        "| policy | (V,A,D) | ours, profiler convention | ours, complete | paper | ours / paper | ratio to full: ours profiler / complete / paper |",
+        "| policy | (V,A,D) | ours, profiler convention | ours, complete | paper | ours / paper | ratio to full: ours "
+        "profiler / complete / paper |",
         "|---|---|---|---|---|---|---|",
     ]
     for policy, rows in JOINT.items():
@@ -95,7 +98,8 @@ def joint_table(data) -> list[str]:
 
 def breakdown_table(data) -> list[str]:
     lines = [
-        "| policy | (V,A,D) | convention | vision | backbone layers | VLM exit | KV synthesis | denoising (expert / exit / action io) | other | total |",
+        "| policy | (V,A,D) | convention | vision | backbone layers | VLM exit | KV synthesis | denoising (expert / "
+        "exit / action io) | other | total |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for policy, rows in JOINT.items():
@@ -109,14 +113,16 @@ def breakdown_table(data) -> list[str]:
                 lines.append(
                     f"| {policy} | ({vad}) | {'profiler' if conv == 'profiler' else 'complete'} | {g['vision']:.1f} | "
                     f"{g['backbone_layers']:.1f} | {g['vlm_exit']:.1f} | {g['kv_synthesis']:.1f} | {dn['total']:.1f} "
-                    f"({dn['expert_layers']:.1f} / {dn['expert_exit']:.1f} / {dn['action_io']:.2f}) | {g['other']:.3f} | {g['total']:.1f} |"
+                    f"({dn['expert_layers']:.1f} / {dn['expert_exit']:.1f} / {dn['action_io']:.2f}) | "
+                    f"{g['other']:.3f} | {g['total']:.1f} |"
                 )
     return lines
 
 
 def ablation_table(data, conv: str) -> list[str]:
     lines = [
-        "| policy | V (A, D) | backbone layers w/o | w/ | paper VLM w/o | w/ | VLM exit | KV synthesis | VLA w/o | w/ | paper VLA w/o | w/ |",
+        "| policy | V (A, D) | backbone layers w/o | w/ | paper VLM w/o | w/ | VLM exit | KV synthesis | VLA w/o | w/ "
+        "| paper VLA w/o | w/ |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for policy, (a, d, rows) in ABLATION.items():
@@ -127,7 +133,8 @@ def ablation_table(data, conv: str) -> list[str]:
             w, wo = data[policy]["kv"][vad], data[policy]["no_kv"][vad]
             tot = "gflops_profiler" if conv == "profiler" else "gflops_full"
             lines.append(
-                f"| {policy} | {v} ({a}, {d}) | {_g(wo, conv, 'backbone_layers'):.1f} | {_g(w, conv, 'backbone_layers'):.1f} | "
+                f"| {policy} | {v} ({a}, {d}) | {_g(wo, conv, 'backbone_layers'):.1f} | "
+                f"{_g(w, conv, 'backbone_layers'):.1f} | "
                 f"{p_vlm_wo} | {p_vlm_w} | {_g(w, conv, 'vlm_exit'):.1f} | {_g(w, conv, 'kv_synthesis'):.2f} | "
                 f"{wo[tot]:.1f} | {w[tot]:.1f} | {p_vla_wo} | {p_vla_w} |"
             )
@@ -140,7 +147,8 @@ def markdown(data, command: str, seconds: float) -> str:
     head = [
         "# The paper's FLOPs against eebench's count",
         "",
-        f"Made by `{command}` in {seconds:.0f} s (eebench {any_rec['eebench_version']}, torch {any_rec['torch_version']}, "
+        f"Made by `{command}` in {seconds:.0f} s (eebench {any_rec['eebench_version']}, torch "
+        f"{any_rec['torch_version']}, "
         f"{m['platform']}). Meta device: no compute; counts equal real compute (tests/test_profile_flops.py). "
         "Batch 1, one action-generation call, random weights at real geometry, the presets' inputs "
         "(smolvla-metaworld: 1 camera at 480 px, 48 prompt tokens; smolvla-libero: 2 cameras at 256 px, 13 tokens; "
@@ -154,10 +162,15 @@ def markdown(data, command: str, seconds: float) -> str:
         "## Base and joint configurations",
         "",
     ]
-    body = joint_table(data) + ["", "Breakdown of the same calls (GFLOPs; denoising is all D steps):", ""] + breakdown_table(data)
+    body = (
+        joint_table(data)
+        + ["", "Breakdown of the same calls (GFLOPs; denoising is all D steps):", ""]
+        + breakdown_table(data)
+    )
     body += ["", "## KV cache synthesis ablation (LIBERO)", "",
              "\"backbone layers\" = the backbone decoder layers that run (1..V with synthesis; 1..A without), "
-             "the VLM exit (ET_V) and the synthesis (RMSNorm + k/v projections + RoPE of layers V < i <= A) separately; "
+             "the VLM exit (ET_V) and the synthesis (RMSNorm + k/v projections + RoPE of layers V < i <= A) "
+             "separately; "
              "VLA = the whole call. Ours with (w/) and without (w/o) synthesis, beside the paper's.", "",
              "Profiler convention (the paper's):", ""] + ablation_table(data, "profiler")
     body += ["", "Complete count:", ""] + ablation_table(data, "full")
@@ -168,7 +181,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", nargs="*", default=list(JOINT))
     ap.add_argument("--out", default="results/benchmarks/paper_flops")
-    ap.add_argument("--from-json", action="store_true", help="re-render the markdown from the existing .json (no counting)")
+    ap.add_argument(
+        "--from-json", action="store_true", help="re-render the markdown from the existing .json (no counting)"
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.from_json:

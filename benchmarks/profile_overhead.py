@@ -49,8 +49,11 @@ def count_meta(name):
         return ep.policy.predict_action_chunk(batch, noise=noise)
 
     out = {}
-    for key, fn, steps in [("stock", stock, full.D), ("eebench_full", flops.budget_call(ep, full, batch, noise), full.D),
-                           ("joint", flops.budget_call(ep, joint, batch, noise), joint.D)]:
+    for key, fn, steps in [
+        ("stock", stock, full.D),
+        ("eebench_full", flops.budget_call(ep, full, batch, noise), full.D),
+        ("joint", flops.budget_call(ep, joint, batch, noise), joint.D),
+    ]:
         c = flops.count_flops(fn, steps=steps, meta=True)
         out[key] = {"profiler": c.profiler.total, "complete": c.complete.total}
     return out
@@ -134,10 +137,16 @@ def main():
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        s, e, ls, le = r["flops"]["stock"], r["flops"]["eebench_full"], r["latency_ms"]["stock"], r["latency_ms"]["eebench_full"]
+        s, e, ls, le = (
+            r["flops"]["stock"],
+            r["flops"]["eebench_full"],
+            r["latency_ms"]["stock"],
+            r["latency_ms"]["eebench_full"],
+        )
         lines.append(
             f"| {r['preset']} | {s['profiler'] * g:.2f} / {s['complete'] * g:.2f} | {e['profiler'] * g:.2f} / "
-            f"{e['complete'] * g:.2f} | {'yes' if s == e else 'NO'} | {ls['median']:.0f} [{ls['p10']:.0f}-{ls['p90']:.0f}] | "
+            f"{e['complete'] * g:.2f} | {'yes' if s == e else 'NO'} | {ls['median']:.0f} "
+            f"[{ls['p10']:.0f}-{ls['p90']:.0f}] | "
             f"{le['median']:.0f} [{le['p10']:.0f}-{le['p90']:.0f}] | {100 * (le['median'] / ls['median'] - 1):+.1f}% | "
             f"{'yes' if r['same_output'] else 'no'} |"
         )
@@ -145,13 +154,20 @@ def main():
         "",
         "## Joint budget vs full policy",
         "",
-        "| preset | budget | GFLOPs profiler (paper full) | GFLOPs complete | FLOPs ratio | ms median [p10-p90] | latency ratio |",
+        "| preset | budget | GFLOPs profiler (paper full) | GFLOPs complete | FLOPs ratio | ms median [p10-p90] | "
+        "latency ratio |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        e, j, le, lj = r["flops"]["eebench_full"], r["flops"]["joint"], r["latency_ms"]["eebench_full"], r["latency_ms"]["joint"]
+        e, j, le, lj = (
+            r["flops"]["eebench_full"],
+            r["flops"]["joint"],
+            r["latency_ms"]["eebench_full"],
+            r["latency_ms"]["joint"],
+        )
         lines.append(
-            f"| {r['preset']} | full | {e['profiler'] * g:.2f} ({PAPER_GFLOPS[r['preset']]}) | {e['complete'] * g:.2f} | 1.000 | "
+            f"| {r['preset']} | full | {e['profiler'] * g:.2f} ({PAPER_GFLOPS[r['preset']]}) | "
+            f"{e['complete'] * g:.2f} | 1.000 | "
             f"{le['median']:.0f} [{le['p10']:.0f}-{le['p90']:.0f}] | 1.000 |"
         )
         lines.append(

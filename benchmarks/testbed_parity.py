@@ -57,7 +57,9 @@ def main() -> None:
                 info = eval_policy(vec, loaded.policy, env_pre, env_post, loaded.preprocessor, loaded.postprocessor,
                                    n_episodes=1, start_seed=seed)
             theirs = info["per_episode"][0]
-            match = bool(theirs["success"]) == bool(ours["success"]) and abs(theirs["sum_reward"] - ours["reward"]) < 1e-3
+            match = (
+                bool(theirs["success"]) == bool(ours["success"]) and abs(theirs["sum_reward"] - ours["reward"]) < 1e-3
+            )
             same += match
             rows.append(f"| {ref.name} | {seed} | {bool(ours['success'])} | {bool(theirs['success'])} | "
                         f"{ours['reward']:.3f} | {theirs['sum_reward']:.3f} | {'yes' if match else 'NO'} |")

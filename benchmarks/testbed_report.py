@@ -34,7 +34,9 @@ def main() -> None:
     scope = load_scope(store, "metaworld", manifest["checkpoint"], eval_out["exits_id"], eval_out["render"], None)
     episodes = scope.episodes
     full = scope.full
-    budgets = order_budgets(sorted({tuple(int(x) for x in b) for b in episodes[["V", "A", "D"]].itertuples(index=False)}), full)
+    budgets = order_budgets(
+        sorted({tuple(int(x) for x in b) for b in episodes[["V", "A", "D"]].itertuples(index=False)}), full
+    )
     groups = {t: g for t, g in zip(episodes["task"], episodes["group"])}
     order = {"easy": 0, "medium": 1, "hard": 2, "very_hard": 3}
     tasks = sorted(groups, key=lambda t: (order.get(groups[t], 9), t))
@@ -44,7 +46,8 @@ def main() -> None:
     seed = cfg.get("seed", 1000)
     lines.append(
         f"Policy `smolvla-testbed` trained from scratch ({cfg['train_steps']} steps, batch {cfg['train_batch']}) on "
-        f"{cfg['demos_per_task']} scripted-expert demos per task (seeds 0-{cfg['demos_per_task'] - 1}), exits distilled "
+        f"{cfg['demos_per_task']} scripted-expert demos per task (seeds 0-{cfg['demos_per_task'] - 1}), exits "
+        "distilled "
         f"{cfg['distil_steps']} steps; evaluated on held-out seeds {seed}-{seed + cfg['eval_episodes'] - 1} "
         f"({cfg['eval_episodes']} episodes per task and budget, at most {cfg['eval_max_steps']} steps, look "
         f"{eval_out['render']}). Machine: {platform.machine()}, 2 CPU cores. Made by `eebench testbed build"

@@ -51,7 +51,9 @@ def _nvidia_driver() -> bool:
     elsewhere, where torch decides."""
     if not sys.platform.startswith("linux"):
         return True
-    return Path("/proc/driver/nvidia/version").exists() or Path("/dev/nvidia0").exists() or Path("/dev/nvidiactl").exists()
+    return (
+        Path("/proc/driver/nvidia/version").exists() or Path("/dev/nvidia0").exists() or Path("/dev/nvidiactl").exists()
+    )
 
 
 def check_seed(seed: int, flag: str = "--seed") -> int:
@@ -89,7 +91,9 @@ def check_output_dir(path: str | os.PathLike, flag: str, create: bool = True) ->
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise EEBenchError(f"{flag} {path}: cannot create this folder ({err.strerror}; choose another {flag})") from None
+        raise EEBenchError(
+            f"{flag} {path}: cannot create this folder ({err.strerror}; choose another {flag})"
+        ) from None
     if not os.access(path, os.W_OK):
         raise EEBenchError(f"{flag} {path}: folder is not writable (choose another {flag})")
     return path

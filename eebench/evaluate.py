@@ -9,7 +9,8 @@
 (Not a doctest: it rolls out in the Meta-World simulator; tests/test_eval.py runs it.)
 
 One loaded policy serves every budget of a run (or one per worker process). Each episode goes
-through the episode pipeline (:mod:`eebench.episodes`): written to the results store as it ends; a re-run of the same command skips what the store
+through the episode pipeline (:mod:`eebench.episodes`): written to the results store as it ends; a re-run of the same
+command skips what the store
 already holds under the same key: the policy's weights (``ExitedPolicy.policy_id``, not the name typed),
 exits, task, budget, run mode, episode, seed, look and step limit, so an interrupted evaluation
 resumes where it stopped and a run under other conditions writes new episodes. The protocol is lerobot-eval's (seeds
@@ -88,7 +89,9 @@ def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[s
 
         bmap = load_budget_map(budget_map)
         if bmap.mode != mode:
-            raise EEBenchError(f"budget map {budget_map} was chosen in mode {bmap.mode}: run it with --mode {bmap.mode}")
+            raise EEBenchError(
+                f"budget map {budget_map} was chosen in mode {bmap.mode}: run it with --mode {bmap.mode}"
+            )
         return {ref.name: [ep.budget(bmap.budget_for(ref.name))] for ref in refs}
     budgets = [ep.budget(v) for v in vads] if vads else [ep.full_budget]
     budgets = list(dict.fromkeys(budgets))

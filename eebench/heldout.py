@@ -77,7 +77,9 @@ class FoldScheme:
 
     def __post_init__(self) -> None:
         if self.folds < 2:
-            raise EEBenchError(f"--folds must be at least 2, not {self.folds} (a choice needs episodes to be judged on)")
+            raise EEBenchError(
+                f"--folds must be at least 2, not {self.folds} (a choice needs episodes to be judged on)"
+            )
         if self.repeats < 1:
             raise EEBenchError(f"--repeats must be at least 1, not {self.repeats}")
 
@@ -199,7 +201,8 @@ class HeldOut:
                             else "Wilson"}
 
     def text(self) -> str:
-        """``61.7% [49.0, 73.0] (37/60)``; over repeats ``61.7% [49.0, 73.0], SD 2.1 pp, 58.3-65.0 over 20 repeats (60 episodes)``."""
+        """``61.7% [49.0, 73.0] (37/60)``; over repeats ``61.7% [49.0, 73.0], SD 2.1 pp, 58.3-65.0 over 20 repeats
+        (60 episodes)``."""
         if self.repeats == 1:
             return self.estimates[0].text()
         low, high = self.interval
@@ -252,8 +255,15 @@ class CrossFit:
         held: dict[str, Any] = {**self.held_out.to_json(), "scheme": self.scheme.to_json(),
                                 "split": self.scheme.to_json()["split"]}
         if self.scheme.repeats == 1:
-            held["folds"] = [{"scored_on_fold": p.fold, "chosen_on_folds": [k for k in range(self.scheme.folds) if k != p.fold],
-                              "choice": choice_json(p.choice), **p.report.to_json()} for p in self.parts]
+            held["folds"] = [
+                {
+                    "scored_on_fold": p.fold,
+                    "chosen_on_folds": [k for k in range(self.scheme.folds) if k != p.fold],
+                    "choice": choice_json(p.choice),
+                    **p.report.to_json(),
+                }
+                for p in self.parts
+            ]
         else:
             held["per_repeat"] = [e.rate for e in self.held_out.estimates]
             held["choices"] = [{"choice": choice_json(c), "folds": sum(1 for p in self.parts if p.choice == c)}
@@ -291,7 +301,9 @@ def cross_fit(episodes: pd.DataFrame, select: Selector, score: Scorer, scheme: F
         chosen = select(episodes[~scored])
         report = Estimate(*score(episodes[scored], chosen))
         if report.n == 0:
-            raise EEBenchError(f"the choice made without fold {k} ({chosen}) has no episodes in fold {k} to be judged on")
+            raise EEBenchError(
+                f"the choice made without fold {k} ({chosen}) has no episodes in fold {k} to be judged on"
+            )
         parts.append(Part(repeat, k, chosen, report, episodes.index[scored.to_numpy()]))
     choice = select(episodes)
     return CrossFit(Estimate(*score(episodes, choice)), choice, scheme, tuple(parts))

@@ -33,7 +33,8 @@ from collections.abc import Iterable, Iterator
 # Third-party loggers whose WARNING-level records are known noise on every eebench command.
 NOISE = {
     "robosuite_logs": "robosuite's 'No private macro file found!' at every import",
-    "transformers": "model-building notices (weights not initialised from a checkpoint: eebench's are random or checked)",
+    "transformers": "model-building notices (weights not initialised from a checkpoint: eebench's are random or "
+                    "checked)",
     "torch.utils.flop_counter": "one line per op the flop counter cannot count (conv2d)",
 }
 

@@ -25,7 +25,8 @@ merged in one transaction; the sources are opened read-only and must have OUT's 
     ...         for i in episodes:
     ...             _ = store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3",
     ...                                                      Budget(8, 8, 10), i, 1000 + i, True))
-    >>> summary = merge_stores([os.path.join(tmp, "a.sqlite"), os.path.join(tmp, "b.sqlite")], os.path.join(tmp, "all.sqlite"))
+    >>> sources = [os.path.join(tmp, "a.sqlite"), os.path.join(tmp, "b.sqlite")]
+    >>> summary = merge_stores(sources, os.path.join(tmp, "all.sqlite"))
     >>> summary["sources"], summary["episodes"]   # episode 1 is in both: stored once
     (2, 3)
 """
@@ -127,7 +128,9 @@ def _merge_one(conn: sqlite3.Connection, path: Path, counts: dict) -> None:
             values["extra"] = json.dumps(extra, sort_keys=True)
             cols = ", ".join(f'"{c}"' for c in values)
             marks = ", ".join("?" for _ in values)
-            remap[old_id] = conn.execute(f"INSERT INTO main.runs ({cols}) VALUES ({marks})", list(values.values())).lastrowid
+            remap[old_id] = conn.execute(
+                f"INSERT INTO main.runs ({cols}) VALUES ({marks})", list(values.values())
+            ).lastrowid
             new_runs.add(old_id)
             counts["runs"] += 1
         for table in record_tables:

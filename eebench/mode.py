@@ -18,7 +18,7 @@ The mode changes an episode's outcome and a profile's cost, so it is part of bot
     >>> mode.check("truncation")
     Traceback (most recent call last):
     ...
-    eebench.errors.EEBenchError: unknown --mode 'truncation' (did you mean 'truncate'?); choose from: exits, no-kv-synthesis, truncate
+    eebench.errors.EEBenchError: unknown --mode 'truncation' (did you mean 'truncate'?); choose from: exits, ...
 """
 
 from __future__ import annotations

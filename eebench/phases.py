@@ -34,6 +34,7 @@ import contextlib
 from collections.abc import Iterator
 from typing import Protocol
 
+
 class Listener(Protocol):
     def enter(self, name: str) -> None: ...
 

@@ -6,7 +6,8 @@ mean success of the full policy (the paper: 60.7% -> 79.5% for SmolVLA on Meta-W
     >>> import pandas as pd
     >>> rates = pd.DataFrame({"task": ["a", "a", "b", "b"], "V": [16, 8, 16, 8], "A": [16, 16, 16, 16],
     ...                       "D": [10, 10, 10, 10], "n": [10] * 4, "successes": [5, 9, 7, 7]})
-    >>> costs = pd.DataFrame({"V": [16, 8], "A": [16, 16], "D": [10, 10], "latency_ms": [40.0, 30.0], "gflops": [300.0, 200.0]})
+    >>> costs = pd.DataFrame({"V": [16, 8], "A": [16, 16], "D": [10, 10], "latency_ms": [40.0, 30.0],
+    ...                       "gflops": [300.0, 200.0]})
     >>> sel = choose_best(rates, costs, full=(16, 16, 10))
     >>> sel.budgets
     {'a': (8, 16, 10), 'b': (8, 16, 10)}
@@ -90,7 +91,11 @@ def choose_best(
     max_gflops: float | None = None,
 ) -> Selection:
     """Best budget per task from a (task, V, A, D, n, successes) table and a (V, A, D, latency_ms, gflops) table."""
-    merged = rates.merge(costs, on=["V", "A", "D"], how="left") if not costs.empty else rates.assign(latency_ms=math.nan, gflops=math.nan)
+    merged = (
+        rates.merge(costs, on=["V", "A", "D"], how="left")
+        if not costs.empty
+        else rates.assign(latency_ms=math.nan, gflops=math.nan)
+    )
     merged = merged.assign(rate=merged["successes"] / merged["n"])
     full_rows = merged[(merged["V"] == full[0]) & (merged["A"] == full[1]) & (merged["D"] == full[2])]
     full_rates = {str(t): float(r) for t, r in zip(full_rows["task"], full_rows["rate"])}
@@ -182,7 +187,12 @@ def load_budget_map(path: str | Path) -> BudgetMap:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise EEBenchError(f"budget map {path} is not JSON: {err}") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("budgets"), dict) or "policy" not in doc or "benchmark" not in doc:
+    if (
+        not isinstance(doc, dict)
+        or not isinstance(doc.get("budgets"), dict)
+        or "policy" not in doc
+        or "benchmark" not in doc
+    ):
         raise EEBenchError(f"budget map {path} needs 'policy', 'benchmark' and a 'budgets' object of task -> [V, A, D]")
     budgets: dict[str, Budget] = {}
     for task, value in doc["budgets"].items():

@@ -128,7 +128,8 @@ def load_scope(
     mode: str = DEFAULT_MODE,
     step_limit: int | None = None,
 ) -> Scope:
-    """The episodes of one benchmark/mode/policy/exits/render/step limit, with the full budget; one-line errors otherwise."""
+    """The episodes of one benchmark/mode/policy/exits/render/step limit, with the full budget; one-line errors
+    otherwise."""
     from eebench.store import NO_EXITS
 
     if not store.benchmarks():
@@ -164,7 +165,9 @@ def load_scope(
     if step_limit is None:
         step_limit = limits[-1]
     elif step_limit not in limits:
-        raise EEBenchError(f"no episodes with step limit {step_limit} here; the store has {', '.join(map(str, limits))}")
+        raise EEBenchError(
+            f"no episodes with step limit {step_limit} here; the store has {', '.join(map(str, limits))}"
+        )
     df = df[df["step_limit"] == step_limit].copy()
     if full is None:
         full_t = (int(df["V"].max()), int(df["A"].max()), int(df["D"].max()))
@@ -185,7 +188,8 @@ def counted_once(episodes: pd.DataFrame, exits_id: str, also: list[str] = ()) ->
 
         >>> import pandas as pd
         >>> ep = pd.DataFrame({"policy_id": ["p"] * 3, "task": ["t"] * 3, "V": [16] * 3, "A": [16] * 3, "D": [10] * 3,
-        ...                    "mode": ["exits"] * 3, "seed": [0, 0, 1], "render": ["fast@64"] * 3, "step_limit": [5] * 3,
+        ...                    "mode": ["exits"] * 3, "seed": [0, 0, 1], "render": ["fast@64"] * 3,
+        ...                    "step_limit": [5] * 3,
         ...                    "exits_id": ["none", "e1", "none"], "id": [1, 2, 3]})
         >>> counted_once(ep, "e1")[["seed", "exits_id"]].values.tolist()
         [[0, 'e1'], [1, 'none']]
@@ -262,7 +266,8 @@ def rate_table(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
 
 
 def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flops: str = "profiler") -> pd.DataFrame:
-    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest profile row of the scope's policy, exits and mode."""
+    """Per budget (V, A, D): ``latency_ms`` and ``gflops`` from the newest profile row of the scope's policy, exits
+    and mode."""
     import pandas as pd
 
     from eebench.store import NO_EXITS
@@ -277,7 +282,9 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
     # Rows of the chosen exits id win over plain-policy rows for the same budget, then newest wins.
     prof = prof.assign(_own=(prof["exits_id"] == exits_id).astype(int)).sort_values(["_own", "id"])
     prof = prof.groupby(BUDGET_COLS, as_index=False).last()
-    primary, fallback = ("gflops_profiler", "gflops_full") if flops == "profiler" else ("gflops_full", "gflops_profiler")
+    primary, fallback = (
+        ("gflops_profiler", "gflops_full") if flops == "profiler" else ("gflops_full", "gflops_profiler")
+    )
     gflops = prof[primary].where(prof[primary].notna(), prof[fallback])
     return pd.DataFrame(
         {
@@ -306,7 +313,8 @@ def budget_table(scope: Scope, costs: pd.DataFrame) -> pd.DataFrame:
         table["gflops"] = float("nan")
     profiled = table["latency_ms"].notna()
     table["latency_source"] = [
-        "profile" if p else ("episodes" if pd.notna(e) else "none") for p, e in zip(profiled, table["episode_latency_ms"])
+        "profile" if p else ("episodes" if pd.notna(e) else "none")
+        for p, e in zip(profiled, table["episode_latency_ms"])
     ]
     table["latency_ms"] = table["latency_ms"].where(profiled, table["episode_latency_ms"])
     table["budget"] = list(zip(table["V"].astype(int), table["A"].astype(int), table["D"].astype(int)))

@@ -45,9 +45,21 @@ def write_profiles(store: ResultsStore, cells, gflops_scale: float = 1.0) -> Non
                             "vlm_exit": (0.5 if V < FULL[0] else 0.0) * gflops_scale,
                             "kv_synthesis": synth * gflops_scale, "total": total * gflops_scale}
                      for conv in ("profiler", "full")}
-        store.add_profile(run, ProfileRecord(POLICY, "none", Budget(V, A, D), "cpu", "float32",
-                                             gflops_profiler=total * gflops_scale, gflops_full=total * 1.1 * gflops_scale,
-                                             breakdown=breakdown, latency_median_ms=total / 10, mode=mode))
+        store.add_profile(
+            run,
+            ProfileRecord(
+                POLICY,
+                "none",
+                Budget(V, A, D),
+                "cpu",
+                "float32",
+                gflops_profiler=total * gflops_scale,
+                gflops_full=total * 1.1 * gflops_scale,
+                breakdown=breakdown,
+                latency_median_ms=total / 10,
+                mode=mode,
+            ),
+        )
     store.finish_run(run, "ok")
 
 

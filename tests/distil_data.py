@@ -57,7 +57,9 @@ def make_dataset(root: Path, episodes: int = 4, frames: int = 24, features: dict
             cx, cy = int(32 + 24 * s[0]), int(32 + 24 * s[1 % state_dim])
             img[max(0, cy - 6) : cy + 6, max(0, cx - 6) : cx + 6] = [1.0, 0.9, 0.1]
             img = (np.clip(img + rng.normal(0, 0.02, img.shape), 0, 1) * 255).astype(np.uint8)
-            ds.add_frame({**dict.fromkeys(cameras, img), "observation.state": s, "action": a, "task": tasks[episode % 2]})
+            ds.add_frame(
+                {**dict.fromkeys(cameras, img), "observation.state": s, "action": a, "task": tasks[episode % 2]}
+            )
         ds.save_episode()
     ds.finalize()
     return Path(root)

@@ -72,10 +72,27 @@ def write_eval_info(path: Path, per_task: list[tuple[str, int, list[bool]]]) -> 
         all_s.extend(successes)
     doc = {
         "per_task": infos,
-        "per_group": {g: {"avg_sum_reward": 1.0, "avg_max_reward": 0.5, "pc_success": 100 * sum(s) / len(s),
-                          "n_episodes": len(s), "video_paths": [], "predicted_video_paths": []} for g, s in groups.items()},
-        "overall": {"avg_sum_reward": 1.0, "avg_max_reward": 0.5, "pc_success": 100 * sum(all_s) / len(all_s),
-                    "n_episodes": len(all_s), "eval_s": 12.5, "eval_ep_s": 0.4, "video_paths": [], "predicted_video_paths": []},
+        "per_group": {
+            g: {
+                "avg_sum_reward": 1.0,
+                "avg_max_reward": 0.5,
+                "pc_success": 100 * sum(s) / len(s),
+                "n_episodes": len(s),
+                "video_paths": [],
+                "predicted_video_paths": [],
+            }
+            for g, s in groups.items()
+        },
+        "overall": {
+            "avg_sum_reward": 1.0,
+            "avg_max_reward": 0.5,
+            "pc_success": 100 * sum(all_s) / len(all_s),
+            "n_episodes": len(all_s),
+            "eval_s": 12.5,
+            "eval_ep_s": 0.4,
+            "video_paths": [],
+            "predicted_video_paths": [],
+        },
     }
     path.write_text(json.dumps(doc, indent=2))
     return path

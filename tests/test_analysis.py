@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-
 from analysis_data import FULL, TASKS, make_store
+
 from eebench.analysis import compose as co
 from eebench.analysis import kv
 from eebench.analysis import truncation as tr
@@ -157,7 +157,8 @@ def test_ablation_kv_cli(tmp_path):
     no_profiles = make_store(tmp_path / "m.sqlite", KV_CELLS)
     assert_one_line_error(cli(no_profiles, "ablation", "kv", "metaworld", "--json"),
                           "no-kv-synthesis profiles at (4,16,10), (8,16,10)",
-                          "eebench profile --policy smolvla-metaworld --vad 4,16,10 --vad 8,16,10 --mode no-kv-synthesis")
+                          "eebench profile --policy smolvla-metaworld --vad 4,16,10 --vad 8,16,10 --mode "
+                          "no-kv-synthesis")
     store = make_store(tmp_path / "f.sqlite", KV_CELLS, KV_PROFILES)
     proc = cli(store, "ablation", "kv", "metaworld", "--json")
     assert proc.returncode == 0, proc.stderr
@@ -166,7 +167,9 @@ def test_ablation_kv_cli(tmp_path):
     for r in rows:  # the store's made-up breakdown: backbone 2 GFLOPs per layer that runs
         assert r["vlm_gflops_without"] == 32.0 and r["vlm_gflops_with"] == 2.0 * r["V"]
         assert r["vlm_speedup_x"] == pytest.approx(16 / r["V"])
-        assert r["vla_saving_pct"] == pytest.approx((r["vla_gflops_without"] - r["vla_gflops_with"]) / r["vla_gflops_without"] * 100)
+        assert r["vla_saving_pct"] == pytest.approx(
+            (r["vla_gflops_without"] - r["vla_gflops_with"]) / r["vla_gflops_without"] * 100
+        )
         assert r["pairs"] == 6 * len(TASKS)
     assert cli(store, "ablation", "kv", "metaworld").returncode == 0
 
@@ -181,7 +184,8 @@ def test_tiny_costs_are_not_shown_as_zero(tmp_path):
     assert full == "0.00162"
     kv_text = cli(store, "ablation", "kv", "metaworld")
     assert kv_text.returncode == 0, kv_text.stderr
-    # V=4: the VLM's 32e-5 -> 8e-5 GFLOPs; the whole call without synthesis (all 16 layers) -> with (4 run, 12 synthesised)
+    # V=4: the VLM's 32e-5 -> 8e-5 GFLOPs; the whole call without synthesis (all 16 layers) -> with (4 run, 12
+    # synthesised)
     without, with_ = (100 + 32 + 30) * scale, (100 + 8 + 1.2 + 30) * scale
     assert f"{gflops_text(32 * scale)}->{gflops_text(8 * scale)}" in kv_text.stdout
     assert f"{gflops_text(without)}->{gflops_text(with_)}" in kv_text.stdout
@@ -204,16 +208,24 @@ def test_compose_says_which_profile_is_missing(tmp_path):
                     "(measure it: eebench profile --policy smolvla-metaworld --vad 8,8,3 --mode exits --device cpu)")
     profiled = make_store(tmp_path / "p.sqlite", [*cells, ((8, 8, 3), "exits")], [*cells, ((8, 8, 3), "exits")],
                           episodes=4, wins=lambda *a: True)
-    assert "joint vs base: success +0.0 pp, latency -" in cli(profiled, "compose", "metaworld", "--rule", "within-full-ci").stdout
+    assert (
+        "joint vs base: success +0.0 pp, latency -"
+        in cli(profiled, "compose", "metaworld", "--rule", "within-full-ci").stdout
+    )
 
 
 def test_compose_cli(tmp_path):
     cells = [(FULL, "exits"), ((8, 16, 10), "exits"), ((16, 8, 10), "exits"), ((16, 16, 3), "exits")]
     # every point as good as full: each axis takes its cheapest point, and (8,8,3) was never evaluated
     store = make_store(tmp_path / "s.sqlite", cells, episodes=8, wins=lambda *a: True)
-    assert_one_line_error(cli(store, "compose", "metaworld", "--rule", "within-full-ci"), "(8,8,3) has no episodes on 3 task(s)",
-                          "eebench eval --policy smolvla-metaworld --benchmark metaworld", "--vad 8,8,3 --mode exits",
-                          "--episodes 8 --seed 1000", "--run")
+    assert_one_line_error(
+        cli(store, "compose", "metaworld", "--rule", "within-full-ci"),
+        "(8,8,3) has no episodes on 3 task(s)",
+        "eebench eval --policy smolvla-metaworld --benchmark metaworld",
+        "--vad 8,8,3 --mode exits",
+        "--episodes 8 --seed 1000",
+        "--run",
+    )
     joint_store = make_store(tmp_path / "j.sqlite", [*cells, *(((v, a, d), "exits") for v in (8, 16) for a in (8, 16)
                                                                 for d in (3, 10))], episodes=8)
     proc = cli(joint_store, "compose", "metaworld", "--held-out", "--json")

@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from helpers import CLI, cli_env
 
 TABLES = ("runs", "episodes", "profile_records")
@@ -64,65 +63,171 @@ USAGE = [
 VALIDATION = [
     ("eval-seed", ["eval", "--seed", "-5", "--results", "{store}"], {}, ["--seed -5", "4294967295"]),
     ("distil-seed", ["distil", "--seed", "-1", "--out", "{tmp}/d"], {}, ["--seed -1"]),
-    ("eval-unknown-policy", ["eval", "--policy", "smolvla-tinny", "--results", "{store}"], {}, ["did you mean 'smolvla-tiny'"]),
+    (
+        "eval-unknown-policy",
+        ["eval", "--policy", "smolvla-tinny", "--results", "{store}"],
+        {},
+        ["did you mean 'smolvla-tiny'"],
+    ),
     ("eval-unknown-task", ["eval", "--tasks", "reach-v9x", "--results", "{store}"], {}, ["reach-v9x"]),
-    ("policy-benchmark-mismatch",
-     ["eval", "--policy", "smolvla-libero-tiny", "--benchmark", "metaworld", "--tasks", "reach-v3", "--results", "{store}"],
-     {}, ["observation.images.image", "observation.images.image2", "observation.image ", "--rename-map"]),
+    (
+        "policy-benchmark-mismatch",
+        [
+            "eval",
+            "--policy",
+            "smolvla-libero-tiny",
+            "--benchmark",
+            "metaworld",
+            "--tasks",
+            "reach-v3",
+            "--results",
+            "{store}",
+        ],
+        {},
+        ["observation.images.image", "observation.images.image2", "observation.image ", "--rename-map"],
+    ),
     ("rename-map-not-json", ["eval", "--rename-map", "{bad", "--results", "{store}"], {}, ["--rename-map", "not JSON"]),
     ("rename-map-not-a-map", ["eval", "--rename-map", "[1]", "--results", "{store}"], {}, ["--rename-map", "must map"]),
-    ("rename-map-unknown-key", ["eval", "--rename-map", '{"observation.nope": "x"}', "--results", "{store}"], {},
-     ["observation.nope", "does not observe", "observation.image"]),
-    ("rename-map-action-dim",
-     ["eval", "--policy", "smolvla-libero-tiny", "--tasks", "reach-v3", "--rename-map", MAP, "--results", "{store}"],
-     {}, ["7-d actions", "4-d"]),
+    (
+        "rename-map-unknown-key",
+        ["eval", "--rename-map", '{"observation.nope": "x"}', "--results", "{store}"],
+        {},
+        ["observation.nope", "does not observe", "observation.image"],
+    ),
+    (
+        "rename-map-action-dim",
+        ["eval", "--policy", "smolvla-libero-tiny", "--tasks", "reach-v3", "--rename-map", MAP, "--results", "{store}"],
+        {},
+        ["7-d actions", "4-d"],
+    ),
     ("eval-device-typo", ["eval", "--device", "gpu", "--results", "{store}"], {}, ["unknown device 'gpu'"]),
     ("info-missing-exits", ["info", "--exits", "{tmp}/nope"], {}, ["no exits checkpoint"]),
-    ("best-out-missing-folder", ["best", "metaworld", "--out", "{tmp}/missing/map.json", "--results", "{store}"], {},
-     ["--out", "does not exist"]),
-    ("best-out-is-folder", ["best", "metaworld", "--out", "{tmp}", "--results", "{store}"], {}, ["--out", "is a folder"]),
+    (
+        "best-out-missing-folder",
+        ["best", "metaworld", "--out", "{tmp}/missing/map.json", "--results", "{store}"],
+        {},
+        ["--out", "does not exist"],
+    ),
+    (
+        "best-out-is-folder",
+        ["best", "metaworld", "--out", "{tmp}", "--results", "{store}"],
+        {},
+        ["--out", "is a folder"],
+    ),
     ("best-benchmark-typo", ["best", "metaworl", "--results", "{store}"], {}, ["did you mean 'metaworld'"]),
-    ("pareto-out-is-file", ["pareto", "metaworld", "--out", "{store}", "--results", "{store}"], {}, ["--out", "is a file"]),
-    ("heatmap-out-is-file", ["heatmap", "metaworld", "--out", "{store}", "--results", "{store}"], {}, ["--out", "is a file"]),
-    ("export-missing-folder", ["results", "export", "{tmp}/missing/x.csv", "--results", "{store}"], {}, ["does not exist"]),
+    (
+        "pareto-out-is-file",
+        ["pareto", "metaworld", "--out", "{store}", "--results", "{store}"],
+        {},
+        ["--out", "is a file"],
+    ),
+    (
+        "heatmap-out-is-file",
+        ["heatmap", "metaworld", "--out", "{store}", "--results", "{store}"],
+        {},
+        ["--out", "is a file"],
+    ),
+    (
+        "export-missing-folder",
+        ["results", "export", "{tmp}/missing/x.csv", "--results", "{store}"],
+        {},
+        ["does not exist"],
+    ),
     ("export-unknown-format", ["results", "export", "{tmp}/x.txt", "--results", "{store}"], {}, ["export format"]),
-    ("results-env-missing-folder", ["results", "runs"], {"EEBENCH_RESULTS": "{tmp}/missing/s.sqlite"},
-     ["EEBENCH_RESULTS", "does not exist"]),
-    ("eval-results-missing-folder", ["eval", "--tasks", "reach-v3"], {"EEBENCH_RESULTS": "{tmp}/missing/s.sqlite"},
-     ["EEBENCH_RESULTS", "does not exist"]),
+    (
+        "results-env-missing-folder",
+        ["results", "runs"],
+        {"EEBENCH_RESULTS": "{tmp}/missing/s.sqlite"},
+        ["EEBENCH_RESULTS", "does not exist"],
+    ),
+    (
+        "eval-results-missing-folder",
+        ["eval", "--tasks", "reach-v3"],
+        {"EEBENCH_RESULTS": "{tmp}/missing/s.sqlite"},
+        ["EEBENCH_RESULTS", "does not exist"],
+    ),
     ("results-is-folder", ["results", "runs", "--results", "{tmp}"], {}, ["is a folder"]),
     ("results-missing-store", ["results", "summary", "--results", "{tmp}/none.sqlite"], {}, ["no results store"]),
     ("distil-needs-inputs", ["distil", "--out", "{tmp}/d"], {}, ["--policy and --dataset are required"]),
     ("distil-nothing-to-resume", ["distil", "--out", "{tmp}/d", "--resume"], {}, ["nothing to resume"]),
-    ("distil-out-is-file", ["distil", "--out", "{store}", "--policy", "smolvla-tiny", "--dataset", "{tmp}"], {},
-     ["--out", "is a file"]),
+    (
+        "distil-out-is-file",
+        ["distil", "--out", "{store}", "--policy", "smolvla-tiny", "--dataset", "{tmp}"],
+        {},
+        ["--out", "is a file"],
+    ),
     ("profile-json-and-jsonl", ["profile", "--json", "--jsonl", "--results", "{store}"], {}, ["--json", "--jsonl"]),
-    ("ablation-out-is-file", ["ablation", "truncation", "metaworld", "--out", "{store}", "--results", "{store}"], {},
-     ["--out", "is a file"]),
-    ("ablation-empty-store", ["ablation", "truncation", "metaworld", "--out", "{tmp}/p", "--results", "{empty}"], {},
-     ["no episodes", "eebench eval"]),
+    (
+        "ablation-out-is-file",
+        ["ablation", "truncation", "metaworld", "--out", "{store}", "--results", "{store}"],
+        {},
+        ["--out", "is a file"],
+    ),
+    (
+        "ablation-empty-store",
+        ["ablation", "truncation", "metaworld", "--out", "{tmp}/p", "--results", "{empty}"],
+        {},
+        ["no episodes", "eebench eval"],
+    ),
     ("compose-empty-store", ["compose", "metaworld", "--results", "{empty}"], {}, ["no episodes", "eebench eval"]),
     ("compose-benchmark-typo", ["compose", "metaworl", "--results", "{store}"], {}, ["did you mean 'metaworld'"]),
-    ("controllers-empty-store-json", ["controllers", "metaworld", "--json", "--results", "{empty}"], {},
-     ["no episodes", "eebench eval"]),
-    ("controllers-out-is-file", ["controllers", "metaworld", "--out", "{store}", "--results", "{store}"], {},
-     ["--out", "is a file"]),
+    (
+        "controllers-empty-store-json",
+        ["controllers", "metaworld", "--json", "--results", "{empty}"],
+        {},
+        ["no episodes", "eebench eval"],
+    ),
+    (
+        "controllers-out-is-file",
+        ["controllers", "metaworld", "--out", "{store}", "--results", "{store}"],
+        {},
+        ["--out", "is a file"],
+    ),
     ("sweep-no-spec", ["sweep"], {}, ["give a sweep spec", "--list"]),
-    ("sweep-unknown-spec", ["sweep", "nosuchspec", "--results", "{store}"], {}, ["unknown sweep spec 'nosuchspec'", "smoke"]),
+    (
+        "sweep-unknown-spec",
+        ["sweep", "nosuchspec", "--results", "{store}"],
+        {},
+        ["unknown sweep spec 'nosuchspec'", "smoke"],
+    ),
     ("sweep-missing-toml", ["sweep", "{tmp}/nope.toml"], {}, ["does not exist", "--list"]),
-    ("sweep-address-without-ray", ["sweep", "smoke", "--address", "auto", "--results", "{store}"], {},
-     ["--address", "--backend ray"]),
+    (
+        "sweep-address-without-ray",
+        ["sweep", "smoke", "--address", "auto", "--results", "{store}"],
+        {},
+        ["--address", "--backend ray"],
+    ),
     ("sweep-cuda-typo", ["sweep", "smoke", "--device", "gpu"], {}, ["unknown device 'gpu'"]),
-    ("eval-unknown-controller", ["eval", "--controller", "nosuch", "--results", "{store}"], {},
-     ["unknown controller 'nosuch'", "adaptive-steps"]),
-    ("eval-controller-and-vad", ["eval", "--controller", "router", "--vad", "2,2,1", "--results", "{store}"], {},
-     ["--controller", "not both"]),
-    ("eval-controller-workers", ["eval", "--controller", "adaptive-steps", "--workers", "2", "--results", "{store}"], {},
-     ["--controller", "--workers"]),
-    ("merge-missing-file", ["results", "merge", "{tmp}/nope.sqlite", "--out", "{tmp}/all.sqlite"], {},
-     ["nope.sqlite does not exist"]),
-    ("merge-out-missing-folder", ["results", "merge", "{store}", "--out", "{tmp}/missing/all.sqlite"], {},
-     ["--out", "does not exist"]),
+    (
+        "eval-unknown-controller",
+        ["eval", "--controller", "nosuch", "--results", "{store}"],
+        {},
+        ["unknown controller 'nosuch'", "adaptive-steps"],
+    ),
+    (
+        "eval-controller-and-vad",
+        ["eval", "--controller", "router", "--vad", "2,2,1", "--results", "{store}"],
+        {},
+        ["--controller", "not both"],
+    ),
+    (
+        "eval-controller-workers",
+        ["eval", "--controller", "adaptive-steps", "--workers", "2", "--results", "{store}"],
+        {},
+        ["--controller", "--workers"],
+    ),
+    (
+        "merge-missing-file",
+        ["results", "merge", "{tmp}/nope.sqlite", "--out", "{tmp}/all.sqlite"],
+        {},
+        ["nope.sqlite does not exist"],
+    ),
+    (
+        "merge-out-missing-folder",
+        ["results", "merge", "{store}", "--out", "{tmp}/missing/all.sqlite"],
+        {},
+        ["--out", "does not exist"],
+    ),
     ("merge-into-itself", ["results", "merge", "{store}", "--out", "{store}"], {}, ["also --out"]),
 ]
 NO_GPU = [
@@ -155,7 +260,9 @@ def _fill(items, store: Path, tmp: Path):
             for x in items]
 
 
-@pytest.mark.parametrize("args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + NO_GPU])
+@pytest.mark.parametrize(
+    "args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + NO_GPU]
+)
 def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store, tmp_path, request):
     if "cuda-without-gpu" in request.node.callspec.id and _cuda():
         pytest.skip("a GPU is visible here")

@@ -6,9 +6,9 @@ import json
 import subprocess
 
 import pytest
+from helpers import CLI, cli_env
 
 from eebench.errors import EEBenchError
-from helpers import CLI, cli_env
 
 
 def _saved(name, directory):
@@ -38,7 +38,9 @@ def test_a_checkpoint_missing_one_tensor_fails_naming_it(name, tmp_path):
     total = len(loaded.policy.state_dict())
     assert loaded.meta["tensors_loaded"] == (total, total)
     dropped = _drop_tensor(directory)
-    proc = subprocess.run([*CLI, "info", "--policy", str(directory)], capture_output=True, text=True, env=cli_env(), timeout=300)
+    proc = subprocess.run(
+        [*CLI, "info", "--policy", str(directory)], capture_output=True, text=True, env=cli_env(), timeout=300
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr

@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import typer
@@ -56,7 +55,8 @@ def test_scope_options_reach_the_command_as_one_object():
 
 
 def test_gflops_keep_three_significant_figures():
-    """A tiny policy's sub-GFLOP costs read as numbers, not 0 (the docstring's examples, run in test_doctests.py, are the cases)."""
+    """A tiny policy's sub-GFLOP costs read as numbers, not 0 (the docstring's examples, run in test_doctests.py, are
+    the cases)."""
     import eebench.cli.render
 
     assert eebench.cli.render._fmt(0.00162, "gflops_per_chunk") == "0.00162"

@@ -50,7 +50,9 @@ def test_tiny_real_json_and_results_store(tmp_path):
 
     stored = ResultsStore.open(out, create=False).profiles(policy="smolvla-tiny").sort_values(["V", "A", "D"])
     assert sorted(zip(stored["V"], stored["A"], stored["D"])) == [(4, 6, 3), (8, 8, 10)]
-    assert list(stored["gflops_profiler"].round(6)) == [round(r["gflops_profiler"], 6) for r in sorted(recs, key=lambda r: tuple(r["vad"]))]
+    assert list(stored["gflops_profiler"].round(6)) == [
+        round(r["gflops_profiler"], 6) for r in sorted(recs, key=lambda r: tuple(r["vad"]))
+    ]
 
 
 @pytest.mark.slow

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from storedata import write_eval_info
 from typer.testing import CliRunner
 
 from eebench.cli import app
-from storedata import write_eval_info
 
 ROOT = Path(__file__).resolve().parent.parent
 runner = CliRunner()
@@ -33,7 +33,9 @@ def test_results_runs_summary_export(small_store, tmp_path):
     out = cli("results", "runs", "--results", small_store, "--json")
     runs = json.loads(out.stdout)
     assert [r["kind"] for r in runs] == ["eval", "profile"] and runs[0]["n_episodes"] == 8 * 8 * 6
-    summary = json.loads(cli("results", "summary", "metaworld", "--by", "group", "--results", small_store, "--json").stdout)
+    summary = json.loads(
+        cli("results", "summary", "metaworld", "--by", "group", "--results", small_store, "--json").stdout
+    )
     assert {r["group"] for r in summary} == {"easy", "medium", "hard", "very_hard"}
     full_easy = [r for r in summary if r["group"] == "easy" and r["budget"] == "Full (16,16,10)"][0]
     assert full_easy["ci_low"] <= full_easy["rate"] <= full_easy["ci_high"] and full_easy["gflops"] > 0
@@ -48,12 +50,24 @@ def test_results_runs_summary_export(small_store, tmp_path):
     assert len(pd.read_parquet(tmp_path / "episodes.parquet")) == 384
     assert len(pd.read_csv(tmp_path / "episodes.csv")) == 384
     assert len(json.loads((tmp_path / "episodes.json").read_text())) == 384
-    cli("results", "export", tmp_path / "summary.csv", "--table", "summary", "--benchmark", "metaworld", "--results", small_store)
+    cli(
+        "results",
+        "export",
+        tmp_path / "summary.csv",
+        "--table",
+        "summary",
+        "--benchmark",
+        "metaworld",
+        "--results",
+        small_store,
+    )
     assert {"task", "rate", "ci_low", "latency_ms"} <= set(pd.read_csv(tmp_path / "summary.csv").columns)
 
 
 def test_import_then_summary_via_env(tmp_path):
-    info = write_eval_info(tmp_path / "eval_info.json", [("easy", 23, [True, True, False, True]), ("hard", 0, [False] * 4)])
+    info = write_eval_info(
+        tmp_path / "eval_info.json", [("easy", 23, [True, True, False, True]), ("hard", 0, [False] * 4)]
+    )
     store = tmp_path / "env.sqlite"
     env = {"EEBENCH_RESULTS": str(store)}
     res = cli("results", "import", info, "--policy", "smolvla-metaworld", "--vad", "16,16,10", "--json", env=env)
@@ -112,7 +126,8 @@ def test_reading_commands_never_import_torch(small_store, tmp_path):
     code = (
         "import sys; from eebench.cli import app; from typer.testing import CliRunner; r = CliRunner();"
         f"r.invoke(app, ['best', 'metaworld', '--results', {str(small_store)!r}], catch_exceptions=False);"
-        f"r.invoke(app, ['pareto', 'metaworld', '--results', {str(small_store)!r}, '--out', {str(tmp_path)!r}], catch_exceptions=False);"
+        f"r.invoke(app, ['pareto', 'metaworld', '--results', {str(small_store)!r}, '--out', {str(tmp_path)!r}], "
+        "catch_exceptions=False);"
         "from eebench.store import ResultsStore; s = ResultsStore.open(%r); s.finish_run(s.start_run('eval'), 'ok');"
         "print('torch' in sys.modules, 'lerobot' in sys.modules)"
     ) % str(tmp_path / "w.sqlite")
@@ -128,10 +143,28 @@ def add_truncation_rows(path: Path) -> None:
     store = ResultsStore.open(path)
     exits = store.episodes(benchmark="metaworld")
     run = store.start_run("eval", policy="smolvla-metaworld")
-    store.add_episodes(run, [
-        EpisodeRecord(r["policy"], r["exits_id"], r["benchmark"], r["group"], r["task"], Budget(r["V"], r["A"], r["D"]),
-                      r["episode"], r["seed"], r["episode"] == 0, r["steps"], 0.0, r["latency_ms"], r["render"], mode="truncate")
-        for r in exits.to_dict("records")])
+    store.add_episodes(
+        run,
+        [
+            EpisodeRecord(
+                r["policy"],
+                r["exits_id"],
+                r["benchmark"],
+                r["group"],
+                r["task"],
+                Budget(r["V"], r["A"], r["D"]),
+                r["episode"],
+                r["seed"],
+                r["episode"] == 0,
+                r["steps"],
+                0.0,
+                r["latency_ms"],
+                r["render"],
+                mode="truncate",
+            )
+            for r in exits.to_dict("records")
+        ],
+    )
     prof = store.start_run("profile", policy="smolvla-metaworld")
     for r in store.profiles().to_dict("records"):
         store.add_profile(prof, ProfileRecord(r["policy"], r["exits_id"], Budget(r["V"], r["A"], r["D"]), r["device"],
@@ -145,7 +178,9 @@ def test_a_mode_never_leaks_into_another_modes_report(small_store, tmp_path):
     before = json.loads(cli("results", "summary", "metaworld", "--results", small_store, "--json").stdout)
     add_truncation_rows(small_store)
     exits = json.loads(cli("results", "summary", "metaworld", "--results", small_store, "--json").stdout)
-    trunc = json.loads(cli("results", "summary", "metaworld", "--mode", "truncate", "--results", small_store, "--json").stdout)
+    trunc = json.loads(
+        cli("results", "summary", "metaworld", "--mode", "truncate", "--results", small_store, "--json").stdout
+    )
     assert exits == before  # the default report is the exits mode's, untouched by the new rows
     assert {r["mode"] for r in exits} == {"exits"} and {r["mode"] for r in trunc} == {"truncate"}
     assert [r["n"] for r in trunc] == [r["n"] for r in exits] and all(r["successes"] == 8 for r in trunc)  # 8 tasks
@@ -153,14 +188,20 @@ def test_a_mode_never_leaks_into_another_modes_report(small_store, tmp_path):
     everything = json.loads(cli("results", "summary", "--mode", "truncate", "--results", small_store, "--json").stdout)
     assert {r["mode"] for r in everything} == {"truncate"}
     best = json.loads(cli("best", "metaworld", "--mode", "truncate", "--results", small_store, "--json").stdout)
-    assert best["mode"] == "truncate" and best["oracle_mean_success"] == pytest.approx(1 / 6)  # 1 of 6 episodes per task
-    assert json.loads(cli("best", "metaworld", "--results", small_store, "--json").stdout)["oracle_mean_success"] > 1 / 6
+    assert best["mode"] == "truncate" and best["oracle_mean_success"] == pytest.approx(
+        1 / 6
+    )  # 1 of 6 episodes per task
+    assert (
+        json.loads(cli("best", "metaworld", "--results", small_store, "--json").stdout)["oracle_mean_success"] > 1 / 6
+    )
     out = tmp_path / "truncate.csv"
     cli("results", "export", out, "--mode", "truncate", "--results", small_store)
     import pandas as pd
 
     assert set(pd.read_csv(out)["mode"]) == {"truncate"}
-    res = cli("pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out", tmp_path)
+    res = cli(
+        "pareto", "metaworld", "--metric", "latency", "--mode", "truncate", "--results", small_store, "--out", tmp_path
+    )
     written = [line.removeprefix("wrote ") for line in res.stdout.splitlines() if line.startswith("wrote ")]
     assert written and all("truncate" in Path(p).name for p in written)
 
@@ -170,10 +211,16 @@ def test_results_runs_shows_stale_runs(tmp_path):
     import signal
 
     path = tmp_path / "s.sqlite"
-    code = ("import os, signal; from eebench.store import ResultsStore; s = ResultsStore.open(%r);"
+    code = (f"import os, signal; from eebench.store import ResultsStore; s = ResultsStore.open({str(path)!r});"
             "s.finish_run(s.start_run('eval', policy='done'), 'ok'); s.start_run('eval', policy='killed');"
-            "os.kill(os.getpid(), signal.SIGKILL)") % str(path)
-    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": ""}).returncode == -signal.SIGKILL
+            "os.kill(os.getpid(), signal.SIGKILL)")
+    assert (
+        subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": ""}).returncode
+        == -signal.SIGKILL
+    )
     runs = json.loads(cli("results", "runs", "--results", path, "--json").stdout)
-    assert [(r["policy"], r["status"], r["state"]) for r in runs] == [("done", "ok", "ok"), ("killed", "running", "stale")]
+    assert [(r["policy"], r["status"], r["state"]) for r in runs] == [
+        ("done", "ok", "ok"),
+        ("killed", "running", "stale"),
+    ]
     assert "stale" in cli("results", "runs", "--results", path).stdout

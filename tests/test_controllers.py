@@ -82,7 +82,9 @@ def test_consistency_exit_goes_deeper_only_on_disagreement():
     run = Ladder({Budget(8, 2, 10): 0.0, Budget(8, 4, 10): 0.3, Budget(8, 6, 10): 0.32, Budget(8, 8, 10): 5.0})
     assert c.act(None, run)[1] == Budget(8, 6, 10)
     assert run.ran == [Budget(8, 2, 10), Budget(8, 4, 10), Budget(8, 6, 10)]
-    assert first_agreement(Ladder({Budget(1, 1, 1): 0, Budget(1, 1, 2): 1}), [Budget(1, 1, 1), Budget(1, 1, 2)], 0.1)[1] == Budget(1, 1, 2)
+    assert first_agreement(Ladder({Budget(1, 1, 1): 0, Budget(1, 1, 2): 1}), [Budget(1, 1, 1), Budget(1, 1, 2)], 0.1)[
+        1
+    ] == Budget(1, 1, 2)
 
 
 def test_task_map_reads_best_out_and_refuses_missing_tasks(tmp_path):
@@ -222,12 +224,26 @@ def test_v1_and_v2_stores_migrate_to_v3_with_controller_in_the_key(tmp_path, sta
         df = store.episodes(mode=None, controller=None)
         assert len(df) == n and set(df["controller"]) == {"static"} and _version(path) == SCHEMA_VERSION
         r = df.iloc[0]
-        rec = EpisodeRecord(r["policy"], r["exits_id"], r["benchmark"], r["group"], r["task"],
-                            Budget(int(r["V"]), int(r["A"]), int(r["D"])), int(r["episode"]), int(r["seed"]), True,
-                            render=r["render"], mode=r["mode"], step_limit=int(r["step_limit"]), policy_id=r["policy_id"])
+        rec = EpisodeRecord(
+            r["policy"],
+            r["exits_id"],
+            r["benchmark"],
+            r["group"],
+            r["task"],
+            Budget(int(r["V"]), int(r["A"]), int(r["D"])),
+            int(r["episode"]),
+            int(r["seed"]),
+            True,
+            render=r["render"],
+            mode=r["mode"],
+            step_limit=int(r["step_limit"]),
+            policy_id=r["policy_id"],
+        )
         run = store.start_run("eval", policy="p")
         assert not store.add_episode(run, rec)  # the same key: already there
-        assert store.add_episode(run, EpisodeRecord(**{**rec.__dict__, "budget": None, "controller": "adaptive-steps:x"}))
+        assert store.add_episode(
+            run, EpisodeRecord(**{**rec.__dict__, "budget": None, "controller": "adaptive-steps:x"})
+        )
 
 
 def test_figure_plots_the_table_values(tmp_path):

@@ -6,7 +6,6 @@ import json
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 import torch
@@ -75,7 +74,9 @@ def test_each_exit_gets_gradients_only_from_its_own_loss(tiny_dataset):
     assert out.v_teacher.shape == (3, ep.policy.config.chunk_size, ep.policy.config.max_action_dim)
     assert out.p_vlm[2].shape == out.p_last.shape and out.prefix_mask.shape == out.p_last.shape[:2]
     _, terms = exit_losses(ep, out, batch)
-    exits = {("vlm", d): ep.exits.vlm_exit(d) for d in ep.vlm_exits} | {("expert", d): ep.exits.expert_exit(d) for d in ep.expert_exits}
+    exits = {("vlm", d): ep.exits.vlm_exit(d) for d in ep.vlm_exits} | {
+        ("expert", d): ep.exits.expert_exit(d) for d in ep.expert_exits
+    }
     for (axis, depth), _module in exits.items():
         ep.exits.zero_grad(set_to_none=True)
         terms[axis][depth]["loss"].backward(retain_graph=True)
@@ -211,8 +212,25 @@ def test_mismatched_dataset_is_a_one_line_error(tmp_path, kind):
         features = {**TINY_FEATURES, "observation.state": {"dtype": "float32", "shape": (6,), "names": None}}
         root = make_dataset(tmp_path / "wrongstate", episodes=2, frames=4, features=features)
         expect = "observation.state is 6-d, the policy's is 4-d"
-    res = subprocess.run([*CLI, "distil", "--policy", "smolvla-tiny", "--dataset", str(root), "--out", str(tmp_path / "o"),
-                          "--steps", "2"], capture_output=True, text=True, env=cli_env(), cwd=ROOT, timeout=120)
+    res = subprocess.run(
+        [
+            *CLI,
+            "distil",
+            "--policy",
+            "smolvla-tiny",
+            "--dataset",
+            str(root),
+            "--out",
+            str(tmp_path / "o"),
+            "--steps",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        env=cli_env(),
+        cwd=ROOT,
+        timeout=120,
+    )
     assert res.returncode == 2, res.stderr[-2000:]
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("eebench: error:")]
@@ -221,6 +239,12 @@ def test_mismatched_dataset_is_a_one_line_error(tmp_path, kind):
 
 
 def test_resume_without_a_run_is_an_error(tmp_path):
-    res = subprocess.run([*CLI, "distil", "--out", str(tmp_path / "nothing"), "--resume"], capture_output=True, text=True,
-                         env=cli_env(), cwd=ROOT, timeout=120)
+    res = subprocess.run(
+        [*CLI, "distil", "--out", str(tmp_path / "nothing"), "--resume"],
+        capture_output=True,
+        text=True,
+        env=cli_env(),
+        cwd=ROOT,
+        timeout=120,
+    )
     assert res.returncode == 2 and res.stderr.startswith("eebench: error: nothing to resume")

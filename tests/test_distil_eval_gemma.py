@@ -6,7 +6,6 @@ import json
 import subprocess
 
 import pytest
-
 from helpers import CLI, ROOT, cli_env
 
 
@@ -14,7 +13,9 @@ from helpers import CLI, ROOT, cli_env
 def libero_dataset(tmp_path_factory):
     from distil_data import LIBERO_FEATURES, make_dataset
 
-    return make_dataset(tmp_path_factory.mktemp("data") / "libero_layout", episodes=3, frames=12, features=LIBERO_FEATURES)
+    return make_dataset(
+        tmp_path_factory.mktemp("data") / "libero_layout", episodes=3, frames=12, features=LIBERO_FEATURES
+    )
 
 
 def _eebench(*args, store=None):

@@ -54,7 +54,9 @@ def test_empty_spec_and_bad_look():
     assert mw.Look.from_label(str(mw.Look("fast", 96))) == mw.Look("fast", 96)
 
 
-@pytest.mark.parametrize("look, size", [(mw.Look("faithful"), 480), (mw.Look("fast", 64), 64), (mw.Look("fast", 128), 128)])
+@pytest.mark.parametrize(
+    "look, size", [(mw.Look("faithful"), 480), (mw.Look("fast", 64), 64), (mw.Look("fast", 128), 128)]
+)
 def test_env_both_looks(look, size):
     env = mw.cached_env("reach-v3", look)
     obs, info = env.reset(seed=1000)

@@ -48,7 +48,9 @@ def test_unknown_task_and_benchmark_say_did_you_mean(tmp_path):
     store = tmp_path / "s.sqlite"
     line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--tasks", "door-opn", "--episodes", "1", store=store))
     assert "did you mean" in line and "door-open" in line
-    line = one_line(eebench("eval", "--policy", "smolvla-tiny", "--benchmark", "metawrld", "--tasks", "reach", store=store))
+    line = one_line(
+        eebench("eval", "--policy", "smolvla-tiny", "--benchmark", "metawrld", "--tasks", "reach", store=store)
+    )
     assert "did you mean 'metaworld'" in line
 
 
@@ -101,8 +103,14 @@ def test_another_step_limit_is_another_episode(tmp_path):
     from eebench.store import ResultsStore
 
     rows = ResultsStore.open(store, create=False).episodes(benchmark="metaworld").sort_values("step_limit")
-    assert rows["step_limit"].tolist() == [5, 12] and rows["steps"].tolist()[0] == 5 and 5 < rows["steps"].tolist()[1] <= 12
-    assert rows["policy_id"].nunique() == 1 and not rows["policy_id"].iloc[0].startswith("name:")  # the preset's fingerprint
+    assert (
+        rows["step_limit"].tolist() == [5, 12]
+        and rows["steps"].tolist()[0] == 5
+        and 5 < rows["steps"].tolist()[1] <= 12
+    )
+    assert rows["policy_id"].nunique() == 1 and not rows["policy_id"].iloc[0].startswith(
+        "name:"
+    )  # the preset's fingerprint
     assert json.loads(eebench(*base, "--max-steps", 12, store=store).stdout)["skipped"] == 1
 
 

@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import pytest
+from storedata import write_eval_info
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
 from eebench.lerobot_import import import_eval_info, resolve_task
 from eebench.store import ResultsStore
-from storedata import write_eval_info
 
 
 def test_metaworld_ids_follow_lerobot_ordering():
+    import importlib.util
     import json
     from pathlib import Path
-
-    import importlib.util
 
     # lerobot's own JSON, found without importing lerobot (its env modules pull in simulators)
     pkg = Path(importlib.util.find_spec("lerobot").submodule_search_locations[0])
@@ -41,7 +40,11 @@ def test_import_eval_info(tmp_path):
     assert (added, total) == (9, 9)
     df = store.episodes(benchmark="metaworld").sort_values(["task", "episode"])
     assert sorted(set(df["task"])) == ["button-press-v3", "hammer-v3", "stick-push-v3"]
-    assert dict(zip(df["task"], df["group"])) == {"button-press-v3": "easy", "hammer-v3": "medium", "stick-push-v3": "very_hard"}
+    assert dict(zip(df["task"], df["group"])) == {
+        "button-press-v3": "easy",
+        "hammer-v3": "medium",
+        "stick-push-v3": "very_hard",
+    }
     bp = df[df["task"] == "button-press-v3"]
     assert bp["success"].tolist() == [True, False, True] and bp["seed"].tolist() == [1000, 1001, 1002]
     assert bp["reward"].tolist() == [10.0, 1.0, 12.0]
@@ -65,4 +68,6 @@ def test_import_errors(tmp_path):
     _, added, _ = import_eval_info(store, libero, "p", Budget(16, 16, 10))
     row = store.episodes(benchmark="libero").iloc[0]
     assert added == 1 and row["group"] == "libero_spatial"
-    assert row["task"] == resolve_task("libero", "libero_spatial", 3)[1]  # "libero_spatial:3" without the libero package
+    assert (
+        row["task"] == resolve_task("libero", "libero_spatial", 3)[1]
+    )  # "libero_spatial:3" without the libero package

@@ -93,7 +93,9 @@ def test_assets_found_and_config_written_without_prompting(_home):
     )
     master, slave = pty.openpty()
     env = dict(os.environ, HOME=str(_home / "fakehome"), HF_HUB_OFFLINE="1")
-    proc = subprocess.run([sys.executable, "-c", code], stdin=slave, stdout=slave, stderr=subprocess.PIPE, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], stdin=slave, stdout=slave, stderr=subprocess.PIPE, env=env, timeout=120
+    )
     os.close(slave)
     out = os.read(master, 65536).decode(errors="replace")
     os.close(master)
@@ -187,7 +189,8 @@ def test_rollout_tiny_smolvla_through_lerobot_processors(vec_env):
 
 
 def test_step_limits_read_without_libero_equal_lerobots_table():
-    """The store keys LIBERO episodes by lerobot's per-suite limit, read from source; it must equal the imported table."""
+    """The store keys LIBERO episodes by lerobot's per-suite limit, read from source; it must equal the imported
+    table."""
     _libero()
     L.setup()
     from lerobot.envs.libero import TASK_SUITE_MAX_STEPS

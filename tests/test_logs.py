@@ -27,7 +27,9 @@ logging.warning("root-logged, as lerobot logs")
 
 
 def _emit(verbosity: str) -> list[str]:
-    out = subprocess.run([sys.executable, "-c", EMIT, verbosity], capture_output=True, text=True, env=cli_env(), timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", EMIT, verbosity], capture_output=True, text=True, env=cli_env(), timeout=60
+    )
     assert out.returncode == 0 and out.stdout == "", out.stderr
     return out.stderr.splitlines()
 
@@ -38,7 +40,9 @@ def test_the_cli_shows_notes_and_filters_noise_by_logger():
     assert _emit("quiet") == ["eebench: warning: a warning", "WARNING:somelib:a third-party warning",
                               "WARNING:root:root-logged, as lerobot logs"]
     verbose = _emit("verbose")
-    assert "eebench: debug: a debug line" in verbose and "WARNING:robosuite_logs:No private macro file found!" in verbose
+    assert (
+        "eebench: debug: a debug line" in verbose and "WARNING:robosuite_logs:No private macro file found!" in verbose
+    )
     assert "INFO:somelib:a third-party info" in verbose
 
 

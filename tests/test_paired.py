@@ -52,7 +52,10 @@ def test_best_parity_split_reproduces_the_figures_before_repeats(parity_stores, 
     for key in ("success", "ci_low", "ci_high", "successes", "n"):
         assert doc["held_out"][key] == want["held_out"][key], key
     assert _folds(doc["held_out"]) == _folds(want["held_out"])
-    assert (doc["in_sample"]["successes"], doc["in_sample"]["n"]) == (want["in_sample"]["successes"], want["in_sample"]["n"])
+    assert (doc["in_sample"]["successes"], doc["in_sample"]["n"]) == (
+        want["in_sample"]["successes"],
+        want["in_sample"]["n"],
+    )
 
 
 @pytest.mark.parametrize("rule", ["within-full-ci", "best", "at-least-full"])
@@ -250,7 +253,9 @@ def test_sweep_dry_run_says_the_episodes_a_difference_needs(tmp_path):
     # at the design's own detectable difference, the design is just enough
     again = design_power(d["detectable_now"], 50, 30)
     assert again["episodes_per_cell_needed"] in (30, 31)
-    bad = _cli(tmp_path / "none.sqlite", "sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--detect", "10")
+    bad = _cli(
+        tmp_path / "none.sqlite", "sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--detect", "10"
+    )
     assert bad.returncode == 2 and "add --dry-run" in bad.stderr
 
 

@@ -50,4 +50,6 @@ def test_paper_sweeps_dry_run_for_all_three_families(tmp_path):
         # tiny presets have 6 (Gemma) or 8 (SmolVLA) layers: the paper's fractions of that depth
         exits = [2, 3, 4, 5] if r["policy"] != "smolvla-libero-tiny" else [2, 4, 6]
         assert plan["vlm_exits"] == exits and plan["tasks"] == 40 and plan["units"] > 0
-        assert plan["modes"] == (["exits", "truncate"] if r["sweep"] == "paper-libero-truncation" else ["exits", "no-kv-synthesis"])
+        assert plan["modes"] == (
+            ["exits", "truncate"] if r["sweep"] == "paper-libero-truncation" else ["exits", "no-kv-synthesis"]
+        )

@@ -8,10 +8,10 @@ import subprocess
 
 import pytest
 import torch
+from helpers import CLI, cli_env
 
 from eebench.budget import Budget
 from eebench.policies.exited import ExitedPolicy
-from helpers import CLI, cli_env
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,12 @@ def _cli(*args):
 def test_lerobot_internals_we_compose_are_still_there():
     from lerobot.policies.pi0 import modeling_pi0, processor_pi0
 
-    for name in ("get_gemma_config", "GemmaConfig", "PaliGemmaForConditionalGenerationWithPiGemma", "PiGemmaForCausalLM"):
+    for name in (
+        "get_gemma_config",
+        "GemmaConfig",
+        "PaliGemmaForConditionalGenerationWithPiGemma",
+        "PiGemmaForCausalLM",
+    ):
         assert hasattr(modeling_pi0, name)
     assert hasattr(processor_pi0, "TokenizerProcessorStep")
     assert list(inspect.signature(modeling_pi0.PI0Pytorch.denoise_step).parameters)[1] == "state"

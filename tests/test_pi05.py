@@ -52,7 +52,12 @@ def test_lerobot_internals_we_compose_are_still_there():
     forward_src = inspect.getsource(pi_gemma.PiGemmaModel.forward)
     assert "self.layers[: self.config.num_hidden_layers]" in forward_src
     assert "self.norm(hidden_states, adarms_cond)" in forward_src
-    for name in ("get_gemma_config", "GemmaConfig", "PaliGemmaForConditionalGenerationWithPiGemma", "PiGemmaForCausalLM"):
+    for name in (
+        "get_gemma_config",
+        "GemmaConfig",
+        "PaliGemmaForConditionalGenerationWithPiGemma",
+        "PiGemmaForCausalLM",
+    ):
         assert hasattr(modeling_pi05, name)
     assert hasattr(processor_pi05, "TokenizerProcessorStep")
     for name in ("embed_prefix", "embed_suffix", "denoise_step", "sample_noise", "sample_actions"):
@@ -91,8 +96,12 @@ def test_budgets_leave_the_policy_unchanged(pi05, batch, noise):
 
     def state():
         return (
-            pi05.policy.config.num_inference_steps, text.config.num_hidden_layers, expert.config.num_hidden_layers,
-            len(expert.norm._forward_pre_hooks), len(text.norm._forward_pre_hooks), "sample_actions" in vars(pi05.policy.model),
+            pi05.policy.config.num_inference_steps,
+            text.config.num_hidden_layers,
+            expert.config.num_hidden_layers,
+            len(expert.norm._forward_pre_hooks),
+            len(text.norm._forward_pre_hooks),
+            "sample_actions" in vars(pi05.policy.model),
         )
 
     before = state()
@@ -223,7 +232,9 @@ def test_distil_forward_shapes_and_gradients(pi05, batch):
     ep.exits.zero_grad(set_to_none=True)
     out = ep.adapter.distil_forward(dict(batch), ep.exits, noise, time, actions)
     ((out.v_vlm[2] - out.v_teacher) ** 2).mean().backward()
-    touched = {name.split(".")[0] + "." + name.split(".")[1] for name, p in ep.exits.named_parameters() if p.grad is not None}
+    touched = {
+        name.split(".")[0] + "." + name.split(".")[1] for name, p in ep.exits.named_parameters() if p.grad is not None
+    }
     assert touched == {"vlm.2"}
 
 
@@ -281,9 +292,19 @@ def test_flop_breakdown_is_attributed_to_phases(tiny_meta):
     c = _count(tiny_meta, "2,4,3")
     for b in (c.profiler, c.complete):
         g = b.gflops()
-        parts = g["vision"] + g["backbone_layers"] + g["vlm_exit"] + g["kv_synthesis"] + g["denoising"]["total"] + g["other"]
+        parts = (
+            g["vision"]
+            + g["backbone_layers"]
+            + g["vlm_exit"]
+            + g["kv_synthesis"]
+            + g["denoising"]["total"]
+            + g["other"]
+        )
         assert parts == pytest.approx(g["total"], rel=1e-12)
-        assert min(b.vision, b.backbone_layers, b.vlm_exit, b.kv_synthesis, b.expert_layers, b.expert_exit, b.action_io) > 0
+        assert (
+            min(b.vision, b.backbone_layers, b.vlm_exit, b.kv_synthesis, b.expert_layers, b.expert_exit, b.action_io)
+            > 0
+        )
         assert b.other <= 1e-3 * b.total
     full = _count(tiny_meta, "6,6,2")
     for b in (full.profiler, full.complete):

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from storedata import populate
 
 from eebench.errors import EEBenchError
 from eebench.plots.heatmap import heatmap_matrix, heatmap_plot
 from eebench.plots.pareto import pareto_plot
 from eebench.store import ResultsStore
 from eebench.summary import cost_table, load_scope
-from storedata import populate
 
 
 def assert_not_blank(png, min_bytes=20_000):
@@ -137,8 +137,7 @@ def test_heatmap_title_names_checkpoint_not_path():
 def test_pareto_content(small_store):
     from matplotlib.lines import Line2D
 
-    from eebench.plots.pareto import Z_CURVE, Z_FRONTIER, pareto_front
-    from eebench.plots.pareto import pareto_figure
+    from eebench.plots.pareto import Z_CURVE, Z_FRONTIER, pareto_figure, pareto_front
     from eebench.plots.style import MIN_FONT_PT, close
 
     with ResultsStore.open(small_store, create=False) as store:
@@ -156,7 +155,6 @@ def test_pareto_content(small_store):
         legend_box = legend.get_window_extent(renderer)
         for ax, col in ((lat_ax, "latency_ms"), (flops_ax, "gflops")):
             assert not legend_box.overlaps(ax.get_window_extent(renderer))  # legend off the data
-            lines = {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
             frontier = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
             assert len(frontier) == 1 and frontier[0].get_zorder() > Z_CURVE
             assert all(ln.get_zorder() < Z_FRONTIER for ln in ax.get_lines() if ln.get_linestyle() == "-")
@@ -165,7 +163,9 @@ def test_pareto_content(small_store):
             np.testing.assert_allclose(frontier[0].get_ydata(), front["rate"] * 100)
             # each axis curve plots the table's values (its points plus the full policy)
             for axis, name in (("V", "V (VLM exit)"), ("A", "A (expert exit)"), ("D", "D (denoising steps)")):
-                data_lines = [ln for ln in ax.get_lines() if isinstance(ln, Line2D) and ln.get_color() == lines_color(axis)]
+                data_lines = [
+                    ln for ln in ax.get_lines() if isinstance(ln, Line2D) and ln.get_color() == lines_color(axis)
+                ]
                 pts = table[table["axis"].isin([axis, "full"])].sort_values(col)
                 assert any(np.allclose(ln.get_xdata(), pts[col]) and np.allclose(ln.get_ydata(), pts["rate"] * 100)
                            for ln in data_lines), name

@@ -35,7 +35,9 @@ def complete_only(setup, vad, kv_synthesis=True):
     b = ep.budget(vad)
     ctx = flops.meta_device() if flops.on_meta(ep) else torch.no_grad()
     with ctx, torch.no_grad():
-        return flops.count_complete(flops.budget_call(ep, b, batch, noise, "exits" if kv_synthesis else "no-kv-synthesis"), b.D)
+        return flops.count_complete(
+            flops.budget_call(ep, b, batch, noise, "exits" if kv_synthesis else "no-kv-synthesis"), b.D
+        )
 
 
 @pytest.mark.parametrize("vad", ["8,8,10", "4,6,3", "2,8,2"])
@@ -63,7 +65,14 @@ def test_breakdown_sums_to_total(tiny):
     c = count(tiny, "4,6,3")
     for b in (c.profiler, c.complete):
         g = b.gflops()
-        parts = g["vision"] + g["backbone_layers"] + g["vlm_exit"] + g["kv_synthesis"] + g["denoising"]["total"] + g["other"]
+        parts = (
+            g["vision"]
+            + g["backbone_layers"]
+            + g["vlm_exit"]
+            + g["kv_synthesis"]
+            + g["denoising"]["total"]
+            + g["other"]
+        )
         assert parts == pytest.approx(g["total"], rel=1e-12)
         assert b.vlm_exit > 0 and b.kv_synthesis > 0 and b.expert_exit > 0 and b.vision > 0
 

@@ -9,13 +9,19 @@ import subprocess
 import sys
 
 import pytest
-
 from analysis_data import FULL, make_store
 from browser import chromium, render
 
 AXIS = [(8, 16, 10), (4, 16, 10), (16, 8, 10), (16, 4, 10)]
-CELLS = [(FULL, "exits"), *((b, "exits") for b in AXIS), *((b, "truncate") for b in AXIS),
-         ((8, 16, 10), "no-kv-synthesis"), ((4, 16, 10), "no-kv-synthesis"), ((16, 16, 5), "exits"), ((16, 16, 2), "exits")]
+CELLS = [
+    (FULL, "exits"),
+    *((b, "exits") for b in AXIS),
+    *((b, "truncate") for b in AXIS),
+    ((8, 16, 10), "no-kv-synthesis"),
+    ((4, 16, 10), "no-kv-synthesis"),
+    ((16, 16, 5), "exits"),
+    ((16, 16, 2), "exits"),
+]
 PROFILES = [(FULL, "exits"), *((b, "exits") for b in AXIS), ((16, 16, 5), "exits"), ((16, 16, 2), "exits"),
             ((8, 16, 10), "no-kv-synthesis"), ((4, 16, 10), "no-kv-synthesis")]
 PARTS = ["summary", "heatmap", "pareto", "truncation", "ablation_kv", "compose", "best_held_out", "controllers"]

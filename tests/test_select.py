@@ -29,10 +29,14 @@ def hand_store(tmp_path):
     for (task, b), wins in WINS.items():
         group = "easy" if task == "t1" else "medium"
         for e in range(10):
-            store.add_episode(run, EpisodeRecord("p", "none", "metaworld", group, task, Budget(*b), e, 1000 + e, e < wins))
+            store.add_episode(
+                run, EpisodeRecord("p", "none", "metaworld", group, task, Budget(*b), e, 1000 + e, e < wins)
+            )
     prof = store.start_run("profile", policy="p", device="cpu")
     for b, (lat, gf) in COST.items():
-        store.add_profile(prof, ProfileRecord("p", "none", Budget(*b), "cpu", "float32", gflops_profiler=gf, latency_median_ms=lat))
+        store.add_profile(
+            prof, ProfileRecord("p", "none", Budget(*b), "cpu", "float32", gflops_profiler=gf, latency_median_ms=lat)
+        )
     store.close()
     return path
 
@@ -99,7 +103,9 @@ def test_a_budget_map_runs_in_the_mode_it_was_chosen_in(tmp_path):
     from eebench.select import load_budget_map
 
     path = tmp_path / "map.json"
-    path.write_text(json.dumps({"policy": "p", "benchmark": "metaworld", "mode": "truncate", "budgets": {"reach-v3": [4, 8, 10]}}))
+    path.write_text(
+        json.dumps({"policy": "p", "benchmark": "metaworld", "mode": "truncate", "budgets": {"reach-v3": [4, 8, 10]}})
+    )
     assert load_budget_map(path).mode == "truncate"
     with pytest.raises(EEBenchError, match="chosen in mode truncate: run it with --mode truncate"):
         plan_budgets(None, [], [], str(path), mode="exits")

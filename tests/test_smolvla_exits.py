@@ -52,12 +52,22 @@ def test_full_depth_with_fewer_steps_equals_stock_with_that_many_steps(tiny, tin
 
 def test_budgets_leave_the_policy_unchanged(tiny, tiny_batch, tiny_noise):
     vwe = tiny.policy.model.vlm_with_expert
-    before = (tiny.policy.config.num_steps, vwe.num_vlm_layers, vwe.num_expert_layers, len(vwe.lm_expert.norm._forward_pre_hooks))
+    before = (
+        tiny.policy.config.num_steps,
+        vwe.num_vlm_layers,
+        vwe.num_expert_layers,
+        len(vwe.lm_expert.norm._forward_pre_hooks),
+    )
     tiny.predict_action_chunk(dict(tiny_batch), Budget(2, 6, 1), noise=tiny_noise.clone())
     with pytest.raises(RuntimeError):
         with tiny.use_budget(Budget(4, 4, 2)):
             raise RuntimeError("interrupted mid-budget")
-    after = (tiny.policy.config.num_steps, vwe.num_vlm_layers, vwe.num_expert_layers, len(vwe.lm_expert.norm._forward_pre_hooks))
+    after = (
+        tiny.policy.config.num_steps,
+        vwe.num_vlm_layers,
+        vwe.num_expert_layers,
+        len(vwe.lm_expert.norm._forward_pre_hooks),
+    )
     assert before == after
     assert "sample_actions" not in tiny.policy.model.__dict__
     stock = tiny.policy.predict_action_chunk(dict(tiny_batch), noise=tiny_noise.clone())
@@ -68,7 +78,7 @@ def test_run_block_reproduces_lerobots_layer_loop(tiny, tiny_batch):
     """The block used for exits is lerobot's layer computation: stacking it gives lerobot's P_N."""
     adapter = tiny.adapter
     prefix = adapter.batch_prefix(dict(tiny_batch))
-    embs, pad, att_2d, pos = prefix.embs, prefix.pad_masks, prefix.attention, prefix.position_ids
+    embs, att_2d, pos = prefix.embs, prefix.attention, prefix.position_ids
     captured = {}
     handle = adapter.text.norm.register_forward_pre_hook(lambda m, args: captured.setdefault("p_n", args[0]))
     try:

@@ -35,11 +35,15 @@ def test_idempotent_reinsert_and_resume_set(tmp_path):
     assert store.count("episodes") == 4
     df = store.episodes(benchmark="metaworld")
     assert df.sort_values("episode")["success"].tolist() == [True, True, True, False]
-    assert store.finished_episodes("p", "none", "metaworld", "reach-v3", Budget(16, 16, 10)) == {(i, 1000 + i) for i in range(4)}
+    assert store.finished_episodes("p", "none", "metaworld", "reach-v3", Budget(16, 16, 10)) == {
+        (i, 1000 + i) for i in range(4)
+    }
     # other budget or render are other episodes
     assert store.finished_episodes("p", "none", "metaworld", "reach-v3", Budget(8, 16, 10)) == set()
     assert store.add_episode(run, episode(ep=0, render="fast64"))
-    assert store.finished_episodes("p", "none", "metaworld", "reach-v3", Budget(16, 16, 10), render="fast64") == {(0, 1000)}
+    assert store.finished_episodes("p", "none", "metaworld", "reach-v3", Budget(16, 16, 10), render="fast64") == {
+        (0, 1000)
+    }
 
 
 def test_runs_carry_provenance(tmp_path):
@@ -83,8 +87,17 @@ def test_finishing_marks_each_outcome(tmp_path):
 def test_profile_key_replaces_and_distil_rows(tmp_path):
     store = ResultsStore.open(tmp_path / "s.sqlite")
     run = store.start_run("profile", policy="p", device="cpu")
-    rec = ProfileRecord("p", "none", Budget(16, 16, 10), "cpu", "float32", gflops_profiler=318.0, latency_median_ms=40.0,
-                        breakdown={"prefix": 200.0}, inputs={"res": 512})
+    rec = ProfileRecord(
+        "p",
+        "none",
+        Budget(16, 16, 10),
+        "cpu",
+        "float32",
+        gflops_profiler=318.0,
+        latency_median_ms=40.0,
+        breakdown={"prefix": 200.0},
+        inputs={"res": 512},
+    )
     store.add_profile(run, rec)
     store.add_profile(run, ProfileRecord(**{**rec.__dict__, "latency_median_ms": 35.0}))
     store.add_profile(run, ProfileRecord(**{**rec.__dict__, "inputs": {"res": 224}}))

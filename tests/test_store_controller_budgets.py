@@ -57,7 +57,10 @@ def test_migration_empties_controller_budgets_and_keeps_everything_else(v4):
     assert raw(v4, "SELECT * FROM profile_records") == profiles
     # the fixed budgets read as before; the controller's episodes still resume by their spec
     static = store.episodes(mode=None)
-    assert sorted({(int(v), int(a), int(d)) for v, a, d in zip(static["V"], static["A"], static["D"])}) == [(8, 8, 2), (8, 8, 10)]
+    assert sorted({(int(v), int(a), int(d)) for v, a, d in zip(static["V"], static["A"], static["D"])}) == [
+        (8, 8, 2),
+        (8, 8, 10),
+    ]
     assert store.finished_episodes("smolvla-tiny", "untrained", "metaworld", "reach-v3", None, controller=ADAPTIVE,
                                    **KEY) == {(0, 1000), (1, 1001)}
     assert store.finished_episodes("smolvla-tiny", "untrained", "metaworld", "reach-v3", Budget(8, 8, 10), **KEY) == \

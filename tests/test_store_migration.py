@@ -36,7 +36,9 @@ def raw(path: Path, sql: str) -> list[tuple]:
 
 
 def dump(path: Path) -> dict:
-    return {t: raw(path, f"SELECT * FROM {t} ORDER BY id") for t in TABLES} | {"version": raw(path, "SELECT version FROM schema_version")}
+    return {t: raw(path, f"SELECT * FROM {t} ORDER BY id") for t in TABLES} | {
+        "version": raw(path, "SELECT version FROM schema_version")
+    }
 
 
 def digest(path: Path) -> str:
@@ -62,7 +64,11 @@ def test_migration_keeps_every_row_with_the_right_new_values(tmp_path):
     # v1 could only run exits; the eval run's --max-steps 30 is the limit of its episodes
     assert set(ep["mode"]) == {"exits"}
     fast = ep[ep["run_id"] == 1]
-    assert set(fast["step_limit"]) == {30} and set(fast["render"]) == {"fast@64"} and set(fast["policy_id"]) == {"tiny-rev-1"}
+    assert (
+        set(fast["step_limit"]) == {30}
+        and set(fast["render"]) == {"fast@64"}
+        and set(fast["policy_id"]) == {"tiny-rev-1"}
+    )
     # no --max-steps: the benchmark's own limit (Meta-World 500, LIBERO's libero_goal 300)
     assert ep.loc[5, "step_limit"] == 500 and ep.loc[5, "policy_id"] == "name:ckpt/dir"
     libero = ep[ep["benchmark"] == "libero"].iloc[0]
@@ -75,8 +81,16 @@ def test_migration_keeps_every_row_with_the_right_new_values(tmp_path):
     old = {r[0]: r for r in before["episodes"]}
     for id_, row in ep.iterrows():
         o = old[id_]
-        assert (row["policy"], row["task"], row["V"], row["A"], row["D"], row["episode"], row["seed"], row["success"]) == \
-            (o[2], o[6], o[7], o[8], o[9], o[10], o[11], bool(o[12]))
+        assert (
+            row["policy"],
+            row["task"],
+            row["V"],
+            row["A"],
+            row["D"],
+            row["episode"],
+            row["seed"],
+            row["success"],
+        ) == (o[2], o[6], o[7], o[8], o[9], o[10], o[11], bool(o[12]))
     prof = store.profiles(mode=None)
     assert set(prof["mode"]) == {"exits"} and len(prof) == 2
     runs = store.runs()
@@ -85,8 +99,22 @@ def test_migration_keeps_every_row_with_the_right_new_values(tmp_path):
     assert runs.set_index("id").loc[[2, 3], "state"].tolist() == ["stale", "stale"]
     # a new episode gets a new id after the old ones
     run = store.start_run("eval", policy="smolvla-tiny")
-    assert store.add_episode(run, EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "reach-v3", Budget(8, 8, 10),
-                                                0, 1000, True, mode="truncate", policy_id="tiny-rev-1"))
+    assert store.add_episode(
+        run,
+        EpisodeRecord(
+            "smolvla-tiny",
+            "none",
+            "metaworld",
+            "easy",
+            "reach-v3",
+            Budget(8, 8, 10),
+            0,
+            1000,
+            True,
+            mode="truncate",
+            policy_id="tiny-rev-1",
+        ),
+    )
     assert store.episodes(mode="truncate")["id"].tolist() == [max(old) + 1]
     store.close()
 
@@ -103,10 +131,14 @@ def test_v1_rows_resume_under_their_v2_key(tmp_path):
     path = v1_copy(tmp_path)
     store = ResultsStore.open(path)
     key = dict(render="fast@64", policy_id="tiny-rev-1")
-    assert store.finished_episodes("smolvla-tiny", "none", "metaworld", "reach-v3", Budget(4, 6, 3), step_limit=30, **key) == \
-        {(0, 1000), (1, 1001)}
+    assert store.finished_episodes(
+        "smolvla-tiny", "none", "metaworld", "reach-v3", Budget(4, 6, 3), step_limit=30, **key
+    ) == {(0, 1000), (1, 1001)}
     # another step limit or mode is another experiment
-    assert store.finished_episodes("smolvla-tiny", "none", "metaworld", "reach-v3", Budget(4, 6, 3), step_limit=100, **key) == set()
+    assert (
+        store.finished_episodes("smolvla-tiny", "none", "metaworld", "reach-v3", Budget(4, 6, 3), step_limit=100, **key)
+        == set()
+    )
     assert store.finished_episodes("smolvla-tiny", "none", "metaworld", "reach-v3", Budget(4, 6, 3), step_limit=30,
                                    mode="truncate", **key) == set()
 
@@ -130,7 +162,9 @@ def test_run_state_running_or_stale(tmp_path):
     store = ResultsStore.open(tmp_path / "s.sqlite")
     run = store.start_run("eval", policy="p")
     assert store.runs().set_index("id").loc[run, "state"] == "running"  # this process is alive
-    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True
+    )
     store._conn.execute("UPDATE runs SET pid = ? WHERE id = ?", (int(gone.stdout), run))
     assert store.runs().set_index("id").loc[run, "state"] == "stale"  # its process is gone
     store.finish_run(run, "interrupted")
@@ -158,7 +192,8 @@ def test_a_record_refreshes_its_runs_heartbeat(tmp_path):
 
 def test_two_writers_opening_a_v1_store_at_once_migrate_it_once(tmp_path):
     path = v1_copy(tmp_path)
-    code = "from eebench.store import ResultsStore; s = ResultsStore.open(%r); print(s.count('episodes')); s.close()" % str(path)
+    code = (f"from eebench.store import ResultsStore; s = ResultsStore.open({str(path)!r}); "
+            "print(s.count('episodes')); s.close()")
     procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=cli_env(), stdout=subprocess.PIPE, text=True)
              for _ in range(2)]
     outs = [p.communicate(timeout=120)[0].split() for p in procs]

@@ -109,5 +109,7 @@ def test_the_cli_reports_costs_across_spellings(tmp_path):
     assert res.returncode == 0, res.stderr
     rows = {(r["V"], r["A"], r["D"]): r for r in json.loads(res.stdout)}
     # both spellings' episodes pooled, both spellings' profiles joined
-    assert rows[(8, 8, 10)]["n"] == 2 and rows[(8, 8, 10)]["latency_ms"] == 30.0 and rows[(4, 6, 3)]["latency_ms"] == 40.0
+    assert (
+        rows[(8, 8, 10)]["n"] == 2 and rows[(8, 8, 10)]["latency_ms"] == 30.0 and rows[(4, 6, 3)]["latency_ms"] == 40.0
+    )
     assert path.read_bytes() == before and version(path) == 3  # a reader never writes

@@ -6,7 +6,6 @@ import json
 import subprocess
 
 import pytest
-
 from helpers import CLI, ROOT, cli_env
 
 # The ci config: one task, 2 episodes per cell; eval budgets (8,8,10) and (8,8,2); exits at 2, 4, 6 on both axes.

@@ -20,7 +20,19 @@ from eebench.testbed.demos import collect_demos, dataset_look
 def demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("tb") / "demos"
     result = CliRunner().invoke(
-        app, ["testbed", "demos", "--tasks", "reach,drawer-close", "--episodes-per-task", "2", "--out", str(out), "--workers", "2"]
+        app,
+        [
+            "testbed",
+            "demos",
+            "--tasks",
+            "reach,drawer-close",
+            "--episodes-per-task",
+            "2",
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+        ],
     )
     assert result.exit_code == 0, result.output + repr(result.exception)
     assert "wrote" in result.output and "episodes/min" in result.output

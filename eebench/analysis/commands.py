@@ -7,7 +7,8 @@ episodes, step limit), so the new rows sit beside the old ones.
 
     >>> ctx = EvalContext("smolvla-tiny", None, "metaworld", "fast@64", episodes=5, seed=1000, max_steps=30)
     >>> eval_command(ctx, [(4, 8, 10)], "truncate", ["reach-v3"])
-    'eebench eval --policy smolvla-tiny --benchmark metaworld --tasks reach-v3 --vad 4,8,10 --mode truncate --episodes 5 --seed 1000 --max-steps 30 --render fast --image-size 64'
+    'eebench eval --policy smolvla-tiny --benchmark metaworld --tasks reach-v3 --vad 4,8,10 --mode truncate '
+    '--episodes 5 --seed 1000 --max-steps 30 --render fast --image-size 64'
     >>> profile_command(ctx, [(4, 8, 10)], "no-kv-synthesis", "cpu")
     'eebench profile --policy smolvla-tiny --vad 4,8,10 --mode no-kv-synthesis --device cpu'
 """
@@ -85,7 +86,9 @@ def profile_command(ctx: EvalContext, budgets, mode: str, device: str = "cpu") -
 def missing_error(gaps: list[Gap], ctx: EvalContext, device: str = "cpu") -> EEBenchError:
     """One line: what is missing, then the command(s) that make it."""
     commands = [
-        profile_command(ctx, g.budgets, g.mode, device) if g.kind == "profile" else eval_command(ctx, g.budgets, g.mode, g.tasks)
+        profile_command(ctx, g.budgets, g.mode, device)
+        if g.kind == "profile"
+        else eval_command(ctx, g.budgets, g.mode, g.tasks)
         for g in gaps
     ]
     return EEBenchError(

@@ -47,8 +47,9 @@ DEFAULT_RULE: Rule = "paired-non-inferior"
 DEFAULT_MARGIN = 0.05  # non-inferiority margin: 5 percentage points of success
 RULE_TEXT = {
     "paired-non-inferior": "on each axis, the cheapest point whose paired 95% interval of success minus full's, "
-                           "on the same (task, seed) episodes, has its lower end at least -margin",
-    "within-full-ci": "on each axis, the cheapest point whose success is at least the lower end of the full budget's 95% Wilson interval",
+    "on the same (task, seed) episodes, has its lower end at least -margin",
+    "within-full-ci": "on each axis, the cheapest point whose success is at least the lower end of the full "
+                      "budget's 95% Wilson interval",
     "at-least-full": "on each axis, the cheapest point whose success is at least the full budget's",
     "best": "on each axis, the point with the highest success (ties: the cheapest)",
 }
@@ -66,7 +67,11 @@ class Composition:
     margin: float | None = None  # the paired rule's non-inferiority margin
 
     def to_json(self) -> dict:
-        text = RULE_TEXT[self.rule].replace("-margin", f"-{self.margin * 100:g} pp") if self.margin is not None else RULE_TEXT[self.rule]
+        text = (
+            RULE_TEXT[self.rule].replace("-margin", f"-{self.margin * 100:g} pp")
+            if self.margin is not None
+            else RULE_TEXT[self.rule]
+        )
         return {"rule": self.rule, "rule_text": text, "margin": self.margin,
                 "points": {a: list(b) for a, b in self.points.items()}, "joint": list(self.joint)}
 
@@ -91,7 +96,10 @@ def outcome_table(episodes: pd.DataFrame) -> pd.DataFrame:
 
     if episodes.empty:
         return pd.DataFrame()
-    keys = [f"{v},{a},{d}" for v, a, d in zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int))]
+    keys = [
+        f"{v},{a},{d}"
+        for v, a, d in zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int))
+    ]
     frame = pd.DataFrame({"task": episodes["task"].to_numpy(), "seed": episodes["seed"].to_numpy(),
                           "budget": keys, "success": episodes["success"].astype(float).to_numpy()})
     return frame.drop_duplicates(["task", "seed", "budget"]).pivot(index=["task", "seed"], columns="budget",
@@ -192,7 +200,8 @@ def composition_table(episodes: pd.DataFrame, costs: pd.DataFrame | None, full, 
 
 
 def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int, int], list[str]]:
-    """Per budget of ``budgets``: the tasks with full-budget episodes but none at that budget (only budgets lacking some)."""
+    """Per budget of ``budgets``: the tasks with full-budget episodes but none at that budget (only budgets lacking
+    some)."""
     full = tuple(int(x) for x in full)
     at = list(zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int)))
     by_budget: dict[tuple, set] = {}

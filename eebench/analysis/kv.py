@@ -82,7 +82,9 @@ def kv_table(episodes: pd.DataFrame, profiles: pd.DataFrame, full, flops: str = 
             rec = _newest_profile(profiles, budget, mode)
             row[f"vlm_gflops_{tag}"] = math.nan if rec is None else _phase(rec, convention, "backbone_layers")
             row[f"vla_gflops_{tag}"] = math.nan if rec is None else float(rec[total_col])
-            row[f"latency_ms_{tag}"] = math.nan if rec is None or rec["latency_median_ms"] is None else float(rec["latency_median_ms"])
+            row[f"latency_ms_{tag}"] = (
+                math.nan if rec is None or rec["latency_median_ms"] is None else float(rec["latency_median_ms"])
+            )
             if mode == WITH:
                 row["vlm_exit_gflops"] = math.nan if rec is None else _phase(rec, convention, "vlm_exit")
                 row["kv_synthesis_gflops"] = math.nan if rec is None else _phase(rec, convention, "kv_synthesis")
@@ -125,9 +127,9 @@ def kv_document(store, benchmark: str, options) -> dict:
     """What ``eebench ablation kv --json`` prints; an EEBenchError naming the eval and profile commands
     when the store lacks episodes or profiles."""
     from eebench.analysis.commands import missing_error
+    from eebench.analysis.document import plain, records
     from eebench.analysis.scope import load_mode_scope
     from eebench.analysis.stats import POWER_NOTE
-    from eebench.analysis.document import plain, records
 
     ms = load_mode_scope(store, benchmark, options)
     missing = gaps(ms.episodes, ms.profiles, ms.full)

@@ -192,9 +192,12 @@ def _heatmap(store, benchmark, options, scope, figures_dir):
     files = heatmap_plot(store, benchmark, options, figures_dir)
     cells = scope.episodes.groupby(["task", "budget"]).size()
     n = int(cells.min()) if len(cells) else 0
-    power = (f"each cell is one task at one budget, {n}{'-' + str(int(cells.max())) if len(cells) and cells.max() != n else ''} "
-             f"episodes: a rate near 50% has a 95% interval of about ±{100 * _wilson_half(n):.0f} pp; read cells as "
-             "a map, not as verdicts")
+    power = (
+        "each cell is one task at one budget, "
+        f"{n}{'-' + str(int(cells.max())) if len(cells) and cells.max() != n else ''} "
+        f"episodes: a rate near 50% has a 95% interval of about ±{100 * _wilson_half(n):.0f} pp; read cells as "
+        "a map, not as verdicts"
+    )
     return {"files": [str(f) for f in files]}, "", [f for f in files if f.suffix == ".png"], power
 
 
@@ -250,11 +253,14 @@ def _compose(store, benchmark, options, scheme):
         scheme, missing, held_note = None, {}, f" No held-out figure: {err}."
     if missing:
         tasks = sorted(set().union(*missing.values()))
-        held_note = (f" No held-out figure: the folds' joint budgets {', '.join(str(Budget(*b)) for b in missing)} lack "
-                     f"episodes (evaluate them: {eval_command(found.context, list(missing), 'exits', tasks)}).")
+        held_note = (
+            f" No held-out figure: the folds' joint budgets {', '.join(str(Budget(*b)) for b in missing)} lack "
+            f"episodes (evaluate them: {eval_command(found.context, list(missing), 'exits', tasks)})."
+        )
         scheme = None
     doc = plain(co.compose_document(found, ep, "gflops", options.flops, scheme, select=select))
-    power = f"joint - base paired on the same (task, seed): the pairs detect {_pp(doc['paired']['detectable'])} at 80% power"
+    detectable = _pp(doc["paired"]["detectable"])
+    power = f"joint - base paired on the same (task, seed): the pairs detect {detectable} at 80% power"
     return doc, compose_markdown(doc) + held_note, [], power
 
 
@@ -264,9 +270,11 @@ def _best(store, benchmark, options, scheme):
     from eebench.select import best_document
 
     doc = plain(best_document(store, benchmark, options, scheme=scheme))
-    power = (f"per-task best - full, paired on the same (task, seed): in-sample the pairs detect "
-             f"{_pp(doc['in_sample']['vs_full']['detectable'])}, held out {_pp(doc['held_out']['vs_full']['detectable'])} "
-             "at 80% power; the in-sample figure is chosen on the episodes it reports")
+    power = (
+        f"per-task best - full, paired on the same (task, seed): in-sample the pairs detect "
+        f"{_pp(doc['in_sample']['vs_full']['detectable'])}, held out {_pp(doc['held_out']['vs_full']['detectable'])} "
+        "at 80% power; the in-sample figure is chosen on the episodes it reports"
+    )
     return doc, best_markdown(doc), [], power
 
 
@@ -333,7 +341,8 @@ def _runs_md(runs: list[dict]) -> str:
 
 
 def write_report(report: Report, out_dir: Path, html_name: str = "report.html") -> list[Path]:
-    """``report.html`` (self-contained), ``report.md`` and each part's ``<key>.json`` / ``<key>.md`` under ``out_dir``."""
+    """``report.html`` (self-contained), ``report.md`` and each part's ``<key>.json`` / ``<key>.md`` under
+    ``out_dir``."""
     import shutil
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -350,7 +359,10 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
     for part in report.parts:
         spec = part.spec
         md += ["", f"## {spec.title}", "", f"Command: `{part.command}`", ""]
-        body += [f'<h2 id="{spec.key}">{html.escape(spec.title)}</h2>', f"<p>Command: <code>{html.escape(part.command)}</code></p>"]
+        body += [
+            f'<h2 id="{spec.key}">{html.escape(spec.title)}</h2>',
+            f"<p>Command: <code>{html.escape(part.command)}</code></p>",
+        ]
         if part.missing:
             md += [f"**Not in the store yet**: {part.missing}"]
             body += [f'<p class="missing"><b>Not in the store yet</b>: {html.escape(part.missing)}</p>']
@@ -368,7 +380,9 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
                 body.append(f'<p><img alt="{html.escape(fig.stem)}" src="data:image/png;base64,{data}"></p>')
             md += [f"*Power*: {part.power}"]
             body.append(f'<p class="power">Power: {html.escape(part.power)}</p>')
-            (out_dir / f"{spec.key}.json").write_text(json.dumps(part.doc, indent=2, allow_nan=False, default=str) + "\n")
+            (out_dir / f"{spec.key}.json").write_text(
+                json.dumps(part.doc, indent=2, allow_nan=False, default=str) + "\n"
+            )
             written.append(out_dir / f"{spec.key}.json")
             if part.markdown:
                 (out_dir / f"{spec.key}.md").write_text(part.markdown + "\n")
@@ -376,8 +390,10 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
         runs = _runs_md(part.runs)
         md += ["", "Runs behind it:", "", runs]
         body.append(f"<details><summary>Runs behind it ({len(part.runs)})</summary>{_md_to_html(runs)}</details>")
-    page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
-            f'<link rel="icon" href="data:,"><style>{CSS}</style></head><body>\n' + "\n".join(body) + "\n</body></html>\n")
+    page = (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
+        f'<link rel="icon" href="data:,"><style>{CSS}</style></head><body>\n' + "\n".join(body) + "\n</body></html>\n"
+    )
     (out_dir / html_name).write_text(page)
     (out_dir / "report.md").write_text("\n".join(md) + "\n")
     report.files = [out_dir / html_name, out_dir / "report.md", *written]

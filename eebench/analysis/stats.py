@@ -162,11 +162,19 @@ def design_power(detect: float, tasks: int, episodes: int, rate: float = 0.5) ->
             break
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if now(mid) > 0 else (lo, mid)
-    return {"detect": detect, "rate": rate, "tasks": tasks, "episodes_per_cell": episodes, "pairs": have,
-            "pairs_needed": need, "episodes_per_cell_needed": math.ceil(need / tasks), "detectable_now": hi,
-            "assumption": f"paired per (task, seed) and pooled over tasks; outcomes of the two budgets independent at "
-                          f"{rate:.0%} and {rate - detect:.0%} success (budgets of one policy correlate, so need fewer); "
-                          "two-sided 5% McNemar test, 80% power"}
+    return {
+        "detect": detect,
+        "rate": rate,
+        "tasks": tasks,
+        "episodes_per_cell": episodes,
+        "pairs": have,
+        "pairs_needed": need,
+        "episodes_per_cell_needed": math.ceil(need / tasks),
+        "detectable_now": hi,
+        "assumption": f"paired per (task, seed) and pooled over tasks; outcomes of the two budgets independent at "
+        f"{rate:.0%} and {rate - detect:.0%} success (budgets of one policy correlate, so need fewer); "
+        "two-sided 5% McNemar test, 80% power",
+    }
 
 
 @dataclass(frozen=True)

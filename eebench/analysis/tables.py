@@ -7,7 +7,8 @@ build's report stage writes them under ``results/testbed/<config>/report/``;
 ``benchmarks/testbed_report.py`` quotes the tables.
 
     >>> ci = lambda r: {"success": r, "ci_low": r - 0.1, "ci_high": r + 0.1, "successes": 9, "n": 20}
-    >>> print(best_markdown({"full": [8, 8, 10], "full_mean_success": 0.4, "in_sample": ci(0.45), "held_out": ci(0.35)}))
+    >>> print(best_markdown({"full": [8, 8, 10], "full_mean_success": 0.4,
+    ...                      "in_sample": ci(0.45), "held_out": ci(0.35)}))
     | oracle (each task at its own best budget) | success (%) [95% CI] | episodes |
     |---|---|---|
     | full budget (8,8,10), no selection | 40.0 | - |
@@ -30,7 +31,8 @@ def _num(value, fmt: str = ".1f", scale: float = 1.0) -> str:
 def _sr(doc: dict, prefix: str = "") -> str:
     """Success in % with its 95% interval: ``75.0 [53.1, 88.8]``."""
     rate = doc.get(f"{prefix}rate", doc.get(f"{prefix}success"))
-    return f"{_num(rate, scale=100)} [{_num(doc[f'{prefix}ci_low'], scale=100)}, {_num(doc[f'{prefix}ci_high'], scale=100)}]"
+    low, high = _num(doc[f"{prefix}ci_low"], scale=100), _num(doc[f"{prefix}ci_high"], scale=100)
+    return f"{_num(rate, scale=100)} [{low}, {high}]"
 
 
 def _budget(b) -> str:

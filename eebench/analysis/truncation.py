@@ -95,8 +95,16 @@ def truncation_table(episodes: pd.DataFrame, full) -> pd.DataFrame:
             row["gap"] = row["exits_rate"] - row["truncate_rate"]
             row |= _paired_gap(on_axis[on_axis[axis] == depth])
             rows.append(row)
-    columns = ["axis", "depth", "V", "A", "D", *(f"{m}_{k}" for m in MODES for k in ("n", "successes", "rate", "ci_low", "ci_high")),
-               "gap", *PAIRED_COLUMNS]
+    columns = [
+        "axis",
+        "depth",
+        "V",
+        "A",
+        "D",
+        *(f"{m}_{k}" for m in MODES for k in ("n", "successes", "rate", "ci_low", "ci_high")),
+        "gap",
+        *PAIRED_COLUMNS,
+    ]
     return pd.DataFrame(rows, columns=columns)
 
 
@@ -166,8 +174,18 @@ def draw_truncation(table: pd.DataFrame, full_ref: dict, full, title: str):
                 rate = part[f"{mode}_rate"].to_numpy() * 100
                 yerr = np.vstack([rate - part[f"{mode}_ci_low"].to_numpy() * 100,
                                   part[f"{mode}_ci_high"].to_numpy() * 100 - rate])
-                ax.errorbar(part["depth"].to_numpy() + DODGE[mode], rate, yerr=yerr, color=color, marker=marker, ms=6, lw=1.6,
-                            capsize=3, label=name, zorder=3)
+                ax.errorbar(
+                    part["depth"].to_numpy() + DODGE[mode],
+                    rate,
+                    yerr=yerr,
+                    color=color,
+                    marker=marker,
+                    ms=6,
+                    lw=1.6,
+                    capsize=3,
+                    label=name,
+                    zorder=3,
+                )
             ax.set_ylim(*ylim)
             ax.set_xlim(0, full_depth + 1)
             ax.set_xticks(sorted({*part["depth"].tolist(), full_depth}))
@@ -192,9 +210,9 @@ def truncation_document(store, benchmark: str, options, out_dir, formats: tuple[
     """What ``eebench ablation truncation --json`` prints: the table, the full reference and the figure
     written under ``out_dir``; an EEBenchError naming the eval commands when the store lacks episodes."""
     from eebench.analysis.commands import missing_error
+    from eebench.analysis.document import plain, records
     from eebench.analysis.scope import load_mode_scope
     from eebench.analysis.stats import POWER_NOTE
-    from eebench.analysis.document import plain, records
     from eebench.plots import slug
     from eebench.plots.style import close, save, short_policy_name
 

@@ -45,9 +45,15 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = __import__("typer").Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
-    quiet: bool = __import__("typer").Option(False, "--quiet", "-q", help="Show only warnings and errors on stderr (no eebench notes)."),
-    verbose: bool = __import__("typer").Option(False, "--verbose", "-v", help="Show every log record, third parties' included."),
+    version: bool = __import__("typer").Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version."
+    ),
+    quiet: bool = __import__("typer").Option(
+        False, "--quiet", "-q", help="Show only warnings and errors on stderr (no eebench notes)."
+    ),
+    verbose: bool = __import__("typer").Option(
+        False, "--verbose", "-v", help="Show every log record, third parties' included."
+    ),
 ) -> None:
     """Benchmark and profile (V, A, D) compute budgets of flow-matching VLA policies."""
     from eebench import logs

@@ -31,9 +31,16 @@ from eebench.cli.options import (
 @scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def best_cmd(
     benchmark: BenchArgument,
-    max_latency_ms: Annotated[float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")] = None,
-    max_gflops: Annotated[float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map).")] = None,
+    max_latency_ms: Annotated[
+        float | None, typer.Option("--max-latency-ms", help="Only budgets at most this latency.")
+    ] = None,
+    max_gflops: Annotated[
+        float | None, typer.Option("--max-gflops", help="Only budgets at most this many GFLOPs.")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Write the task -> budget map JSON file here (for eval --budget-map)."),
+    ] = None,
     options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
     folds: Folds = FOLDS_DEFAULT,
@@ -65,13 +72,17 @@ def best_cmd(
     if json_out:
         print_json(doc | ({"written": str(out)} if out else {}))
         return
-    print_table(pd.DataFrame(doc["rows"]), title=f"best budget per task: {doc['policy']} on {benchmark} ({doc['mode']})")
+    print_table(
+        pd.DataFrame(doc["rows"]), title=f"best budget per task: {doc['policy']} on {benchmark} ({doc['mode']})"
+    )
     caps = ", ".join(f"{k}={v:g}" for k, v in doc["caps"].items()) or "no cost cap"
     skipped = doc["tasks_without_budget"]
     print(
         f"mean success: full {Budget(*doc['full'])} {doc['full_mean_success'] * 100:.1f}% -> per-task best "
-        f"{doc['oracle_mean_success'] * 100:.1f}% ({caps}; full is best on {doc['full_is_best']}/{len(doc['budgets'])} tasks"
-        + (f"; no budget fits on {len(skipped)} tasks" if skipped else "") + ")"
+        f"{doc['oracle_mean_success'] * 100:.1f}% ({caps}; full is best on "
+        f"{doc['full_is_best']}/{len(doc['budgets'])} tasks"
+        + (f"; no budget fits on {len(skipped)} tasks" if skipped else "")
+        + ")"
     )
     print(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {doc['in_sample']['text']}; "
           f"vs full, paired: {_paired_text(doc['in_sample']['vs_full'])}")

@@ -26,7 +26,6 @@ from eebench.cli.options import (
     scope_options,
 )
 
-
 RuleChoice = enum.Enum("RuleChoice", {r.replace("-", "_"): r for r in
                                       ("paired-non-inferior", "within-full-ci", "at-least-full", "best")}, type=str)
 
@@ -40,14 +39,23 @@ class CostChoice(str, enum.Enum):
 @scope_options("policy", "exits", "render", "device", "flops", "full", "results")
 def compose_cmd(
     benchmark: BenchArgument,
-    rule: Annotated[RuleChoice, typer.Option("--rule", help="How each axis's point is chosen: paired-non-inferior "
-                    "(cheapest whose paired 95% interval of success minus full's is above -margin), within-full-ci "
-                    "(cheapest with success >= the lower end of full's 95% interval), at-least-full "
-                    "(cheapest with success >= full's), best (highest success).")] = RuleChoice("paired-non-inferior"),
-    margin: Annotated[float, typer.Option("--margin", help="paired-non-inferior: the margin in percentage points.",
-                                          min=0, max=100)] = 5.0,
+    rule: Annotated[
+        RuleChoice,
+        typer.Option(
+            "--rule",
+            help="How each axis's point is chosen: paired-non-inferior "
+            "(cheapest whose paired 95% interval of success minus full's is above -margin), within-full-ci "
+            "(cheapest with success >= the lower end of full's 95% interval), at-least-full "
+            "(cheapest with success >= full's), best (highest success).",
+        ),
+    ] = RuleChoice("paired-non-inferior"),
+    margin: Annotated[
+        float, typer.Option("--margin", help="paired-non-inferior: the margin in percentage points.", min=0, max=100)
+    ] = 5.0,
     cost: Annotated[CostChoice, typer.Option("--cost", help="What 'cheapest' means.")] = CostChoice.gflops,
-    run: Annotated[bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")] = False,
+    run: Annotated[
+        bool, typer.Option("--run", help="Evaluate the joint budget if the store has no episodes of it.")
+    ] = False,
     options: ScopeOptions = ScopeOptions(),
     held_out: HeldOut = False,
     folds: Folds = FOLDS_DEFAULT,
@@ -84,9 +92,11 @@ def compose_cmd(
         command = eval_command(context, list(lacking), "exits", missing_tasks)
         if not run:
             names = ", ".join(str(Budget(*b)) for b in lacking)
-            raise EEBenchError(f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
-                               f"no episodes on {len(missing_tasks)} task(s) "
-                               f"(evaluate it: {command}; or add --run)")
+            raise EEBenchError(
+                f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
+                f"no episodes on {len(missing_tasks)} task(s) "
+                f"(evaluate it: {command}; or add --run)"
+            )
         co.evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=True)  # on stderr
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
@@ -94,7 +104,9 @@ def compose_cmd(
                         full=",".join(map(str, scope.full)))
         with ResultsStore.open(results, create=False) as store:
             ep = again.load(store, benchmark, mode="exits").episodes
-    doc = co.compose_document(found, ep, cost.value, options.flops, scheme, share, select if ep is scope.episodes else None)
+    doc = co.compose_document(
+        found, ep, cost.value, options.flops, scheme, share, select if ep is scope.episodes else None
+    )
     if json_out:
         print_json(plain(doc))
         return

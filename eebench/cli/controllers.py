@@ -16,7 +16,16 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import FOLDS_DEFAULT, REPEATS_DEFAULT, BenchArgument, Folds, Json, Repeats, ScopeOptions, scope_options
+from eebench.cli.options import (
+    FOLDS_DEFAULT,
+    REPEATS_DEFAULT,
+    BenchArgument,
+    Folds,
+    Json,
+    Repeats,
+    ScopeOptions,
+    scope_options,
+)
 from eebench.cli.pareto import OutDir
 
 
@@ -35,12 +44,12 @@ def controllers_cmd(
     """Success (95% Wilson) and cost per chunk of controllers against the static budgets."""
     import pandas as pd
 
-    from eebench.cli.render import print_json, print_table
-    from eebench.controllers.compare import compare
-    from eebench.controllers.base import short_name
-    from eebench.plots.controllers import controllers_plot
     from eebench.checks import check_output_dir
+    from eebench.cli.render import print_json, print_table
+    from eebench.controllers.base import short_name
+    from eebench.controllers.compare import compare
     from eebench.heldout import FoldScheme
+    from eebench.plots.controllers import controllers_plot
     from eebench.store import ResultsStore
 
     scheme = FoldScheme(folds, repeats)

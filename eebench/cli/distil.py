@@ -11,8 +11,8 @@ from typing import Annotated
 
 import typer
 
-from eebench.cli.app import app
 from eebench.cli import options
+from eebench.cli.app import app
 from eebench.cli.options import Device, Dtype, Json, Results
 
 
@@ -32,24 +32,54 @@ def _depths(text: str | None, flag: str) -> list[int] | None:
 @app.command("distil")
 def distil(
     ctx: typer.Context,
-    policy: Annotated[str | None, typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.")] = None,
-    dataset: Annotated[str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")] = None,
-    vlm_exits: Annotated[str | None, typer.Option("--vlm-exits", help="VLM exit depths, e.g. 4,8,12 (default: the preset's; 'none' for no VLM exits).")] = None,
-    expert_exits: Annotated[str | None, typer.Option("--expert-exits", help="Expert exit depths, e.g. 4,8,12 (default: the preset's).")] = None,
-    steps: Annotated[int | None, typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).", min=1)] = None,
+    policy: Annotated[
+        str | None, typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.")
+    ] = None,
+    dataset: Annotated[
+        str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")
+    ] = None,
+    vlm_exits: Annotated[
+        str | None,
+        typer.Option(
+            "--vlm-exits", help="VLM exit depths, e.g. 4,8,12 (default: the preset's; 'none' for no VLM exits)."
+        ),
+    ] = None,
+    expert_exits: Annotated[
+        str | None, typer.Option("--expert-exits", help="Expert exit depths, e.g. 4,8,12 (default: the preset's).")
+    ] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option("--steps", help="Optimizer steps (default: the paper's Table for the preset, else 25600).", min=1),
+    ] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step (paper: 8).", min=1)] = 8,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (paper: 1e-4).")] = 1e-4,
-    warmup: Annotated[int | None, typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO).")] = None,
-    out: Annotated[str | None, typer.Option("--out", "-o", help="Run directory: checkpoints, log.jsonl, report.json.")] = None,
+    warmup: Annotated[
+        int | None,
+        typer.Option("--warmup", help="Linear warm-up steps, then cosine decay (paper: 1000; 500 for pi0.5 LIBERO)."),
+    ] = None,
+    out: Annotated[
+        str | None, typer.Option("--out", "-o", help="Run directory: checkpoints, log.jsonl, report.json.")
+    ] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from checkpoints/last.")] = False,
     device: Device = "cpu",
     dtype: Dtype = options.DtypeName.float32,
-    val_frames: Annotated[int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.")] = 256,
+    val_frames: Annotated[
+        int, typer.Option("--val-frames", help="Held-out frames (from held-out episodes) for validation; 0: none.")
+    ] = 256,
     log_every: Annotated[int, typer.Option("--log-every", help="Log losses every N steps.")] = 10,
     save_every: Annotated[int, typer.Option("--save-every", help="Checkpoint every N steps (and at the end).")] = 1000,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the data order, noise and flow time.", callback=options._seed)] = 0,
-    workers: Annotated[int, typer.Option("--workers", "-w", help="DataLoader worker processes (the data order does not depend on it).", min=0)] = 0,
-    report: Annotated[str | None, typer.Option("--report", help="Print the report of a finished run directory and exit.")] = None,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the data order, noise and flow time.", callback=options._seed)
+    ] = 0,
+    workers: Annotated[
+        int,
+        typer.Option(
+            "--workers", "-w", help="DataLoader worker processes (the data order does not depend on it).", min=0
+        ),
+    ] = 0,
+    report: Annotated[
+        str | None, typer.Option("--report", help="Print the report of a finished run directory and exit.")
+    ] = None,
     json_out: Json = False,
     results: Results = None,
 ) -> None:

@@ -24,22 +24,43 @@ def eval_command(
     policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     benchmark: options.BenchOption = options.BenchmarkName.metaworld,
-    tasks: Annotated[str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")] = "easy",
+    tasks: Annotated[
+        str, typer.Option("--tasks", help="Tasks, groups (easy, hard, ...) or suites, comma-separated.")
+    ] = "easy",
     vad: options.Vad = None,
-    budget_map: Annotated[str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")] = None,
+    budget_map: Annotated[
+        str | None, typer.Option("--budget-map", help="Per-task budgets from `eebench best --out`.")
+    ] = None,
     controller: options.Controller = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per task and budget.", min=1)] = 10,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).",
-                                      callback=options._seed)] = 1000,
-    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).", min=1)] = None,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of episode 0 (lerobot-eval's default 1000).", callback=options._seed)
+    ] = 1000,
+    max_steps: Annotated[
+        int | None, typer.Option("--max-steps", help="Cut episodes at K steps (default: lerobot's limits).", min=1)
+    ] = None,
     render: options.Look = options.LookMode.faithful,
-    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).", min=8)] = None,
-    rename_map: Annotated[str | None, typer.Option(
-        "--rename-map", help="JSON map of observation keys to the policy's (lerobot-eval's rename_map), "
-        """e.g. '{"observation.image": "observation.images.image"}'.""")] = None,
+    image_size: Annotated[
+        int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).", min=8)
+    ] = None,
+    rename_map: Annotated[
+        str | None,
+        typer.Option(
+            "--rename-map",
+            help="JSON map of observation keys to the policy's (lerobot-eval's rename_map), "
+            """e.g. '{"observation.image": "observation.images.image"}'.""",
+        ),
+    ] = None,
     workers: options.Workers = 1,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes of a task and budget stepped together (one policy call per step).", min=1)] = 1,
-    videos: Annotated[int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.", min=0)] = 0,
+    batch_size: Annotated[
+        int,
+        typer.Option(
+            "--batch-size", help="Episodes of a task and budget stepped together (one policy call per step).", min=1
+        ),
+    ] = 1,
+    videos: Annotated[
+        int, typer.Option("--videos", help="Save the first K episodes per task and budget as mp4.", min=0)
+    ] = 0,
     device: options.Device = "cpu",
     mode: options.Mode = options.DEFAULT_MODE_CHOICE,
     results: options.Results = None,
@@ -52,10 +73,27 @@ def eval_command(
     from eebench.envs.observations import parse_rename_map
     from eebench.evaluate import EvalRequest, evaluate
 
-    req = EvalRequest(policy=policy, benchmark=benchmark.value, tasks=tasks, vads=list(vad or []), budget_map=budget_map,
-                      controller=controller, exits=exits, episodes=episodes, seed=seed, max_steps=max_steps,
-                      render=render.value, image_size=image_size, workers=workers, batch_size=batch_size, videos=videos,
-                      device=device, results=results, mode=mode.value, rename_map=parse_rename_map(rename_map))
+    req = EvalRequest(
+        policy=policy,
+        benchmark=benchmark.value,
+        tasks=tasks,
+        vads=list(vad or []),
+        budget_map=budget_map,
+        controller=controller,
+        exits=exits,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        render=render.value,
+        image_size=image_size,
+        workers=workers,
+        batch_size=batch_size,
+        videos=videos,
+        device=device,
+        results=results,
+        mode=mode.value,
+        rename_map=parse_rename_map(rename_map),
+    )
     summary = evaluate(req, show_progress=True)  # progress goes to stderr, so stdout stays one JSON document
     if as_json:
         print(json.dumps(summary))

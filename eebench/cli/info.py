@@ -45,8 +45,10 @@ def info(
     if as_json:
         print(json.dumps(record))
         return
-    table = Table(title=f"{policy} ({ep.loaded.family}): backbone {ep.backbone_depth} layers, expert {ep.expert_depth}, "
-                  f"full budget {ep.full_budget}")
+    table = Table(
+        title=f"{policy} ({ep.loaded.family}): backbone {ep.backbone_depth} layers, expert {ep.expert_depth}, "
+        f"full budget {ep.full_budget}"
+    )
     table.add_column("parameters")
     table.add_column("count", justify="right")
     table.add_row("base policy (frozen)", f"{counts['base'] / 1e6:.1f} M")

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import functools
 import inspect
+from collections.abc import Callable
 from enum import Enum
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any
 
 import typer
 
@@ -68,12 +69,15 @@ Policy = Annotated[
     typer.Option(
         "--policy",
         "-p",
-        help="Preset name (e.g. smolvla-tiny, smolvla-metaworld, smolvla-libero; `eebench presets`), hub id, or checkpoint directory.",
+        help="Preset name (e.g. smolvla-tiny, smolvla-metaworld, smolvla-libero; `eebench presets`), hub id, or "
+            "checkpoint directory.",
     ),
 ]
 Exits = Annotated[
     str | None,
-    typer.Option("--exits", help="Exits checkpoint directory (from `eebench distil`); default: the policy's untrained exits."),
+    typer.Option(
+        "--exits", help="Exits checkpoint directory (from `eebench distil`); default: the policy's untrained exits."
+    ),
 ]
 Device = Annotated[str, typer.Option("--device", help="cpu, cuda, or cuda:N.", callback=_device)]
 DeviceOrMeta = Annotated[
@@ -95,7 +99,9 @@ BenchOption = Annotated[BenchmarkName, typer.Option("--benchmark", "-b", help="T
 BenchArgument = Annotated[
     str, typer.Argument(metavar="BENCH", help=f"Benchmark in the store: {' or '.join(BENCHMARKS)}.", show_default=False)
 ]
-Look = Annotated[LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")]
+Look = Annotated[
+    LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")
+]
 
 
 def _mode_choices():
@@ -129,14 +135,19 @@ HeldOut = Annotated[
         "--folds folds, chosen on all but one and reported on that one, every fold in turn, over --repeats dealings.",
     ),
 ]
-Folds = Annotated[int, typer.Option("--folds", help="--held-out: folds per task (seeds dealt in turn; 2: the parity split).")]
+Folds = Annotated[
+    int, typer.Option("--folds", help="--held-out: folds per task (seeds dealt in turn; 2: the parity split).")
+]
 Repeats = Annotated[int, typer.Option("--repeats", help="--held-out: seeded dealings of the seeds averaged "
                                       "(1: the sorted seeds only).")]
 FOLDS_DEFAULT, REPEATS_DEFAULT = 5, 20
 Controller = Annotated[
     str | None,
-    typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
-                 "consistency-exit[:threshold=T] (see docs/controllers.md)."),
+    typer.Option(
+        "--controller",
+        help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
+        "consistency-exit[:threshold=T] (see docs/controllers.md).",
+    ),
 ]
 
 
@@ -149,14 +160,22 @@ class FlopCount(str, Enum):
     full = "full"
 
 
-PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
+PolicyFilter = Annotated[
+    str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")
+]
 ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
 RenderFilter = Annotated[str | None, typer.Option(
     "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
 DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
-Flops = Annotated[FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")]
-FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
-StepLimitFilter = Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)]
+Flops = Annotated[
+    FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")
+]
+FullBudget = Annotated[
+    str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")
+]
+StepLimitFilter = Annotated[
+    int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)
+]
 
 # name -> (annotation, default), in the order the options are listed in --help
 _SCOPE_OPTIONS: dict[str, tuple[Any, Any]] = {

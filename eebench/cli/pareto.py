@@ -27,7 +27,9 @@ class Metric(str, Enum):
 @scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def pareto_cmd(
     benchmark: BenchArgument,
-    metric: Annotated[Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")] = Metric.both,
+    metric: Annotated[
+        Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")
+    ] = Metric.both,
     options: ScopeOptions = ScopeOptions(),
     out_dir: OutDir = Path("results") / "plots",
 ) -> None:

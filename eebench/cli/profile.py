@@ -18,6 +18,7 @@ import typer
 from eebench.cli import options
 from eebench.cli.app import app
 
+
 class Sweep(str, Enum):
     v = "v"
     a = "a"
@@ -29,7 +30,9 @@ class Sweep(str, Enum):
 def profile(
     policy: options.Policy = options.DEFAULT_POLICY,
     vad: options.Vad = None,
-    sweep: Annotated[Sweep | None, typer.Option("--sweep", help="Also profile a sweep along V, A, D, or a grid.")] = None,
+    sweep: Annotated[
+        Sweep | None, typer.Option("--sweep", help="Also profile a sweep along V, A, D, or a grid.")
+    ] = None,
     exits: options.Exits = None,
     device: options.DeviceOrMeta = "cpu",
     dtype: options.Dtype = options.DtypeName.float32,
@@ -55,7 +58,9 @@ def profile(
     run_mode = mode.value
     if no_kv_synthesis:
         if run_mode not in ("exits", "no-kv-synthesis"):
-            raise EEBenchError(f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one")
+            raise EEBenchError(
+                f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one"
+            )
         run_mode = "no-kv-synthesis"
 
     from eebench.profiling.record import profile_budgets
@@ -80,7 +85,9 @@ def profile(
             print(rec.to_json(), flush=True)
 
     # `run` (the handle emit and kept use) is bound before profiling starts
-    with store.finishing(None, kept=kept, resume="run the same command again: profiling measures every budget anew") as run:
+    with store.finishing(
+        None, kept=kept, resume="run the same command again: profiling measures every budget anew"
+    ) as run:
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,

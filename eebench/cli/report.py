@@ -12,7 +12,15 @@ from typing import Annotated
 import typer
 
 from eebench.cli.app import app
-from eebench.cli.options import FOLDS_DEFAULT, REPEATS_DEFAULT, BenchArgument, Folds, Repeats, ScopeOptions, scope_options
+from eebench.cli.options import (
+    FOLDS_DEFAULT,
+    REPEATS_DEFAULT,
+    BenchArgument,
+    Folds,
+    Repeats,
+    ScopeOptions,
+    scope_options,
+)
 
 
 @app.command("report")

@@ -63,11 +63,24 @@ def runs_cmd(
 @results_app.command("summary")
 @scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def summary_cmd(
-    benchmark: Annotated[str | None, typer.Argument(metavar="[BENCH]", help="metaworld or libero (default: every benchmark, no costs).", show_default=False)] = None,
-    by: Annotated[SummaryBy, typer.Option("--by", help="Rows per budget, per group and budget, or per task and budget.")] = SummaryBy.budget,
-    vs: Annotated[str | None, typer.Option("--vs", help="Add each budget's success minus this budget's (full, or V,A,D), "
-                                           "paired on the same (task, seed): 95% Newcombe interval, McNemar p, and the "
-                                           "difference the pairs could detect.")] = None,
+    benchmark: Annotated[
+        str | None,
+        typer.Argument(
+            metavar="[BENCH]", help="metaworld or libero (default: every benchmark, no costs).", show_default=False
+        ),
+    ] = None,
+    by: Annotated[
+        SummaryBy, typer.Option("--by", help="Rows per budget, per group and budget, or per task and budget.")
+    ] = SummaryBy.budget,
+    vs: Annotated[
+        str | None,
+        typer.Option(
+            "--vs",
+            help="Add each budget's success minus this budget's (full, or V,A,D), "
+            "paired on the same (task, seed): 95% Newcombe interval, McNemar p, and the "
+            "difference the pairs could detect.",
+        ),
+    ] = None,
     options: ScopeOptions = ScopeOptions(),
     json_out: Json = False,
 ) -> None:
@@ -79,7 +92,9 @@ def summary_cmd(
     from eebench.summary import summary_table
 
     if vs is not None and benchmark is None:
-        raise EEBenchError("--vs compares budgets within one benchmark: name it (e.g. `eebench results summary metaworld --vs full`)")
+        raise EEBenchError(
+            "--vs compares budgets within one benchmark: name it (e.g. `eebench results summary metaworld --vs full`)"
+        )
     if vs is not None and vs != "full":
         from eebench.budget import Budget
 
@@ -102,20 +117,42 @@ def summary_cmd(
     shown = [c for c in df.columns if c not in hidden] if benchmark else None
     limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
     what = (f"Δ vs {df['vs'].iloc[0]} paired, McNemar p, detects (pp)" if vs is not None else "95% Wilson low-high")
-    print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; {what})",
-                columns=shown, headers={"detects": "detect"})
+    print_table(
+        df,
+        title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; {what})",
+        columns=shown,
+        headers={"detects": "detect"},
+    )
     if vs is not None:
-        print(f"(Δ: success minus {df['vs'].iloc[0]}'s on the same (task, seed) episodes, Newcombe 95% interval; {POWER_NOTE})")
+        print(
+            f"(Δ: success minus {df['vs'].iloc[0]}'s on the same (task, seed) episodes, Newcombe 95% interval; "
+            f"{POWER_NOTE})"
+        )
 
 
 @results_app.command("export")
 @scope_options("policy", "mode", "results")
 def export_cmd(
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.", show_default=False)],
-    table: Annotated[ExportTable, typer.Option("--table", help="Which table of the store, or a summary.")] = ExportTable.episodes,
-    fmt: Annotated[ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix).")] = None,
-    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")] = None,
-    by: Annotated[SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")] = SummaryBy.task,
+    out: Annotated[
+        Path,
+        typer.Argument(
+            metavar="OUT",
+            help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.",
+            show_default=False,
+        ),
+    ],
+    table: Annotated[
+        ExportTable, typer.Option("--table", help="Which table of the store, or a summary.")
+    ] = ExportTable.episodes,
+    fmt: Annotated[
+        ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix).")
+    ] = None,
+    benchmark: Annotated[
+        BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")
+    ] = None,
+    by: Annotated[
+        SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")
+    ] = SummaryBy.task,
     options: ScopeOptions = ScopeOptions(),
 ) -> None:
     """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON."""
@@ -145,7 +182,9 @@ def export_cmd(
         else:
             df = summary_table(store, benchmark, by, options)
     if df.empty:
-        raise EEBenchError(f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else ""))
+        raise EEBenchError(
+            f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else "")
+        )
     if fmt == "csv":
         df.to_csv(out, index=False)
     elif fmt == "parquet":
@@ -158,12 +197,24 @@ def export_cmd(
 @results_app.command("import")
 def import_cmd(
     eval_info: Annotated[Path, typer.Argument(help="eval_info.json written by lerobot-eval.")],
-    policy: Annotated[str, typer.Option("--policy", "-p", help="Policy id to file the episodes under (e.g. smolvla-metaworld).")],
-    vad: Annotated[str, typer.Option("--vad", help="The budget lerobot ran at: the policy's full budget, e.g. 16,16,10.")],
-    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Benchmark of the episodes (default: guessed from task groups).")] = None,
+    policy: Annotated[
+        str, typer.Option("--policy", "-p", help="Policy id to file the episodes under (e.g. smolvla-metaworld).")
+    ],
+    vad: Annotated[
+        str, typer.Option("--vad", help="The budget lerobot ran at: the policy's full budget, e.g. 16,16,10.")
+    ],
+    benchmark: Annotated[
+        BenchmarkName | None,
+        typer.Option("--benchmark", "-b", help="Benchmark of the episodes (default: guessed from task groups)."),
+    ] = None,
     exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
     seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
-    render: Annotated[str, typer.Option("--render", help="Look label for these episodes (default: the benchmark's stock look, faithful@<size>).")] = "faithful",
+    render: Annotated[
+        str,
+        typer.Option(
+            "--render", help="Look label for these episodes (default: the benchmark's stock look, faithful@<size>)."
+        ),
+    ] = "faithful",
     revision: Annotated[str | None, typer.Option("--revision", help="Policy revision or weights hash.")] = None,
     results: Results = None,
     json_out: Json = False,

@@ -41,23 +41,46 @@ def sweep_command(
     policy: Annotated[str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).")] = None,
     exits: options.Exits = None,
     tasks: Annotated[str | None, typer.Option("--tasks", help="Tasks (overrides the spec's).")] = None,
-    episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.", min=1)] = None,
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.", min=1)
+    ] = None,
     max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps.", min=1)] = None,
-    render: Annotated[options.LookMode | None, typer.Option(
-        "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's.")] = None,
+    render: Annotated[
+        options.LookMode | None,
+        typer.Option(
+            "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's."
+        ),
+    ] = None,
     image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)] = 1,
+    batch_size: Annotated[
+        int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)
+    ] = 1,
     workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.", min=1)] = 1,
-    backend: Annotated[Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")] = Backend.local,
-    address: Annotated[str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")] = None,
-    gpus_per_worker: Annotated[float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).", min=0)] = 0.0,
+    backend: Annotated[
+        Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")
+    ] = Backend.local,
+    address: Annotated[
+        str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")
+    ] = None,
+    gpus_per_worker: Annotated[
+        float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).", min=0)
+    ] = 0.0,
     cpus_per_worker: Annotated[float, typer.Option("--cpus-per-worker", help="CPUs per Ray actor.", min=0)] = 1.0,
     block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.", min=1)] = 10,
     shard: Annotated[str | None, typer.Option("--shard", help="K/N: run the K-th of N shares of the units.")] = None,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")] = False,
-    detect: Annotated[float | None, typer.Option("--detect", help="With --dry-run: the episodes per cell needed to detect "
-                                                 "this many percentage points between two budgets (paired, 80% power).",
-                                                 min=0.1, max=100)] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")
+    ] = False,
+    detect: Annotated[
+        float | None,
+        typer.Option(
+            "--detect",
+            help="With --dry-run: the episodes per cell needed to detect "
+            "this many percentage points between two budgets (paired, 80% power).",
+            min=0.1,
+            max=100,
+        ),
+    ] = None,
     device: options.Device = "cpu",
     results: options.Results = None,
     as_json: options.Json = False,
@@ -131,7 +154,13 @@ def _print_plan(s: dict) -> None:
     console = Console(stderr=False)
     table = Table(title=f"sweep {s['spec']}: {s['policy']} on {s['benchmark']} ({s['render']}), "
                   f"{s['tasks']} tasks, exits V {s['vlm_exits']} A {s['expert_exits']}")
-    for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("stored", "right"), ("to run", "right")):
+    for col, just in (
+        ("(V,A,D)", "left"),
+        ("mode", "left"),
+        ("episodes", "right"),
+        ("stored", "right"),
+        ("to run", "right"),
+    ):
         table.add_column(col, justify=just)
     for row in s["by_budget"]:
         table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]),
@@ -160,5 +189,7 @@ def _print_done(s: dict) -> None:
     for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("success", "right")):
         table.add_column(col, justify=just)
     for row in s["success"]:
-        table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+        table.add_row(
+            "({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]), f"{100 * row['success_rate']:.1f}%"
+        )
     Console().print(table)

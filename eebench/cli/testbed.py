@@ -23,13 +23,30 @@ app.add_typer(testbed_app, name="testbed")
 
 @testbed_app.command("demos")
 def demos(
-    tasks: Annotated[str, typer.Option("--tasks", help="Meta-World tasks and/or groups (easy, medium, hard, very_hard, all), comma-separated.")],
-    episodes_per_task: Annotated[int, typer.Option("--episodes-per-task", "-n", help="Successful expert episodes to keep per task.")] = 50,
-    out: Annotated[str, typer.Option("--out", "-o", help="Dataset directory (a LeRobotDataset).")] = "results/testbed/demos",
-    image_size: Annotated[int | None, typer.Option("--image-size", help="Square camera image size in pixels (default: 64 fast, 480 faithful).")] = None,
+    tasks: Annotated[
+        str,
+        typer.Option(
+            "--tasks", help="Meta-World tasks and/or groups (easy, medium, hard, very_hard, all), comma-separated."
+        ),
+    ],
+    episodes_per_task: Annotated[
+        int, typer.Option("--episodes-per-task", "-n", help="Successful expert episodes to keep per task.")
+    ] = 50,
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="Dataset directory (a LeRobotDataset).")
+    ] = "results/testbed/demos",
+    image_size: Annotated[
+        int | None,
+        typer.Option("--image-size", help="Square camera image size in pixels (default: 64 fast, 480 faithful)."),
+    ] = None,
     render: options.Look = options.LookMode.fast,
-    workers: Annotated[int | None, typer.Option("--workers", "-w", help="Processes, one task at a time each (default: CPU cores).", min=1)] = None,
-    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Step limit per expert episode (default lerobot's 500).")] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", "-w", help="Processes, one task at a time each (default: CPU cores).", min=1),
+    ] = None,
+    max_steps: Annotated[
+        int | None, typer.Option("--max-steps", help="Step limit per expert episode (default lerobot's 500).")
+    ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing dataset at --out.")] = False,
 ) -> None:
     """Record Meta-World scripted-expert demos (successes only, seeds 0..999) as a local LeRobotDataset."""
@@ -47,13 +64,16 @@ def demos(
         rate = info["episodes"] / max(info["collect_s"], 1e-9) * 60
         print(
             f"wrote {out}: {info['episodes']} episodes, {info['frames']} frames, {len(info['tasks'])} tasks, "
-            f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min), written in {info['write_s']:.1f} s"
+            f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min), written in "
+            f"{info['write_s']:.1f} s"
         )
 
 
 @testbed_app.command("train")
 def train(
-    dataset: Annotated[str, typer.Option("--dataset", help="Demos dataset from `eebench testbed demos`.")] = "results/testbed/demos",
+    dataset: Annotated[
+        str, typer.Option("--dataset", help="Demos dataset from `eebench testbed demos`.")
+    ] = "results/testbed/demos",
     out: Annotated[str, typer.Option("--out", "-o", help="lerobot-train output directory.")] = "results/testbed/train",
     steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 3000,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size.")] = 64,
@@ -73,11 +93,22 @@ def train(
 
 @testbed_app.command("build")
 def build(
-    config: Annotated[str, typer.Option("--config", help="Named configuration: full (the three research questions; hours on 2 CPU cores, see the README) or ci.")] = "full",
+    config: Annotated[
+        str,
+        typer.Option(
+            "--config",
+            help="Named configuration: full (the three research questions; hours on 2 CPU cores, see the README) or "
+                "ci.",
+        ),
+    ] = "full",
     root: Annotated[str, typer.Option("--root", help="Where every stage caches its output.")] = "results/testbed",
     results: options.Results = None,
-    out: Annotated[str, typer.Option("--out", "-o", help="Folder for the heatmap and Pareto plots (created if missing).")] = "results/plots",
-    workers: Annotated[int | None, typer.Option("--workers", "-w", help="Processes for demos and evaluation.", min=1)] = None,
+    out: Annotated[
+        str, typer.Option("--out", "-o", help="Folder for the heatmap and Pareto plots (created if missing).")
+    ] = "results/plots",
+    workers: Annotated[
+        int | None, typer.Option("--workers", "-w", help="Processes for demos and evaluation.", min=1)
+    ] = None,
 ) -> None:
     """Demos, training, distillation, profiling, evaluation and plots; each stage cached and resumable."""
     from eebench.checks import check_output_dir

@@ -20,7 +20,9 @@ def verify(
     policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     device: options.Device = "cpu",
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the sample input and noise.", callback=options._seed)] = 0,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the sample input and noise.", callback=options._seed)
+    ] = 0,
     as_json: options.Json = False,
 ) -> None:
     """Full budget == stock lerobot bit for bit; synthesised K/V == each layer's own; every budget runs."""
@@ -28,7 +30,8 @@ def verify(
     from rich.table import Table
 
     from eebench.policies.exited import ExitedPolicy
-    from eebench.verify import KV_TOLERANCE, verify as run_verify
+    from eebench.verify import KV_TOLERANCE
+    from eebench.verify import verify as run_verify
 
     console = Console()  # the verdict on stdout; the spinner on stderr, so piped output stays clean
     with Console(stderr=True).status(f"loading {policy}") as status:
@@ -38,8 +41,10 @@ def verify(
         print(json.dumps(report.to_dict()))
     else:
         mark = {True: "[green]PASS[/green]", False: "[red]FAIL[/red]"}
-        table = Table(title=f"eebench verify {policy}  (backbone {report.backbone_depth}, expert {report.expert_depth}; "
-                      f"VLM exits {report.vlm_exits}, expert exits {report.expert_exits})")
+        table = Table(
+            title=f"eebench verify {policy}  (backbone {report.backbone_depth}, expert {report.expert_depth}; "
+            f"VLM exits {report.vlm_exits}, expert exits {report.expert_exits})"
+        )
         table.add_column("check")
         table.add_column("result", justify="right")
         table.add_column("", justify="center")

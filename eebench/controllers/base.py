@@ -144,7 +144,7 @@ class Controller(abc.ABC):
         return self
 
     # --- running ---
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027  (an optional hook: empty for a controller without state)
         """Called before each episode (controllers keep no state across episodes)."""
 
     @abc.abstractmethod
@@ -225,7 +225,9 @@ def _parse_params(cls: type[Controller], text: str) -> dict[str, Any]:
             raise unknown(f"parameter of controller {cls.name!r}", k.strip(), fields)
         elif key is None:  # the positional value, possibly with commas of its own
             if cls.positional is None:
-                raise EEBenchError(f"controller {cls.name!r} takes KEY=VALUE parameters ({', '.join(fields)}), not {token!r}")
+                raise EEBenchError(
+                    f"controller {cls.name!r} takes KEY=VALUE parameters ({', '.join(fields)}), not {token!r}"
+                )
             key = cls.positional
             raw[key] = token
         else:
@@ -250,7 +252,9 @@ def _convert(controller: str, key: str, value: str, hint: Any) -> Any:
     except EEBenchError:
         raise
     except ValueError:
-        raise EEBenchError(f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}") from None
+        raise EEBenchError(
+            f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}"
+        ) from None
 
 
 def _jsonable(v: Any) -> Any:

@@ -11,7 +11,8 @@ where ``gflops_b`` and ``latency_b`` come from the profile records of budget b (
 
     >>> import pandas as pd
     >>> costs = pd.DataFrame({"V": [8, 8], "A": [8, 8], "D": [1, 10], "latency_ms": [2.0, 11.0], "gflops": [1.0, 5.5]})
-    >>> c = chunk_costs([{"budget_counts": {"8,8,1": 3, "8,8,10": 1}, "chunks": 2, "controller_overhead_ms": 0.5}], costs)
+    >>> episode = {"budget_counts": {"8,8,1": 3, "8,8,10": 1}, "chunks": 2, "controller_overhead_ms": 0.5}
+    >>> c = chunk_costs([episode], costs)
     >>> c.gflops, c.latency_ms, c.chunks
     (4.25, 9.0, 2)
 """
@@ -49,7 +50,8 @@ def _key(text: str) -> tuple[int, int, int]:
 
 
 def chunk_costs(episodes: Iterable[Mapping], costs: pd.DataFrame) -> ChunkCost:
-    """Pool episodes (``budget_counts`` dict or JSON, ``chunks``, ``controller_overhead_ms``) into mean costs per chunk."""
+    """Pool episodes (``budget_counts`` dict or JSON, ``chunks``, ``controller_overhead_ms``) into mean costs per
+    chunk."""
     runs: dict[tuple, int] = {}
     chunks, overhead = 0, 0.0
     for ep in episodes:

@@ -30,7 +30,9 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     from eebench.store import ResultsStore
 
     if req.vads or req.budget_map:
-        raise EEBenchError("give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)")
+        raise EEBenchError(
+            "give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)"
+        )
     if req.workers != 1:
         raise EEBenchError("--controller runs in one process: drop --workers (or give --workers 1)")
     if req.batch_size != 1:  # a controller chooses per episode and chunk: one episode at a time

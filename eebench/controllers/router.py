@@ -131,7 +131,9 @@ class Router(PerTaskController):
 
     def bind(self, policy, fit=None):
         if self.fold not in (0, 1):
-            raise EEBenchError(f"router: fold={self.fold} must be 0 or 1 (the half of each task's seeds it is fitted on)")
+            raise EEBenchError(
+                f"router: fold={self.fold} must be 0 or 1 (the half of each task's seeds it is fitted on)"
+            )
         if self.k < 1:
             raise EEBenchError(f"router: k={self.k} must be >= 1")
         if self.fit is not None:

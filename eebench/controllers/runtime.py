@@ -6,7 +6,8 @@ episode pipeline, :mod:`eebench.episodes`, runs it for ``eval --controller``): i
 the controller for the next chunk. The controller runs the exit-enabled policy through its public
 API only (``ExitedPolicy.predict_action_chunk(batch, budget, noise=...)``), every run of one chunk
 with the same noise: the episode's own (``EpisodeNoise``, which the rollout passes to
-``predict_action_chunk``), so ``static:B`` executes exactly the actions ``--vad B`` executes. The instruction is read from the observation the
+``predict_action_chunk``), so ``static:B`` executes exactly the actions ``--vad B`` executes. The instruction is read
+from the observation the
 rollout hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
 
 Per episode (:attr:`ControlledHandle.episode_stats`): the chunks, the budgets run (counts, every
@@ -24,6 +25,7 @@ from typing import Any
 from eebench.budget import Budget
 from eebench.controllers.base import ChunkContext, Controller
 from eebench.mode import DEFAULT_MODE, Mode
+
 
 @dataclass
 class EpisodeStats:

@@ -97,7 +97,10 @@ def split_frames(dataset, val_frames: int) -> Split:
     training never sees any held-out frame. ``val_frames=0``: no validation, all frames train.
     """
     episode_table = dataset.meta.episodes
-    bounds = [(int(a), int(b)) for a, b in zip(episode_table["dataset_from_index"], episode_table["dataset_to_index"], strict=True)]
+    bounds = [
+        (int(a), int(b))
+        for a, b in zip(episode_table["dataset_from_index"], episode_table["dataset_to_index"], strict=True)
+    ]
     if dataset.episodes is not None:  # a subset was opened: keep those episodes, in the dataset's index space
         bounds = [bounds[e] for e in dataset.episodes]
     if val_frames <= 0:

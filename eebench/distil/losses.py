@@ -66,9 +66,15 @@ def vlm_exit_loss(v_exit: Tensor, v_teacher: Tensor, p_exit: Tensor, p_last: Ten
     return lambda_a * velocity + lambda_d * feature, {"velocity": velocity, "feature": feature}
 
 
-def expert_exit_loss(v_exit: Tensor, u_target: Tensor, v_teacher: Tensor, action_dim: int,
-                     action_is_pad: Tensor | None = None,
-                     lambda_f: float = EXPERT_LAMBDA_F, lambda_a: float = EXPERT_LAMBDA_A) -> tuple[Tensor, dict[str, Tensor]]:
+def expert_exit_loss(
+    v_exit: Tensor,
+    u_target: Tensor,
+    v_teacher: Tensor,
+    action_dim: int,
+    action_is_pad: Tensor | None = None,
+    lambda_f: float = EXPERT_LAMBDA_F,
+    lambda_a: float = EXPERT_LAMBDA_A,
+) -> tuple[Tensor, dict[str, Tensor]]:
     """Eq. (loss_ae): L_A = lambda_f MSE(v^(A), u) + lambda_a MSE(v^(A), v), u = eps - A_t (Eq. fm).
 
     Returns (L_A, {"flow": MSE to u, "velocity": MSE to the teacher}) (unweighted terms).

@@ -1,7 +1,8 @@
 """Distillation of the Exit Transformers against the frozen policy (paper, Method, "Training").
 
     >>> from eebench.distil.trainer import DistilConfig, train
-    >>> report = train(DistilConfig(policy="smolvla-tiny", dataset="/data/my_lerobot_dataset", out="runs/d1"))  # doctest: +SKIP
+    >>> config = DistilConfig(policy="smolvla-tiny", dataset="/data/my_lerobot_dataset", out="runs/d1")
+    >>> report = train(config)  # doctest: +SKIP
 
 (Not a doctest: it needs a LeRobotDataset and minutes of training; tests/test_distil.py trains on a local one.)
 
@@ -81,7 +82,9 @@ class DistilConfig:
         steps = self.steps if self.steps is not None else d.get("steps", DEFAULT_STEPS)
         warmup = self.warmup if self.warmup is not None else d.get("warmup", DEFAULT_WARMUP)
         if steps < 1 or self.batch_size < 1 or warmup < 0 or self.lr <= 0:
-            raise EEBenchError(f"impossible training settings: steps {steps}, batch {self.batch_size}, warm-up {warmup}, lr {self.lr}")
+            raise EEBenchError(
+                f"impossible training settings: steps {steps}, batch {self.batch_size}, warm-up {warmup}, lr {self.lr}"
+            )
         if self.dtype not in ("float32", "bfloat16"):
             raise EEBenchError(f"--dtype {self.dtype!r}: choose float32 or bfloat16")
         return DistilConfig(**{**asdict(self), "steps": steps, "warmup": warmup})
@@ -291,12 +294,16 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
         cfg_path = out / CONFIG_FILE
         ckpt = last_checkpoint(out)
         if not cfg_path.exists() or ckpt is None:
-            raise EEBenchError(f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)")
+            raise EEBenchError(
+                f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)"
+            )
         cfg = _check_resume(DistilConfig.from_dict(json.loads(cfg_path.read_text())), cfg)
     else:
         cfg = cfg.resolved()
         if last_checkpoint(out) is not None:
-            raise EEBenchError(f"{out} already holds a distillation run: pass --resume to continue it, or another --out")
+            raise EEBenchError(
+                f"{out} already holds a distillation run: pass --resume to continue it, or another --out"
+            )
 
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -332,7 +339,9 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
         ep.load_exits(ckpt)
         state = torch.load(ckpt / STATE_FILE, map_location=device, weights_only=False)
         if state["base_weights_hash"] != base_hash:
-            raise EEBenchError(f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash})")
+            raise EEBenchError(
+                f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash})"
+            )
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         _set_rng_states(state["rng"])
@@ -377,7 +386,9 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
             window["total"] = window.get("total", 0.0) + loss.detach()
             if step % cfg.log_every == 0 or step == cfg.steps:
                 elapsed = time.perf_counter() - t0
-                record = _window_record(window, step, scheduler.get_last_lr()[0], done_here / max(elapsed, 1e-9), cfg.batch_size)
+                record = _window_record(
+                    window, step, scheduler.get_last_lr()[0], done_here / max(elapsed, 1e-9), cfg.batch_size
+                )
                 write_log(record)
                 last_logged = record
                 window = {}
@@ -386,9 +397,11 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
                         {a: {d: t["loss"] for d, t in record[a].items()} for a in ("vlm", "expert")}
                     ), rate=f"{record['steps_per_s']:.2f} it/s")
                 elif console is not None:
-                    console.print(f"step {step}/{cfg.steps} loss {record['loss']:.4f} "
-                                  f"{_fmt_losses({a: {d: t['loss'] for d, t in record[a].items()} for a in ('vlm', 'expert')})} "
-                                  f"({record['steps_per_s']:.2f} steps/s)")
+                    console.print(
+                        f"step {step}/{cfg.steps} loss {record['loss']:.4f} "
+                        f"{_fmt_losses({a: {d: t['loss'] for d, t in record[a].items()} for a in ('vlm', 'expert')})} "
+                        f"({record['steps_per_s']:.2f} steps/s)"
+                    )
             elif bar is not None:
                 bar.update(task, completed=step)
             if step % cfg.save_every == 0 or step == cfg.steps:
@@ -469,7 +482,9 @@ def _progress(console, show: bool, cfg: DistilConfig, start: int):
 def read_report(directory: str | Path) -> dict:
     path = Path(directory) / REPORT_FILE
     if not path.exists():
-        raise EEBenchError(f"no distillation report at {path} (run `eebench distil --out {directory}` to the end first)")
+        raise EEBenchError(
+            f"no distillation report at {path} (run `eebench distil --out {directory}` to the end first)"
+        )
     return json.loads(path.read_text())
 
 

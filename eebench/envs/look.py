@@ -43,11 +43,15 @@ class Look:
 
     def __post_init__(self):
         if self.mode not in RENDER_MODES:
-            raise EEBenchError(f"unknown render mode {self.mode!r}{did_you_mean(self.mode, RENDER_MODES)}; choose from: faithful, fast")
+            raise EEBenchError(
+                f"unknown render mode {self.mode!r}{did_you_mean(self.mode, RENDER_MODES)}; choose from: faithful, fast"
+            )
         if self.image_size is None:
             size = self.faithful_size if self.mode == "faithful" else FAST_DEFAULT_SIZE
             if size is None:
-                raise EEBenchError("the faithful look needs an image size: use a benchmark's look (e.g. metaworld.Look)")
+                raise EEBenchError(
+                    "the faithful look needs an image size: use a benchmark's look (e.g. metaworld.Look)"
+                )
             object.__setattr__(self, "image_size", size)
         if not (16 <= int(self.image_size) <= 1024):
             raise EEBenchError(f"--image-size {self.image_size} is out of range: give 16..1024 pixels")

@@ -15,7 +15,7 @@ preprocessor's ``RenameObservationsProcessorStep``.
     >>> check_inputs("smolvla-libero-tiny", "metaworld")
     Traceback (most recent call last):
     ...
-    eebench.errors.EEBenchError: policy smolvla-libero-tiny takes cameras observation.images.image, observation.images.image2 but metaworld observes observation.image (map them with --rename-map '{"observation.image": "observation.images.image"}')
+    eebench.errors.EEBenchError: policy smolvla-libero-tiny takes cameras ... but metaworld observes observation.imag...
 """
 
 from __future__ import annotations

@@ -35,15 +35,17 @@ are skipped as doctests: they roll out in the simulators; tests/test_envs_rollou
     >>> from eebench.envs.metaworld import Look
     >>> from eebench.envs.rollout import run_task
     >>> from eebench.policies.load import load_policy
-    >>> results = run_task(load_policy("smolvla-tiny"), "reach", episodes=2, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
-    >>> [(r.seed, r.steps, r.success) for r in results]                                                         # doctest: +SKIP
+    >>> policy = load_policy("smolvla-tiny")
+    >>> results = run_task(policy, "reach", episodes=2, look=Look("fast", 64), max_steps=30)  # doctest: +SKIP
+    >>> [(r.seed, r.steps, r.success) for r in results]                                      # doctest: +SKIP
     [(1000, 30, False), (1001, 30, False)]
 
 LIBERO (the libero extra), episodes 0 and 1 of task 0 of libero_spatial at init states 0 and 1:
 
     >>> from eebench.envs.libero import look
-    >>> results = run_task(load_policy("smolvla-libero-tiny"), "libero_spatial:0", 2, look=look("fast"), max_steps=10, benchmark="libero")  # doctest: +SKIP
-    >>> [(r.group, r.seed, r.steps) for r in results]                                                                                        # doctest: +SKIP
+    >>> results = run_task(load_policy("smolvla-libero-tiny"), "libero_spatial:0", 2, look=look("fast"),
+    ...                    max_steps=10, benchmark="libero")  # doctest: +SKIP
+    >>> [(r.group, r.seed, r.steps) for r in results]         # doctest: +SKIP
     [('libero_spatial', 1000, 10), ('libero_spatial', 1001, 10)]
 
 Four episodes per vector env (the same rows as one at a time), at a budget in a run mode:
@@ -149,7 +151,9 @@ def at_budget(handle: Any, budget: Budget | None, mode: Mode = DEFAULT_MODE) -> 
         return contextlib.nullcontext()
     use = getattr(handle, "use_budget", None)
     if use is None:
-        raise EEBenchError(f"budget {budget} requested but the policy handle {type(handle).__name__} has no use_budget()")
+        raise EEBenchError(
+            f"budget {budget} requested but the policy handle {type(handle).__name__} has no use_budget()"
+        )
     return use(budget, mode=mode)
 
 

@@ -46,7 +46,10 @@ def _style(doc: dict) -> dict[str, tuple[str, str, str]]:
         if r["kind"] == "controller":
             color = CONTROLLER_COLORS[controllers % len(CONTROLLER_COLORS)]
             controllers += 1
-        elif r["judged"] in ("leave-one-task-out", "leave-one-instruction-out"):  # beside the same selection held out: a darker shade
+        elif r["judged"] in (
+            "leave-one-task-out",
+            "leave-one-instruction-out",
+        ):  # beside the same selection held out: a darker shade
             color = "darkcyan" if r["kind"] == "router" else COLORS[r["kind"]]
         else:
             color = COLORS[r["kind"]]
@@ -66,14 +69,18 @@ def _panel(ax, doc: dict, col: str, xlabel: str, styles: dict) -> None:
     static = _points([r for r in doc["rows"] if r["kind"] == "static"], col)
     for r in static:
         axis = axis_of(tuple(r["budget"]), full)
-        color, marker = {"full": (FULL_COLOR, "D"), "joint": ("tab:purple", "*")}.get(axis, AXIS_STYLE.get(axis, ("gray", "o"))[:2])
+        color, marker = {"full": (FULL_COLOR, "D"), "joint": ("tab:purple", "*")}.get(
+            axis, AXIS_STYLE.get(axis, ("gray", "o"))[:2]
+        )
         ax.errorbar([r[col]], [100 * r["rate"]], yerr=_bars(r), fmt=marker, color=color, ms=6, capsize=2, zorder=2)
         if axis == "full":
             ax.axhline(100 * r["rate"], color=FULL_COLOR, lw=0.8, ls=":", zorder=1)
     if static:
         table = pd.DataFrame({"cost": [r[col] for r in static], "rate": [r["rate"] for r in static]})
         front = table.loc[pareto_front(table, "cost")]
-        ax.step(front["cost"], front["rate"] * 100, where="post", color=FRONTIER_COLOR, ls="--", lw=2.0, alpha=0.9, zorder=4)
+        ax.step(
+            front["cost"], front["rate"] * 100, where="post", color=FRONTIER_COLOR, ls="--", lw=2.0, alpha=0.9, zorder=4
+        )
     chosen = _points([r for r in doc["rows"] if r["kind"] != "static"], col)
     for r in chosen:
         marker, color, _ = styles[r["name"], r["judged"]]
@@ -94,12 +101,21 @@ def draw_controllers(doc: dict[str, Any], metrics: list[str]):
     """One panel per metric from a :func:`eebench.controllers.compare.compare` document."""
     from matplotlib.lines import Line2D
 
-    from eebench.plots.style import AXIS_STYLE, FRONTIER_COLOR, FULL_COLOR, figure, latency_axis_label, short_policy_name
+    from eebench.plots.style import (
+        AXIS_STYLE,
+        FRONTIER_COLOR,
+        FULL_COLOR,
+        figure,
+        latency_axis_label,
+        short_policy_name,
+    )
 
     xlabels = {"latency": latency_axis_label(doc.get("latency_devices") or [])}
     styles = _style(doc)
     handles = [Line2D([], [], color=FULL_COLOR, marker="D", ls="", label="full budget")]
-    handles += [Line2D([], [], color=color, marker=marker, ls="", label=name) for color, marker, name in AXIS_STYLE.values()]
+    handles += [
+        Line2D([], [], color=color, marker=marker, ls="", label=name) for color, marker, name in AXIS_STYLE.values()
+    ]
     handles += [Line2D([], [], color="tab:purple", marker="*", ls="", label="joint budget"),
                 Line2D([], [], color=FRONTIER_COLOR, ls="--", label="static Pareto frontier")]
     handles += [Line2D([], [], color=color, marker=marker, ls="", ms=9, label=label,
@@ -131,6 +147,8 @@ def controllers_plot(doc: dict[str, Any], out_dir: str | Path = DEFAULT_PLOT_DIR
         return []
     fig = draw_controllers(doc, metrics)
     try:
-        return save(fig, out_dir, f"controllers_{slug(doc['benchmark'])}_{slug(short_policy_name(doc['policy']))}", formats)
+        return save(
+            fig, out_dir, f"controllers_{slug(doc['benchmark'])}_{slug(short_policy_name(doc['policy']))}", formats
+        )
     finally:
         close(fig)

@@ -48,7 +48,9 @@ ADAPTERS: dict[str, type[FamilyAdapter]] = {}
 def register_adapter(cls: type[FamilyAdapter]) -> type[FamilyAdapter]:
     """Register an adapter class under its ``family`` (decorator); a second one of that name is refused."""
     if cls.family in ADAPTERS and ADAPTERS[cls.family] is not cls:
-        raise ValueError(f"an adapter for family {cls.family!r} is already registered ({ADAPTERS[cls.family].__qualname__})")
+        raise ValueError(
+            f"an adapter for family {cls.family!r} is already registered ({ADAPTERS[cls.family].__qualname__})"
+        )
     ADAPTERS[cls.family] = cls
     return cls
 
@@ -227,11 +229,15 @@ class FamilyAdapter(abc.ABC):
         """Backbone layers ``start..stop-1`` (0-based) on ``p``, storing their K/V in ``cache``."""
 
     @abc.abstractmethod
-    def synthesise_kv(self, layer: int, hidden: torch.Tensor, position_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def synthesise_kv(
+        self, layer: int, hidden: torch.Tensor, position_ids: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Prefix K/V of backbone layer ``layer`` (1-based) made from ``hidden``, (B, M, kv_heads, head_dim)."""
 
     @abc.abstractmethod
-    def layer_kv(self, layer: int, hidden: torch.Tensor, position_ids: torch.Tensor, pad_masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def layer_kv(
+        self, layer: int, hidden: torch.Tensor, position_ids: torch.Tensor, pad_masks: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The K/V that backbone layer ``layer`` itself computes from ``hidden`` (lerobot's own code)."""
 
     @abc.abstractmethod
@@ -398,7 +404,9 @@ class FamilyAdapter(abc.ABC):
         total = cfg.tokenizer_max_length if self.prompt_padded else n
         n = min(n, total)
         vocab = self.backbone_vocab()
-        tokens = torch.randint(self.first_token_id, max(self.first_token_id + 1, vocab), (batch_size, total), generator=gen)
+        tokens = torch.randint(
+            self.first_token_id, max(self.first_token_id + 1, vocab), (batch_size, total), generator=gen
+        )
         mask = torch.zeros(batch_size, total, dtype=torch.bool)
         mask[:, :n] = True
         batch[OBS_LANGUAGE_TOKENS] = torch.where(mask, tokens, torch.zeros_like(tokens))

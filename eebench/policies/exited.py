@@ -28,10 +28,10 @@ import torch
 from torch import nn
 
 from eebench import __version__
-from eebench.budget import Budget
 from eebench import mode as modes
-from eebench.mode import DEFAULT_MODE, Mode
+from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.mode import DEFAULT_MODE, Mode
 from eebench.policies.adapter import RunOptions, adapter_for
 from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
 from eebench.provenance import name_policy_id
@@ -199,7 +199,13 @@ class ExitedPolicy:
         vlm = {d: sum(p.numel() for p in self.exits.vlm_exit(d).parameters()) for d in self.vlm_exits}
         expert = {d: sum(p.numel() for p in self.exits.expert_exit(d).parameters()) for d in self.expert_exits}
         added = sum(vlm.values()) + sum(expert.values())
-        return {"base": base, "vlm_exits": vlm, "expert_exits": expert, "added": added, "added_percent": 100.0 * added / base}
+        return {
+            "base": base,
+            "vlm_exits": vlm,
+            "expert_exits": expert,
+            "added": added,
+            "added_percent": 100.0 * added / base,
+        }
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.exits.parameters() if p.requires_grad]
@@ -268,7 +274,10 @@ class ExitedPolicy:
 
         meta = read_exits_meta(directory)
         mine = self.base_identity()
-        if meta.get("base_family") != mine["base_family"] or meta.get("base_structure_hash") != mine["base_structure_hash"]:
+        if (
+            meta.get("base_family") != mine["base_family"]
+            or meta.get("base_structure_hash") != mine["base_structure_hash"]
+        ):
             raise EEBenchError(
                 f"exits in {directory} were made for {meta.get('base_policy')!r} ({meta.get('base_family')}), "
                 f"not for {self.loaded.source!r}: its architecture differs; distil exits for this policy"
@@ -293,8 +302,11 @@ class ExitedPolicy:
             try:
                 state = load_file(str(weights), device=str(device))
             except Exception as err:  # a missing, truncated or foreign file: safetensors' own classes vary
-                raise EEBenchError(f"cannot read exit weights {weights} ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
-                                   "distil the exits again or restore the checkpoint") from None
+                raise EEBenchError(
+                    f"cannot read exit weights {weights} ({type(err).__name__}: "
+                    f"{str(err).splitlines()[0] if str(err) else ''}); "
+                    "distil the exits again or restore the checkpoint"
+                ) from None
             try:
                 self.exits.load_state_dict(state)
             except RuntimeError as err:
@@ -312,7 +324,8 @@ def run_options(mode: Mode) -> RunOptions:
 
 
 def exits_weight_names(directory: str | Path) -> list[str]:
-    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one line)."""
+    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one
+    line)."""
     from safetensors import safe_open
 
     weights = Path(directory) / EXITS_WEIGHTS
@@ -327,13 +340,19 @@ def exits_weight_names(directory: str | Path) -> list[str]:
 def read_exits_meta(directory: str | Path) -> dict:
     path = Path(directory) / EXITS_META
     if not path.exists():
-        raise EEBenchError(f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)")
+        raise EEBenchError(
+            f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)"
+        )
     try:
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise EEBenchError(f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint") from None
+        raise EEBenchError(
+            f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint"
+        ) from None
     if not isinstance(meta, dict) or not {"vlm_exits", "expert_exits"} <= meta.keys():
         raise EEBenchError(f"{path} is not an exits description (no vlm_exits / expert_exits); distil the exits again")
     if meta.get("format") != EXITS_FORMAT:
-        raise EEBenchError(f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}")
+        raise EEBenchError(
+            f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}"
+        )
     return meta

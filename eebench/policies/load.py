@@ -106,7 +106,8 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
     config = path / CONFIG_FILE
     if not config.is_file():
         raise EEBenchError(
-            f"checkpoint directory {source!r} has no {CONFIG_FILE} (a lerobot policy directory written by save_pretrained "
+            f"checkpoint directory {source!r} has no {CONFIG_FILE} (a lerobot policy directory written by "
+            "save_pretrained "
             "holds config.json and model.safetensors)"
         )
     try:
@@ -117,9 +118,13 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
     if not policy_type:
         raise EEBenchError(f"{config} names no policy \"type\"; restore it from the policy's checkpoint")
     if policy_type not in families():
-        raise EEBenchError(f"policy {source!r} is a lerobot {policy_type!r} policy; eebench supports: {', '.join(families())}")
+        raise EEBenchError(
+            f"policy {source!r} is a lerobot {policy_type!r} policy; eebench supports: {', '.join(families())}"
+        )
     if not (path / WEIGHTS_FILE).is_file():
-        raise EEBenchError(f"checkpoint directory {source!r} has no {WEIGHTS_FILE}; copy the policy's weights beside its config.json")
+        raise EEBenchError(
+            f"checkpoint directory {source!r} has no {WEIGHTS_FILE}; copy the policy's weights beside its config.json"
+        )
     return policy_type
 
 
@@ -136,7 +141,9 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
             raise EEBenchError(f"cannot read the config of checkpoint {source!r}: {_first_line(err)}") from None
         raise _hub_error(source, err) from None
     if config.type not in families():
-        raise EEBenchError(f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(families())}")
+        raise EEBenchError(
+            f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(families())}"
+        )
     config.device = device
     build, overrides = family_module(config.type, "checkpoint").loading(path_or_id, config)
     try:
@@ -168,7 +175,9 @@ def _weights_file(path_or_id: str) -> Path:
 
     cached = try_to_load_from_cache(path_or_id, WEIGHTS_FILE)
     if not isinstance(cached, str):
-        raise EEBenchError(f"policy {path_or_id!r} has no {WEIGHTS_FILE} in the local cache; download it or use a checkpoint directory")
+        raise EEBenchError(
+            f"policy {path_or_id!r} has no {WEIGHTS_FILE} in the local cache; download it or use a checkpoint directory"
+        )
     return Path(cached)
 
 
@@ -191,7 +200,9 @@ def check_weights_loaded(policy, weights: Path, source: str) -> tuple[int, int]:
         in_file = set(f.keys())
         storage: dict[int, set[str]] = {}
         for name, tensor in state.items():
-            storage.setdefault(tensor.untyped_storage().data_ptr() if tensor.device.type != "meta" else id(tensor), set()).add(name)
+            storage.setdefault(
+                tensor.untyped_storage().data_ptr() if tensor.device.type != "meta" else id(tensor), set()
+            ).add(name)
         tied = {name: names for names in storage.values() for name in names}
         missing = sorted(n for n in state if n not in in_file and not (tied[n] & in_file))
         unexpected = sorted(in_file - set(state))
@@ -206,7 +217,9 @@ def check_weights_loaded(policy, weights: Path, source: str) -> tuple[int, int]:
                 (shapes, "of another shape (checkpoint vs policy)"), (values, "not loaded (random weights kept)")]
     text = "; ".join(f"{len(names)} {what}: {_names(names)}" for names, what in problems if names)
     if text:
-        raise EEBenchError(f"checkpoint {source!r} does not fully load: {text} (use the checkpoint this policy was saved as)")
+        raise EEBenchError(
+            f"checkpoint {source!r} does not fully load: {text} (use the checkpoint this policy was saved as)"
+        )
     return len(state), len(state)
 
 
@@ -231,7 +244,22 @@ def _first_line(err: Exception) -> str:
 def _hub_error(source: str, err: Exception) -> EEBenchError:
     text = f"{type(err).__name__}: {err}"
     offline = os.environ.get("HF_HUB_OFFLINE") in {"1", "true", "True"}
-    hubby = any(w in text for w in ("offline", "Offline", "connect", "Connection", "resolve", "Repository", "404", "hf.co", "huggingface", "LocalEntryNotFound", "snapshot"))
+    hubby = any(
+        w in text
+        for w in (
+            "offline",
+            "Offline",
+            "connect",
+            "Connection",
+            "resolve",
+            "Repository",
+            "404",
+            "hf.co",
+            "huggingface",
+            "LocalEntryNotFound",
+            "snapshot",
+        )
+    )
     if offline or hubby:
         return EEBenchError(
             f"cannot load {source!r}: the model hub is unreachable or offline and it is not in the local cache; "

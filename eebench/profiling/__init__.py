@@ -6,7 +6,8 @@
 (Not run here: :mod:`eebench.profiling.record`'s example makes the same call and checks it.)
 
 Modules: ``flops`` (counting, meta device, breakdown), ``latency`` (timing), ``analytic``
-(geometry formula), ``peak`` (GPU peak TFLOP/s), ``record`` (``BudgetProfile``, one budget's measurement, and the runner; the stored row is
+(geometry formula), ``peak`` (GPU peak TFLOP/s), ``record`` (``BudgetProfile``, one budget's measurement, and the
+runner; the stored row is
 :class:`eebench.store.ProfileRecord`).
 """
 

@@ -41,7 +41,16 @@ LEAF_BUCKETS = {
     "action_io": "action_io",
     "denoising": "action_io",  # the Euler update between steps
 }
-BUCKETS = ("vision", "backbone_layers", "vlm_exit", "kv_synthesis", "expert_layers", "expert_exit", "action_io", "other")
+BUCKETS = (
+    "vision",
+    "backbone_layers",
+    "vlm_exit",
+    "kv_synthesis",
+    "expert_layers",
+    "expert_exit",
+    "action_io",
+    "other",
+)
 RANGE_PREFIX = "eebench.phase:"
 
 # Profiler events that are not counted: anything inside an operator that has a kernel of its own.

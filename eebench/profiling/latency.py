@@ -157,7 +157,11 @@ def peak_memory(fn: Callable[[], object], device: str = "cpu") -> dict:
             fn()
         torch.cuda.synchronize()
         peak = torch.cuda.max_memory_allocated()
-        return {"peak_mb": peak / 2**20, "peak_above_weights_mb": (peak - before) / 2**20, "method": "cuda_max_allocated"}
+        return {
+            "peak_mb": peak / 2**20,
+            "peak_above_weights_mb": (peak - before) / 2**20,
+            "method": "cuda_max_allocated",
+        }
     try:
         import psutil
     except ImportError:

@@ -28,7 +28,6 @@ import os
 import platform
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 from eebench import __version__
 from eebench import mode as modes
@@ -210,7 +209,9 @@ def profile_budgets(
     preset = ep.loaded.preset
     n_lang = lang_tokens or (preset.lang_tokens if preset else ep.policy.config.tokenizer_max_length)
     batch = ep.sample_batch(1, lang_tokens=n_lang, seed=0)
-    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to(next(ep.policy.parameters()).device)
+    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to(
+        next(ep.policy.parameters()).device
+    )
     cfg = ep.policy.config
     inputs = {
         "batch_size": 1,
@@ -254,7 +255,9 @@ def profile_budgets(
             peak_memory=mem,
             params_added=budget_params(ep, budget, mode),
             ratios={},
-            utilisation=None if lat is None else peak.utilisation(count.complete.total, lat.median, machine["gpu"], dtype),
+            utilisation=None
+            if lat is None
+            else peak.utilisation(count.complete.total, lat.median, machine["gpu"], dtype),
             is_full=budget == ep.full_budget,
             repeats=0 if meta else repeats,
             warmup=0 if meta else warmup,

@@ -23,7 +23,6 @@ from eebench.store.schema import (
 )
 
 
-
 def _v1_step_limit(run_extra: str | None, benchmark: str, group: str, task: str) -> int:
     """A v1 episode's limit: its eval run's ``--max-steps`` (kept in the run's extra), else the benchmark's own."""
     try:
@@ -71,7 +70,8 @@ def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
     cur.execute("DROP INDEX IF EXISTS episodes_by_benchmark")
     episodes = []
     for r in cur.execute(
-        'SELECT e.id, e.run_id, e.policy, r.policy_revision, e.exits_id, e.benchmark, e."group", e.task, e.V, e.A, e.D, '
+        'SELECT e.id, e.run_id, e.policy, r.policy_revision, e.exits_id, e.benchmark, e."group", e.task, e.V, e.A, '
+        'e.D, '
         "e.episode, e.seed, e.success, e.steps, r.extra, e.reward, e.latency_ms, e.render "
         "FROM episodes e LEFT JOIN runs r ON r.id = e.run_id ORDER BY e.id"
     ).fetchall():
@@ -83,7 +83,9 @@ def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
     profiles = [
         (*tuple(r)[:-1], _v1_profile_mode(r["inputs"]))
         for r in cur.execute(
-            "SELECT id, " + ", ".join(f'"{c}"' for c in PROFILE_COLUMNS[:-1]) + ", NULL AS mode FROM profile_records ORDER BY id"
+            "SELECT id, "
+            + ", ".join(f'"{c}"' for c in PROFILE_COLUMNS[:-1])
+            + ", NULL AS mode FROM profile_records ORDER BY id"
         ).fetchall()
     ]
     kept = {
@@ -100,7 +102,8 @@ def migrate_v1(cur: sqlite3.Cursor) -> dict[str, int]:
 # ---- schema v3: controllers (helper `controllers`; stacks on v2, touches only `episodes`) ----------
 
 def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
-    """Episodes gain ``controller`` (in the UNIQUE key), ``budget_counts``, ``chunk_budgets``, ``chunks``, ``controller_overhead_ms``.
+    """Episodes gain ``controller`` (in the UNIQUE key), ``budget_counts``, ``chunk_budgets``, ``chunks``,
+    ``controller_overhead_ms``.
 
     ``controller`` is the canonical controller spec (``static`` for a fixed budget, the rows of
     every older version); ``budget_counts`` the JSON ``{"V,A,D": model runs}`` of a controller
@@ -117,10 +120,17 @@ def migrate_v3_controllers(cur: sqlite3.Cursor) -> None:
     added = ("controller TEXT NOT NULL DEFAULT 'static', budget_counts TEXT, chunk_budgets TEXT, chunks INTEGER, "
              "controller_overhead_ms REAL")
     unique = re.search(r"UNIQUE\s*\(([^)]*)\)", sql)
-    new_sql = sql[: unique.start()] + f"{added},\n    UNIQUE ({unique.group(1).strip()}, controller)" + sql[unique.end():]
+    new_sql = (
+        sql[: unique.start()] + f"{added},\n    UNIQUE ({unique.group(1).strip()}, controller)" + sql[unique.end() :]
+    )
     # after an earlier rebuild's RENAME, SQLite keeps the name quoted: CREATE TABLE "episodes" (...)
     new_sql = re.sub(r'CREATE TABLE( IF NOT EXISTS)? ["`]?episodes["`]?', "CREATE TABLE episodes_v3", new_sql, count=1)
-    indexes = [r[0] for r in cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' AND sql IS NOT NULL")]
+    indexes = [
+        r[0]
+        for r in cur.execute(
+            "SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'episodes' AND sql IS NOT NULL"
+        )
+    ]
     quoted = ", ".join(f'"{c}"' for c in cols)
     cur.execute(new_sql)
     cur.execute(f"INSERT INTO episodes_v3 ({quoted}) SELECT {quoted} FROM episodes")
@@ -140,8 +150,10 @@ def _profile_identities(cur: sqlite3.Cursor) -> dict[str, str]:
     path) is left out.
     """
     seen: dict[str, set[str]] = {}
-    rows = cur.execute("SELECT policy, policy_revision FROM runs WHERE policy IS NOT NULL AND policy_revision IS NOT NULL "
-                       "UNION SELECT policy, policy_id FROM episodes").fetchall()
+    rows = cur.execute(
+        "SELECT policy, policy_revision FROM runs WHERE policy IS NOT NULL AND policy_revision IS NOT NULL "
+        "UNION SELECT policy, policy_id FROM episodes"
+    ).fetchall()
     for policy, identity in rows:
         seen.setdefault(policy, set()).add(identity)
     return {policy: next(iter(ids)) for policy, ids in seen.items() if len(ids) == 1}

@@ -14,7 +14,6 @@ from eebench.mode import check as check_mode
 from eebench.provenance import name_policy_id
 from eebench.store.schema import NO_EXITS, STATIC_CONTROLLER, UNKNOWN_STEP_LIMIT
 
-
 # The defaults a record's key columns get when left out, frozen here with the schema: a default
 # is part of every key it fills, so it may change only with a migration (see the package
 # docstring), never because a benchmark's own look or limit moved; and the store imports no
@@ -33,8 +32,8 @@ STEP_LIMITS: dict[str, int | dict[str, int]] = {
 def default_step_limit(benchmark: str, group: str, task: str) -> int:
     """The benchmark's own episode limit for a task (lerobot's numbers); 0 for an unknown benchmark.
 
-        >>> default_step_limit("metaworld", "easy", "reach-v3"), default_step_limit("libero", "libero_10", "libero_10:0")
-        (500, 520)
+    >>> default_step_limit("metaworld", "easy", "reach-v3"), default_step_limit("libero", "libero_10", "libero_10:0")
+    (500, 520)
     """
     limits = STEP_LIMITS.get(benchmark)
     if limits is None:
@@ -104,7 +103,11 @@ class EpisodeRecord:
     def row(self, run_id: int) -> tuple:
         """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
         V, A, D = self.budget.as_list() if self.budget is not None else (None, None, None)
-        step_limit = self.step_limit if self.step_limit is not None else default_step_limit(self.benchmark, self.group, self.task)
+        step_limit = (
+            self.step_limit
+            if self.step_limit is not None
+            else default_step_limit(self.benchmark, self.group, self.task)
+        )
         return (
             run_id, self.policy, self.policy_id or name_policy_id(self.policy), self.exits_id or NO_EXITS,
             self.benchmark, self.group, self.task, V, A, D, check_mode(self.mode), int(self.episode),

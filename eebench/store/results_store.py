@@ -69,7 +69,7 @@ def _is_lock_error(err: sqlite3.OperationalError) -> bool:
     return "locked" in text or "busy" in text
 
 
-def _retry(fn: Callable[[], T]) -> T:
+def _retry[R](fn: Callable[[], R]) -> R:
     """Run ``fn`` again while another process holds the write lock beyond the busy timeout."""
     deadline = time.monotonic() + RETRY_FOR_S
     delay = 0.01
@@ -102,7 +102,9 @@ class ResultsStore:
     # ---- opening -------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None) -> ResultsStore:
+    def open(
+        cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None
+    ) -> ResultsStore:
         """Open (and with ``create``, create) the store at :func:`resolve_path` ``(path)``.
 
         Readers pass ``create=False``: a missing file is an :class:`EEBenchError`, not a new empty
@@ -260,7 +262,9 @@ class ResultsStore:
         }
         cols = ", ".join(row)
         marks = ", ".join("?" for _ in row)
-        return self._write(lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid)
+        return self._write(
+            lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
+        )
 
     def finish_run(self, run_id: int, status: str = "ok") -> None:
         """Mark a run ``ok``, ``failed`` or ``interrupted`` and stamp its end time."""
@@ -273,7 +277,9 @@ class ResultsStore:
         )
 
     @contextmanager
-    def finishing(self, run_id: int | None, kept: Callable[[], str] | None = None, resume: str = "") -> Iterator[OpenRun]:
+    def finishing(
+        self, run_id: int | None, kept: Callable[[], str] | None = None, resume: str = ""
+    ) -> Iterator[OpenRun]:
         """Finish the run when the block ends: ``ok`` if it returns, ``failed`` if it raises, ``interrupted``
         on Ctrl-C or SIGTERM.
 
@@ -336,7 +342,9 @@ class ResultsStore:
         row = rec.row(run_id) + rec.identity_row()
 
         def insert(cur: sqlite3.Cursor) -> None:
-            cur.execute(_insert_sql("profile_records", PROFILE_COLUMNS + PROFILE_IDENTITY_COLUMNS, "INSERT OR REPLACE"), row)
+            cur.execute(
+                _insert_sql("profile_records", PROFILE_COLUMNS + PROFILE_IDENTITY_COLUMNS, "INSERT OR REPLACE"), row
+            )
             self._beat(cur, run_id)
 
         self._write(insert)
@@ -349,7 +357,16 @@ class ResultsStore:
             lambda cur: cur.execute(
                 "INSERT INTO distil_records (run_id, policy, exits_id, axis, depth, metric, value, step) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (run_id, rec.policy, rec.exits_id or NO_EXITS, rec.axis, rec.depth, rec.metric, float(rec.value), rec.step),
+                (
+                    run_id,
+                    rec.policy,
+                    rec.exits_id or NO_EXITS,
+                    rec.axis,
+                    rec.depth,
+                    rec.metric,
+                    float(rec.value),
+                    rec.step,
+                ),
             )
         )
 
@@ -462,7 +479,10 @@ class ResultsStore:
     def benchmarks(self, mode: str | None = None) -> list[str]:
         """Benchmarks that have at least one episode (of ``mode``, when given)."""
         where, params = self._where({"mode": mode})
-        return [r[0] for r in self._conn.execute(f"SELECT DISTINCT benchmark FROM episodes{where} ORDER BY benchmark", params)]
+        return [
+            r[0]
+            for r in self._conn.execute(f"SELECT DISTINCT benchmark FROM episodes{where} ORDER BY benchmark", params)
+        ]
 
     def modes(self, table: str = "episodes") -> list[str]:
         """The modes that have rows in ``episodes`` or ``profile_records``, in :data:`~eebench.mode.MODES` order."""
@@ -482,7 +502,9 @@ class ResultsStore:
         return self._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
 
 
-def run_state(status: str, pid: int | None, host: str | None, heartbeat_at: str | None, now: float | None = None) -> str:
+def run_state(
+    status: str, pid: int | None, host: str | None, heartbeat_at: str | None, now: float | None = None
+) -> str:
     """``status``, or ``stale`` for a ``running`` run whose process is gone (see :meth:`ResultsStore.runs`)."""
     if status != "running":
         return status

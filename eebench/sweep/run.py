@@ -86,12 +86,26 @@ class Plan:
             todo[(u.budget, u.mode)] += len(u.episodes)
         who = self.identity
         return {
-            "spec": spec.name, "policy": spec.policy, "policy_id": who.policy_id, "exits_id": who.exits_id,
-            "benchmark": spec.benchmark, "render": who.render, "step_limits": self.limits, "tasks": len(self.refs), "vlm_exits": self.vlm_exits,
-            "expert_exits": self.expert_exits, "budgets": [b.as_list() for b in self.budgets], "modes": list(spec.modes),
-            "units": len(self.units), "episodes": sum(len(u.episodes) for u in self.units), "stored": self.stored,
-            "to_run": sum(len(u.episodes) for u in self.pending), "pending_units": len(self.pending),
-            "shard": self.request.shard, "seconds_per_step": self.seconds_per_step, "estimate_s": self.estimate_s,
+            "spec": spec.name,
+            "policy": spec.policy,
+            "policy_id": who.policy_id,
+            "exits_id": who.exits_id,
+            "benchmark": spec.benchmark,
+            "render": who.render,
+            "step_limits": self.limits,
+            "tasks": len(self.refs),
+            "vlm_exits": self.vlm_exits,
+            "expert_exits": self.expert_exits,
+            "budgets": [b.as_list() for b in self.budgets],
+            "modes": list(spec.modes),
+            "units": len(self.units),
+            "episodes": sum(len(u.episodes) for u in self.units),
+            "stored": self.stored,
+            "to_run": sum(len(u.episodes) for u in self.pending),
+            "pending_units": len(self.pending),
+            "shard": self.request.shard,
+            "seconds_per_step": self.seconds_per_step,
+            "estimate_s": self.estimate_s,
             "by_budget": [
                 {"budget": b.as_list(), "mode": m, "episodes": n, "to_run": todo[(b, m)]} for (b, m), n in rows.items()
             ],
@@ -180,11 +194,26 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
                       req.threads)
         log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits)
         done = produce(
-            log, plan.units, job, backend, device=req.device,
-            extra={"sweep": spec.as_dict(), "backend": req.backend, "workers": req.workers, "batch_size": req.batch_size,
-                   "shard": req.shard, "modes": list(spec.modes), "vlm_exits": plan.vlm_exits,
-                   "expert_exits": plan.expert_exits, "budgets": [b.as_list() for b in plan.budgets]},
-            what=f"sweep {spec.name}", show_progress=show_progress, on_written=on_written)
+            log,
+            plan.units,
+            job,
+            backend,
+            device=req.device,
+            extra={
+                "sweep": spec.as_dict(),
+                "backend": req.backend,
+                "workers": req.workers,
+                "batch_size": req.batch_size,
+                "shard": req.shard,
+                "modes": list(spec.modes),
+                "vlm_exits": plan.vlm_exits,
+                "expert_exits": plan.expert_exits,
+                "budgets": [b.as_list() for b in plan.budgets],
+            },
+            what=f"sweep {spec.name}",
+            show_progress=show_progress,
+            on_written=on_written,
+        )
     success = [{"budget": row["budget"].as_list(), "mode": row["mode"], "episodes": row["episodes"],
                 "success_rate": row["success_rate"]} for row in done.pop("success") if row["episodes"]]
     return plan.summary() | {"backend": req.backend} | done | {"success": success}

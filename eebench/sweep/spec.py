@@ -31,7 +31,7 @@ of 18), so they resolve on any size of policy:
     >>> builtin("paper-metaworld-heatmp")
     Traceback (most recent call last):
     ...
-    eebench.errors.EEBenchError: unknown sweep spec 'paper-metaworld-heatmp' (did you mean 'paper-metaworld-heatmap'?); choose from: paper-libero-kv, paper-libero-truncation, paper-metaworld-heatmap, smoke
+    eebench.errors.EEBenchError: unknown sweep spec 'paper-metaworld-heatmp' (did you mean 'paper-metaworld-heatmap'...
 """
 
 from __future__ import annotations
@@ -161,7 +161,9 @@ def load_toml(path: str | Path) -> SweepSpec:
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise EEBenchError(f"sweep spec {path} does not exist (give a TOML file or a name from `eebench sweep --list`)") from None
+        raise EEBenchError(
+            f"sweep spec {path} does not exist (give a TOML file or a name from `eebench sweep --list`)"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise EEBenchError(f"sweep spec {path} is not valid TOML: {err} (fix the file)") from None
     return from_dict(data, str(data.pop("name", path.stem)))

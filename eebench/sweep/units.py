@@ -2,7 +2,8 @@
 and how long the rest should take.
 
 A unit (:class:`eebench.backends.Unit`) is one (task, budget, mode) and a block of episode
-indices: the grain a backend hands to a worker. Units come in a fixed order for a spec and a policy, so ``--shard K/N`` (every N-th unit,
+indices: the grain a backend hands to a worker. Units come in a fixed order for a spec and a policy, so ``--shard
+K/N`` (every N-th unit,
 starting at the K-th) splits the same sweep the same way on every machine of a job array.
 
     >>> from eebench import Budget

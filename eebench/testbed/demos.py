@@ -9,7 +9,7 @@ episodes are kept (an episode ends at its first success, as in evaluation). Seed
 0 per task and stay below 1000, so they never overlap evaluation seeds (1000 + i).
 
     >>> from eebench.testbed.demos import collect_demos
-    >>> info = collect_demos("reach,push", episodes_per_task=2, out="results/testbed/demos", workers=2)  # doctest: +SKIP
+    >>> info = collect_demos("reach,push", 2, out="results/testbed/demos", workers=2)  # doctest: +SKIP
     >>> info["episodes"], info["look"]                                                                  # doctest: +SKIP
     (4, 'fast@64')
 
@@ -49,7 +49,11 @@ SIDE_CAR = "eebench.json"
 def features(image_size: int) -> dict:
     """LeRobotDataset features in lerobot's Meta-World layout."""
     return {
-        "observation.image": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channel"]},
+        "observation.image": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channel"],
+        },
         "observation.state": {"dtype": "float32", "shape": (4,), "names": ["hand_x", "hand_y", "hand_z", "gripper"]},
         "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]},
     }
@@ -111,7 +115,14 @@ def collect_task(
         loaded = load_part(part)
         if len(loaded["demos"]) >= episodes:
             if progress is not None:
-                progress({"task": ref.name, "done": episodes, "steps": sum(len(d.actions) for d in loaded["demos"][:episodes]), "cached": True})
+                progress(
+                    {
+                        "task": ref.name,
+                        "done": episodes,
+                        "steps": sum(len(d.actions) for d in loaded["demos"][:episodes]),
+                        "cached": True,
+                    }
+                )
             return loaded | {"demos": loaded["demos"][:episodes]}
     import warnings
 
@@ -167,7 +178,9 @@ def _init_worker(queue: Any) -> None:
 
 def _collect_in_worker(ref: TaskRef, episodes: int, look: Look, parts_dir: Path, max_steps: int | None) -> dict:
     queue = _EVENTS.get("queue")
-    result = collect_task(ref, episodes, look, parts_dir=parts_dir, max_steps=max_steps, progress=queue.put if queue else None)
+    result = collect_task(
+        ref, episodes, look, parts_dir=parts_dir, max_steps=max_steps, progress=queue.put if queue else None
+    )
     return {k: v for k, v in result.items() if k != "demos"}  # demos travel through the .npz, not the pipe
 
 
@@ -312,7 +325,9 @@ def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event,
         manager.shutdown()
 
 
-def _write_dataset(refs, parts: Path, out: Path, sidecar: dict, summaries: dict, repo_id: str, show_progress: bool = True) -> dict:
+def _write_dataset(
+    refs, parts: Path, out: Path, sidecar: dict, summaries: dict, repo_id: str, show_progress: bool = True
+) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from eebench.envs.progress import episode_progress

@@ -3,7 +3,8 @@
     >>> from eebench.testbed.train import train_policy
     >>> ckpt = train_policy("results/testbed/demos", "results/testbed/train", steps=100)  # doctest: +SKIP
 
-(Not a doctest: it needs a demos dataset and minutes of training; ``testbed build --config ci`` in tests/test_testbed_build.py trains one.)
+(Not a doctest: it needs a demos dataset and minutes of training; ``testbed build --config ci`` in
+tests/test_testbed_build.py trains one.)
 
 ``lerobot-train`` runs as a subprocess with the ``smolvla-testbed`` geometry passed as ordinary
 ``--policy.*`` flags, exactly as a user would type them, so the model, loss, optimiser, data order
@@ -90,9 +91,22 @@ def last_checkpoint(out: Path) -> Path | None:
     return last.resolve() if last.exists() else None
 
 
-def train_policy(dataset_root: str | Path, out: str | Path, steps: int = 6000, batch_size: int = 64, lr: float = 5e-4,
-                 warmup: int = 200, seed: int = 0, save_freq: int = 1000, log_freq: int = 50, num_workers: int = 0,
-                 device: str = "cpu", resume: bool = False, threads: int | None = None, show_progress: bool = True) -> Path:
+def train_policy(
+    dataset_root: str | Path,
+    out: str | Path,
+    steps: int = 6000,
+    batch_size: int = 64,
+    lr: float = 5e-4,
+    warmup: int = 200,
+    seed: int = 0,
+    save_freq: int = 1000,
+    log_freq: int = 50,
+    num_workers: int = 0,
+    device: str = "cpu",
+    resume: bool = False,
+    threads: int | None = None,
+    show_progress: bool = True,
+) -> Path:
     """Train (or resume, or reuse) the testbed policy; returns the final ``pretrained_model`` directory."""
     dataset_root, out = Path(dataset_root).resolve(), Path(out).resolve()
     if not (dataset_root / "meta" / "info.json").exists():
@@ -106,7 +120,10 @@ def train_policy(dataset_root: str | Path, out: str | Path, steps: int = 6000, b
         else:
             resume = True
     if resume and last_checkpoint(out) is not None:
-        cmd = _lerobot_train() + [f"--config_path={last_checkpoint(out) / 'pretrained_model' / 'train_config.json'}", "--resume=true"]
+        cmd = _lerobot_train() + [
+            f"--config_path={last_checkpoint(out) / 'pretrained_model' / 'train_config.json'}",
+            "--resume=true",
+        ]
     else:
         if out.exists():
             shutil.rmtree(out)
@@ -123,12 +140,21 @@ def train_policy(dataset_root: str | Path, out: str | Path, steps: int = 6000, b
     if ckpt is None:
         raise EEBenchError(f"lerobot-train finished without a checkpoint in {out}; see {log_path}")
     pretrained = make_self_contained(ckpt / "pretrained_model")
-    done.write_text(json.dumps({"steps": steps, "checkpoint": str(pretrained), "seconds": round(time.perf_counter() - start, 1)}))
+    done.write_text(
+        json.dumps({"steps": steps, "checkpoint": str(pretrained), "seconds": round(time.perf_counter() - start, 1)})
+    )
     return pretrained
 
 
 def _run_with_progress(cmd: list[str], env: dict, steps: int, log_path: Path, show_progress: bool) -> None:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     columns = [TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]

@@ -30,16 +30,16 @@ from __future__ import annotations
 import copy
 
 import torch
-from torch import nn
-
-from eebench.policies.adapter import FamilyAdapter, Prefix, require_equal_depths
-from eebench.policies.gemma.geometry import PAPER_EXITS
-from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 # lerobot / transformers internals this adapter composes; the family tests assert they exist.
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d  # noqa: E402
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS  # noqa: E402
+from torch import nn
 from transformers.models.gemma.modeling_gemma import apply_rotary_pos_emb  # noqa: E402
+
+from eebench.policies.adapter import FamilyAdapter, Prefix, require_equal_depths
+from eebench.policies.gemma.geometry import PAPER_EXITS
+from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 
 class GemmaFamilyAdapter(FamilyAdapter):
@@ -142,7 +142,9 @@ class GemmaFamilyAdapter(FamilyAdapter):
 
     def batch_prefix(self, batch: dict, state=None) -> Prefix:
         images, img_masks = self.policy._preprocess_images(batch)  # noqa: SLF001  (lerobot's own image path)
-        return self.embed_prefix(images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
+        return self.embed_prefix(
+            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state
+        )
 
     def backbone_forward(self, prefix: Prefix):
         self.text.config._attn_implementation = "eager"  # noqa: SLF001  (as lerobot's sample_actions does)

@@ -43,7 +43,9 @@ def gemma_flops(g: dict, V: int, A: int, D: int, backbone_depth: int, kv_synthes
     """FLOPs per phase (integers) of budget (V, A, D)."""
     P, d, ff = g["patches"], g["vision_width"], g["vision_ff"]
     w, I, M = g["hidden"], g["intermediate"], g["prefix"]
-    vision_one = 2 * P * 3 * g["patch"] ** 2 * d + g["vision_layers"] * (2 * P * (4 * d * d + 2 * d * ff) + 4 * P * P * d)
+    vision_one = 2 * P * 3 * g["patch"] ** 2 * d + g["vision_layers"] * (
+        2 * P * (4 * d * d + 2 * d * ff) + 4 * P * P * d
+    )
     vision_one += 2 * P * d * w  # multi-modal projector
     q, kv = g["heads"] * g["head_dim"], g["kv_heads"] * g["head_dim"]
     layer = 2 * M * (w * q + 2 * w * kv + q * w + 3 * w * I) + 4 * M * M * q

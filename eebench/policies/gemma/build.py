@@ -30,7 +30,11 @@ def shrunk(modeling, geometry: PaliGemmaGeometry):
         yield
         return
     variants = {"gemma_2b": geometry.backbone, "gemma_300m": geometry.expert}
-    saved = (modeling.get_gemma_config, modeling.PaliGemmaForConditionalGenerationWithPiGemma, modeling.PiGemmaForCausalLM)
+    saved = (
+        modeling.get_gemma_config,
+        modeling.PaliGemmaForConditionalGenerationWithPiGemma,
+        modeling.PiGemmaForCausalLM,
+    )
     real_get, real_vlm, real_expert = saved
 
     def get_gemma_config(variant: str):
@@ -43,7 +47,11 @@ def shrunk(modeling, geometry: PaliGemmaGeometry):
         if geometry.vision is not None:
             g = geometry.vision
             vision.hidden_size, vision.num_hidden_layers = g.hidden, g.layers
-            vision.num_attention_heads, vision.intermediate_size, vision.patch_size = g.heads, g.intermediate, g.patch_size
+            vision.num_attention_heads, vision.intermediate_size, vision.patch_size = (
+                g.heads,
+                g.intermediate,
+                g.patch_size,
+            )
         vision.projection_dim = config.text_config.hidden_size  # the projector maps SigLIP to the text width
         if geometry.vocab is not None:
             config.text_config.vocab_size = geometry.vocab
@@ -60,7 +68,11 @@ def shrunk(modeling, geometry: PaliGemmaGeometry):
     try:
         yield
     finally:
-        modeling.get_gemma_config, modeling.PaliGemmaForConditionalGenerationWithPiGemma, modeling.PiGemmaForCausalLM = saved
+        (
+            modeling.get_gemma_config,
+            modeling.PaliGemmaForConditionalGenerationWithPiGemma,
+            modeling.PiGemmaForCausalLM,
+        ) = saved
 
 
 def preset_geometry(preset: Preset | None) -> PaliGemmaGeometry:
@@ -94,14 +106,16 @@ def lerobot_modules(family: str):
     ``modeling_<type>``, ``configuration_<type>``, ``processor_<type>``, lerobot's own layout)."""
     import importlib
 
-    return tuple(importlib.import_module(f"lerobot.policies.{family}.{part}_{family}") for part in ("modeling", "configuration", "processor"))
+    return tuple(
+        importlib.import_module(f"lerobot.policies.{family}.{part}_{family}")
+        for part in ("modeling", "configuration", "processor")
+    )
 
 
 def build(family: str, preset: Preset, device: str = "cpu", meta: bool = False):
     """Build lerobot's ``family`` policy (``PI0Policy``, ``PI05Policy``) for ``preset`` at its geometry
     (random weights from ``preset.seed``); ``meta``: on the meta device, no memory."""
     import torch
-
     from lerobot.policies.factory import get_policy_class
 
     from eebench.policies.load import LoadedPolicy, freeze, quiet_lerobot
@@ -121,8 +135,16 @@ def build(family: str, preset: Preset, device: str = "cpu", meta: bool = False):
             policy = policy_class(config)
     freeze(policy)
     pre, post = make_processors(make_pre_post, config, local_tokenizer_dir())
-    return LoadedPolicy(policy, pre, post, family=family, source=preset.name, revision=preset.fingerprint(), preset=preset,
-                        meta={"geometry": asdict(geometry)})
+    return LoadedPolicy(
+        policy,
+        pre,
+        post,
+        family=family,
+        source=preset.name,
+        revision=preset.fingerprint(),
+        preset=preset,
+        meta={"geometry": asdict(geometry)},
+    )
 
 
 def make_processors(make_pre_post, config, tokenizer_dir: str | Path, dataset_stats=None):
@@ -179,7 +201,9 @@ def local_tokenizer_dir(vocab_size: int = 1024) -> Path:
         states = " ".join(str(i) for i in range(256))
         lines = [_PI05_PROMPT.format(s.lower(), states) for s in sentences] + sentences * 4
         tok.train_from_iterator(lines, trainer=trainer)
-        tok.post_processor = processors.TemplateProcessing(single="<bos> $A", pair="<bos> $A $B", special_tokens=[("<bos>", 2)])
+        tok.post_processor = processors.TemplateProcessing(
+            single="<bos> $A", pair="<bos> $A $B", special_tokens=[("<bos>", 2)]
+        )
         PreTrainedTokenizerFast(
             tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>", unk_token="<unk>",
             model_max_length=8192,

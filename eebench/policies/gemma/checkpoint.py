@@ -45,7 +45,9 @@ def checkpoint_geometry(path_or_id: str) -> PaliGemmaGeometry:
             vision=SiglipGeometry(**data["vision"]) if data.get("vision") else None, vocab=data.get("vocab"),
         )
     except (ValueError, KeyError, TypeError) as err:
-        raise EEBenchError(f"{file} is not a geometry eebench wrote ({type(err).__name__}: {err}); restore it or delete it") from None
+        raise EEBenchError(
+            f"{file} is not a geometry eebench wrote ({type(err).__name__}: {err}); restore it or delete it"
+        ) from None
 
 
 def loading(family: str, path_or_id: str):

@@ -27,7 +27,9 @@ def _pi0_tiny() -> Preset:
 @register_preset
 def _pi0_libero() -> Preset:
     return Preset(
-        name="pi0-libero", family="pi0",
-        description="lerobot pi0 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m expert, 2 cameras + 1 empty slot",
+        name="pi0-libero",
+        family="pi0",
+        description="lerobot pi0 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m expert, 2 cameras + 1 "
+            "empty slot",
         **LIBERO,
     )

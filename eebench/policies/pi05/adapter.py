@@ -21,7 +21,9 @@ class PI05Adapter(GemmaFamilyAdapter):
     paper_exit_fractions = tuple(d / 18 for d in PAPER_EXITS)  # the paper's pi0.5 rows: {6, 9, 12, 14, 16} of 18
 
     def denoise(self, prefix: Prefix, cache, x_t, timestep):
-        return self.model.denoise_step(prefix_pad_masks=prefix.pad_masks, past_key_values=cache, x_t=x_t, timestep=timestep)
+        return self.model.denoise_step(
+            prefix_pad_masks=prefix.pad_masks, past_key_values=cache, x_t=x_t, timestep=timestep
+        )
 
     def expert_condition(self, prefix: Prefix, x_t, timestep):
         """adaRMS: the expert's norms are conditioned on the time embedding (``embed_suffix``'s 4th output)."""

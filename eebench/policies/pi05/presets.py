@@ -29,16 +29,22 @@ def _pi05_tiny() -> Preset:
 @register_preset
 def _pi05_libero() -> Preset:
     return Preset(
-        name="pi05-libero", family="pi05",
-        description="lerobot pi0.5 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 2 cameras + 1 empty slot",
-        distil={"steps": 15592, "warmup": 500}, **LIBERO,
+        name="pi05-libero",
+        family="pi05",
+        description="lerobot pi0.5 LIBERO geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 2 "
+            "cameras + 1 empty slot",
+        distil={"steps": 15592, "warmup": 500},
+        **LIBERO,
     )
 
 
 @register_preset
 def _pi05_metaworld() -> Preset:
     return Preset(
-        name="pi05-metaworld", family="pi05",
-        description="pi0.5 Meta-World geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 1 camera + 2 empty slots",
-        distil={"steps": 25600, "warmup": 1000}, **METAWORLD,
+        name="pi05-metaworld",
+        family="pi05",
+        description="pi0.5 Meta-World geometry: PaliGemma gemma_2b 18 layers + gemma_300m adaRMS expert, 1 camera + "
+            "2 empty slots",
+        distil={"steps": 25600, "warmup": 1000},
+        **METAWORLD,
     )

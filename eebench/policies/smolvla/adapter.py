@@ -30,16 +30,16 @@ from __future__ import annotations
 import copy
 
 import torch
-from torch import nn
-
-from eebench.errors import EEBenchError
-from eebench.policies.adapter import FamilyAdapter, Prefix, register_adapter, require_equal_depths
-from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 # lerobot internals this adapter composes; a test asserts they exist so an upgrade fails loudly.
 from lerobot.policies.common.vla_utils import make_att_2d_masks  # noqa: E402
 from lerobot.policies.smolvla.smolvlm_with_expert import apply_rope  # noqa: E402
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS  # noqa: E402
+from torch import nn
+
+from eebench.errors import EEBenchError
+from eebench.policies.adapter import FamilyAdapter, Prefix, register_adapter, require_equal_depths
+from eebench.policies.hooks import causal_positions, phase_marks, setting
 
 
 @register_adapter
@@ -164,15 +164,21 @@ class SmolVLAAdapter(FamilyAdapter):
     def batch_prefix(self, batch: dict) -> Prefix:
         images, img_masks = self.policy.prepare_images(batch)
         state = self.policy.prepare_state(batch)
-        return self.embed_prefix(images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state)
+        return self.embed_prefix(
+            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state
+        )
 
     def run_backbone_layers(self, p, prefix: Prefix, cache, start: int, stop: int):
         for index in range(start, stop):
-            p = self.run_block(self.text.layers[index], 0, p, prefix.position_ids, prefix.attention, cache=cache, layer_idx=index)
+            p = self.run_block(
+                self.text.layers[index], 0, p, prefix.position_ids, prefix.attention, cache=cache, layer_idx=index
+            )
         return p
 
     def denoise(self, prefix: Prefix, cache, x_t, timestep):
-        return self.model.denoise_step(x_t=x_t, prefix_pad_masks=prefix.pad_masks, past_key_values=cache, timestep=timestep)
+        return self.model.denoise_step(
+            x_t=x_t, prefix_pad_masks=prefix.pad_masks, past_key_values=cache, timestep=timestep
+        )
 
     def expert_head(self, s, condition=None):
         out = self.expert.norm(s)[:, -self.policy.config.chunk_size :].to(torch.float32)

@@ -25,25 +25,44 @@ def smolvla_geometry(policy, lang_tokens: int) -> dict:
     vision = vwe.config.vision_config
     expert = vwe.lm_expert.config
     scale = vwe.config.scale_factor
-    patches = (cfg.resize_imgs_with_padding[0] // vision.patch_size) * (cfg.resize_imgs_with_padding[1] // vision.patch_size)
+    patches = (cfg.resize_imgs_with_padding[0] // vision.patch_size) * (
+        cfg.resize_imgs_with_padding[1] // vision.patch_size
+    )
     cameras = len(cfg.image_features) + cfg.empty_cameras
     tokens_per_image = patches // scale**2
     return {
-        "cameras": cameras, "patches": patches, "patch": vision.patch_size, "tokens_per_image": tokens_per_image,
-        "vision_width": vision.hidden_size, "vision_layers": vision.num_hidden_layers, "vision_ff": vision.intermediate_size,
-        "scale": scale, "hidden": text.hidden_size, "heads": text.num_attention_heads, "kv_heads": text.num_key_value_heads,
-        "head_dim": text.head_dim, "intermediate": text.intermediate_size, "expert_hidden": expert.hidden_size,
-        "expert_intermediate": expert.intermediate_size, "expert_heads": expert.num_attention_heads,
-        "expert_kv_heads": expert.num_key_value_heads, "prefix": cameras * tokens_per_image + lang_tokens + 1,
-        "chunk": cfg.chunk_size, "max_action_dim": cfg.max_action_dim, "max_state_dim": cfg.max_state_dim,
-        "self_attn_every_n_layers": vwe.self_attn_every_n_layers, "cross": "cross" in vwe.attention_mode,
+        "cameras": cameras,
+        "patches": patches,
+        "patch": vision.patch_size,
+        "tokens_per_image": tokens_per_image,
+        "vision_width": vision.hidden_size,
+        "vision_layers": vision.num_hidden_layers,
+        "vision_ff": vision.intermediate_size,
+        "scale": scale,
+        "hidden": text.hidden_size,
+        "heads": text.num_attention_heads,
+        "kv_heads": text.num_key_value_heads,
+        "head_dim": text.head_dim,
+        "intermediate": text.intermediate_size,
+        "expert_hidden": expert.hidden_size,
+        "expert_intermediate": expert.intermediate_size,
+        "expert_heads": expert.num_attention_heads,
+        "expert_kv_heads": expert.num_key_value_heads,
+        "prefix": cameras * tokens_per_image + lang_tokens + 1,
+        "chunk": cfg.chunk_size,
+        "max_action_dim": cfg.max_action_dim,
+        "max_state_dim": cfg.max_state_dim,
+        "self_attn_every_n_layers": vwe.self_attn_every_n_layers,
+        "cross": "cross" in vwe.attention_mode,
     }
 
 
 def smolvla_flops(g: dict, V: int, A: int, D: int, backbone_depth: int, kv_synthesis: bool = True) -> dict:
     """FLOPs per phase (integers) of budget (V, A, D)."""
     P, d, ff = g["patches"], g["vision_width"], g["vision_ff"]
-    vision_one = 2 * P * 3 * g["patch"] ** 2 * d + g["vision_layers"] * (2 * P * (4 * d * d + 2 * d * ff) + 4 * P * P * d)
+    vision_one = 2 * P * 3 * g["patch"] ** 2 * d + g["vision_layers"] * (
+        2 * P * (4 * d * d + 2 * d * ff) + 4 * P * P * d
+    )
     vision_one += 2 * g["tokens_per_image"] * d * g["scale"] ** 2 * g["hidden"]  # connector
     M, h, I = g["prefix"], g["hidden"], g["intermediate"]
     q, kv = g["heads"] * g["head_dim"], g["kv_heads"] * g["head_dim"]

@@ -24,7 +24,10 @@ def smolvla_config(preset: Preset, device: str):
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
     s = preset.vision.image_size
-    inputs = {cam: PolicyFeature(type=FeatureType.VISUAL, shape=(3, preset.image_size, preset.image_size)) for cam in preset.cameras}
+    inputs = {
+        cam: PolicyFeature(type=FeatureType.VISUAL, shape=(3, preset.image_size, preset.image_size))
+        for cam in preset.cameras
+    }
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(preset.state_dim,))
     return SmolVLAConfig(
         vlm_model_name=str(local_vlm_dir(preset)),
@@ -62,7 +65,9 @@ def build(preset: Preset, device: str = "cpu", meta: bool = False):
             policy = SmolVLAPolicy(config).to(device)
     freeze(policy)
     pre, post = make_smolvla_pre_post_processors(config, dataset_stats=None)
-    return LoadedPolicy(policy, pre, post, family="smolvla", source=preset.name, revision=preset.fingerprint(), preset=preset)
+    return LoadedPolicy(
+        policy, pre, post, family="smolvla", source=preset.name, revision=preset.fingerprint(), preset=preset
+    )
 
 
 # SmolVLM's special tokens, named so `tokenizer.fake_image_token_id` etc. resolve (lerobot reads them).

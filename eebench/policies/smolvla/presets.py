@@ -57,14 +57,18 @@ class SmolVLAPreset(Preset):
     """The expert's width as a fraction of the backbone's (lerobot's ``expert_width_multiplier``)."""
 
 
-SMOLVLM2_500M_TEXT = TextGeometry(hidden=960, layers=32, heads=15, kv_heads=5, head_dim=64, intermediate=2560, vocab=49280)
+SMOLVLM2_500M_TEXT = TextGeometry(
+    hidden=960, layers=32, heads=15, kv_heads=5, head_dim=64, intermediate=2560, vocab=49280
+)
 SMOLVLM2_500M_VISION = VisionGeometry(
     hidden=768, layers=12, heads=12, intermediate=3072, image_size=512, patch_size=16, scale_factor=4
 )
 
 
 TINY_TEXT = TextGeometry(hidden=128, layers=8, heads=4, kv_heads=2, head_dim=32, intermediate=256)
-TINY_VISION = VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=2)
+TINY_VISION = VisionGeometry(
+    hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=2
+)
 
 
 @register_preset
@@ -113,7 +117,9 @@ def _smolvla_testbed() -> Preset:
         name="smolvla-testbed",
         description="testbed SmolVLA trained from scratch on Meta-World demos: 8 x 128, 4 image tokens (2.8 M)",
         lang_tokens=16,
-        vision=VisionGeometry(hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=4),
+        vision=VisionGeometry(
+            hidden=64, layers=2, heads=2, intermediate=128, image_size=64, patch_size=8, scale_factor=4
+        ),
         distil={},
     )
 
