@@ -67,3 +67,25 @@ class Budget:
 
     def __str__(self) -> str:
         return f"({self.V},{self.A},{self.D})"
+
+
+def sweep_budgets(full: Budget, vlm_exits: Iterable[int], expert_exits: Iterable[int], sweep: str = "grid",
+                  steps: Iterable[int] = (1, 2, 3, 5, 10)) -> list[Budget]:
+    """Single-axis sweeps (``v``, ``a``, ``d``) or every combination (``grid``) of a policy's exits, full budget first.
+
+    >>> sweep_budgets(Budget(8, 8, 10), [2, 4], [4], "v")
+    [Budget(V=8, A=8, D=10), Budget(V=2, A=8, D=10), Budget(V=4, A=8, D=10)]
+    """
+    vs, as_ = sorted(vlm_exits) + [full.V], sorted(expert_exits) + [full.A]
+    ds = sorted(set(steps) | {full.D})
+    if sweep == "v":
+        out = [Budget(v, full.A, full.D) for v in vs]
+    elif sweep == "a":
+        out = [Budget(full.V, a, full.D) for a in as_]
+    elif sweep == "d":
+        out = [Budget(full.V, full.A, d) for d in ds]
+    elif sweep == "grid":
+        out = [Budget(v, a, d) for v in vs for a in as_ for d in ds]
+    else:
+        raise EEBenchError(f"unknown sweep {sweep!r}: choose v, a, d or grid")
+    return [full] + [b for b in out if b != full]

@@ -4,8 +4,11 @@ teacher fitted to it (distil_data.py)."""
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 # One thread per process: the test machine has 2 cores, often shared; oversubscribed OpenMP
@@ -13,6 +16,10 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One eebench cache per test session (built presets' local files, FLOP counts), shared by every test
+# and every CLI subprocess: nothing is read from or left in the user's ~/.cache/eebench.
+os.environ["EEBENCH_HOME"] = tempfile.mkdtemp(prefix="eebench-tests-")
+atexit.register(shutil.rmtree, os.environ["EEBENCH_HOME"], ignore_errors=True)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 

@@ -18,35 +18,31 @@ def info(
     exits: options.Exits = None,
     as_json: options.Json = False,
 ) -> None:
-    """Depths, exits and parameter counts (base, per exit, added) of a policy, built on the meta device."""
+    """Depths, exits and parameter counts (base, per exit, added) of a policy, built on the meta device
+    once and then answered from the cache under $EEBENCH_HOME (eebench.profiling.cache)."""
     from rich.console import Console
     from rich.table import Table
 
-    from eebench.policies.exited import ExitedPolicy
+    from eebench.profiling.cache import describe
 
-    ep = ExitedPolicy.load(policy, exits=exits, meta=True)
-    counts = ep.parameter_counts()
+    shape = describe(policy, exits)
+    counts = shape.parameter_counts()
+    full = shape.full_budget
     record = {
         "policy": policy,
-        "family": ep.loaded.family,
-        "backbone_depth": ep.backbone_depth,
-        "expert_depth": ep.expert_depth,
-        "full_budget": ep.full_budget.as_list(),
-        "vlm_exits": ep.vlm_exits,
-        "expert_exits": ep.expert_exits,
-        "params": {
-            "base": counts["base"],
-            "vlm_exits": {str(k): v for k, v in counts["vlm_exits"].items()},
-            "expert_exits": {str(k): v for k, v in counts["expert_exits"].items()},
-            "added": counts["added"],
-            "added_percent": counts["added_percent"],
-        },
+        "family": shape.family,
+        "backbone_depth": shape.backbone_depth,
+        "expert_depth": shape.expert_depth,
+        "full_budget": full.as_list(),
+        "vlm_exits": shape.vlm_exits,
+        "expert_exits": shape.expert_exits,
+        "params": shape.params,
     }
     if as_json:
         print(json.dumps(record))
         return
-    table = Table(title=f"{policy} ({ep.loaded.family}): backbone {ep.backbone_depth} layers, expert {ep.expert_depth}, "
-                  f"full budget {ep.full_budget}")
+    table = Table(title=f"{policy} ({shape.family}): backbone {shape.backbone_depth} layers, expert {shape.expert_depth}, "
+                  f"full budget {full}")
     table.add_column("parameters")
     table.add_column("count", justify="right")
     table.add_row("base policy (frozen)", f"{counts['base'] / 1e6:.1f} M")

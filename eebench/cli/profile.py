@@ -45,6 +45,8 @@ def profile(
     results: options.Results = None,
     as_json: options.Json = False,
     as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
+    no_cache: Annotated[bool, typer.Option(
+        "--no-cache", help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).")] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
     from eebench.errors import EEBenchError
@@ -85,6 +87,7 @@ def profile(
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
                 repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
+                cache=not no_cache,
             )
     if as_json:
         print(json.dumps({"store": str(store.path), "run_id": run.id, "records": [r.to_dict() for r in records]}))
@@ -189,6 +192,18 @@ def print_table(records, out: str | None = None) -> None:
         "complete: FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise)."
         + (f" Records stored in {out}." if out else "")
     )
+    console.print(count_note(records))
+
+
+def count_note(records) -> str:
+    """Where the FLOP counts came from, with the cold time of counting them."""
+    cached = [r for r in records if r.flops_from == "cache"]
+    cold = sum(r.count_s for r in records)
+    if not cached:
+        return (f"FLOPs of {len(records)} budget(s) counted in {cold:.1f} s (a repeat for a preset or checkpoint "
+                "directory answers from the cache under $EEBENCH_HOME).")
+    return (f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
+            f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again.")
 
 
 def _dump(records) -> str:  # for tests

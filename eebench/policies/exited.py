@@ -28,14 +28,18 @@ import torch
 from torch import nn
 
 from eebench import __version__
-from eebench.budget import Budget
+from eebench.budget import Budget, sweep_budgets
 from eebench.errors import EEBenchError
 from eebench.policies.adapter import RunOptions, adapter_for
+from eebench.policies.exits_files import (  # noqa: F401  (re-exported: the checkpoint's files and their checks)
+    EXITS_FORMAT,
+    EXITS_META,
+    EXITS_WEIGHTS,
+    check_exits_base,
+    exits_weight_names,
+    read_exits_meta,
+)
 from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
-
-EXITS_WEIGHTS = "exits.safetensors"
-EXITS_META = "exits.json"
-EXITS_FORMAT = 1
 
 
 class ExitSet(nn.Module):
@@ -149,20 +153,7 @@ class ExitedPolicy:
 
     def budgets(self, sweep: str = "grid", steps=(1, 2, 3, 5, 10)) -> list[Budget]:
         """Single-axis sweeps (``v``, ``a``, ``d``) or every combination (``grid``), full budget first."""
-        full = self.full_budget
-        vs, as_ = self.vlm_exits + [full.V], self.expert_exits + [full.A]
-        ds = sorted(set(steps) | {full.D})
-        if sweep == "v":
-            out = [Budget(v, full.A, full.D) for v in vs]
-        elif sweep == "a":
-            out = [Budget(full.V, a, full.D) for a in as_]
-        elif sweep == "d":
-            out = [Budget(full.V, full.A, d) for d in ds]
-        elif sweep == "grid":
-            out = [Budget(v, a, d) for v in vs for a in as_ for d in ds]
-        else:
-            raise EEBenchError(f"unknown sweep {sweep!r}: choose v, a, d or grid")
-        return [full] + [b for b in out if b != full]
+        return sweep_budgets(self.full_budget, self.vlm_exits, self.expert_exits, sweep, steps)
 
     # --- running ---
     @contextlib.contextmanager
@@ -204,17 +195,19 @@ class ExitedPolicy:
     def base_identity(self) -> dict:
         """What exits are tied to: the base policy's id, revision and weights hash."""
         state = self.policy.state_dict()
-        structure = hashlib.sha256(
-            json.dumps(sorted((k, list(v.shape)) for k, v in state.items())).encode()
-        ).hexdigest()[:16]
         meta_device = any(t.device.type == "meta" for t in state.values())
         return {
             "base_policy": self.loaded.source,
             "base_revision": self.loaded.revision,
             "base_family": self.loaded.family,
-            "base_structure_hash": structure,
+            "base_structure_hash": self.structure_hash(),
             "base_weights_hash": None if meta_device else state_dict_hash(state),
         }
+
+    def structure_hash(self) -> str:
+        """The base policy's architecture: sha256 over its tensors' names and shapes, 16 hex digits."""
+        state = self.policy.state_dict()
+        return hashlib.sha256(json.dumps(sorted((k, list(v.shape)) for k, v in state.items())).encode()).hexdigest()[:16]
 
     def policy_id(self) -> str:
         """The identity of the base weights, which keys episodes and profiles in the results store.
@@ -266,11 +259,7 @@ class ExitedPolicy:
 
         meta = read_exits_meta(directory)
         mine = self.base_identity()
-        if meta.get("base_family") != mine["base_family"] or meta.get("base_structure_hash") != mine["base_structure_hash"]:
-            raise EEBenchError(
-                f"exits in {directory} were made for {meta.get('base_policy')!r} ({meta.get('base_family')}), "
-                f"not for {self.loaded.source!r}: its architecture differs; distil exits for this policy"
-            )
+        check_exits_base(meta, mine["base_family"], mine["base_structure_hash"], directory, self.loaded.source)
         theirs_w, mine_w = meta.get("base_weights_hash"), mine["base_weights_hash"]
         if theirs_w and mine_w and theirs_w != mine_w:
             raise EEBenchError(
@@ -303,31 +292,3 @@ class ExitedPolicy:
 def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
     """Module-level constructor for worker processes: ``PolicySpec(loader="eebench.policies.exited:load_exited")``."""
     return ExitedPolicy.load(source, exits=exits, device=device)
-
-
-def exits_weight_names(directory: str | Path) -> list[str]:
-    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one line)."""
-    from safetensors import safe_open
-
-    weights = Path(directory) / EXITS_WEIGHTS
-    try:
-        with safe_open(str(weights), framework="pt") as f:
-            return list(f.keys())
-    except Exception as err:  # missing, truncated or not safetensors: the classes vary
-        raise EEBenchError(f"cannot read exit weights {weights} ({type(err).__name__}); "
-                           "distil the exits again or restore the checkpoint") from None
-
-
-def read_exits_meta(directory: str | Path) -> dict:
-    path = Path(directory) / EXITS_META
-    if not path.exists():
-        raise EEBenchError(f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise EEBenchError(f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint") from None
-    if not isinstance(meta, dict) or not {"vlm_exits", "expert_exits"} <= meta.keys():
-        raise EEBenchError(f"{path} is not an exits description (no vlm_exits / expert_exits); distil the exits again")
-    if meta.get("format") != EXITS_FORMAT:
-        raise EEBenchError(f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}")
-    return meta

@@ -2,9 +2,10 @@
 
     >>> import os
     >>> from eebench.policies.local_files import eebench_home
+    >>> before = os.environ.get("EEBENCH_HOME")
     >>> os.environ["EEBENCH_HOME"] = "/tmp/eebench-doc"; str(eebench_home())
     '/tmp/eebench-doc'
-    >>> del os.environ["EEBENCH_HOME"]
+    >>> _ = os.environ.pop("EEBENCH_HOME") if before is None else os.environ.update(EEBENCH_HOME=before)
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -69,6 +70,8 @@ class BudgetProfile:
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     mode: str = modes.DEFAULT_MODE
     policy_id: str = ""  # the weights' identity (ExitedPolicy.policy_id), which keys the stored record
+    flops_from: str = "counted"  # "counted" in this run, or "cache" (eebench.profiling.cache)
+    count_s: float = 0.0  # seconds the FLOP count took when it was counted (the cold time)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,49 +103,52 @@ class BudgetProfile:
 
 
 def machine_info(device: str) -> dict:
-    import torch
-
+    """Where a profile ran. On meta nothing computes, so torch (and its thread count) is not asked."""
     info = {
         "host": platform.node(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": None,
         "gpu": None,
     }
-    if str(device).startswith("cuda") and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    if device != "meta":
+        import torch
+
+        info["torch_threads"] = torch.get_num_threads()
+        if str(device).startswith("cuda") and torch.cuda.is_available():
+            info["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return info
 
 
 def _check_device(device: str) -> str:
-    import torch
-
     if device == "meta" or device == "cpu":
         return device
     if device == "cuda" or device.startswith("cuda:"):
+        import torch
+
         if not torch.cuda.is_available():
             raise EEBenchError(f"--device {device}: no CUDA GPU is visible to torch here; use --device cpu or meta")
         return device
     raise EEBenchError(f"unknown device {device!r}: choose cpu, cuda, cuda:N or meta")
 
 
-def _torch_dtype(dtype: str):
-    import torch
-
+def _check_dtype(dtype: str) -> str:
     if dtype not in DTYPES:
         raise EEBenchError(f"unknown dtype {dtype!r}: choose {' or '.join(DTYPES)}")
-    return getattr(torch, dtype)
+    return dtype
 
 
-def budget_params(ep, budget, mode: str = modes.DEFAULT_MODE) -> dict:
-    """Parameters of the base policy and of its exits; ``budget``: those this budget runs (none when truncating)."""
-    counts = ep.parameter_counts()
+def budget_params(shape, budget, mode: str = modes.DEFAULT_MODE) -> dict:
+    """Parameters of the base policy and of its exits; ``budget``: those this budget runs (none when truncating).
+
+    ``shape``: an ExitedPolicy or its :class:`~eebench.profiling.cache.PolicyShape`."""
+    counts = shape.parameter_counts()
     used = 0
     if not modes.truncate(mode):
         if budget.V < budget.A and budget.V in counts["vlm_exits"]:
             used += counts["vlm_exits"][budget.V]
-        if budget.A < ep.expert_depth and budget.A in counts["expert_exits"]:
+        if budget.A < shape.expert_depth and budget.A in counts["expert_exits"]:
             used += counts["expert_exits"][budget.A]
     per_exit = {f"vlm:{d}": n for d, n in counts["vlm_exits"].items()}
     per_exit.update({f"expert:{d}": n for d, n in counts["expert_exits"].items()})
@@ -156,19 +162,59 @@ def budget_params(ep, budget, mode: str = modes.DEFAULT_MODE) -> dict:
     }
 
 
-def resolve_budgets(ep, vads: Iterable[str] | None, sweep: str | None) -> list:
-    """Full budget first, then ``--vad`` budgets, then the sweep's; duplicates dropped."""
-    out = [ep.full_budget]
+def resolve_budgets(shape, vads: Iterable[str] | None, sweep: str | None) -> list:
+    """Full budget first, then ``--vad`` budgets, then the sweep's; duplicates dropped (``shape``: as budget_params)."""
+    out = [shape.full_budget]
     for spec in vads or ():
-        out.append(ep.budget(spec))
+        out.append(shape.budget(spec))
     if sweep:
-        out.extend(ep.budgets(sweep))
+        out.extend(shape.budgets(sweep))
     seen, unique = set(), []
     for b in out:
         if b not in seen:
             seen.add(b)
             unique.append(b)
     return unique
+
+
+class _Model:
+    """The policy, loaded (and cast) on first use: a profile answered from the cache never builds it."""
+
+    def __init__(self, policy: str, exits, device: str, dtype: str, ep=None) -> None:
+        self.args, self.ep, self.build_s = (policy, exits, device, dtype), ep, 0.0
+        self.noise = self.batch = None
+
+    def get(self):
+        if self.ep is None:
+            from eebench.policies.exited import ExitedPolicy
+
+            policy, exits, device, _ = self.args
+            t0 = time.perf_counter()
+            meta = device == "meta"
+            self.ep = ExitedPolicy.load(policy, exits=exits, device="cpu" if meta else device, meta=meta)
+            self.build_s = time.perf_counter() - t0
+            self._cast()
+        elif self.batch is None:
+            self._cast()
+        return self.ep
+
+    def _cast(self) -> None:
+        import torch
+
+        self.identity = self.ep.policy_id()  # before any cast: the identity is of the weights as stored
+        if self.args[3] != "float32":
+            self.ep.adapter.cast(getattr(torch, self.args[3]), self.ep.exits)
+        self.batch = {}
+
+    def inputs(self, lang_tokens: int):
+        import torch
+
+        ep = self.get()
+        if lang_tokens not in self.batch:
+            noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0))
+            self.batch[lang_tokens] = (ep.sample_batch(1, lang_tokens=lang_tokens, seed=0),
+                                       noise.to(next(ep.policy.parameters()).device))
+        return self.batch[lang_tokens]
 
 
 def profile_budgets(
@@ -184,85 +230,88 @@ def profile_budgets(
     mode: str = modes.DEFAULT_MODE,
     on_record: Callable[[BudgetProfile], None] | None = None,
     ep=None,
+    cache: bool = True,
 ) -> list[BudgetProfile]:
-    """Profile the full budget, then ``vads``, then ``sweep``'s budgets, in run ``mode``."""
-    import torch
+    """Profile the full budget, then ``vads``, then ``sweep``'s budgets, in run ``mode``.
 
-    from eebench.policies.exited import ExitedPolicy
-    from eebench.profiling import analytic, flops, latency, peak
+    FLOP counts (and, on meta, the policy's shape) come from :mod:`eebench.profiling.cache` when
+    counted before; ``cache=False`` recounts them (and refreshes the cache). A policy passed as
+    ``ep`` (already loaded) is counted, not looked up."""
+    from eebench.profiling import cache as caching
 
     mode = modes.check(mode)
     kv_synthesis, truncate = modes.kv_synthesis(mode), modes.truncate(mode)
     device = _check_device(device)
-    tdtype = _torch_dtype(dtype)
+    _check_dtype(dtype)
     if repeats < 1 or warmup < 0:
         raise EEBenchError(f"--repeats must be >= 1 and --warmup >= 0 (got {repeats}, {warmup})")
     if lang_tokens is not None and lang_tokens < 1:
         raise EEBenchError(f"--lang-tokens must be >= 1 (got {lang_tokens})")
     meta = device == "meta"
-    if ep is None:
-        ep = ExitedPolicy.load(policy, exits=exits, device="cpu" if meta else device, meta=meta)
-    identity = ep.policy_id()  # before any cast: the identity is of the weights as stored
-    if tdtype is not torch.float32:
-        ep.adapter.cast(tdtype, ep.exits)
-    budgets = resolve_budgets(ep, vads, sweep)  # validate everything before spending time
+    store = caching.CountCache(read=cache)
+    key = caching.policy_key(policy, exits) if ep is None else None  # validates policy and exits first
+    model = _Model(policy, exits, device, dtype, ep)
+    shape = store.shape(key) if key is not None and meta else None
+    if shape is None:  # describe it from the model (and keep the description)
+        shape = caching.PolicyShape.of(model.get(), build_s=model.build_s)
+        shape.policy_id = model.identity
+        if key is not None:
+            store.put_shape(key, shape)
+    elif exits is not None:
+        shape.check_exits(exits)
+    budgets = resolve_budgets(shape, vads, sweep)  # validate everything before spending time
 
-    preset = ep.loaded.preset
-    n_lang = lang_tokens or (preset.lang_tokens if preset else ep.policy.config.tokenizer_max_length)
-    batch = ep.sample_batch(1, lang_tokens=n_lang, seed=0)
-    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to(next(ep.policy.parameters()).device)
-    cfg = ep.policy.config
-    inputs = {
-        "batch_size": 1,
-        "cameras": list(cfg.image_features),
-        "image_shape": [list(f.shape) for f in cfg.image_features.values()],
-        "image_size": preset.image_size if preset else list(cfg.image_features.values())[0].shape[-1],
-        "lang_tokens": n_lang,
-        "chunk_size": cfg.chunk_size,
-        "backbone_depth": ep.backbone_depth,
-        "expert_depth": ep.expert_depth,
-    }
+    n_lang = lang_tokens or shape.lang_tokens
+    inputs = {**shape.inputs, "lang_tokens": n_lang}
+    inputs = {k: inputs[k] for k in ("batch_size", "cameras", "image_shape", "image_size", "lang_tokens", "chunk_size",
+                                     "backbone_depth", "expert_depth")}
+    exits_id = model.ep.exits_id() if model.ep is not None else _exits_id(exits)
     machine = machine_info(device)
     records: list[BudgetProfile] = []
     full = None
     for budget in budgets:
-        call = flops.budget_call(ep, budget, batch, noise, kv_synthesis, truncate=truncate)
-        count = flops.count_flops(call, steps=budget.D, meta=meta)
-        ana = analytic.analytic_flops(ep, budget, n_lang, kv_synthesis)
-        if ana is not None and truncate:  # the formula counts exits; truncation runs none
-            ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
-            ana["total"] = sum(v for k, v in ana.items() if k != "total")
+        ckey = None if key is None else caching.count_key(key, budget, n_lang, mode, dtype, device)
+        count = store.count(ckey) if ckey is not None else None
+        if count is None:
+            count = _count(model, budget, n_lang, kv_synthesis, truncate, meta)
+            if ckey is not None:
+                store.put_count(ckey, count)
         lat = mem = None
         if not meta:
+            from eebench.profiling import latency, peak
+
+            call = _call(model, budget, n_lang, kv_synthesis, truncate)
             lat = latency.time_call(call, repeats=repeats, warmup=warmup, device=device)
             mem = latency.peak_memory(call, device=device)
         rec = BudgetProfile(
-            policy=ep.loaded.source,
-            policy_id=identity,
+            policy=shape.source,
+            policy_id=shape.policy_id,
             vad=budget.as_list(),
             device=device,
             dtype=dtype,
             kv_synthesis=kv_synthesis,
-            exits=ep.exits_id(),
+            exits=exits_id,
             inputs=inputs,
-            gflops_profiler=count.profiler.total * 1e-9,
-            gflops_full=count.complete.total * 1e-9,
-            gflops_breakdown={"profiler": count.profiler.gflops(), "full": count.complete.gflops()},
-            gflops_analytic=None if ana is None else ana["total"] * 1e-9,
+            gflops_profiler=count.totals["profiler"] * 1e-9,
+            gflops_full=count.totals["complete"] * 1e-9,
+            gflops_breakdown={"profiler": count.gflops["profiler"], "full": count.gflops["complete"]},
+            gflops_analytic=None if count.analytic is None else count.analytic["total"] * 1e-9,
             latency_ms=None if lat is None else lat.summary(),
             latency_phases_ms=None if lat is None else lat.phases,
             peak_memory=mem,
-            params_added=budget_params(ep, budget, mode),
+            params_added=budget_params(shape, budget, mode),
             ratios={},
-            utilisation=None if lat is None else peak.utilisation(count.complete.total, lat.median, machine["gpu"], dtype),
-            is_full=budget == ep.full_budget,
+            utilisation=None if lat is None else peak.utilisation(count.totals["complete"], lat.median, machine["gpu"], dtype),
+            is_full=budget == shape.full_budget,
             repeats=0 if meta else repeats,
             warmup=0 if meta else warmup,
             machine=machine,
-            flops_profiler=count.profiler.total,
-            flops_full=count.complete.total,
-            torch_version=torch.__version__,
+            flops_profiler=count.totals["profiler"],
+            flops_full=count.totals["complete"],
+            torch_version=caching.versions()["torch"] or "",
             mode=mode,
+            flops_from=count.source,
+            count_s=count.count_s,
         )
         if full is None:
             full = rec
@@ -275,3 +324,36 @@ def profile_budgets(
         if on_record is not None:
             on_record(rec)
     return records
+
+
+def _exits_id(exits) -> str:
+    """As ExitedPolicy.exits_id, from the checkpoint's exits.json (the hash recorded when it was saved)."""
+    if exits is None:
+        return "untrained"
+    from eebench.policies.exits_files import read_exits_meta
+
+    return "exits:" + (read_exits_meta(exits).get("exits_hash") or "unknown")
+
+
+def _call(model: _Model, budget, lang_tokens: int, kv_synthesis: bool, truncate: bool):
+    from eebench.profiling import flops
+
+    batch, noise = model.inputs(lang_tokens)
+    return flops.budget_call(model.get(), budget, batch, noise, kv_synthesis, truncate=truncate)
+
+
+def _count(model: _Model, budget, lang_tokens: int, kv_synthesis: bool, truncate: bool, meta: bool):
+    """Count one budget's FLOPs (both conventions) and its analytic formula, timing the count."""
+    from eebench.profiling import analytic, flops
+    from eebench.profiling.cache import Count
+
+    t0 = time.perf_counter()
+    call = _call(model, budget, lang_tokens, kv_synthesis, truncate)
+    count = flops.count_flops(call, steps=budget.D, meta=meta)
+    ana = analytic.analytic_flops(model.get(), budget, lang_tokens, kv_synthesis)
+    if ana is not None and truncate:  # the formula counts exits; truncation runs none
+        ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
+        ana["total"] = sum(v for k, v in ana.items() if k != "total")
+    return Count(totals={"profiler": count.profiler.total, "complete": count.complete.total},
+                 gflops={"profiler": count.profiler.gflops(), "complete": count.complete.gflops()},
+                 analytic=ana, count_s=time.perf_counter() - t0)
