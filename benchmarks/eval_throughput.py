@@ -2,7 +2,7 @@
 rollouts, one process against local workers and a local Ray instance with two actors, and
 lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference.
 
-    $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy
+    $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy (or its size)
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py --policy smolvla-tiny --episodes 4 --max-steps 20
 
 Every configuration runs the same episodes (seeds 1000..1000+E-1 of one task at the full budget,
@@ -30,11 +30,90 @@ def _rate(episodes: int, wall: float) -> float:
     return 60.0 * episodes / wall if wall > 0 else float("nan")
 
 
+PARTS = ("simulator", "rendering", "preprocessing", "policy", "postprocessing", "store", "other")
+
+
+class StepClock:
+    """Where an episode step's time goes, measured by timing the callables a rollout goes through
+    (nothing in eebench is changed): lerobot's Meta-World ``step`` minus the observation it
+    formats (``simulator``), that formatting: the MuJoCo render, lerobot's flip and copy
+    (``rendering``), ``preprocess_observation`` and the policy's preprocessor (``preprocessing``),
+    the policy's chunk inference (``policy``), the postprocessor (``postprocessing``), and writing
+    the episodes to a results store (``store``); ``other`` is the rest of the wall time."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(PARTS, 0.0)
+        self._undo: list = []
+
+    def _timed(self, part: str, fn):
+        seconds = self.seconds
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[part] += time.perf_counter() - t0
+
+        return timed
+
+    def patch(self, owner, name: str, part: str) -> None:
+        original = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+        self._undo.append((owner, name, original))
+        setattr(owner, name, self._timed(part, original))
+
+    def install(self, ep) -> StepClock:
+        import lerobot.envs
+
+        from eebench.envs.metaworld import _env_class
+
+        env_cls = _env_class()
+        base = env_cls.__mro__[1]  # lerobot's MetaworldEnv: its step formats (renders) the observation
+        self.patch(base, "step", "simulator")
+        self.patch(env_cls, "_format_raw_obs", "rendering")
+        self.patch(lerobot.envs, "preprocess_observation", "preprocessing")
+        self.patch(ep.loaded, "preprocessor", "preprocessing")
+        self.patch(ep.policy, "predict_action_chunk", "policy")
+        self.patch(ep.loaded, "postprocessor", "postprocessing")
+        return self
+
+    def remove(self) -> None:
+        for owner, name, original in reversed(self._undo):
+            setattr(owner, name, original)
+        self._undo.clear()
+
+    def per_step_ms(self, wall: float, steps: int) -> dict:
+        s = dict(self.seconds)
+        s["simulator"] -= s["rendering"]  # step() includes the formatting (render) of its observation
+        s["other"] = max(0.0, wall - sum(v for k, v in s.items() if k != "other"))
+        return {k: 1e3 * v / max(1, steps) for k, v in s.items()}
+
+
+def _store_episodes(results, task: str, policy: str, look) -> float:
+    """Seconds to write ``results`` to a fresh results store through its real write path."""
+    import tempfile
+
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    with tempfile.TemporaryDirectory() as tmp:
+        store = ResultsStore.open(Path(tmp) / "s.sqlite")
+        t0 = time.perf_counter()
+        run = store.start_run("eval", policy=policy, device="cpu")
+        store.add_episodes(run, [EpisodeRecord(policy, "untrained", "metaworld", r.group, task, Budget(*r.budget), r.episode,
+                                               r.seed, r.success, r.steps, r.reward, r.latency_ms, render=str(look))
+                                 for r in results])
+        store.finish_run(run, "ok")
+        seconds = time.perf_counter() - t0
+        store.close()
+    return seconds
+
+
 def main() -> None:
     from _testbed import default_policy
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default=None, help="default: the testbed checkpoint, else smolvla-tiny")
+    parser.add_argument("--policy", default=None, help="default: the testbed checkpoint, else smolvla-testbed (its size)")
     parser.add_argument("--task", default="push-v3")
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--max-steps", type=int, default=None, help="default: Meta-World's 500")
@@ -60,7 +139,7 @@ def main() -> None:
     from eebench.sweep.units import plan_units
 
     torch.set_num_threads(args.threads)
-    policy = args.policy or default_policy()
+    policy = args.policy or default_policy(fallback="smolvla-testbed")
     batches = [int(b) for b in args.batch_sizes.split(",")]
     skip = set(filter(None, args.skip.split(",")))
     look = Look.parse(args.render, args.image_size)
@@ -77,11 +156,20 @@ def main() -> None:
         print(f"{name:<34} batch {batch:>2}: {wall:8.1f} s  {_rate(E, wall):7.2f} episodes/min", flush=True)
 
     kw = dict(look=look, max_steps=args.max_steps, budgets=[full])
-    for b in batches:  # eebench, one process
+    for b in batches:  # eebench, one process, with the per-step breakdown
         run_task(ep, ref, b, batch_size=b, **{**kw, "max_steps": 2})  # warm-up: envs of every slot exist
-        t0 = time.perf_counter()
-        out = run_task(ep, ref, E, batch_size=b, **kw)
-        record("eebench, one process", b, time.perf_counter() - t0, steps=sum(r.steps for r in out))
+        clock = StepClock().install(ep)
+        try:
+            t0 = time.perf_counter()
+            out = run_task(ep, ref, E, batch_size=b, **kw)
+            clock.seconds["store"] += _store_episodes(out, ref.name, policy, look)
+            wall = time.perf_counter() - t0
+        finally:
+            clock.remove()
+        steps = sum(r.steps for r in out)
+        batch_steps = -(-steps // b)  # vector steps: one policy call serves b episodes
+        record("eebench, one process", b, wall, steps=steps,
+               per_step_ms=clock.per_step_ms(wall, steps), per_batch_step_ms=clock.per_step_ms(wall, batch_steps))
 
     job = lambda b: UnitJob(recipe, "metaworld", str(look), 1000, args.max_steps, b, args.threads)  # noqa: E731
     b_par = max(1, max(batches) // args.workers)  # each worker gets a share of one batch
@@ -141,6 +229,16 @@ def main() -> None:
         + (f" (Ray's own start: {next(r['startup_s'] for r in rows if 'startup_s' in r):.1f} s)."
            if any("startup_s" in r for r in rows) else "."), "",
     ]
+    split = [r for r in rows if "per_step_ms" in r]
+    if split:
+        lines += [
+            "Where an episode step's time goes (eebench, one process; ms per episode step, share of the wall "
+            "time; simulator excludes rendering; store: writing the episodes to a results store):", "",
+            "| batch | " + " | ".join(PARTS) + " |", "|---:|" + "---:|" * len(PARTS),
+            *[f"| {r['batch_size']} | " + " | ".join(
+                f"{r['per_step_ms'][k]:.2f} ({100 * r['per_step_ms'][k] * r['steps'] / 1e3 / r['wall_s']:.0f}%)"
+                for k in PARTS) + " |" for r in split], "",
+        ]
     (out / "eval_throughput.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
