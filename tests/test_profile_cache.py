@@ -110,3 +110,12 @@ def test_a_checkpoint_directory_is_keyed_by_its_config_and_weights_file(tmp_path
 
     with pytest.raises(EEBenchError, match="no exits checkpoint"):
         caching.policy_key("smolvla-tiny", exits=tmp_path / "nope")
+
+
+@pytest.mark.parametrize("name", ["eebench.profiling.cache", "eebench.policies.exits_files"])
+def test_docstring_examples(name):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
