@@ -240,7 +240,7 @@ def profile_budgets(
     from eebench.profiling import cache as caching
 
     mode = modes.check(mode)
-    kv_synthesis, truncate = modes.kv_synthesis(mode), modes.truncate(mode)
+    kv_synthesis = modes.kv_synthesis(mode)
     device = _check_device(device)
     _check_dtype(dtype)
     if repeats < 1 or warmup < 0:
@@ -273,14 +273,14 @@ def profile_budgets(
         ckey = None if key is None else caching.count_key(key, budget, n_lang, mode, dtype, device)
         count = store.count(ckey) if ckey is not None else None
         if count is None:
-            count = _count(model, budget, n_lang, kv_synthesis, truncate, meta)
+            count = _count(model, budget, n_lang, mode, meta)
             if ckey is not None:
                 store.put_count(ckey, count)
         lat = mem = None
         if not meta:
             from eebench.profiling import latency, peak
 
-            call = _call(model, budget, n_lang, kv_synthesis, truncate)
+            call = _call(model, budget, n_lang, mode)
             lat = latency.time_call(call, repeats=repeats, warmup=warmup, device=device)
             mem = latency.peak_memory(call, device=device)
         rec = BudgetProfile(
@@ -335,23 +335,23 @@ def _exits_id(exits) -> str:
     return "exits:" + (read_exits_meta(exits).get("exits_hash") or "unknown")
 
 
-def _call(model: _Model, budget, lang_tokens: int, kv_synthesis: bool, truncate: bool):
+def _call(model: _Model, budget, lang_tokens: int, mode: str):
     from eebench.profiling import flops
 
     batch, noise = model.inputs(lang_tokens)
-    return flops.budget_call(model.get(), budget, batch, noise, kv_synthesis, truncate=truncate)
+    return flops.budget_call(model.get(), budget, batch, noise, mode)
 
 
-def _count(model: _Model, budget, lang_tokens: int, kv_synthesis: bool, truncate: bool, meta: bool):
+def _count(model: _Model, budget, lang_tokens: int, mode: str, meta: bool):
     """Count one budget's FLOPs (both conventions) and its analytic formula, timing the count."""
     from eebench.profiling import analytic, flops
     from eebench.profiling.cache import Count
 
     t0 = time.perf_counter()
-    call = _call(model, budget, lang_tokens, kv_synthesis, truncate)
+    call = _call(model, budget, lang_tokens, mode)
     count = flops.count_flops(call, steps=budget.D, meta=meta)
-    ana = analytic.analytic_flops(model.get(), budget, lang_tokens, kv_synthesis)
-    if ana is not None and truncate:  # the formula counts exits; truncation runs none
+    ana = analytic.analytic_flops(model.get(), budget, lang_tokens, modes.kv_synthesis(mode))
+    if ana is not None and modes.truncate(mode):  # the formula counts exits; truncation runs none
         ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
         ana["total"] = sum(v for k, v in ana.items() if k != "total")
     return Count(totals={"profiler": count.profiler.total, "complete": count.complete.total},
