@@ -43,17 +43,26 @@ class StepClock:
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(PARTS, 0.0)
+        self.rendering_in_steps = 0.0  # the part of ``rendering`` inside step() (reset renders too)
+        self._stepping = False
         self._undo: list = []
 
     def _timed(self, part: str, fn):
-        seconds = self.seconds
+        clock = self
 
         def timed(*args, **kwargs):
+            stepping = part == "simulator" and not clock._stepping
+            clock._stepping = clock._stepping or stepping
             t0 = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                seconds[part] += time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                clock.seconds[part] += dt
+                if part == "rendering" and clock._stepping:
+                    clock.rendering_in_steps += dt
+                if stepping:
+                    clock._stepping = False
 
         return timed
 
@@ -84,7 +93,7 @@ class StepClock:
 
     def per_step_ms(self, wall: float, steps: int) -> dict:
         s = dict(self.seconds)
-        s["simulator"] -= s["rendering"]  # step() includes the formatting (render) of its observation
+        s["simulator"] -= self.rendering_in_steps  # step() includes the formatting (render) of its observation
         s["other"] = max(0.0, wall - sum(v for k, v in s.items() if k != "other"))
         return {k: 1e3 * v / max(1, steps) for k, v in s.items()}
 
@@ -93,15 +102,15 @@ def _store_episodes(results, task: str, policy: str, look) -> float:
     """Seconds to write ``results`` to a fresh results store through its real write path."""
     import tempfile
 
-    from eebench.budget import Budget
     from eebench.store import EpisodeRecord, ResultsStore
 
     with tempfile.TemporaryDirectory() as tmp:
         store = ResultsStore.open(Path(tmp) / "s.sqlite")
         t0 = time.perf_counter()
         run = store.start_run("eval", policy=policy, device="cpu")
-        store.add_episodes(run, [EpisodeRecord(policy, "untrained", "metaworld", r.group, task, Budget(*r.budget), r.episode,
-                                               r.seed, r.success, r.steps, r.reward, r.latency_ms, render=str(look))
+        store.add_episodes(run, [EpisodeRecord(policy, "untrained", "metaworld", r.group, task, r.budget, r.episode,
+                                               r.seed, r.success, r.steps, r.reward, r.latency_ms,
+                                               render=str(look))
                                  for r in results])
         store.finish_run(run, "ok")
         seconds = time.perf_counter() - t0
