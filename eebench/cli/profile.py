@@ -201,6 +201,3 @@ def count_note(records) -> str:
     return (f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
             f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again.")
 
-
-def _dump(records) -> str:  # for tests
-    return "\n".join(json.dumps(r.to_dict()) for r in records)
