@@ -122,7 +122,9 @@ def main() -> None:
     from _testbed import default_policy
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default=None, help="default: the testbed checkpoint, else smolvla-testbed (its size)")
+    parser.add_argument(
+        "--policy", default=None, help="default: the testbed checkpoint, else smolvla-testbed (its size)"
+    )
     parser.add_argument("--task", default="push-v3")
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--max-steps", type=int, default=None, help="default: Meta-World's 500")

@@ -58,7 +58,9 @@ def device_name(device: str) -> str:
 
     if device.startswith("cuda"):
         return torch.cuda.get_device_name(torch.device(device))
-    return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores, {torch.get_num_threads()} threads)"
+    return (
+        f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores, {torch.get_num_threads()} threads)"
+    )
 
 
 def measure(policy: str, device: str, dtypes, compiles, backend: str, repeats: int, warmup: int,
@@ -126,13 +128,22 @@ def table(rows: list[dict]) -> list[str]:
         for vad in vads:
             paper = PAPER_LATENCY_S.get((policy, vad))
             cells = [f"{by[policy, vad, v]['latency_ms']['median']:.2f}" for v in variants]
-            lines.append(f"| {policy} | ({vad}) | " + " | ".join(cells) + f" | {'-' if paper is None else f'{paper * 1e3:.0f}'} |")
+            lines.append(
+                f"| {policy} | ({vad}) | "
+                + " | ".join(cells)
+                + f" | {'-' if paper is None else f'{paper * 1e3:.0f}'} |"
+            )
         base, *joints = vads
         for vad in joints:
-            ratios = [by[policy, vad, v]["latency_ms"]["median"] / by[policy, base, v]["latency_ms"]["median"] for v in variants]
+            ratios = [
+                by[policy, vad, v]["latency_ms"]["median"] / by[policy, base, v]["latency_ms"]["median"]
+                for v in variants
+            ]
             pb, pj = PAPER_LATENCY_S.get((policy, base)), PAPER_LATENCY_S.get((policy, vad))
             paper = "-" if pb is None or pj is None else f"{pj / pb:.3f}"
-            lines.append(f"| {policy} | ({vad}) / ({base}) | " + " | ".join(f"{x:.3f}" for x in ratios) + f" | {paper} |")
+            lines.append(
+                f"| {policy} | ({vad}) / ({base}) | " + " | ".join(f"{x:.3f}" for x in ratios) + f" | {paper} |"
+            )
     return lines
 
 

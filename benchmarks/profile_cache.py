@@ -30,8 +30,13 @@ def timed(args: list[str], home: str, results: str) -> tuple[float, str]:
     env = {**os.environ, "EEBENCH_HOME": home, "HF_HUB_OFFLINE": "1",
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "eebench", *args, *(["--results", results] if args[0] == "profile" else [])],
-                         capture_output=True, text=True, env=env, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-m", "eebench", *args, *(["--results", results] if args[0] == "profile" else [])],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
     wall = time.perf_counter() - t0
     if out.returncode != 0:
         raise SystemExit(f"eebench {' '.join(args)} failed: {out.stderr.strip()[-2000:]}")
@@ -64,24 +69,39 @@ def main() -> None:
                 print(f"{name} {when}: {wall:.1f} s", file=sys.stderr, flush=True)
     by = {(r["command"], r["when"]): r for r in rows}
     first, again, fresh = by["profile", "first"], by["profile", "repeated"], by["profile", "--no-cache"]
-    if again["flops"] != first["flops"] or set(again["flops_from"]) != {"cache"} or set(fresh["flops_from"]) != {"counted"}:
+    if (
+        again["flops"] != first["flops"]
+        or set(again["flops_from"]) != {"cache"}
+        or set(fresh["flops_from"]) != {"counted"}
+    ):
         raise SystemExit(f"the cache did not answer with the first count's FLOPs: {first} / {again} / {fresh}")
-    ratios = {"profile": first["wall_s"] / again["wall_s"], "info": by["info", "first"]["wall_s"] / by["info", "repeated"]["wall_s"]}
+    ratios = {
+        "profile": first["wall_s"] / again["wall_s"],
+        "info": by["info", "first"]["wall_s"] / by["info", "repeated"]["wall_s"],
+    }
     meta = {"policy": args.policy, "vad": args.vad, "cpus": os.cpu_count(), "machine": platform.machine(),
             "load_average_1min": load, "command": " ".join(["python", "benchmarks/profile_cache.py", *sys.argv[1:]])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "profile_cache.json").write_text(json.dumps({"meta": meta, "rows": rows, "ratios": ratios}, indent=2))
     lines = [
-        "# The first and the repeated answer of profile and info (FLOP-count cache)", "",
+        "# The first and the repeated answer of profile and info (FLOP-count cache)",
+        "",
         f"`{meta['command']}`: `{' '.join(profile)}` and `{' '.join(info)}`, each run as a fresh process from an "
         f"empty $EEBENCH_HOME, {meta['cpus']} CPUs, 1-minute load average {min(load):.1f} to {max(load):.1f} "
-        "during the run (other jobs shared the machine: compare ratios, not seconds).", "",
-        "| command | run | wall s | FLOPs from |", "|---|---|---:|---|",
-        *[f"| {r['command']} | {r['when']} | {r['wall_s']:.1f} | {', '.join(sorted(set(r['flops_from']))) if r['flops_from'] else '-'} |"
-          for r in rows], "",
+        "during the run (other jobs shared the machine: compare ratios, not seconds).",
+        "",
+        "| command | run | wall s | FLOPs from |",
+        "|---|---|---:|---|",
+        *[
+            f"| {r['command']} | {r['when']} | {r['wall_s']:.1f} | "
+            f"{', '.join(sorted(set(r['flops_from']))) if r['flops_from'] else '-'} |"
+            for r in rows
+        ],
+        "",
         f"Repeated profile: {ratios['profile']:.1f}x faster than the first count, the same FLOPs; repeated info: "
-        f"{ratios['info']:.1f}x faster than the first.", "",
+        f"{ratios['info']:.1f}x faster than the first.",
+        "",
     ]
     (out / "profile_cache.md").write_text("\n".join(lines))
     print("\n".join(lines))

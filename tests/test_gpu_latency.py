@@ -45,8 +45,12 @@ def test_the_table_has_a_row_per_budget_and_joint_over_base_ratios():
         return {"policy": "smolvla-libero", "vad": vad, "dtype": dtype, "compiled": compiled,
                 "latency_ms": {"median": ms, "p10": ms, "p90": ms}}
 
-    rows = [row(v, d, c, ms * (2 if c else 1) * (0.5 if d == "bfloat16" else 1))
-            for v, ms in (("32,32,10", 800.0), ("16,24,3", 200.0)) for d in ("float32", "bfloat16") for c in (False, True)]
+    rows = [
+        row(v, d, c, ms * (2 if c else 1) * (0.5 if d == "bfloat16" else 1))
+        for v, ms in (("32,32,10", 800.0), ("16,24,3", 200.0))
+        for d in ("float32", "bfloat16")
+        for c in (False, True)
+    ]
     lines = table(rows)
     assert lines[0] == "| policy | (V,A,D) | fp32 ms | fp32 compiled ms | bf16 ms | bf16 compiled ms | paper ms |"
     assert lines[2] == "| smolvla-libero | (32,32,10) | 800.00 | 1600.00 | 400.00 | 800.00 | 798 |"

@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from helpers import ROOT, cli_env
 
 from eebench.budget import Budget
@@ -76,12 +75,14 @@ def test_every_part_of_the_key_and_the_versions_matter(tmp_path, monkeypatch):
     key = caching.count_key(policy, Budget(4, 6, 3), 8, "exits", "float32", "meta")
     store.put_count(key, _count(7))
     assert store.count(key).totals == {"profiler": 7, "complete": 8} and store.count(key).source == "cache"
-    for other in (caching.count_key(policy, Budget(4, 6, 2), 8, "exits", "float32", "meta"),
-                  caching.count_key(policy, Budget(4, 6, 3), 9, "exits", "float32", "meta"),
-                  caching.count_key(policy, Budget(4, 6, 3), 8, "truncate", "float32", "meta"),
-                  caching.count_key(policy, Budget(4, 6, 3), 8, "exits", "bfloat16", "meta"),
-                  caching.count_key(policy, Budget(4, 6, 3), 8, "exits", "float32", "cpu"),
-                  caching.count_key(caching.policy_key("smolvla-testbed"), Budget(4, 6, 3), 8, "exits", "float32", "meta")):
+    for other in (
+        caching.count_key(policy, Budget(4, 6, 2), 8, "exits", "float32", "meta"),
+        caching.count_key(policy, Budget(4, 6, 3), 9, "exits", "float32", "meta"),
+        caching.count_key(policy, Budget(4, 6, 3), 8, "truncate", "float32", "meta"),
+        caching.count_key(policy, Budget(4, 6, 3), 8, "exits", "bfloat16", "meta"),
+        caching.count_key(policy, Budget(4, 6, 3), 8, "exits", "float32", "cpu"),
+        caching.count_key(caching.policy_key("smolvla-testbed"), Budget(4, 6, 3), 8, "exits", "float32", "meta"),
+    ):
         assert store.count(other) is None, other
     assert caching.CountCache(tmp_path, read=False).count(key) is None  # --no-cache
     real = caching.versions()

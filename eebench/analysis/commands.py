@@ -7,7 +7,8 @@ episodes, step limit), so the new rows sit beside the old ones.
 
     >>> ctx = EvalContext("smolvla-tiny", None, "metaworld", "fast@64", episodes=5, seed=1000, max_steps=30)
     >>> eval_command(ctx, [(4, 8, 10)], "truncate", ["reach-v3"])
-    'eebench eval --policy smolvla-tiny --benchmark metaworld --tasks reach-v3 --vad 4,8,10 --mode truncate '
+    'eebench eval --policy smolvla-tiny --benchmark metaworld --tasks reach-v3 --vad 4,8,10 --mode truncate ...'
+    >>> eval_command(ctx, [(4, 8, 10)], "truncate", ["reach-v3"]).split("--mode truncate ")[1]
     '--episodes 5 --seed 1000 --max-steps 30 --render fast --image-size 64'
     >>> profile_command(ctx, [(4, 8, 10)], "no-kv-synthesis", "cpu")
     'eebench profile --policy smolvla-tiny --vad 4,8,10 --mode no-kv-synthesis --device cpu'

@@ -41,8 +41,10 @@ def info(
     if as_json:
         print(json.dumps(record))
         return
-    table = Table(title=f"{policy} ({shape.family}): backbone {shape.backbone_depth} layers, expert {shape.expert_depth}, "
-                  f"full budget {full}")
+    table = Table(
+        title=f"{policy} ({shape.family}): backbone {shape.backbone_depth} layers, expert {shape.expert_depth}, "
+        f"full budget {full}"
+    )
     table.add_column("parameters")
     table.add_column("count", justify="right")
     table.add_row("base policy (frozen)", f"{counts['base'] / 1e6:.1f} M")

@@ -48,8 +48,13 @@ def profile(
     results: options.Results = None,
     as_json: options.Json = False,
     as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
-    no_cache: Annotated[bool, typer.Option(
-        "--no-cache", help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).")] = False,
+    no_cache: Annotated[
+        bool,
+        typer.Option(
+            "--no-cache",
+            help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).",
+        ),
+    ] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
     from eebench.errors import EEBenchError
@@ -205,6 +210,8 @@ def count_note(records) -> str:
     if not cached:
         return (f"FLOPs of {len(records)} budget(s) counted in {cold:.1f} s (a repeat for a preset or checkpoint "
                 "directory answers from the cache under $EEBENCH_HOME).")
-    return (f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
-            f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again.")
+    return (
+        f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
+        f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again."
+    )
 

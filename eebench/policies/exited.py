@@ -190,7 +190,13 @@ class ExitedPolicy:
         vlm = {d: sum(p.numel() for p in self.exits.vlm_exit(d).parameters()) for d in self.vlm_exits}
         expert = {d: sum(p.numel() for p in self.exits.expert_exit(d).parameters()) for d in self.expert_exits}
         added = sum(vlm.values()) + sum(expert.values())
-        return {"base": base, "vlm_exits": vlm, "expert_exits": expert, "added": added, "added_percent": 100.0 * added / base}
+        return {
+            "base": base,
+            "vlm_exits": vlm,
+            "expert_exits": expert,
+            "added": added,
+            "added_percent": 100.0 * added / base,
+        }
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.exits.parameters() if p.requires_grad]
@@ -211,7 +217,9 @@ class ExitedPolicy:
     def structure_hash(self) -> str:
         """The base policy's architecture: sha256 over its tensors' names and shapes, 16 hex digits."""
         state = self.policy.state_dict()
-        return hashlib.sha256(json.dumps(sorted((k, list(v.shape)) for k, v in state.items())).encode()).hexdigest()[:16]
+        return hashlib.sha256(json.dumps(sorted((k, list(v.shape)) for k, v in state.items())).encode()).hexdigest()[
+            :16
+        ]
 
     def policy_id(self) -> str:
         """The identity of the base weights, which keys episodes and profiles in the results store.
@@ -282,8 +290,11 @@ class ExitedPolicy:
             try:
                 state = load_file(str(weights), device=str(device))
             except Exception as err:  # a missing, truncated or foreign file: safetensors' own classes vary
-                raise EEBenchError(f"cannot read exit weights {weights} ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
-                                   "distil the exits again or restore the checkpoint") from None
+                raise EEBenchError(
+                    f"cannot read exit weights {weights} ({type(err).__name__}: "
+                    f"{str(err).splitlines()[0] if str(err) else ''}); "
+                    "distil the exits again or restore the checkpoint"
+                ) from None
             try:
                 self.exits.load_state_dict(state)
             except RuntimeError as err:

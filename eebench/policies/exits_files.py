@@ -5,7 +5,7 @@ them before any model is built; torch-free, so a cached answer (eebench.profilin
     >>> read_exits_meta("/nonexistent")
     Traceback (most recent call last):
     ...
-    eebench.errors.EEBenchError: no exits checkpoint at /nonexistent: expected exits.json and exits.safetensors (from `eebench distil`)
+    eebench.errors.EEBenchError: no exits checkpoint at /nonexistent: expected exits.json and exits.safetensors ...
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ def check_exits_base(meta: dict, family: str, structure_hash: str, directory, so
 
 
 def exits_weight_names(directory: str | Path) -> list[str]:
-    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one line)."""
+    """The tensor names in an exits checkpoint's weights (read from its header: a corrupt file fails here, in one
+    line)."""
     from safetensors import safe_open
 
     weights = Path(directory) / EXITS_WEIGHTS
@@ -45,13 +46,19 @@ def exits_weight_names(directory: str | Path) -> list[str]:
 def read_exits_meta(directory: str | Path) -> dict:
     path = Path(directory) / EXITS_META
     if not path.exists():
-        raise EEBenchError(f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)")
+        raise EEBenchError(
+            f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)"
+        )
     try:
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise EEBenchError(f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint") from None
+        raise EEBenchError(
+            f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint"
+        ) from None
     if not isinstance(meta, dict) or not {"vlm_exits", "expert_exits"} <= meta.keys():
         raise EEBenchError(f"{path} is not an exits description (no vlm_exits / expert_exits); distil the exits again")
     if meta.get("format") != EXITS_FORMAT:
-        raise EEBenchError(f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}")
+        raise EEBenchError(
+            f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}"
+        )
     return meta

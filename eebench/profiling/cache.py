@@ -59,7 +59,8 @@ def versions() -> dict:
 
 
 def _torch_version() -> str | None:
-    """``torch.__version__`` (with its local part, e.g. ``+cu130``) read from torch/version.py, not by importing torch."""
+    """``torch.__version__`` (with its local part, e.g. ``+cu130``) read from torch/version.py, not by importing
+    torch."""
     import importlib.util
     import re
 

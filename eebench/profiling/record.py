@@ -29,7 +29,6 @@ import platform
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 from eebench import __version__
 from eebench import mode as modes
@@ -301,7 +300,9 @@ def profile_budgets(
             peak_memory=mem,
             params_added=budget_params(shape, budget, mode),
             ratios={},
-            utilisation=None if lat is None else peak.utilisation(count.totals["complete"], lat.median, machine["gpu"], dtype),
+            utilisation=None
+            if lat is None
+            else peak.utilisation(count.totals["complete"], lat.median, machine["gpu"], dtype),
             is_full=budget == shape.full_budget,
             repeats=0 if meta else repeats,
             warmup=0 if meta else warmup,
