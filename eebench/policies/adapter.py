@@ -13,6 +13,9 @@ written once here, as template methods over small per-family hooks:
   ``denoise_step``), the expert limited to A layers (``limit_expert``) and, when A is an exit, a
   pre-hook on the expert's final norm routing S_A through ET_A (``expert_exit_forward``) first.
 
+The runs of one chunk (one observation, one noise draw) share that work through a chunk cache
+beside this module (``eebench.policies.chunk``), written once for every family over the same hooks.
+
 Distillation (``distil_forward``) and sample inputs (``sample_batch``) are written once too.
 A family lives in ``eebench/policies/<family>/`` (``presets``, ``build``, ``checkpoint``,
 ``adapter``; see docs/adding-a-family.md); its adapter class is registered with
@@ -273,29 +276,16 @@ class FamilyAdapter(abc.ABC):
             keys, values = self.synthesise_kv(index + 1, p, position_ids)
             cache.update(keys.transpose(1, 2), values.transpose(1, 2), index)
 
-    def prefix_pass(self, budget: Budget, exits, options: RunOptions, prefix: Prefix, capture: dict | None = None):
-        """Prefix to depth V, then the VLM exit and the K/V of layers V < i <= A. Returns the cache."""
-        from eebench.phases import phase
+    def prefix_pass(self, budget: Budget, exits, options: RunOptions, prefix: Prefix):
+        """Prefix to depth V, then the VLM exit and the K/V of layers V < i <= A. Returns the cache.
 
-        v, a = budget.V, budget.A
-        p_v, cache = self.run_backbone(prefix, v)
-        if capture is not None:
-            capture["p_v"] = p_v
-        if v < a:
-            if options.truncate:
-                p = p_v
-            else:
-                with phase("vlm_exit"):
-                    p = self.vlm_exit_forward(exits.vlm_exit(v), p_v, prefix)
-            if capture is not None:
-                capture["p_exit"] = p
-            if options.kv_synthesis:
-                with phase("kv_synthesis"):
-                    self.write_synthesised_kv(cache, p, prefix.position_ids, v, a)
-            else:
-                with phase("backbone"):
-                    self.run_backbone_layers(p, prefix, cache, v, a)
-        return cache
+        One implementation with the chunk cache's (:meth:`eebench.policies.chunk.ChunkCache.prefix_cache`).
+        """
+        from eebench.policies.chunk import PHASES, ChunkCache
+
+        chunk = ChunkCache(self, exits, options)
+        chunk.prefix = prefix
+        return chunk.prefix_cache(budget, dict.fromkeys(PHASES, 0))
 
     @contextlib.contextmanager
     def expert_to_depth(self, a: int, exits, options: RunOptions):
@@ -321,38 +311,14 @@ class FamilyAdapter(abc.ABC):
 
         lerobot's signatures differ only in whether the state comes before ``noise`` (SmolVLA, pi0)
         or not (pi0.5, whose state is in the prompt); ``num_steps`` (the stock D) is replaced by the
-        budget's D.
+        budget's D. Each call is a chunk of its own: the same code as a shared chunk
+        (:class:`eebench.policies.chunk.ChunkCache`) over a fresh cache, so nothing is shared
+        between calls (observations) and a shared run equals a fresh one bit for bit.
         """
-        import torch
-        from lerobot.policies.common.flow_matching import euler_integrate
+        from eebench.policies.chunk import ChunkCache
 
-        from eebench.phases import phase
-
-        model = self.model
-
-        @torch.no_grad()
-        def sample_actions(images, img_masks, tokens, masks, state=None, noise=None, num_steps=None, **kwargs):
-            if noise is None:
-                noise = model.sample_noise(self.noise_shape(tokens.shape[0]), tokens.device)
-            with phase("prefix"):
-                prefix = self.embed_prefix(images, img_masks, tokens, masks, state)
-                cache = self.prefix_pass(budget, exits, options, prefix)
-
-            def step(x_t, t):
-                with phase("expert"):
-                    return self.denoise(prefix, cache, x_t, t)
-
-            with self.expert_to_depth(budget.A, exits, options), phase("denoising"):
-                return euler_integrate(
-                    step,
-                    noise,
-                    budget.D,
-                    rtc_processor=model.rtc_processor,
-                    rtc_enabled=model._rtc_enabled(),  # noqa: SLF001
-                    inference_delay=kwargs.get("inference_delay"),
-                    prev_chunk_left_over=kwargs.get("prev_chunk_left_over"),
-                    execution_horizon=kwargs.get("execution_horizon"),
-                )
+        def sample_actions(*args, **kwargs):
+            return ChunkCache(self, exits, options).sampler(budget)(*args, **kwargs)
 
         return sample_actions
 

@@ -183,6 +183,28 @@ class ExitedPolicy:
         with self.use_budget(budget or self.full_budget, kv_synthesis=kv_synthesis, truncate=truncate):
             return self.policy.predict_action_chunk(batch, noise=noise)
 
+    @contextlib.contextmanager
+    def chunk(self, batch: dict, noise=None, kv_synthesis: bool = True, truncate: bool = False):
+        """Within the block, ``run(budget)`` computes one chunk's actions at any budgets, sharing their work.
+
+        Every run sees ``batch`` and ``noise`` (default: one draw of lerobot's ``sample_noise``,
+        from the global RNG) and returns what ``predict_action_chunk(batch, budget, noise=noise)``
+        returns, bit for bit; what the runs have in common is computed once
+        (:mod:`eebench.policies.chunk`), and ``runs`` records what each computed and reused.
+
+            >>> with ep.chunk(batch, noise) as c:                                  # doctest: +SKIP
+            ...     a1, a2 = c.run(Budget(8, 8, 1)), c.run(Budget(8, 8, 2))        # a2 pays one step
+        """
+        if noise is None:
+            device = next(self.policy.parameters()).device
+            noise = torch.normal(mean=0.0, std=1.0, size=self.noise_shape(len(next(iter(batch.values())))),
+                                 dtype=torch.float32, device=device)
+        chunk = Chunk(self, batch, noise, RunOptions(kv_synthesis, truncate))
+        try:
+            yield chunk
+        finally:
+            chunk.close()
+
     def sample_batch(self, batch_size: int = 1, lang_tokens: int | None = None, seed: int = 0) -> dict:
         return self.adapter.sample_batch(batch_size, lang_tokens, seed)
 
@@ -298,6 +320,47 @@ class ExitedPolicy:
             except RuntimeError as err:
                 raise EEBenchError(f"exit weights {weights} do not match {EXITS_META} ({str(err).splitlines()[0]}); "
                                    "distil the exits again or restore the checkpoint") from None
+
+
+class Chunk:
+    """One chunk's runs over a shared cache (``ExitedPolicy.chunk``): ``run(budget)`` and ``runs``."""
+
+    def __init__(self, exited: ExitedPolicy, batch: dict, noise, options: RunOptions) -> None:
+        from eebench.policies.chunk import ChunkCache
+
+        self.exited, self.batch, self.noise = exited, batch, noise
+        self.cache = ChunkCache(exited.adapter, exited.exits, options)
+        self._open = True
+
+    @property
+    def runs(self):
+        """:class:`eebench.policies.chunk.RunWork` per run, in order."""
+        return self.cache.runs
+
+    @torch.no_grad()
+    def run(self, budget: str | Budget) -> torch.Tensor:
+        """The chunk's actions at ``budget``: lerobot's ``predict_action_chunk`` over the shared cache."""
+        import time
+
+        if not self._open:
+            raise RuntimeError("Chunk.run after its `with ep.chunk(...)` block ended")
+        budget = self.exited.budget(budget)
+        t0 = time.perf_counter()
+        if budget in self.cache.actions:  # the same budget again: nothing to compute
+            self.cache.record(budget, self.cache.actions[budget], time.perf_counter() - t0)
+            return self.cache.actions[budget]
+        restore = self.exited.adapter.install_sampler(self.cache.sampler(budget))
+        try:
+            actions = self.exited.policy.predict_action_chunk(self.batch, noise=self.noise)
+        finally:
+            restore()
+        if actions.device.type == "cuda":
+            torch.cuda.synchronize()
+        self.cache.record(budget, actions, time.perf_counter() - t0, self.cache.take_work())
+        return actions
+
+    def close(self) -> None:
+        self._open = False
 
 
 def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
