@@ -2,15 +2,18 @@
 
 :class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task`: its
 ``policy.select_action`` keeps lerobot's action queue, and whenever the queue is empty it asks
-the controller for the next chunk. The controller runs the exit-enabled policy through its public
-API only (``ExitedPolicy.predict_action_chunk(batch, budget, noise=...)``), every run of one chunk
-with the same noise: the episode's own (``EpisodeNoise``, which the rollout passes to
-``predict_action_chunk``), so ``static:B`` executes exactly the actions ``--vad B`` executes. The instruction is read from the observation the
-rollout hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
+the controller for the next chunk. Each chunk is one ``ExitedPolicy.chunk(observation, noise)``:
+the controller's ``run(budget)`` calls share what runs of one observation and one noise draw
+have in common (:mod:`eebench.policies.chunk`) and each returns exactly what
+``predict_action_chunk(observation, budget, noise=noise)`` returns. The noise is the episode's own
+(``EpisodeNoise``, which the rollout passes to ``predict_action_chunk``), so ``static:B`` executes
+exactly the actions ``--vad B`` executes. The instruction is read from the observation the rollout
+hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
 
 Per episode (:attr:`ControlledHandle.episode_stats`): the chunks, the budgets run (counts, every
-run counted: a probe is paid for), the budget executed per chunk, and the controller's own time
-(the chunk's wall time minus its model runs), which cost accounting adds to each chunk.
+run counted: a probe is paid for), the work each budget's runs computed (per phase, as a share of
+that budget's own: what the shared cost is summed from), the budget executed per chunk, the
+model's measured time and the controller's own time (the chunk's wall time minus its model runs).
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from eebench.budget import Budget
 from eebench.controllers.base import ChunkContext, Controller
 
 TOKEN_BUDGET = (0, 0, 0)  # what a controller episode stores as its (V, A, D): the budgets are in budget_counts
@@ -40,12 +42,29 @@ class ControllerToken:
 class EpisodeStats:
     chunks: int = 0
     runs: Counter = field(default_factory=Counter)  # budget -> model runs
+    work: dict = field(default_factory=dict)  # budget -> {phase: summed share of that budget's own work computed}
     executed: list = field(default_factory=list)  # budget executed per chunk
+    model_s: float = 0.0
     overhead_s: float = 0.0
+
+    def add_runs(self, runs) -> None:
+        """Count a chunk's runs (:class:`eebench.policies.chunk.RunWork`)."""
+        for run in runs:
+            self.runs[run.budget] += 1
+            work = self.work.setdefault(run.budget, {})
+            for phase, share in run.fractions().items():
+                work[phase] = work.get(phase, 0.0) + share
+            self.model_s += run.seconds
 
     def budget_counts(self) -> dict[str, int]:
         """``{"V,A,D": runs}``: the JSON the store keeps."""
         return {",".join(map(str, b.as_list())): n for b, n in sorted(self.runs.items())}
+
+    def budget_work(self) -> dict[str, dict[str, float]]:
+        """``{"V,A,D": {phase: share}}``: per budget, the summed share of its own work its runs computed
+        (a fresh run: 1 in every phase it has; the JSON the store keeps beside ``budget_counts``)."""
+        return {",".join(map(str, b.as_list())): {k: round(v, 9) for k, v in sorted(w.items())}
+                for b, w in sorted(self.work.items())}
 
     def chunk_budgets(self) -> list[str]:
         """The budget executed at each chunk, as ``"V,A,D"``."""
@@ -54,6 +73,11 @@ class EpisodeStats:
     @property
     def overhead_ms_per_chunk(self) -> float | None:
         return 1000.0 * self.overhead_s / self.chunks if self.chunks else None
+
+    @property
+    def model_ms_per_chunk(self) -> float | None:
+        """Measured model time per chunk (shared runs: what was actually computed)."""
+        return 1000.0 * self.model_s / self.chunks if self.chunks else None
 
 
 class _ControlledPolicy:
@@ -123,24 +147,14 @@ class ControlledHandle:
         device = next(self.exited.policy.parameters()).device
         if noise is None:  # lerobot's sample_noise: torch.normal(0, 1, size, float32, device), global RNG
             noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(1), dtype=torch.float32, device=device)
-        model_s = 0.0
-
-        def run(budget: Budget):
-            nonlocal model_s
-            t0 = time.perf_counter()
-            actions = self.exited.predict_action_chunk(observation, budget, noise=noise,
-                                                       kv_synthesis=self.kv_synthesis, truncate=self.truncate)
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            model_s += time.perf_counter() - t0
-            stats.runs[budget] += 1
-            return actions
-
         ctx = ChunkContext(task=self.task or "", instruction=self.instruction, observation=observation,
                            chunk_index=stats.chunks, history=tuple(stats.executed))
         t0 = time.perf_counter()
-        actions, budget = self.controller.act(ctx, run)
-        stats.overhead_s += max(0.0, time.perf_counter() - t0 - model_s)
+        with self.exited.chunk(observation, noise, kv_synthesis=self.kv_synthesis, truncate=self.truncate) as chunk:
+            actions, budget = self.controller.act(ctx, chunk.run)
+        wall = time.perf_counter() - t0
+        stats.add_runs(chunk.runs)
+        stats.overhead_s += max(0.0, wall - sum(r.seconds for r in chunk.runs))
         stats.chunks += 1
         stats.executed.append(budget)
         return actions
