@@ -165,3 +165,29 @@ def test_two_writers_opening_a_v1_store_at_once_migrate_it_once(tmp_path):
     assert [p.returncode for p in procs] == [0, 0] and outs == [["9"], ["9"]]
     assert raw(path, "SELECT version FROM schema_version") == [(SCHEMA_VERSION,)]
     assert [r[0] for r in raw(path, "SELECT id FROM episodes ORDER BY id")] == list(range(1, 10))
+
+
+def test_a_v4_store_gains_budget_work_and_keeps_every_row(tmp_path):
+    """v4 -> v5 on tests/fixtures/store_v4.sqlite (make_store_v4.py): a column added, nothing else changed."""
+    path = tmp_path / "v4.sqlite"
+    shutil.copyfile(FIXTURE.with_name("store_v4.sqlite"), path)
+    assert raw(path, "SELECT version FROM schema_version") == [(4,)]
+    before = dump(path)
+    reader = ResultsStore.open(path, create=False)  # a reader migrates in memory only
+    assert reader.episodes(controller=None)["budget_work"].isna().all()
+    reader.close()
+    assert dump(path) == before
+    store = ResultsStore.open(path)
+    after = dump(path)
+    assert after["version"] == [(SCHEMA_VERSION,)] and store.integrity_ok()
+    assert [r[:-1] for r in after["episodes"]] == before["episodes"] and {r[-1] for r in after["episodes"]} == {None}
+    run = store.start_run("eval", policy="p")
+    work = {"8,8,2": {"prefix": 0.0, "denoising": 0.5}}
+    store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(0, 0, 0), 0, 1000, True,
+                                         controller="adaptive-steps:x", budget_counts={"8,8,2": 1}, budget_work=work))
+    row = store.episodes(controller="adaptive-steps:x").iloc[0]
+    assert json.loads(row["budget_work"]) == work
+    store.close()
+    digest_once = digest(path)
+    ResultsStore.open(path).close()  # re-opening a current file changes nothing
+    assert digest(path) == digest_once

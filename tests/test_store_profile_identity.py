@@ -41,7 +41,7 @@ def test_fixture_is_a_v3_store():
 def test_migration_ties_each_profile_to_the_weights_its_policy_string_was_evaluated_with(tmp_path):
     path = v3_copy(tmp_path)
     store = ResultsStore.open(path)  # a writer: migrates in place
-    assert version(path) == SCHEMA_VERSION == 4 and store.integrity_ok()
+    assert version(path) == SCHEMA_VERSION >= 4 and store.integrity_ok()
     prof = store.profiles()
     ids = {(r["policy"], r["V"], r["A"], r["D"]): r["policy_id"] for r in prof.to_dict("records")}
     # /abs/ckpt/dir's (8,8,10) profile and ckpt/dir's newer one are one key now: the newer (30 ms) wins

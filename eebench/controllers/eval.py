@@ -100,7 +100,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
                     budget=token_budget, episode=result.episode, seed=result.seed, success=result.success,
                     steps=result.steps, reward=result.reward, latency_ms=result.latency_ms, render=result.render,
                     step_limit=limits[result.task], **key, controller=spec, budget_counts=stats.budget_counts(), chunk_budgets=stats.chunk_budgets(), chunks=stats.chunks,
-                    controller_overhead_ms=stats.overhead_ms_per_chunk,
+                    controller_overhead_ms=stats.overhead_ms_per_chunk, budget_work=stats.budget_work(),
                 )
                 summary["written"] += store.add_episode(run, record)
                 bar(result)

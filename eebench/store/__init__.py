@@ -85,6 +85,7 @@ from eebench.store.migrations import (
     migrate_v1,
     migrate_v3_controllers,
     migrate_v4_profile_identity,
+    migrate_v5_budget_work,
     upgrade,
 )
 from eebench.store.records import (
@@ -117,12 +118,13 @@ from eebench.store.schema import (
     SCHEMA_VERSION,
     STATIC_CONTROLLER,
     UNKNOWN_STEP_LIMIT,
+    WORK_COLUMNS,
 )
 
 __all__ = [
     "BUSY_TIMEOUT_S", "CONTROLLER_COLUMNS", "DEFAULT_PATH", "ENV_VAR", "EPISODE_COLUMNS", "MIGRATIONS", "NO_EXITS",
     "PROFILE_COLUMNS", "PROFILE_IDENTITY_COLUMNS", "RETRY_FOR_S", "RUN_KINDS", "RUN_STATUSES", "SCHEMA_VERSION",
-    "STALE_AFTER_S", "STATIC_CONTROLLER", "UNKNOWN_STEP_LIMIT", "DistilMetric", "EpisodeRecord", "OpenRun",
+    "STALE_AFTER_S", "STATIC_CONTROLLER", "UNKNOWN_STEP_LIMIT", "WORK_COLUMNS", "DistilMetric", "EpisodeRecord", "OpenRun",
     "ProfileRecord", "ResultsStore", "default_step_limit", "migrate_v1", "migrate_v3_controllers",
-    "migrate_v4_profile_identity", "name_policy_id", "policy_identity", "resolve_path", "run_state", "upgrade",
+    "migrate_v4_profile_identity", "migrate_v5_budget_work", "name_policy_id", "policy_identity", "resolve_path", "run_state", "upgrade",
 ]

@@ -181,9 +181,23 @@ def migrate_v4_profile_identity(cur: sqlite3.Cursor) -> None:
     cur.execute("ALTER TABLE profile_records_v4 RENAME TO profile_records")
 
 
+# ---- schema v5: what a controller's runs computed ----------------------------------------------
+
+def migrate_v5_budget_work(cur: sqlite3.Cursor) -> None:
+    """Episodes gain ``budget_work``: JSON ``{"V,A,D": {phase: share}}`` of a controller episode.
+
+    Per budget it ran, the summed share of that budget's own work (per phase: prefix, backbone
+    layers, VLM exit, K/V synthesis, denoising steps) that its runs computed rather than reused
+    from another run of the same chunk (:mod:`eebench.policies.chunk`); a fresh run counts 1 in
+    each phase it has. Older controller episodes ran every run from scratch: their NULL means
+    exactly that (cost = every run's whole budget). No key changes, so a column is added.
+    """
+    cur.execute("ALTER TABLE episodes ADD COLUMN budget_work TEXT")
+
+
 # target version -> the step that makes it from the one before
 MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
-    2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity,
+    2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity, 5: migrate_v5_budget_work,
 }
 
 

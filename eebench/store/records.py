@@ -70,6 +70,8 @@ class EpisodeRecord:
     chunk_budgets: list[str] | None = None
     chunks: int | None = None
     controller_overhead_ms: float | None = None
+    # schema v5: see migrate_v5_budget_work
+    budget_work: dict[str, dict[str, float]] | None = None
 
     def row(self, run_id: int) -> tuple:
         """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
@@ -88,6 +90,10 @@ class EpisodeRecord:
                 None if self.budget_counts is None else json.dumps(self.budget_counts, sort_keys=True),
                 None if self.chunk_budgets is None else json.dumps(self.chunk_budgets), self.chunks,
                 self.controller_overhead_ms)
+
+    def work_row(self) -> tuple:
+        """The v5 columns in :data:`WORK_COLUMNS` order."""
+        return (None if self.budget_work is None else json.dumps(self.budget_work, sort_keys=True),)
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from eebench.store.schema import (
     PROFILE_IDENTITY_COLUMNS,
     SCHEMA_VERSION,
     STATIC_CONTROLLER,
+    WORK_COLUMNS,
     _insert_sql,
     _statements,
 )
@@ -323,11 +324,11 @@ class ResultsStore:
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
         """Store several episodes in one transaction (imports); returns how many were new."""
-        rows = [r.row(run_id) + r.controller_row() for r in recs]
+        rows = [r.row(run_id) + r.controller_row() + r.work_row() for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
             before = self._conn.total_changes
-            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS, "INSERT OR IGNORE"), rows)
+            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows)
             added = self._conn.total_changes - before
             self._beat(cur, run_id)
             return added

@@ -3,13 +3,13 @@
 Editing anything here changes files already on users' disks: see the package docstring
 (:mod:`eebench.store`) for which edits need a migration and how to write one.
 
-Schema (version 4)
+Schema (version 5)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (4)
+``schema_version.version``    integer schema version of this file (5)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
@@ -44,6 +44,8 @@ table / column                meaning
 ``episodes`` (v3)             ``controller`` (canonical spec, ``static`` for a fixed budget; in the
                               UNIQUE key), ``budget_counts`` JSON ``{"V,A,D": runs}``, ``chunk_budgets``, ``chunks``,
                               ``controller_overhead_ms``: see :func:`migrate_v3_controllers`
+``episodes`` (v5)             ``budget_work`` JSON ``{"V,A,D": {phase: share}}``, what a controller's
+                              runs computed (not reused): see :func:`migrate_v5_budget_work`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
@@ -57,8 +59,8 @@ would defeat idempotency. A record that leaves them out gets: ``exits_id`` ``non
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 4  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
-# 4: profiles keyed by policy_id (migrate_v4_profile_identity)
+SCHEMA_VERSION = 5  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
+# 4: profiles keyed by policy_id (migrate_v4_profile_identity); 5: controllers' work (migrate_v5_budget_work)
 NO_EXITS = "none"
 STATIC_CONTROLLER = "static"  # the controller of a fixed-budget episode (schema v3)
 UNKNOWN_STEP_LIMIT = 0  # a benchmark eebench does not know: its own limit cannot be looked up
@@ -149,6 +151,8 @@ EPISODE_COLUMNS = ("run_id", "policy", "policy_id", "exits_id", "benchmark", "gr
                    "episode", "seed", "success", "steps", "step_limit", "reward", "latency_ms", "render")
 # schema v3 (controllers): the episodes' columns after EPISODE_COLUMNS; see migrate_v3_controllers
 CONTROLLER_COLUMNS = ("controller", "budget_counts", "chunk_budgets", "chunks", "controller_overhead_ms")
+# schema v5: the episodes' column after CONTROLLER_COLUMNS; see migrate_v5_budget_work
+WORK_COLUMNS = ("budget_work",)
 PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dtype", "gflops_profiler", "gflops_full",
                    "breakdown", "latency_median_ms", "latency_p10_ms", "latency_p90_ms", "peak_memory_mb",
                    "params_added", "inputs", "inputs_hash", "mode")
