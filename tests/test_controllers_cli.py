@@ -80,8 +80,14 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
     assert {"static Full 8,8,10", "static D2 8,8,2", "static D1 8,8,1"} <= set(rows)
     ctl = rows[spec]
     assert ctl["judged"] == "training-free" and ctl["episodes"] == 1 and ctl["chunks"] == 4
-    expected = sum(n * prof.loc[tuple(map(int, b.split(","))), "gflops_profiler"] for b, n in counts.items()) / 4
-    assert ctl["gflops_per_chunk"] == pytest.approx(expected)
+    naive = sum(n * prof.loc[tuple(map(int, b.split(","))), "gflops_profiler"] for b, n in counts.items()) / 4
+    assert ctl["gflops_naive_per_chunk"] == pytest.approx(naive)
+    # shared: D=1 pays the prefix and one step, D=2 one more step (of its two), D=10 nine (of ten)
+    work = json.loads(row["budget_work"])
+    assert work["8,8,2"]["denoising"] == pytest.approx(counts["8,8,2"] / 2) and work["8,8,2"]["prefix"] == 0
+    assert work["8,8,1"] == {"backbone_layers": 4.0, "denoising": 4.0, "kv_synthesis": 0.0, "prefix": 4.0, "vlm_exit": 0.0}
+    assert ctl["gflops_per_chunk"] < 0.6 * naive
+    assert ctl["latency_naive_ms_per_chunk"] > ctl["latency_ms_per_chunk"]
     assert ctl["latency_ms_per_chunk"] > ctl["overhead_ms_per_chunk"] >= 0
     assert any(f.endswith(".png") for f in doc["figures"])
 

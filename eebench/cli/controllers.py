@@ -1,7 +1,9 @@
-"""``eebench controllers BENCHMARK``: compute controllers side by side, judged on held-out episodes.
+"""``eebench controllers BENCHMARK``: compute controllers side by side, judged on held-out episodes;
+``eebench controllers calibrate SPEC``: a controller's threshold from a dataset's frames.
 
     $ eebench controllers metaworld
     $ eebench controllers metaworld --json > results/controllers.json
+    $ eebench controllers calibrate adaptive-steps --policy CKPT --exits EXITS --dataset DEMOS --target-cost 0.5
 
 Rows: every static budget, the best single static budget and the per-task oracle (in-sample and
 held-out), the router (held-out and leave-one-task-out), and every controller evaluated with
@@ -15,12 +17,28 @@ from typing import Annotated
 
 import typer
 
+from typer.core import TyperGroup
+
 from eebench.cli.app import app
 from eebench.cli.options import BenchArgument, Json, ScopeOptions, scope_options
 from eebench.cli.pareto import OutDir
 
 
-@app.command("controllers")
+class _BenchmarkOrCommand(TyperGroup):
+    """``controllers BENCH ...`` is the comparison; ``controllers calibrate ...`` a subcommand."""
+
+    def parse_args(self, ctx, args):
+        if args and not args[0].startswith("-") and args[0] not in self.commands:
+            args = ["compare", *args]
+        return super().parse_args(ctx, args)
+
+
+controllers_app = typer.Typer(cls=_BenchmarkOrCommand, no_args_is_help=True,
+                              help="Controllers against the static budgets (BENCH), or calibrate one's threshold.")
+app.add_typer(controllers_app, name="controllers")
+
+
+@controllers_app.command("compare", hidden=True)
 @scope_options("policy", "exits", "render", "device", "flops", "mode", "step_limit", "results")
 def controllers_cmd(
     benchmark: BenchArgument,
@@ -56,15 +74,43 @@ def controllers_cmd(
         "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
         "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
         "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
-        "GFLOPs": r["gflops_per_chunk"], "ms": r["latency_ms_per_chunk"],
+        "GFLOPs": r["gflops_per_chunk"], "naive": r.get("gflops_naive_per_chunk"), "ms": r["latency_ms_per_chunk"],
     } for r in doc["rows"]])
     print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})")
     print("held-out: chosen on one seed fold, scored on the other, both ways; LOTO: router fitted without\n"
           "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
-          "costs per action chunk (a controller pays every run it makes, plus its own time)")
+          "costs per action chunk (a controller pays what its runs computed, plus its own time;\n"
+          "naive: had every run been computed from scratch)")
     for r in doc["rows"]:
         if r["kind"] == "controller":  # the canonical spec, to copy into `eval --controller`
             shares = ", ".join(f"{b} {100 * x:.0f}%" for b, x in r["executed"].items())
             print(f"{short_name(r['name'])}: {r['name']}; chunks executed at {shares or '-'}")
     for p in paths:
         print(f"wrote {p}")
+
+
+@controllers_app.command("calibrate")
+def calibrate_cmd(
+    spec: Annotated[str, typer.Argument(help="Controller spec: adaptive-steps or consistency-exit (its threshold is chosen).")],
+    dataset: Annotated[Path, typer.Option("--dataset", help="A local LeRobotDataset directory; its held-out frames are used.")],
+    target_cost: Annotated[float, typer.Option("--target-cost", help="Mean cost per chunk, as a fraction of the full budget's.")],
+    policy: Annotated[str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.")] = "smolvla-tiny",
+    exits: Annotated[str | None, typer.Option("--exits", help="Exits checkpoint directory.")] = None,
+    frames: Annotated[int, typer.Option("--frames", help="Held-out frames to calibrate on (evenly spaced).")] = 64,
+    mode: Annotated[str, typer.Option("--mode", help="Run mode: exits, truncate or no-kv-synthesis.")] = "exits",
+    device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
+    json_out: Json = False,
+) -> None:
+    """Choose a controller's threshold so its mean cost per chunk on a dataset's frames is F of the full budget's."""
+    from eebench.cli.render import print_json
+    from eebench.controllers.calibrate import calibrate
+
+    doc = calibrate(spec, str(dataset), target_cost, frames=frames, policy=policy, exits=exits, device=device, mode=mode,
+                    show_progress=not json_out)
+    if json_out:
+        print_json(doc)
+        return
+    print(f"threshold {doc['threshold']:.6g}: mean cost {100 * doc['achieved_cost']:.1f}% of the full budget "
+          f"(target {100 * target_cost:.0f}%; reachable {100 * doc['cost_floor']:.1f}%-{100 * doc['cost_ceiling']:.1f}%) "
+          f"on {doc['frames']} held-out frames of {doc['dataset']}")
+    print(doc["spec"])

@@ -16,7 +16,8 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
   not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
 
 Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
-per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
+per chunk; controller rows cost what :mod:`eebench.controllers.cost` says: what their runs
+computed (shared), and beside it (``gflops_naive_per_chunk``) every run from scratch.
 """
 
 from __future__ import annotations
@@ -168,23 +169,25 @@ def compare(store, benchmark: str, policy=None, exits_id=None, render=None, devi
                         fit.held_out.n, fit.held_out.successes, wmean([r.gflops for r in parts]),
                         wmean([r.latency_ms for r in parts]), {"k": k} if kind == "router" else {}))
 
-    rows += controller_rows(store, benchmark, scope, costs_df)
+    rows += controller_rows(store, benchmark, scope, costs_df, device, flops)
     return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
             "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": flops, "device": device, "latency_devices": devices,
             "split": "eebench.heldout: per task, seeds sorted and alternating between two folds",
             "folds": checks, "notes": notes, "rows": [r.doc() for r in rows]}
 
 
-def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
-    """One row per controller spec stored for the scope (``eval --controller``)."""
+def controller_rows(store, benchmark: str, scope, costs_df, device=None, flops: str = "profiler") -> list[Row]:
+    """One row per controller spec stored for the scope (``eval --controller``): its cost is what its
+    runs computed (shared), with the naive cost (every run from scratch) beside it."""
     from eebench.controllers.base import controller_class
-    from eebench.controllers.cost import chunk_costs
+    from eebench.controllers.cost import chunk_costs, phase_costs
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
 
     df = store.episodes(benchmark=benchmark, policy_id=scope.policy_id, render=scope.render, mode=scope.mode,
                         step_limit=scope.step_limit, controller=None)
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
     read = _seeds_read(store)
+    phases = phase_costs(store, scope, device, flops)
     rows = []
     for spec, eps in df.groupby("controller", sort=True):
         name = spec.partition(":")[0]
@@ -196,12 +199,18 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         if cls.fitted:  # only episodes whose seed the fit did not read (eval runs no others)
             eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
             judged = "held-out"
-        cost = chunk_costs(eps.to_dict("records"), costs_df)
+        cost = chunk_costs(eps.to_dict("records"), costs_df, phases)
         rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
                         {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
+                         "gflops_naive_per_chunk": _finite(cost.gflops_naive),
+                         "latency_naive_ms_per_chunk": _finite(cost.latency_naive_ms),
                          "unprofiled_budgets": [list(b) for b in cost.unprofiled],
                          "executed": _executed_shares(eps["chunk_budgets"])}))
     return rows
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def _executed_shares(chunk_budgets) -> dict[str, float]:

@@ -7,7 +7,9 @@ over the chunk, normalised action units) of the previous exit's, and execute A's
 otherwise execute the last (deepest) level.
 
 Training-free (it needs the exits; distilled ones give meaningful agreement). Every run is paid
-for: stopping at the second exit costs both runs.
+for, but a chunk's runs share their work (:mod:`eebench.policies.chunk`): the prefix and backbone
+once, so stopping at the second exit costs the prefix and two denoising passes, below the full
+budget. Thresholds from data, never from test episodes: ``eebench controllers calibrate``.
 
     >>> from eebench.controllers import parse_controller
     >>> parse_controller("consistency-exit:threshold=0.1,exits=2-4-8").params()["exits"]
@@ -35,6 +37,11 @@ class ConsistencyExit(AgreementLadder):
     """VLM exit depth of every run; default: full depth."""
     d: int | None = None
     """Denoising steps of every run; default: the policy's own."""
+    target: float | None = None
+    """The mean cost per chunk, as a fraction of the full budget's, ``threshold`` was calibrated for
+    (``eebench controllers calibrate``); None: set by hand."""
+    dataset: str | None = None
+    """The identity of the frames ``threshold`` was calibrated on (name@hash/frames)."""
 
     def resolve(self, policy):
         full = policy.full_budget

@@ -1,0 +1,186 @@
+"""Thresholds from data that are not test episodes: a target mean cost per chunk on a dataset's frames.
+
+``eebench controllers calibrate SPEC --dataset ROOT --target-cost F`` chooses the threshold of a
+per-chunk controller (``adaptive-steps``, ``consistency-exit``) so that its mean cost per chunk
+over frames of a lerobot dataset is at most the fraction F of the full budget's and as close to
+it as the frames allow, as DeeR-VLA solves its exit thresholds on demonstration data for a target
+average compute. The frames are the dataset's held-out part (the last 10% of its episodes, as
+``eebench distil`` holds them out, ``--frames`` of them evenly spaced), so the thresholds never
+look at an evaluation episode; the chosen threshold, F and the dataset's identity
+(name@hash/frames) go into the controller's spec, which every episode it runs then stores.
+
+How: each frame is one chunk (the policy's preprocessor on the frame, one noise draw seeded by
+the frame's index); every run the controller could make for it is computed once through the
+chunk cache, which gives, for every threshold, what the controller executes and what its runs
+computed (their cost by phase, priced by one FLOP count per budget of the same call). The mean
+cost is a step function of the threshold, decreasing; its steps are the frames' own RMS
+differences, so the answer is exact for these frames.
+
+    >>> from eebench.controllers.calibrate import choose_threshold
+    >>> choose_threshold([0.0, 0.1, 0.2, 0.3], lambda t: 1.0 - t, 0.75)   # cost(0.3) = 0.7 <= 0.75
+    (0.3, 0.7)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from eebench.budget import Budget
+from eebench.errors import EEBenchError
+
+
+def choose_threshold(candidates: Iterable[float], cost: Callable[[float], float], target: float) -> tuple[float, float]:
+    """The smallest candidate whose cost is at most ``target`` (cost decreasing in the threshold); else the largest."""
+    ordered = sorted(set(candidates))
+    for t in ordered:
+        c = cost(t)
+        if c <= target:
+            return t, c
+    return ordered[-1], cost(ordered[-1])
+
+
+def dataset_identity(root: Path, frames: list[int]) -> str:
+    """name@hash/frames: the dataset's metadata files and the frames used, hashed."""
+    h = hashlib.sha256()
+    for path in sorted((root / "meta").rglob("*")):
+        if path.is_file():
+            h.update(path.relative_to(root).as_posix().encode())
+            h.update(path.read_bytes())
+    h.update(json.dumps(frames).encode())
+    return f"{root.name}@{h.hexdigest()[:12]}/{len(frames)}"
+
+
+@dataclass(frozen=True)
+class FrameRuns:
+    """One frame's chunk: every ladder level's actions and the work (per phase) of running the levels in order."""
+
+    actions: dict  # budget -> actions
+    work: dict  # budget -> {phase: units computed when run in ladder order}
+
+
+def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: str = "smolvla-tiny",
+              exits: str | None = None, device: str = "cpu", mode: str = "exits", show_progress: bool = True) -> dict:
+    """The calibrated controller (its spec) and what was measured; see the module docstring."""
+    import torch
+
+    from eebench import mode as modes
+    from eebench.controllers import parse_controller
+    from eebench.controllers.base import AgreementLadder
+    from eebench.distil.data import collate, open_dataset, split_frames
+    from eebench.policies.exited import ExitedPolicy
+
+    if not 0 < target <= 1:
+        raise EEBenchError(f"--target-cost {target} must be a fraction of the full budget's cost in (0, 1]")
+    if frames < 1:
+        raise EEBenchError(f"--frames {frames} must be >= 1")
+    controller = parse_controller(spec)  # before any model is built
+    if not isinstance(controller, AgreementLadder):
+        raise EEBenchError(f"{controller.name!r} has no threshold to calibrate: give adaptive-steps or consistency-exit")
+    root = Path(dataset).expanduser()
+    if not (root / "meta" / "info.json").is_file():
+        raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json)")
+    mode = modes.check(mode)
+    ep = ExitedPolicy.load(policy, exits=exits, device=device)
+    controller = controller.bind(ep)
+    data = open_dataset(str(root), ep.policy.config)
+    held = split_frames(data, frames).val
+    full = ep.full_budget
+    prices = _prices(ep, controller, mode)
+    per_frame = []
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    columns = (TextColumn("calibrate {task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not show_progress or not console.is_terminal) as bar:
+        task = bar.add_task(controller.name, total=len(held))
+        for index in held:
+            batch = ep.loaded.preprocessor(collate(data, [index]))
+            noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(int(index)))
+            per_frame.append(_frame_runs(ep, controller, batch, noise.to(next(ep.policy.parameters()).device), mode))
+            bar.advance(task)
+
+    def mean_cost(t: float) -> float:
+        bound = replace(controller, threshold=t)
+        return sum(_replay(bound, f, prices) for f in per_frame) / len(per_frame) / prices[full]["total"]
+
+    candidates = {0.0} | {d for f in per_frame for d in _differences(controller, f)}
+    threshold, achieved = choose_threshold(candidates, mean_cost, target)
+    identity = dataset_identity(root, held)
+    chosen = replace(controller, threshold=float(threshold), target=target, dataset=identity)
+    return {"spec": chosen.spec, "controller": controller.name, "threshold": chosen.threshold, "target_cost": target,
+            "achieved_cost": achieved, "frames": len(held), "dataset": identity, "dataset_root": str(root),
+            "policy": policy, "exits": exits, "mode": mode, "full_budget": full.as_list(),
+            "full_gflops": prices[full]["total"],
+            "cost_floor": mean_cost(max(candidates)), "cost_ceiling": mean_cost(0.0)}
+
+
+def _prices(ep, controller, mode: str) -> dict:
+    """Per budget the controller may run (and the full one): GFLOPs per phase of a fresh run, counted once."""
+    from eebench import mode as modes
+    from eebench.controllers.cost import PhaseCost
+    from eebench.profiling import flops
+
+    batch = ep.sample_batch(1)
+    import torch
+
+    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0))
+    out = {}
+    for budget in {*controller.ladder(), ep.full_budget}:
+        call = flops.budget_call(ep, budget, batch, noise, modes.kv_synthesis(mode), truncate=modes.truncate(mode))
+        count = flops.count_flops(call, steps=budget.D)
+        cost = PhaseCost.of({"profiler": count.profiler.gflops()})
+        out[budget] = {**cost.gflops, "total": count.profiler.total * 1e-9}
+    return out
+
+
+def _frame_runs(ep, controller, batch, noise, mode: str) -> FrameRuns:
+    """Every level the controller may run, in the order it runs them, through one chunk."""
+    from eebench import mode as modes
+
+    actions, work = {}, {}
+    with ep.chunk(batch, noise, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode)) as c:
+        for budget in controller.ladder():
+            actions[budget] = c.run(budget)
+    for run in c.runs:
+        work[run.budget] = run.computed | {"_needed": run.needed}
+    return FrameRuns(actions, work)
+
+
+def _replay(controller, frame: FrameRuns, prices: dict) -> float:
+    """GFLOPs of the frame's chunk at ``controller``'s threshold: the levels it would run, priced by phase.
+
+    :func:`_frame_runs` ran every level in ladder order. An agreement ladder runs a prefix of it,
+    so each level's work is what it would compute; the look-ahead rule runs D = 1, 2 and the chosen
+    D, and at one (V, A) a level shares only the prefix and the first velocity, which D = 1 computed.
+    """
+    ran: list[Budget] = []
+
+    def run(budget):
+        if budget not in ran:
+            ran.append(budget)
+        return frame.actions[budget]
+
+    controller.act(None, run)
+    total = 0.0
+    for budget in ran:
+        units = frame.work[budget]
+        needed = units["_needed"]
+        total += sum(prices[budget][p] * units[p] / needed[p] for p in needed if needed[p])
+    return total
+
+
+def _differences(controller, frame: FrameRuns) -> list[float]:
+    """The RMS differences the controller compares on this frame: where its cost can change."""
+    from eebench.controllers.base import rms_difference
+
+    ladder = controller.ladder()
+    if getattr(controller, "rule", "agreement") == "look-ahead":
+        e = rms_difference(frame.actions[ladder[0]], frame.actions[ladder[1]])
+        return [2 * e / d for d in controller.steps]
+    return [rms_difference(frame.actions[b], frame.actions[a]) for a, b in zip(ladder, ladder[1:])]
