@@ -4,7 +4,8 @@ A controller sees only what a deployed robot knows: the task (its name and the i
 policy is given), the current observation (the preprocessed model input) and the chunks so far
 (their budgets). It never sees the episode's outcome. For each chunk it may run the policy at one
 or several budgets through ``run(budget)`` -- every call of one chunk sees the same flow-matching
-noise -- and returns the actions to execute. Everything it runs is recorded and paid for.
+noise, and the calls share what they have in common (``ExitedPolicy.chunk``) -- and returns the
+actions to execute. Everything it runs is recorded and paid for (what each run computed).
 
     >>> from eebench.controllers import parse_controller
     >>> c = parse_controller("static:8,8,10")
@@ -285,7 +286,7 @@ class AgreementLadder(Controller):
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):
             raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels")
-        for budget in ladder:
+        for budget in bound.budgets():
             policy.budget(budget)
         return bound
 
@@ -293,7 +294,12 @@ class AgreementLadder(Controller):
     def resolve(self, policy: Geometry) -> AgreementLadder: ...
 
     @abc.abstractmethod
-    def ladder(self) -> list[Budget]: ...
+    def ladder(self) -> list[Budget]:
+        """The levels compared, cheap to dear."""
+
+    def budgets(self) -> list[Budget]:
+        """Every budget :meth:`act` may run, in the order it may run them (default: the ladder)."""
+        return self.ladder()
 
     def act(self, ctx, run):
         return first_agreement(run, self.ladder(), self.threshold)

@@ -12,7 +12,7 @@ look at an evaluation episode; the chosen threshold, F and the dataset's identit
 How: each frame is one chunk (the policy's preprocessor on the frame, one noise draw seeded by
 the frame's index); every run the controller could make for it is computed once through the
 chunk cache, which gives, for every threshold, what the controller executes and what its runs
-computed (their cost by phase, priced by one FLOP count per budget of the same call). The mean
+computed (their cost by phase, priced by one FLOP count per budget on a calibration frame). The mean
 cost is a step function of the threshold, decreasing; its steps are the frames' own RMS
 differences, so the answer is exact for these frames.
 
@@ -65,13 +65,9 @@ class FrameRuns:
 def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: str = "smolvla-tiny",
               exits: str | None = None, device: str = "cpu", mode: str = "exits", show_progress: bool = True) -> dict:
     """The calibrated controller (its spec) and what was measured; see the module docstring."""
-    import torch
-
     from eebench import mode as modes
     from eebench.controllers import parse_controller
     from eebench.controllers.base import AgreementLadder
-    from eebench.distil.data import collate, open_dataset, split_frames
-    from eebench.policies.exited import ExitedPolicy
 
     if not 0 < target <= 1:
         raise EEBenchError(f"--target-cost {target} must be a fraction of the full budget's cost in (0, 1]")
@@ -84,12 +80,18 @@ def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: 
     if not (root / "meta" / "info.json").is_file():
         raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json)")
     mode = modes.check(mode)
+    import torch
+
+    from eebench.distil.data import collate, open_dataset, split_frames
+    from eebench.policies.exited import ExitedPolicy
+
     ep = ExitedPolicy.load(policy, exits=exits, device=device)
     controller = controller.bind(ep)
     data = open_dataset(str(root), ep.policy.config)
     held = split_frames(data, frames).val
     full = ep.full_budget
-    prices = _prices(ep, controller, mode)
+    device_of = next(ep.policy.parameters()).device
+    prices = _prices(ep, controller, ep.loaded.preprocessor(collate(data, held[:1])), mode)
     per_frame = []
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -102,7 +104,7 @@ def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: 
         for index in held:
             batch = ep.loaded.preprocessor(collate(data, [index]))
             noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(int(index)))
-            per_frame.append(_frame_runs(ep, controller, batch, noise.to(next(ep.policy.parameters()).device), mode))
+            per_frame.append(_frame_runs(ep, controller, batch, noise.to(device_of), mode))
             bar.advance(task)
 
     def mean_cost(t: float) -> float:
@@ -120,22 +122,22 @@ def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: 
             "cost_floor": mean_cost(max(candidates)), "cost_ceiling": mean_cost(0.0)}
 
 
-def _prices(ep, controller, mode: str) -> dict:
-    """Per budget the controller may run (and the full one): GFLOPs per phase of a fresh run, counted once."""
+def _prices(ep, controller, batch: dict, mode: str) -> dict:
+    """Per budget the controller may run (and the full one): GFLOPs per phase of a fresh run on
+    ``batch`` (a calibration frame), counted once in the profiler convention (``eebench profile``'s)."""
+    import torch
+
     from eebench import mode as modes
     from eebench.controllers.cost import PhaseCost
     from eebench.profiling import flops
 
-    batch = ep.sample_batch(1)
-    import torch
-
     noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0))
     out = {}
-    for budget in {*controller.ladder(), ep.full_budget}:
+    for budget in {*controller.budgets(), ep.full_budget}:
         call = flops.budget_call(ep, budget, batch, noise, modes.kv_synthesis(mode), truncate=modes.truncate(mode))
-        count = flops.count_flops(call, steps=budget.D)
-        cost = PhaseCost.of({"profiler": count.profiler.gflops()})
-        out[budget] = {**cost.gflops, "total": count.profiler.total * 1e-9}
+        with torch.no_grad():
+            count = flops.count_profiler(call, steps=budget.D)
+        out[budget] = {**PhaseCost.of({"profiler": count.gflops()}).gflops, "total": count.total * 1e-9}
     return out
 
 
@@ -145,7 +147,7 @@ def _frame_runs(ep, controller, batch, noise, mode: str) -> FrameRuns:
 
     actions, work = {}, {}
     with ep.chunk(batch, noise, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode)) as c:
-        for budget in controller.ladder():
+        for budget in controller.budgets():
             actions[budget] = c.run(budget)
     for run in c.runs:
         work[run.budget] = run.computed | {"_needed": run.needed}
@@ -155,9 +157,10 @@ def _frame_runs(ep, controller, batch, noise, mode: str) -> FrameRuns:
 def _replay(controller, frame: FrameRuns, prices: dict) -> float:
     """GFLOPs of the frame's chunk at ``controller``'s threshold: the levels it would run, priced by phase.
 
-    :func:`_frame_runs` ran every level in ladder order. An agreement ladder runs a prefix of it,
-    so each level's work is what it would compute; the look-ahead rule runs D = 1, 2 and the chosen
-    D, and at one (V, A) a level shares only the prefix and the first velocity, which D = 1 computed.
+    :func:`_frame_runs` ran every budget the controller may run, in the order it may run them. An
+    agreement ladder runs a prefix of that order, so each level's work is what it would compute;
+    the look-ahead and probe rules skip levels, but then a run shares only the prefix and the first
+    velocity of its (V, A), which the runs before it in both orders computed alike.
     """
     ran: list[Budget] = []
 

@@ -1,19 +1,29 @@
 """``consistency-exit``: go deeper in the action expert only when adjacent exits disagree (DeeR-like).
 
-Rule, per chunk, with one noise draw shared by every run: run the expert to its shallowest exit
-``exits[0]``, then the next, ... (default: every attached expert exit, then full depth) at
-V = ``v`` and D = ``d``; stop at the first exit A whose actions lie within ``threshold`` (RMS
-over the chunk, normalised action units) of the previous exit's, and execute A's actions;
-otherwise execute the last (deepest) level.
+Both rules run at V = ``v`` and D = ``d`` with one noise draw shared by every run, over the
+ladder ``exits`` (default: every attached expert exit, then full depth), and a chunk's runs share
+their work (:mod:`eebench.policies.chunk`: the prefix and backbone once, the first velocity once
+per A).
 
-Training-free (it needs the exits; distilled ones give meaningful agreement). Every run is paid
-for, but a chunk's runs share their work (:mod:`eebench.policies.chunk`): the prefix and backbone
-once, so stopping at the second exit costs the prefix and two denoising passes, below the full
-budget. Thresholds from data, never from test episodes: ``eebench controllers calibrate``.
+``rule=agreement`` (default, DeeR's comparison of adjacent exits' outputs): integrate at the
+shallowest exit ``exits[0]``, then the next, ...; stop at the first exit A whose actions lie
+within ``threshold`` (RMS over the chunk, normalised action units) of the previous exit's, and
+execute A's actions; otherwise execute the last (deepest) level. Stopping at the second exit
+costs the prefix once and two whole denoising passes.
+
+``rule=probe``: the same walk on one-step probes (D = 1: the chunk x_1 - v_A(x_1, 1) each exit
+predicts from the first velocity, one expert evaluation per exit), then integrate with D steps at
+the chosen exit, reusing its first velocity. Stopping at the second exit costs the prefix, one
+evaluation at the first exit and a D-step pass at the second: well below the full budget.
+
+Training-free (it needs the exits; distilled ones give meaningful agreement). Thresholds from
+data, never from test episodes: ``eebench controllers calibrate``.
 
     >>> from eebench.controllers import parse_controller
     >>> parse_controller("consistency-exit:threshold=0.1,exits=2-4-8").params()["exits"]
     [2, 4, 8]
+    >>> parse_controller("consistency-exit:rule=probe").spec
+    'consistency-exit:threshold=0.05,rule=probe'
 """
 
 from __future__ import annotations
@@ -21,7 +31,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from eebench.budget import Budget
-from eebench.controllers.base import AgreementLadder, register_controller
+from eebench.controllers.base import AgreementLadder, first_agreement, register_controller
+from eebench.errors import unknown
+
+RULES = ("agreement", "probe")
 
 
 @register_controller("consistency-exit")
@@ -37,16 +50,41 @@ class ConsistencyExit(AgreementLadder):
     """VLM exit depth of every run; default: full depth."""
     d: int | None = None
     """Denoising steps of every run; default: the policy's own."""
+    rule: str = "agreement"
+    """``agreement`` (adjacent exits' whole integrations agree) or ``probe`` (their one-step
+    probes agree, then one integration at the chosen exit); see the module docstring."""
     target: float | None = None
     """The mean cost per chunk, as a fraction of the full budget's, ``threshold`` was calibrated for
     (``eebench controllers calibrate``); None: set by hand."""
     dataset: str | None = None
     """The identity of the frames ``threshold`` was calibrated on (name@hash/frames)."""
 
+    def identity(self):
+        # rule=agreement is what every consistency-exit episode stored before rules existed ran:
+        # left out of the spec so those episodes keep their key
+        out = super().identity()
+        if out["rule"] == "agreement":
+            del out["rule"]
+        return out
+
     def resolve(self, policy):
+        if self.rule not in RULES:
+            raise unknown(f"rule of controller {self.name!r}", self.rule, RULES)
         full = policy.full_budget
         exits = self.exits or tuple(sorted(set(policy.expert_exits) | {full.A}))
         return replace(self, exits=exits, v=self.v or full.V, d=self.d or full.D)
 
     def ladder(self):
-        return [Budget(self.v, a, self.d) for a in self.exits]
+        return [Budget(self.v, a, 1 if self.rule == "probe" else self.d) for a in self.exits]
+
+    def budgets(self):
+        if self.rule == "probe":  # the probes, then an integration at any exit
+            return self.ladder() + [Budget(self.v, a, self.d) for a in self.exits if self.d > 1]
+        return self.ladder()
+
+    def act(self, ctx, run):
+        if self.rule == "agreement":
+            return first_agreement(run, self.ladder(), self.threshold)
+        _, probe = first_agreement(run, self.ladder(), self.threshold)
+        budget = Budget(self.v, probe.A, self.d)
+        return run(budget), budget
