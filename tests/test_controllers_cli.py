@@ -86,7 +86,11 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
     work = json.loads(row["budget_work"])
     assert work["8,8,2"]["denoising"] == pytest.approx(counts["8,8,2"] / 2) and work["8,8,2"]["prefix"] == 0
     assert work["8,8,1"] == {"backbone_layers": 4.0, "denoising": 4.0, "kv_synthesis": 0.0, "prefix": 4.0, "vlm_exit": 0.0}
-    assert ctl["gflops_per_chunk"] < 0.6 * naive
+    from eebench.controllers.cost import PhaseCost
+
+    phase = {b: PhaseCost.of(json.loads(prof.loc[tuple(map(int, b.split(","))), "breakdown"])) for b in counts}
+    shared = sum(phase[b].price(work[b], "gflops") for b in counts) / 4
+    assert ctl["gflops_per_chunk"] == pytest.approx(shared) and shared < 0.7 * naive
     assert ctl["latency_naive_ms_per_chunk"] > ctl["latency_ms_per_chunk"]
     assert ctl["latency_ms_per_chunk"] > ctl["overhead_ms_per_chunk"] >= 0
     assert any(f.endswith(".png") for f in doc["figures"])

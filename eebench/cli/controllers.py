@@ -74,9 +74,10 @@ def controllers_cmd(
         "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
         "success": "-" if r["rate"] is None else f"{100 * r['rate']:.1f}%",
         "95% CI": f"{pct(r['ci_low'])}-{pct(r['ci_high'])}",
-        "GFLOPs": r["gflops_per_chunk"], "naive": r.get("gflops_naive_per_chunk"), "ms": r["latency_ms_per_chunk"],
+        "GFLOPs": r["gflops_per_chunk"], "naive_gflops": r.get("gflops_naive_per_chunk"), "ms": r["latency_ms_per_chunk"],
     } for r in doc["rows"]])
-    print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})")
+    print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})",
+                headers={"naive_gflops": "naive"})
     print("held-out: chosen on one seed fold, scored on the other, both ways; LOTO: router fitted without\n"
           "the task scored; in-sample: chosen on the episodes shown; free: training-free controller;\n"
           "costs per action chunk (a controller pays what its runs computed, plus its own time;\n"
