@@ -42,7 +42,7 @@ def _assert_cached_equals_fresh(ep, batch, noise, mode):
     return c.runs
 
 
-MODES = {"exits": {}, "no-kv-synthesis": {"kv_synthesis": False}, "truncate": {"truncate": True}}
+MODES = {m: {"mode": m} for m in ("exits", "no-kv-synthesis", "truncate")}
 
 
 @pytest.fixture(scope="module")

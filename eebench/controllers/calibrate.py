@@ -127,14 +127,13 @@ def _prices(ep, controller, batch: dict, mode: str) -> dict:
     ``batch`` (a calibration frame), counted once in the profiler convention (``eebench profile``'s)."""
     import torch
 
-    from eebench import mode as modes
     from eebench.controllers.cost import PhaseCost
     from eebench.profiling import flops
 
     noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0))
     out = {}
     for budget in {*controller.budgets(), ep.full_budget}:
-        call = flops.budget_call(ep, budget, batch, noise, modes.kv_synthesis(mode), truncate=modes.truncate(mode))
+        call = flops.budget_call(ep, budget, batch, noise, mode)
         with torch.no_grad():
             count = flops.count_profiler(call, steps=budget.D)
         out[budget] = {**PhaseCost.of({"profiler": count.gflops()}).gflops, "total": count.total * 1e-9}
@@ -143,10 +142,8 @@ def _prices(ep, controller, batch: dict, mode: str) -> dict:
 
 def _frame_runs(ep, controller, batch, noise, mode: str) -> FrameRuns:
     """Every level the controller may run, in the order it runs them, through one chunk."""
-    from eebench import mode as modes
-
     actions, work = {}, {}
-    with ep.chunk(batch, noise, kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode)) as c:
+    with ep.chunk(batch, noise, mode=mode) as c:
         for budget in controller.budgets():
             actions[budget] = c.run(budget)
     for run in c.runs:

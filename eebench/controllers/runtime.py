@@ -1,6 +1,7 @@
 """Running a controller inside lerobot-eval's rollout, and what each episode records.
 
-:class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task`: its
+:class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task` (the
+episode pipeline, :mod:`eebench.episodes`, runs it for ``eval --controller``): its
 ``policy.select_action`` keeps lerobot's action queue, and whenever the queue is empty it asks
 the controller for the next chunk. Each chunk is one ``ExitedPolicy.chunk(observation, noise)``:
 the controller's ``run(budget)`` calls share what runs of one observation and one noise draw
@@ -24,19 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from eebench.controllers.base import ChunkContext, Controller
-
-TOKEN_BUDGET = (0, 0, 0)  # what a controller episode stores as its (V, A, D): the budgets are in budget_counts
-
-
-@dataclass(frozen=True)
-class ControllerToken:
-    """Stands in for a budget in run_task's per-task budget lists: 'this task, under the controller'."""
-
-    task: str
-    V: int = 0
-    A: int = 0
-    D: int = 0
-
+from eebench.mode import DEFAULT_MODE, Mode
 
 @dataclass
 class EpisodeStats:
@@ -57,18 +46,17 @@ class EpisodeStats:
             self.model_s += run.seconds
 
     def budget_counts(self) -> dict[str, int]:
-        """``{"V,A,D": runs}``: the JSON the store keeps."""
-        return {",".join(map(str, b.as_list())): n for b, n in sorted(self.runs.items())}
+        """``{"V,A,D": runs}`` (:attr:`Budget.key`): the JSON the store keeps."""
+        return {b.key: n for b, n in sorted(self.runs.items())}
 
     def budget_work(self) -> dict[str, dict[str, float]]:
         """``{"V,A,D": {phase: share}}``: per budget, the summed share of its own work its runs computed
         (a fresh run: 1 in every phase it has; the JSON the store keeps beside ``budget_counts``)."""
-        return {",".join(map(str, b.as_list())): {k: round(v, 9) for k, v in sorted(w.items())}
-                for b, w in sorted(self.work.items())}
+        return {b.key: {k: round(v, 9) for k, v in sorted(w.items())} for b, w in sorted(self.work.items())}
 
     def chunk_budgets(self) -> list[str]:
-        """The budget executed at each chunk, as ``"V,A,D"``."""
-        return [",".join(map(str, b.as_list())) for b in self.executed]
+        """The budget executed at each chunk, as ``"V,A,D"`` (:attr:`Budget.key`)."""
+        return [b.key for b in self.executed]
 
     @property
     def overhead_ms_per_chunk(self) -> float | None:
@@ -78,6 +66,11 @@ class EpisodeStats:
     def model_ms_per_chunk(self) -> float | None:
         """Measured model time per chunk (shared runs: what was actually computed)."""
         return 1000.0 * self.model_s / self.chunks if self.chunks else None
+
+    def report(self) -> dict:
+        """What the episode's stored record keeps of it (:class:`~eebench.store.EpisodeRecord`'s controller fields)."""
+        return {"budget_counts": self.budget_counts(), "chunk_budgets": self.chunk_budgets(), "chunks": self.chunks,
+                "controller_overhead_ms": self.overhead_ms_per_chunk, "budget_work": self.budget_work()}
 
 
 class _ControlledPolicy:
@@ -115,12 +108,13 @@ class _ControlledPolicy:
 
 
 class ControlledHandle:
-    """A rollout handle whose chunks a controller chooses. ``budget_context`` below sets the task."""
+    """A rollout handle whose chunks a controller chooses, every run in ``mode``; ``task`` (set by
+    whoever runs the episodes, before a task's episodes) is what the controller is told it runs."""
 
-    def __init__(self, exited, controller: Controller, kv_synthesis: bool = True, truncate: bool = False) -> None:
+    def __init__(self, exited, controller: Controller, mode: Mode = DEFAULT_MODE) -> None:
         self.exited = exited
         self.controller = controller
-        self.kv_synthesis, self.truncate = kv_synthesis, truncate
+        self.mode = mode
         self.policy = _ControlledPolicy(self)
         self.task: str | None = None
         self.instruction = ""
@@ -150,7 +144,7 @@ class ControlledHandle:
         ctx = ChunkContext(task=self.task or "", instruction=self.instruction, observation=observation,
                            chunk_index=stats.chunks, history=tuple(stats.executed))
         t0 = time.perf_counter()
-        with self.exited.chunk(observation, noise, kv_synthesis=self.kv_synthesis, truncate=self.truncate) as chunk:
+        with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
             actions, budget = self.controller.act(ctx, chunk.run)
         wall = time.perf_counter() - t0
         stats.add_runs(chunk.runs)
@@ -158,11 +152,3 @@ class ControlledHandle:
         stats.chunks += 1
         stats.executed.append(budget)
         return actions
-
-
-def budget_context(handle: ControlledHandle, token: ControllerToken):
-    """run_task's ``budget_context`` for controller runs: tell the handle which task runs next."""
-    import contextlib
-
-    handle.task = token.task
-    return contextlib.nullcontext()

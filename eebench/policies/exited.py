@@ -29,9 +29,12 @@ from torch import nn
 
 from eebench import __version__
 from eebench.budget import Budget
+from eebench import mode as modes
+from eebench.mode import DEFAULT_MODE, Mode
 from eebench.errors import EEBenchError
 from eebench.policies.adapter import RunOptions, adapter_for
 from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
+from eebench.provenance import name_policy_id
 
 EXITS_WEIGHTS = "exits.safetensors"
 EXITS_META = "exits.json"
@@ -166,10 +169,11 @@ class ExitedPolicy:
 
     # --- running ---
     @contextlib.contextmanager
-    def use_budget(self, budget: str | Budget, kv_synthesis: bool = True, truncate: bool = False):
-        """Within the block, the lerobot policy's own inference runs at ``budget``."""
+    def use_budget(self, budget: str | Budget, mode: Mode = DEFAULT_MODE):
+        """Within the block, the lerobot policy's own inference runs at ``budget`` in ``mode``
+        (:mod:`eebench.mode`: ``exits``, ``truncate`` or ``no-kv-synthesis``)."""
         budget = self.budget(budget)
-        sampler = self.adapter.budget_sampler(budget, self.exits, RunOptions(kv_synthesis, truncate))
+        sampler = self.adapter.budget_sampler(budget, self.exits, run_options(mode))
         restore = self.adapter.install_sampler(sampler)
         try:
             yield budget
@@ -178,18 +182,18 @@ class ExitedPolicy:
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, budget: str | Budget | None = None, noise=None,
-                             kv_synthesis: bool = True, truncate: bool = False) -> torch.Tensor:
-        """One action chunk at ``budget`` (default: full) through lerobot's ``predict_action_chunk``."""
-        with self.use_budget(budget or self.full_budget, kv_synthesis=kv_synthesis, truncate=truncate):
+                             mode: Mode = DEFAULT_MODE) -> torch.Tensor:
+        """One action chunk at ``budget`` (default: full) in ``mode`` through lerobot's ``predict_action_chunk``."""
+        with self.use_budget(budget or self.full_budget, mode=mode):
             return self.policy.predict_action_chunk(batch, noise=noise)
 
     @contextlib.contextmanager
-    def chunk(self, batch: dict, noise=None, kv_synthesis: bool = True, truncate: bool = False):
+    def chunk(self, batch: dict, noise=None, mode: Mode = DEFAULT_MODE):
         """Within the block, ``run(budget)`` computes one chunk's actions at any budgets, sharing their work.
 
         Every run sees ``batch`` and ``noise`` (default: one draw of lerobot's ``sample_noise``,
         from the global RNG) and returns what ``predict_action_chunk(batch, budget, noise=noise)``
-        returns, bit for bit; what the runs have in common is computed once
+        (in ``mode``) returns, bit for bit; what the runs have in common is computed once
         (:mod:`eebench.policies.chunk`), and ``runs`` records what each computed and reused.
 
             >>> with ep.chunk(batch, noise) as c:                                  # doctest: +SKIP
@@ -199,7 +203,7 @@ class ExitedPolicy:
             device = next(self.policy.parameters()).device
             noise = torch.normal(mean=0.0, std=1.0, size=self.noise_shape(len(next(iter(batch.values())))),
                                  dtype=torch.float32, device=device)
-        chunk = Chunk(self, batch, noise, RunOptions(kv_synthesis, truncate))
+        chunk = Chunk(self, batch, noise, run_options(mode))
         try:
             yield chunk
         finally:
@@ -245,8 +249,6 @@ class ExitedPolicy:
         checkpoint retrained at the same path gets new rows), else the hash of the loaded state
         dict; only a policy loaded without weights (meta) and without either falls back to its name.
         """
-        from eebench.store import name_policy_id
-
         if self.loaded.revision:
             return self.loaded.revision
         weights = self.base_identity()["base_weights_hash"]
@@ -363,9 +365,13 @@ class Chunk:
         self._open = False
 
 
-def load_exited(source: str, device: str = "cpu", exits: str | None = None) -> ExitedPolicy:
-    """Module-level constructor for worker processes: ``PolicySpec(loader="eebench.policies.exited:load_exited")``."""
-    return ExitedPolicy.load(source, exits=exits, device=device)
+def run_options(mode: Mode) -> RunOptions:
+    """What ``mode`` asks of the family's sampler: the one place a mode becomes the adapter's options.
+
+    >>> run_options("truncate")
+    RunOptions(kv_synthesis=True, truncate=True)
+    """
+    return RunOptions(kv_synthesis=modes.kv_synthesis(mode), truncate=modes.truncate(mode))
 
 
 def exits_weight_names(directory: str | Path) -> list[str]:
