@@ -59,14 +59,20 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     # the controller's episodes, and a profile of every budget it ran, so its cost per chunk is known
     ran = db.episodes(benchmark="metaworld", policy=checkpoint, controller=None)
     ran = ran[ran["controller"].str.startswith("adaptive-steps:")]
-    assert len(ran) == 2 and all(ran["chunks"] > 0)
+    # calibrated on the demos' held-out frames at three target costs (two may share a threshold)
+    calibrated = manifest["stages"]["controllers"]["output"]["calibrated"]
+    specs = set(ran["controller"])
+    assert {c["target_cost"] for c in calibrated} == {0.3, 0.5, 0.7} and specs == {c["spec"] for c in calibrated}
+    assert all(",target=" in s and ",dataset=demos@" in s for s in specs)
+    assert len(ran) == 2 * len(specs) and all(ran["chunks"] > 0)
     budgets_run = {tuple(map(int, b.split(","))) for b in manifest["stages"]["controllers"]["output"]["budgets_run"]}
     assert {(8, 8, 1), (8, 8, 2)} <= budgets_run <= {(8, 8, 1), (8, 8, 2), (8, 8, 10)}  # the ladder 1-2-10
     have = db.profiles(policy=checkpoint, mode="exits")
     assert budgets_run <= set(zip(have["V"], have["A"], have["D"]))
     controllers = json.loads((reports / "controllers.json").read_text())
-    [row] = [r for r in controllers["rows"] if r["kind"] == "controller"]
-    assert row["episodes"] == 2 and row["gflops_per_chunk"] > 0
+    rows = [r for r in controllers["rows"] if r["kind"] == "controller"]
+    assert {r["name"] for r in rows} == specs
+    assert all(r["episodes"] == 2 and 0 < r["gflops_per_chunk"] <= r["gflops_naive_per_chunk"] for r in rows)
     best = json.loads((reports / "best_held_out.json").read_text())
     assert best["in_sample"]["n"] == best["held_out"]["n"] == 2
     for name in ("truncation", "ablation_kv", "compose", "best_held_out", "controllers"):

@@ -65,12 +65,20 @@ class FrameRuns:
 def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: str = "smolvla-tiny",
               exits: str | None = None, device: str = "cpu", mode: str = "exits", show_progress: bool = True) -> dict:
     """The calibrated controller (its spec) and what was measured; see the module docstring."""
+    return calibrate_targets(spec, dataset, [target], frames, policy, exits, device, mode, show_progress)[0]
+
+
+def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int = 64, policy: str = "smolvla-tiny",
+                      exits: str | None = None, device: str = "cpu", mode: str = "exits",
+                      show_progress: bool = True) -> list[dict]:
+    """:func:`calibrate` at several target costs from one pass over the frames (one document each)."""
     from eebench import mode as modes
     from eebench.controllers import parse_controller
     from eebench.controllers.base import AgreementLadder
 
-    if not 0 < target <= 1:
-        raise EEBenchError(f"--target-cost {target} must be a fraction of the full budget's cost in (0, 1]")
+    for target in targets:
+        if not 0 < target <= 1:
+            raise EEBenchError(f"--target-cost {target} must be a fraction of the full budget's cost in (0, 1]")
     if frames < 1:
         raise EEBenchError(f"--frames {frames} must be >= 1")
     controller = parse_controller(spec)  # before any model is built
@@ -112,14 +120,17 @@ def calibrate(spec: str, dataset: str, target: float, frames: int = 64, policy: 
         return sum(_replay(bound, f, prices) for f in per_frame) / len(per_frame) / prices[full]["total"]
 
     candidates = {0.0} | {d for f in per_frame for d in _differences(controller, f)}
-    threshold, achieved = choose_threshold(candidates, mean_cost, target)
     identity = dataset_identity(root, held)
-    chosen = replace(controller, threshold=float(threshold), target=target, dataset=identity)
-    return {"spec": chosen.spec, "controller": controller.name, "threshold": chosen.threshold, "target_cost": target,
-            "achieved_cost": achieved, "frames": len(held), "dataset": identity, "dataset_root": str(root),
-            "policy": policy, "exits": exits, "mode": mode, "full_budget": full.as_list(),
-            "full_gflops": prices[full]["total"],
-            "cost_floor": mean_cost(max(candidates)), "cost_ceiling": mean_cost(0.0)}
+    docs = []
+    for target in targets:
+        threshold, achieved = choose_threshold(candidates, mean_cost, target)
+        chosen = replace(controller, threshold=float(threshold), target=target, dataset=identity)
+        docs.append({"spec": chosen.spec, "controller": controller.name, "threshold": chosen.threshold,
+                     "target_cost": target, "achieved_cost": achieved, "frames": len(held), "dataset": identity,
+                     "dataset_root": str(root), "policy": policy, "exits": exits, "mode": mode,
+                     "full_budget": full.as_list(), "full_gflops": prices[full]["total"],
+                     "cost_floor": mean_cost(max(candidates)), "cost_ceiling": mean_cost(0.0)})
+    return docs
 
 
 def _prices(ep, controller, batch: dict, mode: str) -> dict:

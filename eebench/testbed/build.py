@@ -14,8 +14,9 @@ Meta-World scripted-expert demos with lerobot's own trainer, then its exits are 
 the single-axis and joint budgets are evaluated on held-out seeds (1000 and up; demos use 0..999).
 With ``modes`` on, the ``truncation`` stage runs mode ``truncate`` at every exit depth on both
 axes, ``kv`` runs mode ``no-kv-synthesis`` (episodes and profiles) at every budget with V < A,
-``compose`` evaluates the joint budget of ``eebench compose``, ``controllers`` runs each
-per-chunk controller of the config (``eval --controller``) and profiles the budgets they ran, and
+``compose`` evaluates the joint budget of ``eebench compose``, ``controllers`` calibrates each
+per-chunk controller of the config at its target costs on the demos' held-out frames (``eebench
+controllers calibrate``), runs it (``eval --controller``) and profiles the budgets they ran, and
 ``plots`` writes the exits-vs-truncation and controllers figures and the JSON and markdown tables
 of ``ablation truncation``, ``ablation kv``, ``compose``, ``best --held-out`` and ``controllers``
 under ``<root>/<config>/report/``.
@@ -92,12 +93,17 @@ class TestbedConfig:
     exit depth on both axes), the ``kv`` stage (mode ``no-kv-synthesis`` at every evaluated budget
     with V < A, episodes and profiles), the ``compose`` stage (the joint budget of ``eebench
     compose``) and, in ``plots``, their figure and tables."""
-    controllers: tuple[str, ...] = ("adaptive-steps", "adaptive-steps:threshold=0.15", "consistency-exit",
-                                     "consistency-exit:threshold=0.15")
+    controllers: tuple[str, ...] = ("adaptive-steps", "adaptive-steps:rule=look-ahead", "consistency-exit",
+                                     "consistency-exit:rule=probe")
     """Controller specs the ``controllers`` stage evaluates (``eval --controller``, same tasks, seeds
-    and step limit as ``eval``); the router and task maps need no episodes of their own: ``eebench
-    controllers`` scores them on the static budgets' held-out seeds. Empty: no such stage. 0.15
-    besides the default 0.05: the 0.05 threshold lets almost no chunk stop early on this policy."""
+    and step limit as ``eval``), each at the thresholds ``eebench controllers calibrate`` chooses for
+    ``controller_targets`` on the demos' held-out frames (never on evaluation episodes); the router
+    and task maps need no episodes of their own: ``eebench controllers`` scores them on the static
+    budgets' held-out seeds. Empty: no such stage."""
+    controller_targets: tuple[float, ...] = (0.3, 0.5, 0.7)
+    """Mean costs per chunk, as fractions of the full budget's, each controller is calibrated for."""
+    calibration_frames: int = 64
+    """Held-out demo frames a threshold is calibrated on."""
     workers: int = 2
     """Processes for demos and evaluation."""
     profile_repeats: int = 5
@@ -114,7 +120,7 @@ CONFIGS = {
     "ci": TestbedConfig("ci", tasks="drawer-close", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
                         distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "8,8,2"),
                         eval_episodes=2, eval_max_steps=5, workers=1, profile_repeats=1,
-                        controllers=("adaptive-steps",)),
+                        controllers=("adaptive-steps",), calibration_frames=2),
 }
 
 
@@ -208,7 +214,8 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
                                           profile=lambda budgets: profile(budgets, "exits")))
     if config.controllers:
         stage("controllers", lambda: _controllers(results, checkpoint, exits, config, show_progress,
-                                                  profile=lambda budgets: profile(budgets, "exits")))
+                                                  profile=lambda budgets: profile(budgets, "exits"),
+                                                  demos=demos_dir, calibrations=root / "calibration.json"))
     reports = root / "report"
 
     def run_plots() -> list[str]:
@@ -292,13 +299,28 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
     return {**found.composition.to_json(), "evaluated": bool(lacking), "profiles": profiles}
 
 
-def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, show_progress: bool, profile) -> dict:
-    """Each controller of the config evaluated (resumable), then the budgets they ran profiled."""
+def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, show_progress: bool, profile,
+                 demos: Path, calibrations: Path) -> dict:
+    """Each controller of the config calibrated at each target cost on the demos' held-out frames
+    (kept in ``calibrations``, so a rebuild does not redo them), evaluated (resumable), then the
+    budgets they ran profiled."""
+    from eebench.controllers.calibrate import calibrate_targets
     from eebench.evaluate import EvalRequest, evaluate
     from eebench.store import ResultsStore
 
-    success, ran, identity = {}, set(), None
+    kept = json.loads(calibrations.read_text()) if calibrations.exists() else {}
+    specs = []
     for spec in config.controllers:
+        key = json.dumps([spec, list(config.controller_targets), checkpoint, exits, config.calibration_frames])
+        if key not in kept:
+            kept[key] = calibrate_targets(spec, str(demos), list(config.controller_targets), config.calibration_frames,
+                                          policy=checkpoint, exits=exits, show_progress=show_progress)
+            tmp = calibrations.with_suffix(".tmp")
+            tmp.write_text(json.dumps(kept, indent=2))
+            tmp.replace(calibrations)
+        specs += [doc["spec"] for doc in kept[key]]
+    success, ran, identity = {}, set(), None
+    for spec in dict.fromkeys(specs):  # two targets can calibrate to one threshold
         out = evaluate(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
@@ -310,9 +332,11 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
     for spec, counts in zip(episodes["controller"], episodes["budget_counts"]):
         if spec in success and counts:
             ran |= set(json.loads(counts))
-    # a controller's cost per chunk is the profiled cost of every budget it ran
+    # a controller's cost per chunk is priced by the profiles of the budgets it ran (per phase)
     profiles = profile(sorted(ran))
-    return {"success": success, "budgets_run": sorted(ran), "profiles": profiles}
+    calibrated = [{k: d[k] for k in ("spec", "target_cost", "achieved_cost", "cost_floor", "dataset")}
+                  for key in kept for d in kept[key] if d["spec"] in success]
+    return {"success": success, "budgets_run": sorted(ran), "profiles": profiles, "calibrated": calibrated}
 
 
 # The analyses the report stage runs through the real CLI, each answering one JSON document:
