@@ -35,9 +35,7 @@ from dataclasses import dataclass, replace
 
 from eebench.budget import Budget
 from eebench.controllers.base import AgreementLadder, first_agreement, register_controller, rms_difference
-from eebench.errors import unknown
 
-RULES = ("agreement", "look-ahead")
 
 
 def look_ahead_steps(e: float, threshold: float, steps) -> int:
@@ -51,7 +49,9 @@ def look_ahead_steps(e: float, threshold: float, steps) -> int:
 @register_controller("adaptive-steps")
 @dataclass(frozen=True)
 class AdaptiveSteps(AgreementLadder):
-    """Denoising steps per chunk from the agreement of successive integrations."""
+    """Denoising steps per chunk from the agreement of successive integrations, or a look-ahead."""
+
+    rules = ("agreement", "look-ahead")
 
     threshold: float = 0.05
     """Largest RMS difference (normalised action units) of two successive levels' actions that counts as agreement."""
@@ -70,17 +70,7 @@ class AdaptiveSteps(AgreementLadder):
     dataset: str | None = None
     """The identity of the frames ``threshold`` was calibrated on (name@hash/frames)."""
 
-    def identity(self):
-        # rule=agreement is what every adaptive-steps episode stored before rules existed ran: left
-        # out of the spec so those episodes keep their key
-        out = super().identity()
-        if out["rule"] == "agreement":
-            del out["rule"]
-        return out
-
     def resolve(self, policy):
-        if self.rule not in RULES:
-            raise unknown(f"rule of controller {self.name!r}", self.rule, RULES)
         full = policy.full_budget
         steps = self.steps or tuple(sorted({1, 2, full.D}))
         return replace(self, steps=steps, v=self.v or full.V, a=self.a or full.A)

@@ -278,10 +278,22 @@ class AgreementLadder(Controller):
     """
 
     per_chunk = True
+    rules: ClassVar[tuple[str, ...]] = ("agreement",)
+    """The values of the subclass's ``rule`` field; the first is the default."""
+
+    def identity(self) -> dict[str, Any]:
+        # the default rule is what every episode stored before rules existed ran: left out of
+        # the spec so those episodes keep their key
+        out = super().identity()
+        if out.get("rule") == self.rules[0]:
+            del out["rule"]
+        return out
 
     def bind(self, policy, fit=None):
         if self.threshold < 0:
             raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0")
+        if getattr(self, "rule", self.rules[0]) not in self.rules:
+            raise unknown(f"rule of controller {self.name!r}", self.rule, self.rules)
         bound = self.resolve(policy)
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):

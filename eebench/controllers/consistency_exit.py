@@ -32,15 +32,15 @@ from dataclasses import dataclass, replace
 
 from eebench.budget import Budget
 from eebench.controllers.base import AgreementLadder, first_agreement, register_controller
-from eebench.errors import unknown
 
-RULES = ("agreement", "probe")
 
 
 @register_controller("consistency-exit")
 @dataclass(frozen=True)
 class ConsistencyExit(AgreementLadder):
-    """Expert exit depth per chunk from the agreement of adjacent exits."""
+    """Expert exit depth per chunk from the agreement of adjacent exits (or of their one-step probes)."""
+
+    rules = ("agreement", "probe")
 
     threshold: float = 0.05
     """Largest RMS difference (normalised action units) of two adjacent exits' actions that counts as agreement."""
@@ -54,22 +54,11 @@ class ConsistencyExit(AgreementLadder):
     """``agreement`` (adjacent exits' whole integrations agree) or ``probe`` (their one-step
     probes agree, then one integration at the chosen exit); see the module docstring."""
     target: float | None = None
-    """The mean cost per chunk, as a fraction of the full budget's, ``threshold`` was calibrated for
-    (``eebench controllers calibrate``); None: set by hand."""
+    """As adaptive-steps': the target cost ``threshold`` was calibrated for (None: set by hand)."""
     dataset: str | None = None
-    """The identity of the frames ``threshold`` was calibrated on (name@hash/frames)."""
-
-    def identity(self):
-        # rule=agreement is what every consistency-exit episode stored before rules existed ran:
-        # left out of the spec so those episodes keep their key
-        out = super().identity()
-        if out["rule"] == "agreement":
-            del out["rule"]
-        return out
+    """As adaptive-steps': the frames it was calibrated on."""
 
     def resolve(self, policy):
-        if self.rule not in RULES:
-            raise unknown(f"rule of controller {self.name!r}", self.rule, RULES)
         full = policy.full_budget
         exits = self.exits or tuple(sorted(set(policy.expert_exits) | {full.A}))
         return replace(self, exits=exits, v=self.v or full.V, d=self.d or full.D)
