@@ -80,8 +80,8 @@ def test_every_budget_runs_and_exits_matter(pi0, batch, noise):
         if budget.D == 10 and (budget.V, budget.A) != (6, 6):
             assert not torch.equal(actions, full), budget
     ours = pi0.predict_action_chunk(dict(batch), Budget(2, 6, 3), noise=noise.clone())
-    for options in ({"kv_synthesis": False}, {"truncate": True}):
-        other = pi0.predict_action_chunk(dict(batch), Budget(2, 6, 3), noise=noise.clone(), **options)
+    for mode in ("no-kv-synthesis", "truncate"):
+        other = pi0.predict_action_chunk(dict(batch), Budget(2, 6, 3), noise=noise.clone(), mode=mode)
         assert torch.isfinite(other).all() and not torch.equal(ours, other)
 
 
