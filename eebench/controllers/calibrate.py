@@ -34,13 +34,18 @@ from eebench.errors import EEBenchError
 
 
 def choose_threshold(candidates: Iterable[float], cost: Callable[[float], float], target: float) -> tuple[float, float]:
-    """The smallest candidate whose cost is at most ``target`` (cost decreasing in the threshold); else the largest."""
-    ordered = sorted(set(candidates))
-    for t in ordered:
-        c = cost(t)
-        if c <= target:
-            return t, c
-    return ordered[-1], cost(ordered[-1])
+    """The smallest candidate whose cost is at most ``target`` (cost decreasing in the threshold);
+    when none is, the smallest that reaches the floor (the lowest cost any threshold gives).
+
+        >>> choose_threshold([0.0, 0.1, 0.2, 0.3], lambda t: max(0.8, 1.0 - t), 0.5)
+        (0.2, 0.8)
+    """
+    costs = {t: cost(t) for t in sorted(set(candidates))}
+    met = [t for t, c in costs.items() if c <= target]
+    if not met:
+        floor = min(costs.values())
+        met = [t for t, c in costs.items() if c == floor]
+    return met[0], costs[met[0]]
 
 
 def dataset_identity(root: Path, frames: list[int]) -> str:
