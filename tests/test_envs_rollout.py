@@ -140,7 +140,7 @@ def test_workers_equal_in_process(tiny):
     from its recipe, give the rows this process gives, every episode reported as it ends."""
     from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
 
-    kw = dict(look=Look("fast", 64), max_steps=10, record_actions=True)
+    kw = {"look": Look("fast", 64), "max_steps": 10, "record_actions": True}
     here = [r for task in ("reach", "door-open") for r in run_task(tiny, task, 1, **kw)]
     job = UnitJob(PolicyRecipe("smolvla-tiny"), "metaworld", "fast@64", 1000, 10, threads=1, record_actions=True)
     units = [Unit("reach-v3", None, "exits", (0,)), Unit("door-open-v3", None, "exits", (0,))]

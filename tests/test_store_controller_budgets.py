@@ -15,7 +15,7 @@ from eebench.store import SCHEMA_VERSION, EpisodeRecord, ResultsStore
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "store_v4.sqlite"
 ADAPTIVE = "adaptive-steps:threshold=0.05,steps=1-2-10,v=8,a=8"
-KEY = dict(render="fast@64", step_limit=20, policy_id="tiny-fp")
+KEY = {"render": "fast@64", "step_limit": 20, "policy_id": "tiny-fp"}
 
 
 def raw(path: Path, sql: str) -> list[tuple]:

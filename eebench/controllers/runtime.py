@@ -25,6 +25,7 @@ from eebench.budget import Budget
 from eebench.controllers.base import ChunkContext, Controller
 from eebench.mode import DEFAULT_MODE, Mode
 
+
 @dataclass
 class EpisodeStats:
     chunks: int = 0

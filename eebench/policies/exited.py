@@ -28,10 +28,10 @@ import torch
 from torch import nn
 
 from eebench import __version__
-from eebench.budget import Budget
 from eebench import mode as modes
-from eebench.mode import DEFAULT_MODE, Mode
+from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.mode import DEFAULT_MODE, Mode
 from eebench.policies.adapter import RunOptions, adapter_for
 from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
 from eebench.provenance import name_policy_id

@@ -23,7 +23,6 @@ from eebench.store.schema import (
 )
 
 
-
 def _v1_step_limit(run_extra: str | None, benchmark: str, group: str, task: str) -> int:
     """A v1 episode's limit: its eval run's ``--max-steps`` (kept in the run's extra), else the benchmark's own."""
     try:

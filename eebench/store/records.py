@@ -14,7 +14,6 @@ from eebench.mode import check as check_mode
 from eebench.provenance import name_policy_id
 from eebench.store.schema import NO_EXITS, STATIC_CONTROLLER, UNKNOWN_STEP_LIMIT
 
-
 # The defaults a record's key columns get when left out, frozen here with the schema: a default
 # is part of every key it fills, so it may change only with a migration (see the package
 # docstring), never because a benchmark's own look or limit moved; and the store imports no
