@@ -27,6 +27,7 @@ from typing import Any
 from eebench.controllers.base import ChunkContext, Controller
 from eebench.mode import DEFAULT_MODE, Mode
 
+
 @dataclass
 class EpisodeStats:
     chunks: int = 0
