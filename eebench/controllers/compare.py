@@ -16,7 +16,8 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
   not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
 
 Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
-per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
+per chunk; controller rows cost what :mod:`eebench.controllers.cost` says: what their runs
+computed (shared), and beside it (``gflops_naive_per_chunk``) every run from scratch.
 """
 
 from __future__ import annotations
@@ -64,9 +65,7 @@ def _budget_detail(choice: Assignment) -> dict:
 
 
 def _cost_lookup(costs: pd.DataFrame) -> dict:
-    return {
-        (int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)
-    }
+    return {(int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)}
 
 
 def score_assignment(name: str, kind: str, judged: str, episodes: pd.DataFrame, assign: Assignment,
@@ -93,10 +92,7 @@ def best_static(episodes: pd.DataFrame, costs: dict) -> tuple | None:
     candidates = [b for b in pooled.index if cover[b] == len(tasks)]
     if not candidates:
         return None
-    return min(
-        candidates,
-        key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)),
-    )
+    return min(candidates, key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)))
 
 
 def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple, rates: pd.DataFrame | None = None) -> Assignment:
@@ -130,8 +126,7 @@ def _paired(row: list[dict], ref: list[dict]):
 def instruction_groups(instructions: dict[str, str]) -> list[list[str]]:
     """Tasks grouped by instruction text (only groups of two or more): routed as one unseen instruction.
 
-    >>> instruction_groups({"push-v3": "Push the puck to a goal", "push-back-v3": "Push the puck to a goal",
-    ...                     "reach-v3": "Reach"})
+    >>> instruction_groups({"push-v3": "Push the puck to a goal", "push-back-v3": "Push the puck to a goal", "reach-v3": "Reach"})
     [['push-back-v3', 'push-v3']]
     """
     by: dict[str, list[str]] = {}
@@ -255,7 +250,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
                         held.n, round(held.successes), wmean([r.gflops for r in parts]),
                         wmean([r.latency_ms for r in parts]), detail, held.rate))
 
-    for row in controller_rows(store, benchmark, scope, costs_df):
+    for row in controller_rows(store, benchmark, scope, costs_df, options.device, options.flops):
         outcomes[len(rows)] = [dict(row.outcomes)]
         rows.append(row)
     docs = [r.doc() for r in rows]
@@ -273,10 +268,11 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
             "instruction_groups": groups, "folds": checks, "notes": notes, "rows": docs}
 
 
-def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
-    """One row per controller spec stored for the scope (``eval --controller``)."""
+def controller_rows(store, benchmark: str, scope, costs_df, device=None, flops: str = "profiler") -> list[Row]:
+    """One row per controller spec stored for the scope (``eval --controller``): its cost is what its
+    runs computed (shared), with the naive cost (every run from scratch) beside it."""
     from eebench.controllers.base import controller_class
-    from eebench.controllers.cost import chunk_costs
+    from eebench.controllers.cost import chunk_costs, phase_costs
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
     from eebench.summary import counted_once
 
@@ -285,6 +281,7 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
     df = counted_once(df, scope.exits_id, also=["controller"])
     read = _seeds_read(store)
+    phases = phase_costs(store, scope, device, flops)
     rows = []
     for spec, eps in df.groupby("controller", sort=True):
         name = spec.partition(":")[0]
@@ -296,27 +293,19 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         if cls.fitted:  # only episodes whose seed the fit did not read (eval runs no others)
             eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
             judged = "held-out"
-        cost = chunk_costs(eps.to_dict("records"), costs_df)
-        rows.append(
-            Row(
-                spec,
-                "controller",
-                judged,
-                len(eps),
-                int(eps["success"].sum()),
-                cost.gflops,
-                cost.latency_ms,
-                {
-                    "chunks": cost.chunks,
-                    "budget_runs": cost.runs,
-                    "overhead_ms_per_chunk": cost.overhead_ms,
-                    "unprofiled_budgets": [list(b) for b in cost.unprofiled],
-                    "executed": _executed_shares(eps["chunk_budgets"]),
-                },
-                outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"])),
-            )
-        )
+        cost = chunk_costs(eps.to_dict("records"), costs_df, phases)
+        rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
+                        {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
+                         "gflops_naive_per_chunk": _finite(cost.gflops_naive),
+                         "latency_naive_ms_per_chunk": _finite(cost.latency_naive_ms),
+                         "unprofiled_budgets": [list(b) for b in cost.unprofiled],
+                         "executed": _executed_shares(eps["chunk_budgets"])},
+                        outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"]))))
     return rows
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def _executed_shares(chunk_budgets) -> dict[str, float]:

@@ -3,16 +3,18 @@
 :class:`ControlledHandle` is a policy handle for :func:`eebench.envs.rollout.run_task` (the
 episode pipeline, :mod:`eebench.episodes`, runs it for ``eval --controller``): its
 ``policy.select_action`` keeps lerobot's action queue, and whenever the queue is empty it asks
-the controller for the next chunk. The controller runs the exit-enabled policy through its public
-API only (``ExitedPolicy.predict_action_chunk(batch, budget, noise=...)``), every run of one chunk
-with the same noise: the episode's own (``EpisodeNoise``, which the rollout passes to
-``predict_action_chunk``), so ``static:B`` executes exactly the actions ``--vad B`` executes. The instruction is read
-from the observation the
-rollout hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
+the controller for the next chunk. Each chunk is one ``ExitedPolicy.chunk(observation, noise)``:
+the controller's ``run(budget)`` calls share what runs of one observation and one noise draw
+have in common (:mod:`eebench.policies.chunk`) and each returns exactly what
+``predict_action_chunk(observation, budget, noise=noise)`` returns. The noise is the episode's own
+(``EpisodeNoise``, which the rollout passes to ``predict_action_chunk``), so ``static:B`` executes
+exactly the actions ``--vad B`` executes. The instruction is read from the observation the rollout
+hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
 
 Per episode (:attr:`ControlledHandle.episode_stats`): the chunks, the budgets run (counts, every
-run counted: a probe is paid for), the budget executed per chunk, and the controller's own time
-(the chunk's wall time minus its model runs), which cost accounting adds to each chunk.
+run counted: a probe is paid for), the work each budget's runs computed (per phase, as a share of
+that budget's own: what the shared cost is summed from), the budget executed per chunk, the
+model's measured time and the controller's own time (the chunk's wall time minus its model runs).
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from eebench.budget import Budget
 from eebench.controllers.base import ChunkContext, Controller
 from eebench.mode import DEFAULT_MODE, Mode
 
@@ -31,12 +32,28 @@ from eebench.mode import DEFAULT_MODE, Mode
 class EpisodeStats:
     chunks: int = 0
     runs: Counter = field(default_factory=Counter)  # budget -> model runs
+    work: dict = field(default_factory=dict)  # budget -> {phase: summed share of that budget's own work computed}
     executed: list = field(default_factory=list)  # budget executed per chunk
+    model_s: float = 0.0
     overhead_s: float = 0.0
+
+    def add_runs(self, runs) -> None:
+        """Count a chunk's runs (:class:`eebench.policies.chunk.RunWork`)."""
+        for run in runs:
+            self.runs[run.budget] += 1
+            work = self.work.setdefault(run.budget, {})
+            for phase, share in run.fractions().items():
+                work[phase] = work.get(phase, 0.0) + share
+            self.model_s += run.seconds
 
     def budget_counts(self) -> dict[str, int]:
         """``{"V,A,D": runs}`` (:attr:`Budget.key`): the JSON the store keeps."""
         return {b.key: n for b, n in sorted(self.runs.items())}
+
+    def budget_work(self) -> dict[str, dict[str, float]]:
+        """``{"V,A,D": {phase: share}}``: per budget, the summed share of its own work its runs computed
+        (a fresh run: 1 in every phase it has; the JSON the store keeps beside ``budget_counts``)."""
+        return {b.key: {k: round(v, 9) for k, v in sorted(w.items())} for b, w in sorted(self.work.items())}
 
     def chunk_budgets(self) -> list[str]:
         """The budget executed at each chunk, as ``"V,A,D"`` (:attr:`Budget.key`)."""
@@ -46,10 +63,15 @@ class EpisodeStats:
     def overhead_ms_per_chunk(self) -> float | None:
         return 1000.0 * self.overhead_s / self.chunks if self.chunks else None
 
+    @property
+    def model_ms_per_chunk(self) -> float | None:
+        """Measured model time per chunk (shared runs: what was actually computed)."""
+        return 1000.0 * self.model_s / self.chunks if self.chunks else None
+
     def report(self) -> dict:
         """What the episode's stored record keeps of it (:class:`~eebench.store.EpisodeRecord`'s controller fields)."""
         return {"budget_counts": self.budget_counts(), "chunk_budgets": self.chunk_budgets(), "chunks": self.chunks,
-                "controller_overhead_ms": self.overhead_ms_per_chunk}
+                "controller_overhead_ms": self.overhead_ms_per_chunk, "budget_work": self.budget_work()}
 
 
 class _ControlledPolicy:
@@ -120,23 +142,14 @@ class ControlledHandle:
         device = next(self.exited.policy.parameters()).device
         if noise is None:  # lerobot's sample_noise: torch.normal(0, 1, size, float32, device), global RNG
             noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(1), dtype=torch.float32, device=device)
-        model_s = 0.0
-
-        def run(budget: Budget):
-            nonlocal model_s
-            t0 = time.perf_counter()
-            actions = self.exited.predict_action_chunk(observation, budget, noise=noise, mode=self.mode)
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            model_s += time.perf_counter() - t0
-            stats.runs[budget] += 1
-            return actions
-
         ctx = ChunkContext(task=self.task or "", instruction=self.instruction, observation=observation,
                            chunk_index=stats.chunks, history=tuple(stats.executed))
         t0 = time.perf_counter()
-        actions, budget = self.controller.act(ctx, run)
-        stats.overhead_s += max(0.0, time.perf_counter() - t0 - model_s)
+        with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
+            actions, budget = self.controller.act(ctx, chunk.run)
+        wall = time.perf_counter() - t0
+        stats.add_runs(chunk.runs)
+        stats.overhead_s += max(0.0, wall - sum(r.seconds for r in chunk.runs))
         stats.chunks += 1
         stats.executed.append(budget)
         return actions

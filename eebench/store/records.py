@@ -94,6 +94,8 @@ class EpisodeRecord:
     chunk_budgets: list[str] | None = None
     chunks: int | None = None
     controller_overhead_ms: float | None = None
+    # schema v6: see migrate_v6_budget_work
+    budget_work: dict[str, dict[str, float]] | None = None
 
     def __post_init__(self) -> None:
         if (self.budget is None) != ((self.controller or STATIC_CONTROLLER) != STATIC_CONTROLLER):
@@ -121,6 +123,10 @@ class EpisodeRecord:
                 None if self.budget_counts is None else json.dumps(self.budget_counts, sort_keys=True),
                 None if self.chunk_budgets is None else json.dumps(self.chunk_budgets), self.chunks,
                 self.controller_overhead_ms)
+
+    def work_row(self) -> tuple:
+        """The v6 columns in :data:`WORK_COLUMNS` order."""
+        return (None if self.budget_work is None else json.dumps(self.budget_work, sort_keys=True),)
 
 
 @dataclass(frozen=True)
