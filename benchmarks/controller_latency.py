@@ -96,10 +96,14 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "controller_latency.json").write_text(json.dumps(doc, indent=2))
-    lines = [f"# Per-chunk CPU latency: adaptive-steps shared vs naive ({args.preset})", "",
-             f"`PYTHONPATH=. python benchmarks/controller_latency.py --repeats {args.repeats}`; one run, "
-             f"{args.repeats} interleaved repeats after {args.warmup} warm-up, {torch.get_num_threads()} torch threads. "
-             f"Ratios are to static D=10 (the full budget {tuple(full.as_list())}) measured in the same run.", ""]
+    lines = [
+        f"# Per-chunk CPU latency: adaptive-steps shared vs naive ({args.preset})",
+        "",
+        f"`PYTHONPATH=. python benchmarks/controller_latency.py --repeats {args.repeats}`; one run, "
+        f"{args.repeats} interleaved repeats after {args.warmup} warm-up, {torch.get_num_threads()} torch threads. "
+        f"Ratios are to static D=10 (the full budget {tuple(full.as_list())}) measured in the same run.",
+        "",
+    ]
     if args.note:
         lines += [f"Machine: {args.note}", ""]
     lines += ["| case | median ms | p10-p90 ms | ratio to full |", "|---|---|---|---|"]

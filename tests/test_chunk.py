@@ -82,13 +82,22 @@ def _controllers(tmp_path):
 
     path = tmp_path / "map.json"
     path.write_text(json.dumps({"policy": "p", "benchmark": "metaworld", "budgets": {"reach-v3": [4, 6, 3]}}))
-    rates = pd.DataFrame({"task": ["reach-v3"] * 2, "V": [8, 2], "A": [8, 4], "D": [10, 2], "n": [4, 4], "successes": [1, 3]})
+    rates = pd.DataFrame(
+        {"task": ["reach-v3"] * 2, "V": [8, 2], "A": [8, 4], "D": [10, 2], "n": [4, 4], "successes": [1, 3]}
+    )
     router = Router(fit=RouterFit.build(rates, pd.DataFrame(), {"reach-v3": "Reach a goal position"}))
-    return [parse_controller("static:4,6,3"), parse_controller(f"task-map:{path}"), router,
-            parse_controller("adaptive-steps:threshold=0.3"), parse_controller("adaptive-steps:threshold=0.3,rule=look-ahead"),
-            parse_controller("adaptive-steps:threshold=0,steps=1-3-10"), parse_controller("consistency-exit:threshold=0.3"),
-            parse_controller("consistency-exit:threshold=0,v=4"), parse_controller("consistency-exit:threshold=0.3,rule=probe"),
-            parse_controller("consistency-exit:threshold=0,rule=probe,v=4,d=3")]
+    return [
+        parse_controller("static:4,6,3"),
+        parse_controller(f"task-map:{path}"),
+        router,
+        parse_controller("adaptive-steps:threshold=0.3"),
+        parse_controller("adaptive-steps:threshold=0.3,rule=look-ahead"),
+        parse_controller("adaptive-steps:threshold=0,steps=1-3-10"),
+        parse_controller("consistency-exit:threshold=0.3"),
+        parse_controller("consistency-exit:threshold=0,v=4"),
+        parse_controller("consistency-exit:threshold=0.3,rule=probe"),
+        parse_controller("consistency-exit:threshold=0,rule=probe,v=4,d=3"),
+    ]
 
 
 def test_every_controller_through_the_cache_executes_what_fresh_runs_give(trained_like, tmp_path):
@@ -129,7 +138,11 @@ def test_look_ahead_rule_picks_d_from_the_two_velocities(tiny):
     c = parse_controller(f"adaptive-steps:rule=look-ahead,threshold={e}").bind(ep)
     with ep.chunk(batch, noise) as chunk:
         _, budget = c.act(None, chunk.run)
-    assert budget == Budget(8, 8, 2) and [r.budget for r in chunk.runs] == [Budget(8, 8, 1), Budget(8, 8, 2), Budget(8, 8, 2)]
+    assert budget == Budget(8, 8, 2) and [r.budget for r in chunk.runs] == [
+        Budget(8, 8, 1),
+        Budget(8, 8, 2),
+        Budget(8, 8, 2),
+    ]
     assert chunk.runs[-1].computed["denoising"] == 0  # the chosen D=2 was the look-ahead itself
 
 
@@ -182,9 +195,25 @@ def test_consistency_exits_cost_floor_is_below_the_full_budget(tiny, tiny_prices
 
 
 def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
-    p = subprocess.run([*CLI, "controllers", "calibrate", "adaptive-steps", "--dataset", str(tiny_dataset),
-                        "--target-cost", "0.7", "--frames", "3", "--json"], capture_output=True, text=True, env=cli_env(),
-                       timeout=600)
+    p = subprocess.run(
+        [
+            *CLI,
+            "controllers",
+            "calibrate",
+            "adaptive-steps",
+            "--dataset",
+            str(tiny_dataset),
+            "--target-cost",
+            "0.7",
+            "--frames",
+            "3",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        env=cli_env(),
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     doc = json.loads(p.stdout)
     c = parse_controller(doc["spec"])
@@ -192,7 +221,19 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
     assert doc["dataset"].startswith(tiny_dataset.name + "@") and doc["dataset"].endswith("/3")
     assert doc["achieved_cost"] <= 0.7 or doc["achieved_cost"] == doc["cost_floor"]
     assert doc["cost_floor"] <= doc["achieved_cost"] <= doc["cost_ceiling"]
-    for bad, what in ((["--target-cost", "0"], "--target-cost 0.0 must be"), (["--dataset", "/nonexistent"], "not a local LeRobotDataset")):
-        args = ["controllers", "calibrate", "adaptive-steps", "--dataset", str(tiny_dataset), "--target-cost", "0.5", *bad]
+    for bad, what in (
+        (["--target-cost", "0"], "--target-cost 0.0 must be"),
+        (["--dataset", "/nonexistent"], "not a local LeRobotDataset"),
+    ):
+        args = [
+            "controllers",
+            "calibrate",
+            "adaptive-steps",
+            "--dataset",
+            str(tiny_dataset),
+            "--target-cost",
+            "0.5",
+            *bad,
+        ]
         q = subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=120)
         assert q.returncode == 2 and q.stderr.count("\n") == 1 and what in q.stderr, q.stderr

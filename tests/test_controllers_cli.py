@@ -86,7 +86,13 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
     # shared: D=1 pays the prefix and one step, D=2 one more step (of its two), D=10 nine (of ten)
     work = json.loads(row["budget_work"])
     assert work["8,8,2"]["denoising"] == pytest.approx(counts["8,8,2"] / 2) and work["8,8,2"]["prefix"] == 0
-    assert work["8,8,1"] == {"backbone_layers": 4.0, "denoising": 4.0, "kv_synthesis": 0.0, "prefix": 4.0, "vlm_exit": 0.0}
+    assert work["8,8,1"] == {
+        "backbone_layers": 4.0,
+        "denoising": 4.0,
+        "kv_synthesis": 0.0,
+        "prefix": 4.0,
+        "vlm_exit": 0.0,
+    }
     from eebench.controllers.cost import PhaseCost
 
     phase = {b: PhaseCost.of(json.loads(prof.loc[tuple(map(int, b.split(","))), "breakdown"])) for b in counts}

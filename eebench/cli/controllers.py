@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
 from typer.core import TyperGroup
 
 from eebench.cli.app import app
@@ -89,13 +88,23 @@ def controllers_cmd(
             return "-"
         return f"{100 * d['difference']:+.0f} [{100 * d['ci_low']:+.0f},{100 * d['ci_high']:+.0f}]"
 
-    table = pd.DataFrame([{
-        "name": short_name(r["name"]) if r["kind"] == "controller" else r["name"],  # specs in full below
-        "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
-        "SR % [95%]": "-" if r["rate"] is None else f"{100 * r['rate']:.1f} [{pct(r['ci_low'])},{pct(r['ci_high'])}]",
-        "Δ pp [95%]": delta(r),
-        "GFLOPs": r["gflops_per_chunk"], "naive_gflops": r.get("gflops_naive_per_chunk"), "ms": r["latency_ms_per_chunk"],
-    } for r in doc["rows"]])
+    table = pd.DataFrame(
+        [
+            {
+                "name": short_name(r["name"]) if r["kind"] == "controller" else r["name"],  # specs in full below
+                "judged": short.get(r["judged"], r["judged"]),
+                "n": r["episodes"],
+                "SR % [95%]": "-"
+                if r["rate"] is None
+                else f"{100 * r['rate']:.1f} [{pct(r['ci_low'])},{pct(r['ci_high'])}]",
+                "Δ pp [95%]": delta(r),
+                "GFLOPs": r["gflops_per_chunk"],
+                "naive_gflops": r.get("gflops_naive_per_chunk"),
+                "ms": r["latency_ms_per_chunk"],
+            }
+            for r in doc["rows"]
+        ]
+    )
     print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})",
                 headers={"naive_gflops": "naive"})
     detect = [r["vs_best_static"]["detectable"] for r in doc["rows"] if r.get("vs_best_static", {}).get("detectable")]
@@ -119,9 +128,15 @@ def controllers_cmd(
 
 @controllers_app.command("calibrate")
 def calibrate_cmd(
-    spec: Annotated[str, typer.Argument(help="Controller spec: adaptive-steps or consistency-exit (its threshold is chosen).")],
-    dataset: Annotated[Path, typer.Option("--dataset", help="A local LeRobotDataset directory; its held-out frames are used.")],
-    target_cost: Annotated[float, typer.Option("--target-cost", help="Mean cost per chunk, as a fraction of the full budget's.")],
+    spec: Annotated[
+        str, typer.Argument(help="Controller spec: adaptive-steps or consistency-exit (its threshold is chosen).")
+    ],
+    dataset: Annotated[
+        Path, typer.Option("--dataset", help="A local LeRobotDataset directory; its held-out frames are used.")
+    ],
+    target_cost: Annotated[
+        float, typer.Option("--target-cost", help="Mean cost per chunk, as a fraction of the full budget's.")
+    ],
     policy: Annotated[str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.")] = "smolvla-tiny",
     exits: Annotated[str | None, typer.Option("--exits", help="Exits checkpoint directory.")] = None,
     frames: Annotated[int, typer.Option("--frames", help="Held-out frames to calibrate on (evenly spaced).")] = 64,
@@ -133,12 +148,23 @@ def calibrate_cmd(
     from eebench.cli.render import print_json
     from eebench.controllers.calibrate import calibrate
 
-    doc = calibrate(spec, str(dataset), target_cost, frames=frames, policy=policy, exits=exits, device=device, mode=mode,
-                    show_progress=not json_out)
+    doc = calibrate(
+        spec,
+        str(dataset),
+        target_cost,
+        frames=frames,
+        policy=policy,
+        exits=exits,
+        device=device,
+        mode=mode,
+        show_progress=not json_out,
+    )
     if json_out:
         print_json(doc)
         return
-    print(f"threshold {doc['threshold']:.6g}: mean cost {100 * doc['achieved_cost']:.1f}% of the full budget "
-          f"(target {100 * target_cost:.0f}%; reachable {100 * doc['cost_floor']:.1f}%-{100 * doc['cost_ceiling']:.1f}%) "
-          f"on {doc['frames']} held-out frames of {doc['dataset']}")
+    print(
+        f"threshold {doc['threshold']:.6g}: mean cost {100 * doc['achieved_cost']:.1f}% of the full budget "
+        f"(target {100 * target_cost:.0f}%; reachable {100 * doc['cost_floor']:.1f}%-{100 * doc['cost_ceiling']:.1f}%) "
+        f"on {doc['frames']} held-out frames of {doc['dataset']}"
+    )
     print(doc["spec"])

@@ -37,7 +37,6 @@ from eebench.budget import Budget
 from eebench.controllers.base import AgreementLadder, first_agreement, register_controller, rms_difference
 
 
-
 def look_ahead_steps(e: float, threshold: float, steps) -> int:
     """The smallest D of ``steps`` whose estimated Euler error 2e/D is at most ``threshold`` (else the largest)."""
     for d in sorted(steps):

@@ -88,7 +88,9 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
         raise EEBenchError(f"--frames {frames} must be >= 1")
     controller = parse_controller(spec)  # before any model is built
     if not isinstance(controller, AgreementLadder):
-        raise EEBenchError(f"{controller.name!r} has no threshold to calibrate: give adaptive-steps or consistency-exit")
+        raise EEBenchError(
+            f"{controller.name!r} has no threshold to calibrate: give adaptive-steps or consistency-exit"
+        )
     root = Path(dataset).expanduser()
     if not (root / "meta" / "info.json").is_file():
         raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json)")

@@ -65,7 +65,9 @@ def _budget_detail(choice: Assignment) -> dict:
 
 
 def _cost_lookup(costs: pd.DataFrame) -> dict:
-    return {(int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)}
+    return {
+        (int(r.V), int(r.A), int(r.D)): (float(r.gflops), float(r.latency_ms)) for r in costs.itertuples(index=False)
+    }
 
 
 def score_assignment(name: str, kind: str, judged: str, episodes: pd.DataFrame, assign: Assignment,
@@ -92,7 +94,10 @@ def best_static(episodes: pd.DataFrame, costs: dict) -> tuple | None:
     candidates = [b for b in pooled.index if cover[b] == len(tasks)]
     if not candidates:
         return None
-    return min(candidates, key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)))
+    return min(
+        candidates,
+        key=lambda b: (-pooled.loc[[b], "sum"].iloc[0] / pooled.loc[[b], "size"].iloc[0], *_tie_key(costs, b)),
+    )
 
 
 def oracle(episodes: pd.DataFrame, costs: pd.DataFrame, full: tuple, rates: pd.DataFrame | None = None) -> Assignment:
@@ -126,7 +131,8 @@ def _paired(row: list[dict], ref: list[dict]):
 def instruction_groups(instructions: dict[str, str]) -> list[list[str]]:
     """Tasks grouped by instruction text (only groups of two or more): routed as one unseen instruction.
 
-    >>> instruction_groups({"push-v3": "Push the puck to a goal", "push-back-v3": "Push the puck to a goal", "reach-v3": "Reach"})
+    >>> instruction_groups({"push-v3": "Push the puck to a goal", "push-back-v3": "Push the puck to a goal",
+    ...                     "reach-v3": "Reach"})
     [['push-back-v3', 'push-v3']]
     """
     by: dict[str, list[str]] = {}
@@ -294,13 +300,27 @@ def controller_rows(store, benchmark: str, scope, costs_df, device=None, flops: 
             eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
             judged = "held-out"
         cost = chunk_costs(eps.to_dict("records"), costs_df, phases)
-        rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
-                        {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
-                         "gflops_naive_per_chunk": _finite(cost.gflops_naive),
-                         "latency_naive_ms_per_chunk": _finite(cost.latency_naive_ms),
-                         "unprofiled_budgets": [list(b) for b in cost.unprofiled],
-                         "executed": _executed_shares(eps["chunk_budgets"])},
-                        outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"]))))
+        rows.append(
+            Row(
+                spec,
+                "controller",
+                judged,
+                len(eps),
+                int(eps["success"].sum()),
+                cost.gflops,
+                cost.latency_ms,
+                {
+                    "chunks": cost.chunks,
+                    "budget_runs": cost.runs,
+                    "overhead_ms_per_chunk": cost.overhead_ms,
+                    "gflops_naive_per_chunk": _finite(cost.gflops_naive),
+                    "latency_naive_ms_per_chunk": _finite(cost.latency_naive_ms),
+                    "unprofiled_budgets": [list(b) for b in cost.unprofiled],
+                    "executed": _executed_shares(eps["chunk_budgets"]),
+                },
+                outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"])),
+            )
+        )
     return rows
 
 

@@ -34,7 +34,6 @@ from eebench.budget import Budget
 from eebench.controllers.base import AgreementLadder, first_agreement, register_controller
 
 
-
 @register_controller("consistency-exit")
 @dataclass(frozen=True)
 class ConsistencyExit(AgreementLadder):

@@ -17,7 +17,8 @@ runs were shared (no ``budget_work``) computed everything: its shared cost is it
 
     >>> import pandas as pd
     >>> costs = pd.DataFrame({"V": [8, 8], "A": [8, 8], "D": [1, 10], "latency_ms": [2.0, 11.0], "gflops": [1.0, 5.5]})
-    >>> c = chunk_costs([{"budget_counts": {"8,8,1": 3, "8,8,10": 1}, "chunks": 2, "controller_overhead_ms": 0.5}], costs)
+    >>> episode = {"budget_counts": {"8,8,1": 3, "8,8,10": 1}, "chunks": 2, "controller_overhead_ms": 0.5}
+    >>> c = chunk_costs([episode], costs)
     >>> c.gflops, c.gflops_naive, c.latency_ms, c.chunks
     (4.25, 4.25, 9.0, 2)
     >>> phases = {(8, 8, 10): PhaseCost({"prefix": 1.0, "denoising": 4.5}, {"prefix": 2.0, "denoising": 9.0})}
@@ -79,7 +80,12 @@ def _phase_ms(flat: Mapping, timed: Mapping, median: float | None) -> dict[str, 
     if any(med.get(k) is None for k in ("vision", "prefix", "denoising")):
         return {}
     # the timed "prefix" (vision excluded) holds embeddings ("other"), backbone, exit and synthesis
-    parts = {"prefix": "other", "backbone_layers": "backbone_layers", "vlm_exit": "vlm_exit", "kv_synthesis": "kv_synthesis"}
+    parts = {
+        "prefix": "other",
+        "backbone_layers": "backbone_layers",
+        "vlm_exit": "vlm_exit",
+        "kv_synthesis": "kv_synthesis",
+    }
     weight = sum(float(flat.get(b, 0.0)) for b in parts.values())
     ms = {p: med["prefix"] * float(flat.get(b, 0.0)) / weight if weight else 0.0 for p, b in parts.items()}
     ms["prefix"] += med["vision"]
@@ -139,8 +145,11 @@ def _json(value):
     return json.loads(value) if isinstance(value, str) else value
 
 
-def chunk_costs(episodes: Iterable[Mapping], costs: pd.DataFrame, phases: Mapping[tuple, PhaseCost] | None = None) -> ChunkCost:
-    """Pool episodes (``budget_counts``, ``budget_work``, ``chunks``, ``controller_overhead_ms``) into mean costs per chunk.
+def chunk_costs(
+    episodes: Iterable[Mapping], costs: pd.DataFrame, phases: Mapping[tuple, PhaseCost] | None = None
+) -> ChunkCost:
+    """Pool episodes (``budget_counts``, ``budget_work``, ``chunks``, ``controller_overhead_ms``) into mean costs
+    per chunk.
 
     ``costs``: a budget's whole-run GFLOPs and latency (:func:`eebench.summary.cost_table`);
     ``phases``: its per-phase cost (:func:`phase_costs`). Without ``phases``, or for an episode

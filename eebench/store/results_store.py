@@ -331,7 +331,9 @@ class ResultsStore:
 
         def insert(cur: sqlite3.Cursor) -> int:
             before = self._conn.total_changes
-            cur.executemany(_insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows)
+            cur.executemany(
+                _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows
+            )
             added = self._conn.total_changes - before
             self._beat(cur, run_id)
             return added
