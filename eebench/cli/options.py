@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import functools
 import inspect
-from dataclasses import dataclass
+from collections.abc import Callable
 from enum import Enum
-from typing import Annotated, Any, Callable
+from typing import Annotated, Any
 
 import typer
 
@@ -69,12 +69,15 @@ Policy = Annotated[
     typer.Option(
         "--policy",
         "-p",
-        help="Preset name (e.g. smolvla-tiny, smolvla-metaworld, smolvla-libero; `eebench presets`), hub id, or checkpoint directory.",
+        help="Preset name (e.g. smolvla-tiny, smolvla-metaworld, smolvla-libero; `eebench presets`), hub id, or "
+            "checkpoint directory.",
     ),
 ]
 Exits = Annotated[
     str | None,
-    typer.Option("--exits", help="Exits checkpoint directory (from `eebench distil`); default: the policy's untrained exits."),
+    typer.Option(
+        "--exits", help="Exits checkpoint directory (from `eebench distil`); default: the policy's untrained exits."
+    ),
 ]
 Device = Annotated[str, typer.Option("--device", help="cpu, cuda, or cuda:N.", callback=_device)]
 DeviceOrMeta = Annotated[
@@ -96,7 +99,9 @@ BenchOption = Annotated[BenchmarkName, typer.Option("--benchmark", "-b", help="T
 BenchArgument = Annotated[
     str, typer.Argument(metavar="BENCH", help=f"Benchmark in the store: {' or '.join(BENCHMARKS)}.", show_default=False)
 ]
-Look = Annotated[LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")]
+Look = Annotated[
+    LookMode, typer.Option("--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections).")
+]
 
 
 def _mode_choices():
@@ -126,14 +131,23 @@ HeldOut = Annotated[
     bool,
     typer.Option(
         "--held-out",
-        help="Also judge the selection on episodes it did not choose on: each task's seeds split in two, "
-        "chosen on one half, reported on the other, both ways.",
+        help="Also judge the selection on episodes it did not choose on: each task's seeds dealt into "
+        "--folds folds, chosen on all but one and reported on that one, every fold in turn, over --repeats dealings.",
     ),
 ]
+Folds = Annotated[
+    int, typer.Option("--folds", help="--held-out: folds per task (seeds dealt in turn; 2: the parity split).")
+]
+Repeats = Annotated[int, typer.Option("--repeats", help="--held-out: seeded dealings of the seeds averaged "
+                                      "(1: the sorted seeds only).")]
+FOLDS_DEFAULT, REPEATS_DEFAULT = 5, 20
 Controller = Annotated[
     str | None,
-    typer.Option("--controller", help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
-                 "consistency-exit[:threshold=T] (see docs/controllers.md)."),
+    typer.Option(
+        "--controller",
+        help="Choose budgets online: static:V,A,D, task-map:FILE, router, adaptive-steps[:threshold=T], "
+        "consistency-exit[:threshold=T] (see docs/controllers.md).",
+    ),
 ]
 
 
@@ -146,14 +160,22 @@ class FlopCount(str, Enum):
     full = "full"
 
 
-PolicyFilter = Annotated[str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")]
+PolicyFilter = Annotated[
+    str | None, typer.Option("--policy", "-p", help="Only this policy (needed when the store holds several).")
+]
 ExitsFilter = Annotated[str | None, typer.Option("--exits", help="Exits id (needed when the policy has several).")]
 RenderFilter = Annotated[str | None, typer.Option(
     "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
 DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
-Flops = Annotated[FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")]
-FullBudget = Annotated[str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")]
-StepLimitFilter = Annotated[int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)]
+Flops = Annotated[
+    FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")
+]
+FullBudget = Annotated[
+    str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")
+]
+StepLimitFilter = Annotated[
+    int | None, typer.Option("--step-limit", help="Episodes of this step limit (default: the largest).", min=1)
+]
 
 # name -> (annotation, default), in the order the options are listed in --help
 _SCOPE_OPTIONS: dict[str, tuple[Any, Any]] = {
@@ -169,35 +191,8 @@ _SCOPE_OPTIONS: dict[str, tuple[Any, Any]] = {
 }
 
 
-@dataclass(frozen=True)
-class ScopeOptions:
-    """The store-scope options of a report command, as plain values (an option it does not offer keeps its default)."""
-
-    policy: str | None = None
-    """--policy: only this policy; None: the store's only one."""
-    exits: str | None = None
-    """--exits: only this exits id; None: the policy's only one."""
-    render: str | None = None
-    """--render: only episodes of this look (faithful, fast, or a stored label such as fast@64)."""
-    device: str | None = None
-    """--device: only profile records of this device; None: any."""
-    flops: str = FlopCount.profiler.value
-    """--flops: which FLOP count, profiler or full."""
-    full: str | None = None
-    """--full: the full budget as typed, V,A,D; None: the largest V, A and D seen."""
-    mode: str = DEFAULT_MODE_CHOICE.value
-    """--mode: only rows of this run mode."""
-    step_limit: int | None = None
-    """--step-limit: only episodes of this step limit; None: the largest."""
-    results: str | None = None
-    """--results: the results store; None: results/eebench.sqlite."""
-
-    @property
-    def full_budget(self):
-        """``--full`` parsed (an ``eebench.budget.Budget``), or None when it was not given."""
-        from eebench.budget import Budget
-
-        return Budget.parse(self.full) if self.full else None
+# the options as one object, passed whole to summaries, analyses and plots
+from eebench.analysis.scope import ScopeOptions  # noqa: E402
 
 
 def scope_options(*names: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:

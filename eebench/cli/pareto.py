@@ -27,7 +27,9 @@ class Metric(str, Enum):
 @scope_options("policy", "exits", "render", "device", "flops", "full", "mode", "results")
 def pareto_cmd(
     benchmark: BenchArgument,
-    metric: Annotated[Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")] = Metric.both,
+    metric: Annotated[
+        Metric, typer.Option("--metric", help="Cost axis: latency, FLOPs, or one figure of each.")
+    ] = Metric.both,
     options: ScopeOptions = ScopeOptions(),
     out_dir: OutDir = Path("results") / "plots",
 ) -> None:
@@ -38,7 +40,6 @@ def pareto_cmd(
 
     check_output_dir(out_dir, "--out", create=False)  # before the store is read; created when the figure is saved
     with ResultsStore.open(options.results, create=False) as store:
-        paths = pareto_plot(store, benchmark, metric.value, options.policy, options.exits, options.render,
-                            options.full_budget, options.device, options.flops, out_dir, mode=options.mode)
+        paths = pareto_plot(store, benchmark, metric.value, options, out_dir)
     for path in paths:
         print(f"wrote {path}")

@@ -41,22 +41,50 @@ def sweep_command(
     policy: Annotated[str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).")] = None,
     exits: options.Exits = None,
     tasks: Annotated[str | None, typer.Option("--tasks", help="Tasks (overrides the spec's).")] = None,
-    episodes: Annotated[int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.", min=1)] = None,
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", "-n", help="Episodes per task, budget, mode.", min=1)
+    ] = None,
     max_steps: Annotated[int | None, typer.Option("--max-steps", help="Cut episodes at K steps.", min=1)] = None,
-    render: Annotated[options.LookMode | None, typer.Option(
-        "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's.")] = None,
+    render: Annotated[
+        options.LookMode | None,
+        typer.Option(
+            "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's."
+        ),
+    ] = None,
     image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
-    rename_map: Annotated[str | None, typer.Option(
-        "--rename-map", help="JSON map of observation keys to the policy's, as eval's (overrides the spec's).")] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)] = 1,
+    rename_map: Annotated[
+        str | None,
+        typer.Option("--rename-map", help="JSON map of observation keys to the policy's, as eval's (overrides the spec's)."),
+    ] = None,
+    batch_size: Annotated[
+        int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)
+    ] = 1,
     workers: Annotated[int, typer.Option("--workers", "-w", help="Local processes or Ray actors.", min=1)] = 1,
-    backend: Annotated[Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")] = Backend.local,
-    address: Annotated[str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")] = None,
-    gpus_per_worker: Annotated[float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).", min=0)] = 0.0,
+    backend: Annotated[
+        Backend, typer.Option("--backend", help="This machine's processes, or a Ray cluster.")
+    ] = Backend.local,
+    address: Annotated[
+        str | None, typer.Option("--address", help="Ray cluster: auto or HOST:PORT (default: a local instance).")
+    ] = None,
+    gpus_per_worker: Annotated[
+        float, typer.Option("--gpus-per-worker", help="GPUs per Ray actor (fractions allowed).", min=0)
+    ] = 0.0,
     cpus_per_worker: Annotated[float, typer.Option("--cpus-per-worker", help="CPUs per Ray actor.", min=0)] = 1.0,
     block: Annotated[int, typer.Option("--block", help="Episodes per unit of work.", min=1)] = 10,
     shard: Annotated[str | None, typer.Option("--shard", help="K/N: run the K-th of N shares of the units.")] = None,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")] = False,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the units, what the store holds and a time estimate; run nothing.")
+    ] = False,
+    detect: Annotated[
+        float | None,
+        typer.Option(
+            "--detect",
+            help="With --dry-run: the episodes per cell needed to detect "
+            "this many percentage points between two budgets (paired, 80% power).",
+            min=0.1,
+            max=100,
+        ),
+    ] = None,
     device: options.Device = "cpu",
     results: options.Results = None,
     as_json: options.Json = False,
@@ -86,8 +114,15 @@ def sweep_command(
     req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
                        address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
                        device=device, results=results)
+    if detect is not None and not dry_run:
+        raise EEBenchError("--detect sizes a grid before it runs: add --dry-run")
     if dry_run:
         summary = plan_sweep(req).summary()
+        if detect is not None:
+            from eebench.analysis.stats import design_power
+
+            per_cell = max(row["episodes"] for row in summary["by_budget"]) // max(1, summary["tasks"])
+            summary["detect"] = design_power(detect / 100, summary["tasks"], per_cell)
         if as_json:
             print(json.dumps(summary))
         else:
@@ -125,7 +160,13 @@ def _print_plan(s: dict) -> None:
     console = Console(stderr=False)
     table = Table(title=f"sweep {s['spec']}: {s['policy']} on {s['benchmark']} ({s['render']}), "
                   f"{s['tasks']} tasks, exits V {s['vlm_exits']} A {s['expert_exits']}")
-    for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("stored", "right"), ("to run", "right")):
+    for col, just in (
+        ("(V,A,D)", "left"),
+        ("mode", "left"),
+        ("episodes", "right"),
+        ("stored", "right"),
+        ("to run", "right"),
+    ):
         table.add_column(col, justify=just)
     for row in s["by_budget"]:
         table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]),
@@ -137,6 +178,12 @@ def _print_plan(s: dict) -> None:
     sps = s["seconds_per_step"]
     est = _fmt_seconds(s["estimate_s"])
     print(f"estimate: {est}" + (f" ({sps * 1000:.1f} ms per env step, measured in the store)" if sps else ""))
+    if "detect" in s:
+        d = s["detect"]
+        print(f"power: to detect {100 * d['detect']:g} pp between two budgets needs {d['pairs_needed']} pairs, "
+              f"{d['episodes_per_cell_needed']} episodes per task and budget over {d['tasks']} tasks; "
+              f"this grid ({d['episodes_per_cell']} per cell) detects {100 * d['detectable_now']:.1f} pp\n"
+              f"({d['assumption']})")
     sys.stdout.flush()
 
 
@@ -148,5 +195,7 @@ def _print_done(s: dict) -> None:
     for col, just in (("(V,A,D)", "left"), ("mode", "left"), ("episodes", "right"), ("success", "right")):
         table.add_column(col, justify=just)
     for row in s["success"]:
-        table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]), f"{100 * row['success_rate']:.1f}%")
+        table.add_row(
+            "({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]), f"{100 * row['success_rate']:.1f}%"
+        )
     Console().print(table)

@@ -4,7 +4,8 @@ A controller sees only what a deployed robot knows: the task (its name and the i
 policy is given), the current observation (the preprocessed model input) and the chunks so far
 (their budgets). It never sees the episode's outcome. For each chunk it may run the policy at one
 or several budgets through ``run(budget)`` -- every call of one chunk sees the same flow-matching
-noise -- and returns the actions to execute. Everything it runs is recorded and paid for.
+noise, and the calls share what they have in common (``ExitedPolicy.chunk``) -- and returns the
+actions to execute. Everything it runs is recorded and paid for (what each run computed).
 
     >>> from eebench.controllers import parse_controller
     >>> c = parse_controller("static:8,8,10")
@@ -144,7 +145,7 @@ class Controller(abc.ABC):
         return self
 
     # --- running ---
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027  (an optional hook: empty for a controller without state)
         """Called before each episode (controllers keep no state across episodes)."""
 
     @abc.abstractmethod
@@ -225,7 +226,9 @@ def _parse_params(cls: type[Controller], text: str) -> dict[str, Any]:
             raise unknown(f"parameter of controller {cls.name!r}", k.strip(), fields)
         elif key is None:  # the positional value, possibly with commas of its own
             if cls.positional is None:
-                raise EEBenchError(f"controller {cls.name!r} takes KEY=VALUE parameters ({', '.join(fields)}), not {token!r}")
+                raise EEBenchError(
+                    f"controller {cls.name!r} takes KEY=VALUE parameters ({', '.join(fields)}), not {token!r}"
+                )
             key = cls.positional
             raw[key] = token
         else:
@@ -250,7 +253,9 @@ def _convert(controller: str, key: str, value: str, hint: Any) -> Any:
     except EEBenchError:
         raise
     except ValueError:
-        raise EEBenchError(f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}") from None
+        raise EEBenchError(
+            f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}"
+        ) from None
 
 
 def _jsonable(v: Any) -> Any:
@@ -277,17 +282,29 @@ class AgreementLadder(Controller):
     """
 
     per_chunk = True
+    rules: ClassVar[tuple[str, ...]] = ("agreement",)
+    """The values of the subclass's ``rule`` field; the first is the default."""
+
+    def identity(self) -> dict[str, Any]:
+        # the default rule is what every episode stored before rules existed ran: left out of
+        # the spec so those episodes keep their key
+        out = super().identity()
+        if out.get("rule") == self.rules[0]:
+            del out["rule"]
+        return out
 
     def __post_init__(self):  # checked when the spec is parsed, before a model is built
         if self.threshold < 0:
             raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0 (e.g. {self.name}:threshold=0.05)")
 
     def bind(self, policy, fit=None):
+        if getattr(self, "rule", self.rules[0]) not in self.rules:
+            raise unknown(f"rule of controller {self.name!r}", self.rule, self.rules)
         bound = self.resolve(policy)
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):
             raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels")
-        for budget in ladder:
+        for budget in bound.budgets():
             policy.budget(budget)
         return bound
 
@@ -295,7 +312,12 @@ class AgreementLadder(Controller):
     def resolve(self, policy: Geometry) -> AgreementLadder: ...
 
     @abc.abstractmethod
-    def ladder(self) -> list[Budget]: ...
+    def ladder(self) -> list[Budget]:
+        """The levels compared, cheap to dear."""
+
+    def budgets(self) -> list[Budget]:
+        """Every budget :meth:`act` may run, in the order it may run them (default: the ladder)."""
+        return self.ladder()
 
     def act(self, ctx, run):
         return first_agreement(run, self.ladder(), self.threshold)

@@ -14,7 +14,6 @@ from eebench.mode import check as check_mode
 from eebench.provenance import name_policy_id
 from eebench.store.schema import NO_EXITS, STATIC_CONTROLLER, UNKNOWN_STEP_LIMIT
 
-
 # The defaults a record's key columns get when left out, frozen here with the schema: a default
 # is part of every key it fills, so it may change only with a migration (see the package
 # docstring), never because a benchmark's own look or limit moved; and the store imports no
@@ -33,8 +32,8 @@ STEP_LIMITS: dict[str, int | dict[str, int]] = {
 def default_step_limit(benchmark: str, group: str, task: str) -> int:
     """The benchmark's own episode limit for a task (lerobot's numbers); 0 for an unknown benchmark.
 
-        >>> default_step_limit("metaworld", "easy", "reach-v3"), default_step_limit("libero", "libero_10", "libero_10:0")
-        (500, 520)
+    >>> default_step_limit("metaworld", "easy", "reach-v3"), default_step_limit("libero", "libero_10", "libero_10:0")
+    (500, 520)
     """
     limits = STEP_LIMITS.get(benchmark)
     if limits is None:
@@ -95,6 +94,8 @@ class EpisodeRecord:
     chunk_budgets: list[str] | None = None
     chunks: int | None = None
     controller_overhead_ms: float | None = None
+    # schema v6: see migrate_v6_budget_work
+    budget_work: dict[str, dict[str, float]] | None = None
 
     def __post_init__(self) -> None:
         if (self.budget is None) != ((self.controller or STATIC_CONTROLLER) != STATIC_CONTROLLER):
@@ -104,7 +105,11 @@ class EpisodeRecord:
     def row(self, run_id: int) -> tuple:
         """The ``episodes`` row in :data:`EPISODE_COLUMNS` order, defaults filled in."""
         V, A, D = self.budget.as_list() if self.budget is not None else (None, None, None)
-        step_limit = self.step_limit if self.step_limit is not None else default_step_limit(self.benchmark, self.group, self.task)
+        step_limit = (
+            self.step_limit
+            if self.step_limit is not None
+            else default_step_limit(self.benchmark, self.group, self.task)
+        )
         return (
             run_id, self.policy, self.policy_id or name_policy_id(self.policy), self.exits_id or NO_EXITS,
             self.benchmark, self.group, self.task, V, A, D, check_mode(self.mode), int(self.episode),
@@ -118,6 +123,10 @@ class EpisodeRecord:
                 None if self.budget_counts is None else json.dumps(self.budget_counts, sort_keys=True),
                 None if self.chunk_budgets is None else json.dumps(self.chunk_budgets), self.chunks,
                 self.controller_overhead_ms)
+
+    def work_row(self) -> tuple:
+        """The v6 columns in :data:`WORK_COLUMNS` order."""
+        return (None if self.budget_work is None else json.dumps(self.budget_work, sort_keys=True),)
 
 
 @dataclass(frozen=True)
