@@ -579,7 +579,7 @@ def test_compose_run_again_evaluates_the_joint_episodes_an_interrupt_left(tmp_pa
                                                "reach-v3", Budget(*b), e, 1000 + e, True, 5, 0.0, 1.0, render="fast@32",
                                                step_limit=5, policy_id=weights) for b, e in cell])
         store.finish_run(run, "ok")
-    args = [*CLI, "compose", "metaworld", "--results", str(path)]
+    args = [*CLI, "compose", "metaworld", "--rule", "within-full-ci", "--results", str(path)]
     res = subprocess.run(args, capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=300)
     line = assert_one_line(res, 2)
     assert "(4,4,3) has fewer episodes than the base on 1 task(s)" in line and "--run" in line
