@@ -228,10 +228,7 @@ def profile_budgets(
     for budget in budgets:
         call = flops.budget_call(ep, budget, batch, noise, kv_synthesis, truncate=truncate)
         count = flops.count_flops(call, steps=budget.D, meta=meta)
-        ana = analytic.analytic_flops(ep, budget, n_lang, kv_synthesis)
-        if ana is not None and truncate:  # the formula counts exits; truncation runs none
-            ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
-            ana["total"] = sum(v for k, v in ana.items() if k != "total")
+        ana = analytic.mode_flops(ep, budget, n_lang, mode)
         lat = mem = None
         if not meta:
             lat = latency.time_call(call, repeats=repeats, warmup=warmup, device=device)

@@ -1,0 +1,39 @@
+"""Serving a budgeted policy to other people's clients: one module per protocol.
+
+* ``vla-eval`` (:mod:`eebench.serve.vlaeval`): a model server for allenai's vla-evaluation-harness
+  (WebSocket + msgpack), on its ``PredictModelServer``; every episode the harness runs is stored.
+* ``lerobot`` (:mod:`eebench.serve.lerobot_grpc`): lerobot's async-inference ``PolicyServer``
+  (gRPC, pickled payloads) answering a robot client's observations with action chunks.
+
+What both answer with (the exit-enabled policy at a budget, a budget map or a controller, each
+episode's noise, per-request latency and GFLOPs) is :mod:`eebench.serve.policy`; where served
+episodes and sessions go in the results store is :mod:`eebench.serve.record`.
+
+    >>> from eebench.serve import PROTOCOLS, protocol_module
+    >>> sorted(PROTOCOLS)
+    ['lerobot', 'vla-eval']
+    >>> protocol_module("vla-evl")
+    Traceback (most recent call last):
+    ...
+    eebench.errors.EEBenchError: unknown protocol 'vla-evl' (did you mean 'vla-eval'?); choose from: lerobot, vla-eval
+
+Nothing here imports torch, vla-eval or grpc at import time.
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+from eebench.errors import unknown
+
+# protocol name -> module that serves it (each has ``serve(request, host, port, ...)``)
+PROTOCOLS = {"vla-eval": "eebench.serve.vlaeval", "lerobot": "eebench.serve.lerobot_grpc"}
+LOOPBACK = "127.0.0.1"
+
+
+def protocol_module(name: str) -> ModuleType:
+    """The module serving protocol ``name``; a one-line error with a suggestion otherwise."""
+    if name not in PROTOCOLS:
+        raise unknown("protocol", name, PROTOCOLS)
+    return importlib.import_module(PROTOCOLS[name])
