@@ -1,0 +1,291 @@
+"""``eebench serve --protocol lerobot``: lerobot's async-inference policy server, answering at a budget.
+
+A robot's ``RobotClient`` (``lerobot.async_inference.robot_client``) talks to it exactly as to
+lerobot's own ``PolicyServer``: the gRPC service ``AsyncInference`` of ``lerobot/transport``
+(``Ready``, ``SendPolicyInstructions`` with a pickled ``RemotePolicyConfig``,
+``SendObservations`` streaming a pickled ``TimedObservation`` in 2 MiB pieces, ``GetActions``
+answering a pickled list of ``TimedAction``). :class:`BudgetPolicyServer` is eebench's own
+subclass of that server: lerobot's observation handling, queueing and action timing run as
+they are; what differs is that the policy is the exit-enabled one loaded before the server
+starts (lerobot's server accepts only its ``SUPPORTED_POLICIES`` and loads them itself), and
+that each chunk is computed by :class:`~eebench.serve.policy.ServedPolicy` at the served
+budget, budget map entry (``--task``) or controller, on noise drawn per session.
+
+    $ eebench serve --protocol lerobot --policy smolvla-libero --vad 8,8,10 --port 8080
+    $ python -m lerobot.async_inference.robot_client --server_address=127.0.0.1:8080 \\
+          --policy_type=smolvla --pretrained_name_or_path=smolvla-libero ...
+
+``RemotePolicyConfig`` contract: ``policy_type`` must be the served policy's type and
+``pretrained_name_or_path`` the served policy as ``--policy`` named it (the server never loads
+what a client names); ``lerobot_features``, ``actions_per_chunk`` and ``rename_map`` are taken
+from the client as lerobot takes them. A session runs from a client's ``Ready`` to the next
+client's (or the server's stop); its noise comes from a generator seeded ``--seed + session``,
+one draw per chunk. Every request is logged (budget, milliseconds, GFLOPs) and each session is
+stored as a run with its timings (:mod:`eebench.serve.record`).
+
+Safety: lerobot's protocol unpickles what clients send, so anyone who can reach the port can run
+code in the server: it binds 127.0.0.1 unless ``--host`` says otherwise (then a warning is
+printed). Messages over 4 MiB (lerobot's own limit) and observations over ``--max-message-mb``
+are refused with RESOURCE_EXHAUSTED; a payload that is not the pickled object the call expects,
+or an observation the policy cannot read, gets INVALID_ARGUMENT; an observation before the policy
+instructions gets FAILED_PRECONDITION. The server keeps serving after each.
+
+Wraps lerobot 0.6.1 (pinned): ``PolicyServer`` is subclassed, not copied; importing its module
+makes lerobot write a log file under ``./logs``, so eebench imports it from
+``$EEBENCH_HOME/lerobot-logs``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+from eebench.errors import EEBenchError
+from eebench.serve.policy import ServedEpisode, ServedPolicy
+
+PROTOCOL = "lerobot"
+DEFAULT_PORT = 8080
+DEFAULT_MAX_MESSAGE_MB = 64.0  # one observation, reassembled from lerobot's 2 MiB pieces
+
+log = logging.getLogger(__name__)
+
+
+def _lerobot_server_module():
+    """``lerobot.async_inference.policy_server``, imported where its import-time log file may land."""
+    import sys
+
+    name = "lerobot.async_inference.policy_server"
+    if name in sys.modules:
+        return sys.modules[name]
+    try:
+        import grpc  # noqa: F401  (lerobot[async]'s dependency)
+    except ImportError:
+        raise EEBenchError("grpcio is not installed: install the serve extra (pip install -e '.[serve]')") from None
+    from eebench.policies.local_files import eebench_home
+
+    where = eebench_home() / "lerobot-logs"
+    where.mkdir(parents=True, exist_ok=True)
+    cwd = os.getcwd()
+    os.chdir(where)  # lerobot's PolicyServer class body calls get_logger(), which writes ./logs/<name>_<time>.log
+    try:
+        import importlib
+
+        return importlib.import_module(name)
+    finally:
+        os.chdir(cwd)
+
+
+def server_class():
+    """:class:`BudgetPolicyServer`, built on first use (grpc and lerobot's server are an optional extra)."""
+    import pickle  # nosec: lerobot's protocol; the server binds loopback by default
+
+    import grpc
+    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, raw_observation_to_observation
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import receive_bytes_in_chunks
+
+    from eebench.envs.observations import apply_rename_map
+
+    PolicyServer = _lerobot_server_module().PolicyServer
+
+    class BudgetPolicyServer(PolicyServer):
+        """lerobot's ``PolicyServer`` over a preloaded :class:`ServedPolicy`."""
+
+        def __init__(self, config, served: ServedPolicy, *, task: str = "", max_bytes: int = int(DEFAULT_MAX_MESSAGE_MB * 2**20),
+                     on_session=None) -> None:
+            super().__init__(config)
+            self.served, self.task, self.max_bytes, self.on_session = served, task, max_bytes, on_session
+            self.sessions = 0
+            self.episode: ServedEpisode | None = None
+            self.infer_lock = threading.Lock()
+            served.budget_for(task)  # a budget map without this task fails before any client comes
+
+        # --- sessions ---
+        def Ready(self, request, context):  # noqa: N802 (gRPC method name)
+            self.end_session("ok")
+            reply = super().Ready(request, context)
+            self.policy = None  # each client sends its policy instructions again
+            self.episode = self.served.start_episode(self.task, "", "", self.sessions)
+            self.sessions += 1
+            return reply
+
+        def end_session(self, status: str) -> None:
+            episode, self.episode = self.episode, None
+            if episode is not None and self.on_session is not None:
+                self.on_session(episode, status)
+
+        # --- the RemotePolicyConfig contract ---
+        def SendPolicyInstructions(self, request, context):  # noqa: N802
+            specs = _unpickle(request.data, context, "policy instructions")
+            if not isinstance(specs, RemotePolicyConfig):
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                              f"policy instructions must be a pickled RemotePolicyConfig, not {type(specs).__name__}")
+            served = self.served
+            kind = served.ep.policy.config.type
+            if specs.policy_type != kind or specs.pretrained_name_or_path != served.request.policy:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                              f"this server serves {kind} policy {served.request.policy!r}, not {specs.policy_type} "
+                              f"{specs.pretrained_name_or_path!r}: ask for that one (it loads nothing else)")
+            if not isinstance(specs.actions_per_chunk, int) or specs.actions_per_chunk < 1:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"actions_per_chunk {specs.actions_per_chunk!r}: give at least 1")
+            if str(specs.device) != served.request.device:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                              f"the policy is served on {served.request.device}, not {specs.device}: "
+                              f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}")
+            if self.episode is None:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first")
+            self.device, self.policy_type = served.request.device, kind
+            self.lerobot_features, self.actions_per_chunk = specs.lerobot_features, specs.actions_per_chunk
+            apply_rename_map(served.ep.preprocessor, dict(specs.rename_map or {}))
+            self.policy, self.preprocessor, self.postprocessor = served.ep.policy, served.ep.preprocessor, served.ep.postprocessor
+            log.info("client %s: %s %s, %d actions per chunk", context.peer(), kind, served.request.policy, specs.actions_per_chunk)
+            return services_pb2.Empty()
+
+        # --- observations in, bounded and checked ---
+        def SendObservations(self, request_iterator, context):  # noqa: N802
+            if self.policy is None or self.episode is None:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
+            data = receive_bytes_in_chunks(_bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event)
+            if data is None:  # shutting down
+                return services_pb2.Empty()
+            obs = _unpickle(data, context, "observation")
+            if not isinstance(obs, TimedObservation) or not isinstance(obs.observation, dict):
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                              f"observations must be a pickled TimedObservation, not {type(obs).__name__}")
+            try:  # what _predict_action_chunk does first: an observation the policy cannot read fails here, answered
+                raw_observation_to_observation(obs.get_observation(), self.lerobot_features, self.policy_image_features)
+            except Exception as err:  # noqa: BLE001 (KeyError, shape and dtype errors alike)
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                              f"observation does not match the policy's features ({type(err).__name__}: {err})")
+            self._enqueue_observation(obs)
+            return services_pb2.Empty()
+
+        # --- one chunk at the served budget ---
+        def _get_action_chunk(self, observation: dict):
+            episode = self.episode
+            if episode is None:
+                raise EEBenchError("no session: the client must call Ready first")
+            task = observation.get("task")
+            if episode.handle is not None and task:
+                episode.handle.instruction = str(task[0] if isinstance(task, (list, tuple)) else task)
+            with self.infer_lock:
+                chunk = self.served.chunk([episode], observation)
+            r = episode.requests[-1]
+            log.info("chunk %d at %s: %.1f ms, %s GFLOPs", r["chunk"], "+".join(r["budgets"]), r["ms"], r["gflops"])
+            return chunk[:, : self.actions_per_chunk, :]
+
+    return BudgetPolicyServer
+
+
+def _unpickle(data: bytes, context, what: str) -> Any:
+    import pickle  # nosec: lerobot's protocol (trusted networks only)
+
+    import grpc
+
+    try:
+        return pickle.loads(data)  # nosec
+    except Exception as err:  # noqa: BLE001 (garbage raises many classes)
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{what} is not a pickle ({type(err).__name__})")
+
+
+def _bounded(iterator, max_bytes: int, context):
+    """The streamed pieces, refused with RESOURCE_EXHAUSTED once they add up to more than ``max_bytes``."""
+    import grpc
+
+    total = 0
+    for item in iterator:
+        total += len(item.data)
+        if total > max_bytes:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          f"observation over {max_bytes / 2**20:g} MiB: send smaller images or raise --max-message-mb")
+        yield item
+
+
+@dataclass
+class LerobotServer:
+    """Everything ``eebench serve --protocol lerobot`` runs: the gRPC server, its sessions, their store writes."""
+
+    served: ServedPolicy
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    task: str = ""
+    fps: int = 30
+    inference_latency: float = 1 / 30
+    obs_queue_timeout: float = 2.0
+    max_message_mb: float = DEFAULT_MAX_MESSAGE_MB
+    stored: list[int] = field(default_factory=list)
+    report: Any = lambda line: None
+
+    def __post_init__(self) -> None:
+        from lerobot.async_inference.configs import PolicyServerConfig
+
+        if not 0 < self.max_message_mb <= 1024:
+            raise EEBenchError(f"--max-message-mb {self.max_message_mb}: give a size in (0, 1024] MiB")
+        if self.inference_latency < 0:
+            raise EEBenchError(f"--inference-latency {self.inference_latency}: give 0 or more seconds")
+        config = PolicyServerConfig(host=self.host, port=max(self.port, 1), fps=self.fps,
+                                    inference_latency=self.inference_latency, obs_queue_timeout=self.obs_queue_timeout)
+        self.servicer = server_class()(config, self.served, task=self.task, max_bytes=int(self.max_message_mb * 2**20),
+                                       on_session=self.store)
+        self._grpc = None
+
+    def store(self, episode: ServedEpisode, status: str) -> None:
+        import lerobot
+
+        from eebench.serve.record import store_session
+
+        run = store_session(self.served, episode.requests, status=status,
+                            provenance={"protocol": PROTOCOL, "client": "lerobot RobotClient", "lerobot_version": lerobot.__version__,
+                                        "server": f"{self.host}:{self.port}", "session": episode.episode, "seed": episode.seed,
+                                        "task": self.task})
+        if run is not None:
+            self.stored.append(run)
+            self.report(f"stored session {episode.episode}: {len(episode.requests)} chunks, median "
+                        f"{episode.latency_ms:.1f} ms, run {run} ({status})")
+
+    def start(self) -> LerobotServer:
+        """Bind and serve on gRPC's threads; ``self.port`` is the bound port (0 picks a free one)."""
+        from concurrent import futures
+
+        import grpc
+        from lerobot.transport import services_pb2_grpc
+        from lerobot.transport.utils import MAX_MESSAGE_SIZE
+
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4),
+                             options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE),
+                                      ("grpc.max_send_message_length", MAX_MESSAGE_SIZE)])
+        services_pb2_grpc.add_AsyncInferenceServicer_to_server(self.servicer, server)
+        port = server.add_insecure_port(f"{self.host}:{self.port}")
+        if port == 0:
+            raise EEBenchError(f"cannot bind {self.host}:{self.port} (in use, or not an address of this machine): choose another --port")
+        self.port = port
+        server.start()
+        self._grpc = server
+        return self
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    def close(self, status: str = "ok") -> None:
+        """Stop serving and store the open session with ``status``."""
+        if self._grpc is not None:
+            self._grpc.stop(grace=1.0).wait()
+            self._grpc = None
+        with contextlib.suppress(Exception):
+            self.servicer.stop()
+        self.servicer.end_session(status)
+
+    def __enter__(self) -> LerobotServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def kept(self) -> str:
+        return (f"{len(self.stored)} client sessions stored as runs of their own in "
+                f"{self.served.request.results or 'the results store'}")
