@@ -28,6 +28,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.controllers",
     "eebench.cli.testbed",
     "eebench.cli.sweep",
+    "eebench.cli.serve",
 ]
 
 for _name in SUBCOMMAND_MODULES:
