@@ -26,10 +26,11 @@ results_app = typer.Typer(
 app.add_typer(results_app, name="results")
 
 ExportTable = Enum("ExportTable", {n: n for n in ("episodes", "runs", "profiles", "distil", "summary")}, type=str)
-ExportFormat = Enum("ExportFormat", {n: n for n in ("csv", "parquet", "json")}, type=str)
+ExportFormat = Enum("ExportFormat", {n.replace("-", "_"): n for n in ("csv", "parquet", "json", "lerobot-eval")}, type=str)
+ImportFormat = Enum("ImportFormat", {n.replace("-", "_"): n for n in ("lerobot-eval", "vla-eval")}, type=str)
 SummaryBy = Enum("SummaryBy", {n: n for n in ("budget", "group", "task")}, type=str)
 RunKind = Enum("RunKind", {n: n for n in ("profile", "eval", "distil", "import")}, type=str)
-EXPORT_FORMATS = tuple(f.value for f in ExportFormat)
+EXPORT_FORMATS = tuple(f.value for f in ExportFormat if f.value != "lerobot-eval")  # the table formats
 SUMMARY_BY = tuple(b.value for b in SummaryBy)
 
 
@@ -118,22 +119,29 @@ def summary_cmd(
 
 
 @results_app.command("export")
-@scope_options("policy", "mode", "results")
+@scope_options("policy", "exits", "render", "mode", "results")
 def export_cmd(
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.", show_default=False)],
+    out_arg: Annotated[Path | None, typer.Argument(metavar="[OUT]", help="Output file; format from its suffix (.csv, .parquet, .json) unless --format.", show_default=False)] = None,
+    out_opt: Annotated[Path | None, typer.Option("--out", "-o", help="Output file, or the folder of --format lerobot-eval (one <V>-<A>-<D>/eval_info.json per budget).", show_default=False)] = None,
     table: Annotated[ExportTable, typer.Option("--table", help="Which table of the store, or a summary.")] = ExportTable.episodes,
-    fmt: Annotated[ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix).")] = None,
-    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary).")] = None,
+    fmt: Annotated[ExportFormat | None, typer.Option("--format", help="File format (default: from OUT's suffix); lerobot-eval: lerobot-eval's eval_info.json per budget.")] = None,
+    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Only this benchmark (episodes, summary, lerobot-eval).")] = None,
     by: Annotated[SummaryBy, typer.Option("--by", help="For --table summary: rows per budget, group or task.")] = SummaryBy.task,
     options: ScopeOptions = ScopeOptions(),
 ) -> None:
-    """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON."""
+    """Write one table of the store (or a summary) of one run mode as CSV, Parquet or JSON, or episodes as lerobot-eval's eval_info.json."""
     from eebench.checks import check_output_file
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
 
+    if (out_arg is None) == (out_opt is None):
+        raise EEBenchError("give the output once: as OUT or as --out" if out_arg else "no output given: name it as OUT or --out")
+    out = out_arg or out_opt
     table, by = table.value, by.value
     benchmark = benchmark.value if benchmark is not None else None
+    if fmt is not None and fmt.value == "lerobot-eval":
+        _export_lerobot_eval(out, benchmark, options)
+        return
     fmt = fmt.value if fmt is not None else out.suffix.lstrip(".").lower()
     if fmt not in EXPORT_FORMATS:
         raise EEBenchError(f"cannot tell the export format of {out}: use a .csv, .parquet or .json name, or --format")
@@ -165,32 +173,70 @@ def export_cmd(
 
 @results_app.command("import")
 def import_cmd(
-    eval_info: Annotated[Path, typer.Argument(help="eval_info.json written by lerobot-eval.")],
+    eval_info: Annotated[Path, typer.Argument(help="eval_info.json written by lerobot-eval, or a vla-eval <benchmark>_aggregate.json (--format vla-eval).")],
     policy: Annotated[str, typer.Option("--policy", "-p", help="Policy id to file the episodes under (e.g. smolvla-metaworld).")],
-    vad: Annotated[str, typer.Option("--vad", help="The budget lerobot ran at: the policy's full budget, e.g. 16,16,10.")],
-    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="Benchmark of the episodes (default: guessed from task groups).")] = None,
+    vad: Annotated[str, typer.Option("--vad", help="The budget the policy ran at, e.g. its full budget 16,16,10.")],
+    fmt: Annotated[ImportFormat, typer.Option("--format", help="lerobot-eval (eval_info.json) or vla-eval (a vla-eval results file).")] = ImportFormat.lerobot_eval,
+    benchmark: Annotated[BenchmarkName | None, typer.Option("--benchmark", "-b", help="lerobot-eval: benchmark of the episodes (default: guessed from task groups).")] = None,
     exits: Annotated[str, typer.Option("--exits", help="Exits id (stock lerobot has none).")] = "none",
-    seed: Annotated[int, typer.Option("--seed", help="lerobot-eval's --seed (episode i used seed+i).")] = 1000,
-    render: Annotated[str, typer.Option("--render", help="Look label for these episodes (default: the benchmark's stock look, faithful@<size>).")] = "faithful",
+    seed: Annotated[int, typer.Option("--seed", help="Seed of episode 0 (episode i used seed+i; lerobot-eval's --seed, eebench serve's --seed).")] = 1000,
+    render: Annotated[str | None, typer.Option("--render", help="lerobot-eval: look label for these episodes (default: the benchmark's stock look, faithful@<size>).")] = None,
     revision: Annotated[str | None, typer.Option("--revision", help="Policy revision or weights hash.")] = None,
     results: Results = None,
     json_out: Json = False,
 ) -> None:
-    """Import a lerobot-eval result as episodes of a run of kind 'import' (stock numbers beside eebench's)."""
+    """Import a lerobot-eval or vla-eval result as episodes of a run of kind 'import' (their numbers beside eebench's)."""
     from eebench.budget import Budget
     from eebench.cli.render import print_json
-    from eebench.lerobot_import import import_eval_info
+    from eebench.errors import EEBenchError
     from eebench.store import ResultsStore
 
     budget = Budget.parse(vad)
-    with ResultsStore.open(results) as store:
-        run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark.value if benchmark else None,
-                                             exits, seed, render, revision)
-        path = store.path
-    if json_out:
-        print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "store": str(path)})
+    errored = 0
+    if fmt.value == "vla-eval":
+        if benchmark is not None or render is not None:
+            raise EEBenchError("a vla-eval results file names its benchmark and look: drop --benchmark/--render")
+        from eebench.vlaeval_import import import_results, read_results
+
+        read_results(eval_info)  # a wrong file fails before the store is opened
+        with ResultsStore.open(results) as store:
+            run, added, total, errored = import_results(store, eval_info, policy, budget, exits, seed, revision)
+            path = store.path
     else:
-        print(f"imported {added} new of {total} episodes from {eval_info} as run {run} in {path}")
+        from eebench.lerobot_import import import_eval_info, read_eval_info
+
+        read_eval_info(eval_info)
+        with ResultsStore.open(results) as store:
+            run, added, total = import_eval_info(store, eval_info, policy, budget, benchmark.value if benchmark else None,
+                                                 exits, seed, render, revision)
+            path = store.path
+    if json_out:
+        print_json({"run_id": run, "new_episodes": added, "episodes_in_file": total, "errored_left_out": errored,
+                    "store": str(path)})
+    else:
+        left = f" ({errored} episodes the harness marked as errors left out)" if errored else ""
+        print(f"imported {added} new of {total} episodes from {eval_info} as run {run} in {path}{left}")
+
+
+def _export_lerobot_eval(out: Path, benchmark: str | None, options: ScopeOptions) -> None:
+    """``results export --format lerobot-eval -o DIR``: one eval_info.json per budget of one scope."""
+    from eebench.checks import check_output_dir
+    from eebench.errors import EEBenchError
+    from eebench.lerobot_export import export_scope
+    from eebench.store import ResultsStore
+    from eebench.summary import load_scope
+
+    with ResultsStore.open(options.results, create=False) as store:
+        if benchmark is None:
+            known = store.benchmarks(mode=options.mode)
+            if len(known) != 1:
+                raise EEBenchError(f"the store holds {', '.join(known) or 'no'} {options.mode} episodes: choose one with --benchmark")
+            benchmark = known[0]
+        scope = load_scope(store, benchmark, options.policy, options.exits, options.render, mode=options.mode)
+    check_output_dir(out, "--out")
+    written = export_scope(scope, out)
+    print(f"wrote {len(written)} eval_info.json files ({scope.benchmark}, {scope.policy}, {scope.render}, "
+          f"step limit {scope.step_limit}) under {out}")
 
 
 @results_app.command("merge")

@@ -65,6 +65,8 @@ class Layout:
     """Camera -> the benchmark constructor flag that makes vla-eval send it."""
     state_param: str | None = None
     """The constructor flag that makes vla-eval send the state."""
+    image_size: int = 256
+    """The camera size the harness renders (the look label of its episodes when no frame was seen)."""
 
     def task(self, task: dict) -> tuple[str, str]:
         """``(task, group)`` of the harness's task descriptor."""
@@ -111,7 +113,7 @@ class LiberoLayout(Layout):
 LAYOUTS: dict[str, Layout] = {
     "libero": LiberoLayout(
         "libero", {"agentview": "observation.images.image", "wrist": "observation.images.image2"}, "states",
-        camera_params={"wrist": "send_wrist_image"}, state_param="send_state"),
+        camera_params={"wrist": "send_wrist_image"}, state_param="send_state", image_size=256),  # LIBERO_ENV_RESOLUTION
 }
 
 
@@ -390,7 +392,7 @@ class VlaEvalServer:
             self.report(why)
             return
         run = store_episode(
-            self.served, episode, benchmark=self.layout.benchmark, render=look or f"{HARNESS}", step_limit=limit,
+            self.served, episode, benchmark=self.layout.benchmark, render=look or f"{HARNESS}@{self.layout.image_size}", step_limit=limit,
             success=success, steps=steps,
             provenance={"protocol": PROTOCOL, "harness": HARNESS, "harness_version": vla_eval.__version__,
                         "server": f"{self.host}:{self.port}", "max_batch_size": self.max_batch_size},
