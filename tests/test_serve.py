@@ -149,7 +149,7 @@ def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
     out = eebench("results", "summary", "libero", "--render", "vla-eval", "--results", str(store), "--json")
     assert out.returncode == 0, out.stderr
     [summary] = json.loads(out.stdout)
-    assert (summary["n"], summary["successes"], summary["step_limit"]) == (1, 1, 220)
+    assert (summary["n"], summary["successes"], summary["render"], summary["step_limit"]) == (1, 1, "vla-eval@256", 220)
 
 
 @pytest.mark.slow
@@ -194,7 +194,7 @@ def test_vla_eval_runner_runs_libero_against_eebench_serve(tmp_path):
     assert out.returncode == 0 and "vla-eval@256" in out.stdout, out.stderr
     [aggregate] = (tmp_path / "vla-eval").glob("*_aggregate.json")
     out = eebench("results", "import", str(aggregate), "--format", "vla-eval", "--policy", POLICY, "--vad", BUDGET,
-                  "--results", str(store), "--json")
+                  "--exits", "untrained", "--results", str(store), "--json")  # the served policy's fresh exits
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["new_episodes"] == 0 and json.loads(out.stdout)["episodes_in_file"] == 1
 

@@ -63,6 +63,7 @@ def summary_frame(store, benchmark: str | None, by: str, options: ScopeOptions):
     table["_rank"] = [rank[b] for b in budgets]
     table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
     table["mode"] = scope.mode
+    table["render"] = scope.render  # the look: a harness's (vla-eval@256) marks its episodes apart from native ones
     table["step_limit"] = scope.step_limit
     return table.reset_index(drop=True)
 
@@ -112,8 +113,8 @@ def summary_cmd(
     if json_out:
         print_json(records(df))
         return
-    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "step_limit")] if benchmark else None
-    limit = f", step limit {df['step_limit'].iloc[0]}" if benchmark else ""
+    shown = [c for c in df.columns if c not in ("V", "A", "D", "axis", "episode_latency_ms", "mode", "render", "step_limit")] if benchmark else None
+    limit = f", {df['render'].iloc[0]}, step limit {df['step_limit'].iloc[0]}" if benchmark else ""
     print_table(df, title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; 95% Wilson low-high)",
                 columns=shown)
 
