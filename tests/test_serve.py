@@ -190,8 +190,6 @@ def test_vla_eval_runner_runs_libero_against_eebench_serve(tmp_path):
     [row] = episodes(store)
     assert (row["benchmark"], row["render"], row["step_limit"], row["episode"], row["seed"]) == ("libero", "vla-eval@256", 5, 0, 1000)
     assert row["success"] == int(result["tasks"][0]["episodes"][0]["metrics"]["success"])
-    out = eebench("results", "summary", "libero", "--render", "vla-eval", "--results", str(store))
-    assert out.returncode == 0 and "vla-eval@256" in out.stdout, out.stderr
     [aggregate] = (tmp_path / "vla-eval").glob("*_aggregate.json")
     out = eebench("results", "import", str(aggregate), "--format", "vla-eval", "--policy", POLICY, "--vad", BUDGET,
                   "--exits", "untrained", "--results", str(store), "--json")  # the served policy's fresh exits

@@ -81,8 +81,6 @@ def _lerobot_server_module():
 
 def server_class():
     """:class:`BudgetPolicyServer`, built on first use (grpc and lerobot's server are an optional extra)."""
-    import pickle  # nosec: lerobot's protocol; the server binds loopback by default
-
     import grpc
     from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, raw_observation_to_observation
     from lerobot.transport import services_pb2
