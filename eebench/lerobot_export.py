@@ -40,9 +40,9 @@ NAN = float("nan")
 def task_id(benchmark: str, group: str, task: str) -> int:
     """lerobot's ``task_id`` of a stored ``(group, task)``."""
     if benchmark == "metaworld":
-        from eebench.lerobot_import import metaworld_groups
+        from eebench.envs.metaworld import GROUPS
 
-        tasks = metaworld_groups().get(group, [])
+        tasks = GROUPS.get(group, [])
         if task in tasks:
             return tasks.index(task)
         if group == task:  # a single-task group, as lerobot runs `--env.task=reach-v3`

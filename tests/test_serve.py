@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pickle
 import re
@@ -137,7 +138,7 @@ def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
         while len(server.stored) + len(server.refused) < 2 and time.time() < deadline:
             time.sleep(0.1)
     assert len(server.stored) == 1 and "--max-steps 2" in server.refused[0]
-    [row] = episodes(store)
+    [row] = [r for r in episodes(store) if r["task"].startswith("pick_up_the_black_bowl_between")]
     extra = json.loads(row.pop("extra"))
     assert {k: row[k] for k in ("benchmark", "group", "episode", "seed", "success", "steps", "step_limit", "render",
                                 "V", "A", "D", "controller")} == {
@@ -317,3 +318,44 @@ def test_lerobot_eval_export_then_import_gives_back_the_successes(small_store, t
     query = 'SELECT "group", task, V, A, D, episode, seed, success FROM episodes ORDER BY 1, 2, 3, 4, 5, 6'
     with sqlite3.connect(small_store) as a, sqlite3.connect(back) as b:
         assert a.execute(query).fetchall() == b.execute(query).fetchall()
+
+
+def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
+    """Sessions at once are answered in batches (--max-batch-size 2: one timed call for two);
+    a controller chooses each chunk's budgets and its episodes are stored with what it ran."""
+    from websockets.sync.client import connect
+
+    from eebench.serve.policy import ServedPolicy, ServeRequest
+    from eebench.serve.vlaeval import VlaEvalServer
+
+    def sessions(server, task_id, n=3):
+        """n sessions' first observations at once: vla-eval runs the first that arrives alone and
+        batches those that queued behind it."""
+        rng = np.random.default_rng(task_id)
+        with server.start() as handle, contextlib.ExitStack() as stack:
+            clients = [stack.enter_context(connect(handle.url, max_size=None)) for _ in range(n)]
+            for i, ws in enumerate(clients):
+                ws.send(_message("episode_start", {"task": {"name": "", "suite": "libero_spatial", "task_id": task_id,
+                                                            "episode_idx": 10 + i}}))
+            for ws in clients:
+                ws.send(_message("observation", _observation(rng), seq=2))
+            for ws in clients:
+                kind, action = _reply(ws)
+                assert kind == "action" and np.asarray(action["actions"]).shape == (7,)
+                ws.send(_message("episode_end", {"metrics": {"success": True}, "steps": 1}, seq=3))
+            deadline = time.time() + 60
+            while len(server.stored) < n and time.time() < deadline:
+                time.sleep(0.1)
+        return [r for r in episodes(Path(server.served.request.results)) if r["run_id"] in server.stored]
+
+    static = sessions(VlaEvalServer(served, port=0, max_batch_size=2), task_id=1)
+    assert sorted(r["episode"] for r in static) == [10, 11, 12]
+    calls = [json.loads(r["extra"])["requests"][0]["ms"] for r in static]
+    assert len(set(calls)) < len(calls)  # one timed call served two sessions
+
+    controlled = ServedPolicy(ServeRequest(policy=POLICY, controller="adaptive-steps:threshold=0.0",
+                                           results=str(tmp_path / "controller.sqlite")))
+    for row in sessions(VlaEvalServer(controlled, port=0, max_batch_size=2), task_id=2, n=2):
+        assert row["controller"].startswith("adaptive-steps:threshold=0.0") and (row["V"], row["A"], row["D"]) == (0, 0, 0)
+        assert sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1  # threshold 0 climbs the ladder
+        assert json.loads(row["extra"])["requests"][0]["gflops"] > 0
