@@ -131,7 +131,6 @@ class ServedPolicy:
 
         self.request = request.check()
         self.mode = modes.check(request.mode)
-        self.kv_synthesis, self.truncate = modes.kv_synthesis(self.mode), modes.truncate(self.mode)
         self.ep = ExitedPolicy.load(request.policy, exits=request.exits, device=request.device)
         apply_rename_map(self.ep.loaded.preprocessor, dict(request.rename_map))
         self.fixed: Budget | None = None
@@ -203,7 +202,7 @@ class ServedPolicy:
         if self.controller is not None:
             from eebench.controllers.runtime import ControlledHandle
 
-            handle = ControlledHandle(self.ep, self.controller, kv_synthesis=self.kv_synthesis, truncate=self.truncate)
+            handle = ControlledHandle(self.ep, self.controller, mode=self.mode)
             handle.task, handle.instruction = task, instruction
             handle.start_episode()
         return ServedEpisode(task, group, instruction, int(episode), seed, self.budget_for(task),
@@ -228,8 +227,7 @@ class ServedPolicy:
             actions = handle.next_chunk(batch, noise)
             runs = [b for b, n in handle.episode_stats.runs.items() for _ in range(n - before.get(b, 0))]
         else:
-            actions = self.ep.predict_action_chunk(batch, episodes[0].budget, noise=noise,
-                                                   kv_synthesis=self.kv_synthesis, truncate=self.truncate)
+            actions = self.ep.predict_action_chunk(batch, episodes[0].budget, noise=noise, mode=self.mode)
             runs = [episodes[0].budget]
         if self._cuda:
             torch.cuda.synchronize()

@@ -1,15 +1,17 @@
 """Where served work lands in the results store: each harness episode, and each robot session, as a run of its own.
 
-A served episode is a run of kind ``eval`` whose provenance names the protocol, the harness and
-its version, the benchmark and the client's own episode fields; its one episode row carries the
+A served episode goes through the episode pipeline (:class:`eebench.episodes.EpisodeLog`: the
+same identity, key and run lifecycle as ``eval``'s) as a run of kind ``eval`` of its own, whose
+provenance names the protocol, the harness and its version; its one episode row carries the
 harness's look label (``vla-eval@256``) and step limit, so reports keep harness-evaluated
 episodes in a scope of their own beside native ones (``--render vla-eval`` selects them), never
 mixed. A lerobot async-inference session (a robot client from ``Ready`` to the next client or
 the server's stop) has no episode outcome: its run keeps the per-request timings and GFLOPs, and
 its status says how it ended (``ok``, or ``interrupted`` when Ctrl-C or SIGTERM stopped the server).
 
-Every write opens the store, writes in one transaction and closes it, so server threads share no
-connection and a killed server has lost only the episodes it had not finished.
+Every write opens the store and closes it again, so server threads share no connection and a
+killed server has lost only the episodes it had not finished. A session has no episode, so its
+run is written with the store's own run API.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
-from eebench.budget import Budget
 from eebench.serve.policy import ServedEpisode, ServedPolicy
 
 MAX_STORED_REQUESTS = 10_000  # per session run; the summary covers them all
@@ -41,33 +42,24 @@ def timing_summary(requests: list[dict]) -> dict:
 
 def store_episode(served: ServedPolicy, episode: ServedEpisode, *, benchmark: str, render: str, step_limit: int,
                   success: bool, steps: int | None, provenance: dict[str, Any]) -> int:
-    """Write one finished harness episode as a run of its own; returns the run id."""
-    from eebench.controllers.runtime import TOKEN_BUDGET
-    from eebench.store import EpisodeRecord, ResultsStore
+    """Write one finished harness episode through the episode pipeline, as a run of its own; returns the run id."""
+    from eebench.envs.rollout import EpisodeResult
+    from eebench.episodes import EpisodeLog, Identity, Unit
+    from eebench.store import ResultsStore
 
     stats = episode.handle.episode_stats if episode.handle is not None else None
-    record = EpisodeRecord(
-        policy=served.request.policy, exits_id=served.exits_id, benchmark=benchmark, group=episode.group,
-        task=episode.task, budget=episode.budget or Budget(*TOKEN_BUDGET), episode=episode.episode, seed=episode.seed,
-        success=bool(success), steps=steps, latency_ms=episode.latency_ms, render=render, mode=served.mode,
-        step_limit=step_limit, policy_id=served.policy_id, controller=served.controller_spec,
-        budget_counts=stats.budget_counts() if stats else None, chunk_budgets=stats.chunk_budgets() if stats else None,
-        chunks=stats.chunks if stats else len(episode.requests),
-        controller_overhead_ms=stats.overhead_ms_per_chunk if stats else None,
-    )
-    loaded = served.ep.loaded
+    who = Identity.of(served.request.policy, served.ep, benchmark, render, served.request.seed)
+    unit = Unit(episode.task, episode.budget, served.mode, (episode.episode,), served.controller_spec)
+    result = EpisodeResult(episode.task, episode.group, episode.episode, episode.seed, bool(success), steps=steps,
+                           reward=None, latency_ms=episode.latency_ms, render=render, chunk_calls=len(episode.requests),
+                           budget=episode.budget, report=stats.report() if stats else {"chunks": len(episode.requests)})
     with ResultsStore.open(served.request.results) as store:
-        run = store.start_run(
-            "eval", policy=served.request.policy, policy_revision=loaded.revision, exits_id=served.exits_id,
-            exits_hash=served.exits_id.removeprefix("exits:") if served.exits_id.startswith("exits:") else None,
-            device=served.request.device,
-            extra={**provenance, "benchmark": benchmark, "render": render, "step_limits": {episode.task: step_limit},
-                   **served.describe(), "gflops_per_chunk": episode.gflops_per_chunk(),
-                   "requests": episode.requests, "timing": timing_summary(episode.requests)},
-        )
-        with store.finishing(run):
-            store.add_episode(run, record)
-    return run
+        log = EpisodeLog(store, who, groups={episode.task: episode.group}, limits={episode.task: step_limit})
+        extra = {**provenance, **served.describe(), "gflops_per_chunk": episode.gflops_per_chunk(),
+                 "requests": episode.requests, "timing": timing_summary(episode.requests)}
+        with log.recording(device=served.request.device, extra=extra, what=f"{episode.task} episode {episode.episode}") as rec:
+            rec.record(unit, result)
+    return rec.run_id
 
 
 def store_session(served: ServedPolicy, requests: list[dict], *, status: str, provenance: dict[str, Any]) -> int | None:
