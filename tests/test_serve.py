@@ -289,6 +289,11 @@ def test_lerobot_grpc_chunks_equal_in_process_and_bad_messages(served, tmp_path)
 # --- the CLI ---------------------------------------------------------------------------------------
 
 
+def test_serve_help_lists_both_protocols():
+    out = eebench("serve", "--help")
+    assert out.returncode == 0 and "vla-eval" in out.stdout and "lerobot" in out.stdout
+
+
 @pytest.mark.parametrize("args, words", [
     (["--protocol", "lerobot", "--max-steps", "5"], ["--max-steps", "vla-eval"]),
     (["--protocol", "vla-eval", "--vad", "4,6,3", "--controller", "adaptive-steps"], ["one of --vad"]),

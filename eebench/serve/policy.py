@@ -135,6 +135,7 @@ class ServedPolicy:
         apply_rename_map(self.ep.loaded.preprocessor, dict(request.rename_map))
         self.fixed: Budget | None = None
         self.budget_map: dict[str, Budget] | None = None
+        self.budget_map_benchmark: str | None = None
         self.controller = None
         if request.controller is not None:
             from eebench.controllers import parse_controller
@@ -143,7 +144,9 @@ class ServedPolicy:
         elif request.budget_map is not None:
             from eebench.select import load_budget_map
 
-            self.budget_map = {t: self.ep.budget(b) for t, b in load_budget_map(request.budget_map).budgets.items()}
+            bmap = load_budget_map(request.budget_map)
+            self.budget_map = {t: self.ep.budget(b) for t, b in bmap.budgets.items()}
+            self.budget_map_benchmark = bmap.benchmark
         else:
             self.fixed = self.ep.budget(request.vad) if request.vad else self.ep.full_budget
         self._flops: dict[tuple, float | None] = {}

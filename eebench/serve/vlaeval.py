@@ -372,6 +372,10 @@ class VlaEvalServer:
         if not 0 < self.max_message_mb <= 1024:
             raise EEBenchError(f"--max-message-mb {self.max_message_mb}: give a size in (0, 1024] MiB")
         self.layout = layout_for(self.benchmark)
+        theirs = self.served.budget_map_benchmark
+        if theirs is not None and theirs != self.layout.benchmark:
+            raise EEBenchError(f"budget map {self.served.request.budget_map} was chosen on {theirs}, not {self.layout.benchmark}: "
+                               f"serve a map made with `eebench best {self.layout.benchmark} --out`")
         self.model_server = model_server_class()(self.served, self.layout, max_steps=self.max_steps,
                                                  max_batch_size=self.max_batch_size, on_episode=self.store)
 
