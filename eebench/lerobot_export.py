@@ -16,7 +16,7 @@ reward sum of an imported episode that had none, and the wall times.
     ...                      "episode": [0, 1, 0], "success": [True, False, True], "reward": [1.0, 2.0, 3.0]})
     >>> info = eval_info(rows, "metaworld")
     >>> [(t["task_group"], t["task_id"], t["metrics"]["successes"]) for t in info["per_task"]]
-    [('easy', 0, [True]), ('easy', 20, [True, False])]
+    [('easy', 0, [True]), ('easy', 23, [True, False])]
     >>> round(info["overall"]["pc_success"], 1), info["per_group"]["easy"]["n_episodes"]
     (66.7, 3)
 """

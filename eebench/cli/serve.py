@@ -52,7 +52,7 @@ def serve_command(
     """Serve a policy at a budget, budget map or controller to vla-eval or a lerobot robot client; episodes go to the store."""
     from eebench.envs.observations import parse_rename_map
     from eebench.errors import EEBenchError, on_interrupt
-    from eebench.serve import LOOPBACK
+    from eebench.serve import LOOPBACK, check_bindable
     from eebench.serve.policy import ServeRequest
 
     proto = protocol.value
@@ -68,6 +68,7 @@ def serve_command(
                            device=device, seed=seed, results=results,
                            rename_map=tuple(parse_rename_map(rename_map).items())).check()
     _check_extra(proto)
+    check_bindable(host, (8000 if proto == "vla-eval" else 8080) if port is None else port)
     if host not in (LOOPBACK, "localhost", "::1"):
         unpickles = " and lerobot's protocol unpickles what clients send (anyone who reaches it can run code here)" if proto == "lerobot" else ""
         print(f"eebench: warning: serving on {host}, not loopback: let only trusted networks reach it{unpickles}", file=sys.stderr)

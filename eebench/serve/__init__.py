@@ -37,3 +37,31 @@ def protocol_module(name: str) -> ModuleType:
     if name not in PROTOCOLS:
         raise unknown("protocol", name, PROTOCOLS)
     return importlib.import_module(PROTOCOLS[name])
+
+
+def check_bindable(host: str, port: int) -> None:
+    """A one-line error now, before a model is loaded, when ``host:port`` cannot be listened on.
+
+    >>> import socket
+    >>> taken = socket.socket(); taken.bind(("127.0.0.1", 0)); taken.listen()
+    >>> check_bindable("127.0.0.1", taken.getsockname()[1])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    eebench.errors.EEBenchError: cannot listen on 127.0.0.1:... (Address already in use): choose another --port or --host
+    >>> taken.close()
+    """
+    import socket
+
+    from eebench.errors import EEBenchError
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError):
+        raise EEBenchError(f"--host {host} is not an address of this machine (use {LOOPBACK}, or one of its addresses)") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise EEBenchError(f"cannot listen on {host}:{port} ({err.strerror}): choose another --port or --host") from None

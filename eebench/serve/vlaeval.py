@@ -332,6 +332,8 @@ class Background:
             self._future, self.port = self._portal_cm.__enter__().start_task(_serve, model_server, host, port, max_bytes)
         except BaseException as exc:
             self._portal_cm.__exit__(type(exc), exc, exc.__traceback__)
+            if isinstance(exc, OSError):
+                raise EEBenchError(f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port") from None
             raise
 
     @property
