@@ -4,8 +4,8 @@ The shape is lerobot 0.6's ``eval_policy_all``: ``{"per_task": [{"task_group", "
 "metrics": {"sum_rewards", "max_rewards", "successes", "video_paths"}}], "per_group": {G:
 {"avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes", "video_paths",
 "predicted_video_paths"}}, "overall": {..., "eval_s", "eval_ep_s"}}``, ``pc_success`` in percent.
-Task ids are lerobot's (the inverse of :func:`eebench.lerobot_import.resolve_task`): the index in
-the Meta-World difficulty group, the LIBERO suite's task index. Each task's episodes are listed in
+Task ids are lerobot's, as each benchmark module numbers them (its ``export_task``, the inverse
+of the ``import_task`` that ``results import`` uses). Each task's episodes are listed in
 episode order, so lerobot's "episode i used seed + i" holds for episodes stored that way, and
 ``eebench results import`` of the file gives back the same successes. What eebench does not
 record is written as lerobot writes a missing number, NaN: the per-episode maximum reward, the
@@ -37,30 +37,6 @@ EVAL_INFO = "eval_info.json"
 NAN = float("nan")
 
 
-def task_id(benchmark: str, group: str, task: str) -> int:
-    """lerobot's ``task_id`` of a stored ``(group, task)``."""
-    if benchmark == "metaworld":
-        from eebench.envs.metaworld import GROUPS
-
-        tasks = GROUPS.get(group, [])
-        if task in tasks:
-            return tasks.index(task)
-        if group == task:  # a single-task group, as lerobot runs `--env.task=reach-v3`
-            return 0
-        raise EEBenchError(f"Meta-World task {task!r} is not in group {group!r}: cannot give it lerobot's task id")
-    if benchmark == "libero":
-        suite, _, index = task.partition(":")
-        if suite == group and index.isdigit():  # imported without libero installed: "<suite>:<id>"
-            return int(index)
-        from eebench.envs import libero
-
-        for ref in libero.list_tasks(group):
-            if ref.name == task:
-                return ref.index
-        raise EEBenchError(f"LIBERO task {task!r} is not in suite {group!r}: cannot give it lerobot's task id")
-    raise EEBenchError(f"lerobot-eval has no task ids for benchmark {benchmark!r}: export metaworld or libero")
-
-
 def _mean(values: list[float]) -> float:
     known = [v for v in values if v is not None and not math.isnan(v)]
     return sum(known) / len(known) if known else NAN
@@ -74,11 +50,15 @@ def _aggregate(sum_rewards: list, successes: list) -> dict[str, Any]:
 
 def eval_info(episodes: pd.DataFrame, benchmark: str) -> dict[str, Any]:
     """The eval_info document of one budget's episodes (columns group, task, episode, success, reward)."""
+    from eebench.envs.registry import benchmark_spec
+
+    spec = benchmark_spec(benchmark)
     per_task, groups, overall_r, overall_s = [], {}, [], []
     for (group, task), rows in episodes.sort_values(["group", "task", "episode"]).groupby(["group", "task"], sort=False):
         rewards = [NAN if r is None or (isinstance(r, float) and math.isnan(r)) else float(r) for r in rows["reward"]]
         successes = [bool(s) for s in rows["success"]]
-        per_task.append({"task_group": str(group), "task_id": task_id(benchmark, str(group), str(task)),
+        task_group, task_id = spec.export_task(str(group), str(task))
+        per_task.append({"task_group": task_group, "task_id": task_id,
                          "metrics": {"sum_rewards": rewards, "max_rewards": [NAN] * len(successes),
                                      "successes": successes, "video_paths": []}})
         acc = groups.setdefault(str(group), ([], []))

@@ -548,6 +548,18 @@ def import_task(task_group: str, task_id: int) -> tuple[str, str]:
     return task_group, tasks[task_id].name
 
 
+def export_task(group: str, task: str) -> tuple[str, int]:
+    """``(task_group, task_id)`` lerobot-eval gives a stored ``(group, task)``: the suite and the
+    task's index in it (the inverse of :func:`import_task`, ``"<suite>:<id>"`` names included)."""
+    suite, _, index = task.partition(":")
+    if suite == group and index.isdigit():
+        return group, int(index)
+    for ref in list_tasks(group):
+        if ref.name == task:
+            return group, ref.index
+    raise EEBenchError(f"LIBERO task {task!r} is not in suite {group!r}: it has no lerobot task id there")
+
+
 def _spec() -> Any:
     from eebench.envs.registry import Benchmark
 
@@ -568,6 +580,7 @@ def _spec() -> Any:
         lerobot_config=_lerobot_config,
         import_task=import_task,
         claims_group=lambda task_group: task_group.startswith("libero"),
+        export_task=export_task,
     )
 
 

@@ -356,6 +356,18 @@ def import_task(task_group: str, task_id: int) -> tuple[str, str]:
     raise unknown("Meta-World task group", task_group, [*GROUPS, *TASKS])
 
 
+def export_task(group: str, task: str) -> tuple[str, int]:
+    """``(task_group, task_id)`` lerobot-eval gives a stored ``(group, task)``: the inverse of :func:`import_task`.
+
+        >>> export_task("easy", "button-press-v3"), import_task(*export_task("very_hard", "stick-push-v3"))
+        (('easy', 0), ('very_hard', 'stick-push-v3'))
+    """
+    tasks = GROUPS.get(group, [])
+    if task not in tasks:
+        raise EEBenchError(f"Meta-World task {task!r} is not in group {group!r}: it has no lerobot task id there")
+    return group, tasks.index(task)
+
+
 def claims_group(task_group: str) -> bool:
     """Whether a lerobot-eval ``task_group`` is Meta-World's (a difficulty group or a task)."""
     return task_group in GROUPS or task_group in TASK_GROUP
@@ -407,6 +419,7 @@ def _spec():
         lerobot_config=env_config,
         import_task=import_task,
         claims_group=claims_group,
+        export_task=export_task,
     )
 
 

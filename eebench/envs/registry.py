@@ -69,7 +69,8 @@ class Benchmark:
       observation layout does not depend on it).
     * ``import_task(task_group, task_id)`` -> ``(group, task)`` of a lerobot-eval
       ``eval_info.json`` entry; ``claims_group(task_group)``: whether such an entry is this
-      benchmark's (``results import`` without ``--benchmark``).
+      benchmark's (``results import`` without ``--benchmark``); ``export_task(group, task)`` ->
+      ``(task_group, task_id)``, the inverse (``results export --format lerobot-eval``).
     """
 
     name: str
@@ -88,6 +89,7 @@ class Benchmark:
     lerobot_config: Callable[[], Any]
     import_task: Callable[[str, int], tuple[str, str]]
     claims_group: Callable[[str], bool]
+    export_task: Callable[[str, str], tuple[str, int]]
     step_limit: Callable[[Any], int] = _lerobot_step_limit
     _processors: dict = field(default_factory=dict, repr=False, compare=False)
 
