@@ -98,7 +98,9 @@ def serve_command(
         f"results to {results or 'the default store'} (Ctrl-C stops)")
     import threading
 
-    with on_interrupt(lambda: (server.kept(), "start `eebench serve` again and rerun the harness's missing episodes")):
+    resume = ("start `eebench serve` again and rerun the harness's missing episodes" if proto == "vla-eval"
+              else "start `eebench serve` again and reconnect the robot client")
+    with on_interrupt(lambda: (server.kept(), resume)):
         try:
             while True:
                 threading.Event().wait(3600)

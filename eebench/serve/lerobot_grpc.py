@@ -30,9 +30,9 @@ are refused with RESOURCE_EXHAUSTED; a payload that is not the pickled object th
 or an observation the policy cannot read, gets INVALID_ARGUMENT; an observation before the policy
 instructions gets FAILED_PRECONDITION. The server keeps serving after each.
 
-Wraps lerobot 0.6.1 (pinned): ``PolicyServer`` is subclassed, not copied; importing its module
-makes lerobot write a log file under ``./logs``, so eebench imports it from
-``$EEBENCH_HOME/lerobot-logs``.
+Wraps lerobot 0.6.1 (pinned): ``PolicyServer`` is subclassed, not copied. Importing its module
+makes lerobot create ``./logs/`` and take over the root logger, so eebench imports it from
+``$EEBENCH_HOME/lerobot-logs`` and puts the logging configuration back.
 """
 
 from __future__ import annotations
@@ -69,14 +69,23 @@ def _lerobot_server_module():
 
     where = eebench_home() / "lerobot-logs"
     where.mkdir(parents=True, exist_ok=True)
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
     cwd = os.getcwd()
-    os.chdir(where)  # lerobot's PolicyServer class body calls get_logger(), which writes ./logs/<name>_<time>.log
+    # lerobot's PolicyServer class body calls get_logger(): it creates ./logs/<name>_<time>.log and
+    # replaces the root logger's handlers with its own; keep the file out of the user's folder and
+    # the CLI's logging as it was.
+    os.chdir(where)
     try:
         import importlib
 
         return importlib.import_module(name)
     finally:
         os.chdir(cwd)
+        for handler in root.handlers:
+            if handler not in handlers:
+                handler.close()
+        root.handlers[:], root.level = handlers, level
 
 
 def server_class():
