@@ -16,7 +16,9 @@ their own loop when episodes arrive one at a time. This module owns the rest, on
 * success per budget (or controller) and mode over the episodes asked for (:meth:`EpisodeLog.success`).
 
 A producer with units and a backend calls :func:`produce`. A producer that gets its episodes one
-at a time (a server) opens a recording and records each as it ends:
+at a time (a server) opens a recording and records each as it ends; its :class:`Identity` comes
+from the loaded policy (``Identity.of(name, exited_policy, benchmark, render, seed)``), here
+written out:
 
     >>> import os, tempfile
     >>> from eebench import Budget
@@ -59,11 +61,6 @@ from eebench.store import STATIC_CONTROLLER, EpisodeRecord, ResultsStore
 
 __all__ = ["EpisodeLog", "Identity", "PolicyRecipe", "Recording", "Unit", "UnitJob", "produce", "step_limits"]
 
-# Until the store keeps a controller episode's V, A, D as NULL (it ran no one budget), its rows
-# hold this; only this module writes or reads it.
-_NO_BUDGET = Budget(0, 0, 0)
-
-
 @dataclass(frozen=True)
 class Identity:
     """What every episode of one producer shares in its stored key, and its run's provenance."""
@@ -91,9 +88,6 @@ class Identity:
     def exits_hash(self) -> str | None:
         return self.exits_id.removeprefix("exits:") if self.exits_id.startswith("exits:") else None
 
-    def as_dict(self) -> dict:
-        return {"policy_id": self.policy_id, "exits_id": self.exits_id, "render": self.render}
-
 
 def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
     """Each task's effective step limit: ``--max-steps``, else the benchmark's own (checked against it)."""
@@ -113,6 +107,11 @@ def _arm(unit: Unit) -> Budget | str:
     return unit.budget if unit.controller == STATIC_CONTROLLER else unit.controller
 
 
+def _key(unit: Unit) -> tuple:
+    """A unit's stored key less its episodes."""
+    return unit.task, _arm(unit), unit.mode
+
+
 @dataclass
 class Recording:
     """An open run: :meth:`record` each episode as it ends. Made by :meth:`EpisodeLog.recording`."""
@@ -127,6 +126,7 @@ class Recording:
         """Store one finished episode (an :class:`~eebench.envs.rollout.EpisodeResult`) of ``unit``'s
         task, budget or controller, and mode; ``False`` when the store already had it."""
         new = self.log.store.add_episode(self.run_id, self.log.record_of(unit, result))
+        self.log._stored.pop(_key(unit), None)  # what the store holds of it changed
         self.written += new
         if getattr(result, "video", None):
             self.videos.append(str(result.video))
@@ -146,7 +146,7 @@ class EpisodeLog:
         who = self.identity
         return EpisodeRecord(
             policy=who.policy, exits_id=who.exits_id, benchmark=who.benchmark, group=self.groups[unit.task],
-            task=unit.task, budget=unit.budget if unit.budget is not None else _NO_BUDGET, episode=result.episode,
+            task=unit.task, budget=unit.budget, episode=result.episode,
             seed=result.seed, success=result.success, steps=result.steps, reward=result.reward,
             latency_ms=result.latency_ms, render=who.render, mode=unit.mode, step_limit=self.limits[unit.task],
             policy_id=who.policy_id, controller=unit.controller, **(getattr(result, "report", None) or {}),
@@ -155,11 +155,11 @@ class EpisodeLog:
     def stored(self, unit: Unit) -> set[int]:
         """Episode indices of ``unit``'s task, budget or controller and mode that the store holds
         (at this identity's seeds: episode ``i`` with seed ``seed + i``)."""
-        key = (unit.task, _arm(unit), unit.mode)
+        key = _key(unit)
         if key not in self._stored:
             who = self.identity
             done = self.store.finished_episodes(
-                who.policy, who.exits_id, who.benchmark, unit.task, unit.budget if unit.budget is not None else _NO_BUDGET,
+                who.policy, who.exits_id, who.benchmark, unit.task, unit.budget,
                 render=who.render, mode=unit.mode, step_limit=self.limits[unit.task], policy_id=who.policy_id,
                 group=self.groups[unit.task], controller=unit.controller)
             self._stored[key] = {i for i, s in done if s == who.seed + i}
@@ -182,7 +182,6 @@ class EpisodeLog:
         ``extra``; finish it when the block ends (``ok``, ``failed``, or ``interrupted``, which says
         how many episodes of ``what`` were kept and ``resume``)."""
         who = self.identity
-        self._stored.clear()  # what this run writes is stored from now on
         run = self.store.start_run(
             "eval", policy=who.policy, policy_revision=who.policy_revision, exits_id=who.exits_id,
             exits_hash=who.exits_hash, device=device,
