@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import CLI, cli_env
 
 POLICY = "smolvla-libero-tiny"
@@ -47,7 +46,7 @@ def served(store):
 
 
 def eebench(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=timeout)
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=timeout, check=False)
 
 
 def episodes(store: Path) -> list[dict]:
@@ -81,7 +80,10 @@ def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
     """HELLO declares LIBERO's specs (vla-eval's own check finds nothing); bad frames get ERROR and
     the connection goes on; an oversized frame closes its connection and the next one is served;
     an ended episode lands as a run of its own; one that shows another step limit does not."""
-    from vla_eval.benchmarks.libero.benchmark import LIBERO_ENV_RESOLUTION, LIBEROBenchmark
+    from vla_eval.benchmarks.libero.benchmark import (
+        LIBERO_ENV_RESOLUTION,
+        LIBEROBenchmark,
+    )
     from vla_eval.specs import DimSpec, check_specs
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
@@ -221,7 +223,11 @@ def test_lerobot_grpc_chunks_equal_in_process_and_bad_messages(served, tmp_path)
     answered with chunks equal to in-process predict_action_chunk at the budget and noise; the
     session is stored with its requests when the server stops."""
     import torch
-    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, raw_observation_to_observation
+    from lerobot.async_inference.helpers import (
+        RemotePolicyConfig,
+        TimedObservation,
+        raw_observation_to_observation,
+    )
     from lerobot.transport import services_pb2
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
@@ -361,6 +367,6 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
     controlled = ServedPolicy(ServeRequest(policy=POLICY, controller="adaptive-steps:threshold=0.0",
                                            results=str(tmp_path / "controller.sqlite")))
     for row in sessions(VlaEvalServer(controlled, port=0, max_batch_size=2), task_id=2, n=2):
-        assert row["controller"].startswith("adaptive-steps:threshold=0.0") and (row["V"], row["A"], row["D"]) == (0, 0, 0)
+        assert row["controller"].startswith("adaptive-steps:threshold=0.0") and (row["V"], row["A"], row["D"]) == (None,) * 3
         assert sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1  # threshold 0 climbs the ladder
         assert json.loads(row["extra"])["requests"][0]["gflops"] > 0

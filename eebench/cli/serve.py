@@ -78,7 +78,11 @@ def serve_command(
     served = ServedPolicy(request)
     say = _say
     if proto == "vla-eval":
-        from eebench.serve.vlaeval import DEFAULT_MAX_MESSAGE_MB, DEFAULT_PORT, VlaEvalServer
+        from eebench.serve.vlaeval import (
+            DEFAULT_MAX_MESSAGE_MB,
+            DEFAULT_PORT,
+            VlaEvalServer,
+        )
 
         server = VlaEvalServer(served, benchmark=benchmark.value, host=host, port=DEFAULT_PORT if port is None else port,
                                max_steps=max_steps, max_batch_size=max_batch_size,
@@ -86,7 +90,11 @@ def serve_command(
         handle = server.start()
         where, stop = handle.url, handle.close
     else:
-        from eebench.serve.lerobot_grpc import DEFAULT_MAX_MESSAGE_MB, DEFAULT_PORT, LerobotServer
+        from eebench.serve.lerobot_grpc import (
+            DEFAULT_MAX_MESSAGE_MB,
+            DEFAULT_PORT,
+            LerobotServer,
+        )
 
         server = LerobotServer(served, host=host, port=DEFAULT_PORT if port is None else port, task=task or "",
                                inference_latency=inference_latency, max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,

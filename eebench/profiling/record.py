@@ -192,7 +192,7 @@ def profile_budgets(
     from eebench.profiling import analytic, flops, latency, peak
 
     mode = modes.check(mode)
-    kv_synthesis, truncate = modes.kv_synthesis(mode), modes.truncate(mode)
+    kv_synthesis = modes.kv_synthesis(mode)
     device = _check_device(device)
     tdtype = _torch_dtype(dtype)
     if repeats < 1 or warmup < 0:

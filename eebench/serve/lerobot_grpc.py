@@ -42,7 +42,7 @@ import logging
 import os
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from eebench.errors import EEBenchError
 from eebench.serve.policy import ServedEpisode, ServedPolicy
@@ -91,7 +91,11 @@ def _lerobot_server_module():
 def server_class():
     """:class:`BudgetPolicyServer`, built on first use (grpc and lerobot's server are an optional extra)."""
     import grpc
-    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, raw_observation_to_observation
+    from lerobot.async_inference.helpers import (
+        RemotePolicyConfig,
+        TimedObservation,
+        raw_observation_to_observation,
+    )
     from lerobot.transport import services_pb2
     from lerobot.transport.utils import receive_bytes_in_chunks
 
@@ -112,7 +116,7 @@ def server_class():
             served.budget_for(task)  # a budget map without this task fails before any client comes
 
         # --- sessions ---
-        def Ready(self, request, context):  # noqa: N802 (gRPC method name)
+        def Ready(self, request, context):
             self.end_session("ok")
             reply = super().Ready(request, context)
             self.policy = None  # each client sends its policy instructions again
@@ -126,7 +130,7 @@ def server_class():
                 self.on_session(episode, status)
 
         # --- the RemotePolicyConfig contract ---
-        def SendPolicyInstructions(self, request, context):  # noqa: N802
+        def SendPolicyInstructions(self, request, context):
             specs = _unpickle(request.data, context, "policy instructions")
             if not isinstance(specs, RemotePolicyConfig):
                 context.abort(grpc.StatusCode.INVALID_ARGUMENT,
@@ -153,7 +157,7 @@ def server_class():
             return services_pb2.Empty()
 
         # --- observations in, bounded and checked ---
-        def SendObservations(self, request_iterator, context):  # noqa: N802
+        def SendObservations(self, request_iterator, context):
             if self.policy is None or self.episode is None:
                 context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
             data = receive_bytes_in_chunks(_bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event)
@@ -287,7 +291,7 @@ class LerobotServer:
             self.servicer.stop()
         self.servicer.end_session(status)
 
-    def __enter__(self) -> LerobotServer:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -38,7 +38,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from eebench.errors import EEBenchError
 from eebench.serve.policy import ServedEpisode, ServedPolicy, stack_batches
@@ -289,7 +289,7 @@ def message_problem(raw: Any) -> str | None:
         return "text frame: vla-eval messages are binary msgpack"
     try:
         doc = msgpack.unpackb(raw, raw=False)
-    except Exception as err:  # msgpack raises several classes for garbage
+    except Exception as err:  # noqa: BLE001 (msgpack raises several classes for garbage)
         return f"not a msgpack vla-eval message ({type(err).__name__})"
     if not isinstance(doc, dict):
         return f"a vla-eval message is a msgpack map, not {type(doc).__name__}"
@@ -346,7 +346,7 @@ class Background:
             self._portal_cm.__exit__(None, None, None)
             self._portal_cm = None
 
-    def __enter__(self) -> Background:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
