@@ -43,9 +43,14 @@ def _mean(values: list[float]) -> float:
 
 
 def _aggregate(sum_rewards: list, successes: list) -> dict[str, Any]:
-    return {"avg_sum_reward": _mean(sum_rewards), "avg_max_reward": NAN,
-            "pc_success": 100.0 * sum(successes) / len(successes) if successes else NAN,
-            "n_episodes": len(successes), "video_paths": [], "predicted_video_paths": []}
+    return {
+        "avg_sum_reward": _mean(sum_rewards),
+        "avg_max_reward": NAN,
+        "pc_success": 100.0 * sum(successes) / len(successes) if successes else NAN,
+        "n_episodes": len(successes),
+        "video_paths": [],
+        "predicted_video_paths": [],
+    }
 
 
 def eval_info(episodes: pd.DataFrame, benchmark: str) -> dict[str, Any]:
@@ -54,13 +59,24 @@ def eval_info(episodes: pd.DataFrame, benchmark: str) -> dict[str, Any]:
 
     spec = benchmark_spec(benchmark)
     per_task, groups, overall_r, overall_s = [], {}, [], []
-    for (group, task), rows in episodes.sort_values(["group", "task", "episode"]).groupby(["group", "task"], sort=False):
+    for (group, task), rows in episodes.sort_values(["group", "task", "episode"]).groupby(
+        ["group", "task"], sort=False
+    ):
         rewards = [NAN if r is None or (isinstance(r, float) and math.isnan(r)) else float(r) for r in rows["reward"]]
         successes = [bool(s) for s in rows["success"]]
         task_group, task_id = spec.export_task(str(group), str(task))
-        per_task.append({"task_group": task_group, "task_id": task_id,
-                         "metrics": {"sum_rewards": rewards, "max_rewards": [NAN] * len(successes),
-                                     "successes": successes, "video_paths": []}})
+        per_task.append(
+            {
+                "task_group": task_group,
+                "task_id": task_id,
+                "metrics": {
+                    "sum_rewards": rewards,
+                    "max_rewards": [NAN] * len(successes),
+                    "successes": successes,
+                    "video_paths": [],
+                },
+            }
+        )
         acc = groups.setdefault(str(group), ([], []))
         acc[0].extend(rewards)
         acc[1].extend(successes)
@@ -79,7 +95,9 @@ def export_scope(scope, out_dir: str | Path) -> list[Path]:
     if "controller" in df:
         df = df[df["controller"] == STATIC_CONTROLLER]
     if df.empty:
-        raise EEBenchError(f"no fixed-budget episodes of {scope.benchmark} to export (lerobot-eval runs one budget per file)")
+        raise EEBenchError(
+            f"no fixed-budget episodes of {scope.benchmark} to export (lerobot-eval runs one budget per file)"
+        )
     out, written = Path(out_dir), []
     for (v, a, d), rows in df.groupby(["V", "A", "D"]):
         path = out / f"{v}-{a}-{d}" / EVAL_INFO

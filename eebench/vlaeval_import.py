@@ -45,13 +45,16 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
 def benchmark_of(result: dict) -> str:
     cls = str(result["config"].get("benchmark", ""))
     if cls not in BENCHMARK_CLASSES:
-        raise EEBenchError(f"vla-eval benchmark {cls or result.get('benchmark')!r} has no eebench layout "
-                           f"(eebench reads {', '.join(BENCHMARK_CLASSES)})")
+        raise EEBenchError(
+            f"vla-eval benchmark {cls or result.get('benchmark')!r} has no eebench layout "
+            f"(eebench reads {', '.join(BENCHMARK_CLASSES)})"
+        )
     return BENCHMARK_CLASSES[cls]
 
 
-def episodes_from_results(result: dict, policy: str, budget: Budget, exits_id: str, seed: int,
-                          policy_id: str) -> tuple[list, int]:
+def episodes_from_results(
+    result: dict, policy: str, budget: Budget, exits_id: str, seed: int, policy_id: str
+) -> tuple[list, int]:
     """(EpisodeRecords, errored episodes left out) of one benchmark result."""
     from eebench.serve.vlaeval import HARNESS, layout_for
     from eebench.store import EpisodeRecord
@@ -68,16 +71,35 @@ def episodes_from_results(result: dict, policy: str, budget: Budget, exits_id: s
             task, group = layout.task(ep)
             metrics = ep.get("metrics") or {}
             episode = int(ep["episode_id"])
-            records.append(EpisodeRecord(
-                policy=policy, exits_id=exits_id, benchmark=benchmark, group=group, task=task, budget=budget,
-                episode=episode, seed=seed + episode, success=bool(metrics.get("success")), steps=ep.get("steps"),
-                render=f"{HARNESS}@{layout.image_size}", step_limit=int(max_steps or layout.step_limit(group)),
-                policy_id=policy_id))
+            records.append(
+                EpisodeRecord(
+                    policy=policy,
+                    exits_id=exits_id,
+                    benchmark=benchmark,
+                    group=group,
+                    task=task,
+                    budget=budget,
+                    episode=episode,
+                    seed=seed + episode,
+                    success=bool(metrics.get("success")),
+                    steps=ep.get("steps"),
+                    render=f"{HARNESS}@{layout.image_size}",
+                    step_limit=int(max_steps or layout.step_limit(group)),
+                    policy_id=policy_id,
+                )
+            )
     return records, errored
 
 
-def import_results(store, path: str | Path, policy: str, budget: Budget, exits_id: str = "none", seed: int = 1000,
-                   revision: str | None = None) -> tuple[int, int, int, int]:
+def import_results(
+    store,
+    path: str | Path,
+    policy: str,
+    budget: Budget,
+    exits_id: str = "none",
+    seed: int = 1000,
+    revision: str | None = None,
+) -> tuple[int, int, int, int]:
     """Store a vla-eval results file as one run of kind ``import``; (run id, new, in file, errored left out)."""
     from eebench.policies.presets import PRESETS
     from eebench.store import policy_identity
@@ -93,11 +115,22 @@ def import_results(store, path: str | Path, policy: str, budget: Budget, exits_i
         errored += errs
     first = docs[0]
     run = store.start_run(
-        "import", policy=policy, policy_revision=revision, exits_id=exits_id,
-        extra={"source": str(Path(path).resolve()), "format": "vla-eval", "harness": "vla-eval",
-               "harness_version": first.get("harness_version"), "benchmark": benchmark_of(first), "budget": budget.as_list(),
-               "seed": seed, "vla_eval_config": first.get("config"), "model_server": (first.get("server_info") or {}).get("model_server"),
-               "errored_left_out": errored},
+        "import",
+        policy=policy,
+        policy_revision=revision,
+        exits_id=exits_id,
+        extra={
+            "source": str(Path(path).resolve()),
+            "format": "vla-eval",
+            "harness": "vla-eval",
+            "harness_version": first.get("harness_version"),
+            "benchmark": benchmark_of(first),
+            "budget": budget.as_list(),
+            "seed": seed,
+            "vla_eval_config": first.get("config"),
+            "model_server": (first.get("server_info") or {}).get("model_server"),
+            "errored_left_out": errored,
+        },
     )
     with store.finishing(run):
         added = store.add_episodes(run, records)

@@ -52,7 +52,10 @@ def eebench(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 def episodes(store: Path) -> list[dict]:
     with sqlite3.connect(store) as conn:
         conn.row_factory = sqlite3.Row
-        return [dict(r) for r in conn.execute("SELECT e.*, r.extra FROM episodes e JOIN runs r ON r.id = e.run_id ORDER BY e.id")]
+        return [
+            dict(r)
+            for r in conn.execute("SELECT e.*, r.extra FROM episodes e JOIN runs r ON r.id = e.run_id ORDER BY e.id")
+        ]
 
 
 # --- vla-eval ------------------------------------------------------------------------------------
@@ -72,8 +75,11 @@ def _reply(ws) -> tuple[str, dict]:
 
 
 def _observation(rng) -> dict:
-    return {"images": {cam: rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for cam in ("agentview", "wrist")},
-            "task_description": SENTENCE, "states": rng.normal(size=8).astype(np.float32)}
+    return {
+        "images": {cam: rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for cam in ("agentview", "wrist")},
+        "task_description": SENTENCE,
+        "states": rng.normal(size=8).astype(np.float32),
+    }
 
 
 def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
@@ -99,8 +105,12 @@ def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
         kind, hello = _reply(ws)
         assert kind == "hello" and hello["observation_params"] == {"send_wrist_image": True, "send_state": True}
         bench = LIBEROBenchmark(**hello["observation_params"])
-        server_specs = [{k: DimSpec.from_dict(v) for k, v in hello[s].items()} for s in ("action_spec", "observation_spec")]
-        assert check_specs(server_specs[0], bench.get_action_spec(), server_specs[1], bench.get_observation_spec()) == []
+        server_specs = [
+            {k: DimSpec.from_dict(v) for k, v in hello[s].items()} for s in ("action_spec", "observation_spec")
+        ]
+        assert (
+            check_specs(server_specs[0], bench.get_action_spec(), server_specs[1], bench.get_observation_spec()) == []
+        )
 
         ws.send(b"\xc1 not msgpack")
         assert _reply(ws)[0] == "error"
@@ -142,10 +152,36 @@ def test_vla_eval_protocol_specs_episodes_and_bad_frames(served, store):
     assert len(server.stored) == 1 and "--max-steps 2" in server.refused[0]
     [row] = [r for r in episodes(store) if r["task"].startswith("pick_up_the_black_bowl_between")]
     extra = json.loads(row.pop("extra"))
-    assert {k: row[k] for k in ("benchmark", "group", "episode", "seed", "success", "steps", "step_limit", "render",
-                                "V", "A", "D", "controller")} == {
-        "benchmark": "libero", "group": "libero_spatial", "episode": 3, "seed": 1003, "success": 1, "steps": 2,
-        "step_limit": 220, "render": "vla-eval@256", "V": 4, "A": 6, "D": 3, "controller": "static"}
+    assert {
+        k: row[k]
+        for k in (
+            "benchmark",
+            "group",
+            "episode",
+            "seed",
+            "success",
+            "steps",
+            "step_limit",
+            "render",
+            "V",
+            "A",
+            "D",
+            "controller",
+        )
+    } == {
+        "benchmark": "libero",
+        "group": "libero_spatial",
+        "episode": 3,
+        "seed": 1003,
+        "success": 1,
+        "steps": 2,
+        "step_limit": 220,
+        "render": "vla-eval@256",
+        "V": 4,
+        "A": 6,
+        "D": 3,
+        "controller": "static",
+    }
     assert extra["harness"] == "vla-eval" and extra["harness_version"] == vla_eval.__version__
     assert len(extra["requests"]) == 1 and extra["requests"][0]["gflops"] > 0 and row["latency_ms"] > 0
 
@@ -165,9 +201,27 @@ def test_vla_eval_runner_runs_libero_against_eebench_serve(tmp_path):
     from eebench.envs import libero
 
     store = tmp_path / "harness.sqlite"
-    server = subprocess.Popen([*CLI, "serve", "--protocol", "vla-eval", "--policy", POLICY, "--vad", BUDGET, "--port", "0",
-                               "--max-steps", "5", "--results", str(store)],
-                              stderr=subprocess.PIPE, text=True, env=cli_env())
+    server = subprocess.Popen(
+        [
+            *CLI,
+            "serve",
+            "--protocol",
+            "vla-eval",
+            "--policy",
+            POLICY,
+            "--vad",
+            BUDGET,
+            "--port",
+            "0",
+            "--max-steps",
+            "5",
+            "--results",
+            str(store),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env(),
+    )
     try:
         libero.setup()  # LIBERO's offline config, before vla-eval's benchmark imports libero
         url = None
@@ -177,9 +231,18 @@ def test_vla_eval_runner_runs_libero_against_eebench_serve(tmp_path):
                 url = found.group(1)
                 break
         assert url and url.startswith("ws://127.0.0.1:"), "the server never said where it listens"
-        config = {"benchmarks": [{"benchmark": "vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark",
-                                  "episodes_per_task": 1, "max_tasks": 1, "max_steps": 5, "paced": False,
-                                  "params": {"suite": "libero_spatial", "seed": 7, "num_steps_wait": 10}}]}
+        config = {
+            "benchmarks": [
+                {
+                    "benchmark": "vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark",
+                    "episodes_per_task": 1,
+                    "max_tasks": 1,
+                    "max_steps": 5,
+                    "paced": False,
+                    "params": {"suite": "libero_spatial", "seed": 7, "num_steps_wait": 10},
+                }
+            ]
+        }
         [result] = api.run(config, server_url=url, docker=False, output_dir=tmp_path / "vla-eval")
         assert result["num_episodes_total"] == 1 and result["num_errors"] == 0
         deadline = time.time() + 60
@@ -191,11 +254,31 @@ def test_vla_eval_runner_runs_libero_against_eebench_serve(tmp_path):
     assert server.returncode == 143
     assert "interrupted by SIGTERM: 1 served episodes stored as runs of their own" in err.splitlines()[-1]
     [row] = episodes(store)
-    assert (row["benchmark"], row["render"], row["step_limit"], row["episode"], row["seed"]) == ("libero", "vla-eval@256", 5, 0, 1000)
+    assert (row["benchmark"], row["render"], row["step_limit"], row["episode"], row["seed"]) == (
+        "libero",
+        "vla-eval@256",
+        5,
+        0,
+        1000,
+    )
     assert row["success"] == int(result["tasks"][0]["episodes"][0]["metrics"]["success"])
     [aggregate] = (tmp_path / "vla-eval").glob("*_aggregate.json")
-    out = eebench("results", "import", str(aggregate), "--format", "vla-eval", "--policy", POLICY, "--vad", BUDGET,
-                  "--exits", "untrained", "--results", str(store), "--json")  # the served policy's fresh exits
+    out = eebench(
+        "results",
+        "import",
+        str(aggregate),
+        "--format",
+        "vla-eval",
+        "--policy",
+        POLICY,
+        "--vad",
+        BUDGET,
+        "--exits",
+        "untrained",
+        "--results",
+        str(store),
+        "--json",
+    )  # the served policy's fresh exits
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["new_episodes"] == 0 and json.loads(out.stdout)["episodes_in_file"] == 1
 
@@ -239,8 +322,11 @@ def test_lerobot_grpc_chunks_equal_in_process_and_bad_messages(served, tmp_path)
     rng = np.random.default_rng(1)
 
     def raw():
-        return ({f"joint{i}.pos": float(rng.normal()) for i in range(8)} | {"task": SENTENCE}
-                | {cam: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for cam in ("image", "image2")})
+        return (
+            {f"joint{i}.pos": float(rng.normal()) for i in range(8)}
+            | {"task": SENTENCE}
+            | {cam: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for cam in ("image", "image2")}
+        )
 
     server = LerobotServer(served, port=0, inference_latency=0.0, max_message_mb=1.0)
     with server:
@@ -249,17 +335,25 @@ def test_lerobot_grpc_chunks_equal_in_process_and_bad_messages(served, tmp_path)
             _send(stub, TimedObservation(time.time(), 0, raw(), must_go=True))
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
         stub.Ready(services_pb2.Empty())
-        for bad, words in ((b"\x80\x04 not a pickle", "not a pickle"), (pickle.dumps({"policy": "x"}), "RemotePolicyConfig"),
-                           (pickle.dumps(RemotePolicyConfig("smolvla", "other", features, 4)), "this server serves")):
+        for bad, words in (
+            (b"\x80\x04 not a pickle", "not a pickle"),
+            (pickle.dumps({"policy": "x"}), "RemotePolicyConfig"),
+            (pickle.dumps(RemotePolicyConfig("smolvla", "other", features, 4)), "this server serves"),
+        ):
             with pytest.raises(grpc.RpcError) as err:
                 stub.SendPolicyInstructions(services_pb2.PolicySetup(data=bad))
             assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and words in err.value.details()
         stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(setup)))
         with pytest.raises(grpc.RpcError) as err:  # over --max-message-mb (streamed in lerobot's 2 MiB pieces)
-            _send(stub, TimedObservation(time.time(), 0, raw() | {"image": np.zeros((1024, 1024, 3), np.uint8)}, must_go=True))
+            _send(
+                stub,
+                TimedObservation(time.time(), 0, raw() | {"image": np.zeros((1024, 1024, 3), np.uint8)}, must_go=True),
+            )
         assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         with pytest.raises(grpc.RpcError) as err:  # a camera the policy needs is missing
-            _send(stub, TimedObservation(time.time(), 0, {k: v for k, v in raw().items() if k != "image2"}, must_go=True))
+            _send(
+                stub, TimedObservation(time.time(), 0, {k: v for k, v in raw().items() if k != "image2"}, must_go=True)
+            )
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "features" in err.value.details()
         with pytest.raises(grpc.RpcError) as err:
             _send(stub, ["not", "an observation"])
@@ -300,12 +394,15 @@ def test_serve_help_lists_both_protocols():
     assert out.returncode == 0 and "vla-eval" in out.stdout and "lerobot" in out.stdout
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--protocol", "lerobot", "--max-steps", "5"], ["--max-steps", "vla-eval"]),
-    (["--protocol", "vla-eval", "--vad", "4,6,3", "--controller", "adaptive-steps"], ["one of --vad"]),
-    (["--protocol", "vla-eval", "--controller", "router"], ["fitted"]),
-    (["--protocol", "lerobot", "--budget-map", "m.json"], ["--task"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--protocol", "lerobot", "--max-steps", "5"], ["--max-steps", "vla-eval"]),
+        (["--protocol", "vla-eval", "--vad", "4,6,3", "--controller", "adaptive-steps"], ["one of --vad"]),
+        (["--protocol", "vla-eval", "--controller", "router"], ["fitted"]),
+        (["--protocol", "lerobot", "--budget-map", "m.json"], ["--task"]),
+    ],
+)
 def test_serve_bad_inputs_are_one_line(args, words):
     out = eebench("serve", *args)
     assert out.returncode == 2 and out.stdout == ""
@@ -323,8 +420,17 @@ def test_lerobot_eval_export_then_import_gives_back_the_successes(small_store, t
     for f in files:
         doc = json.loads(f.read_text())
         assert set(doc) == {"per_task", "per_group", "overall"} and 0 <= doc["overall"]["pc_success"] <= 100
-        out = eebench("results", "import", str(f), "--policy", "smolvla-metaworld", "--vad", f.parent.name.replace("-", ","),
-                      "--results", str(back))
+        out = eebench(
+            "results",
+            "import",
+            str(f),
+            "--policy",
+            "smolvla-metaworld",
+            "--vad",
+            f.parent.name.replace("-", ","),
+            "--results",
+            str(back),
+        )
         assert out.returncode == 0, out.stderr
     query = 'SELECT "group", task, V, A, D, episode, seed, success FROM episodes ORDER BY 1, 2, 3, 4, 5, 6'
     with sqlite3.connect(small_store) as a, sqlite3.connect(back) as b:
@@ -346,8 +452,12 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
         with server.start() as handle, contextlib.ExitStack() as stack:
             clients = [stack.enter_context(connect(handle.url, max_size=None)) for _ in range(n)]
             for i, ws in enumerate(clients):
-                ws.send(_message("episode_start", {"task": {"name": "", "suite": "libero_spatial", "task_id": task_id,
-                                                            "episode_idx": 10 + i}}))
+                ws.send(
+                    _message(
+                        "episode_start",
+                        {"task": {"name": "", "suite": "libero_spatial", "task_id": task_id, "episode_idx": 10 + i}},
+                    )
+                )
             for ws in clients:
                 ws.send(_message("observation", _observation(rng), seq=2))
             for ws in clients:
@@ -364,9 +474,17 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
     calls = [json.loads(r["extra"])["requests"][0]["ms"] for r in static]
     assert len(set(calls)) < len(calls)  # one timed call served two sessions
 
-    controlled = ServedPolicy(ServeRequest(policy=POLICY, controller="adaptive-steps:threshold=0.0",
-                                           results=str(tmp_path / "controller.sqlite")))
+    controlled = ServedPolicy(
+        ServeRequest(
+            policy=POLICY, controller="adaptive-steps:threshold=0.0", results=str(tmp_path / "controller.sqlite")
+        )
+    )
     for row in sessions(VlaEvalServer(controlled, port=0, max_batch_size=2), task_id=2, n=2):
-        assert row["controller"].startswith("adaptive-steps:threshold=0.0") and (row["V"], row["A"], row["D"]) == (None,) * 3
-        assert sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1  # threshold 0 climbs the ladder
+        assert (
+            row["controller"].startswith("adaptive-steps:threshold=0.0")
+            and (row["V"], row["A"], row["D"]) == (None,) * 3
+        )
+        assert (
+            sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1
+        )  # threshold 0 climbs the ladder
         assert json.loads(row["extra"])["requests"][0]["gflops"] > 0

@@ -26,52 +26,121 @@ HarnessBenchmark = Enum("HarnessBenchmark", {"libero": "libero"}, type=str)
 
 @app.command("serve")
 def serve_command(
-    protocol: Annotated[Protocol, typer.Option("--protocol", help="vla-eval (vla-evaluation-harness model server, WebSocket) "
-                                               "or lerobot (lerobot async-inference PolicyServer, gRPC).", show_default=False)],
+    protocol: Annotated[
+        Protocol,
+        typer.Option(
+            "--protocol",
+            help="vla-eval (vla-evaluation-harness model server, WebSocket) "
+            "or lerobot (lerobot async-inference PolicyServer, gRPC).",
+            show_default=False,
+        ),
+    ],
     policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
-    vad: Annotated[str | None, typer.Option("--vad", help="Serve this budget V,A,D (default: the full budget).")] = None,
-    budget_map: Annotated[str | None, typer.Option("--budget-map", help="Serve each task its budget from `eebench best --out`.")] = None,
+    vad: Annotated[
+        str | None, typer.Option("--vad", help="Serve this budget V,A,D (default: the full budget).")
+    ] = None,
+    budget_map: Annotated[
+        str | None, typer.Option("--budget-map", help="Serve each task its budget from `eebench best --out`.")
+    ] = None,
     controller: options.Controller = None,
     mode: options.Mode = options.DEFAULT_MODE_CHOICE,
-    host: Annotated[str, typer.Option("--host", help="Address to bind; anything but loopback exposes the server.")] = "127.0.0.1",
-    port: Annotated[int | None, typer.Option("--port", help="Port (default: vla-eval 8000, lerobot 8080; 0 picks a free one).",
-                                             min=0, max=65535)] = None,
-    benchmark: Annotated[HarnessBenchmark, typer.Option("--benchmark", "-b", help="vla-eval: the benchmark whose observations the harness sends.")] = HarnessBenchmark.libero,
-    max_steps: Annotated[int | None, typer.Option("--max-steps", help="vla-eval: the harness config's max_steps, when it sets one (default: vla-eval's per-suite limit).", min=1)] = None,
-    max_batch_size: Annotated[int, typer.Option("--max-batch-size", help="vla-eval: observations of concurrent sessions run as one batch.", min=1)] = 1,
-    task: Annotated[str | None, typer.Option("--task", help="lerobot: the task the robot does (for --budget-map and task-map controllers).")] = None,
-    inference_latency: Annotated[float, typer.Option("--inference-latency", help="lerobot: answer no sooner than this many seconds (lerobot's default 1/30).", min=0.0)] = 1 / 30,
-    max_message_mb: Annotated[float | None, typer.Option("--max-message-mb", help="Largest observation accepted, MiB (vla-eval 16, lerobot 64).")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Episode (or session) i is seeded seed + i: its noise and its stored seed.",
-                                      callback=options._seed)] = 1000,
-    rename_map: Annotated[str | None, typer.Option("--rename-map", help="JSON map of observation keys to the policy's.")] = None,
+    host: Annotated[
+        str, typer.Option("--host", help="Address to bind; anything but loopback exposes the server.")
+    ] = "127.0.0.1",
+    port: Annotated[
+        int | None,
+        typer.Option(
+            "--port", help="Port (default: vla-eval 8000, lerobot 8080; 0 picks a free one).", min=0, max=65535
+        ),
+    ] = None,
+    benchmark: Annotated[
+        HarnessBenchmark,
+        typer.Option("--benchmark", "-b", help="vla-eval: the benchmark whose observations the harness sends."),
+    ] = HarnessBenchmark.libero,
+    max_steps: Annotated[
+        int | None,
+        typer.Option(
+            "--max-steps",
+            help="vla-eval: the harness config's max_steps, when it sets one (default: vla-eval's per-suite limit).",
+            min=1,
+        ),
+    ] = None,
+    max_batch_size: Annotated[
+        int,
+        typer.Option("--max-batch-size", help="vla-eval: observations of concurrent sessions run as one batch.", min=1),
+    ] = 1,
+    task: Annotated[
+        str | None,
+        typer.Option("--task", help="lerobot: the task the robot does (for --budget-map and task-map controllers)."),
+    ] = None,
+    inference_latency: Annotated[
+        float,
+        typer.Option(
+            "--inference-latency",
+            help="lerobot: answer no sooner than this many seconds (lerobot's default 1/30).",
+            min=0.0,
+        ),
+    ] = 1 / 30,
+    max_message_mb: Annotated[
+        float | None,
+        typer.Option("--max-message-mb", help="Largest observation accepted, MiB (vla-eval 16, lerobot 64)."),
+    ] = None,
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed",
+            help="Episode (or session) i is seeded seed + i: its noise and its stored seed.",
+            callback=options._seed,
+        ),
+    ] = 1000,
+    rename_map: Annotated[
+        str | None, typer.Option("--rename-map", help="JSON map of observation keys to the policy's.")
+    ] = None,
     device: options.Device = "cpu",
     results: options.Results = None,
 ) -> None:
-    """Serve a policy at a budget, budget map or controller to vla-eval or a lerobot robot client; episodes go to the store."""
+    """Serve a policy at a budget, budget map or controller to vla-eval or a lerobot robot client."""
     from eebench.envs.observations import parse_rename_map
     from eebench.errors import EEBenchError, on_interrupt
     from eebench.serve import LOOPBACK, check_bindable
     from eebench.serve.policy import ServeRequest
 
     proto = protocol.value
-    wrong = {"vla-eval": [("--task", task is not None), ("--inference-latency", inference_latency != 1 / 30)],
-             "lerobot": [("--max-steps", max_steps is not None), ("--max-batch-size", max_batch_size != 1)]}[proto]
+    wrong = {
+        "vla-eval": [("--task", task is not None), ("--inference-latency", inference_latency != 1 / 30)],
+        "lerobot": [("--max-steps", max_steps is not None), ("--max-batch-size", max_batch_size != 1)],
+    }[proto]
     given = [flag for flag, set_ in wrong if set_]
     if given:
         other = "lerobot" if proto == "vla-eval" else "vla-eval"
         raise EEBenchError(f"{', '.join(given)} applies to --protocol {other}, not {proto}: drop it")
     if proto == "lerobot" and task is None and (budget_map or (controller or "").startswith("task-map")):
         raise EEBenchError("a budget map serves each task its budget: name the robot's task with --task")
-    request = ServeRequest(policy=policy, exits=exits, vad=vad, budget_map=budget_map, controller=controller, mode=mode.value,
-                           device=device, seed=seed, results=results,
-                           rename_map=tuple(parse_rename_map(rename_map).items())).check()
+    request = ServeRequest(
+        policy=policy,
+        exits=exits,
+        vad=vad,
+        budget_map=budget_map,
+        controller=controller,
+        mode=mode.value,
+        device=device,
+        seed=seed,
+        results=results,
+        rename_map=tuple(parse_rename_map(rename_map).items()),
+    ).check()
     _check_extra(proto)
     check_bindable(host, (8000 if proto == "vla-eval" else 8080) if port is None else port)
     if host not in (LOOPBACK, "localhost", "::1"):
-        unpickles = " and lerobot's protocol unpickles what clients send (anyone who reaches it can run code here)" if proto == "lerobot" else ""
-        print(f"eebench: warning: serving on {host}, not loopback: let only trusted networks reach it{unpickles}", file=sys.stderr)
+        unpickles = (
+            " and lerobot's protocol unpickles what clients send (anyone who reaches it can run code here)"
+            if proto == "lerobot"
+            else ""
+        )
+        print(
+            f"eebench: warning: serving on {host}, not loopback: let only trusted networks reach it{unpickles}",
+            file=sys.stderr,
+        )
 
     from eebench.serve.policy import ServedPolicy
 
@@ -84,9 +153,16 @@ def serve_command(
             VlaEvalServer,
         )
 
-        server = VlaEvalServer(served, benchmark=benchmark.value, host=host, port=DEFAULT_PORT if port is None else port,
-                               max_steps=max_steps, max_batch_size=max_batch_size,
-                               max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB, report=say)
+        server = VlaEvalServer(
+            served,
+            benchmark=benchmark.value,
+            host=host,
+            port=DEFAULT_PORT if port is None else port,
+            max_steps=max_steps,
+            max_batch_size=max_batch_size,
+            max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
+            report=say,
+        )
         handle = server.start()
         where, stop = handle.url, handle.close
     else:
@@ -96,18 +172,31 @@ def serve_command(
             LerobotServer,
         )
 
-        server = LerobotServer(served, host=host, port=DEFAULT_PORT if port is None else port, task=task or "",
-                               inference_latency=inference_latency, max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
-                               report=say).start()
+        server = LerobotServer(
+            served,
+            host=host,
+            port=DEFAULT_PORT if port is None else port,
+            task=task or "",
+            inference_latency=inference_latency,
+            max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
+            report=say,
+        ).start()
         where, stop = server.address, lambda: server.close("interrupted")
     what = served.describe()
-    choice = what.get("controller") or (f"budget map {budget_map}" if budget_map else "budget " + ",".join(map(str, what["budget"])))
-    say(f"serving {policy} ({served.exits_id}, {served.mode}) at {choice} over {proto} on {where}; "
-        f"results to {results or 'the default store'} (Ctrl-C stops)")
+    choice = what.get("controller") or (
+        f"budget map {budget_map}" if budget_map else "budget " + ",".join(map(str, what["budget"]))
+    )
+    say(
+        f"serving {policy} ({served.exits_id}, {served.mode}) at {choice} over {proto} on {where}; "
+        f"results to {results or 'the default store'} (Ctrl-C stops)"
+    )
     import threading
 
-    resume = ("start `eebench serve` again and rerun the harness's missing episodes" if proto == "vla-eval"
-              else "start `eebench serve` again and reconnect the robot client")
+    resume = (
+        "start `eebench serve` again and rerun the harness's missing episodes"
+        if proto == "vla-eval"
+        else "start `eebench serve` again and reconnect the robot client"
+    )
     with on_interrupt(lambda: (server.kept(), resume)):
         try:
             while True:
@@ -129,5 +218,6 @@ def _check_extra(protocol: str) -> None:
     needed = {"vla-eval": ("vla_eval", "websockets", "msgpack"), "lerobot": ("grpc",)}[protocol]
     missing = [m for m in needed if importlib.util.find_spec(m) is None]
     if missing:
-        raise EEBenchError(f"--protocol {protocol} needs {', '.join(missing)}: install the serve extra "
-                           "(pip install -e '.[serve]')")
+        raise EEBenchError(
+            f"--protocol {protocol} needs {', '.join(missing)}: install the serve extra (pip install -e '.[serve]')"
+        )

@@ -47,7 +47,7 @@ def check_bindable(host: str, port: int) -> None:
     >>> check_bindable("127.0.0.1", taken.getsockname()[1])  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    eebench.errors.EEBenchError: cannot listen on 127.0.0.1:... (Address already in use): choose another --port or --host
+    eebench.errors.EEBenchError: cannot listen on 127.0.0.1:... (Address already in use): choose another ...
     >>> taken.close()
     """
     import socket
@@ -57,11 +57,15 @@ def check_bindable(host: str, port: int) -> None:
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError):
-        raise EEBenchError(f"--host {host} is not an address of this machine (use {LOOPBACK}, or one of its addresses)") from None
+        raise EEBenchError(
+            f"--host {host} is not an address of this machine (use {LOOPBACK}, or one of its addresses)"
+        ) from None
     family, kind, proto, _, address = infos[0]
     with socket.socket(family, kind, proto) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             probe.bind(address)
         except OSError as err:
-            raise EEBenchError(f"cannot listen on {host}:{port} ({err.strerror}): choose another --port or --host") from None
+            raise EEBenchError(
+                f"cannot listen on {host}:{port} ({err.strerror}): choose another --port or --host"
+            ) from None

@@ -106,8 +106,15 @@ def server_class():
     class BudgetPolicyServer(PolicyServer):
         """lerobot's ``PolicyServer`` over a preloaded :class:`ServedPolicy`."""
 
-        def __init__(self, config, served: ServedPolicy, *, task: str = "", max_bytes: int = int(DEFAULT_MAX_MESSAGE_MB * 2**20),
-                     on_session=None) -> None:
+        def __init__(
+            self,
+            config,
+            served: ServedPolicy,
+            *,
+            task: str = "",
+            max_bytes: int = int(DEFAULT_MAX_MESSAGE_MB * 2**20),
+            on_session=None,
+        ) -> None:
             super().__init__(config)
             self.served, self.task, self.max_bytes, self.on_session = served, task, max_bytes, on_session
             self.sessions = 0
@@ -133,45 +140,69 @@ def server_class():
         def SendPolicyInstructions(self, request, context):
             specs = _unpickle(request.data, context, "policy instructions")
             if not isinstance(specs, RemotePolicyConfig):
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                              f"policy instructions must be a pickled RemotePolicyConfig, not {type(specs).__name__}")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"policy instructions must be a pickled RemotePolicyConfig, not {type(specs).__name__}",
+                )
             served = self.served
             kind = served.ep.policy.config.type
             if specs.policy_type != kind or specs.pretrained_name_or_path != served.request.policy:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                              f"this server serves {kind} policy {served.request.policy!r}, not {specs.policy_type} "
-                              f"{specs.pretrained_name_or_path!r}: ask for that one (it loads nothing else)")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"this server serves {kind} policy {served.request.policy!r}, not {specs.policy_type} "
+                    f"{specs.pretrained_name_or_path!r}: ask for that one (it loads nothing else)",
+                )
             if not isinstance(specs.actions_per_chunk, int) or specs.actions_per_chunk < 1:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"actions_per_chunk {specs.actions_per_chunk!r}: give at least 1")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT, f"actions_per_chunk {specs.actions_per_chunk!r}: give at least 1"
+                )
             if str(specs.device) != served.request.device:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                              f"the policy is served on {served.request.device}, not {specs.device}: "
-                              f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"the policy is served on {served.request.device}, not {specs.device}: "
+                    f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}",
+                )
             if self.episode is None:
                 context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first")
             self.device, self.policy_type = served.request.device, kind
             self.lerobot_features, self.actions_per_chunk = specs.lerobot_features, specs.actions_per_chunk
             apply_rename_map(served.ep.preprocessor, dict(specs.rename_map or {}))
-            self.policy, self.preprocessor, self.postprocessor = served.ep.policy, served.ep.preprocessor, served.ep.postprocessor
-            log.info("client %s: %s %s, %d actions per chunk", context.peer(), kind, served.request.policy, specs.actions_per_chunk)
+            self.policy, self.preprocessor, self.postprocessor = (
+                served.ep.policy,
+                served.ep.preprocessor,
+                served.ep.postprocessor,
+            )
+            log.info(
+                "client %s: %s %s, %d actions per chunk",
+                context.peer(),
+                kind,
+                served.request.policy,
+                specs.actions_per_chunk,
+            )
             return services_pb2.Empty()
 
         # --- observations in, bounded and checked ---
         def SendObservations(self, request_iterator, context):
             if self.policy is None or self.episode is None:
                 context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
-            data = receive_bytes_in_chunks(_bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event)
+            data = receive_bytes_in_chunks(
+                _bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event
+            )
             if data is None:  # shutting down
                 return services_pb2.Empty()
             obs = _unpickle(data, context, "observation")
             if not isinstance(obs, TimedObservation) or not isinstance(obs.observation, dict):
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                              f"observations must be a pickled TimedObservation, not {type(obs).__name__}")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"observations must be a pickled TimedObservation, not {type(obs).__name__}",
+                )
             try:  # what _predict_action_chunk does first: an observation the policy cannot read fails here, answered
                 raw_observation_to_observation(obs.get_observation(), self.lerobot_features, self.policy_image_features)
             except Exception as err:  # noqa: BLE001 (KeyError, shape and dtype errors alike)
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                              f"observation does not match the policy's features ({type(err).__name__}: {err})")
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"observation does not match the policy's features ({type(err).__name__}: {err})",
+                )
             self._enqueue_observation(obs)
             return services_pb2.Empty()
 
@@ -211,8 +242,10 @@ def _bounded(iterator, max_bytes: int, context):
     for item in iterator:
         total += len(item.data)
         if total > max_bytes:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                          f"observation over {max_bytes / 2**20:g} MiB: send smaller images or raise --max-message-mb")
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"observation over {max_bytes / 2**20:g} MiB: send smaller images or raise --max-message-mb",
+            )
         yield item
 
 
@@ -238,10 +271,16 @@ class LerobotServer:
             raise EEBenchError(f"--max-message-mb {self.max_message_mb}: give a size in (0, 1024] MiB")
         if self.inference_latency < 0:
             raise EEBenchError(f"--inference-latency {self.inference_latency}: give 0 or more seconds")
-        config = PolicyServerConfig(host=self.host, port=max(self.port, 1), fps=self.fps,
-                                    inference_latency=self.inference_latency, obs_queue_timeout=self.obs_queue_timeout)
-        self.servicer = server_class()(config, self.served, task=self.task, max_bytes=int(self.max_message_mb * 2**20),
-                                       on_session=self.store)
+        config = PolicyServerConfig(
+            host=self.host,
+            port=max(self.port, 1),
+            fps=self.fps,
+            inference_latency=self.inference_latency,
+            obs_queue_timeout=self.obs_queue_timeout,
+        )
+        self.servicer = server_class()(
+            config, self.served, task=self.task, max_bytes=int(self.max_message_mb * 2**20), on_session=self.store
+        )
         self._grpc = None
 
     def store(self, episode: ServedEpisode, status: str) -> None:
@@ -249,14 +288,26 @@ class LerobotServer:
 
         from eebench.serve.record import store_session
 
-        run = store_session(self.served, episode.requests, status=status,
-                            provenance={"protocol": PROTOCOL, "client": "lerobot RobotClient", "lerobot_version": lerobot.__version__,
-                                        "server": f"{self.host}:{self.port}", "session": episode.episode, "seed": episode.seed,
-                                        "task": self.task})
+        run = store_session(
+            self.served,
+            episode.requests,
+            status=status,
+            provenance={
+                "protocol": PROTOCOL,
+                "client": "lerobot RobotClient",
+                "lerobot_version": lerobot.__version__,
+                "server": f"{self.host}:{self.port}",
+                "session": episode.episode,
+                "seed": episode.seed,
+                "task": self.task,
+            },
+        )
         if run is not None:
             self.stored.append(run)
-            self.report(f"stored session {episode.episode}: {len(episode.requests)} chunks, median "
-                        f"{episode.latency_ms:.1f} ms, run {run} ({status})")
+            self.report(
+                f"stored session {episode.episode}: {len(episode.requests)} chunks, median "
+                f"{episode.latency_ms:.1f} ms, run {run} ({status})"
+            )
 
     def start(self) -> LerobotServer:
         """Bind and serve on gRPC's threads; ``self.port`` is the bound port (0 picks a free one)."""
@@ -266,13 +317,20 @@ class LerobotServer:
         from lerobot.transport import services_pb2_grpc
         from lerobot.transport.utils import MAX_MESSAGE_SIZE
 
-        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4),
-                             options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE),
-                                      ("grpc.max_send_message_length", MAX_MESSAGE_SIZE)])
+        server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=4),
+            options=[
+                ("grpc.max_receive_message_length", MAX_MESSAGE_SIZE),
+                ("grpc.max_send_message_length", MAX_MESSAGE_SIZE),
+            ],
+        )
         services_pb2_grpc.add_AsyncInferenceServicer_to_server(self.servicer, server)
         port = server.add_insecure_port(f"{self.host}:{self.port}")
         if port == 0:
-            raise EEBenchError(f"cannot bind {self.host}:{self.port} (in use, or not an address of this machine): choose another --port")
+            raise EEBenchError(
+                f"cannot bind {self.host}:{self.port} (in use, or not an address of this machine): "
+                "choose another --port"
+            )
         self.port = port
         server.start()
         self._grpc = server
@@ -298,5 +356,7 @@ class LerobotServer:
         self.close()
 
     def kept(self) -> str:
-        return (f"{len(self.stored)} client sessions stored as runs of their own in "
-                f"{self.served.request.results or 'the results store'}")
+        return (
+            f"{len(self.stored)} client sessions stored as runs of their own in "
+            f"{self.served.request.results or 'the results store'}"
+        )

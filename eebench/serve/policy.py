@@ -85,13 +85,17 @@ class ServeRequest:
 
             bmap = load_budget_map(self.budget_map)
             if bmap.mode != self.mode:
-                raise EEBenchError(f"budget map {self.budget_map} was chosen in mode {bmap.mode}: serve it with --mode {bmap.mode}")
+                raise EEBenchError(
+                    f"budget map {self.budget_map} was chosen in mode {bmap.mode}: serve it with --mode {bmap.mode}"
+                )
         if self.controller is not None:
             from eebench.controllers import parse_controller
 
             if parse_controller(self.controller).fitted:
-                raise EEBenchError(f"{self.controller.split(':')[0]} is fitted on stored episodes and a server cannot keep it "
-                                   "off them: serve a budget map (`eebench best --out`) or a per-chunk controller")
+                raise EEBenchError(
+                    f"{self.controller.split(':')[0]} is fitted on stored episodes and a server cannot keep it "
+                    "off them: serve a budget map (`eebench best --out`) or a per-chunk controller"
+                )
         return self
 
 
@@ -169,12 +173,21 @@ class ServedPolicy:
 
     def describe(self) -> dict:
         """JSON-ready: what is served (for provenance and the startup line)."""
-        out = {"policy": self.request.policy, "policy_id": self.policy_id, "exits_id": self.exits_id, "mode": self.mode,
-               "seed": self.request.seed, "device": self.request.device}
+        out = {
+            "policy": self.request.policy,
+            "policy_id": self.policy_id,
+            "exits_id": self.exits_id,
+            "mode": self.mode,
+            "seed": self.request.seed,
+            "device": self.request.device,
+        }
         if self.controller is not None:
             out |= {"controller": self.controller.spec, "controller_params": self.controller.params()}
         elif self.budget_map is not None:
-            out |= {"budget_map": self.request.budget_map, "budgets": {t: b.as_list() for t, b in self.budget_map.items()}}
+            out |= {
+                "budget_map": self.request.budget_map,
+                "budgets": {t: b.as_list() for t, b in self.budget_map.items()},
+            }
         else:
             out |= {"budget": self.fixed.as_list()}
         return out
@@ -191,8 +204,10 @@ class ServedPolicy:
             return None
         if self.budget_map is not None:
             if task not in self.budget_map:
-                raise EEBenchError(f"budget map {self.request.budget_map} has no budget for {task}; "
-                                   "make one that covers it with `eebench best`")
+                raise EEBenchError(
+                    f"budget map {self.request.budget_map} has no budget for {task}; "
+                    "make one that covers it with `eebench best`"
+                )
             return self.budget_map[task]
         return self.fixed
 
@@ -208,8 +223,16 @@ class ServedPolicy:
             handle = ControlledHandle(self.ep, self.controller, mode=self.mode)
             handle.task, handle.instruction = task, instruction
             handle.start_episode()
-        return ServedEpisode(task, group, instruction, int(episode), seed, self.budget_for(task),
-                             EpisodeNoise.for_policy(self.ep.policy, [seed]), handle)
+        return ServedEpisode(
+            task,
+            group,
+            instruction,
+            int(episode),
+            seed,
+            self.budget_for(task),
+            EpisodeNoise.for_policy(self.ep.policy, [seed]),
+            handle,
+        )
 
     def chunk(self, episodes: list[ServedEpisode], batch: dict):
         """One action chunk per episode (rows of the preprocessed ``batch``), before the postprocessor.
@@ -238,8 +261,14 @@ class ServedPolicy:
         lang = batch[LANG_TOKENS_KEY].shape[-1] if LANG_TOKENS_KEY in batch else None
         gflops = [self.gflops(b, lang) for b in runs]
         for e in episodes:
-            e.requests.append({"chunk": len(e.requests), "budgets": [",".join(map(str, b.as_list())) for b in runs],
-                               "ms": round(ms, 3), "gflops": None if None in gflops else round(sum(gflops), 4)})
+            e.requests.append(
+                {
+                    "chunk": len(e.requests),
+                    "budgets": [",".join(map(str, b.as_list())) for b in runs],
+                    "ms": round(ms, 3),
+                    "gflops": None if None in gflops else round(sum(gflops), 4),
+                }
+            )
         return actions
 
     def gflops(self, budget: Budget, lang_tokens: int | None) -> float | None:

@@ -35,13 +35,27 @@ def timing_summary(requests: list[dict]) -> dict:
     for key, rows in sorted(by.items()):
         ms = [r["ms"] for r in rows]
         gf = [r["gflops"] for r in rows if r["gflops"] is not None]
-        out[key] = {"requests": len(rows), "median_ms": statistics.median(ms), "p10_ms": percentile(ms, 10),
-                    "p90_ms": percentile(ms, 90), "gflops": gf[0] if gf and len(set(gf)) == 1 else (statistics.mean(gf) if gf else None)}
+        out[key] = {
+            "requests": len(rows),
+            "median_ms": statistics.median(ms),
+            "p10_ms": percentile(ms, 10),
+            "p90_ms": percentile(ms, 90),
+            "gflops": gf[0] if gf and len(set(gf)) == 1 else (statistics.mean(gf) if gf else None),
+        }
     return out
 
 
-def store_episode(served: ServedPolicy, episode: ServedEpisode, *, benchmark: str, render: str, step_limit: int,
-                  success: bool, steps: int | None, provenance: dict[str, Any]) -> int:
+def store_episode(
+    served: ServedPolicy,
+    episode: ServedEpisode,
+    *,
+    benchmark: str,
+    render: str,
+    step_limit: int,
+    success: bool,
+    steps: int | None,
+    provenance: dict[str, Any],
+) -> int:
     """Write one finished harness episode through the episode pipeline, as a run of its own; returns the run id."""
     from eebench.envs.rollout import EpisodeResult
     from eebench.episodes import EpisodeLog, Identity, Unit
@@ -50,14 +64,32 @@ def store_episode(served: ServedPolicy, episode: ServedEpisode, *, benchmark: st
     stats = episode.handle.episode_stats if episode.handle is not None else None
     who = Identity.of(served.request.policy, served.ep, benchmark, render, served.request.seed)
     unit = Unit(episode.task, episode.budget, served.mode, (episode.episode,), served.controller_spec)
-    result = EpisodeResult(episode.task, episode.group, episode.episode, episode.seed, bool(success), steps=steps,
-                           reward=None, latency_ms=episode.latency_ms, render=render, chunk_calls=len(episode.requests),
-                           budget=episode.budget, report=stats.report() if stats else {"chunks": len(episode.requests)})
+    result = EpisodeResult(
+        episode.task,
+        episode.group,
+        episode.episode,
+        episode.seed,
+        bool(success),
+        steps=steps,
+        reward=None,
+        latency_ms=episode.latency_ms,
+        render=render,
+        chunk_calls=len(episode.requests),
+        budget=episode.budget,
+        report=stats.report() if stats else {"chunks": len(episode.requests)},
+    )
     with ResultsStore.open(served.request.results) as store:
         log = EpisodeLog(store, who, groups={episode.task: episode.group}, limits={episode.task: step_limit})
-        extra = {**provenance, **served.describe(), "gflops_per_chunk": episode.gflops_per_chunk(),
-                 "requests": episode.requests, "timing": timing_summary(episode.requests)}
-        with log.recording(device=served.request.device, extra=extra, what=f"{episode.task} episode {episode.episode}") as rec:
+        extra = {
+            **provenance,
+            **served.describe(),
+            "gflops_per_chunk": episode.gflops_per_chunk(),
+            "requests": episode.requests,
+            "timing": timing_summary(episode.requests),
+        }
+        with log.recording(
+            device=served.request.device, extra=extra, what=f"{episode.task} episode {episode.episode}"
+        ) as rec:
             rec.record(unit, result)
     return rec.run_id
 
@@ -71,10 +103,19 @@ def store_session(served: ServedPolicy, requests: list[dict], *, status: str, pr
     loaded = served.ep.loaded
     with ResultsStore.open(served.request.results) as store:
         run = store.start_run(
-            "eval", policy=served.request.policy, policy_revision=loaded.revision, exits_id=served.exits_id,
+            "eval",
+            policy=served.request.policy,
+            policy_revision=loaded.revision,
+            exits_id=served.exits_id,
             device=served.request.device,
-            extra={**provenance, **served.describe(), "n_requests": len(requests), "timing": timing_summary(requests),
-                   "requests": requests[:MAX_STORED_REQUESTS], "requests_truncated": len(requests) > MAX_STORED_REQUESTS},
+            extra={
+                **provenance,
+                **served.describe(),
+                "n_requests": len(requests),
+                "timing": timing_summary(requests),
+                "requests": requests[:MAX_STORED_REQUESTS],
+                "requests_truncated": len(requests) > MAX_STORED_REQUESTS,
+            },
         )
         store.finish_run(run, status)
     return run

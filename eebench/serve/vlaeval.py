@@ -112,8 +112,13 @@ class LiberoLayout(Layout):
 # eebench benchmark -> its vla-eval layout (the cameras are lerobot's LIBERO mapping, envs/libero.CAMERAS)
 LAYOUTS: dict[str, Layout] = {
     "libero": LiberoLayout(
-        "libero", {"agentview": "observation.images.image", "wrist": "observation.images.image2"}, "states",
-        camera_params={"wrist": "send_wrist_image"}, state_param="send_state", image_size=256),  # LIBERO_ENV_RESOLUTION
+        "libero",
+        {"agentview": "observation.images.image", "wrist": "observation.images.image2"},
+        "states",
+        camera_params={"wrist": "send_wrist_image"},
+        state_param="send_state",
+        image_size=256,
+    ),  # LIBERO_ENV_RESOLUTION
 }
 
 
@@ -135,8 +140,15 @@ def model_server_class():
     class EEBenchModelServer(PredictModelServer):
         """Serves a :class:`ServedPolicy`; every ended episode is handed to ``on_episode`` (the store)."""
 
-        def __init__(self, served: ServedPolicy, layout: Layout, *, max_steps: int | None = None,
-                     max_batch_size: int = 1, on_episode: Callable[..., None] | None = None) -> None:
+        def __init__(
+            self,
+            served: ServedPolicy,
+            layout: Layout,
+            *,
+            max_steps: int | None = None,
+            max_batch_size: int = 1,
+            on_episode: Callable[..., None] | None = None,
+        ) -> None:
             super().__init__(chunk_size=served.chunk_steps, max_batch_size=max_batch_size)
             self.served, self.layout, self.max_steps = served, layout, max_steps
             config = served.ep.policy.config
@@ -144,8 +156,10 @@ def model_server_class():
             self.has_state = config.robot_state_feature is not None
             missing = sorted(self.policy_cameras - set(layout.cameras.values()))
             if missing:
-                raise EEBenchError(f"policy {served.request.policy} takes cameras {', '.join(missing)} that vla-eval's "
-                                   f"{layout.benchmark} does not send ({', '.join(layout.cameras)}); serve a policy made for it")
+                raise EEBenchError(
+                    f"policy {served.request.policy} takes cameras {', '.join(missing)} that vla-eval's "
+                    f"{layout.benchmark} does not send ({', '.join(layout.cameras)}); serve a policy made for it"
+                )
             self.on_episode = on_episode
             self.episodes: dict[str, ServedEpisode] = {}
             self.looks: dict[str, str] = {}
@@ -153,8 +167,11 @@ def model_server_class():
 
         # --- declarations (HELLO) ---
         def get_observation_params(self) -> dict[str, Any]:
-            params = {flag: True for cam, flag in self.layout.camera_params.items()
-                      if self.layout.cameras[cam] in self.policy_cameras}
+            params = {
+                flag: True
+                for cam, flag in self.layout.camera_params.items()
+                if self.layout.cameras[cam] in self.policy_cameras
+            }
             if self.has_state and self.layout.state_param:
                 params[self.layout.state_param] = True
             return params
@@ -184,8 +201,11 @@ def model_server_class():
             metrics = result.get("metrics") if isinstance(result, dict) else None
             if episode is None or not isinstance(metrics, dict) or "success" not in metrics:
                 if episode is not None:
-                    log.warning("episode %s of %s ended without an outcome (client gone?): not stored",
-                                episode.episode, episode.task)
+                    log.warning(
+                        "episode %s of %s ended without an outcome (client gone?): not stored",
+                        episode.episode,
+                        episode.task,
+                    )
                 return
             if self.on_episode is not None:
                 from anyio.to_thread import run_sync
@@ -280,7 +300,7 @@ def message_problem(raw: Any) -> str | None:
     'not a msgpack vla-eval message '
     >>> message_problem(msgpack.packb({"type": "hello", "payload": {}, "seq": 1, "timestamp": 0.0}))
     >>> message_problem(msgpack.packb({"type": "shutdown", "payload": {}, "seq": 1, "timestamp": 0.0}))
-    "unknown message type 'shutdown' (vla-eval protocol 1 has: hello, observation, action, episode_start, episode_end, error)"
+    "unknown message type 'shutdown' (vla-eval protocol 1 has: hello, observation, ..., error)"
     """
     import msgpack
     from vla_eval.protocol.messages import PROTOCOL_VERSION, MessageType
@@ -297,8 +317,11 @@ def message_problem(raw: Any) -> str | None:
     if missing:
         return f"message lacks {', '.join(missing)}"
     if doc["type"] not in {t.value for t in MessageType}:
-        return (f"unknown message type {doc['type']!r} (vla-eval protocol {PROTOCOL_VERSION} has: "
-                + ", ".join(t.value for t in MessageType) + ")")
+        return (
+            f"unknown message type {doc['type']!r} (vla-eval protocol {PROTOCOL_VERSION} has: "
+            + ", ".join(t.value for t in MessageType)
+            + ")"
+        )
     if not isinstance(doc["payload"], dict) or not isinstance(doc["seq"], int):
         return "message payload must be a map and seq an integer"
     return None
@@ -314,8 +337,15 @@ async def _serve(model_server: Any, host: str, port: int, max_bytes: int, *, tas
 
     async with anyio.create_task_group() as tg:
         await model_server.on_serve_start(tg)
-        async with ws_serve(handler, host, port, process_request=_make_process_request(model_server),
-                            compression=None, max_size=max_bytes, ping_interval=None) as server:
+        async with ws_serve(
+            handler,
+            host,
+            port,
+            process_request=_make_process_request(model_server),
+            compression=None,
+            max_size=max_bytes,
+            ping_interval=None,
+        ) as server:
             task_status.started(server.sockets[0].getsockname()[1])
             await anyio.sleep_forever()
 
@@ -329,11 +359,15 @@ class Background:
         self.host = host
         self._portal_cm = start_blocking_portal()
         try:
-            self._future, self.port = self._portal_cm.__enter__().start_task(_serve, model_server, host, port, max_bytes)
+            self._future, self.port = self._portal_cm.__enter__().start_task(
+                _serve, model_server, host, port, max_bytes
+            )
         except BaseException as exc:
             self._portal_cm.__exit__(type(exc), exc, exc.__traceback__)
             if isinstance(exc, OSError):
-                raise EEBenchError(f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port") from None
+                raise EEBenchError(
+                    f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port"
+                ) from None
             raise
 
     @property
@@ -376,10 +410,17 @@ class VlaEvalServer:
         self.layout = layout_for(self.benchmark)
         theirs = self.served.budget_map_benchmark
         if theirs is not None and theirs != self.layout.benchmark:
-            raise EEBenchError(f"budget map {self.served.request.budget_map} was chosen on {theirs}, not {self.layout.benchmark}: "
-                               f"serve a map made with `eebench best {self.layout.benchmark} --out`")
-        self.model_server = model_server_class()(self.served, self.layout, max_steps=self.max_steps,
-                                                 max_batch_size=self.max_batch_size, on_episode=self.store)
+            raise EEBenchError(
+                f"budget map {self.served.request.budget_map} was chosen on {theirs}, not {self.layout.benchmark}: "
+                f"serve a map made with `eebench best {self.layout.benchmark} --out`"
+            )
+        self.model_server = model_server_class()(
+            self.served,
+            self.layout,
+            max_steps=self.max_steps,
+            max_batch_size=self.max_batch_size,
+            on_episode=self.store,
+        )
 
     def step_limit(self, group: str) -> int:
         return self.max_steps or self.layout.step_limit(group)
@@ -392,21 +433,36 @@ class VlaEvalServer:
 
         limit = self.step_limit(episode.group)
         if steps is not None and (steps > limit or (not success and steps != limit)):
-            why = (f"{episode.task} episode {episode.episode} ran {steps} steps but the server assumed vla-eval's "
-                   f"limit {limit}: not stored (restart `eebench serve` with --max-steps {steps} if the harness config sets it)")
+            why = (
+                f"{episode.task} episode {episode.episode} ran {steps} steps but the server assumed vla-eval's "
+                f"limit {limit}: not stored (restart `eebench serve` with --max-steps {steps} "
+                "if the harness config sets it)"
+            )
             self.refused.append(why)
             self.report(why)
             return
         run = store_episode(
-            self.served, episode, benchmark=self.layout.benchmark, render=look or f"{HARNESS}@{self.layout.image_size}", step_limit=limit,
-            success=success, steps=steps,
-            provenance={"protocol": PROTOCOL, "harness": HARNESS, "harness_version": vla_eval.__version__,
-                        "server": f"{self.host}:{self.port}", "max_batch_size": self.max_batch_size},
+            self.served,
+            episode,
+            benchmark=self.layout.benchmark,
+            render=look or f"{HARNESS}@{self.layout.image_size}",
+            step_limit=limit,
+            success=success,
+            steps=steps,
+            provenance={
+                "protocol": PROTOCOL,
+                "harness": HARNESS,
+                "harness_version": vla_eval.__version__,
+                "server": f"{self.host}:{self.port}",
+                "max_batch_size": self.max_batch_size,
+            },
         )
         self.stored.append(run)
-        self.report(f"stored {episode.task} episode {episode.episode} (seed {episode.seed}): "
-                    f"{'success' if success else 'failure'} in {steps} steps, {len(episode.requests)} chunks, "
-                    f"median {episode.latency_ms:.1f} ms per chunk, run {run}")
+        self.report(
+            f"stored {episode.task} episode {episode.episode} (seed {episode.seed}): "
+            f"{'success' if success else 'failure'} in {steps} steps, {len(episode.requests)} chunks, "
+            f"median {episode.latency_ms:.1f} ms per chunk, run {run}"
+        )
 
     def start(self) -> Background:
         """Listen (on a daemon thread) and return the handle; ``.url`` is where the harness connects."""
@@ -418,5 +474,7 @@ class VlaEvalServer:
         """What the store holds from this server (the Ctrl-C line)."""
         runs = f" (runs {self.stored[0]}-{self.stored[-1]})" if self.stored else ""
         open_ = len(self.model_server.episodes)
-        return (f"{len(self.stored)} served episodes stored as runs of their own{runs} in "
-                f"{self.served.request.results or 'the results store'}; {open_} episodes in flight were not stored")
+        return (
+            f"{len(self.stored)} served episodes stored as runs of their own{runs} in "
+            f"{self.served.request.results or 'the results store'}; {open_} episodes in flight were not stored"
+        )
