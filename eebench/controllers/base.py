@@ -4,7 +4,8 @@ A controller sees only what a deployed robot knows: the task (its name and the i
 policy is given), the current observation (the preprocessed model input) and the chunks so far
 (their budgets). It never sees the episode's outcome. For each chunk it may run the policy at one
 or several budgets through ``run(budget)`` -- every call of one chunk sees the same flow-matching
-noise -- and returns the actions to execute. Everything it runs is recorded and paid for.
+noise, and the calls share what they have in common (``ExitedPolicy.chunk``) -- and returns the
+actions to execute. Everything it runs is recorded and paid for (what each run computed).
 
     >>> from eebench.controllers import parse_controller
     >>> c = parse_controller("static:8,8,10")
@@ -277,15 +278,27 @@ class AgreementLadder(Controller):
     """
 
     per_chunk = True
+    rules: ClassVar[tuple[str, ...]] = ("agreement",)
+    """The values of the subclass's ``rule`` field; the first is the default."""
+
+    def identity(self) -> dict[str, Any]:
+        # the default rule is what every episode stored before rules existed ran: left out of
+        # the spec so those episodes keep their key
+        out = super().identity()
+        if out.get("rule") == self.rules[0]:
+            del out["rule"]
+        return out
 
     def bind(self, policy, fit=None):
         if self.threshold < 0:
             raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0")
+        if getattr(self, "rule", self.rules[0]) not in self.rules:
+            raise unknown(f"rule of controller {self.name!r}", self.rule, self.rules)
         bound = self.resolve(policy)
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):
             raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels")
-        for budget in ladder:
+        for budget in bound.budgets():
             policy.budget(budget)
         return bound
 
@@ -293,7 +306,12 @@ class AgreementLadder(Controller):
     def resolve(self, policy: Geometry) -> AgreementLadder: ...
 
     @abc.abstractmethod
-    def ladder(self) -> list[Budget]: ...
+    def ladder(self) -> list[Budget]:
+        """The levels compared, cheap to dear."""
+
+    def budgets(self) -> list[Budget]:
+        """Every budget :meth:`act` may run, in the order it may run them (default: the ladder)."""
+        return self.ladder()
 
     def act(self, ctx, run):
         return first_agreement(run, self.ladder(), self.threshold)

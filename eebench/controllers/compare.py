@@ -16,7 +16,8 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
   not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
 
 Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
-per chunk; controller rows cost what :mod:`eebench.controllers.cost` says.
+per chunk; controller rows cost what :mod:`eebench.controllers.cost` says: what their runs
+computed (shared), and beside it (``gflops_naive_per_chunk``) every run from scratch.
 """
 
 from __future__ import annotations
@@ -249,7 +250,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
                         held.n, round(held.successes), wmean([r.gflops for r in parts]),
                         wmean([r.latency_ms for r in parts]), detail, held.rate))
 
-    for row in controller_rows(store, benchmark, scope, costs_df):
+    for row in controller_rows(store, benchmark, scope, costs_df, options.device, options.flops):
         outcomes[len(rows)] = [dict(row.outcomes)]
         rows.append(row)
     docs = [r.doc() for r in rows]
@@ -267,10 +268,11 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
             "instruction_groups": groups, "folds": checks, "notes": notes, "rows": docs}
 
 
-def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
-    """One row per controller spec stored for the scope (``eval --controller``)."""
+def controller_rows(store, benchmark: str, scope, costs_df, device=None, flops: str = "profiler") -> list[Row]:
+    """One row per controller spec stored for the scope (``eval --controller``): its cost is what its
+    runs computed (shared), with the naive cost (every run from scratch) beside it."""
     from eebench.controllers.base import controller_class
-    from eebench.controllers.cost import chunk_costs
+    from eebench.controllers.cost import chunk_costs, phase_costs
     from eebench.store import NO_EXITS, STATIC_CONTROLLER
     from eebench.summary import counted_once
 
@@ -279,6 +281,7 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
     df = df[df["exits_id"].isin({scope.exits_id, NO_EXITS}) & (df["controller"] != STATIC_CONTROLLER)]
     df = counted_once(df, scope.exits_id, also=["controller"])
     read = _seeds_read(store)
+    phases = phase_costs(store, scope, device, flops)
     rows = []
     for spec, eps in df.groupby("controller", sort=True):
         name = spec.partition(":")[0]
@@ -290,13 +293,19 @@ def controller_rows(store, benchmark: str, scope, costs_df) -> list[Row]:
         if cls.fitted:  # only episodes whose seed the fit did not read (eval runs no others)
             eps = eps[[seed not in read.get(run, ()) for run, seed in zip(eps["run_id"], eps["seed"])]]
             judged = "held-out"
-        cost = chunk_costs(eps.to_dict("records"), costs_df)
+        cost = chunk_costs(eps.to_dict("records"), costs_df, phases)
         rows.append(Row(spec, "controller", judged, len(eps), int(eps["success"].sum()), cost.gflops, cost.latency_ms,
                         {"chunks": cost.chunks, "budget_runs": cost.runs, "overhead_ms_per_chunk": cost.overhead_ms,
+                         "gflops_naive_per_chunk": _finite(cost.gflops_naive),
+                         "latency_naive_ms_per_chunk": _finite(cost.latency_naive_ms),
                          "unprofiled_budgets": [list(b) for b in cost.unprofiled],
                          "executed": _executed_shares(eps["chunk_budgets"])},
                         outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"]))))
     return rows
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def _executed_shares(chunk_budgets) -> dict[str, float]:

@@ -23,7 +23,6 @@ from eebench.store.schema import (
 )
 
 
-
 def _v1_step_limit(run_extra: str | None, benchmark: str, group: str, task: str) -> int:
     """A v1 episode's limit: its eval run's ``--max-steps`` (kept in the run's extra), else the benchmark's own."""
     try:
@@ -225,9 +224,24 @@ def migrate_v5_controller_budgets(cur: sqlite3.Cursor) -> None:
     cur.execute(f"CREATE UNIQUE INDEX {EPISODE_KEY_INDEX} ON episodes ({columns})")
 
 
+# ---- schema v6: what a controller's runs computed ----------------------------------------------
+
+def migrate_v6_budget_work(cur: sqlite3.Cursor) -> None:
+    """Episodes gain ``budget_work``: JSON ``{"V,A,D": {phase: share}}`` of a controller episode.
+
+    Per budget it ran, the summed share of that budget's own work (per phase: prefix, backbone
+    layers, VLM exit, K/V synthesis, denoising steps) that its runs computed rather than reused
+    from another run of the same chunk (:mod:`eebench.policies.chunk`); a fresh run counts 1 in
+    each phase it has. Older controller episodes ran every run from scratch: their NULL means
+    exactly that (cost = every run's whole budget). No key changes, so a column is added.
+    """
+    cur.execute("ALTER TABLE episodes ADD COLUMN budget_work TEXT")
+
+
 # target version -> the step that makes it from the one before
 MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
     2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity, 5: migrate_v5_controller_budgets,
+    6: migrate_v6_budget_work,
 }
 
 
