@@ -122,7 +122,9 @@ def main() -> None:
     from _testbed import default_policy
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default=None, help="default: the testbed checkpoint, else smolvla-testbed (its size)")
+    parser.add_argument(
+        "--policy", default=None, help="default: the testbed checkpoint, else smolvla-testbed (its size)"
+    )
     parser.add_argument("--task", default="push-v3")
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--max-steps", type=int, default=None, help="default: Meta-World's 500")
@@ -142,9 +144,9 @@ def main() -> None:
     import torch
     from lerobot.scripts.lerobot_eval import eval_policy
 
+    from eebench.backends import LocalBackend, PolicyRecipe, RayBackend, UnitJob
     from eebench.envs.metaworld import Look, env_processors, make_env, resolve_tasks
     from eebench.envs.rollout import run_task
-    from eebench.backends import LocalBackend, PolicyRecipe, RayBackend, UnitJob
     from eebench.sweep.units import plan_units
 
     torch.set_num_threads(args.threads)

@@ -24,7 +24,6 @@ atexit.register(shutil.rmtree, os.environ["EEBENCH_HOME"], ignore_errors=True)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import pytest  # noqa: E402
-
 from storedata import populate  # noqa: E402
 
 

@@ -18,6 +18,7 @@ import typer
 from eebench.cli import options
 from eebench.cli.app import app
 
+
 class Sweep(str, Enum):
     v = "v"
     a = "a"
@@ -29,7 +30,9 @@ class Sweep(str, Enum):
 def profile(
     policy: options.Policy = options.DEFAULT_POLICY,
     vad: options.Vad = None,
-    sweep: Annotated[Sweep | None, typer.Option("--sweep", help="Also profile a sweep along V, A, D, or a grid.")] = None,
+    sweep: Annotated[
+        Sweep | None, typer.Option("--sweep", help="Also profile a sweep along V, A, D, or a grid.")
+    ] = None,
     exits: options.Exits = None,
     device: options.DeviceOrMeta = "cpu",
     dtype: options.Dtype = options.DtypeName.float32,
@@ -45,8 +48,13 @@ def profile(
     results: options.Results = None,
     as_json: options.Json = False,
     as_jsonl: Annotated[bool, typer.Option("--jsonl", help="One JSON line per budget as it is measured.")] = False,
-    no_cache: Annotated[bool, typer.Option(
-        "--no-cache", help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).")] = False,
+    no_cache: Annotated[
+        bool,
+        typer.Option(
+            "--no-cache",
+            help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).",
+        ),
+    ] = False,
 ) -> None:
     """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
     from eebench.errors import EEBenchError
@@ -57,7 +65,9 @@ def profile(
     run_mode = mode.value
     if no_kv_synthesis:
         if run_mode not in ("exits", "no-kv-synthesis"):
-            raise EEBenchError(f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one")
+            raise EEBenchError(
+                f"--no-kv-synthesis is --mode no-kv-synthesis, which contradicts --mode {run_mode}: give one"
+            )
         run_mode = "no-kv-synthesis"
 
     from eebench.profiling.record import profile_budgets
@@ -82,7 +92,9 @@ def profile(
             print(rec.to_json(), flush=True)
 
     # `run` (the handle emit and kept use) is bound before profiling starts
-    with store.finishing(None, kept=kept, resume="run the same command again: profiling measures every budget anew") as run:
+    with store.finishing(
+        None, kept=kept, resume="run the same command again: profiling measures every budget anew"
+    ) as run:
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
@@ -198,6 +210,8 @@ def count_note(records) -> str:
     if not cached:
         return (f"FLOPs of {len(records)} budget(s) counted in {cold:.1f} s (a repeat for a preset or checkpoint "
                 "directory answers from the cache under $EEBENCH_HOME).")
-    return (f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
-            f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again.")
+    return (
+        f"FLOPs of {len(cached)} of {len(records)} budget(s) from the cache under $EEBENCH_HOME (counting them took "
+        f"{sum(r.count_s for r in cached):.1f} s when first counted); --no-cache counts again."
+    )
 
