@@ -196,7 +196,7 @@ def export_cmd(
     ] = SummaryBy.task,
     options: ScopeOptions = ScopeOptions(),
 ) -> None:
-    """Write one table of the store (or a summary) as CSV, Parquet or JSON, or episodes as lerobot-eval's eval_info.json."""
+    """Write a table of the store (or a summary) as CSV, Parquet or JSON, or episodes as lerobot-eval eval_info.json."""
     from eebench.checks import check_output_file
     from eebench.errors import EEBenchError, unknown
     from eebench.store import ResultsStore
