@@ -388,6 +388,7 @@ def summary_table(store: ResultsStore, benchmark: str | None, by: str, options, 
     table["_rank"] = [rank[b] for b in budgets]
     table = table.sort_values([*keys, "_rank"]).drop(columns=["_rank", "episode_latency_ms"])
     table["mode"] = scope.mode
+    table["render"] = scope.render  # the look: a harness's (vla-eval@256) marks its episodes apart from native ones
     table["step_limit"] = scope.step_limit
     if vs is not None:
         table = _with_paired(table, scope, keys, vs)

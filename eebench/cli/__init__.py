@@ -29,6 +29,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.testbed",
     "eebench.cli.sweep",
     "eebench.cli.report",
+    "eebench.cli.serve",
 ]
 
 for _name in SUBCOMMAND_MODULES:

@@ -351,10 +351,7 @@ def _count(model: _Model, budget, lang_tokens: int, mode: str, meta: bool):
     t0 = time.perf_counter()
     call = _call(model, budget, lang_tokens, mode)
     count = flops.count_flops(call, steps=budget.D, meta=meta)
-    ana = analytic.analytic_flops(model.get(), budget, lang_tokens, modes.kv_synthesis(mode))
-    if ana is not None and modes.truncate(mode):  # the formula counts exits; truncation runs none
-        ana = {**ana, "vlm_exit": 0, "expert_exit": 0}
-        ana["total"] = sum(v for k, v in ana.items() if k != "total")
+    ana = analytic.mode_flops(model.get(), budget, lang_tokens, mode)
     return Count(totals={"profiler": count.profiler.total, "complete": count.complete.total},
                  gflops={"profiler": count.profiler.gflops(), "complete": count.complete.gflops()},
                  analytic=ana, count_s=time.perf_counter() - t0)
