@@ -142,7 +142,7 @@ class Estimate:
 
     @property
     def interval(self) -> tuple[float, float]:
-        from eebench.analysis.stats import wilson_interval
+        from eebench.stats import wilson_interval
 
         return wilson_interval(self.successes, self.n)
 
@@ -188,7 +188,7 @@ class HeldOut:
 
     @property
     def interval(self) -> tuple[float, float]:
-        from eebench.analysis.stats import wilson_interval
+        from eebench.stats import wilson_interval
 
         return wilson_interval(self.rate * self.n, self.n) if self.repeats > 1 else self.estimates[0].interval
 

@@ -129,7 +129,8 @@ def prepare_import(
     records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render, policy_revision)
     run = dict(policy=policy, policy_revision=policy_revision, exits_id=exits_id,
                extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),
-                      "seed": seed, "overall": {k: v for k, v in info.get("overall", {}).items() if not isinstance(v, list)}})
+                      "seed": seed,
+                      "overall": {k: v for k, v in info.get("overall", {}).items() if not isinstance(v, list)}})
     return ImportBatch(records, run)
 
 

@@ -256,8 +256,8 @@ def _outcomes(episodes: pd.DataFrame, budgets: dict) -> dict[tuple, bool]:
 
 def paired_vs_full(episodes: pd.DataFrame, budgets: dict, full: tuple[int, int, int]):
     """The chosen budgets against the full budget on the (task, seed) episodes both ran
-    (:class:`eebench.analysis.stats.Paired`, first: the choice)."""
-    from eebench.analysis.stats import Paired
+    (:class:`eebench.stats.Paired`, first: the choice)."""
+    from eebench.stats import Paired
 
     chosen = _outcomes(episodes, budgets)
     base = _outcomes(episodes, {t: tuple(full) for t in budgets})
@@ -268,7 +268,7 @@ def paired_vs_full(episodes: pd.DataFrame, budgets: dict, full: tuple[int, int, 
 def held_out_vs_full(episodes: pd.DataFrame, fit, full: tuple[int, int, int]):
     """The held-out choices against the full budget, paired per (task, seed): per repeat, each
     fold's choice on that fold's episodes; the counts averaged over repeats (:meth:`Paired.mean`)."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     per_repeat: dict[int, list] = {}
     for part in fit.parts:

@@ -45,10 +45,10 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from eebench.analysis.stats import Z95, wilson_interval  # noqa: F401 (the summary's interval, used from here)
 from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import DEFAULT_MODE
+from eebench.stats import Z95, wilson_interval  # noqa: F401 (the summary's interval, used from here)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -282,9 +282,9 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
     if device is not None:
         devices = sorted(set(store.profiles(policy_id=scope.policy_id, mode=scope.mode)["device"]))
         if device not in devices:
-            raise EEBenchError(f"--device {device}: no profile records of this device for {scope.policy} "
-                               + (f"(the store has {', '.join(devices)}: choose one, or leave --device out)" if devices
-                                  else f"(the store has none: run `eebench profile --policy {scope.policy}`, or leave --device out)"))
+            fix = (f"the store has {', '.join(devices)}: choose one, or leave --device out" if devices
+                   else f"the store has none: run `eebench profile --policy {scope.policy}`, or leave --device out")
+            raise EEBenchError(f"--device {device}: no profile records of this device for {scope.policy} ({fix})")
     prof = store.profiles(policy_id=scope.policy_id, device=device, mode=scope.mode)
     prof = prof[prof["exits_id"].isin({exits_id, NO_EXITS})]
     if prof.empty:
@@ -367,14 +367,18 @@ def summary_table(store: ResultsStore, benchmark: str | None, by: str, options, 
     if benchmark is None:
         given = [f for f, v in (("--full", options.full), ("--device", options.device)) if v is not None]
         if given:  # every benchmark's table has no full budget and no costs to read them into
-            raise EEBenchError(f"{' and '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to one benchmark's "
-                               f"table: give BENCH (e.g. `eebench results summary "
-                               f"{(store.benchmarks(mode=mode) or ['metaworld'])[0]} {given[0]} ...`), "
-                               f"or leave {' and '.join(given)} out")
+            raise EEBenchError(
+                f"{' and '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to one benchmark's "
+                f"table: give BENCH (e.g. `eebench results summary "
+                f"{(store.benchmarks(mode=mode) or ['metaworld'])[0]} {given[0]} ...`), "
+                f"or leave {' and '.join(given)} out"
+            )
         ep = store.episodes(mode=mode)
         if ep.empty:
-            raise EEBenchError(f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
-                               "or `eebench results import` first")
+            raise EEBenchError(
+                f"no {mode} episodes in results store {store.path}: run `eebench eval --mode {mode}` "
+                "or `eebench results import` first"
+            )
         return rate_table(ep, ["benchmark", "policy", "exits_id", "render", "mode", "step_limit", *keys, *BUDGET_COLS])
     scope = options.load(store, benchmark)
     table = rate_table(scope.episodes, [*keys, *BUDGET_COLS])
@@ -397,15 +401,19 @@ def summary_table(store: ResultsStore, benchmark: str | None, by: str, options, 
 
 def _with_paired(table: pd.DataFrame, scope: Scope, keys: list[str], vs: str) -> pd.DataFrame:
     """``table`` with the paired columns against budget ``vs`` (see :func:`summary_table`)."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     ref = scope.full if vs == "full" else tuple(Budget.parse(vs).as_list())
     ep = scope.episodes
-    at = {b: g.groupby([*keys, "task", "seed"] if "task" not in keys else [*keys, "seed"])["success"].first()
-          for b, g in ep.groupby("budget")}
+    at = {
+        b: g.groupby([*keys, "task", "seed"] if "task" not in keys else [*keys, "seed"])["success"].first()
+        for b, g in ep.groupby("budget")
+    }
     if ref not in at:
-        raise EEBenchError(f"--vs {vs}: no episodes at {Budget(*ref)} in this scope "
-                           f"(choose one of: full, {', '.join(str(Budget(*b)) for b in sorted(at))})")
+        raise EEBenchError(
+            f"--vs {vs}: no episodes at {Budget(*ref)} in this scope "
+            f"(choose one of: full, {', '.join(str(Budget(*b)) for b in sorted(at))})"
+        )
     base = at[ref]
     cols: dict[str, list] = {c: [] for c in ("vs_pairs", "vs_diff", "vs_low", "vs_high", "vs_p", "vs_detectable")}
     for row in table.itertuples(index=False):

@@ -230,58 +230,159 @@ VALIDATION = [
     ),
     ("merge-into-itself", ["results", "merge", "{store}", "--out", "{store}"], {}, ["also --out"]),
     # issue 23: other people's files are left alone; merge inputs are checked before --out is made
-    ("eval-results-foreign-sqlite", ["eval", "--tasks", "reach-v3", "--results", "{foreign}"], {},
-     ["not an eebench results store", "other tables: foo", "point --results"]),
+    (
+        "eval-results-foreign-sqlite",
+        ["eval", "--tasks", "reach-v3", "--results", "{foreign}"],
+        {},
+        ["not an eebench results store", "other tables: foo", "point --results"],
+    ),
     ("eval-results-empty-file", ["eval", "--tasks", "reach-v3", "--results", "{zero}"], {}, ["empty file"]),
-    ("sweep-dry-run-foreign-sqlite", ["sweep", "smoke", "--dry-run", "--results", "{foreign}"], {},
-     ["not an eebench results store"]),
-    ("merge-out-foreign-sqlite", ["results", "merge", "{store}", "--out", "{foreign}"], {}, ["--out", "other tables: foo"]),
-    ("merge-input-foreign-sqlite", ["results", "merge", "{foreign}", "--out", "{tmp}/all.sqlite"], {}, ["other tables: foo"]),
-    ("merge-input-garbage", ["results", "merge", "{garbage}", "--out", "{tmp}/all.sqlite"], {}, ["not an SQLite database"]),
+    (
+        "sweep-dry-run-foreign-sqlite",
+        ["sweep", "smoke", "--dry-run", "--results", "{foreign}"],
+        {},
+        ["not an eebench results store"],
+    ),
+    (
+        "merge-out-foreign-sqlite",
+        ["results", "merge", "{store}", "--out", "{foreign}"],
+        {},
+        ["--out", "other tables: foo"],
+    ),
+    (
+        "merge-input-foreign-sqlite",
+        ["results", "merge", "{foreign}", "--out", "{tmp}/all.sqlite"],
+        {},
+        ["other tables: foo"],
+    ),
+    (
+        "merge-input-garbage",
+        ["results", "merge", "{garbage}", "--out", "{tmp}/all.sqlite"],
+        {},
+        ["not an SQLite database"],
+    ),
     ("merge-input-truncated", ["results", "merge", "{truncated}", "--out", "{tmp}/all.sqlite"], {}, ["damaged"]),
     ("merge-input-text", ["results", "merge", "{text}", "--out", "{tmp}/all.sqlite"], {}, ["not an SQLite database"]),
     ("merge-input-empty-file", ["results", "merge", "{zero}", "--out", "{tmp}/all.sqlite"], {}, ["empty file"]),
     ("merge-input-twice", ["results", "merge", "{store}", "{store}", "--out", "{tmp}/all.sqlite"], {}, ["given twice"]),
-    ("import-malformed-eval-info", ["results", "import", "{text}", "-p", "smolvla-tiny", "--vad", "16,16,10",
-                                    "--results", "{tmp}/new.sqlite"], {}, ["eval_info"]),
+    (
+        "import-malformed-eval-info",
+        ["results", "import", "{text}", "-p", "smolvla-tiny", "--vad", "16,16,10", "--results", "{tmp}/new.sqlite"],
+        {},
+        ["eval_info"],
+    ),
     # sweep runs eval's input checks
-    ("sweep-policy-benchmark-mismatch", ["sweep", "smoke", "--policy", "smolvla-libero-tiny", "--results", "{tmp}/new.sqlite"],
-     {}, ["observation.images.image", "--rename-map"]),
+    (
+        "sweep-policy-benchmark-mismatch",
+        ["sweep", "smoke", "--policy", "smolvla-libero-tiny", "--results", "{tmp}/new.sqlite"],
+        {},
+        ["observation.images.image", "--rename-map"],
+    ),
     # numeric ranges, and report options checked against the store
     ("distil-save-every-zero", ["distil", "--save-every", "0", "--out", "{tmp}/d"], {}, ["--save-every"]),
     ("distil-log-every-zero", ["distil", "--log-every", "0", "--out", "{tmp}/d"], {}, ["--log-every"]),
     ("distil-val-frames-negative", ["distil", "--val-frames", "-5", "--out", "{tmp}/d"], {}, ["--val-frames"]),
-    ("distil-lr-zero", ["distil", "--lr", "0", "--out", "{tmp}/d", "--policy", "smolvla-tiny", "--dataset", "{tmp}"], {},
-     ["--lr", "above 0"]),
-    *[(f"{cmd[0]}{'-' + cmd[1] if cmd[0] == 'results' else ''}-full-{name}", [*cmd, "--full", full, "--results", "{store}"],
-       {}, ["--full", "(16,16,10)"])
-      for cmd in (["pareto", "metaworld", "--out", "{tmp}/p"], ["best", "metaworld"], ["heatmap", "metaworld", "--out", "{tmp}/p"],
-                  ["results", "summary", "metaworld"])
-      for name, full in (("deeper-than-the-policy", "99,99,99"), ("not-stored", "4,6,3"))],
-    ("summary-full-without-bench", ["results", "summary", "--full", "99,99,99", "--results", "{store}"], {},
-     ["--full", "give BENCH"]),
-    ("summary-device-not-stored", ["results", "summary", "metaworld", "--device", "tpu", "--results", "{store}"], {},
-     ["--device tpu", "cpu"]),
-    ("eval-budget-map-other-benchmark", ["eval", "--tasks", "reach-v3", "--budget-map", "{map:libero:smolvla-tiny}",
-                                         "--results", "{store}"], {}, ["chosen on libero", "--benchmark libero"]),
-    ("eval-budget-map-other-policy", ["eval", "--tasks", "reach-v3", "--budget-map", "{map:metaworld:other}",
-                                      "--results", "{store}"], {}, ["for policy other", "--policy other"]),
-    ("eval-budget-map-and-vad", ["eval", "--tasks", "reach-v3", "--vad", "2,2,1", "--budget-map",
-                                 "{map:metaworld:smolvla-tiny}", "--results", "{store}"], {}, ["not both"]),
-    ("eval-vad-syntax", ["eval", "--tasks", "reach-v3", "--vad", "4,4", "--results", "{store}"], {}, ["'4,4' is not V,A,D"]),
-    ("eval-controller-threshold", ["eval", "--tasks", "reach-v3", "--controller", "adaptive-steps:threshold=-1",
-                                   "--results", "{store}"], {}, ["threshold=-1.0 must be >= 0"]),
+    (
+        "distil-lr-zero",
+        ["distil", "--lr", "0", "--out", "{tmp}/d", "--policy", "smolvla-tiny", "--dataset", "{tmp}"],
+        {},
+        ["--lr", "above 0"],
+    ),
+    *[
+        (
+            f"{cmd[0]}{'-' + cmd[1] if cmd[0] == 'results' else ''}-full-{name}",
+            [*cmd, "--full", full, "--results", "{store}"],
+            {},
+            ["--full", "(16,16,10)"],
+        )
+        for cmd in (
+            ["pareto", "metaworld", "--out", "{tmp}/p"],
+            ["best", "metaworld"],
+            ["heatmap", "metaworld", "--out", "{tmp}/p"],
+            ["results", "summary", "metaworld"],
+        )
+        for name, full in (("deeper-than-the-policy", "99,99,99"), ("not-stored", "4,6,3"))
+    ],
+    (
+        "summary-full-without-bench",
+        ["results", "summary", "--full", "99,99,99", "--results", "{store}"],
+        {},
+        ["--full", "give BENCH"],
+    ),
+    (
+        "summary-device-not-stored",
+        ["results", "summary", "metaworld", "--device", "tpu", "--results", "{store}"],
+        {},
+        ["--device tpu", "cpu"],
+    ),
+    (
+        "eval-budget-map-other-benchmark",
+        ["eval", "--tasks", "reach-v3", "--budget-map", "{map:libero:smolvla-tiny}", "--results", "{store}"],
+        {},
+        ["chosen on libero", "--benchmark libero"],
+    ),
+    (
+        "eval-budget-map-other-policy",
+        ["eval", "--tasks", "reach-v3", "--budget-map", "{map:metaworld:other}", "--results", "{store}"],
+        {},
+        ["for policy other", "--policy other"],
+    ),
+    (
+        "eval-budget-map-and-vad",
+        [
+            "eval",
+            "--tasks",
+            "reach-v3",
+            "--vad",
+            "2,2,1",
+            "--budget-map",
+            "{map:metaworld:smolvla-tiny}",
+            "--results",
+            "{store}",
+        ],
+        {},
+        ["not both"],
+    ),
+    (
+        "eval-vad-syntax",
+        ["eval", "--tasks", "reach-v3", "--vad", "4,4", "--results", "{store}"],
+        {},
+        ["'4,4' is not V,A,D"],
+    ),
+    (
+        "eval-controller-threshold",
+        ["eval", "--tasks", "reach-v3", "--controller", "adaptive-steps:threshold=-1", "--results", "{store}"],
+        {},
+        ["threshold=-1.0 must be >= 0"],
+    ),
     # folders a command writes are checked before work
-    ("testbed-demos-out-under-file", ["testbed", "demos", "--tasks", "reach", "--out", "{text}/x"], {},
-     ["--out", "cannot create a folder"]),
-    ("testbed-train-out-under-file", ["testbed", "train", "--out", "{text}/x"], {}, ["--out", "cannot create a folder"]),
-    ("testbed-build-root-under-file", ["testbed", "build", "--config", "ci", "--root", "{text}/x"], {},
-     ["--root", "cannot create a folder"]),
+    (
+        "testbed-demos-out-under-file",
+        ["testbed", "demos", "--tasks", "reach", "--out", "{text}/x"],
+        {},
+        ["--out", "cannot create a folder"],
+    ),
+    (
+        "testbed-train-out-under-file",
+        ["testbed", "train", "--out", "{text}/x"],
+        {},
+        ["--out", "cannot create a folder"],
+    ),
+    (
+        "testbed-build-root-under-file",
+        ["testbed", "build", "--config", "ci", "--root", "{text}/x"],
+        {},
+        ["--root", "cannot create a folder"],
+    ),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
-    for cmd, extra in [("eval", ["--results", "{store}"]), ("verify", []), ("profile", ["--results", "{store}"]),
-                       ("distil", ["--out", "{tmp}/d"])]
+    for cmd, extra in [
+        ("eval", ["--results", "{store}"]),
+        ("verify", []),
+        ("profile", ["--results", "{store}"]),
+        ("distil", ["--out", "{tmp}/d"]),
+    ]
 ]
 
 
@@ -342,7 +443,9 @@ def _fill(items, store: Path, tmp: Path):
             path = tmp / f"map-{bench}-{policy}.json"
             path.write_text(json.dumps({"policy": policy, "benchmark": bench, "budgets": {"reach-v3": [4, 4, 10]}}))
             x = str(path)
-        out.append(x.replace("{store}", str(store)).replace("{tmp}", str(tmp)).replace("{empty}", str(tmp / "empty.sqlite")))
+        out.append(
+            x.replace("{store}", str(store)).replace("{tmp}", str(tmp)).replace("{empty}", str(tmp / "empty.sqlite"))
+        )
     return out
 
 
@@ -368,7 +471,9 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     assert not (tmp_path / "all.sqlite").exists() and not (tmp_path / "p").exists()
     assert not (tmp_path / "new.sqlite").exists() and not (tmp_path / "d").exists()
     assert {p: p.read_bytes() for p in made} == made  # another program's file: not a byte changed
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(("-wal", "-shm")) and p.stem.split(".")[0] in NOT_STORES]
+    assert not [
+        p for p in tmp_path.iterdir() if p.name.endswith(("-wal", "-shm")) and p.stem.split(".")[0] in NOT_STORES
+    ]
     if (tmp_path / "empty.sqlite").exists():
         assert counts(tmp_path / "empty.sqlite") == dict.fromkeys(TABLES, 0)
     assert time.monotonic() - t0 < 120  # validation, not work: no model or env was built
@@ -390,8 +495,20 @@ def _wait_for_episode(store: Path, proc: subprocess.Popen, timeout: float = 400)
     pytest.fail("no episode stored in time")
 
 
-SHORT = ["--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "50", "--max-steps", "10", "--render", "fast",
-         "--image-size", "64"]
+SHORT = [
+    "--policy",
+    "smolvla-tiny",
+    "--tasks",
+    "reach-v3",
+    "--episodes",
+    "50",
+    "--max-steps",
+    "10",
+    "--render",
+    "fast",
+    "--image-size",
+    "64",
+]
 # (id, the command's arguments before --results, signal, exit status): the long-running commands
 INTERRUPTS = [
     ("eval-ctrl-c", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGINT, 130),
@@ -411,9 +528,15 @@ def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
     args = [*CLI, *args, "--results", str(store)]
     # A shell's background job inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
     # handler: give the child the default disposition, as a terminal's foreground process has.
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**cli_env(), "MUJOCO_GL": "egl"},
+        cwd=tmp_path,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     _wait_for_episode(store, proc)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
@@ -447,8 +570,10 @@ def test_rename_map_reaches_lerobots_rename_step():
 
 def test_usage_errors_need_no_torch():
     """Usage errors come from the parser alone: no torch import (the suite stays fast)."""
-    code = ("import sys; from eebench.cli import main\ntry:\n    main(['eval', '--bogus-flag'])\n"
-            "except SystemExit as e:\n    print(e.code, 'torch' in sys.modules)")
+    code = (
+        "import sys; from eebench.cli import main\ntry:\n    main(['eval', '--bogus-flag'])\n"
+        "except SystemExit as e:\n    print(e.code, 'torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env())
     assert out.stdout.split() == ["2", "False"], out.stderr
 
@@ -486,13 +611,16 @@ def broken_checkpoints(tmp_path_factory) -> dict[str, tuple[Path, str]]:
     state = load_file(str(shape / "model.safetensors"))
     state[dropped] = torch.zeros(*[d + 1 for d in state[dropped].shape])
     save_file(state, str(shape / "model.safetensors"), metadata={"format": "pt"})
-    return {"lacks-a-tensor": (ckpt, dropped), "no-config": (root / "no-config", "has no config.json"),
-            "broken-config": (root / "broken-config", "is not valid JSON"),
-            "no-weights": (root / "no-weights", "has no model.safetensors"),
-            "exits-bad-weights": (root / "exits-bad-weights", "cannot read exit weights"),
-            "exits-bad-json": (root / "exits-bad-json", "not valid JSON"),
-            "exits-other-weights": (root / "exits-other-weights", "were made for"),
-            "wrong-shape": (shape, f"tensor {dropped} has shape")}
+    return {
+        "lacks-a-tensor": (ckpt, dropped),
+        "no-config": (root / "no-config", "has no config.json"),
+        "broken-config": (root / "broken-config", "is not valid JSON"),
+        "no-weights": (root / "no-weights", "has no model.safetensors"),
+        "exits-bad-weights": (root / "exits-bad-weights", "cannot read exit weights"),
+        "exits-bad-json": (root / "exits-bad-json", "not valid JSON"),
+        "exits-other-weights": (root / "exits-other-weights", "were made for"),
+        "wrong-shape": (shape, f"tensor {dropped} has shape"),
+    }
 
 
 # (id, command, which broken directory): the policy cases through --policy, the exits ones through --exits
@@ -519,11 +647,24 @@ def test_broken_checkpoint_is_one_line(command, broken, broken_checkpoints, smal
     flag = "--exits" if broken.startswith("exits") else "--policy"
     args = [command, flag, str(directory)]
     if command == "eval":
-        args += ["--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5", "--render", "fast", "--image-size", "64",
-                 "--results", str(small_store)]
+        args += [
+            "--tasks",
+            "reach-v3",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "5",
+            "--render",
+            "fast",
+            "--image-size",
+            "64",
+            "--results",
+            str(small_store),
+        ]
     before = counts(small_store)
-    res = subprocess.run([*CLI, *args], capture_output=True, text=True, env={**cli_env(), "MUJOCO_GL": "egl"},
-                         cwd=tmp_path, timeout=300)
+    res = subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path, timeout=300
+    )
     line = assert_one_line(res, 2)
     assert words in line and "hub" not in line, line
     if broken == "lacks-a-tensor":
@@ -553,8 +694,14 @@ def test_bad_sweep_spec_is_one_line_naming_field_and_file(line, words, tmp_path)
     base = {"policy": '"smolvla-tiny"', "tasks": '"reach"', "episodes": "1", "max_steps": "5", "look": '"fast"'}
     body = "".join(f"{k} = {v}\n" for k, v in base.items() if k != key) + line + "\n"
     (tmp_path / "my.toml").write_text(body)
-    res = subprocess.run([*CLI, "sweep", str(tmp_path / "my.toml"), "--dry-run", "--results", str(tmp_path / "s.sqlite")],
-                         capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=120)
+    res = subprocess.run(
+        [*CLI, "sweep", str(tmp_path / "my.toml"), "--dry-run", "--results", str(tmp_path / "s.sqlite")],
+        capture_output=True,
+        text=True,
+        env=cli_env(),
+        cwd=tmp_path,
+        timeout=120,
+    )
     line = assert_one_line(res, 2)
     assert "my.toml" in line and all(w in line for w in words), line
     assert not (tmp_path / "s.sqlite").exists()
@@ -571,20 +718,46 @@ def test_compose_run_again_evaluates_the_joint_episodes_an_interrupt_left(tmp_pa
     full, points, joint = (8, 8, 10), [(4, 8, 10), (8, 4, 10), (8, 8, 3)], (4, 4, 3)
     weights = get_preset("smolvla-tiny").fingerprint()
     with ResultsStore.open(path) as store:
-        run = store.start_run("eval", policy="smolvla-tiny", device="cpu", extra={"max_steps": 5},
-                              argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"])
+        run = store.start_run(
+            "eval",
+            policy="smolvla-tiny",
+            device="cpu",
+            extra={"max_steps": 5},
+            argv=["eebench", "eval", "--policy", "smolvla-tiny", "--max-steps", "5"],
+        )
         cell = [(b, e) for b in [full, *points] for e in range(2)] + [(joint, 0)]  # the interrupt kept episode 0
         # the joint's episode as `compose --run` stores it: the eval runs the (untrained) exits
-        store.add_episodes(run, [EpisodeRecord("smolvla-tiny", "untrained" if b == joint else "none", "metaworld", "easy",
-                                               "reach-v3", Budget(*b), e, 1000 + e, True, 5, 0.0, 1.0, render="fast@32",
-                                               step_limit=5, policy_id=weights) for b, e in cell])
+        store.add_episodes(
+            run,
+            [
+                EpisodeRecord(
+                    "smolvla-tiny",
+                    "untrained" if b == joint else "none",
+                    "metaworld",
+                    "easy",
+                    "reach-v3",
+                    Budget(*b),
+                    e,
+                    1000 + e,
+                    True,
+                    5,
+                    0.0,
+                    1.0,
+                    render="fast@32",
+                    step_limit=5,
+                    policy_id=weights,
+                )
+                for b, e in cell
+            ],
+        )
         store.finish_run(run, "ok")
     args = [*CLI, "compose", "metaworld", "--rule", "within-full-ci", "--results", str(path)]
     res = subprocess.run(args, capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=300)
     line = assert_one_line(res, 2)
     assert "(4,4,3) has fewer episodes than the base on 1 task(s)" in line and "--run" in line
-    res = subprocess.run([*args, "--run", "--json"], capture_output=True, text=True, env=cli_env(), cwd=tmp_path,
-                         timeout=600)
+    res = subprocess.run(
+        [*args, "--run", "--json"], capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=600
+    )
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["joint"]["budget"] == list(joint) and doc["joint"]["n"] == doc["base"]["n"] == 2
@@ -595,8 +768,28 @@ def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(ti
     resumes; `--resume` then logs and saves at the run's own intervals (not the option defaults), and
     the same command again continues the finished run instead of refusing it."""
     out, store = tmp_path / "run", tmp_path / "s.sqlite"
-    cmd = [*CLI, "distil", "--policy", "smolvla-tiny", "--dataset", str(tiny_dataset), "--out", str(out), "--steps", "8",
-           "--save-every", "2", "--log-every", "1", "--val-frames", "0", "--batch-size", "2", "--results", str(store)]
+    cmd = [
+        *CLI,
+        "distil",
+        "--policy",
+        "smolvla-tiny",
+        "--dataset",
+        str(tiny_dataset),
+        "--out",
+        str(out),
+        "--steps",
+        "8",
+        "--save-every",
+        "2",
+        "--log-every",
+        "1",
+        "--val-frames",
+        "0",
+        "--batch-size",
+        "2",
+        "--results",
+        str(store),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env(), cwd=tmp_path)
     deadline = time.monotonic() + 400
     while not (out / "checkpoints" / "last").exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -611,8 +804,14 @@ def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(ti
     stopped = int((out / "checkpoints" / "last").resolve().name)
     assert stopped < 8, "the run ended before it could be interrupted"
 
-    resumed = subprocess.run([*CLI, "distil", "--out", str(out), "--resume", "--results", str(store)],
-                             capture_output=True, text=True, env=cli_env(), cwd=tmp_path, timeout=400)
+    resumed = subprocess.run(
+        [*CLI, "distil", "--out", str(out), "--resume", "--results", str(store)],
+        capture_output=True,
+        text=True,
+        env=cli_env(),
+        cwd=tmp_path,
+        timeout=400,
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     logged = [r["step"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if "loss" in r]
     assert set(range(stopped + 1, 9)) <= set(logged)  # --log-every 1, the run's own (the default is 10)
@@ -632,9 +831,15 @@ def test_signal_during_start_up_is_the_interrupt_line(delay, signum, status, tmp
     """Ctrl-C or SIGTERM while eval imports torch and lerobot and builds the model: the one-line
     interrupt message and 130/143, never an abort from a native extension's initialiser."""
     args = [*CLI, "eval", *SHORT, "--vad", "2,2,1", "--results", str(tmp_path / "s.sqlite")]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**cli_env(), "MUJOCO_GL": "egl"},
+        cwd=tmp_path,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     time.sleep(delay)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=300)

@@ -104,7 +104,8 @@ def test_eval_controller_writes_budgets_per_chunk_and_controllers_lists_it(store
 
 
 def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controller):
-    from eebench.evaluate import EvalRequest, evaluate
+    from eebench.controllers.eval import evaluate_controller as evaluate
+    from eebench.request import EvalRequest
     from eebench.store import ResultsStore
 
     out, _ = store_with_controller

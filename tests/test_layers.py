@@ -35,3 +35,10 @@ def test_the_contract_would_catch_store_to_envs_and_controllers_to_evaluate(tmp_
     assert "eebench.store.schema -> eebench.envs.registry" in out.stdout
     assert "eebench.controllers is not allowed to import eebench.evaluate" in out.stdout
     assert "eebench.controllers.base -> eebench.evaluate" in out.stdout
+
+
+def test_the_layers_hold():
+    """The tree as it is keeps both contracts: no upward import, no import between the runners."""
+    out = _lint(ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr
+    assert "Contracts: 2 kept, 0 broken." in out.stdout

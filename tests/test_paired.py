@@ -218,7 +218,7 @@ def test_compose_paired_rule_needs_non_inferiority():
     import pandas as pd
 
     from eebench.analysis import compose as co
-    from eebench.analysis.stats import paired_difference_interval
+    from eebench.stats import paired_difference_interval
 
     full, close, far = (16, 16, 10), (8, 16, 10), (16, 8, 10)
     rows = []
@@ -242,7 +242,7 @@ def test_compose_paired_rule_needs_non_inferiority():
 def test_sweep_dry_run_says_the_episodes_a_difference_needs(tmp_path):
     import math
 
-    from eebench.analysis.stats import design_power
+    from eebench.stats import design_power
 
     proc = _cli(tmp_path / "none.sqlite", "sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--dry-run",
                 "--detect", "10", "--json")

@@ -1,4 +1,4 @@
-"""eebench.analysis.stats against independent implementations: statsmodels, an independent port of
+"""eebench.stats against independent implementations: statsmodels, an independent port of
 Newcombe's method 10, exact enumeration of McNemar's power, and published tables."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import random
 
 import pytest
 
-from eebench.analysis import stats
+from eebench import stats
 
 
 def newcombe10_port(a: int, b: int, c: int, d: int) -> tuple[float, float]:

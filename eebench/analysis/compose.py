@@ -10,7 +10,7 @@ Rules (:data:`RULES`):
 
 * ``paired-non-inferior`` (the command's default, :data:`DEFAULT_RULE`): the cheapest point shown
   non-inferior to the full budget on the same (task, seed) episodes: the lower end of the paired
-  95% interval of its success minus full's (Newcombe, :mod:`eebench.analysis.stats`) is at least
+  95% interval of its success minus full's (Newcombe, :mod:`eebench.stats`) is at least
   ``-margin`` (:data:`DEFAULT_MARGIN`, 5 percentage points); none shown: the full budget;
 * ``within-full-ci`` (the rule before paired comparisons): the cheapest point whose success is at
   least the lower end of the full budget's 95% Wilson interval (lies within it, or above it);
@@ -77,9 +77,9 @@ class Composition:
 
 
 def paired_to_full(episodes: pd.DataFrame, budget, full, table: pd.DataFrame | None = None):
-    """``budget`` against ``full`` on the (task, seed) episodes both ran (:class:`eebench.analysis.stats.Paired`);
+    """``budget`` against ``full`` on the (task, seed) episodes both ran (:class:`eebench.stats.Paired`);
     ``table``: :func:`outcome_table` of ``episodes``, when already made."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     table = outcome_table(episodes) if table is None else table
     budget, full = ",".join(str(int(x)) for x in budget), ",".join(str(int(x)) for x in full)

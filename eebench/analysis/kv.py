@@ -10,7 +10,7 @@ K/V synthesised from the VLM exit):
 * whole-call (VLA) GFLOPs w/o and w/, and the saving (w/o - w/) / w/o (%);
 * latency (profiled median) w/o and w/;
 * ΔSR = SR(w/) - SR(w/o), paired on the same (task, seed), with Newcombe's 95% interval for a
-  difference of paired proportions (:func:`eebench.analysis.stats.paired_difference_interval`).
+  difference of paired proportions (:func:`eebench.stats.paired_difference_interval`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import math
 from typing import TYPE_CHECKING
 
 from eebench.analysis.commands import Gap
-from eebench.analysis.stats import Paired, paired_difference_interval
+from eebench.stats import Paired, paired_difference_interval
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -129,7 +129,7 @@ def kv_document(store, benchmark: str, options) -> dict:
     from eebench.analysis.commands import missing_error
     from eebench.analysis.document import plain, records
     from eebench.analysis.scope import load_mode_scope
-    from eebench.analysis.stats import POWER_NOTE
+    from eebench.stats import POWER_NOTE
 
     ms = load_mode_scope(store, benchmark, options)
     missing = gaps(ms.episodes, ms.profiles, ms.full)

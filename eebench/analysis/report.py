@@ -100,7 +100,7 @@ def _range(values) -> str:
 
 
 def _wilson_half(n: int) -> float:
-    from eebench.analysis.stats import wilson_interval
+    from eebench.stats import wilson_interval
 
     low, high = wilson_interval(n / 2, n)
     return (high - low) / 2
@@ -175,8 +175,8 @@ def runs_behind(store: ResultsStore, scope, spec: PartSpec) -> list[dict]:
 
 def _summary(store, benchmark, options):
     from eebench.analysis.document import records
-    from eebench.analysis.stats import POWER_NOTE
     from eebench.analysis.tables import summary_markdown
+    from eebench.stats import POWER_NOTE
     from eebench.summary import summary_table
 
     rows = records(summary_table(store, benchmark, "budget", options, vs="full"))

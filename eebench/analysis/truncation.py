@@ -5,7 +5,7 @@ and D at full): mean success over tasks of the ``exits`` episodes and of the ``t
 episodes, each with its 95% Wilson interval (pooled successes over the tasks, which is the mean
 over tasks when every task ran the same episodes), and the gap exits - truncation, also paired on
 the (task, seed) episodes both modes ran (Newcombe's interval, McNemar's p and the difference the
-pairs detect at 80% power: :mod:`eebench.analysis.stats`). The full policy (both modes coincide
+pairs detect at 80% power: :mod:`eebench.stats`). The full policy (both modes coincide
 there) is the reference.
 
     >>> import pandas as pd
@@ -113,7 +113,7 @@ PAIRED_COLUMNS = ("pairs", "gap_paired", "gap_ci_low", "gap_ci_high", "gap_p", "
 
 def _paired_gap(at: pd.DataFrame) -> dict:
     """Exits minus truncation at one budget, paired on the (task, seed) episodes both modes ran."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     ex = at[at["mode"] == "exits"].groupby(["task", "seed"])["success"].first()
     tr = at[at["mode"] == "truncate"].groupby(["task", "seed"])["success"].first()
@@ -212,9 +212,9 @@ def truncation_document(store, benchmark: str, options, out_dir, formats: tuple[
     from eebench.analysis.commands import missing_error
     from eebench.analysis.document import plain, records
     from eebench.analysis.scope import load_mode_scope
-    from eebench.analysis.stats import POWER_NOTE
     from eebench.plots import slug
     from eebench.plots.style import close, save, short_policy_name
+    from eebench.stats import POWER_NOTE
 
     ms = load_mode_scope(store, benchmark, options)
     ep, full = ms.episodes, ms.full

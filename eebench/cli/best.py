@@ -54,12 +54,12 @@ def best_cmd(
     """
     import pandas as pd
 
-    from eebench.analysis.stats import POWER_NOTE
     from eebench.budget import Budget
     from eebench.checks import check_output_file
     from eebench.cli.render import plain, print_json, print_table
     from eebench.heldout import FoldScheme
     from eebench.select import IN_SAMPLE_NOTE, best_document, write_budget_map
+    from eebench.stats import POWER_NOTE
     from eebench.store import ResultsStore
 
     if out is not None:
@@ -98,6 +98,6 @@ def best_cmd(
 
 def _paired_text(doc: dict) -> str:
     """A paired comparison document (``Paired.to_json``) as one phrase."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     return Paired(doc["both"], doc["only_first"], doc["only_second"], doc["neither"]).text()

@@ -147,8 +147,8 @@ def profile_hint(table: dict, context, device: str | None) -> str:
 def _print_table(doc: dict, reductions: str) -> None:
     import pandas as pd
 
-    from eebench.analysis.stats import POWER_NOTE, Paired
     from eebench.cli.render import print_table
+    from eebench.stats import POWER_NOTE, Paired
 
     rows = []
     for version in ("base", "joint"):

@@ -71,7 +71,7 @@ def eval_command(
     from rich.table import Table
 
     from eebench.envs.observations import parse_rename_map
-    from eebench.evaluate import EvalRequest, evaluate
+    from eebench.request import EvalRequest
 
     req = EvalRequest(
         policy=policy,
@@ -94,7 +94,11 @@ def eval_command(
         mode=mode.value,
         rename_map=parse_rename_map(rename_map),
     )
-    summary = evaluate(req, show_progress=True)  # progress goes to stderr, so stdout stays one JSON document
+    if controller is None:
+        from eebench.evaluate import evaluate as run
+    else:
+        from eebench.controllers.eval import evaluate_controller as run
+    summary = run(req, show_progress=True)  # progress goes to stderr, so stdout stays one JSON document
     if as_json:
         print(json.dumps(summary))
         return

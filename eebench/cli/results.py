@@ -90,9 +90,9 @@ def summary_cmd(
     json_out: Json = False,
 ) -> None:
     """Success rate per budget (and group or task) with 95% Wilson intervals, latency and GFLOPs."""
-    from eebench.analysis.stats import POWER_NOTE
     from eebench.cli.render import print_json, print_table, records
     from eebench.errors import EEBenchError
+    from eebench.stats import POWER_NOTE
     from eebench.store import ResultsStore
     from eebench.summary import summary_table
 

@@ -54,7 +54,9 @@ def sweep_command(
     image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
     rename_map: Annotated[
         str | None,
-        typer.Option("--rename-map", help="JSON map of observation keys to the policy's, as eval's (overrides the spec's)."),
+        typer.Option(
+            "--rename-map", help="JSON map of observation keys to the policy's, as eval's (overrides the spec's)."
+        ),
     ] = None,
     batch_size: Annotated[
         int, typer.Option("--batch-size", help="Episodes stepped together per vector env.", min=1)
@@ -107,19 +109,35 @@ def sweep_command(
 
     if shard is not None:
         parse_shard(shard)
-    chosen = specs.resolve(spec).replace(policy=policy, exits=exits, tasks=tasks, episodes=episodes,
-                                         max_steps=max_steps, look=render.value if render else None,
-                                         image_size=image_size,
-                                         rename_map=parse_rename_map(rename_map) if rename_map else None)
-    req = SweepRequest(chosen, backend=backend, workers=workers, batch_size=batch_size, block=block, shard=shard,
-                       address=address, gpus_per_worker=gpus_per_worker, cpus_per_worker=cpus_per_worker,
-                       device=device, results=results)
+    chosen = specs.resolve(spec).replace(
+        policy=policy,
+        exits=exits,
+        tasks=tasks,
+        episodes=episodes,
+        max_steps=max_steps,
+        look=render.value if render else None,
+        image_size=image_size,
+        rename_map=parse_rename_map(rename_map) if rename_map else None,
+    )
+    req = SweepRequest(
+        chosen,
+        backend=backend,
+        workers=workers,
+        batch_size=batch_size,
+        block=block,
+        shard=shard,
+        address=address,
+        gpus_per_worker=gpus_per_worker,
+        cpus_per_worker=cpus_per_worker,
+        device=device,
+        results=results,
+    )
     if detect is not None and not dry_run:
         raise EEBenchError("--detect sizes a grid before it runs: add --dry-run")
     if dry_run:
         summary = plan_sweep(req).summary()
         if detect is not None:
-            from eebench.analysis.stats import design_power
+            from eebench.stats import design_power
 
             per_cell = max(row["episodes"] for row in summary["by_budget"]) // max(1, summary["tasks"])
             summary["detect"] = design_power(detect / 100, summary["tasks"], per_cell)
@@ -133,8 +151,11 @@ def sweep_command(
     except KeyboardInterrupt as err:
         from eebench.store import resolve_path
 
-        raise Interrupted(f"every finished episode is kept in {resolve_path(results)}",
-                          "run the same command again: it runs only the units not yet stored", signum_of(err)) from None
+        raise Interrupted(
+            f"every finished episode is kept in {resolve_path(results)}",
+            "run the same command again: it runs only the units not yet stored",
+            signum_of(err),
+        ) from None
     if as_json:
         print(json.dumps({k: v for k, v in summary.items() if k != "unit_labels"}))
         return
@@ -158,8 +179,10 @@ def _print_plan(s: dict) -> None:
     from rich.table import Table
 
     console = Console(stderr=False)
-    table = Table(title=f"sweep {s['spec']}: {s['policy']} on {s['benchmark']} ({s['render']}), "
-                  f"{s['tasks']} tasks, exits V {s['vlm_exits']} A {s['expert_exits']}")
+    table = Table(
+        title=f"sweep {s['spec']}: {s['policy']} on {s['benchmark']} ({s['render']}), "
+        f"{s['tasks']} tasks, exits V {s['vlm_exits']} A {s['expert_exits']}"
+    )
     for col, just in (
         ("(V,A,D)", "left"),
         ("mode", "left"),
@@ -169,21 +192,30 @@ def _print_plan(s: dict) -> None:
     ):
         table.add_column(col, justify=just)
     for row in s["by_budget"]:
-        table.add_row("({},{},{})".format(*row["budget"]), row["mode"], str(row["episodes"]),
-                      str(row["episodes"] - row["to_run"]), str(row["to_run"]))
+        table.add_row(
+            "({},{},{})".format(*row["budget"]),
+            row["mode"],
+            str(row["episodes"]),
+            str(row["episodes"] - row["to_run"]),
+            str(row["to_run"]),
+        )
     console.print(table)
     shard = f" (shard {s['shard']})" if s["shard"] else ""
-    print(f"{s['units']} units{shard}, {s['episodes']} episodes: {s['stored']} already in the store, "
-          f"{s['to_run']} to run in {s['pending_units']} units")
+    print(
+        f"{s['units']} units{shard}, {s['episodes']} episodes: {s['stored']} already in the store, "
+        f"{s['to_run']} to run in {s['pending_units']} units"
+    )
     sps = s["seconds_per_step"]
     est = _fmt_seconds(s["estimate_s"])
     print(f"estimate: {est}" + (f" ({sps * 1000:.1f} ms per env step, measured in the store)" if sps else ""))
     if "detect" in s:
         d = s["detect"]
-        print(f"power: to detect {100 * d['detect']:g} pp between two budgets needs {d['pairs_needed']} pairs, "
-              f"{d['episodes_per_cell_needed']} episodes per task and budget over {d['tasks']} tasks; "
-              f"this grid ({d['episodes_per_cell']} per cell) detects {100 * d['detectable_now']:.1f} pp\n"
-              f"({d['assumption']})")
+        print(
+            f"power: to detect {100 * d['detect']:g} pp between two budgets needs {d['pairs_needed']} pairs, "
+            f"{d['episodes_per_cell_needed']} episodes per task and budget over {d['tasks']} tasks; "
+            f"this grid ({d['episodes_per_cell']} per cell) detects {100 * d['detectable_now']:.1f} pp\n"
+            f"({d['assumption']})"
+        )
     sys.stdout.flush()
 
 

@@ -50,11 +50,10 @@ def demos(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing dataset at --out.")] = False,
 ) -> None:
     """Record Meta-World scripted-expert demos (successes only, seeds 0..999) as a local LeRobotDataset."""
+    from eebench.checks import check_output_dir
     from eebench.envs.metaworld import Look, resolve_tasks
     from eebench.errors import on_interrupt
     from eebench.testbed.demos import collect_demos
-
-    from eebench.checks import check_output_dir
 
     refs = resolve_tasks(tasks)  # bad names fail here, before any process starts
     check_output_dir(out, "--out", create=False)

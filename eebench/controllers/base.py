@@ -295,7 +295,9 @@ class AgreementLadder(Controller):
 
     def __post_init__(self):  # checked when the spec is parsed, before a model is built
         if self.threshold < 0:
-            raise EEBenchError(f"{self.name}: threshold={self.threshold} must be >= 0 (e.g. {self.name}:threshold=0.05)")
+            raise EEBenchError(
+                f"{self.name}: threshold={self.threshold} must be >= 0 (e.g. {self.name}:threshold=0.05)"
+            )
 
     def bind(self, policy, fit=None):
         if getattr(self, "rule", self.rules[0]) not in self.rules:

@@ -118,7 +118,7 @@ def _outcomes(episodes: pd.DataFrame, assign: Assignment) -> dict[tuple, bool]:
 def _paired(row: list[dict], ref: list[dict]):
     """A row's outcomes against the reference's, paired per (task, seed): repeat r against repeat r
     (the same dealing of seeds), a single outcome set against every repeat; counts averaged."""
-    from eebench.analysis.stats import Paired
+    from eebench.stats import Paired
 
     tables = []
     for r in range(max(len(row), len(ref))):
@@ -149,9 +149,9 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
     ``fold=`` calibration uses too).
     """
     from eebench.analysis.scope import ScopeOptions
-    from eebench.analysis.stats import POWER_NOTE
     from eebench.controllers.router import RouterFit, instruction_of
     from eebench.heldout import PARITY, cross_fit, seed_folds
+    from eebench.stats import POWER_NOTE
     from eebench.summary import budget_label, cost_table, order_budgets, rate_table
 
     options = options or ScopeOptions()

@@ -20,15 +20,17 @@ from eebench.errors import EEBenchError
 
 
 def evaluate_controller(req, show_progress: bool = True) -> dict:
-    """``evaluate`` of an :class:`~eebench.evaluate.EvalRequest` that names a controller."""
+    """An evaluation (:class:`~eebench.request.EvalRequest`) that names a controller, run or resumed."""
     from eebench import mode as modes
     from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
     from eebench.controllers import FitSource, parse_controller
     from eebench.controllers.runtime import ControlledHandle
     from eebench.envs.registry import benchmark_spec
     from eebench.episodes import EpisodeLog, Identity, produce, step_limits
+    from eebench.request import validate
     from eebench.store import ResultsStore
 
+    validate(req)  # the request's own checks, before anything heavy is imported
     if req.vads or req.budget_map:
         raise EEBenchError(
             "give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)"

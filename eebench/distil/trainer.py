@@ -84,12 +84,19 @@ class DistilConfig:
         d = PRESETS[self.policy].distil if self.policy in PRESETS else {}
         steps = self.steps if self.steps is not None else d.get("steps", DEFAULT_STEPS)
         warmup = self.warmup if self.warmup is not None else d.get("warmup", DEFAULT_WARMUP)
-        problems = [f"{flag} {value}: give {what}" for flag, value, bad, what in (
-            ("--steps", steps, steps < 1, "at least 1"), ("--batch-size", self.batch_size, self.batch_size < 1, "at least 1"),
-            ("--warmup", warmup, warmup < 0, "0 or more"), ("--lr", self.lr, not self.lr > 0, "a rate above 0"),
-            ("--save-every", self.save_every, self.save_every < 1, "at least 1"),
-            ("--log-every", self.log_every, self.log_every < 1, "at least 1"),
-            ("--val-frames", self.val_frames, self.val_frames < 0, "0 or more")) if bad]
+        problems = [
+            f"{flag} {value}: give {what}"
+            for flag, value, bad, what in (
+                ("--steps", steps, steps < 1, "at least 1"),
+                ("--batch-size", self.batch_size, self.batch_size < 1, "at least 1"),
+                ("--warmup", warmup, warmup < 0, "0 or more"),
+                ("--lr", self.lr, not self.lr > 0, "a rate above 0"),
+                ("--save-every", self.save_every, self.save_every < 1, "at least 1"),
+                ("--log-every", self.log_every, self.log_every < 1, "at least 1"),
+                ("--val-frames", self.val_frames, self.val_frames < 0, "0 or more"),
+            )
+            if bad
+        ]
         if problems:
             raise EEBenchError("; ".join(problems))
         if self.dtype not in ("float32", "bfloat16"):
@@ -285,8 +292,10 @@ def _check_resume(saved: DistilConfig, given: DistilConfig | None) -> tuple[Dist
         else:
             diffs.append(f"{flag} {b!r} (the run's: {a!r})")
     if diffs:
-        raise EEBenchError(f"{given.out} holds a distillation run with other settings: {', '.join(diffs)} "
-                           "(drop them to continue it, or give another --out)")
+        raise EEBenchError(
+            f"{given.out} holds a distillation run with other settings: {', '.join(diffs)} "
+            "(drop them to continue it, or give another --out)"
+        )
     return DistilConfig.from_dict({**asdict(saved), **changes, "out": given.out}), notes
 
 
@@ -299,8 +308,7 @@ def _fmt_losses(terms: dict) -> str:
     return " ".join(parts)
 
 
-def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool | None = None,
-          on_start=None) -> dict:
+def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool | None = None, on_start=None) -> dict:
     """Distil the exits of ``cfg.policy`` on ``cfg.dataset``; return the report (also ``<out>/report.json``).
     ``on_start(cfg)`` is called once the policy and data are loaded, before the first step."""
     import torch
@@ -311,7 +319,9 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
     out = Path(cfg.out)
     cfg_path = out / CONFIG_FILE
     if resume and (not cfg_path.exists() or last_checkpoint(out) is None):
-        raise EEBenchError(f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)")
+        raise EEBenchError(
+            f"nothing to resume in {out}: no {CONFIG_FILE} and checkpoints/last (start without --resume)"
+        )
     if not resume and cfg_path.exists() and last_checkpoint(out) is not None:
         resume = True  # the same command again continues the run it started, as eval and sweep do
         cfg = cfg.resolved()
@@ -339,7 +349,10 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
 
     params = ep.trainable_parameters()
     optimizer = torch.optim.AdamW(
-        params, lr=cfg.lr, betas=tuple(config.optimizer_betas), eps=config.optimizer_eps,
+        params,
+        lr=cfg.lr,
+        betas=tuple(config.optimizer_betas),
+        eps=config.optimizer_eps,
         weight_decay=config.optimizer_weight_decay,
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg.steps, cfg.warmup, cfg.lr, cfg.decay_lr))
@@ -414,9 +427,14 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
                 last_logged = record
                 window = {}
                 if bar is not None:
-                    bar.update(task, completed=step, losses=_fmt_losses(
-                        {a: {d: t["loss"] for d, t in record[a].items()} for a in ("vlm", "expert")}
-                    ), rate=f"{record['steps_per_s']:.2f} it/s")
+                    bar.update(
+                        task,
+                        completed=step,
+                        losses=_fmt_losses(
+                            {a: {d: t["loss"] for d, t in record[a].items()} for a in ("vlm", "expert")}
+                        ),
+                        rate=f"{record['steps_per_s']:.2f} it/s",
+                    )
                 elif console is not None:
                     console.print(
                         f"step {step}/{cfg.steps} loss {record['loss']:.4f} "
@@ -488,9 +506,14 @@ def _progress(console, show: bool, cfg: DistilConfig, start: int):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     bar = Progress(
-        TextColumn("distil"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-        TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[losses]}"),
-        console=console, transient=False,
+        TextColumn("distil"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TextColumn("{task.fields[losses]}"),
+        console=console,
+        transient=False,
     )
     bar.start()
     task = bar.add_task("distil", total=cfg.steps, completed=start, losses="", rate="")
@@ -514,8 +537,10 @@ def report_table(report: dict):
     from rich.table import Table
 
     val = report.get("val", {})
-    table = Table(title=f"distil {report['policy']} on {report['dataset']}: step {report['step']}, "
-                        f"held-out velocity MSE vs teacher ({val.get('frames', 0)} frames)")
+    table = Table(
+        title=f"distil {report['policy']} on {report['dataset']}: step {report['step']}, "
+        f"held-out velocity MSE vs teacher ({val.get('frames', 0)} frames)"
+    )
     for col in ("exit", "trained ET", "untrained ET", "truncation", "ET / trunc."):
         table.add_column(col, justify="right")
     for row in val.get("exits", []):
@@ -523,7 +548,9 @@ def report_table(report: dict):
         trunc = row.get("mse_truncation")
         untrained = row.get("mse_untrained")
         table.add_row(
-            name, f"{row['mse_exit']:.3e}", "-" if untrained is None else f"{untrained:.3e}",
+            name,
+            f"{row['mse_exit']:.3e}",
+            "-" if untrained is None else f"{untrained:.3e}",
             "-" if trunc is None else f"{trunc:.3e}",
             "-" if not trunc else f"{row['mse_exit'] / trunc:.3f}",
         )
@@ -538,9 +565,13 @@ def record_to_store(report: dict, results: str | Path | None = None, store=None,
     own = store is None
     store = store or ResultsStore.open(results)
     exits_id = "exits:" + report["exits_hash"]
-    about = dict(policy=report["policy"], policy_revision=report["base_weights_hash"], exits_id=exits_id,
-                 exits_hash=report["exits_hash"],
-                 extra={"dataset": report["dataset"], "out": report["out"], "step": report["step"], "train": report["train"]})
+    about = dict(
+        policy=report["policy"],
+        policy_revision=report["base_weights_hash"],
+        exits_id=exits_id,
+        exits_hash=report["exits_hash"],
+        extra={"dataset": report["dataset"], "out": report["out"], "step": report["step"], "train": report["train"]},
+    )
     if run is None:
         run = store.start_run("distil", device=report["config"].get("device"), **about)
     else:
@@ -548,8 +579,18 @@ def record_to_store(report: dict, results: str | Path | None = None, store=None,
     for row in report["val"]["exits"]:
         for metric in ("mse_exit", "mse_truncation", "mse_untrained"):
             if row.get(metric) is not None:
-                store.add_distil_metric(run, DistilMetric(report["policy"], exits_id, row["axis"], row["depth"],
-                                                          f"val_{metric}", float(row[metric]), report["step"]))
+                store.add_distil_metric(
+                    run,
+                    DistilMetric(
+                        report["policy"],
+                        exits_id,
+                        row["axis"],
+                        row["depth"],
+                        f"val_{metric}",
+                        float(row[metric]),
+                        report["step"],
+                    ),
+                )
     if own:
         store.finish_run(run, "ok")
     return run

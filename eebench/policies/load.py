@@ -157,14 +157,23 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
         raise
     except Exception as err:
         if local:
-            raise EEBenchError(f"cannot load checkpoint {source!r}: {_state_dict_error(err) or _first_line(err)}") from None
+            raise EEBenchError(
+                f"cannot load checkpoint {source!r}: {_state_dict_error(err) or _first_line(err)}"
+            ) from None
         raise _hub_error(source, err) from None
     weights = _weights_file(path_or_id)
     loaded_count = check_weights_loaded(policy, weights, source)
     freeze(policy)
     revision = _file_revision(weights)
-    return LoadedPolicy(policy.to(device), pre, post, family=config.type, source=source, revision=revision,
-                        meta={"tensors_loaded": loaded_count})
+    return LoadedPolicy(
+        policy.to(device),
+        pre,
+        post,
+        family=config.type,
+        source=source,
+        revision=revision,
+        meta={"tensors_loaded": loaded_count},
+    )
 
 
 def _weights_file(path_or_id: str) -> Path:
@@ -213,8 +222,12 @@ def check_weights_loaded(policy, weights: Path, source: str) -> tuple[int, int]:
                 shapes.append(f"{name} {tuple(stored.get_shape())} vs {tuple(state[name].shape)}")
             elif not torch.equal(f.get_tensor(name).to(state[name].dtype), state[name].detach().cpu()):
                 values.append(name)
-    problems = [(missing, "missing from the checkpoint"), (unexpected, "not in the policy"),
-                (shapes, "of another shape (checkpoint vs policy)"), (values, "not loaded (random weights kept)")]
+    problems = [
+        (missing, "missing from the checkpoint"),
+        (unexpected, "not in the policy"),
+        (shapes, "of another shape (checkpoint vs policy)"),
+        (values, "not loaded (random weights kept)"),
+    ]
     text = "; ".join(f"{len(names)} {what}: {_names(names)}" for names, what in problems if names)
     if text:
         raise EEBenchError(
@@ -243,8 +256,11 @@ def _state_dict_error(err: Exception) -> str:
     text = str(err)
     if "Error(s) in loading state_dict" not in text:
         return ""
-    sizes = re.findall(r"size mismatch for ([\w.]+): copying a param with shape torch.Size\((\[[^\]]*\])\) from "
-                       r"checkpoint, the shape in current model is torch.Size\((\[[^\]]*\])\)", text)
+    sizes = re.findall(
+        r"size mismatch for ([\w.]+): copying a param with shape torch.Size\((\[[^\]]*\])\) from "
+        r"checkpoint, the shape in current model is torch.Size\((\[[^\]]*\])\)",
+        text,
+    )
     parts = [f"tensor {name} has shape {theirs}, the policy's is {mine}" for name, theirs, mine in sizes[:3]]
     if len(sizes) > 3:
         parts.append(f"and {len(sizes) - 3} more of another shape")

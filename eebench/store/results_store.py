@@ -168,7 +168,9 @@ class ResultsStore:
             except FileExistsError:
                 pass
         except OSError as err:
-            raise EEBenchError(f"cannot create results store {path}: {err.strerror} (choose another --results)") from None
+            raise EEBenchError(
+                f"cannot create results store {path}: {err.strerror} (choose another --results)"
+            ) from None
         finally:
             for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
                 leftover.unlink(missing_ok=True)
@@ -196,8 +198,12 @@ class ResultsStore:
             self._conn = memory
             with self._transaction() as cur:
                 upgrade(cur, version)
-            log.info("%s is a schema-v%d results store, read through a migrated copy in memory; the next command "
-                     "that writes to it (eval, profile, distil, results import) migrates the file", self.path, version)
+            log.info(
+                "%s is a schema-v%d results store, read through a migrated copy in memory; the next command "
+                "that writes to it (eval, profile, distil, results import) migrates the file",
+                self.path,
+                version,
+            )
 
     def _setup(self) -> None:
         self._conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
@@ -294,11 +300,24 @@ class ResultsStore:
             lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
         )
 
-    def describe_run(self, run_id: int, *, policy: str | None = None, policy_revision: str | None = None,
-                     exits_id: str | None = None, exits_hash: str | None = None, extra: dict | None = None) -> None:
+    def describe_run(
+        self,
+        run_id: int,
+        *,
+        policy: str | None = None,
+        policy_revision: str | None = None,
+        exits_id: str | None = None,
+        exits_hash: str | None = None,
+        extra: dict | None = None,
+    ) -> None:
         """Fill in what a run learnt about itself once it ran (a distillation's exits); None keeps a column."""
-        row = {"policy": policy, "policy_revision": policy_revision, "exits_id": exits_id, "exits_hash": exits_hash,
-               "extra": None if extra is None else json.dumps(extra, sort_keys=True, default=str)}
+        row = {
+            "policy": policy,
+            "policy_revision": policy_revision,
+            "exits_id": exits_id,
+            "exits_hash": exits_hash,
+            "extra": None if extra is None else json.dumps(extra, sort_keys=True, default=str),
+        }
         row = {k: v for k, v in row.items() if v is not None}
         if row:
             sets = ", ".join(f"{k} = ?" for k in row)
@@ -310,8 +329,9 @@ class ResultsStore:
             raise ValueError(f"run status {status!r} is not one of {RUN_STATUSES}")
         now = utc_now()
         self._write(
-            lambda cur: cur.execute("UPDATE runs SET status = ?, ended_at = ?, heartbeat_at = ? WHERE id = ?",
-                                    (status, now, now, run_id))
+            lambda cur: cur.execute(
+                "UPDATE runs SET status = ?, ended_at = ?, heartbeat_at = ? WHERE id = ?", (status, now, now, run_id)
+            )
         )
 
     @contextmanager
@@ -434,8 +454,22 @@ class ResultsStore:
         (``group`` is needed for LIBERO's per-suite default limit). A controller's episodes have
         ``budget`` None and ``controller`` its spec.
         """
-        probe = EpisodeRecord(policy, exits_id, benchmark, group, task, budget, 0, 0, False, render=render, mode=mode,
-                              step_limit=step_limit, policy_id=policy_id, controller=controller)
+        probe = EpisodeRecord(
+            policy,
+            exits_id,
+            benchmark,
+            group,
+            task,
+            budget,
+            0,
+            0,
+            False,
+            render=render,
+            mode=mode,
+            step_limit=step_limit,
+            policy_id=policy_id,
+            controller=controller,
+        )
         row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
         key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
         rows = self._conn.execute(  # IS: a controller's V, A, D are NULL
@@ -496,19 +530,40 @@ class ResultsStore:
         By default only fixed-budget rows (``controller='static'``); ``controller=None`` gives all.
         """
         where, params = self._where(
-            {"benchmark": benchmark, "policy": policy, "exits_id": exits_id, "task": task, "render": render,
-             "mode": None if mode is None else check_mode(mode), "step_limit": step_limit, "policy_id": policy_id,
-             "controller": controller}
+            {
+                "benchmark": benchmark,
+                "policy": policy,
+                "exits_id": exits_id,
+                "task": task,
+                "render": render,
+                "mode": None if mode is None else check_mode(mode),
+                "step_limit": step_limit,
+                "policy_id": policy_id,
+                "controller": controller,
+            }
         )
         df = self._frame(f"SELECT * FROM episodes{where} ORDER BY id", params)
         df["success"] = df["success"].astype(bool)
         return df
 
-    def profiles(self, policy: str | None = None, exits_id: str | None = None, device: str | None = None,
-                 mode: str | None = DEFAULT_MODE, policy_id: str | None = None) -> pd.DataFrame:
+    def profiles(
+        self,
+        policy: str | None = None,
+        exits_id: str | None = None,
+        device: str | None = None,
+        mode: str | None = DEFAULT_MODE,
+        policy_id: str | None = None,
+    ) -> pd.DataFrame:
         """Profile rows of one mode (``mode=None``: every mode); ``breakdown`` and ``inputs`` as JSON text."""
-        where, params = self._where({"policy": policy, "exits_id": exits_id, "device": device,
-                                     "mode": None if mode is None else check_mode(mode), "policy_id": policy_id})
+        where, params = self._where(
+            {
+                "policy": policy,
+                "exits_id": exits_id,
+                "device": device,
+                "mode": None if mode is None else check_mode(mode),
+                "policy_id": policy_id,
+            }
+        )
         return self._frame(f"SELECT * FROM profile_records{where} ORDER BY id", params)
 
     def distil_metrics(self, policy: str | None = None, exits_id: str | None = None) -> pd.DataFrame:

@@ -166,7 +166,8 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     if own:  # a plan only reads: a missing store holds nothing and is not created
         store = ResultsStore.open(req.results, create=False) if resolve_path(req.results).exists() else None
     try:
-        pending = units if store is None else EpisodeLog(store, who, {r.name: r.group for r in refs}, limits).pending(units)
+        groups = {r.name: r.group for r in refs}
+        pending = units if store is None else EpisodeLog(store, who, groups, limits).pending(units)
         stored = sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending)
         sps = None if store is None else seconds_per_step(store, spec.policy)
         estimate = None
@@ -193,11 +194,15 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
     with ResultsStore.open(req.results) as store:
         if plan.pending:
             backend = backend or make_backend(
-                req.backend, workers=req.workers, address=req.address, gpus_per_worker=req.gpus_per_worker,
+                req.backend,
+                workers=req.workers,
+                address=req.address,
+                gpus_per_worker=req.gpus_per_worker,
                 cpus_per_worker=req.cpus_per_worker,
             )
-        job = UnitJob(plan.policy, spec.benchmark, plan.identity.render, spec.seed, spec.max_steps, req.batch_size,
-                      req.threads)
+        job = UnitJob(
+            plan.policy, spec.benchmark, plan.identity.render, spec.seed, spec.max_steps, req.batch_size, req.threads
+        )
         log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits)
         done = produce(
             log,
@@ -220,6 +225,14 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
             show_progress=show_progress,
             on_written=on_written,
         )
-    success = [{"budget": row["budget"].as_list(), "mode": row["mode"], "episodes": row["episodes"],
-                "success_rate": row["success_rate"]} for row in done.pop("success") if row["episodes"]]
+    success = [
+        {
+            "budget": row["budget"].as_list(),
+            "mode": row["mode"],
+            "episodes": row["episodes"],
+            "success_rate": row["success_rate"],
+        }
+        for row in done.pop("success")
+        if row["episodes"]
+    ]
     return plan.summary() | {"backend": req.backend} | done | {"success": success}

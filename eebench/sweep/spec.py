@@ -179,7 +179,9 @@ def _conform(key: str, value: Any, hint: Any) -> tuple[Any, str]:
             conformed, problem = _conform(key, value, arm)
             if not problem:
                 return conformed, ""
-        return value, problem if len(args) - (type(None) in args) == 1 else f"{key} = {_toml(value)}: give {_what(hint)}"
+        if len(args) - (type(None) in args) == 1:
+            return value, problem
+        return value, f"{key} = {_toml(value)}: give {_what(hint)}"
     if origin is tuple:
         items = list(value) if isinstance(value, list) else [value]
         if isinstance(value, list) and not value:
@@ -281,8 +283,12 @@ def register(fn: Callable[[], SweepSpec]) -> Callable[[], SweepSpec]:
 @register
 def _paper_metaworld_heatmap() -> SweepSpec:
     return SweepSpec(
-        name="paper-metaworld-heatmap", benchmark="metaworld", tasks="all", axes=("v", "a", "d"),
-        exit_depths="paper", episodes=30,
+        name="paper-metaworld-heatmap",
+        benchmark="metaworld",
+        tasks="all",
+        axes=("v", "a", "d"),
+        exit_depths="paper",
+        episodes=30,
         description="Fig. 'Task analysis' heatmap: MT50, one axis at a time, 30 episodes",
     )
 
@@ -290,9 +296,13 @@ def _paper_metaworld_heatmap() -> SweepSpec:
 @register
 def _paper_libero_truncation() -> SweepSpec:
     return SweepSpec(
-        name="paper-libero-truncation", benchmark="libero",
-        tasks="libero_spatial,libero_object,libero_goal,libero_10", axes=("v", "a"), exit_depths="paper",
-        modes=("exits", "truncate"), episodes=50,
+        name="paper-libero-truncation",
+        benchmark="libero",
+        tasks="libero_spatial,libero_object,libero_goal,libero_10",
+        axes=("v", "a"),
+        exit_depths="paper",
+        modes=("exits", "truncate"),
+        episodes=50,
         description="Fig. 'Early exits vs. layer truncation': LIBERO, V and A axes, both modes",
     )
 
@@ -300,8 +310,13 @@ def _paper_libero_truncation() -> SweepSpec:
 @register
 def _paper_libero_kv() -> SweepSpec:
     return SweepSpec(
-        name="paper-libero-kv", benchmark="libero", tasks="libero_spatial,libero_object,libero_goal,libero_10",
-        axes=("v",), exit_depths="paper", modes=("exits", "no-kv-synthesis"), episodes=30,
+        name="paper-libero-kv",
+        benchmark="libero",
+        tasks="libero_spatial,libero_object,libero_goal,libero_10",
+        axes=("v",),
+        exit_depths="paper",
+        modes=("exits", "no-kv-synthesis"),
+        episodes=30,
         # 30 episodes per task as for SmolVLA (300 per suite); pi0.5's table used 40: --episodes 40.
         description="Table 'KV cache synthesis ablation': LIBERO, V axis, synthesis on/off",
     )
@@ -310,8 +325,15 @@ def _paper_libero_kv() -> SweepSpec:
 @register
 def _smoke() -> SweepSpec:
     return SweepSpec(
-        name="smoke", benchmark="metaworld", tasks="reach", axes=("v",), episodes=2, look="fast", image_size=64,
-        max_steps=20, description="A minute on a CPU: reach-v3, V axis, 2 short episodes, fast look",
+        name="smoke",
+        benchmark="metaworld",
+        tasks="reach",
+        axes=("v",),
+        episodes=2,
+        look="fast",
+        image_size=64,
+        max_steps=20,
+        description="A minute on a CPU: reach-v3, V axis, 2 short episodes, fast look",
     )
 
 
@@ -331,5 +353,3 @@ def resolve(spec_or_path: str) -> SweepSpec:
     if spec_or_path.endswith(".toml") or Path(spec_or_path).is_file():
         return load_toml(spec_or_path)
     return builtin(spec_or_path)
-
-

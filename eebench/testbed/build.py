@@ -307,7 +307,8 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
     (kept in ``calibrations``, so a rebuild does not redo them), evaluated (resumable), then the
     budgets they ran profiled."""
     from eebench.controllers.calibrate import calibrate_targets
-    from eebench.evaluate import EvalRequest, evaluate
+    from eebench.controllers.eval import evaluate_controller
+    from eebench.request import EvalRequest
     from eebench.store import ResultsStore
 
     kept = json.loads(calibrations.read_text()) if calibrations.exists() else {}
@@ -323,7 +324,7 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
         specs += [doc["spec"] for doc in kept[key]]
     success, ran, identity = {}, set(), None
     for spec in dict.fromkeys(specs):  # two targets can calibrate to one threshold
-        out = evaluate(EvalRequest(
+        out = evaluate_controller(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
             image_size=config.image_size, results=results), show_progress=show_progress)
