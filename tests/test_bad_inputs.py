@@ -211,12 +211,6 @@ VALIDATION = [
         ["--controller", "not both"],
     ),
     (
-        "eval-controller-workers",
-        ["eval", "--controller", "adaptive-steps", "--workers", "2", "--results", "{store}"],
-        {},
-        ["--controller", "--workers"],
-    ),
-    (
         "merge-missing-file",
         ["results", "merge", "{tmp}/nope.sqlite", "--out", "{tmp}/all.sqlite"],
         {},

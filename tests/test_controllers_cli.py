@@ -126,3 +126,23 @@ def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controll
     again = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3", controller="router:fold=0", episodes=2,
                                  max_steps=20, render="fast", results=str(out)), show_progress=False)
     assert again["written"] == 0 and again["skipped"] == 1  # resumes: nothing run twice
+
+
+def test_controller_episodes_are_the_same_on_worker_processes(tmp_path):
+    """``eval --controller --workers 2``: each worker rebuilds the policy and runs its copy of the
+    bound controller; every episode's row (outcome, budgets per chunk, work) equals one process's."""
+    from eebench.controllers.eval import evaluate_controller
+    from eebench.request import EvalRequest
+    from eebench.store import ResultsStore
+
+    cols = ["task", "seed", "success", "reward", "steps", "chunks", "chunk_budgets", "budget_counts", "budget_work"]
+    rows = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.sqlite"
+        summary = evaluate_controller(EvalRequest(
+            policy="smolvla-tiny", tasks="reach-v3,push-v3", controller="adaptive-steps:threshold=0.1", episodes=2,
+            max_steps=10, render="fast", workers=workers, results=str(out)), show_progress=False)
+        assert summary["written"] == 4
+        with ResultsStore.open(out, create=False) as store:
+            rows[workers] = store.episodes(controller=summary["controller"])[cols].sort_values(["task", "seed"])
+    assert rows[1].to_dict("records") == rows[2].to_dict("records")

@@ -20,6 +20,7 @@ from typer.core import TyperGroup
 
 from eebench.cli.app import app
 from eebench.cli.options import (
+    check_policy,
     FOLDS_DEFAULT,
     REPEATS_DEFAULT,
     BenchArgument,
@@ -137,7 +138,7 @@ def calibrate_cmd(
     target_cost: Annotated[
         float, typer.Option("--target-cost", help="Mean cost per chunk, as a fraction of the full budget's.")
     ],
-    policy: Annotated[str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.")] = "smolvla-tiny",
+    policy: Annotated[str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.", callback=check_policy)] = "smolvla-tiny",
     exits: Annotated[str | None, typer.Option("--exits", help="Exits checkpoint directory.")] = None,
     frames: Annotated[int, typer.Option("--frames", help="Held-out frames to calibrate on (evenly spaced).")] = 64,
     mode: Annotated[str, typer.Option("--mode", help="Run mode: exits, truncate or no-kv-synthesis.")] = "exits",

@@ -58,6 +58,15 @@ def _results(ctx: typer.Context, param: typer.CallbackParam, value: str | None) 
     return value
 
 
+def check_policy(value: str | None) -> str | None:
+    """A preset, a checkpoint directory or a hub id, checked before torch is imported."""
+    from eebench.policies.load import check_source
+
+    if value is not None:
+        check_source(value)
+    return value
+
+
 def _seed(value: int) -> int:
     from eebench.checks import check_seed
 
@@ -71,6 +80,7 @@ Policy = Annotated[
         "-p",
         help="Preset name (e.g. smolvla-tiny, smolvla-metaworld, smolvla-libero; `eebench presets`), hub id, or "
             "checkpoint directory.",
+        callback=check_policy,
     ),
 ]
 Exits = Annotated[

@@ -24,7 +24,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     from eebench import mode as modes
     from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
     from eebench.controllers import FitSource, parse_controller
-    from eebench.controllers.runtime import ControlledHandle
+    from eebench.controllers.runtime import ControlledHandle, ControlledRecipe
     from eebench.envs.registry import benchmark_spec
     from eebench.episodes import EpisodeLog, Identity, produce, step_limits
     from eebench.request import validate
@@ -35,8 +35,6 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
         raise EEBenchError(
             "give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)"
         )
-    if req.workers != 1:
-        raise EEBenchError("--controller runs in one process: drop --workers (or give --workers 1)")
     if req.batch_size != 1:  # a controller chooses per episode and chunk: one episode at a time
         raise EEBenchError("--controller steps one episode at a time: drop --batch-size (or give --batch-size 1)")
     controller = parse_controller(req.controller)  # a bad spec fails before a model is built
@@ -48,7 +46,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     limits = step_limits(bench, refs, req.max_steps)
     look = bench.look(req.render, req.image_size)
     recipe = PolicyRecipe(req.policy, device=req.device, exits=req.exits, rename_map=tuple(req.rename_map.items()))
-    ep = recipe()
+    ep = recipe(meta=req.workers > 1)  # with workers, this process only binds the controller to the depths
     who = Identity.of(req.policy, ep, bench.name, str(look), req.seed)
     one_limit = next(iter(set(limits.values()))) if len(set(limits.values())) == 1 else None
     controller = controller.bind(ep, FitSource(req.results, bench.name, req.policy, who.exits_id, who.render, mode,
@@ -65,14 +63,16 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
             raise EEBenchError(f"{spec} was fitted on the episodes of seeds {sorted(controller.seeds_read)}: "
                                "give more --episodes (or another --seed) so some are new to it")
     units = [Unit(r.name, None, mode, tuple(episodes), controller=spec) for r in refs]
-    job = UnitJob(recipe, bench.name, who.render, req.seed, req.max_steps,
-                  videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos)
+    # With workers each process rebuilds the policy and runs its copy of the bound controller.
+    job = UnitJob(ControlledRecipe(recipe, controller, mode) if req.workers > 1 else recipe, bench.name, who.render,
+                  req.seed, req.max_steps, videos_dir=req.videos_dir if req.videos else None,
+                  video_episodes=req.videos)
     with ResultsStore.open(req.results) as store:
         done = produce(
             EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
-            LocalBackend(handle=ControlledHandle(ep, controller, mode=mode)), device=req.device,
+            LocalBackend(req.workers, handle=ControlledHandle(ep, controller, mode=mode) if req.workers == 1 else None), device=req.device,
             extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
-                   "controller": spec, "controller_params": controller.params()},
+                   "workers": req.workers, "controller": spec, "controller_params": controller.params()},
             what=spec, show_progress=show_progress)
     [row] = done.pop("success")
     return {"request": asdict(req), "controller": spec, "controller_params": controller.params(),

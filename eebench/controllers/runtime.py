@@ -108,6 +108,29 @@ class _ControlledPolicy:
         return self._action_queue.popleft()
 
 
+@dataclass(frozen=True)
+class ControlledRecipe:
+    """The picklable recipe a worker process rebuilds a :class:`ControlledHandle` from: the
+    policy's recipe (:class:`~eebench.backends.PolicyRecipe`) and the controller as the driver
+    bound it (defaults resolved, fitted controllers fitted), so every worker runs the same one.
+
+        >>> from eebench.backends import PolicyRecipe
+        >>> from eebench.controllers import parse_controller
+        >>> ControlledRecipe(PolicyRecipe("smolvla-tiny"), parse_controller("adaptive-steps")).policy.source
+        'smolvla-tiny'
+    """
+
+    policy: Any
+    """The policy's :class:`~eebench.backends.PolicyRecipe`."""
+    controller: Controller
+    """The bound controller (each episode resets it, so a copy per process behaves the same)."""
+    mode: Mode = DEFAULT_MODE
+    """Run mode of every run the controller makes."""
+
+    def __call__(self, meta: bool = False) -> ControlledHandle:
+        return ControlledHandle(self.policy(meta=meta), self.controller, mode=self.mode)
+
+
 class ControlledHandle:
     """A rollout handle whose chunks a controller chooses, every run in ``mode``; ``task`` (set by
     whoever runs the episodes, before a task's episodes) is what the controller is told it runs."""

@@ -85,14 +85,28 @@ def save_checkpoint(loaded: LoadedPolicy, directory: str | Path) -> Path:
 
 def load_policy(source: str, device: str = "cpu", meta: bool = False) -> LoadedPolicy:
     """Load by preset name, local checkpoint directory, or hub id (in that order)."""
-    if source in PRESETS:
+    kind = check_source(source)
+    if kind == "preset":
         return build_preset(source, device=device, meta=meta)
+    path = str(Path(source).expanduser()) if kind == "checkpoint" else source
+    return _load_pretrained(path, source, device)
+
+
+def check_source(source: str) -> str:
+    """What ``source`` names, ``"preset"``, ``"checkpoint"`` (a directory, checked) or ``"hub"``;
+    a one-line error otherwise. Needs no torch, so commands call it before building anything.
+
+    >>> check_source("smolvla-tiny")
+    'preset'
+    """
+    if source in PRESETS:
+        return "preset"
     path = Path(source).expanduser()
     if path.is_dir():
         check_checkpoint_directory(path, source)
-        return _load_pretrained(str(path), source, device)
+        return "checkpoint"
     if "/" in source and not source.startswith((".", "/")) and source.count("/") == 1:
-        return _load_pretrained(source, source, device)
+        return "hub"
     from eebench.errors import did_you_mean
 
     raise EEBenchError(

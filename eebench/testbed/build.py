@@ -327,7 +327,7 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
         out = evaluate_controller(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
-            image_size=config.image_size, results=results), show_progress=show_progress)
+            image_size=config.image_size, workers=config.workers, results=results), show_progress=show_progress)
         success.update(out["success"])  # keyed by the canonical spec
         identity = out["policy_id"]
     with ResultsStore.open(results) as store:  # by the weights: episodes of any spelling of the checkpoint
