@@ -262,3 +262,45 @@ def test_figure_plots_the_table_values(tmp_path):
     assert fig.axes[0].get_xlabel() == "GFLOPs per action chunk" and "ms" in fig.axes[1].get_xlabel()
     paths = controllers_plot(doc, tmp_path)
     assert sorted(p.suffix for p in paths) == [".pdf", ".png"] and all(p.stat().st_size > 0 for p in paths)
+
+
+def test_every_row_costs_per_chunk_episodes_weighed_by_their_length(tmp_path):
+    """Per-task rows and controllers share one weighting: a mean over chunks, not episodes."""
+    from eebench.controllers.compare import compare
+    from eebench.store import EpisodeRecord, ProfileRecord, ResultsStore
+
+    cheap, dear = (4, 8, 10), (8, 8, 10)
+    store = ResultsStore.open(tmp_path / "w.sqlite")
+    run = store.start_run("eval", policy="smolvla-tiny", exits_id="none", device="cpu")
+    recs = []
+    # door-open works only at the cheap budget and runs 48 steps (10 chunks of smolvla-tiny's 5
+    # actions); door-close only at the dear one, 7 steps (2 chunks)
+    for task, good, steps in [("door-open-v3", cheap, 48), ("door-close-v3", dear, 7)]:
+        for b in (cheap, dear):
+            for e in range(2):
+                recs.append(EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", task, Budget(*b), e, 1000 + e,
+                                          b == good, steps=steps))
+    store.add_episodes(run, recs)
+    spec = "adaptive-steps:threshold=0.05,steps=1-2-10,v=8,a=8"
+    store.add_episode(run, EpisodeRecord("smolvla-tiny", "none", "metaworld", "easy", "door-open-v3", None, 0, 1000,
+                                         True, steps=48, controller=spec, budget_counts={"4,8,10": 3},
+                                         chunks=3, chunk_budgets=["4,8,10"] * 3))
+    for b, g in [(dear, 3.0), (cheap, 1.0)]:
+        store.add_profile(run, ProfileRecord("smolvla-tiny", "none", Budget(*b), "cpu", "float32", gflops_profiler=g,
+                                             latency_median_ms=10 * g))
+    store.finish_run(run, "ok")
+    with store:
+        doc = compare(store, "metaworld")
+    rows = {(r["name"], r["judged"]): r for r in doc["rows"]}
+    # by hand: the oracle runs door-open cheap (2 episodes x 10 chunks x 1 GFLOP) and door-close
+    # dear (2 x 2 chunks x 3): 32 GFLOPs over 24 chunks; a mean over episodes would say 2.0
+    for judged in ("in-sample", "held-out"):
+        oracle = rows[("oracle per task", judged)]
+        assert oracle["gflops_per_chunk"] == pytest.approx(32 / 24), judged
+        assert oracle["latency_ms_per_chunk"] == pytest.approx(320 / 24)
+        assert oracle["chunks"] == 24 and oracle["rate"] == 1.0
+    static = next(r for r in doc["rows"] if r["kind"] == "static" and r["budget"] == list(cheap))
+    assert (static["gflops_per_chunk"], static["chunks"]) == (1.0, 24)
+    [ctl] = [r for r in doc["rows"] if r["kind"] == "controller"]
+    assert (ctl["gflops_per_chunk"], ctl["chunks"]) == (1.0, 3)  # its stored chunks
+    assert "ceil(steps / 5)" in doc["cost_weighting"]

@@ -145,7 +145,7 @@ def controllers_markdown(doc: dict) -> str:
     specs = [f"`{short_name(r['name'])}` = `{r['name']}`" for r in doc["rows"] if r["kind"] == "controller"]
     reference = doc.get("reference") or "the held-out best static budget"
     return (_table(["controller", "judged", "SR (%) [95% CI]", "episodes", f"Δ vs {reference} (pp) [95%]",
-                    "detects (pp)", "GFLOPs per chunk", "ms per chunk"], rows)
+                    "detects (pp)", "GFLOPs per chunk (mean over chunks)", "ms per chunk (mean over chunks)"], rows)
             + ("\n\n" + "; ".join(specs) + "." if specs else ""))
 
 

@@ -110,7 +110,8 @@ def controllers_cmd(
     detect = [r["vs_best_static"]["detectable"] for r in doc["rows"] if r.get("vs_best_static", {}).get("detectable")]
     print(f"held-out: {scheme.text()};\nLOTO/LOIO: router fitted without the task scored (LOIO: nor the tasks sharing\n"
           "its instruction); in-sample: chosen on the episodes shown; free: training-free controller;\n"
-          "costs per action chunk (a controller pays what its runs computed, plus its own time;\n"
+          "GFLOPs, ms: mean per action chunk, every row (episodes weighed by their chunks;\n"
+          "a controller pays what its runs computed, plus its own time;\n"
           "naive: had every run been computed from scratch);\n"
           f"Δ: success minus {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed)"
           + (f";\nthese pairs detect {100 * min(detect):.0f}-{100 * max(detect):.0f} pp at 80% power (two-sided 5%)"

@@ -15,9 +15,13 @@ Rows, each with pooled success k/n and its 95% Wilson interval, mean GFLOPs and 
   training-free and scored on all their episodes; a stored router's rows only where their seed is
   not one it read when fitted (``fit_seeds`` in its run's parameters); a task map is marked in-sample.
 
-Per-task rows (best static, oracle, router) cost each scored episode its budget's profiled cost
-per chunk; controller rows cost what :mod:`eebench.controllers.cost` says: what their runs
-computed (shared), and beside it (``gflops_naive_per_chunk``) every run from scratch.
+Every row's cost is a mean **per action chunk** over its scored episodes (time-averaged compute:
+what a deployed robot spends; ``cost_weighting`` in the JSON): a per-task row (static, best
+static, oracle, router) costs each chunk of a scored episode its budget's profiled cost, an
+episode of ``ceil(steps / n_action_steps)`` chunks (:func:`eebench.controllers.cost.episode_chunks`),
+so a long episode at a dear budget weighs by its length; controller rows cost what
+:mod:`eebench.controllers.cost` says: what their runs computed (shared), and beside it
+(``gflops_naive_per_chunk``) every run from scratch.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ class Row:
     detail: dict
     mean_rate: float | None = None  # held out over several repeats: the mean rate (successes rounded)
     outcomes: tuple = ()  # ((task, seed), success) of a controller's episodes, for the paired column
+    chunks: int = 0  # action chunks of the scored episodes: what the costs are averaged over
 
     def doc(self) -> dict[str, Any]:
         from eebench.summary import wilson_interval
@@ -56,7 +61,7 @@ class Row:
         return {"name": self.name, "kind": self.kind, "judged": self.judged, "episodes": self.n,
                 "successes": self.successes, "rate": nan(rate),
                 "ci_low": nan(lo), "ci_high": nan(hi), "gflops_per_chunk": nan(self.gflops),
-                "latency_ms_per_chunk": nan(self.latency_ms), **self.detail}
+                "latency_ms_per_chunk": nan(self.latency_ms), "chunks": self.chunks, **self.detail}
 
 
 def _budget_detail(choice: Assignment) -> dict:
@@ -72,12 +77,15 @@ def _cost_lookup(costs: pd.DataFrame) -> dict:
 
 def score_assignment(name: str, kind: str, judged: str, episodes: pd.DataFrame, assign: Assignment,
                      costs: dict, detail: dict | None = None) -> Row:
-    """Success of ``assign`` (task -> budget) on ``episodes``; each scored episode costs its budget's profile."""
+    """Success of ``assign`` (task -> budget) on ``episodes``; its cost per chunk: each chunk of a scored
+    episode (``chunks`` column, :func:`eebench.controllers.cost.episode_chunks`) costs its budget's profile."""
     hit = episodes[[assign.get(t) == b for t, b in zip(episodes["task"], episodes["budget"])]]
     cost = [costs.get(b, (math.nan, math.nan)) for b in hit["budget"]]
-    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan  # noqa: E731
+    weights = [int(w) for w in hit["chunk_weight"]]
+    total = sum(weights)
+    mean = lambda xs: sum(w * x for w, x in zip(weights, xs)) / total if total else math.nan  # noqa: E731
     return Row(name, kind, judged, len(hit), int(hit["success"].sum()), mean([c[0] for c in cost]),
-               mean([c[1] for c in cost]), detail or {})
+               mean([c[1] for c in cost]), detail or {}, chunks=total)
 
 
 def _tie_key(costs: dict, b: tuple) -> tuple:
@@ -149,6 +157,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
     ``fold=`` calibration uses too).
     """
     from eebench.analysis.scope import ScopeOptions
+    from eebench.controllers.cost import action_steps, episode_chunks, weighting_note
     from eebench.controllers.router import RouterFit, instruction_of
     from eebench.heldout import PARITY, cross_fit, seed_folds
     from eebench.stats import POWER_NOTE
@@ -165,7 +174,9 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
     devices = sorted(set(map(str, costs_df["device"].dropna())))
     costs_df = costs_df.drop(columns=["device"])
     costs = _cost_lookup(costs_df)
+    n_action_steps = action_steps(scope.policy)
     eps = scope.episodes
+    eps = eps.assign(chunk_weight=episode_chunks(eps, n_action_steps))
     full = scope.full
     rows: list[Row] = []
     outcomes: dict[int, list[dict]] = {}  # row index -> its outcomes per repeat, for the paired column
@@ -241,8 +252,8 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
         per_repeat: dict[int, dict] = {}
         for p in fit.parts:
             per_repeat.setdefault(p.repeat, {}).update(_outcomes(eps.loc[p.scored], p.choice))
-        n = sum(r.n for r in parts)
-        wmean = lambda xs: sum(x * r.n for x, r in zip(xs, parts)) / n if n else math.nan  # noqa: E731
+        n = sum(r.chunks for r in parts)  # costs per chunk: the parts pooled by their chunks
+        wmean = lambda xs: sum(x * r.chunks for x, r in zip(xs, parts)) / n if n else math.nan  # noqa: E731
         held = fit.held_out
         if kind == "best-static":
             reference = len(rows)
@@ -254,7 +265,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
             detail |= {"repeats": held.repeats, "sd": held.sd}
         rows.append(Row(name, kind, unseen_judged if name == unseen_name else "held-out",
                         held.n, round(held.successes), wmean([r.gflops for r in parts]),
-                        wmean([r.latency_ms for r in parts]), detail, held.rate))
+                        wmean([r.latency_ms for r in parts]), detail, held.rate, chunks=n))
 
     for row in controller_rows(store, benchmark, scope, costs_df, options.device, options.flops):
         outcomes[len(rows)] = [dict(row.outcomes)]
@@ -266,7 +277,7 @@ def compare(store, benchmark: str, options=None, k: int = 1, scheme=None) -> dic
                 d["vs_best_static"] = _paired(outcomes[i], outcomes[reference]).to_json()
     return {"benchmark": benchmark, "policy": scope.policy, "exits_id": scope.exits_id, "render": scope.render,
             "mode": scope.mode, "step_limit": scope.step_limit, "full": list(full), "flops": options.flops,
-            "device": options.device, "latency_devices": devices,
+            "device": options.device, "latency_devices": devices, "cost_weighting": weighting_note(n_action_steps),
             "split": scheme.to_json()["split"], "scheme": scheme.to_json(),
             "reference": docs[reference]["name"] + " (held-out)" if reference is not None else None,
             "paired": "vs_best_static: success minus the held-out best static budget's, paired per (task, seed); "
@@ -319,6 +330,7 @@ def controller_rows(store, benchmark: str, scope, costs_df, device=None, flops: 
                     "executed": _executed_shares(eps["chunk_budgets"]),
                 },
                 outcomes=tuple(((t, int(x)), bool(y)) for t, x, y in zip(eps["task"], eps["seed"], eps["success"])),
+                chunks=cost.chunks,
             )
         )
     return rows

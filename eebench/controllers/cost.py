@@ -26,6 +26,11 @@ runs were shared (no ``budget_work``) computed everything: its shared cost is it
     ...                   "chunks": 2}], costs, phases)
     >>> round(c.gflops, 3), c.gflops_naive, round(c.latency_ms, 2)
     (4.775, 5.5, 9.55)
+
+Every row of ``eebench controllers`` is weighted the same way: per chunk (time-averaged compute,
+what a deployed robot spends). A fixed-budget episode stores no chunk count; it ran
+``ceil(steps / n_action_steps)`` chunks (the rollout calls the model whenever its action queue is
+empty), :func:`episode_chunks`.
 """
 
 from __future__ import annotations
@@ -113,6 +118,54 @@ def phase_costs(store, scope, device: str | None = None, flops: str = "profiler"
         if cost is not None:
             out[(int(r.V), int(r.A), int(r.D))] = cost
     return out
+
+
+def action_steps(policy: str) -> int | None:
+    """The policy's ``n_action_steps`` without building it: a preset's, or a checkpoint directory's
+    ``config.json``; None when neither is here (a hub id).
+
+    >>> action_steps("smolvla-tiny")
+    5
+    """
+    from pathlib import Path
+
+    from eebench.policies.presets import PRESETS
+
+    if policy in PRESETS:
+        return int(PRESETS[policy].n_action_steps)
+    try:
+        return int(json.loads((Path(policy) / "config.json").read_text())["n_action_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def episode_chunks(episodes: pd.DataFrame, n_action_steps: int | None) -> list[int]:
+    """Action chunks of each episode: its stored ``chunks`` (a controller's), else
+    ``ceil(steps / n_action_steps)``; with ``n_action_steps`` unknown its ``steps`` (proportional
+    to its chunks up to the last partial one); with no steps stored, 1.
+
+    >>> import pandas as pd
+    >>> episode_chunks(pd.DataFrame({"steps": [12, 10, None], "chunks": [None, 4, None]}), 5)
+    [3, 4, 1]
+    """
+    out = []
+    stored = episodes["chunks"] if "chunks" in episodes else [None] * len(episodes)
+    for steps, chunks in zip(episodes["steps"], stored):
+        if chunks is not None and not (isinstance(chunks, float) and math.isnan(chunks)):
+            out.append(int(chunks))
+        elif steps is None or (isinstance(steps, float) and math.isnan(steps)):
+            out.append(1)
+        else:
+            out.append(max(1, math.ceil(int(steps) / (n_action_steps or 1))))
+    return out
+
+
+def weighting_note(n_action_steps: int | None) -> str:
+    """How :func:`episode_chunks` weighted a table's fixed-budget episodes (the JSON's ``cost_weighting``)."""
+    how = (f"ceil(steps / {n_action_steps}) chunks (n_action_steps {n_action_steps})" if n_action_steps
+           else "its steps (n_action_steps unknown: a hub id; proportional to chunks up to the last partial one)")
+    return ("per action chunk, every row: a mean over the chunks of its scored episodes, a controller's "
+            f"episode by its stored chunks, a fixed-budget episode by {how}")
 
 
 @dataclass(frozen=True)
