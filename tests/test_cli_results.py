@@ -224,3 +224,50 @@ def test_results_runs_shows_stale_runs(tmp_path):
         ("killed", "running", "stale"),
     ]
     assert "stale" in cli("results", "runs", "--results", path).stdout
+
+
+@pytest.fixture(scope="module")
+def wide_store(tmp_path_factory) -> Path:
+    """The widest cells a Meta-World summary holds: its longest task name and group, 10 episodes,
+    a budget that loses every pair to the full one (Δ -100 [-100,-61], p 0.002 per task), costs in the
+    thousands of GFLOPs."""
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ProfileRecord, ResultsStore
+
+    path = tmp_path_factory.mktemp("wide") / "wide.sqlite"
+    store = ResultsStore.open(path)
+    run = store.start_run("eval", policy="p", exits_id="none", device="cpu")
+    budgets = {(18, 18, 10): lambda e: True, (2, 18, 10): lambda e: False, (18, 2, 1): lambda e: e % 3 == 0}
+    store.add_episodes(run, [EpisodeRecord("p", "none", "metaworld", group, task, Budget(*b), e, 1000 + e, win(e),
+                                           500, 1.0, 1234.5)
+                             for group, task in [("easy", "button-press-topdown-wall-v3"),
+                                                 ("very_hard", "disassemble-v3")]
+                             for b, win in budgets.items() for e in range(10)])
+    for b in budgets:
+        store.add_profile(run, ProfileRecord("p", "none", Budget(*b), "cpu", "float32", gflops_profiler=1234.5 * b[0],
+                                             latency_median_ms=1234.5))
+    store.finish_run(run, "ok")
+    store.close()
+    return path
+
+
+@pytest.mark.parametrize("args", [["--by", "task", "--vs", "full"], ["--by", "task"],
+                                  ["--by", "budget", "--vs", "full"], ["--by", "group", "--vs", "full"],
+                                  ["--by", "group"], ["--by", "budget"]])
+def test_summary_fits_80_columns_unfolded(wide_store, args):
+    """Every line at most 80 characters on a terminal wider than that (the table's own width: nothing
+    was folded to fit) and on one of 80; every task name and budget stays whole on its line."""
+    outs = {}
+    for columns in ("200", "80"):
+        proc = eebench("results", "summary", "metaworld", *args, "--results", wide_store, env={"COLUMNS": columns})
+        assert proc.returncode == 0, proc.stderr
+        lines = proc.stdout.splitlines()
+        assert max(len(line) for line in lines) <= 80, "\n".join(line for line in lines if len(line) > 80)
+        outs[columns] = proc.stdout
+    assert outs["80"] == outs["200"]  # nothing folded at 80 either
+    words = outs["80"].split()
+    assert "(2,18,10)" in outs["80"] and "(18,2,1)" in words
+    if args[1] == "task":  # each task on a line of its own above its budgets
+        assert {"button-press-topdown-wall-v3", "disassemble-v3"} <= set(words) and "task / budget" in outs["80"]
+    if "--vs" in args:
+        assert "-100 [-100," in outs["80"] and ("0.002" if args[1] != "budget" else "<0.001") in words

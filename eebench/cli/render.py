@@ -55,9 +55,11 @@ def _fmt(value: Any, col: str) -> str:
 
 
 def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] | None = None,
-                headers: dict[str, str] | None = None) -> None:
+                headers: dict[str, str] | None = None, heading: str | None = None) -> None:
     """A rich table of ``df`` (selected ``columns``, optionally shown under shorter ``headers``);
-    rates shown as percentages."""
+    rates shown as percentages. ``heading``: a column shown not as a column but on a line of its
+    own above each run of rows that share its value, in the first column (a long task name costs
+    the table no width beside the others)."""
     from rich import box
     from rich.console import Console
     from rich.table import Table
@@ -75,6 +77,10 @@ def print_table(df: pd.DataFrame, title: str | None = None, columns: list[str] |
         # or fold instead, so rich narrows them first and nothing ends in an ellipsis
         table.add_column({**SHORT_HEADERS, **(headers or {})}.get(col, col), justify="right" if numeric else "left",
                          overflow="fold", no_wrap=col in COPIED)
-    for row in cells:
+    last = object()
+    for value, row in zip(df[heading] if heading else [None] * len(cells), cells):
+        if heading and value != last:
+            table.add_row(str(value), *[""] * (len(columns) - 1), style="bold")
+            last = value
         table.add_row(*row)
     Console().print(table)

@@ -136,25 +136,31 @@ def summary_cmd(
                     "-" if d != d else f"{d * 100:+.0f} [{lo * 100:+.0f},{hi * 100:+.0f}]"
                     for d, lo, hi in zip(df["vs_diff"], df["vs_low"], df["vs_high"])
                 ],
-                "p": [f"{p:.2g}" if p == p else "-" for p in df["vs_p"]],
+                "p": [("<0.001" if p < 0.001 else f"{p:.2g}") if p == p else "-" for p in df["vs_p"]],
                 "detects": [f"{d * 100:.0f}" if d == d else "-" for d in df["vs_detectable"]],
             }
         )
         hidden += ("ci_low", "ci_high") + (("latency_ms", "gflops") if by.value != "budget" else ())
+    heading = "task" if by.value == "task" and benchmark else None
+    if heading:  # each task on a line of its own above its budgets: the table fits 80 columns
+        hidden += ("group", "task")  # the group is in --json
     shown = [c for c in df.columns if c not in hidden] if benchmark else None
     limit = f", {df['render'].iloc[0]}, step limit {df['step_limit'].iloc[0]}" if benchmark else ""
-    what = f"Δ vs {df['vs'].iloc[0]} paired, McNemar p, detects (pp)" if vs is not None else "95% Wilson low-high"
+    what = (f"Δ vs {df['vs'].iloc[0]} paired, McNemar p, det: detectable (pp)" if vs is not None
+            else "95% Wilson low-high")
     print_table(
         df,
         title=f"success on {benchmark or 'all benchmarks'} by {by.value} ({options.mode}{limit}; ok of n; {what})",
         columns=shown,
-        headers={"detects": "detect"},
+        headers={"detects": "det", **({"budget": "task / budget"} if heading else {})},
+        heading=heading,
     )
     if vs is not None:
-        print(
+        import textwrap
+
+        print(textwrap.fill(
             f"(Δ: success minus {df['vs'].iloc[0]}'s on the same (task, seed) episodes, Newcombe 95% interval; "
-            f"{POWER_NOTE})"
-        )
+            f"{POWER_NOTE})", 80))
 
 
 @results_app.command("export")
