@@ -59,6 +59,8 @@ def controllers_cmd(
     json_out: Json = False,
 ) -> None:
     """Success (95% Wilson) and cost per chunk of controllers against the static budgets."""
+    import textwrap
+
     import pandas as pd
 
     from eebench.checks import check_output_dir
@@ -106,16 +108,17 @@ def controllers_cmd(
         ]
     )
     print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})",
-                headers={"naive_gflops": "naive"})
+                headers={"naive_gflops": "naive", "GFLOPs": "GFLOPs /chunk", "ms": "ms /chunk"})
     detect = [r["vs_best_static"]["detectable"] for r in doc["rows"] if r.get("vs_best_static", {}).get("detectable")]
-    print(f"held-out: {scheme.text()};\nLOTO/LOIO: router fitted without the task scored (LOIO: nor the tasks sharing\n"
-          "its instruction); in-sample: chosen on the episodes shown; free: training-free controller;\n"
-          "GFLOPs, ms: mean per action chunk, every row (episodes weighed by their chunks;\n"
-          "a controller pays what its runs computed, plus its own time;\n"
-          "naive: had every run been computed from scratch);\n"
+    print(textwrap.fill(f"held-out: {scheme.text()}; LOTO/LOIO: router fitted without the task scored "
+          "(LOIO: nor the tasks sharing its instruction); in-sample: chosen on the episodes shown; "
+          "free: training-free controller; "
+          "GFLOPs, ms: mean per action chunk, every row (episodes weighed by their chunks; "
+          "a controller pays what its runs computed, plus its own time; "
+          "naive: had every run been computed from scratch); "
           f"Δ: success minus {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed)"
-          + (f";\nthese pairs detect {100 * min(detect):.0f}-{100 * max(detect):.0f} pp at 80% power (two-sided 5%)"
-             if detect else ""))
+          + (f"; these pairs detect {100 * min(detect):.0f}-{100 * max(detect):.0f} pp at 80% power (two-sided 5%)"
+             if detect else ""), 80))
     if doc["instruction_groups"]:
         print("tasks sharing an instruction, left out together: "
               + "; ".join(", ".join(g) for g in doc["instruction_groups"]))

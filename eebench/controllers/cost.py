@@ -163,7 +163,8 @@ def episode_chunks(episodes: pd.DataFrame, n_action_steps: int | None) -> list[i
 def weighting_note(n_action_steps: int | None) -> str:
     """How :func:`episode_chunks` weighted a table's fixed-budget episodes (the JSON's ``cost_weighting``)."""
     how = (f"ceil(steps / {n_action_steps}) chunks (n_action_steps {n_action_steps})" if n_action_steps
-           else "its steps (n_action_steps unknown: a hub id; proportional to chunks up to the last partial one)")
+           else "its steps (n_action_steps unknown here: a hub id or a checkpoint elsewhere; proportional to "
+              "chunks up to the last partial one)")
     return ("per action chunk, every row: a mean over the chunks of its scored episodes, a controller's "
             f"episode by its stored chunks, a fixed-budget episode by {how}")
 
