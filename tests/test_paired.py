@@ -139,7 +139,7 @@ def test_summary_vs_full_agrees_with_statsmodels(parity_stores):
         assert row.vs_low <= row.vs_diff <= row.vs_high
     proc = _cli(parity_stores["b"], "results", "summary", "metaworld", "--vs", "full")
     assert proc.returncode == 0 and "Δ pp [95%]" in proc.stdout and "detect" in proc.stdout
-    assert max(len(line) for line in proc.stdout.splitlines()[:-1]) <= 80
+    assert max(len(line) for line in proc.stdout.splitlines()) <= 80  # the caption too
 
 
 def _write(store, policy_id, exits_id, task, group, budget, seeds, wins, controller="static"):
