@@ -83,9 +83,10 @@ class TestbedConfig:
     split (two folds by seed) has 5 per cell; 2 is the least it accepts."""
     eval_max_steps: int = 300
     """Step limit of every evaluated episode."""
-    eval_batch: int = 1
+    eval_batch: int = 10
     """Episodes of one task and budget stepped together through one vector env (``eval --batch-size``,
-    lerobot-eval's ``eval.batch_size``); an episode's row is the same at any size."""
+    lerobot-eval's ``eval.batch_size``); an episode's row is the same at any size, so this is a
+    speed setting only: one batch per cell at 10 episodes (the policy runs the batch in one call)."""
     seed: int = 1000
     """First evaluation seed (the demos use 0..999, so every evaluation is on held-out seeds)."""
     modes: bool = True
