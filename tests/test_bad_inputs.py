@@ -509,6 +509,9 @@ SHORT = [
     "--image-size",
     "64",
 ]
+# Ray's sweep is re-run to the end: 4 budgets x 4 episodes, one episode a unit (stored one by one)
+RAY_SWEEP = ["sweep", "smoke", *SHORT, "--episodes", "4", "--block", "1", "--backend", "ray", "--workers", "1"]
+RAY_EPISODES = 16
 # (id, the command's arguments before --results, signal, exit status): the long-running commands
 INTERRUPTS = [
     ("eval-ctrl-c", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGINT, 130),
@@ -516,7 +519,7 @@ INTERRUPTS = [
     ("eval-controller-sigterm", ["eval", *SHORT, "--controller", "adaptive-steps"], signal.SIGTERM, 143),
     ("sweep-ctrl-c", ["sweep", "smoke", *SHORT], signal.SIGINT, 130),
     # a local Ray instance: the driver's handlers stay eebench's, so SIGTERM stops the actors and the run
-    ("sweep-ray-sigterm", ["sweep", "smoke", *SHORT, "--backend", "ray", "--workers", "1"], signal.SIGTERM, 143),
+    ("sweep-ray-sigterm", RAY_SWEEP, signal.SIGTERM, 143),
 ]
 
 
@@ -547,6 +550,24 @@ def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
         kept = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
     assert run_status == "interrupted" and 1 <= kept < 50
     assert "new episodes" in line
+    if "ray" in args:
+        _rerun_completes_without_duplicates(args, store, kept, tmp_path)
+
+
+def _rerun_completes_without_duplicates(args: list[str], store: Path, kept: int, tmp_path: Path) -> None:
+    """The same command again runs only the missing episodes: the store ends with every (task,
+    budget, mode, episode, seed) of the sweep exactly once and a finished run."""
+    res = subprocess.run([*args, "--json"], capture_output=True, text=True, env={**cli_env(), "MUJOCO_GL": "egl"},
+                         cwd=tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["episodes"] == RAY_EPISODES and summary["written"] == RAY_EPISODES - kept, summary
+    with sqlite3.connect(store) as conn:
+        rows = conn.execute("SELECT task, V, A, D, mode, episode, seed, COUNT(*) FROM episodes "
+                            "GROUP BY task, V, A, D, mode, episode, seed").fetchall()
+        statuses = [s for (s,) in conn.execute("SELECT status FROM runs WHERE kind = 'eval' ORDER BY started_at")]
+    assert len(rows) == RAY_EPISODES and {r[-1] for r in rows} == {1}, rows
+    assert statuses == ["interrupted", "ok"], statuses
 
 
 def test_rename_map_reaches_lerobots_rename_step():
