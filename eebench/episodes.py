@@ -97,7 +97,8 @@ def step_limits(bench, refs, max_steps: int | None) -> dict[str, int]:
     for ref in refs:
         limit = bench.episode_limit(ref.group, ref.name)
         if max_steps is not None and max_steps > limit:
-            raise EEBenchError(f"--max-steps {max_steps} exceeds {bench.title}'s episode limit {limit} for {ref.name}")
+            raise EEBenchError(f"--max-steps {max_steps} exceeds {bench.title}'s episode limit {limit} for {ref.name}: "
+                               f"give at most {limit}, or leave --max-steps out")
         out[ref.name] = max_steps or limit
     return out
 

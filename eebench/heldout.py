@@ -302,7 +302,8 @@ def cross_fit(episodes: pd.DataFrame, select: Selector, score: Scorer, scheme: F
         report = Estimate(*score(episodes[scored], chosen))
         if report.n == 0:
             raise EEBenchError(
-                f"the choice made without fold {k} ({chosen}) has no episodes in fold {k} to be judged on"
+                f"the choice made without fold {k} ({chosen}) has no episodes in fold {k} to be judged on: "
+                "evaluate more episodes of it, or give fewer --folds"
             )
         parts.append(Part(repeat, k, chosen, report, episodes.index[scored.to_numpy()]))
     choice = select(episodes)

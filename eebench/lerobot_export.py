@@ -96,7 +96,8 @@ def export_scope(scope, out_dir: str | Path) -> list[Path]:
         df = df[df["controller"] == STATIC_CONTROLLER]
     if df.empty:
         raise EEBenchError(
-            f"no fixed-budget episodes of {scope.benchmark} to export (lerobot-eval runs one budget per file)"
+            f"no fixed-budget episodes of {scope.benchmark} to export (lerobot-eval runs one budget per file): "
+            f"evaluate one first (`eebench eval -b {scope.benchmark} --vad V,A,D`)"
         )
     out, written = Path(out_dir), []
     for (v, a, d), rows in df.groupby(["V", "A", "D"]):

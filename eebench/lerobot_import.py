@@ -63,11 +63,13 @@ def read_eval_info(path: str | Path) -> dict[str, Any]:
         raise EEBenchError(f"{path} is not JSON ({err}): give the eval_info.json lerobot-eval wrote") from None
     per_task = info.get("per_task") if isinstance(info, dict) else None
     if not isinstance(per_task, list) or not per_task:
-        raise EEBenchError(f"{path} has no 'per_task' list: is it a lerobot-eval eval_info.json?")
+        raise EEBenchError(f"{path} has no 'per_task' list, so it is not a lerobot-eval eval_info.json: "
+                           "give the eval_info.json lerobot-eval wrote")
     for entry in per_task:
         if not (isinstance(entry, dict) and "task_group" in entry and "task_id" in entry
                 and isinstance(entry.get("metrics", {}).get("successes"), list)):
-            raise EEBenchError(f"{path}: per_task entries need task_group, task_id and metrics.successes")
+            raise EEBenchError(f"{path}: per_task entries need task_group, task_id and metrics.successes: "
+                               "give the eval_info.json lerobot-eval wrote, unedited")
     return info
 
 

@@ -186,14 +186,15 @@ def load_budget_map(path: str | Path) -> BudgetMap:
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise EEBenchError(f"budget map {path} is not JSON: {err}") from None
+        raise EEBenchError(f"budget map {path} is not JSON ({err}): give a map `eebench best --out` wrote") from None
     if (
         not isinstance(doc, dict)
         or not isinstance(doc.get("budgets"), dict)
         or "policy" not in doc
         or "benchmark" not in doc
     ):
-        raise EEBenchError(f"budget map {path} needs 'policy', 'benchmark' and a 'budgets' object of task -> [V, A, D]")
+        raise EEBenchError(f"budget map {path} needs 'policy', 'benchmark' and a 'budgets' object of task -> "
+                           "[V, A, D]: give a map `eebench best --out` wrote")
     budgets: dict[str, Budget] = {}
     for task, value in doc["budgets"].items():
         if not (isinstance(value, list) and len(value) == 3 and all(isinstance(x, int) for x in value)):

@@ -166,7 +166,8 @@ def load_scope(
         step_limit = limits[-1]
     elif step_limit not in limits:
         raise EEBenchError(
-            f"no episodes with step limit {step_limit} here; the store has {', '.join(map(str, limits))}"
+            f"no episodes with step limit {step_limit} here; the store has {', '.join(map(str, limits))}: "
+            "give one of them with --step-limit, or leave --step-limit out"
         )
     df = df[df["step_limit"] == step_limit].copy()
     if full is None:

@@ -34,11 +34,12 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise EEBenchError(f"{path} is not JSON: {err}") from None
+        raise EEBenchError(f"{path} is not JSON ({err}): give the <benchmark>_aggregate.json vla-eval wrote") from None
     docs = doc if isinstance(doc, list) else [doc]
     for d in docs:
         if not (isinstance(d, dict) and isinstance(d.get("tasks"), list) and isinstance(d.get("config"), dict)):
-            raise EEBenchError(f"{path} has no 'tasks' and 'config': is it a vla-eval <benchmark>_aggregate.json?")
+            raise EEBenchError(f"{path} has no 'tasks' and 'config', so it is not a vla-eval results file: "
+                               "give the <benchmark>_aggregate.json vla-eval wrote")
     return docs
 
 

@@ -138,7 +138,8 @@ def compose_budget(
     if full_row.empty:
         from eebench.errors import EEBenchError
 
-        raise EEBenchError(f"no episodes at the full budget ({full[0]},{full[1]},{full[2]}) to compare against")
+        raise EEBenchError(f"no episodes at the full budget ({full[0]},{full[1]},{full[2]}) to compare against: "
+                           f"evaluate it first (`eebench eval --vad {full[0]},{full[1]},{full[2]} ...`)")
     k, n = int(full_row["successes"].iloc[0]), int(full_row["n"].iloc[0])
     full_rate, (full_low, _) = k / n, wilson_interval(k, n)
     points = {}

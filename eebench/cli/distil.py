@@ -106,9 +106,10 @@ def distil(
             Console().print(report_table(rep))
         return
     if out is None:
-        raise EEBenchError("--out is required: the run directory for checkpoints, log.jsonl and report.json")
+        raise EEBenchError("--out is required: give --out DIR, the run directory for checkpoints, log.jsonl and "
+                           "report.json")
     if not resume and (policy is None or dataset is None):
-        raise EEBenchError("--policy and --dataset are required (or --resume with --out of an earlier run)")
+        raise EEBenchError("--policy and --dataset are required: give both (or --resume with --out of an earlier run)")
 
     from eebench.distil.trainer import DistilConfig, record_to_store, report_table, train
 

@@ -50,7 +50,8 @@ def runs_cmd(
     with ResultsStore.open(results, create=False) as store:
         df = store.runs(kind)
         if df.empty:
-            raise EEBenchError(f"no runs in results store {store.path}" + (f" of kind {kind!r}" if kind else ""))
+            fix = ": drop --kind, or run one first" if kind else ": run `eebench eval` or `eebench profile` first"
+            raise EEBenchError(f"no runs in results store {store.path}" + (f" of kind {kind!r}" if kind else "") + fix)
         if json_out:
             print_json(records(df))
             return
@@ -233,6 +234,7 @@ def export_cmd(
     if df.empty:
         raise EEBenchError(
             f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else "")
+            + " (choose another --table or benchmark, or fill the store first: `eebench eval`, `eebench profile`)"
         )
     if fmt == "csv":
         df.to_csv(out, index=False)

@@ -254,7 +254,8 @@ def _convert(controller: str, key: str, value: str, hint: Any) -> Any:
         raise
     except ValueError:
         raise EEBenchError(
-            f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}"
+            f"controller {controller!r}: {key}={value!r} is not a valid {getattr(target, '__name__', target)}: "
+            f"give {key}=<{getattr(target, '__name__', target)}>"
         ) from None
 
 
@@ -305,7 +306,8 @@ class AgreementLadder(Controller):
         bound = self.resolve(policy)
         ladder = bound.ladder()
         if len(ladder) < 2 or ladder != sorted(set(ladder)):
-            raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels")
+            raise EEBenchError(f"{self.name}: {bound.spec} needs at least two increasing levels: "
+                               "give a cheaper first and a dearer last level")
         for budget in bound.budgets():
             policy.budget(budget)
         return bound

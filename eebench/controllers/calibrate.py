@@ -93,7 +93,8 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
         )
     root = Path(dataset).expanduser()
     if not (root / "meta" / "info.json").is_file():
-        raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json)")
+        raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json): "
+                           "give one, e.g. the folder `eebench testbed demos` wrote")
     mode = modes.check(mode)
     import torch
 

@@ -139,7 +139,8 @@ class Router(PerTaskController):
         if self.fit is not None:
             return self
         if fit is None:
-            raise EEBenchError("router needs a results store to fit on")
+            raise EEBenchError("router needs a results store to fit on: "
+                               "run it through `eebench eval --controller router --results STORE`")
         return self.fitted_on(load_calibration(fit, self.fold))
 
     def fitted_on(self, router_fit: RouterFit) -> Router:

@@ -31,12 +31,14 @@ def open_dataset(spec: str, config, episodes: list[int] | None = None):
     path = Path(spec).expanduser()
     if path.is_dir():
         if not (path / "meta" / "info.json").exists():
-            raise EEBenchError(f"dataset directory {spec} is not a LeRobotDataset: no meta/info.json")
+            raise EEBenchError(f"dataset directory {spec} is not a LeRobotDataset (no meta/info.json): give a "
+                               "LeRobotDataset directory, e.g. one `eebench testbed demos` wrote")
         repo_id, root = f"local/{path.name}", path
     elif "/" in spec and spec.count("/") == 1 and not spec.startswith((".", "/")):
         repo_id, root = spec, None
     else:
-        raise EEBenchError(f"dataset {spec!r} is neither a LeRobotDataset directory nor a repo id (owner/name)")
+        raise EEBenchError(f"dataset {spec!r} is neither a LeRobotDataset directory nor a repo id (owner/name): "
+                           "give an existing dataset directory or an owner/name in the local cache")
     try:
         meta = LeRobotDatasetMetadata(repo_id, root=root)
     except Exception as err:  # hub / cache errors come in many classes
@@ -78,7 +80,8 @@ def check_features(features: dict, config, name: str = "dataset") -> None:
         if want != got:
             problems.append(f"{key} is {got}-d, the policy's is {want}-d")
     if problems:
-        raise EEBenchError(f"dataset {name} does not match the policy: {'; '.join(problems)}")
+        raise EEBenchError(f"dataset {name} does not match the policy: {'; '.join(problems)} "
+                           "(give a dataset recorded on the policy's benchmark, or --rename-map its cameras)")
 
 
 @dataclass
@@ -116,7 +119,8 @@ def split_frames(dataset, val_frames: int) -> Split:
         cut = b - max(1, (b - a) // 10)
         train, held, val_episode_ids = list(range(a, cut)), list(range(cut, b)), []
     if not train:
-        raise EEBenchError("dataset too small: nothing left to train on after holding out validation frames")
+        raise EEBenchError("dataset too small: nothing left to train on after holding out validation frames "
+                           "(lower --val-frames, or give a dataset with more episodes)")
     if len(held) > val_frames:
         stride = len(held) / val_frames
         held = [held[int(k * stride)] for k in range(val_frames)]
@@ -137,7 +141,7 @@ class StepSampler:
 
     def __init__(self, frames: list[int], batch_size: int, seed: int) -> None:
         if not frames:
-            raise EEBenchError("no training frames")
+            raise EEBenchError("no training frames: give a dataset with episodes (or lower --val-frames)")
         self.frames, self.batch_size, self.seed = list(frames), batch_size, seed
         self._perms: dict[int, list[int]] = {}
 

@@ -336,7 +336,7 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
 
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise EEBenchError(f"--device {cfg.device}: CUDA is not available on this machine")
+        raise EEBenchError(f"--device {cfg.device}: CUDA is not available on this machine (use --device cpu)")
     ep = ExitedPolicy.load(cfg.policy, device=cfg.device, vlm_exits=cfg.vlm_exits, expert_exits=cfg.expert_exits)
     if not ep.vlm_exits and not ep.expert_exits:
         raise EEBenchError("no exits to distil: give --vlm-exits and/or --expert-exits")
@@ -372,7 +372,8 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
         state = torch.load(ckpt / STATE_FILE, map_location=device, weights_only=False)
         if state["base_weights_hash"] != base_hash:
             raise EEBenchError(
-                f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash})"
+                f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash}): "
+                "resume with the weights the run started from, or start a new run with another --out"
             )
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])

@@ -277,14 +277,16 @@ def suite_step_limits() -> dict[str, int]:
             targets = [node.target] if isinstance(node, ast.AnnAssign) else node.targets
             if any(getattr(t, "id", None) == "TASK_SUITE_MAX_STEPS" for t in targets):
                 return dict(ast.literal_eval(node.value))
-    raise EEBenchError(f"lerobot's {source} has no TASK_SUITE_MAX_STEPS table: is lerobot 0.6.1 installed?")
+    raise EEBenchError(f"lerobot's {source} has no TASK_SUITE_MAX_STEPS table: install the lerobot eebench pins "
+                       "(pip install 'lerobot[smolvla]==0.6.1')")
 
 
 def _episode_limit(group: str, task: str) -> int:
     limits = suite_step_limits()
     if group not in limits:
         raise EEBenchError(
-            f"LIBERO suite {group!r} has no step limit in lerobot's TASK_SUITE_MAX_STEPS ({', '.join(limits)})"
+            f"LIBERO suite {group!r} has no step limit in lerobot's TASK_SUITE_MAX_STEPS ({', '.join(limits)}): "
+            "give a task of one of these suites"
         )
     return limits[group]
 
@@ -571,7 +573,8 @@ def import_task(task_group: str, task_id: int) -> tuple[str, str]:
             raise
         return task_group, f"{task_group}:{task_id}"
     if not 0 <= task_id < len(tasks):
-        raise EEBenchError(f"LIBERO suite {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}")
+        raise EEBenchError(f"LIBERO suite {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}: "
+                           "give one of them")
     return task_group, tasks[task_id].name
 
 
@@ -584,7 +587,8 @@ def export_task(group: str, task: str) -> tuple[str, int]:
     for ref in list_tasks(group):
         if ref.name == task:
             return group, ref.index
-    raise EEBenchError(f"LIBERO task {task!r} is not in suite {group!r}: it has no lerobot task id there")
+    raise EEBenchError(f"LIBERO task {task!r} is not in suite {group!r}: it has no lerobot task id there "
+                       f"(give a task of {group}, or its suite:index)")
 
 
 def _spec() -> Any:

@@ -338,7 +338,8 @@ def import_task(task_group: str, task_id: int) -> tuple[str, str]:
     if task_group in GROUPS:
         tasks = GROUPS[task_group]
         if not 0 <= task_id < len(tasks):
-            raise EEBenchError(f"Meta-World group {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}")
+            raise EEBenchError(f"Meta-World group {task_group!r} has task ids 0..{len(tasks) - 1}, not {task_id}: "
+                               "give one of them")
         return task_group, tasks[task_id]
     if task_group in TASK_GROUP:
         return TASK_GROUP[task_group], task_group
@@ -355,7 +356,8 @@ def export_task(group: str, task: str) -> tuple[str, int]:
     """
     tasks = GROUPS.get(group, [])
     if task not in tasks:
-        raise EEBenchError(f"Meta-World task {task!r} is not in group {group!r}: it has no lerobot task id there")
+        raise EEBenchError(f"Meta-World task {task!r} is not in group {group!r}: it has no lerobot task id there "
+                           f"(give a task of {group})")
     return group, tasks.index(task)
 
 

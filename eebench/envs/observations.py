@@ -95,7 +95,7 @@ def check_inputs(source: str, benchmark: str, rename_map: dict[str, str] | None 
     unknown_keys = sorted(set(rename_map) - given)
     if unknown_keys:
         raise EEBenchError(f"--rename-map names {', '.join(unknown_keys)}, which {benchmark} does not observe "
-                           f"(it observes {', '.join(sorted(given))})")
+                           f"(it observes {', '.join(sorted(given))}): map those keys instead")
     renamed = {rename_map.get(k, k) for k in given}
     if not (not wanted or wanted <= renamed or renamed <= wanted):
         _camera_mismatch(source, benchmark, wanted, given, renamed, rename_map)

@@ -421,7 +421,8 @@ def run_task(
         raise RuntimeError(f"{spec.title} {ref.name}: the env's step limit {limit} is not the registry's "
                            f"{spec.episode_limit(ref.group, ref.name)}; lerobot's limits moved, update eebench.envs")
     if max_steps is not None and max_steps > limit:
-        raise EEBenchError(f"--max-steps {max_steps} exceeds {spec.title}'s episode limit {limit} for {ref.name}")
+        raise EEBenchError(f"--max-steps {max_steps} exceeds {spec.title}'s episode limit {limit} for {ref.name}: "
+                           f"give at most {limit}, or leave --max-steps out")
     fps = int(getattr(env, "metadata", {}).get("render_fps", VIDEO_FPS))
     results: list[EpisodeResult] = []
     todo = list(range(episodes)) if episode_ids is None else sorted(set(episode_ids))

@@ -307,7 +307,8 @@ class ExitedPolicy:
         if meta["vlm_exits"] != self.vlm_exits or meta["expert_exits"] != self.expert_exits:
             raise EEBenchError(
                 f"exits in {directory} are at VLM {meta['vlm_exits']} / expert {meta['expert_exits']}, "
-                f"this policy has VLM {self.vlm_exits} / expert {self.expert_exits}"
+                f"this policy has VLM {self.vlm_exits} / expert {self.expert_exits}: give --vlm-exits/--expert-exits "
+                f"as the exits have them, or distil exits at these depths"
             )
         weights = Path(directory) / EXITS_WEIGHTS
         device = next(self.policy.parameters()).device

@@ -47,7 +47,8 @@ def read_exits_meta(directory: str | Path) -> dict:
     path = Path(directory) / EXITS_META
     if not path.exists():
         raise EEBenchError(
-            f"no exits checkpoint at {directory}: expected {EXITS_META} and {EXITS_WEIGHTS} (from `eebench distil`)"
+            f"no exits checkpoint at {directory} (no {EXITS_META} and {EXITS_WEIGHTS}): give a folder "
+            "`eebench distil --out` wrote, or distil one"
         )
     try:
         meta = json.loads(path.read_text())
@@ -59,6 +60,7 @@ def read_exits_meta(directory: str | Path) -> dict:
         raise EEBenchError(f"{path} is not an exits description (no vlm_exits / expert_exits); distil the exits again")
     if meta.get("format") != EXITS_FORMAT:
         raise EEBenchError(
-            f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}"
+            f"exits checkpoint {directory} has format {meta.get('format')}, this eebench reads {EXITS_FORMAT}: "
+            "distil the exits again with this eebench"
         )
     return meta

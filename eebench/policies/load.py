@@ -106,9 +106,8 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
     config = path / CONFIG_FILE
     if not config.is_file():
         raise EEBenchError(
-            f"checkpoint directory {source!r} has no {CONFIG_FILE} (a lerobot policy directory written by "
-            "save_pretrained "
-            "holds config.json and model.safetensors)"
+            f"checkpoint directory {source!r} has no {CONFIG_FILE}: give a lerobot policy directory "
+            "(save_pretrained writes config.json and model.safetensors), or a preset"
         )
     try:
         data = json.loads(config.read_text())
@@ -119,7 +118,8 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
         raise EEBenchError(f"{config} names no policy \"type\"; restore it from the policy's checkpoint")
     if policy_type not in families():
         raise EEBenchError(
-            f"policy {source!r} is a lerobot {policy_type!r} policy; eebench supports: {', '.join(families())}"
+            f"policy {source!r} is a lerobot {policy_type!r} policy; eebench supports: {', '.join(families())} "
+            "(give a policy of one of these)"
         )
     if not (path / WEIGHTS_FILE).is_file():
         raise EEBenchError(
@@ -138,11 +138,13 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
         config = PreTrainedConfig.from_pretrained(path_or_id)
     except Exception as err:  # hub errors come in many classes; classify by message
         if local:
-            raise EEBenchError(f"cannot read the config of checkpoint {source!r}: {_first_line(err)}") from None
+            raise EEBenchError(f"cannot read the config of checkpoint {source!r}: {_first_line(err)} "
+                               "(restore its config.json from the policy's checkpoint)") from None
         raise _hub_error(source, err) from None
     if config.type not in families():
         raise EEBenchError(
-            f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(families())}"
+            f"policy {source!r} is a lerobot {config.type!r} policy; eebench supports: {', '.join(families())} "
+            "(give a policy of one of these)"
         )
     config.device = device
     build, overrides = family_module(config.type, "checkpoint").loading(path_or_id, config)
@@ -158,7 +160,8 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     except Exception as err:
         if local:
             raise EEBenchError(
-                f"cannot load checkpoint {source!r}: {_state_dict_error(err) or _first_line(err)}"
+                f"cannot load checkpoint {source!r}: {_state_dict_error(err) or _first_line(err)} "
+                "(restore the checkpoint, or save the policy again with save_pretrained)"
             ) from None
         raise _hub_error(source, err) from None
     weights = _weights_file(path_or_id)
@@ -302,7 +305,8 @@ def _hub_error(source: str, err: Exception) -> EEBenchError:
             f"cannot load {source!r}: the model hub is unreachable or offline and it is not in the local cache; "
             f"use a checkpoint directory or a preset ({', '.join(sorted(PRESETS))})"
         )
-    return EEBenchError(f"cannot load policy {source!r}: {text.splitlines()[0]}")
+    return EEBenchError(f"cannot load policy {source!r}: {text.splitlines()[0]} "
+                        f"(check the name, or use a checkpoint directory or a preset)")
 
 
 class quiet_lerobot:

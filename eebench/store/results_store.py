@@ -138,7 +138,7 @@ class ResultsStore:
                 # write lock up front instead of failing when it upgrades from a read lock.
                 conn = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
         except sqlite3.OperationalError as err:
-            raise EEBenchError(f"cannot open results store {path}: {err}") from None
+            raise EEBenchError(f"cannot open results store {path}: {err} (give a readable --results)") from None
         conn.row_factory = sqlite3.Row
         store = cls(path, conn)
         try:

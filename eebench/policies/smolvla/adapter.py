@@ -56,7 +56,8 @@ class SmolVLAAdapter(FamilyAdapter):
         self.expert = self.vwe.lm_expert
         require_equal_depths("SmolVLA", self.vwe.num_vlm_layers, self.vwe.num_expert_layers)
         if not policy.config.use_cache:
-            raise EEBenchError("SmolVLA with use_cache=False is not supported: budgets need the prefix K/V cache")
+            raise EEBenchError("SmolVLA with use_cache=False is not supported: budgets need the prefix K/V cache "
+                "(set \"use_cache\": true in the checkpoint's config.json)")
         self.head_dim = self.vwe.vlm.config.text_config.head_dim
 
     # --- geometry ---
