@@ -94,6 +94,9 @@ def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike)
 
 def _damage(path: Path) -> str:
     """'' when SQLite finds the file whole, else what it found (a truncated or corrupt store)."""
+    from eebench.store.results_store import absent_sidecars, drop_sidecars
+
+    missing = absent_sidecars(path)
     try:
         conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True)
         try:
@@ -101,8 +104,11 @@ def _damage(path: Path) -> str:
         finally:
             conn.close()
     except sqlite3.DatabaseError as err:
-        return f"it is damaged: {err}"
-    return "" if verdict == "ok" else f"it is damaged: {verdict}"
+        verdict = str(err)
+    if verdict == "ok":
+        return ""
+    drop_sidecars(missing)
+    return f"it is damaged: {verdict}"
 
 
 def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) -> dict:

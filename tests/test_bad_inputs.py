@@ -14,6 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -374,6 +375,27 @@ VALIDATION = [
         {},
         ["--root", "cannot create a folder"],
     ),
+    # refused after the policy is described (its depths): the store is opened by the first record, not before
+    (
+        "profile-impossible-budget-new-store",
+        ["profile", "--policy", "smolvla-tiny", "--device", "meta", "--vad", "99,99,99", "--results",
+         "{tmp}/new.sqlite"],
+        {},
+        ["impossible budget", "(99,99,99)"],
+    ),
+    (
+        "profile-missing-exits-new-store",
+        ["profile", "--policy", "smolvla-tiny", "--device", "meta", "--exits", "{tmp}/nope", "--results",
+         "{tmp}/new.sqlite"],
+        {},
+        ["no exits checkpoint", "eebench distil"],
+    ),
+    # an empty table: no file written, and the line names the command that fills it
+    ("export-empty-table", ["results", "export", "{tmp}/out.csv", "--table", "distil", "--results", "{store}"], {},
+     ["nothing to export", "`eebench distil`"]),
+    ("export-unknown-benchmark",
+     ["results", "export", "{tmp}/out.csv", "--benchmark", "libero", "--results", "{store}"], {},
+     ["unknown benchmark 'libero'", "metaworld"]),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
@@ -387,7 +409,7 @@ NO_GPU = [
 
 
 def counts(store: Path) -> dict[str, int]:
-    with sqlite3.connect(store) as conn:
+    with closing(sqlite3.connect(store)) as conn:  # closed: no -wal/-shm files left open beside it
         return {t: conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in TABLES}
 
 
@@ -461,6 +483,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     env = {**base, "MUJOCO_GL": "egl", **{k: _fill([v], small_store, tmp_path)[0] for k, v in env.items()}}
     args = _fill(args, small_store, tmp_path)
     made = {p: p.read_bytes() for p in tmp_path.glob("*.sqlite") if p.stem in NOT_STORES}
+    present = set(tmp_path.rglob("*"))
     t0 = time.monotonic()
     res = subprocess.run([*CLI, *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     line = assert_one_line(res, 2)
@@ -477,6 +500,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     if (tmp_path / "empty.sqlite").exists():
         assert counts(tmp_path / "empty.sqlite") == dict.fromkeys(TABLES, 0)
     assert time.monotonic() - t0 < 120  # validation, not work: no model or env was built
+    assert sorted(map(str, set(tmp_path.rglob("*")) - present)) == []  # no store, folder or file left behind
 
 
 def _wait_for_episode(store: Path, proc: subprocess.Popen, timeout: float = 400) -> None:

@@ -70,41 +70,50 @@ def profile(
             )
         run_mode = "no-kv-synthesis"
 
-    from eebench.profiling.record import profile_budgets
-    from eebench.store import ResultsStore
+    from contextlib import ExitStack
 
-    store = ResultsStore.open(results)
+    from eebench.errors import on_interrupt
+    from eebench.profiling.record import profile_budgets
+    from eebench.store import OpenRun, ResultsStore, resolve_path
+
+    resume = "run the same command again: profiling measures every budget anew"
+    # The store is opened, and the run started, with the first measured record: a policy, exits or
+    # budget refused after the model is built leaves no run and no new store file behind.
+    store: ResultsStore | None = None
+    run = OpenRun(None)
 
     def kept() -> str:
         if run.id is None:
             return "nothing measured yet"
         return f"{_count(store, run.id)} measured budgets of run {run.id} kept in {store.path}"
 
-    def emit(rec):  # each budget is stored as soon as it is measured
-        if run.id is None:  # the run starts with the first measured record: bad input leaves no run behind
-            where = rec.machine.get("gpu") or rec.machine.get("processor")
-            run.id = store.start_run("profile", policy=policy, policy_revision=_revision(rec.policy_id),
-                                     device=f"{rec.device} ({where})",
-                                     extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
-                                            "mode": run_mode, "exits": rec.exits, "machine": rec.machine})
-        store.add_profile(run.id, rec.store_record())
-        if as_jsonl:
-            print(rec.to_json(), flush=True)
+    with on_interrupt(lambda: ("nothing measured yet", resume)), ExitStack() as stack:
 
-    # `run` (the handle emit and kept use) is bound before profiling starts
-    with store.finishing(
-        None, kept=kept, resume="run the same command again: profiling measures every budget anew"
-    ) as run:
+        def emit(rec):  # each budget is stored as soon as it is measured
+            nonlocal store, run
+            if run.id is None:
+                store = stack.enter_context(ResultsStore.open(results))
+                run = stack.enter_context(store.finishing(None, kept=kept, resume=resume))
+                where = rec.machine.get("gpu") or rec.machine.get("processor")
+                run.id = store.start_run("profile", policy=policy, policy_revision=_revision(rec.policy_id),
+                                         device=f"{rec.device} ({where})",
+                                         extra={"dtype": dtype.value, "repeats": repeats, "warmup": warmup,
+                                                "mode": run_mode, "exits": rec.exits, "machine": rec.machine})
+            store.add_profile(run.id, rec.store_record())
+            if as_jsonl:
+                print(rec.to_json(), flush=True)
+
         with _quiet_third_party():
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
                 repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
                 cache=not no_cache,
             )
+    path = str(resolve_path(results))
     if as_json:
-        print(json.dumps({"store": str(store.path), "run_id": run.id, "records": [r.to_dict() for r in records]}))
+        print(json.dumps({"store": path, "run_id": run.id, "records": [r.to_dict() for r in records]}))
     elif not as_jsonl:
-        print_table(records, str(store.path))
+        print_table(records, path)
 
 
 def _revision(policy_id: str) -> str | None:

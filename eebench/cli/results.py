@@ -158,6 +158,9 @@ def summary_cmd(
         )
 
 
+# the command whose runs fill each exported table (named when the table is empty)
+_FILLED_BY = {"runs": "eval", "profiles": "profile", "distil": "distil"}
+
 @results_app.command("export")
 @scope_options("policy", "exits", "render", "mode", "results")
 def export_cmd(
@@ -234,7 +237,7 @@ def export_cmd(
     if df.empty:
         raise EEBenchError(
             f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else "")
-            + " (choose another --table or benchmark, or fill the store first: `eebench eval`, `eebench profile`)"
+            + f" (choose another --table or benchmark, or fill it first with `eebench {_FILLED_BY.get(table, 'eval')}`)"
         )
     if fmt == "csv":
         df.to_csv(out, index=False)

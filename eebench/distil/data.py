@@ -81,7 +81,7 @@ def check_features(features: dict, config, name: str = "dataset") -> None:
             problems.append(f"{key} is {got}-d, the policy's is {want}-d")
     if problems:
         raise EEBenchError(f"dataset {name} does not match the policy: {'; '.join(problems)} "
-                           "(give a dataset recorded on the policy's benchmark, or --rename-map its cameras)")
+                           "(give a dataset recorded with this policy's cameras, state and action sizes)")
 
 
 @dataclass

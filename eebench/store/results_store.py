@@ -601,6 +601,7 @@ def foreign(path: Path) -> str:
     """Why the existing file ``path`` is not an eebench store ('' when it is one), read without writing."""
     if path.stat().st_size == 0:
         return "it is an empty file"
+    missing = absent_sidecars(path)
     try:
         conn = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S)
         try:
@@ -608,11 +609,30 @@ def foreign(path: Path) -> str:
         finally:
             conn.close()
     except sqlite3.DatabaseError as err:
+        drop_sidecars(missing)
         return "not an SQLite database" if "not a database" in str(err) else f"it is damaged: {err}"
     if "schema_version" not in tables:
+        drop_sidecars(missing)
         shown = ", ".join(tables[:4]) + (f" and {len(tables) - 4} more" if len(tables) > 4 else "")
         return f"an SQLite database of other tables: {shown}" if tables else "an SQLite database without tables"
     return ""
+
+
+def absent_sidecars(path: Path) -> list[Path]:
+    """The ``-wal`` and ``-shm`` files of ``path`` that do not exist yet. A read-only connection to a
+    WAL-mode file creates them and, unlike a writer, does not remove them when it closes."""
+    return [p for p in (path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")) if not p.exists()]
+
+
+def drop_sidecars(created: list[Path]) -> None:
+    """Remove the ``-wal``/``-shm`` files a read made (``created``: :func:`absent_sidecars` before it)
+    while the ``-wal`` holds nothing. Only for a file found not to be a usable store: no eebench
+    process is using them, and reading someone else's file leaves nothing beside it."""
+    wal = [p for p in created if p.name.endswith("-wal") and p.exists()]
+    if any(p.stat().st_size for p in wal):
+        return
+    for p in created:
+        p.unlink(missing_ok=True)
 
 
 def run_state(
