@@ -14,6 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -368,6 +369,27 @@ VALIDATION = [
         {},
         ["--root", "cannot create a folder"],
     ),
+    # refused after the policy is described (its depths): the store is opened by the first record, not before
+    (
+        "profile-impossible-budget-new-store",
+        ["profile", "--policy", "smolvla-tiny", "--device", "meta", "--vad", "99,99,99", "--results",
+         "{tmp}/new.sqlite"],
+        {},
+        ["impossible budget", "(99,99,99)"],
+    ),
+    (
+        "profile-missing-exits-new-store",
+        ["profile", "--policy", "smolvla-tiny", "--device", "meta", "--exits", "{tmp}/nope", "--results",
+         "{tmp}/new.sqlite"],
+        {},
+        ["no exits checkpoint", "eebench distil"],
+    ),
+    # an empty table: no file written, and the line names the command that fills it
+    ("export-empty-table", ["results", "export", "{tmp}/out.csv", "--table", "distil", "--results", "{store}"], {},
+     ["nothing to export", "`eebench distil`"]),
+    ("export-unknown-benchmark",
+     ["results", "export", "{tmp}/out.csv", "--benchmark", "libero", "--results", "{store}"], {},
+     ["unknown benchmark 'libero'", "metaworld"]),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
@@ -381,7 +403,7 @@ NO_GPU = [
 
 
 def counts(store: Path) -> dict[str, int]:
-    with sqlite3.connect(store) as conn:
+    with closing(sqlite3.connect(store)) as conn:  # closed: no -wal/-shm files left open beside it
         return {t: conn.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in TABLES}
 
 
@@ -455,6 +477,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     env = {**base, "MUJOCO_GL": "egl", **{k: _fill([v], small_store, tmp_path)[0] for k, v in env.items()}}
     args = _fill(args, small_store, tmp_path)
     made = {p: p.read_bytes() for p in tmp_path.glob("*.sqlite") if p.stem in NOT_STORES}
+    present = set(tmp_path.rglob("*"))
     t0 = time.monotonic()
     res = subprocess.run([*CLI, *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     line = assert_one_line(res, 2)
@@ -471,6 +494,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store
     if (tmp_path / "empty.sqlite").exists():
         assert counts(tmp_path / "empty.sqlite") == dict.fromkeys(TABLES, 0)
     assert time.monotonic() - t0 < 120  # validation, not work: no model or env was built
+    assert sorted(map(str, set(tmp_path.rglob("*")) - present)) == []  # no store, folder or file left behind
 
 
 def _wait_for_episode(store: Path, proc: subprocess.Popen, timeout: float = 400) -> None:
@@ -503,6 +527,9 @@ SHORT = [
     "--image-size",
     "64",
 ]
+# Ray's sweep is re-run to the end: 4 budgets x 4 episodes, one episode a unit (stored one by one)
+RAY_SWEEP = ["sweep", "smoke", *SHORT, "--episodes", "4", "--block", "1", "--backend", "ray", "--workers", "1"]
+RAY_EPISODES = 16
 # (id, the command's arguments before --results, signal, exit status): the long-running commands
 INTERRUPTS = [
     ("eval-ctrl-c", ["eval", *SHORT, "--vad", "2,2,1"], signal.SIGINT, 130),
@@ -510,7 +537,7 @@ INTERRUPTS = [
     ("eval-controller-sigterm", ["eval", *SHORT, "--controller", "adaptive-steps"], signal.SIGTERM, 143),
     ("sweep-ctrl-c", ["sweep", "smoke", *SHORT], signal.SIGINT, 130),
     # a local Ray instance: the driver's handlers stay eebench's, so SIGTERM stops the actors and the run
-    ("sweep-ray-sigterm", ["sweep", "smoke", *SHORT, "--backend", "ray", "--workers", "1"], signal.SIGTERM, 143),
+    ("sweep-ray-sigterm", RAY_SWEEP, signal.SIGTERM, 143),
 ]
 
 
@@ -541,6 +568,24 @@ def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
         kept = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
     assert run_status == "interrupted" and 1 <= kept < 50
     assert "new episodes" in line
+    if "ray" in args:
+        _rerun_completes_without_duplicates(args, store, kept, tmp_path)
+
+
+def _rerun_completes_without_duplicates(args: list[str], store: Path, kept: int, tmp_path: Path) -> None:
+    """The same command again runs only the missing episodes: the store ends with every (task,
+    budget, mode, episode, seed) of the sweep exactly once and a finished run."""
+    res = subprocess.run([*args, "--json"], capture_output=True, text=True, env={**cli_env(), "MUJOCO_GL": "egl"},
+                         cwd=tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["episodes"] == RAY_EPISODES and summary["written"] == RAY_EPISODES - kept, summary
+    with sqlite3.connect(store) as conn:
+        rows = conn.execute("SELECT task, V, A, D, mode, episode, seed, COUNT(*) FROM episodes "
+                            "GROUP BY task, V, A, D, mode, episode, seed").fetchall()
+        statuses = [s for (s,) in conn.execute("SELECT status FROM runs WHERE kind = 'eval' ORDER BY started_at")]
+    assert len(rows) == RAY_EPISODES and {r[-1] for r in rows} == {1}, rows
+    assert statuses == ["interrupted", "ok"], statuses
 
 
 def test_rename_map_reaches_lerobots_rename_step():

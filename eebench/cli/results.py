@@ -50,7 +50,8 @@ def runs_cmd(
     with ResultsStore.open(results, create=False) as store:
         df = store.runs(kind)
         if df.empty:
-            raise EEBenchError(f"no runs in results store {store.path}" + (f" of kind {kind!r}" if kind else ""))
+            fix = ": drop --kind, or run one first" if kind else ": run `eebench eval` or `eebench profile` first"
+            raise EEBenchError(f"no runs in results store {store.path}" + (f" of kind {kind!r}" if kind else "") + fix)
         if json_out:
             print_json(records(df))
             return
@@ -163,6 +164,9 @@ def summary_cmd(
             f"{POWER_NOTE})", 80))
 
 
+# the command whose runs fill each exported table (named when the table is empty)
+_FILLED_BY = {"runs": "eval", "profiles": "profile", "distil": "distil"}
+
 @results_app.command("export")
 @scope_options("policy", "exits", "render", "mode", "results")
 def export_cmd(
@@ -239,6 +243,7 @@ def export_cmd(
     if df.empty:
         raise EEBenchError(
             f"nothing to export: the {table} table has no rows" + (f" for {benchmark}" if benchmark else "")
+            + f" (choose another --table or benchmark, or fill it first with `eebench {_FILLED_BY.get(table, 'eval')}`)"
         )
     if fmt == "csv":
         df.to_csv(out, index=False)
