@@ -20,7 +20,6 @@ from typer.core import TyperGroup
 
 from eebench.cli.app import app
 from eebench.cli.options import (
-    check_policy,
     FOLDS_DEFAULT,
     REPEATS_DEFAULT,
     BenchArgument,
@@ -28,6 +27,7 @@ from eebench.cli.options import (
     Json,
     Repeats,
     ScopeOptions,
+    check_policy,
     scope_options,
 )
 from eebench.cli.pareto import OutDir
@@ -142,7 +142,9 @@ def calibrate_cmd(
     target_cost: Annotated[
         float, typer.Option("--target-cost", help="Mean cost per chunk, as a fraction of the full budget's.")
     ],
-    policy: Annotated[str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.", callback=check_policy)] = "smolvla-tiny",
+    policy: Annotated[
+        str, typer.Option("--policy", help="Preset, hub id or checkpoint directory.", callback=check_policy)
+    ] = "smolvla-tiny",
     exits: Annotated[str | None, typer.Option("--exits", help="Exits checkpoint directory.")] = None,
     frames: Annotated[int, typer.Option("--frames", help="Held-out frames to calibrate on (evenly spaced).")] = 64,
     mode: Annotated[str, typer.Option("--mode", help="Run mode: exits, truncate or no-kv-synthesis.")] = "exits",

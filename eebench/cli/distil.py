@@ -33,7 +33,9 @@ def _depths(text: str | None, flag: str) -> list[int] | None:
 def distil(
     ctx: typer.Context,
     policy: Annotated[
-        str | None, typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.", callback=options.check_policy)
+        str | None,
+        typer.Option("--policy", "-p", help="Preset, hub id, or lerobot checkpoint directory.",
+                     callback=options.check_policy),
     ] = None,
     dataset: Annotated[
         str | None, typer.Option("--dataset", help="LeRobotDataset repo id or local dataset root.")

@@ -38,7 +38,9 @@ def _fmt_seconds(s: float | None) -> str:
 def sweep_command(
     spec: Annotated[str | None, typer.Argument(help="A TOML spec file or a built-in name (see --list).")] = None,
     list_specs: Annotated[bool, typer.Option("--list", help="List the built-in specs and exit.")] = False,
-    policy: Annotated[str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).", callback=options.check_policy)] = None,
+    policy: Annotated[
+        str | None, typer.Option("--policy", "-p", help="Policy (overrides the spec's).", callback=options.check_policy)
+    ] = None,
     exits: options.Exits = None,
     tasks: Annotated[str | None, typer.Option("--tasks", help="Tasks (overrides the spec's).")] = None,
     episodes: Annotated[

@@ -67,10 +67,11 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     job = UnitJob(ControlledRecipe(recipe, controller, mode) if req.workers > 1 else recipe, bench.name, who.render,
                   req.seed, req.max_steps, videos_dir=req.videos_dir if req.videos else None,
                   video_episodes=req.videos)
+    handle = ControlledHandle(ep, controller, mode=mode) if req.workers == 1 else None
     with ResultsStore.open(req.results) as store:
         done = produce(
             EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
-            LocalBackend(req.workers, handle=ControlledHandle(ep, controller, mode=mode) if req.workers == 1 else None), device=req.device,
+            LocalBackend(req.workers, handle=handle), device=req.device,
             extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
                    "workers": req.workers, "controller": spec, "controller_params": controller.params()},
             what=spec, show_progress=show_progress)
