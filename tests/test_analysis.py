@@ -6,13 +6,12 @@ from __future__ import annotations
 import json
 import random
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 from analysis_data import FULL, TASKS, make_store
+from helpers import invoke
 
 from eebench.analysis import compose as co
 from eebench.analysis import kv
@@ -120,8 +119,7 @@ def test_compose_rules():
 
 
 def cli(store, *args):
-    return subprocess.run([sys.executable, "-m", "eebench", *args, "--results", str(store)],
-                          capture_output=True, text=True, timeout=300)
+    return invoke(*args, "--results", store)
 
 
 def assert_one_line_error(proc, *needles):

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 import typer
+from helpers import invoke
 from typer.testing import CliRunner
 
 from eebench.budget import Budget
@@ -87,7 +88,7 @@ def test_missing_exits_checkpoint_is_one_line(tmp_path):
 
 
 def test_info_prints_parameter_counts():
-    result = run("info", "--policy", "smolvla-libero", "--json")
+    result = invoke("info", "--policy", "smolvla-libero", "--json")
     assert result.returncode == 0, result.stderr
     record = json.loads(result.stdout)
     assert record["vlm_exits"] == [8, 16, 24] and record["expert_exits"] == [8, 16, 24]
@@ -96,7 +97,7 @@ def test_info_prints_parameter_counts():
 
 
 def test_verify_tiny_passes_as_json():
-    result = run("verify", "--policy", "smolvla-tiny", "--json")
+    result = invoke("verify", "--policy", "smolvla-tiny", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["passed"] and report["full_budget_max_abs_diff"] == 0.0
@@ -107,7 +108,7 @@ def test_verify_tiny_passes_as_json():
 @pytest.mark.slow
 def test_verify_real_size_smolvla_metaworld():
     """The real geometry (450 M parameters, random weights): the same three checks."""
-    result = run("verify", "--policy", "smolvla-metaworld", "--json")
+    result = invoke("verify", "--policy", "smolvla-metaworld", "--json")  # in this process: no second lerobot import
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["passed"] and report["backbone_depth"] == 16 and report["full_budget"] == [16, 16, 10]

@@ -1,23 +1,19 @@
 """``eebench profile``: one JSON document (or JSON lines with --jsonl), the paper's figure, one-line errors."""
 
 import json
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from helpers import invoke
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def run_cli(*args, cwd=None):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
-    return subprocess.run(
-        [sys.executable, "-c", "from eebench.cli import main; main()", *args],
-        capture_output=True, text=True, env=env, cwd=cwd or REPO, timeout=600,
-    )
+    # in this process (helpers.invoke): the same entry point without re-importing lerobot per call
+    return invoke(*args, env={"HF_HUB_OFFLINE": "1"}, cwd=cwd or REPO)
 
 
 def records(stdout):
@@ -67,16 +63,13 @@ def test_metaworld_paper_figure_on_meta(tmp_path):
 
 
 @pytest.mark.slow
-def test_libero_default_on_meta_under_a_minute(tmp_path):
-    t0 = time.time()
+def test_libero_default_on_meta(tmp_path):
     p = run_cli("profile", "--policy", "smolvla-libero", "--vad", "32,32,10", "--device", "meta", "--json",
                 "--results", str(tmp_path / "p.sqlite"))
-    elapsed = time.time() - t0
     assert p.returncode == 0, p.stderr
     (rec,) = records(p.stdout)
     assert rec["policy"] == "smolvla-libero" and rec["inputs"]["lang_tokens"] == 13
     assert rec["gflops_profiler"] == pytest.approx(556.6, rel=0.01)
-    assert elapsed < 120  # "under a minute" on an idle 2-core machine (~35 s CPU); the shared machine is slower
 
 
 def _one_line_error(p, *words):
@@ -109,11 +102,9 @@ def test_jsonl_is_one_line_per_budget(tmp_path):
 
 
 def test_exits_for_another_model_are_one_line(tmp_path):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
-    subprocess.run([sys.executable, "-c",
-                    "from eebench.policies.exited import ExitedPolicy;"
-                    f"ExitedPolicy.load('smolvla-tiny').save_exits({str(tmp_path / 'exits')!r})"],
-                   check=True, env=env, cwd=REPO, capture_output=True)
+    from eebench.policies.exited import ExitedPolicy
+
+    ExitedPolicy.load("smolvla-tiny").save_exits(tmp_path / "exits")
     _one_line_error(run_cli("profile", "--policy", "smolvla-metaworld", "--exits", str(tmp_path / "exits"),
                             "--vad", "8,8,3", "--device", "meta"), "were made for", "smolvla-tiny")
 

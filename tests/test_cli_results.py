@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import invoke
 from storedata import write_eval_info
 from typer.testing import CliRunner
 
@@ -22,11 +23,8 @@ def cli(*args, env=None):
 
 
 def eebench(*args, cwd=ROOT, env=None):
-    """The real entry point in a subprocess (one-line errors are printed by main())."""
-    import os
-
-    return subprocess.run([sys.executable, "-m", "eebench", *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+    """The real entry point, in this process (one-line errors are printed by main())."""
+    return invoke(*args, env=env, cwd=cwd)
 
 
 def test_results_runs_summary_export(small_store, tmp_path):

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
 
 import pytest
-from helpers import CLI, cli_env
+from helpers import invoke
 
 from eebench.budget import Budget
 
 
 def run_cli(*args):
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=600)
+    return invoke(*args)
 
 
 def test_static_controller_executes_exactly_what_vad_executes(tiny):

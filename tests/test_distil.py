@@ -9,7 +9,7 @@ import time
 
 import pytest
 import torch
-from helpers import CLI, ROOT, cli_env
+from helpers import CLI, ROOT, cli_env, invoke
 
 # --- losses: pure functions -------------------------------------------------------------------------
 
@@ -148,8 +148,7 @@ def test_distil_learns_and_beats_truncation(tiny_teacher, tiny_dataset, tmp_path
     assert (tmp_path / "run" / "checkpoints" / "000050" / "training_state.pt").exists()
 
     # The report prints as a table through the CLI.
-    res = subprocess.run([*CLI, "distil", "--report", str(tmp_path / "run")], capture_output=True, text=True,
-                         env=cli_env(), cwd=ROOT, timeout=120)
+    res = invoke("distil", "--report", str(tmp_path / "run"))
     assert res.returncode == 0, res.stderr
     assert "truncation" in res.stdout and "V=4" in res.stdout and "A=6" in res.stdout
 
@@ -160,8 +159,8 @@ def test_distil_learns_and_beats_truncation(tiny_teacher, tiny_dataset, tmp_path
     assert ep.exits.content_hash() == report["exits_hash"]
 
 
-def _distil_cmd(teacher, dataset, out, steps, save_every):
-    return [*CLI, "distil", "--policy", str(teacher), "--dataset", str(dataset), "--out", str(out),
+def _distil_args(teacher, dataset, out, steps, save_every):
+    return ["distil", "--policy", str(teacher), "--dataset", str(dataset), "--out", str(out),
             "--vlm-exits", "2,6", "--expert-exits", "4", "--steps", str(steps), "--lr", "1e-3", "--warmup", "3",
             "--batch-size", "4", "--val-frames", "8", "--log-every", "2", "--save-every", str(save_every)]
 
@@ -171,13 +170,12 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run(tiny_teacher, tiny_dat
 
     steps = 24
     straight = tmp_path / "straight"
-    res = subprocess.run(_distil_cmd(tiny_teacher, tiny_dataset, straight, steps, 4), capture_output=True,
-                         text=True, env=cli_env(), cwd=ROOT, timeout=300)
+    res = invoke(*_distil_args(tiny_teacher, tiny_dataset, straight, steps, 4))  # in this process
     assert res.returncode == 0, res.stderr[-2000:]
 
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(_distil_cmd(tiny_teacher, tiny_dataset, killed, steps, 4), env=cli_env(), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([*CLI, *_distil_args(tiny_teacher, tiny_dataset, killed, steps, 4)], env=cli_env(),
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = killed / "checkpoints" / "last"
     deadline = time.time() + 240
     while not last.exists() and time.time() < deadline and proc.poll() is None:
@@ -187,8 +185,7 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run(tiny_teacher, tiny_dat
     stopped_at = int(last.resolve().name)
     assert stopped_at < steps, "the run ended before it could be killed"
 
-    res = subprocess.run([*CLI, "distil", "--out", str(killed), "--resume"], capture_output=True, text=True,
-                         env=cli_env(), cwd=ROOT, timeout=300)
+    res = invoke("distil", "--out", str(killed), "--resume")
     assert res.returncode == 0, res.stderr[-2000:]
     a = load_file(str(straight / "checkpoints" / "last" / "exits.safetensors"))
     b = load_file(str(killed / "checkpoints" / "last" / "exits.safetensors"))
@@ -212,25 +209,8 @@ def test_mismatched_dataset_is_a_one_line_error(tmp_path, kind):
         features = {**TINY_FEATURES, "observation.state": {"dtype": "float32", "shape": (6,), "names": None}}
         root = make_dataset(tmp_path / "wrongstate", episodes=2, frames=4, features=features)
         expect = "observation.state is 6-d, the policy's is 4-d"
-    res = subprocess.run(
-        [
-            *CLI,
-            "distil",
-            "--policy",
-            "smolvla-tiny",
-            "--dataset",
-            str(root),
-            "--out",
-            str(tmp_path / "o"),
-            "--steps",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        env=cli_env(),
-        cwd=ROOT,
-        timeout=120,
-    )
+    res = invoke("distil", "--policy", "smolvla-tiny", "--dataset", str(root), "--out", str(tmp_path / "o"),
+                 "--steps", "2")
     assert res.returncode == 2, res.stderr[-2000:]
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("eebench: error:")]
@@ -239,12 +219,5 @@ def test_mismatched_dataset_is_a_one_line_error(tmp_path, kind):
 
 
 def test_resume_without_a_run_is_an_error(tmp_path):
-    res = subprocess.run(
-        [*CLI, "distil", "--out", str(tmp_path / "nothing"), "--resume"],
-        capture_output=True,
-        text=True,
-        env=cli_env(),
-        cwd=ROOT,
-        timeout=120,
-    )
+    res = invoke("distil", "--out", str(tmp_path / "nothing"), "--resume")
     assert res.returncode == 2 and res.stderr.startswith("eebench: error: nothing to resume")

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
 
 import pytest
-from helpers import CLI, ROOT, cli_env
+from helpers import ROOT, invoke
 
 
 @pytest.fixture(scope="module")
@@ -19,10 +18,7 @@ def libero_dataset(tmp_path_factory):
 
 
 def _eebench(*args, store=None):
-    env = {**cli_env(), "MUJOCO_GL": "egl"}
-    if store is not None:
-        env["EEBENCH_RESULTS"] = str(store)
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    return invoke(*args, env={} if store is None else {"EEBENCH_RESULTS": store}, cwd=ROOT)
 
 
 @pytest.mark.parametrize("policy", ["pi05-tiny", "pi0-tiny"])

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
 
-from helpers import CLI, ROOT, cli_env
+from helpers import ROOT, invoke
 
 
 def eebench(*args, store):
-    env = {**cli_env(), "MUJOCO_GL": "egl", "EEBENCH_RESULTS": str(store)}
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+    # in this process (helpers.invoke): the same entry point without re-importing lerobot per call
+    return invoke(*args, env={"EEBENCH_RESULTS": store}, cwd=ROOT)
 
 
 def test_two_budgets_two_tasks_write_eight_episodes_then_none(tmp_path):

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import random
-import subprocess
-import sys
 
 import pandas as pd
 import pytest
+from helpers import invoke
 
 from eebench.errors import EEBenchError
 from eebench.heldout import cross_fit, seed_folds
@@ -62,8 +61,7 @@ def test_cross_fit_needs_two_seeds_per_task():
 
 
 def run_cli(*args, env_store):
-    return subprocess.run([sys.executable, "-m", "eebench", *args, "--results", str(env_store)],
-                          capture_output=True, text=True, timeout=300)
+    return invoke(*args, "--results", env_store)
 
 
 def test_best_held_out_cli(small_store):

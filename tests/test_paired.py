@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import itertools
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import invoke
 
 from eebench.analysis.scope import ScopeOptions
 from eebench.budget import Budget
@@ -102,8 +101,7 @@ def test_fold_scheme_deals_balanced_folds_and_repeat_zero_is_sorted():
 
 
 def _cli(store, *args):
-    return subprocess.run([sys.executable, "-m", "eebench", *args, "--results", str(store)],
-                          capture_output=True, text=True, timeout=300)
+    return invoke(*args, "--results", store)
 
 
 def test_best_cli_folds_and_repeats(parity_stores):

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import inspect
 import json
-import subprocess
 
 import pytest
 import torch
-from helpers import CLI, cli_env
+from helpers import invoke
 
 from eebench.budget import Budget
 from eebench.policies.exited import ExitedPolicy
@@ -31,7 +30,7 @@ def noise(pi0):
 
 
 def _cli(*args):
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, env=cli_env(), timeout=600)
+    return invoke(*args)
 
 
 def test_lerobot_internals_we_compose_are_still_there():

@@ -5,12 +5,11 @@ from __future__ import annotations
 import io
 import json
 import re
-import subprocess
-import sys
 
 import pytest
 from analysis_data import FULL, make_store
 from browser import chromium, render
+from helpers import invoke
 
 AXIS = [(8, 16, 10), (4, 16, 10), (16, 8, 10), (16, 4, 10)]
 CELLS = [
@@ -28,8 +27,7 @@ PARTS = ["summary", "heatmap", "pareto", "truncation", "ablation_kv", "compose",
 
 
 def report(store, out, *extra):
-    return subprocess.run([sys.executable, "-m", "eebench", "report", "metaworld", "-o", str(out), "--repeats", "2",
-                           "--results", str(store), *extra], capture_output=True, text=True, timeout=600)
+    return invoke("report", "metaworld", "-o", out, "--repeats", "2", "--results", store, *extra)
 
 
 @pytest.fixture(scope="module")

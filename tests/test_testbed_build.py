@@ -6,7 +6,7 @@ import json
 import subprocess
 
 import pytest
-from helpers import CLI, ROOT, cli_env
+from helpers import CLI, ROOT, cli_env, invoke
 
 # The ci config: one task, 2 episodes per cell; eval budgets (8,8,10) and (8,8,2); exits at 2, 4, 6 on both axes.
 AXIS = {(2, 8, 10), (4, 8, 10), (6, 8, 10), (8, 2, 10), (8, 4, 10), (8, 6, 10)}
@@ -24,9 +24,9 @@ def _cells(frame, mode: str) -> dict[tuple, int]:
 def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     env = {**cli_env(), "MUJOCO_GL": "egl"}
     store, plots = tmp_path / "store.sqlite", tmp_path / "plots"
-    args = [*CLI, "testbed", "build", "--config", "ci", "--root", str(tmp_path / "tb"), "--results", str(store),
+    args = ["testbed", "build", "--config", "ci", "--root", str(tmp_path / "tb"), "--results", str(store),
             "--out", str(plots)]
-    result = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=1500)
+    result = invoke(*args, cwd=ROOT)  # in this process; lerobot-train still runs as its own process
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     manifest = json.loads((tmp_path / "tb" / "ci" / "build.json").read_text())
     assert list(manifest["stages"]) == ["demos", "train", "distil", "profile", "eval", "truncation", "kv", "compose",
@@ -94,7 +94,7 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
 
     # a second build finds every stage done and adds nothing
     counts = {t: db.count(t) for t in ("episodes", "profile_records")}
-    again = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    again = invoke(*args, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     db = ResultsStore.open(store, create=False)
     assert {t: db.count(t) for t in counts} == counts
