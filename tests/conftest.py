@@ -65,3 +65,15 @@ def tiny_teacher(tiny_dataset, tmp_path_factory) -> Path:
     from distil_data import train_teacher
 
     return train_teacher(tiny_dataset, tmp_path_factory.mktemp("teacher") / "ckpt", steps=80, batch_size=8, lr=2e-3)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest test files first. tests/durations.json holds seconds per file (measured with
+    ``pytest -n 0 --durations=0``, summed per file); with one file per worker process (pytest-xdist's
+    ``--dist loadfile``) the files started last are then short ones, and both cores finish together
+    instead of one running a long file alone at the end. A file it does not list goes first (it may
+    be long). Only the order of files changes: tests within a file keep theirs."""
+    import json
+
+    seconds = json.loads((Path(__file__).parent / "durations.json").read_text())
+    items.sort(key=lambda item: -seconds.get(item.path.name, float("inf")))

@@ -70,6 +70,7 @@ def test_libero_default_on_meta(tmp_path):
     (rec,) = records(p.stdout)
     assert rec["policy"] == "smolvla-libero" and rec["inputs"]["lang_tokens"] == 13
     assert rec["gflops_profiler"] == pytest.approx(556.6, rel=0.01)
+    assert rec["gflops_full"] == pytest.approx(636.1, rel=0.01)  # every op counted (the complete convention)
 
 
 def _one_line_error(p, *words):
@@ -125,14 +126,17 @@ def _backbone(rec):
 def test_modes_on_tiny_meta_against_an_independent_count(tmp_path):
     """no-kv-synthesis runs layers V<i<=A, exits synthesises their K/V, truncate adds no exit parameters or FLOPs."""
     store = tmp_path / "p.sqlite"
-    recs = {}
+    recs, fulls = {}, {}
     for mode in ("exits", "no-kv-synthesis", "truncate"):
         p = run_cli("profile", "--policy", "smolvla-tiny", "--device", "meta", "--mode", mode, "--vad", "2,6,10",
                     "--json", "--results", str(store))
         assert p.returncode == 0, p.stderr
         full, budget = profile_docs(p.stdout)
         assert budget["vad"] == [2, 6, 10] and budget["mode"] == mode
-        recs[mode] = budget
+        recs[mode], fulls[mode] = budget, full
+    # the full budget skips nothing, so every mode counts the same (one cached count serves them)
+    counted = {json.dumps([f["gflops_profiler"], f["gflops_full"], f["gflops_breakdown"]]) for f in fulls.values()}
+    assert len(counted) == 1
     # every backbone layer costs the same (same prefix): 2 of 8 layers run with synthesis, 6 without
     assert _backbone(recs["no-kv-synthesis"]) == pytest.approx(_backbone(full) * 6 / 8)
     assert _backbone(recs["exits"]) == pytest.approx(_backbone(full) * 2 / 8)

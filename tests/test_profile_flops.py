@@ -127,9 +127,5 @@ def test_real_size_meta_monotone_and_kv_scaling(metaworld_meta):
     _kv_synthesis_scaling(metaworld_meta, 16, complete_only)
 
 
-@pytest.mark.slow
-def test_libero_full_budget_paper_figure():
-    setup = _setup("smolvla-libero", meta=True)
-    c = count(setup, "32,32,10")
-    assert c.profiler.total * 1e-9 == pytest.approx(556.6, rel=0.01)
-    assert c.complete.total * 1e-9 == pytest.approx(636.1, rel=0.01)
+# The paper's smolvla-libero full-budget figures (556.6 and 636.1 GFLOPs) are counted once, through
+# the command line: tests/test_cli_profile.py::test_libero_default_on_meta.

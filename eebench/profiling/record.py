@@ -269,7 +269,10 @@ def profile_budgets(
     records: list[BudgetProfile] = []
     full = None
     for budget in budgets:
-        ckey = None if key is None else caching.count_key(key, budget, n_lang, mode, dtype, device)
+        # At the full budget no layer is skipped, so every run mode computes the same thing (tested):
+        # one count serves them all.
+        counted_as = modes.DEFAULT_MODE if budget == shape.full_budget else mode
+        ckey = None if key is None else caching.count_key(key, budget, n_lang, counted_as, dtype, device)
         count = store.count(ckey) if ckey is not None else None
         if count is None:
             count = _count(model, budget, n_lang, mode, meta)
