@@ -5,13 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import invoke
+from helpers import invoke as run_cli
 
 from eebench.budget import Budget
-
-
-def run_cli(*args):
-    return invoke(*args)
 
 
 def test_static_controller_executes_exactly_what_vad_executes(tiny):

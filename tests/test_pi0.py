@@ -7,7 +7,7 @@ import json
 
 import pytest
 import torch
-from helpers import invoke
+from helpers import invoke as _cli
 
 from eebench.budget import Budget
 from eebench.policies.exited import ExitedPolicy
@@ -27,10 +27,6 @@ def batch(pi0):
 @pytest.fixture
 def noise(pi0):
     return torch.randn(pi0.noise_shape(2), generator=torch.Generator().manual_seed(3))
-
-
-def _cli(*args):
-    return invoke(*args)
 
 
 def test_lerobot_internals_we_compose_are_still_there():
