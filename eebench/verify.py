@@ -11,7 +11,11 @@ tensor of the policy came from its ``model.safetensors``, reported as ``tensors_
 (a) the full budget equals lerobot's own ``predict_action_chunk`` with the same noise, bit for bit;
 (b) for every backbone layer, K/V synthesised from a state equal what that layer itself projects
     from the same state (lerobot's attention code), within ``KV_TOLERANCE``;
-(c) every budget over the attached exits runs and returns finite actions of the right shape.
+(c) every budget over the attached exits runs and returns finite actions of the right shape. The
+    grid runs through one chunk's shared computation (:mod:`eebench.policies.chunk`, as a controller
+    runs its ladder: the prefix once, each backbone layer once), so it also checks at this policy's
+    size that a shared run equals a fresh ``predict_action_chunk``, bit for bit, for the smallest and
+    the full budget of the grid.
 """
 
 from __future__ import annotations
@@ -50,16 +54,22 @@ class VerifyReport:
     kv_ok: bool
     budgets: list[BudgetCheck] = field(default_factory=list)
     budgets_ok: bool = True
+    shared_vs_fresh_max_abs_diff: dict[str, float] = field(default_factory=dict)
+    """Per budget "(V,A,D)": max |shared run - fresh predict_action_chunk| (must be 0: bit for bit)."""
     seconds: float = 0.0
     tensors_loaded: list[int] | None = None  # (from the checkpoint, in the policy); None: built from a preset
 
     @property
     def passed(self) -> bool:
-        return self.full_budget_ok and self.kv_ok and self.budgets_ok
+        return self.full_budget_ok and self.kv_ok and self.budgets_ok and self.shared_ok
+
+    @property
+    def shared_ok(self) -> bool:
+        return all(d == 0.0 for d in self.shared_vs_fresh_max_abs_diff.values())
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["passed"] = self.passed
+        d["passed"], d["shared_ok"] = self.passed, self.shared_ok
         d["kv_max_abs_diff"] = {str(k): v for k, v in self.kv_max_abs_diff.items()}
         return d
 
@@ -96,16 +106,21 @@ def verify(ep, seed: int = 0, lang_tokens: int | None = None, progress=None) -> 
         k_ref, v_ref = ep.adapter.layer_kv(layer, hidden, position_ids, pad)
         kv[layer] = max(_max_abs(k_syn, k_ref), _max_abs(v_syn, v_ref))
 
-    # (c) every (V, A) over the attached exits.
-    checks = []
-    for v in ep.vlm_exits + [ep.backbone_depth]:
-        for a in ep.expert_exits + [ep.expert_depth]:
-            budget = Budget(v, a, GRID_STEPS)
+    # (c) every (V, A) over the attached exits, through one chunk's shared work; its two ends also fresh.
+    checks, shared = [], {}
+    grid = [Budget(v, a, GRID_STEPS) for v in ep.vlm_exits + [ep.backbone_depth]
+            for a in ep.expert_exits + [ep.expert_depth]]
+    with ep.chunk(dict(batch), noise.clone()) as c:
+        for budget in grid:
             step(f"budget {budget}")
-            actions = ep.predict_action_chunk(dict(batch), budget, noise=noise.clone())
+            actions = shared[budget] = c.run(budget)
             shape = list(actions.shape)
             finite = bool(torch.isfinite(actions).all())
             checks.append(BudgetCheck(budget.as_list(), shape, finite, finite and shape == [1, chunk, action_dim]))
+    fresh = {}
+    for budget in dict.fromkeys([grid[0], grid[-1]]):
+        step(f"budget {budget}, fresh")
+        fresh[str(budget)] = _max_abs(shared[budget], ep.predict_action_chunk(dict(batch), budget, noise=noise.clone()))
 
     return VerifyReport(
         policy=ep.loaded.source,
@@ -121,6 +136,7 @@ def verify(ep, seed: int = 0, lang_tokens: int | None = None, progress=None) -> 
         kv_ok=all(d <= KV_TOLERANCE for d in kv.values()),
         budgets=checks,
         budgets_ok=all(c.ok for c in checks),
+        shared_vs_fresh_max_abs_diff=fresh,
         seconds=time.perf_counter() - start,
         tensors_loaded=list(ep.loaded.meta["tensors_loaded"]) if "tensors_loaded" in ep.loaded.meta else None,
     )

@@ -103,6 +103,7 @@ def test_verify_tiny_passes_as_json():
     assert report["passed"] and report["full_budget_max_abs_diff"] == 0.0
     assert len(report["budgets"]) == 16 and all(b["ok"] for b in report["budgets"])
     assert set(report["kv_max_abs_diff"]) == {str(i) for i in range(1, 9)}
+    assert report["shared_ok"] and report["shared_vs_fresh_max_abs_diff"] == {"(2,2,2)": 0.0, "(8,8,2)": 0.0}
 
 
 @pytest.mark.slow
@@ -112,3 +113,4 @@ def test_verify_real_size_smolvla_metaworld():
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["passed"] and report["backbone_depth"] == 16 and report["full_budget"] == [16, 16, 10]
+    assert report["shared_vs_fresh_max_abs_diff"] == {"(4,4,2)": 0.0, "(16,16,2)": 0.0}  # the cache at real size

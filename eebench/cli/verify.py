@@ -63,6 +63,9 @@ def verify(
         table.add_row(f"(c) {len(report.budgets)} budgets over the exits: finite actions of shape "
                       f"{report.budgets[0].shape if report.budgets else '-'}",
                       f"{len(report.budgets) - len(bad)}/{len(report.budgets)}", mark[report.budgets_ok])
+        fresh = report.shared_vs_fresh_max_abs_diff
+        table.add_row(f"    grid run sharing one chunk's work; {', '.join(fresh)} vs fresh runs, max |diff|",
+                      f"{max(fresh.values()):.3g}", mark[report.shared_ok])
         console.print(table)
         for c in bad:
             console.print(f"[red]budget {tuple(c.vad)}: shape {c.shape}, finite {c.finite}[/red]")
