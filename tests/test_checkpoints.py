@@ -47,6 +47,20 @@ def test_a_checkpoint_missing_one_tensor_fails_naming_it(name, tmp_path):
     assert lines[0].startswith("eebench: error:") and dropped in lines[0] and "missing" in lines[0]
 
 
+def test_loading_a_checkpoint_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """lerobot's config loading writes a temporary JSON it never removes; loading through eebench leaves none."""
+    import tempfile
+
+    from eebench.policies.load import load_policy
+
+    directory = _saved("smolvla-tiny", tmp_path / "ckpt")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    load_policy(str(directory))
+    assert list(scratch.iterdir()) == [] and tempfile.tempdir == str(scratch)
+
+
 def test_a_checkpoint_whose_weights_differ_from_the_policy_fails(tmp_path):
     """A tensor of another shape in model.safetensors is named, never silently skipped."""
     import torch

@@ -19,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -142,6 +144,20 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
     return policy_type
 
 
+@contextmanager
+def _scratch_tempdir():
+    """``tempfile``'s files go to a directory removed afterwards. lerobot's
+    ``PreTrainedConfig.from_pretrained`` writes the parsed config to a ``NamedTemporaryFile(delete=False)``
+    and never removes it: without this every load of a checkpoint left a ``/tmp/tmp*.json``."""
+    saved = tempfile.tempdir
+    with tempfile.TemporaryDirectory(prefix="eebench-load-") as scratch:
+        tempfile.tempdir = scratch
+        try:
+            yield
+        finally:
+            tempfile.tempdir = saved
+
+
 def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     """lerobot's own loading path: config, weights, and the saved pre/post-processors."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -149,7 +165,8 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
 
     local = Path(path_or_id).is_dir()
     try:
-        config = PreTrainedConfig.from_pretrained(path_or_id)
+        with _scratch_tempdir():
+            config = PreTrainedConfig.from_pretrained(path_or_id)
     except Exception as err:  # hub errors come in many classes; classify by message
         if local:
             raise EEBenchError(f"cannot read the config of checkpoint {source!r}: {_first_line(err)} "
