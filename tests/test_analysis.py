@@ -143,8 +143,15 @@ def test_ablation_truncation_cli(tmp_path):
     doc = json.loads(proc.stdout)
     assert [(r["axis"], r["depth"]) for r in doc["rows"]] == [("V", 4), ("V", 8), ("A", 8)]
     assert sorted(p.rsplit(".", 1)[1] for p in doc["files"]) == ["pdf", "png"]
-    text = cli(full, "ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"))
-    assert text.returncode == 0 and "gap_pp" in text.stdout
+    outs = {}
+    for columns in ("200", "80"):  # the table's own width fits 80 columns: nothing folded at 80 either
+        text = invoke("ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"), "--results", full,
+                      env={"COLUMNS": columns})
+        assert text.returncode == 0 and "gap_pp" in text.stdout
+        table = [line for line in text.stdout.splitlines() if not line.startswith("wrote ")]  # paths are as long as they are
+        assert max(map(len, table)) <= 80, text.stdout
+        outs[columns] = text.stdout
+    assert outs["80"] == outs["200"] and "axis V" in outs["80"] and "(4,16,10)" in outs["80"].split()
 
 
 KV_CELLS = [(FULL, "exits"), *(((v, 16, 10), m) for v in (4, 8) for m in ("exits", "no-kv-synthesis"))]

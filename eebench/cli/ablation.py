@@ -50,6 +50,7 @@ def truncation_cmd(
     name = short_policy_name(doc["policy"])
     table = table.fillna(float("nan"))
     shown = table.assign(
+        cut=[f"axis {r.axis}" for r in table.itertuples()],
         budget=[f"({r.V},{r.A},{r.D})" for r in table.itertuples()],
         exits=[_sr(r.exits_rate, r.exits_ci_low, r.exits_ci_high) for r in table.itertuples()],
         truncation=[_sr(r.truncate_rate, r.truncate_ci_low, r.truncate_ci_high) for r in table.itertuples()],
@@ -58,10 +59,10 @@ def truncation_cmd(
         detects=[f"{100 * d:.0f}" if d == d else "-" for d in table["gap_detectable"]],
     )
     print_table(shown, title=f"exits vs truncation: {name} on {benchmark}",
-                columns=["axis", "depth", "budget", "exits", "truncation", "gap_pp", "detects"])
-    print(f"full {Budget(*full_t)}: {_sr(ref['rate'], ref['ci_low'], ref['ci_high'])} ({ref['successes']}/{ref['n']}); "
-          "gap_pp: exits - truncation [95%], paired on the same (task, seed);\n"
-          "detects: the smallest gap these pairs find at 80% power (two-sided 5%)")
+                columns=["budget", "exits", "truncation", "gap_pp", "detects"], heading="cut")
+    print(f"full {Budget(*full_t)}: {_sr(ref['rate'], ref['ci_low'], ref['ci_high'])} ({ref['successes']}/{ref['n']})\n"
+          "gap_pp: exits - truncation [95%], paired on the same (task, seed); detects:\n"
+          "the smallest gap these pairs find at 80% power (two-sided 5%)")
     for path in doc["files"]:
         print(f"wrote {path}")
 
