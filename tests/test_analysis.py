@@ -148,7 +148,7 @@ def test_ablation_truncation_cli(tmp_path):
         text = invoke("ablation", "truncation", "metaworld", "--out", str(tmp_path / "p"), "--results", full,
                       env={"COLUMNS": columns})
         assert text.returncode == 0 and "gap_pp" in text.stdout
-        table = [line for line in text.stdout.splitlines() if not line.startswith("wrote ")]  # paths are as long as they are
+        table = [line for line in text.stdout.splitlines() if not line.startswith("wrote ")]
         assert max(map(len, table)) <= 80, text.stdout
         outs[columns] = text.stdout
     assert outs["80"] == outs["200"] and "axis V" in outs["80"] and "(4,16,10)" in outs["80"].split()
