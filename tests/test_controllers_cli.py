@@ -141,3 +141,28 @@ def test_controller_episodes_are_the_same_on_worker_processes(tmp_path):
         with ResultsStore.open(out, create=False) as store:
             rows[workers] = store.episodes(controller=summary["controller"])[cols].sort_values(["task", "seed"])
     assert rows[1].to_dict("records") == rows[2].to_dict("records")
+
+
+def test_controllers_tables_fit_80_columns_with_shared_and_naive_costs(store_with_controller, tmp_path):
+    """Two tables (success; cost per chunk), each no wider than 80 columns on a wider terminal and
+    unfolded at 80; the controller by its short label, shared beside naive GFLOPs, its full spec below."""
+    out, summary = store_with_controller
+    texts = {}
+    for columns in ("200", "80"):
+        p = run_cli("controllers", "metaworld", "--results", str(out), "--no-plot", env={"COLUMNS": columns})
+        assert p.returncode == 0, p.stderr
+        lines = p.stdout.splitlines()
+        assert max(len(line) for line in lines if " = " not in line) <= 80, p.stdout  # spec lines stay whole
+        texts[columns] = p.stdout
+    text = texts["80"]
+    assert texts["200"] == text
+    success = text[:text.index("cost per action chunk")]
+    (row,) = [line.split() for line in success.splitlines() if line.strip().startswith("adaptive-steps t=0.05 ")]
+    assert row[2] == "free"
+    cost = text[text.index("cost per action chunk"):]
+    (line,) = [line for line in cost.splitlines()
+               if line.strip().startswith("adaptive-steps t=0.05 ") and " = " not in line]
+    shared, naive = (float(x) for x in line.split()[3:5])
+    assert 0 < shared < naive
+    assert f"adaptive-steps t=0.05 = {summary['controller']}" in text.splitlines()
+    assert "D2 (8,8,2)" in text and "naive" in cost

@@ -135,17 +135,19 @@ def best_markdown(doc: dict) -> str:
 
 def controllers_markdown(doc: dict) -> str:
     """Controllers beside the static budgets and the selections (``eebench controllers``), costs per chunk."""
-    from eebench.controllers.base import short_name
+    from eebench.controllers.base import row_label
 
-    rows = [[short_name(r["name"]) if r["kind"] == "controller" else r["name"], r["judged"], _sr(r),
+    rows = [[row_label(r), r["judged"], _sr(r),
              f"{r['successes']}/{r['episodes']}", _delta(r.get("vs_best_static")),
              _num((r.get("vs_best_static") or {}).get("detectable"), ".1f", 100),
-             _num(r["gflops_per_chunk"], ".3g"), _num(r["latency_ms_per_chunk"])]
+             _num(r["gflops_per_chunk"], ".3g"), _num(r.get("gflops_naive_per_chunk"), ".3g"),
+             _num(r["latency_ms_per_chunk"])]
             for r in doc["rows"]]
-    specs = [f"`{short_name(r['name'])}` = `{r['name']}`" for r in doc["rows"] if r["kind"] == "controller"]
+    specs = [f"`{row_label(r)}` = `{r['name']}`" for r in doc["rows"] if r["kind"] == "controller"]
     reference = doc.get("reference") or "the held-out best static budget"
     return (_table(["controller", "judged", "SR (%) [95% CI]", "episodes", f"Δ vs {reference} (pp) [95%]",
-                    "detects (pp)", "GFLOPs per chunk (mean over chunks)", "ms per chunk (mean over chunks)"], rows)
+                    "detects (pp)", "GFLOPs per chunk (mean over chunks)", "naive GFLOPs (every run from scratch)",
+                    "ms per chunk (mean over chunks)"], rows)
             + ("\n\n" + "; ".join(specs) + "." if specs else ""))
 
 

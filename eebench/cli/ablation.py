@@ -105,8 +105,12 @@ def kv_cmd(
         "dSR pp [95%]": [f"{r.delta_sr * 100:+.1f} [{r.delta_ci_low * 100:+.0f},{r.delta_ci_high * 100:+.0f}]"
                          for r in table.itertuples()],
     })
-    print_table(shown, title=f"KV-cache synthesis: {doc['policy']} on {benchmark}, A={full[1]}, D={full[2]}")
-    print(f"w/o: mode no-kv-synthesis, w/: mode exits. VLM: backbone decoder layers that run; VLA: the whole "
+    from eebench.cli.render import print_wrapped
+    from eebench.plots.style import short_policy_name
+
+    print_table(shown, title=f"KV-cache synthesis: {short_policy_name(doc['policy'])} on {benchmark}, "
+                f"A={full[1]}, D={full[2]}")
+    print_wrapped(f"w/o: mode no-kv-synthesis, w/: mode exits. VLM: backbone decoder layers that run; VLA: the whole "
           f"call ({flops} FLOP count); saving (w/o - w/) / w/o; ms: profiled median latency; dSR: w/ - w/o, paired "
           "on the same (task, seed), 95% Newcombe interval; these pairs detect "
           + ", ".join(f"{100 * d:.0f}" if d == d else "-" for d in table["detectable"]) + " pp at 80% power")

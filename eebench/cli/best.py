@@ -56,7 +56,7 @@ def best_cmd(
 
     from eebench.budget import Budget
     from eebench.checks import check_output_file
-    from eebench.cli.render import plain, print_json, print_table
+    from eebench.cli.render import plain, print_json, print_table, print_wrapped
     from eebench.heldout import FoldScheme
     from eebench.select import IN_SAMPLE_NOTE, best_document, write_budget_map
     from eebench.stats import POWER_NOTE
@@ -77,21 +77,22 @@ def best_cmd(
     )
     caps = ", ".join(f"{k}={v:g}" for k, v in doc["caps"].items()) or "no cost cap"
     skipped = doc["tasks_without_budget"]
-    print(
+    print_wrapped(
         f"mean success: full {Budget(*doc['full'])} {doc['full_mean_success'] * 100:.1f}% -> per-task best "
         f"{doc['oracle_mean_success'] * 100:.1f}% ({caps}; full is best on "
         f"{doc['full_is_best']}/{len(doc['budgets'])} tasks"
         + (f"; no budget fits on {len(skipped)} tasks" if skipped else "")
         + ")"
     )
-    print(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {doc['in_sample']['text']}; "
+    print_wrapped(f"per-task best, in-sample ({IN_SAMPLE_NOTE}): {doc['in_sample']['text']}; "
           f"vs full, paired: {_paired_text(doc['in_sample']['vs_full'])}")
     if held_out:
         ho = doc["held_out"]
-        print(f"per-task best, held-out ({ho['how']}): {ho['text']}; vs full, paired: {_paired_text(ho['vs_full'])}")
-        print(f"({POWER_NOTE})")
+        print_wrapped(f"per-task best, held-out ({ho['how']}): {ho['text']}; "
+                      f"vs full, paired: {_paired_text(ho['vs_full'])}")
+        print_wrapped(f"({POWER_NOTE})")
     else:
-        print("(judge it on episodes it did not choose on with --held-out)")
+        print_wrapped("(judge it on episodes it did not choose on with --held-out)")
     if out is not None:
         print(f"wrote {out}")
 

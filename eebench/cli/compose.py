@@ -147,7 +147,7 @@ def profile_hint(table: dict, context, device: str | None) -> str:
 def _print_table(doc: dict, reductions: str) -> None:
     import pandas as pd
 
-    from eebench.cli.render import print_table
+    from eebench.cli.render import print_table, print_wrapped
     from eebench.stats import POWER_NOTE, Paired
 
     rows = []
@@ -161,15 +161,15 @@ def _print_table(doc: dict, reductions: str) -> None:
     def paired(d: dict) -> str:
         return Paired(d["both"], d["only_first"], d["only_second"], d["neither"]).text()
 
-    print(f"rule ({doc['rule']}): {doc['rule_text']}; points: "
+    print_wrapped(f"rule ({doc['rule']}): {doc['rule_text']}; points: "
           + ", ".join(f"{a} -> ({b[0]},{b[1]},{b[2]})" for a, b in doc["points"].items()))
     print(f"joint vs base: success {doc['delta_success_pp']:+.1f} pp, {reductions}")
-    print(f"paired on the same (task, seed), joint - base: {paired(doc['paired'])}")
-    print(f"joint success, in-sample (chosen and reported on the same episodes): {doc['in_sample']['text']}")
+    print_wrapped(f"paired on the same (task, seed), joint - base: {paired(doc['paired'])}")
+    print_wrapped(f"joint success, in-sample (chosen and reported on the same episodes): {doc['in_sample']['text']}")
     if "held_out" in doc:
         ho = doc["held_out"]
-        print(f"joint success, held-out ({ho['how']}): {ho['text']}; vs base, paired: {paired(ho['vs_full'])}; "
+        print_wrapped(f"joint success, held-out ({ho['how']}): {ho['text']}; vs base, paired: {paired(ho['vs_full'])}; "
               "joint chosen per fold: " + ", ".join(str(tuple(c)) for c in ho["joints"]))
     else:
-        print("(judge the choice on episodes it did not choose on with --held-out)")
-    print(f"({POWER_NOTE})")
+        print_wrapped("(judge the choice on episodes it did not choose on with --held-out)")
+    print_wrapped(f"({POWER_NOTE})")

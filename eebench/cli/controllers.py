@@ -65,11 +65,12 @@ def controllers_cmd(
     import pandas as pd
 
     from eebench.checks import check_output_dir
-    from eebench.cli.render import print_json, print_table
-    from eebench.controllers.base import short_name
+    from eebench.cli.render import gflops_text, print_json, print_table
+    from eebench.controllers.base import row_label
     from eebench.controllers.compare import compare
     from eebench.heldout import FoldScheme
     from eebench.plots.controllers import controllers_plot
+    from eebench.plots.style import short_policy_name
     from eebench.store import ResultsStore
 
     scheme = FoldScheme(folds, repeats)
@@ -84,49 +85,50 @@ def controllers_cmd(
     short = {"no selection": "-", "leave-one-task-out": "LOTO", "leave-one-instruction-out": "LOIO",
              "training-free": "free"}
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    paired = lambda r: r.get("vs_best_static") or {}  # noqa: E731
 
     def delta(r) -> str:
-        d = r.get("vs_best_static")
-        if not d or d["difference"] is None:
+        d = paired(r)
+        if d.get("difference") is None:
             return "-"
         return f"{100 * d['difference']:+.0f} [{100 * d['ci_low']:+.0f},{100 * d['ci_high']:+.0f}]"
 
-    table = pd.DataFrame(
-        [
-            {
-                "name": short_name(r["name"]) if r["kind"] == "controller" else r["name"],  # specs in full below
-                "judged": short.get(r["judged"], r["judged"]),
-                "n": r["episodes"],
-                "SR % [95%]": "-"
-                if r["rate"] is None
-                else f"{100 * r['rate']:.1f} [{pct(r['ci_low'])},{pct(r['ci_high'])}]",
-                "Δ pp [95%]": delta(r),
-                "GFLOPs": r["gflops_per_chunk"],
-                "naive_gflops": r.get("gflops_naive_per_chunk"),
-                "ms": r["latency_ms_per_chunk"],
-            }
-            for r in doc["rows"]
-        ]
-    )
-    print_table(table, title=f"controllers: {doc['policy']} on {benchmark} ({doc['render']})",
-                headers={"naive_gflops": "naive", "GFLOPs": "GFLOPs /chunk", "ms": "ms /chunk"})
-    detect = [r["vs_best_static"]["detectable"] for r in doc["rows"] if r.get("vs_best_static", {}).get("detectable")]
-    print(textwrap.fill(f"held-out: {scheme.text()}; LOTO/LOIO: router fitted without the task scored "
+    labels = [row_label(r) for r in doc["rows"]]
+    success = pd.DataFrame([
+        {"name": label, "judged": short.get(r["judged"], r["judged"]), "n": r["episodes"],
+         "SR % [95%]": "-" if r["rate"] is None else f"{100 * r['rate']:.1f} [{pct(r['ci_low'])},{pct(r['ci_high'])}]",
+         "Δ pp [95%]": delta(r), "det": pct(paired(r).get("detectable"))}
+        for label, r in zip(labels, doc["rows"])])
+    cost = pd.DataFrame([
+        {"name": label, "judged": short.get(r["judged"], r["judged"]), "GFLOPs": r["gflops_per_chunk"],
+         "naive": gflops_text(r.get("gflops_naive_per_chunk")),
+         "ms": r["latency_ms_per_chunk"],
+         # no space inside a pair: a long list wraps between budgets, never inside one
+         "executed at": " ".join(f"{b}:{100 * x:.0f}%" for b, x in sorted(r.get("executed", {}).items(),
+                                                                          key=lambda kv: -kv[1])) or "-"}
+        for label, r in zip(labels, doc["rows"])])
+    title = f"controllers: {short_policy_name(doc['policy'])} on {benchmark} ({doc['render']})"
+    sizes = set(success["n"])
+    if len(sizes) == 1:  # one n for every row: said once below, its column's width goes to the names
+        success = success.drop(columns="n")
+    print_table(success, title=title)
+    print(textwrap.fill((f"n: {sizes.pop()} episodes every row; " if len(sizes) == 1 else "")
+          + f"held-out: {scheme.text()}; LOTO/LOIO: router fitted without the task scored "
           "(LOIO: nor the tasks sharing its instruction); in-sample: chosen on the episodes shown; "
           "free: training-free controller; "
-          "GFLOPs, ms: mean per action chunk, every row (episodes weighed by their chunks; "
-          "a controller pays what its runs computed, plus its own time; "
-          "naive: had every run been computed from scratch); "
-          f"Δ: success minus {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed)"
-          + (f"; these pairs detect {100 * min(detect):.0f}-{100 * max(detect):.0f} pp at 80% power (two-sided 5%)"
-             if detect else ""), 80))
+          f"Δ: success minus {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed); "
+          "det: the smallest Δ these pairs detect at 80% power (two-sided 5%)", 80))
     if doc["instruction_groups"]:
         print("tasks sharing an instruction, left out together: "
               + "; ".join(", ".join(g) for g in doc["instruction_groups"]))
-    for r in doc["rows"]:
+    print()
+    print_table(cost, title="cost per action chunk")
+    print(textwrap.fill("GFLOPs, ms: mean per action chunk, every row (episodes weighed by their chunks); "
+          "a controller pays what its runs computed, sharing one chunk's work, plus its own time; "
+          "naive: had every run been computed from scratch; executed at: where its chunks stopped", 80))
+    for label, r in zip(labels, doc["rows"]):
         if r["kind"] == "controller":  # the canonical spec, to copy into `eval --controller`
-            shares = ", ".join(f"{b} {100 * x:.0f}%" for b, x in r["executed"].items())
-            print(f"{short_name(r['name'])}: {r['name']}; chunks executed at {shares or '-'}")
+            print(f"{label} = {r['name']}")
     for p in paths:
         print(f"wrote {p}")
 

@@ -16,11 +16,19 @@ if TYPE_CHECKING:
 SHORT_HEADERS = {"successes": "ok", "ci_low": "low", "ci_high": "high", "latency_ms": "ms", "gflops": "GFLOPs",
                  "full_success": "full", "exits_id": "exits", "started_at": "started"}
 # Cells people copy into the next command: names, ids, budgets.
-COPIED = {"task", "policy", "budget", "best", "benchmark", "render", "exits_id", "id", "kind", "status"}
+COPIED = {"task", "policy", "budget", "best", "benchmark", "render", "exits_id", "id", "kind", "status", "name"}
 
 
 def print_json(doc: Any) -> None:
     print(json.dumps(doc, indent=2, default=str, allow_nan=False))
+
+
+def print_wrapped(text: str, width: int = 80) -> None:
+    """A line of prose under a table, folded at spaces to ``width`` columns (never inside a word or a
+    budget, so every number stays whole and copyable)."""
+    import textwrap
+
+    print(textwrap.fill(text, width, break_long_words=False, break_on_hyphens=False))
 
 
 def gflops_text(value: float | None) -> str:

@@ -165,22 +165,50 @@ class PerTaskController(Controller):
 
 
 def short_name(spec: str) -> str:
-    """A controller spec as a figure or table shows it: the name and its first parameter.
+    """A controller spec as a figure or table shows it: the name, its rule when not the default,
+    and the mean cost its threshold was calibrated for (``@F``, a fraction of the full budget's),
+    else the threshold to three significant figures.
 
-    The first parameter is the one a user varies (a per-chunk controller's ``threshold``);
-    the full canonical spec stays in the JSON.
+    What a user varies, in a label that fits a table column; the full canonical spec stays in
+    the JSON (and under the table).
 
     >>> short_name("adaptive-steps:threshold=0.15,steps=1-2-10,v=8,a=8")
     'adaptive-steps t=0.15'
+    >>> short_name("adaptive-steps:threshold=0.3744922,steps=1-2-10,rule=look-ahead,target=0.3,dataset=d@ab/64")
+    'adaptive-steps/look-ahead @0.3'
     >>> short_name("router LOTO")
     'router LOTO'
     """
-    name, _, params = spec.partition(":")
-    first = params.split(",")[0]
-    if not first:
+    name, _, text = spec.partition(":")
+    params = dict(p.partition("=")[::2] for p in text.split(",") if p)
+    if not params:
         return name
-    key, _, value = first.partition("=")
-    return f"{name} {'t' if key == 'threshold' else key}={value}" if value else f"{name} {key}"
+    if "rule" in params:
+        name += f"/{params['rule']}"
+    if "target" in params:
+        return f"{name} @{params['target']}"
+    if "threshold" in params:
+        return f"{name} t={float(params['threshold']):.3g}"
+    key, value = next(iter(params.items()))
+    return f"{name} {key}={value}" if value else f"{name} {key}"
+
+
+def row_label(row: dict) -> str:
+    """A row of ``eebench controllers`` as its tables and figure show it: a controller by
+    :func:`short_name`, a static budget by its paper label and (V,A,D), a selection by its name.
+
+    >>> row_label({"kind": "static", "name": "static D2 8,8,2", "budget": [8, 8, 2]})
+    'D2 (8,8,2)'
+    >>> row_label({"kind": "static", "name": "static (6,6,2) 6,6,2", "budget": [6, 6, 2]})
+    '(6,6,2)'
+    """
+    if row["kind"] == "controller":
+        return short_name(row["name"])
+    if row["kind"] == "static":
+        label = row["name"].split(" ")[1]
+        budget = "({},{},{})".format(*row["budget"])
+        return budget if label == budget else f"{label} {budget}"
+    return row["name"]
 
 
 def rms_difference(a, b) -> float:

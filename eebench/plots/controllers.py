@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from eebench.controllers.base import short_name
+from eebench.controllers.base import row_label
 from eebench.plots import DEFAULT_PLOT_DIR, slug
 
 METRICS = {"flops": ("gflops_per_chunk", "GFLOPs per action chunk"),
@@ -53,7 +53,7 @@ def _style(doc: dict) -> dict[str, tuple[str, str, str]]:
             color = "darkcyan" if r["kind"] == "router" else COLORS[r["kind"]]
         else:
             color = COLORS[r["kind"]]
-        label = short_name(r["name"]) + SHORT_JUDGED.get(r["judged"], "")
+        label = row_label(r) + SHORT_JUDGED.get(r["judged"], "")
         styles[r["name"], r["judged"]] = (MARKERS[r["kind"]], color, label)
     return styles
 
