@@ -33,6 +33,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -190,6 +191,27 @@ def _worker_unit(job: UnitJob, unit: Unit, index: int) -> list:
     return run_unit(_WORKER["handle"], job, unit, progress)
 
 
+@contextmanager
+def _stopped_on_interrupt(pool):
+    """``with pool``, except that Ctrl-C, SIGTERM or an error stops its workers at once: a
+    ``ProcessPoolExecutor`` leaving its block waits for every unit submitted to it, queued ones
+    included (minutes of episodes after the signal). The episodes they had not reported run
+    again when the command is re-run."""
+    try:
+        yield pool
+    except BaseException:
+        # Python 3.14 has pool.terminate_workers(); before it, the executor's own process table
+        # (read first: shutdown() empties it)
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=10)
+        raise
+    pool.shutdown(wait=True)
+
+
 @dataclass
 class LocalBackend:
     """``workers=1``: every unit here, on ``handle`` (an already loaded policy, else one built
@@ -245,8 +267,8 @@ class LocalBackend:
         todo, attempts = list(range(len(units))), 0
         try:
             while todo:
-                with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
-                                         initargs=(threads, events)) as pool:
+                with _stopped_on_interrupt(ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                                               initargs=(threads, events))) as pool:
                     futures = {}
                     for i in todo:
                         left = units[i].without(reported[i])

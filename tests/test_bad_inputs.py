@@ -572,6 +572,44 @@ def test_interrupted_run_says_what_was_kept(args, signum, status, tmp_path):
         _rerun_completes_without_duplicates(args, store, kept, tmp_path)
 
 
+def _children(pid: int) -> set[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return {int(x) for x in f.read().split()}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_sigterm_stops_local_workers_at_once(tmp_path):
+    """SIGTERM to `eval --workers 2` with units queued behind the running ones: the command ends in
+    seconds (its workers stopped, the queued units dropped), not when the work it was given is done."""
+    store = tmp_path / "s.sqlite"
+    vads = [x for v in ("2,2,1", "4,4,1", "6,6,1", "8,8,1") for x in ("--vad", v)]
+    args = [*CLI, "eval", *SHORT, *vads, "--max-steps", "40", "--workers", "2", "--results", str(store)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**cli_env(), "MUJOCO_GL": "egl"}, cwd=tmp_path)
+    _wait_for_episode(store, proc)
+    workers = _children(proc.pid)
+    start = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    waited = time.monotonic() - start
+    line = assert_one_line(subprocess.CompletedProcess(args, proc.returncode, out, err), 143, "eebench: interrupted")
+    assert "kept in" in line and "run the same command again" in line
+    # 4 units of 50 episodes x 40 steps: minutes of work left when the signal came
+    assert waited < 30, f"{waited:.0f} s from SIGTERM to exit"
+    time.sleep(1)
+    assert not [pid for pid in workers if _alive(pid)], "worker processes outlived the command"
+    with sqlite3.connect(store) as conn:
+        kept = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+    assert 1 <= kept < 200
+
+
 def _rerun_completes_without_duplicates(args: list[str], store: Path, kept: int, tmp_path: Path) -> None:
     """The same command again runs only the missing episodes: the store ends with every (task,
     budget, mode, episode, seed) of the sweep exactly once and a finished run."""

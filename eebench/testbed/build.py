@@ -323,8 +323,13 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
             tmp.write_text(json.dumps(kept, indent=2))
             tmp.replace(calibrations)
         specs += [doc["spec"] for doc in kept[key]]
+    # Targets that calibrate to one threshold (a controller whose cost floor is above them) give one
+    # controller: it is evaluated once, under the first such target's spec.
+    evaluated_as = {}
+    for spec in specs:
+        evaluated_as[spec] = next((s for s in evaluated_as.values() if _same_decisions(s, spec)), spec)
     success, ran, identity = {}, set(), None
-    for spec in dict.fromkeys(specs):  # two targets can calibrate to one threshold
+    for spec in dict.fromkeys(evaluated_as.values()):
         out = evaluate_controller(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
@@ -338,9 +343,19 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
             ran |= set(json.loads(counts))
     # a controller's cost per chunk is priced by the profiles of the budgets it ran (per phase)
     profiles = profile(sorted(ran))
-    calibrated = [{k: d[k] for k in ("spec", "target_cost", "achieved_cost", "cost_floor", "dataset")}
-                  for key in kept for d in kept[key] if d["spec"] in success]
+    calibrated = [{**{k: d[k] for k in ("spec", "target_cost", "achieved_cost", "cost_floor", "dataset")},
+                   "evaluated_as": evaluated_as[d["spec"]]}
+                  for key in kept for d in kept[key] if d["spec"] in evaluated_as]
     return {"success": success, "budgets_run": sorted(ran), "profiles": profiles, "calibrated": calibrated}
+
+
+def _same_decisions(a: str, b: str) -> bool:
+    """Whether two controller specs differ only in the target cost they were calibrated for."""
+    from dataclasses import replace as changed
+
+    from eebench.controllers import parse_controller
+
+    return changed(parse_controller(a), target=None).spec == changed(parse_controller(b), target=None).spec
 
 
 def with_overrides(config: TestbedConfig, **overrides) -> TestbedConfig:
