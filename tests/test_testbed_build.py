@@ -61,7 +61,8 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     # calibrated on the demos' held-out frames at three target costs (two may share a threshold)
     calibrated = manifest["stages"]["controllers"]["output"]["calibrated"]
     specs = set(ran["controller"])
-    assert {c["target_cost"] for c in calibrated} == {0.3, 0.5, 0.7} and specs == {c["evaluated_as"] for c in calibrated}
+    assert {c["target_cost"] for c in calibrated} == {0.3, 0.5, 0.7}
+    assert specs == {c["evaluated_as"] for c in calibrated}
     assert all(",target=" in s and ",dataset=demos@" in s for s in specs)
     assert len(ran) == 2 * len(specs) and all(ran["chunks"] > 0)
     budgets_run = {tuple(map(int, b.split(","))) for b in manifest["stages"]["controllers"]["output"]["budgets_run"]}
