@@ -67,13 +67,6 @@ def tiny_teacher(tiny_dataset, tmp_path_factory) -> Path:
     return train_teacher(tiny_dataset, tmp_path_factory.mktemp("teacher") / "ckpt", steps=80, batch_size=8, lr=2e-3)
 
 
-def pytest_xdist_auto_num_workers(config):
-    """``-n auto``: one worker process more than there are cores (pyproject's ``--maxprocesses``
-    caps it). Many tests wait on a subprocess, a server or a signal, so with one worker per core a
-    core idles while its worker waits; one more keeps both busy."""
-    return (os.cpu_count() or 1) + 1
-
-
 def pytest_collection_modifyitems(config, items):
     """Longest test files first. tests/durations.json holds seconds per file (measured with
     ``pytest -n 0 --durations=0``, summed per file); with one file per worker process (pytest-xdist's

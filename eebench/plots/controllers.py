@@ -22,8 +22,10 @@ METRICS = {"flops": ("gflops_per_chunk", "GFLOPs per action chunk"),
            "latency": ("latency_ms_per_chunk", "Latency per action chunk (ms)")}
 MARKERS = {"best-static": "P", "oracle": "h", "router": "X", "controller": "*"}
 COLORS = {"best-static": "tab:brown", "oracle": "tab:red", "router": "tab:cyan", "controller": "tab:pink"}
-# controllers from `eval --controller` each get their own colour, in this order
-CONTROLLER_COLORS = ("tab:pink", "tab:olive", "tab:gray", "gold", "darkviolet", "teal")
+# controllers from `eval --controller` each get their own colour, in this order: none of them the
+# static axes' (blue, orange, green, purple) or the selections' (brown, red, cyan)
+CONTROLLER_COLORS = ("tab:pink", "tab:olive", "tab:gray", "gold", "darkviolet", "navy", "crimson", "darkgoldenrod",
+                     "magenta", "slategray", "lime", "black")
 SHORT_JUDGED = {"in-sample": " (in-sample)", "held-out": " (held-out)", "leave-one-task-out": "",
                 "leave-one-instruction-out": ""}
 
@@ -92,8 +94,13 @@ def _panel(ax, doc: dict, col: str, xlabel: str, styles: dict) -> None:
     ax.set_ylim(*fit_percent_range([r["ci_low"] for r in shown], [r["ci_high"] for r in shown]))
     xs = [r[col] for r in shown if r[col] > 0]
     if xs:
+        from matplotlib.ticker import FuncFormatter
+
         ax.set_xscale("log")
         ax.set_xlim(min(xs) / 1.25, max(xs) * 1.25)
+        plain = FuncFormatter(lambda x, _: f"{x:g}")  # 0.2, 0.3, 100: not 2x10^-1
+        ax.xaxis.set_major_formatter(plain)
+        ax.xaxis.set_minor_formatter(plain)
     ax.grid(alpha=0.3, which="both")
 
 
