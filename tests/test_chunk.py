@@ -221,6 +221,12 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
     assert doc["dataset"].startswith(tiny_dataset.name + "@") and doc["dataset"].endswith("/3")
     assert doc["achieved_cost"] <= 0.7 or doc["achieved_cost"] == doc["cost_floor"]
     assert doc["cost_floor"] <= doc["achieved_cost"] <= doc["cost_ceiling"]
+    # priced on the inputs `eebench profile` counts, so a target is the fraction `eebench controllers`
+    # reports (a frame's own instruction is shorter than the profile's 48 language tokens)
+    from eebench.profiling.record import profile_budgets
+
+    [full] = profile_budgets("smolvla-tiny", device="meta")
+    assert doc["full_gflops"] == pytest.approx(full.gflops_profiler, rel=1e-9)
     for bad, what in (
         (["--target-cost", "0"], "--target-cost 0.0 must be"),
         (["--dataset", "/nonexistent"], "not a local LeRobotDataset"),

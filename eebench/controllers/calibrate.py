@@ -107,7 +107,10 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
     held = split_frames(data, frames).val
     full = ep.full_budget
     device_of = next(ep.policy.parameters()).device
-    prices = _prices(ep, controller, ep.loaded.preprocessor(collate(data, held[:1])), mode)
+    # priced on the inputs `eebench profile` counts (its sample batch), as `eebench controllers`
+    # prices the episodes: a frame's own (shorter) instruction made the full budget 0.23 GFLOPs on
+    # the testbed against the profile's 0.38, and the targets then meant other fractions there
+    prices = _prices(ep, controller, ep.sample_batch(1, lang_tokens=ep.default_lang_tokens), mode)
     per_frame = []
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -143,7 +146,7 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
 
 def _prices(ep, controller, batch: dict, mode: str) -> dict:
     """Per budget the controller may run (and the full one): GFLOPs per phase of a fresh run on
-    ``batch`` (a calibration frame), counted once in the profiler convention (``eebench profile``'s)."""
+    ``batch`` (the profile's sample inputs), counted once in the profiler convention (``eebench profile``'s)."""
     import torch
 
     from eebench.controllers.cost import PhaseCost

@@ -200,6 +200,13 @@ class ExitedPolicy:
         finally:
             chunk.close()
 
+    @property
+    def default_lang_tokens(self) -> int:
+        """The prompt length ``eebench profile`` counts unless told (``--lang-tokens``): the preset's,
+        else the tokenizer's maximum (lerobot pads every prompt to it)."""
+        preset = self.loaded.preset
+        return preset.lang_tokens if preset else self.policy.config.tokenizer_max_length
+
     def sample_batch(self, batch_size: int = 1, lang_tokens: int | None = None, seed: int = 0) -> dict:
         return self.adapter.sample_batch(batch_size, lang_tokens, seed)
 

@@ -149,7 +149,7 @@ class PolicyShape:
                     "image_shape": [list(f.shape) for f in cfg.image_features.values()],
                     "image_size": preset.image_size if preset else list(cfg.image_features.values())[0].shape[-1],
                     "chunk_size": cfg.chunk_size, "backbone_depth": ep.backbone_depth, "expert_depth": ep.expert_depth},
-            lang_tokens=preset.lang_tokens if preset else cfg.tokenizer_max_length,
+            lang_tokens=ep.default_lang_tokens,
             structure_hash=ep.structure_hash(), build_s=build_s,
         )
 
