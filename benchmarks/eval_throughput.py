@@ -1,6 +1,8 @@
 """Evaluation throughput (episodes per minute) in one run: eebench at batch 1 against batched
 rollouts, one process against local workers and a local Ray instance with two actors, and
-lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference.
+lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference, and eebench rendering
+every observation (as it did before it rendered only those the policy reads) beside it: the
+before/after ratio of that cut, same episodes, rows checked equal.
 
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy (or its size)
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py --policy smolvla-tiny --episodes 4 --max-steps 20
@@ -21,6 +23,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -98,6 +101,28 @@ class StepClock:
         return {k: 1e3 * v / max(1, steps) for k, v in s.items()}
 
 
+EVERY_FRAME = "eebench, every frame rendered"
+
+
+@contextmanager
+def _every_frame_rendered(on: bool):
+    """Meta-World renders every observation, read or not (what it did before rendering only the
+    frames the policy reads; lerobot's env always does): ``render_next`` pinned to True."""
+    from eebench.envs.metaworld import _env_class
+
+    env_cls = _env_class()
+    if not on:
+        yield
+        return
+    # a data descriptor outranks the instance's attribute, which the setter still keeps for after
+    env_cls.render_next = property(lambda self: True,
+                                   lambda self, value: self.__dict__.__setitem__("render_next", value))
+    try:
+        yield
+    finally:
+        del env_cls.render_next
+
+
 def _store_episodes(results, task: str, policy: str, look) -> float:
     """Seconds to write ``results`` to a fresh results store through its real write path."""
     import tempfile
@@ -167,20 +192,27 @@ def main() -> None:
         print(f"{name:<34} batch {batch:>2}: {wall:8.1f} s  {_rate(E, wall):7.2f} episodes/min", flush=True)
 
     kw = dict(look=look, max_steps=args.max_steps, budgets=[full])
-    for b in batches:  # eebench, one process, with the per-step breakdown
-        run_task(ep, ref, b, batch_size=b, **{**kw, "max_steps": 2})  # warm-up: envs of every slot exist
-        clock = StepClock().install(ep)
-        try:
-            t0 = time.perf_counter()
-            out = run_task(ep, ref, E, batch_size=b, **kw)
-            clock.seconds["store"] += _store_episodes(out, ref.name, policy, look)
-            wall = time.perf_counter() - t0
-        finally:
-            clock.remove()
-        steps = sum(r.steps for r in out)
-        batch_steps = -(-steps // b)  # vector steps: one policy call serves b episodes
-        record("eebench, one process", b, wall, steps=steps,
-               per_step_ms=clock.per_step_ms(wall, steps), per_batch_step_ms=clock.per_step_ms(wall, batch_steps))
+    rows_of = {}
+    for every_frame in (True, False):  # before (every observation rendered) and after (only those the policy reads)
+        name = EVERY_FRAME if every_frame else "eebench, one process"
+        for b in batches:  # with the per-step breakdown
+            with _every_frame_rendered(every_frame):
+                run_task(ep, ref, b, batch_size=b, **{**kw, "max_steps": 2})  # warm-up: envs of every slot exist
+                clock = StepClock().install(ep)
+                try:
+                    t0 = time.perf_counter()
+                    out = run_task(ep, ref, E, batch_size=b, **kw)
+                    clock.seconds["store"] += _store_episodes(out, ref.name, policy, look)
+                    wall = time.perf_counter() - t0
+                finally:
+                    clock.remove()
+            steps = sum(r.steps for r in out)
+            batch_steps = -(-steps // b)  # vector steps: one policy call serves b episodes
+            rows_of[name, b] = [(r.seed, r.success, r.steps, r.reward) for r in out]
+            record(name, b, wall, steps=steps, per_step_ms=clock.per_step_ms(wall, steps),
+                   per_batch_step_ms=clock.per_step_ms(wall, batch_steps))
+    # the same episodes either way: rendering only what the policy reads changes no row
+    assert all(rows_of[EVERY_FRAME, b] == rows_of["eebench, one process", b] for b in batches)
 
     job = lambda b: UnitJob(recipe, "metaworld", str(look), 1000, args.max_steps, b, args.threads)  # noqa: E731
     b_par = max(1, max(batches) // args.workers)  # each worker gets a share of one batch
@@ -240,13 +272,24 @@ def main() -> None:
         + (f" (Ray's own start: {next(r['startup_s'] for r in rows if 'startup_s' in r):.1f} s)."
            if any("startup_s" in r for r in rows) else "."), "",
     ]
+    lines += [
+        "Rendering only the observations the policy reads (each n_action_steps-th; the rest of a chunk's "
+        "actions come from its queue) against rendering every one, same episodes (rows identical, checked):", "",
+        "| batch | every frame, episodes/min | only read frames, episodes/min | after / before |",
+        "|---:|---:|---:|---:|",
+        *[f"| {b} | {before['episodes_per_min']:.2f} | {after['episodes_per_min']:.2f} | "
+          f"{after['episodes_per_min'] / before['episodes_per_min']:.2f}x |"
+          for b in batches
+          for before in [next(r for r in rows if r["config"] == EVERY_FRAME and r["batch_size"] == b)]
+          for after in [next(r for r in rows if r["config"] == "eebench, one process" and r["batch_size"] == b)]], "",
+    ]
     split = [r for r in rows if "per_step_ms" in r]
     if split:
         lines += [
-            "Where an episode step's time goes (eebench, one process; ms per episode step, share of the wall "
-            "time; simulator excludes rendering; store: writing the episodes to a results store):", "",
-            "| batch | " + " | ".join(PARTS) + " |", "|---:|" + "---:|" * len(PARTS),
-            *[f"| {r['batch_size']} | " + " | ".join(
+            "Where an episode step's time goes (eebench in one process, both ways; ms per episode step, share of "
+            "the wall time; simulator excludes rendering; store: writing the episodes to a results store):", "",
+            "| configuration | batch | " + " | ".join(PARTS) + " |", "|---|---:|" + "---:|" * len(PARTS),
+            *[f"| {r['config']} | {r['batch_size']} | " + " | ".join(
                 f"{r['per_step_ms'][k]:.2f} ({100 * r['per_step_ms'][k] * r['steps'] / 1e3 / r['wall_s']:.0f}%)"
                 for k in PARTS) + " |" for r in split], "",
         ]

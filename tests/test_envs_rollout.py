@@ -135,6 +135,29 @@ def test_batch_of_four_equals_batch_of_one(tiny):
     assert len({r.reward for r in together}) == 4  # four different episodes, not one four times
 
 
+def test_only_the_frames_the_policy_reads_are_rendered(tiny, monkeypatch):
+    """Meta-World renders an observation only where the policy runs the model on it (once per
+    n_action_steps, plus the reset); recording frames renders every step; rows are the same."""
+    from eebench.envs.metaworld import _env_class
+
+    renders = []
+    base = _env_class().__mro__[1]  # lerobot's MetaworldEnv: its _format_raw_obs renders
+    original = base._format_raw_obs
+    monkeypatch.setattr(base, "_format_raw_obs", lambda self, raw: renders.append(1) or original(self, raw))
+    kw = dict(look=Look("fast", 64), max_steps=20, record_actions=True)
+    [lazy] = run_task(tiny, "reach", 1, **kw)
+    lazy_renders = len(renders)
+    renders.clear()
+    [full] = run_task(tiny, "reach", 1, keep_frames=True, **kw)
+    n_action_steps = tiny.policy.config.n_action_steps
+    assert full.steps == lazy.steps == 20 and len(renders) == 21  # the reset and every step
+    # the reset's frame (read at step 0), then the one each later model run reads (steps k, 2k, ...;
+    # the last, at step 20, is cut off by the step limit after its frame was rendered)
+    assert n_action_steps > 1 and lazy_renders == 1 + 20 // n_action_steps
+    assert (lazy.success, lazy.reward, lazy.chunk_calls) == (full.success, full.reward, full.chunk_calls)
+    np.testing.assert_array_equal(lazy.actions, full.actions)
+
+
 def test_workers_equal_in_process(tiny):
     """The one pool (eebench.backends.LocalBackend): two spawned workers, each rebuilding the policy
     from its recipe, give the rows this process gives, every episode reported as it ends."""

@@ -209,6 +209,13 @@ def _env_class():
         def __init__(self, task: str, look: Look = Look(), **kwargs: Any):
             self.look = look
             self.raw_obs = None  # the 39-d Meta-World state behind the last observation (scripted experts need it)
+            # Whether the next observation's pixels are rendered. A rollout whose policy reads only
+            # every n_action_steps-th observation (the rest come from its action queue) turns it off
+            # for the others: rendering was 50-60% of a batched episode step. Off, the observation
+            # keeps the last rendered pixels (``stale`` says so) and a fresh agent_pos.
+            self.render_next = True
+            self.stale = False
+            self._pixels = None
             super().__init__(
                 task=task,
                 obs_type="pixels_agent_pos",
@@ -251,8 +258,13 @@ def _env_class():
 
         def _format_raw_obs(self, raw_obs):
             self.raw_obs = raw_obs
+            if not self.render_next and self._pixels is not None:
+                self.stale = True
+                return {"pixels": self._pixels, "agent_pos": raw_obs[:4]}
             self._make_current()
-            return super()._format_raw_obs(raw_obs)
+            observation = super()._format_raw_obs(raw_obs)
+            self._pixels, self.stale = observation["pixels"], False
+            return observation
 
         def expert_action(self):
             """The scripted Meta-World expert's action for the current state, clipped to the action box."""

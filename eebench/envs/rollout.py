@@ -290,11 +290,7 @@ def run_episodes(
     ``latencies_ms`` are the batch's chunk inferences while that episode ran.
     """
     import gymnasium as gym
-    import numpy as np
-    import torch
-    from lerobot.envs import preprocess_observation
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, FreezeAfterEpisodeEnd
-    from lerobot.utils.constants import ACTION
+    from lerobot.envs.utils import FreezeAfterEpisodeEnd
 
     spec = benchmark if isinstance(benchmark, Benchmark) else benchmark_spec(benchmark)
     n = len(envs)
@@ -309,10 +305,34 @@ def run_episodes(
         cuda = False
     vec = gym.vector.SyncVectorEnv([lambda env=env: FreezeAfterEpisodeEnd(env) for env in envs])
     limit = int(max_steps or spec.step_limit(envs[0]))
-    descriptions = [env.task_description for env in envs]
 
     policy.reset()
     act = _ChunkedActions(policy, EpisodeNoise.for_policy(policy, seeds))
+    # Envs that can skip rendering (Meta-World's ``render_next``) render only the observations the
+    # policy reads: those of the steps where it runs the model (and every one of a recorded episode).
+    lazy = [act.chunked and hasattr(env, "render_next") and not frames_for[j] for j, env in enumerate(envs)]
+    try:
+        return _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit, lazy, frames_for,
+                              record_actions, on_step, cuda)
+    finally:
+        for env in envs:
+            if hasattr(env, "render_next"):
+                env.render_next = True  # the env may be reused (cached) by code that reads every frame
+
+
+def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit, lazy, frames_for, record_actions,
+                   on_step, cuda) -> list[dict]:
+    import numpy as np
+    import torch
+    from lerobot.envs import preprocess_observation
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+    from lerobot.utils.constants import ACTION
+
+    policy, n = handle.policy, len(envs)
+    descriptions = [env.task_description for env in envs]
+    for env in envs:
+        if hasattr(env, "render_next"):
+            env.render_next = True
     observation, _ = vec.reset(seed=[int(s) for s in seeds], options={NEW_ROLLOUT_OPTION: True})
     frames: list[list | None] = [None] * n
     for j in range(n):
@@ -327,10 +347,16 @@ def run_episodes(
     policy.eval()
     step = 0
     while not done.all() and step < limit:
-        batch = preprocess_observation(observation)
-        batch["task"] = list(descriptions)
-        batch = handle.preprocessor(env_pre(batch))
         runs_model = act.runs_model()
+        if runs_model or not act.chunked:
+            stale = [envs[j].task for j in range(n) if lazy[j] and not done[j] and envs[j].stale]
+            if runs_model and stale:  # never: the model reads only what was rendered for it
+                raise RuntimeError(f"the policy would read an unrendered frame of {stale} at step {step}")
+            batch = preprocess_observation(observation)
+            batch["task"] = list(descriptions)
+            batch = handle.preprocessor(env_pre(batch))
+        else:  # the action comes from the queue: the observation is not read
+            batch = None
         t0 = time.perf_counter()
         with torch.inference_mode():
             action = act(batch)
@@ -340,6 +366,10 @@ def run_episodes(
             latencies.append((step, (time.perf_counter() - t0) * 1000.0))
         action = env_post({ACTION: handle.postprocessor(action)})[ACTION]
         action_np = action.to("cpu").numpy()
+        reads_next = act.runs_model()  # whether the next step runs the model on the observation this one returns
+        for env, skip in zip(envs, lazy):
+            if skip:
+                env.render_next = reads_next
         observation, rew, terminated, truncated, info = vec.step(action_np)
         step += 1
         ok = _step_successes(info, n)
