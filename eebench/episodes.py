@@ -52,6 +52,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from eebench.backends import PolicyRecipe, Unit, UnitJob
@@ -229,6 +230,11 @@ def produce(log: EpisodeLog, units: Sequence[Unit], job: UnitJob, backend: Any, 
     from eebench.envs.progress import EpisodeBar
 
     pending = log.pending(units)
+    # the exits checkpoint by path, so a later command that adds episodes to this scope (compose
+    # --run, the commands a missing-episodes error prints) runs them with the same exits
+    exits = getattr(job.policy, "exits", None)
+    if exits is not None:
+        extra = {**(extra or {}), "exits": str(Path(exits).expanduser().resolve())}
     out: dict = {"written": 0, "skipped": sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending),
                  "store": str(log.store.path)}
     if pending:

@@ -266,3 +266,31 @@ def test_compose_run_evaluates_the_missing_joint_budget(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["joint"]["budget"] == [4, 4, 3] and doc["joint"]["n"] == 2
+
+
+@pytest.mark.parametrize("kept", [True, False], ids=["path-kept", "path-unknown"])
+def test_compose_run_uses_the_scopes_exits_or_refuses(tmp_path, kept):
+    """The eval runs keep their exits folder (run extra ``exits``), which compose --run and the
+    printed commands reuse; a store whose runs do not say it gets --exits DIR asked for, and
+    --run refuses rather than evaluate with the policy's untrained exits."""
+    from analysis_data import POLICY, TASKS
+
+    from eebench.analysis.commands import eval_command
+    from eebench.analysis.scope import ScopeOptions
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path, exits = tmp_path / "s.sqlite", str(tmp_path / "exits")
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy=POLICY, exits_id="exits:abc", device="cpu",
+                              argv=["eebench", "testbed", "build"],
+                              extra={"max_steps": 10, **({"exits": exits} if kept else {})})
+        store.add_episodes(run, [EpisodeRecord(POLICY, "exits:abc", "metaworld", group, task, Budget(*b), e, 1000 + e,
+                                               e % 2 == 0, 10, 1.0, 5.0, render="fast@64", mode="exits")
+                                 for b in (FULL, (FULL[0], FULL[1], 2)) for group, task in TASKS for e in range(4)])
+        store.finish_run(run, "ok")
+    with ResultsStore.open(path, create=False) as store:
+        found = co.compose_in_store(store, "metaworld", ScopeOptions(), "paired-non-inferior", "gflops", 0.05)
+    assert found.context.exits == (exits if kept else None) and found.context.exits_unknown is (not kept)
+    line = eval_command(found.context, [(4, 16, 10)], "exits", ["reach-v3"])
+    assert (f"--exits {exits}" if kept else "--exits DIR") in line

@@ -41,6 +41,13 @@ class EvalContext:
     episodes: int = 10
     seed: int = 1000
     max_steps: int | None = None
+    exits_id: str | None = None  # the stored exits identity of those episodes
+
+    @property
+    def exits_unknown(self) -> bool:
+        """The episodes ran a trained exits checkpoint whose folder their runs do not name (runs
+        written before eebench kept it): a new eval without ``--exits DIR`` would run other exits."""
+        return self.exits is None and bool(self.exits_id) and self.exits_id.startswith("exits:")
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,8 @@ def _vads(budgets) -> str:
 
 def _policy_opts(ctx: EvalContext) -> str:
     opts = f"--policy {shlex.quote(ctx.policy)}"
+    if ctx.exits_unknown:
+        return opts + " --exits DIR"  # DIR: the folder distil wrote; the store does not say which
     return opts + (f" --exits {shlex.quote(ctx.exits)}" if ctx.exits else "")
 
 
@@ -107,9 +116,11 @@ def eval_context(store: ResultsStore, scope: Scope) -> EvalContext:
     seed = int(at_full["seed"].min()) if len(at_full) else 1000
     runs = store.runs("eval")
     runs = runs[runs["id"].isin(set(ep["run_id"]))]
-    max_steps = {json.loads(x or "{}").get("max_steps") for x in runs["extra"]} - {None}
-    exits = None
-    for command in runs["command"].dropna():
+    extras = [json.loads(x or "{}") for x in runs["extra"]]
+    max_steps = {x.get("max_steps") for x in extras} - {None}
+    recorded = {x["exits"] for x in extras if x.get("exits")}
+    exits = recorded.pop() if len(recorded) == 1 else None
+    for command in runs["command"].dropna() if exits is None else []:  # runs written before the path was kept
         words = shlex.split(command)
         for i, w in enumerate(words):
             if w == "--exits" and i + 1 < len(words):
@@ -117,4 +128,4 @@ def eval_context(store: ResultsStore, scope: Scope) -> EvalContext:
             elif w.startswith("--exits="):
                 exits = w.split("=", 1)[1]
     return EvalContext(scope.policy, exits, scope.benchmark, scope.render, episodes, seed,
-                       max_steps.pop() if len(max_steps) == 1 else None)
+                       max_steps.pop() if len(max_steps) == 1 else None, exits_id=scope.exits_id)

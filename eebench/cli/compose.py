@@ -99,6 +99,11 @@ def compose_cmd(
                 f"{what} on {len(missing_tasks)} task(s) "
                 f"(evaluate it: {command}; or add --run)"
             )
+        if context.exits_unknown:  # else --run would evaluate with the policy's untrained exits
+            raise EEBenchError(
+                f"the episodes were written with exits {scope.exits_id}, but their runs do not say where that "
+                f"checkpoint is, so --run cannot add episodes with it: run {command} (DIR: the folder distil wrote)"
+            )
         co.evaluate_joint(context, list(lacking), missing_tasks, results, show_progress=True)  # on stderr
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
