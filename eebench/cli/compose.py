@@ -161,7 +161,10 @@ def _print_table(doc: dict, reductions: str) -> None:
         rows.append({"version": version.capitalize(), "(V,A,D)": "({},{},{})".format(*r["budget"]),
                      "SR (%)": f"{r['success'] * 100:.1f} [{r['ci_low'] * 100:.1f}, {r['ci_high'] * 100:.1f}]",
                      "latency (ms)": r["latency_ms"], "GFLOPs": r["gflops"]})
-    print_table(pd.DataFrame(rows), title=f"base and joint budget: {doc['policy']} on {doc['benchmark']}")
+    from eebench.plots.style import short_policy_name
+
+    print_table(pd.DataFrame(rows), title=f"base and joint budget: {short_policy_name(doc['policy'])} on "
+                f"{doc['benchmark']}")
 
     def paired(d: dict) -> str:
         return Paired(d["both"], d["only_first"], d["only_second"], d["neither"]).text()
