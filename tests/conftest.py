@@ -69,10 +69,11 @@ def tiny_teacher(tiny_dataset, tmp_path_factory) -> Path:
 
 def pytest_collection_modifyitems(config, items):
     """Longest test files first. tests/durations.json holds seconds per file (the README's test
-    command with ``--durations=0``, each test's setup, call and teardown summed per file); with one file per worker process (pytest-xdist's
-    ``--dist loadfile``) the files started last are then short ones, and both cores finish together
-    instead of one running a long file alone at the end. A file it does not list goes first (it may
-    be long). Only the order of files changes: tests within a file keep theirs."""
+    command with ``--durations=0``, each test's setup, call and teardown summed per file); with one
+    file per worker process (pytest-xdist's ``--dist loadfile``) the files started last are then
+    short ones, and both cores finish together instead of one running a long file alone at the
+    end. A file it does not list goes first (it may be long). Only the order of files changes:
+    tests within a file keep theirs."""
     import json
 
     seconds = json.loads((Path(__file__).parent / "durations.json").read_text())
