@@ -223,3 +223,32 @@ def test_the_stores_frozen_defaults_are_the_benchmarks_own():
     probe = "import sys, eebench.store; print(sorted(m for m in sys.modules if m.startswith('eebench.envs')))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # the store does not import the benchmarks
+
+
+def test_threads_creating_one_new_store_all_open_it(tmp_path):
+    """A server stores two sessions' first episodes at once, in two threads, into a store that does
+    not exist yet: both must open one complete store (a shared temporary name made one thread
+    delete the file the other was building: 'disk I/O error', then 'No such file or directory')."""
+    import threading
+
+    path = tmp_path / "new.sqlite"
+    barrier = threading.Barrier(8)
+    errors: list[BaseException] = []
+
+    def open_and_write(i: int) -> None:
+        barrier.wait()
+        try:
+            with ResultsStore.open(path) as store:
+                store.start_run("eval", policy=f"p{i}")
+        except BaseException as err:  # noqa: BLE001 - the assertion below reports it
+            errors.append(err)
+
+    threads = [threading.Thread(target=open_and_write, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert errors == []
+    with ResultsStore.open(path, create=False) as store:
+        assert store.count("runs") == 8 and store.integrity_ok()
+    assert not [p.name for p in tmp_path.iterdir() if ".new" in p.name]  # no temporary file left

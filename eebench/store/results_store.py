@@ -8,6 +8,7 @@ import os
 import random
 import socket
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -155,8 +156,10 @@ class ResultsStore:
     @classmethod
     def _create(cls, path: Path) -> None:
         """A new store at ``path``, made whole under a temporary name and then linked in place, so
-        an existing file is always a complete store (a writer racing this one opens the winner's)."""
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.new")
+        an existing file is always a complete store (a writer racing this one opens the winner's).
+        The temporary name is this call's own: threads of one process (a server storing two
+        sessions' episodes at once) must not build, link and delete one shared file."""
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.new")
         try:
             store = cls(tmp, sqlite3.connect(str(tmp), timeout=BUSY_TIMEOUT_S, isolation_level=None))
             try:
