@@ -36,7 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PRELOAD = ("eebench.cli", "torch", "transformers", "lerobot.processor", "lerobot.policies.smolvla.modeling_smolvla",
            "lerobot.policies.factory", "eebench.policies.exited")
 # Environment variables a preloaded module reads when it is imported: a child cannot change them.
-READ_AT_IMPORT = ("HF_", "HUGGINGFACE_", "TRANSFORMERS_", "OMP_", "MKL_", "PYTHON")
+READ_AT_IMPORT = ("HF_", "HUGGINGFACE_", "TRANSFORMERS_", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHONPATH",
+                  "PYTHONHASHSEED")
 
 
 # --- the server (its own process) -----------------------------------------------------------------
@@ -264,7 +265,7 @@ def _server_env(env: dict) -> dict:
     """The environment the server imports under: the call's, which must agree with a running
     server's on every variable read at import."""
     if _server is not None and _server.proc.poll() is None:
-        changed = sorted(k for k in set(env) | set(_server.env)
+        changed = sorted(k for k in set(env) | set(_server.env)  # a prefix, or the whole name
                          if k.startswith(READ_AT_IMPORT) and env.get(k) != _server.env.get(k))
         if changed:
             raise ValueError(f"{', '.join(changed)} differ from the CLI server's, which read them at import: "

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import subprocess
 
+import forked
 import pytest
-from helpers import CLI, cli_env
+from helpers import cli_env
 
 from eebench.errors import EEBenchError
 
@@ -38,9 +38,7 @@ def test_a_checkpoint_missing_one_tensor_fails_naming_it(name, tmp_path):
     total = len(loaded.policy.state_dict())
     assert loaded.meta["tensors_loaded"] == (total, total)
     dropped = _drop_tensor(directory)
-    proc = subprocess.run(
-        [*CLI, "info", "--policy", str(directory)], capture_output=True, text=True, env=cli_env(), timeout=300
-    )
+    proc = forked.run(["info", "--policy", str(directory)], env=cli_env(), timeout=300)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr

@@ -4,12 +4,12 @@ built-in controller), each run's work by phase, and what a chunk then costs."""
 from __future__ import annotations
 
 import json
-import subprocess
 
+import forked
 import pandas as pd
 import pytest
 import torch
-from helpers import CLI, cli_env
+from helpers import cli_env
 
 from eebench.budget import Budget
 from eebench.controllers import parse_controller
@@ -195,9 +195,8 @@ def test_consistency_exits_cost_floor_is_below_the_full_budget(tiny, tiny_prices
 
 
 def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
-    p = subprocess.run(
+    p = forked.run(
         [
-            *CLI,
             "controllers",
             "calibrate",
             "adaptive-steps",
@@ -209,8 +208,6 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
             "3",
             "--json",
         ],
-        capture_output=True,
-        text=True,
         env=cli_env(),
         timeout=600,
     )
@@ -241,5 +238,5 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
             "0.5",
             *bad,
         ]
-        q = subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=120)
+        q = forked.run(args, env=cli_env(), timeout=120)
         assert q.returncode == 2 and q.stderr.count("\n") == 1 and what in q.stderr, q.stderr

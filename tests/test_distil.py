@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import time
 
+import forked
 import pytest
 import torch
-from helpers import CLI, ROOT, cli_env, invoke
+from helpers import ROOT, cli_env, invoke
 
 # --- losses: pure functions -------------------------------------------------------------------------
 
@@ -174,8 +174,7 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run(tiny_teacher, tiny_dat
     assert res.returncode == 0, res.stderr[-2000:]
 
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*CLI, *_distil_args(tiny_teacher, tiny_dataset, killed, steps, 4)], env=cli_env(),
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = forked.start(_distil_args(tiny_teacher, tiny_dataset, killed, steps, 4), env=cli_env(), cwd=ROOT)
     last = killed / "checkpoints" / "last"
     deadline = time.time() + 240
     while not last.exists() and time.time() < deadline and proc.poll() is None:

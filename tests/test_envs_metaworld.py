@@ -7,6 +7,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import forked
 import numpy as np
 import pytest
 
@@ -116,13 +117,13 @@ def test_a_gl_backend_set_by_the_user_is_kept_and_a_bad_one_is_one_line():
 
 def test_headless_eval_needs_no_mujoco_gl(tmp_path):
     """MUJOCO_GL unset and no display: egl is picked before MuJoCo is imported (robosuite's convention)."""
-    from helpers import CLI, cli_env
+    from helpers import cli_env
 
     env = {k: v for k, v in cli_env().items() if k not in HEADLESS}
     store = tmp_path / "x.sqlite"
-    out = subprocess.run([*CLI, "eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "1",
-                          "--max-steps", "5", "--render", "fast", "--results", str(store)],
-                         capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
+    # forked: the server has not imported mujoco, so the child picks its GL backend as a fresh process does
+    out = forked.run(["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5",
+                      "--render", "fast", "--results", str(store)], env=env, timeout=300, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     with sqlite3.connect(store) as conn:
         assert conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] > 0

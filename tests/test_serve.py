@@ -21,6 +21,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import forked
 import numpy as np
 import pytest
 from helpers import CLI, cli_env
@@ -46,7 +47,7 @@ def served(store):
 
 
 def eebench(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, env=cli_env(), timeout=timeout, check=False)
+    return forked.run(args, env=cli_env(), timeout=timeout)
 
 
 def episodes(store: Path) -> list[dict]:

@@ -3,10 +3,9 @@ actor killed mid-sweep, shards joined by `results merge`, and the CLI's --list a
 
 from __future__ import annotations
 
-import subprocess
-
+import forked
 import pytest
-from helpers import CLI, cli_env
+from helpers import cli_env
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
@@ -67,13 +66,12 @@ def test_units_blocks_and_shards():
 
 
 def test_sweep_list_and_unknown_name_through_the_cli():
-    out = subprocess.run([*CLI, "sweep", "--list"], capture_output=True, text=True, env=cli_env())
+    out = forked.run(["sweep", "--list"], env=cli_env())
     assert out.returncode == 0, out.stderr
     for name in ("paper-metaworld-heatmap", "paper-libero-truncation", "paper-libero-kv"):
         assert name in out.stdout
     assert max(len(line) for line in out.stdout.splitlines()) <= 80
-    bad = subprocess.run([*CLI, "sweep", "paper-metaworld-heatmp", "--policy", "smolvla-tiny"],
-                         capture_output=True, text=True, env=cli_env())
+    bad = forked.run(["sweep", "paper-metaworld-heatmp", "--policy", "smolvla-tiny"], env=cli_env())
     assert bad.returncode == 2 and "did you mean 'paper-metaworld-heatmap'" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
 
@@ -188,8 +186,7 @@ def test_merge_of_overlapping_stores_is_their_union(tmp_path):
     a = _store_with(tmp_path / "a.sqlite", range(0, 6))
     b = _store_with(tmp_path / "b.sqlite", range(3, 9), distil=True)
     out = tmp_path / "out.sqlite"
-    first = subprocess.run([*CLI, "results", "merge", str(a), str(b), "--out", str(out), "--json"],
-                           capture_output=True, text=True, env=cli_env())
+    first = forked.run(["results", "merge", str(a), str(b), "--out", str(out), "--json"], env=cli_env())
     assert first.returncode == 0, first.stderr
     import json
 
@@ -207,14 +204,13 @@ def test_merge_of_overlapping_stores_is_their_union(tmp_path):
         # episodes 3-5 are in both: kept once, from the first store's run
         by_run = dict(zip(eps["episode"], eps["run_id"], strict=True))
         assert {by_run[i] for i in range(6)} == {runs["id"][0]} and {by_run[i] for i in (6, 7, 8)} == {runs["id"][1]}
-    bad = subprocess.run([*CLI, "results", "merge", str(tmp_path / "nope.sqlite"), "--out", str(out)],
-                         capture_output=True, text=True, env=cli_env())
+    bad = forked.run(["results", "merge", str(tmp_path / "nope.sqlite"), "--out", str(out)], env=cli_env())
     assert bad.returncode == 2 and "does not exist" in bad.stderr
 
 
 def test_dry_run_of_the_paper_heatmap_prints_units_and_an_estimate(local_store):
-    out = subprocess.run([*CLI, "sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--dry-run",
-                          "--results", str(local_store)], capture_output=True, text=True, env=cli_env())
+    out = forked.run(["sweep", "paper-metaworld-heatmap", "--policy", "smolvla-tiny", "--dry-run",
+                      "--results", str(local_store)], env=cli_env())
     assert out.returncode == 0, out.stderr
     # smolvla-tiny has 8 layers: the paper's SmolVLA exits (quarters) are 2, 4, 6
     assert "50 tasks, exits V [2, 4, 6] A [2, 4, 6]" in " ".join(out.stdout.split())
