@@ -72,8 +72,10 @@ def pytest_collection_modifyitems(config, items):
     command with ``--durations=0``, each test's setup, call and teardown summed per file); with one
     file per worker process (pytest-xdist's ``--dist loadfile``) the files started last are then
     short ones, and both cores finish together instead of one running a long file alone at the
-    end. A file it does not list goes first (it may be long). Only the order of files changes:
-    tests within a file keep theirs."""
+    end (``--no-loadscope-reorder`` in pyproject.toml: xdist would otherwise hand out files by
+    their number of tests, and the 95-s testbed build, one test, ran last while the other core
+    idled). A file it does not list goes first (it may be long); files under 0.5 s are listed as
+    0. Only the order of files changes: tests within a file keep theirs."""
     import json
 
     seconds = json.loads((Path(__file__).parent / "durations.json").read_text())
