@@ -67,10 +67,13 @@ _pending: list[int] = []  # a signal that arrived during an import, raised once 
 RETRY_S = 0.05
 
 
-def _importing(frame) -> bool:
-    """Whether the main thread is inside an import (a native extension's initialiser among others)."""
+def _must_wait(frame) -> bool:
+    """Whether an exception raised in ``frame`` now would be lost or fatal: the main thread is
+    inside an import (a native extension's initialiser among others) or a finalizer (``__del__``,
+    run wherever the garbage collector runs: Python prints what it raises as "Exception ignored"
+    and goes on, so the interrupt would vanish)."""
     while frame is not None:
-        if frame.f_code.co_filename.startswith("<frozen importlib"):
+        if frame.f_code.co_filename.startswith("<frozen importlib") or frame.f_code.co_name == "__del__":
             return True
         frame = frame.f_back
     return False
@@ -85,8 +88,9 @@ def _raise_for(signum: int) -> None:
 
 def _on_signal(signum, frame) -> None:
     # An exception raised while a C++ extension is being imported can abort the process
-    # (pybind11's error_already_set thrown through its initialiser): wait for the import to end.
-    if _importing(frame):
+    # (pybind11's error_already_set thrown through its initialiser), and one raised in a finalizer
+    # is printed and dropped: wait until the main thread is out of both.
+    if _must_wait(frame):
         _pending.append(signum)
         signal.signal(signal.SIGALRM, _on_retry)
         signal.setitimer(signal.ITIMER_REAL, RETRY_S)
@@ -97,7 +101,7 @@ def _on_signal(signum, frame) -> None:
 def _on_retry(signum, frame) -> None:
     if not _pending:
         return
-    if _importing(frame):
+    if _must_wait(frame):
         signal.setitimer(signal.ITIMER_REAL, RETRY_S)
         return
     _raise_for(_pending.pop())

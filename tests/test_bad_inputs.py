@@ -879,6 +879,30 @@ def test_interrupted_distil_is_in_the_store_and_resumes_with_its_own_settings(ti
     assert statuses == ["interrupted", "ok", "ok"]
 
 
+def test_a_signal_landing_in_a_finalizer_is_raised_after_it():
+    """Python drops what a ``__del__`` raises ("Exception ignored in ...", a traceback on stderr):
+    a Ctrl-C whose handler ran inside one was lost (seen once in the start-up case below, in a
+    ZipFile's finalizer). The handler now waits, as during an import, and raises once it is over."""
+    from eebench import errors
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGALRM)}
+
+    class Finalized:
+        def __del__(self):
+            errors._on_signal(signal.SIGINT, sys._getframe())  # the handler, as if the signal landed here
+
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            Finalized()  # collected at once: its finalizer runs and the interrupt waits
+            assert errors._pending == [signal.SIGINT]
+            time.sleep(1 + 10 * errors.RETRY_S)  # the retry timer fires here and raises
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        errors._pending.clear()
+        for s, handler in saved.items():
+            signal.signal(s, handler)
+
+
 @pytest.mark.parametrize("delay", [0.5, 1.5, 3.0])
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
 def test_signal_during_start_up_is_the_interrupt_line(delay, signum, status, tmp_path):
