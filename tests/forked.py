@@ -215,8 +215,9 @@ class ForkedProcess:
         out_r, out_w = os.pipe()
         err_r, err_w = os.pipe()
         devnull = os.open(os.devnull, os.O_RDONLY)
+        self._server = _the_server(_server_env(env))  # its parent: the one that reports its exit
         try:
-            self.pid = _the_server(_server_env(env)).fork(args, env, cwd, [devnull, out_w, err_w])
+            self.pid = self._server.fork(args, env, cwd, [devnull, out_w, err_w])
         finally:
             for fd in (devnull, out_w, err_w):
                 os.close(fd)
@@ -234,12 +235,12 @@ class ForkedProcess:
 
     def poll(self) -> int | None:
         if self.returncode is None:
-            self.returncode = _server.returncode(self.pid, 0)
+            self.returncode = self._server.returncode(self.pid, 0)
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
         if self.returncode is None:
-            self.returncode = _server.returncode(self.pid, timeout)
+            self.returncode = self._server.returncode(self.pid, timeout)
             if self.returncode is None:
                 raise subprocess.TimeoutExpired(self.args, timeout)
         return self.returncode
