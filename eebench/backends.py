@@ -142,27 +142,19 @@ def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], No
     """Run one unit's episodes on a loaded policy; returns their :class:`EpisodeResult` (without frames).
 
     A controller's unit runs on its :class:`~eebench.controllers.runtime.ControlledHandle`: the
-    handle is told the task, and each episode's result carries the handle's report of it."""
+    handle is told the task, and each episode's result carries the handle's report of it (the rollout's)."""
     from eebench.envs.look import Look
     from eebench.envs.registry import benchmark_spec
     from eebench.envs.rollout import run_task
 
     spec = benchmark_spec(job.benchmark)
     ref = next(r for r in spec.resolve_tasks(unit.task) if r.name == unit.task)
-    controlled = unit.controller != STATIC_CONTROLLER
-    if controlled:
+    if unit.controller != STATIC_CONTROLLER:
         handle.task = unit.task  # what the controller is told it runs (ChunkContext.task)
-
-    def report(result) -> None:
-        if controlled:
-            result.report = handle.episode_stats.report()
-        if progress is not None:
-            progress(result)
-
     results = run_task(
         handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[unit.budget], mode=unit.mode,
         look=Look.from_label(job.look), start_seed=job.seed, max_steps=job.max_steps, batch_size=job.batch_size,
-        benchmark=job.benchmark, progress=report, videos_dir=job.videos_dir, video_episodes=job.video_episodes,
+        benchmark=job.benchmark, progress=progress, videos_dir=job.videos_dir, video_episodes=job.video_episodes,
         record_actions=job.record_actions,
     )
     return [r.light() for r in results]

@@ -39,7 +39,14 @@ def _assert_cached_equals_fresh(ep, batch, noise, mode):
         got = [c.run(b) for b in seq]
     for budget, actions in zip(seq, got):
         assert torch.equal(actions, ep.predict_action_chunk(batch, budget, noise=noise, **mode)), (budget, mode)
+    _assert_ledger_charges_what_was_computed(c, seq)
     return c.runs
+
+
+def _assert_ledger_charges_what_was_computed(chunk, seq):
+    """The ledger a batched controller's episode is charged by counts what the cache computed."""
+    ledger = chunk.cache.ledger()
+    assert [ledger.charge(b) for b in seq] == [r.computed for r in chunk.runs]
 
 
 MODES = {m: {"mode": m} for m in ("exits", "no-kv-synthesis", "truncate")}
@@ -75,6 +82,23 @@ def test_gemma_families_cached_runs_equal_fresh_runs_bit_for_bit(preset):
     noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(3))
     runs = _assert_cached_equals_fresh(ep, batch, noise, {})
     assert runs[1].computed["denoising"] == 1 and runs[1].computed["prefix"] == 0
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_the_ledger_charges_what_the_cache_computes_in_any_order(tiny, mode):
+    import random
+
+    ep = tiny
+    batch = ep.sample_batch(1, seed=4)
+    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(5))
+    budgets = _sequence(ep)[:-1] + [Budget(v, a, d) for v in ep.vlm_exits for a in ep.expert_exits[:1] for d in (1, 2)]
+    for seed in range(3):
+        seq = random.Random(seed).sample(budgets, 7)
+        seq.insert(3, seq[1])  # a repeat in the middle
+        with ep.chunk(batch, noise, **MODES[mode]) as c:
+            for budget in seq:
+                c.run(budget)
+        _assert_ledger_charges_what_was_computed(c, seq)
 
 
 def _controllers(tmp_path):
@@ -240,3 +264,60 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
         ]
         q = forked.run(args, env=cli_env(), timeout=120)
         assert q.returncode == 2 and q.stderr.count("\n") == 1 and what in q.stderr, q.stderr
+
+
+def test_a_batch_of_controllers_chooses_what_each_chooses_alone(trained_like, tmp_path):
+    """Three episodes of a batch, each with its own observation and noise: every controller's
+    batched chunk (its runs batched, lockstep) gives each episode the budget, the runs and the
+    charged work it gets alone, and its actions up to a batched matmul's round-off."""
+    from eebench.controllers.base import ChunkContext
+    from eebench.controllers.lockstep import choose
+
+    ep = trained_like
+    n = 3
+    batch = ep.sample_batch(n, seed=9)
+    noise = torch.randn(ep.noise_shape(n), generator=torch.Generator().manual_seed(10))
+    rows = [{k: v[j : j + 1] for k, v in batch.items()} for j in range(n)]
+    for controller in _controllers(tmp_path):
+        controller = controller.bind(ep) if controller.name != "router" else controller
+        contexts = [ChunkContext("reach-v3", "Reach a goal position", rows[j]) for j in range(n)]
+        alone = []
+        for j in range(n):
+            with ep.chunk(rows[j], noise[j : j + 1]) as c:
+                [one] = choose([controller], contexts[j : j + 1], c)
+            assert [r.computed for r in one.runs] == [r.computed for r in c.runs], controller.spec
+            alone.append(one)
+        with ep.chunk(batch, noise) as c:
+            together = choose([controller] * n, contexts, c)
+        for a, b in zip(alone, together, strict=True):
+            assert a.budget == b.budget, controller.spec
+            assert [(r.budget, r.computed, r.needed) for r in a.runs] == [(r.budget, r.computed, r.needed)
+                                                                          for r in b.runs], controller.spec
+            torch.testing.assert_close(a.actions, b.actions, rtol=0, atol=1e-5)
+
+
+def test_an_error_in_one_episodes_controller_is_raised_and_no_thread_is_left(tiny):
+    import threading
+
+    from eebench.controllers.base import ChunkContext, Controller
+    from eebench.controllers.lockstep import choose
+
+    class Fails(Controller):
+        name = "fails"
+
+        def __init__(self, row):
+            self.row = row
+
+        def act(self, ctx, run):
+            run(Budget(8, 8, 1))
+            if self.row == 1:
+                raise ValueError("row 1 cannot choose")
+            return run(Budget(8, 8, 2)), Budget(8, 8, 2)
+
+    ep = tiny
+    batch = ep.sample_batch(3, seed=1)
+    before = threading.active_count()
+    with ep.chunk(batch, torch.zeros(ep.noise_shape(3))) as c, pytest.raises(ValueError, match="row 1 cannot"):
+        choose([Fails(j) for j in range(3)], [ChunkContext("t", "i", {})] * 3, c)
+    assert threading.active_count() == before
+    assert [r.budget for r in c.runs] == [Budget(8, 8, 1), Budget(8, 8, 2)]  # the others finished their chunk

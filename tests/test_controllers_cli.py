@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from helpers import invoke as run_cli
 
@@ -123,24 +124,29 @@ def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controll
     assert again["written"] == 0 and again["skipped"] == 1  # resumes: nothing run twice
 
 
-def test_controller_episodes_are_the_same_on_worker_processes(tmp_path):
+def test_controller_episodes_are_the_same_on_worker_processes_and_in_batches(tmp_path):
     """``eval --controller --workers 2``: each worker rebuilds the policy and runs its copy of the
-    bound controller; every episode's row (outcome, budgets per chunk, work) equals one process's."""
+    bound controller; ``--batch-size 2`` steps a task's episodes together; every episode's row
+    (outcome, budgets per chunk, work) equals one process's at batch 1."""
     from eebench.controllers.eval import evaluate_controller
     from eebench.request import EvalRequest
     from eebench.store import ResultsStore
 
     cols = ["task", "seed", "success", "reward", "steps", "chunks", "chunk_budgets", "budget_counts", "budget_work"]
     rows = {}
-    for workers in (1, 2):
-        out = tmp_path / f"w{workers}.sqlite"
+    for workers, batch in ((1, 1), (2, 1), (1, 2)):
+        out = tmp_path / f"w{workers}b{batch}.sqlite"
         summary = evaluate_controller(EvalRequest(
             policy="smolvla-tiny", tasks="reach-v3,push-v3", controller="adaptive-steps:threshold=0.1", episodes=2,
-            max_steps=10, render="fast", workers=workers, results=str(out)), show_progress=False)
+            max_steps=10, render="fast", workers=workers, batch_size=batch, results=str(out)), show_progress=False)
         assert summary["written"] == 4
         with ResultsStore.open(out, create=False) as store:
-            rows[workers] = store.episodes(controller=summary["controller"])[cols].sort_values(["task", "seed"])
-    assert rows[1].to_dict("records") == rows[2].to_dict("records")
+            rows[workers, batch] = store.episodes(controller=summary["controller"])[cols].sort_values(["task", "seed"])
+    assert rows[1, 1].to_dict("records") == rows[2, 1].to_dict("records")
+    # --batch-size 2: both episodes of a task stepped together, each choosing its own budgets:
+    # the same rows, the summed reward up to a batched matmul's round-off
+    assert rows[1, 1].drop(columns="reward").to_dict("records") == rows[1, 2].drop(columns="reward").to_dict("records")
+    np.testing.assert_allclose(rows[1, 1]["reward"], rows[1, 2]["reward"], rtol=1e-6)
 
 
 def test_controllers_tables_fit_80_columns_with_shared_and_naive_costs(store_with_controller, tmp_path):

@@ -1,5 +1,6 @@
 """``eebench eval --controller SPEC``: a controller through the same rollout and episode pipeline
-(:mod:`eebench.episodes`), episode by episode.
+(:mod:`eebench.episodes`); ``--batch-size B`` steps B episodes of a task together, each choosing
+its own budgets, their runs batched (:mod:`eebench.controllers.lockstep`).
 
     $ eebench eval --policy smolvla-tiny --tasks reach-v3 --controller adaptive-steps \\
           --episodes 1 --max-steps 20 --render fast
@@ -35,8 +36,6 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
         raise EEBenchError(
             "give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)"
         )
-    if req.batch_size != 1:  # a controller chooses per episode and chunk: one episode at a time
-        raise EEBenchError("--controller steps one episode at a time: drop --batch-size (or give --batch-size 1)")
     controller = parse_controller(req.controller)  # a bad spec fails before a model is built
     if controller.fitted:  # and a missing calibration store too
         ResultsStore.open(req.results, create=False).close()
@@ -65,7 +64,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     units = [Unit(r.name, None, mode, tuple(episodes), controller=spec) for r in refs]
     # With workers each process rebuilds the policy and runs its copy of the bound controller.
     job = UnitJob(ControlledRecipe(recipe, controller, mode) if req.workers > 1 else recipe, bench.name, who.render,
-                  req.seed, req.max_steps, videos_dir=req.videos_dir if req.videos else None,
+                  req.seed, req.max_steps, batch_size=req.batch_size, videos_dir=req.videos_dir if req.videos else None,
                   video_episodes=req.videos)
     handle = ControlledHandle(ep, controller, mode=mode) if req.workers == 1 else None
     with ResultsStore.open(req.results) as store:

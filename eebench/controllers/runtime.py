@@ -11,15 +11,18 @@ have in common (:mod:`eebench.policies.chunk`) and each returns exactly what
 exactly the actions ``--vad B`` executes. The instruction is read from the observation the rollout
 hands the preprocessor (``batch["task"]``), as a deployed robot receives it.
 
-Per episode (:attr:`ControlledHandle.episode_stats`): the chunks, the budgets run (counts, every
-run counted: a probe is paid for), the work each budget's runs computed (per phase, as a share of
-that budget's own: what the shared cost is summed from), the budget executed per chunk, the
-model's measured time and the controller's own time (the chunk's wall time minus its model runs).
+Per episode (:attr:`ControlledHandle.rows`, one per episode of the batch the rollout steps
+together): the chunks, the budgets run (counts, every run counted: a probe is paid for), the work
+each budget's runs computed (per phase, as a share of that budget's own: what the shared cost is
+summed from), the budget executed per chunk, the model's measured time and the controller's own
+time (the chunk's wall time minus its model runs). Episodes stepped together choose each their own
+budgets, their runs batched (:mod:`eebench.controllers.lockstep`), and each records what it
+records alone.
 """
 
 from __future__ import annotations
 
-import time
+import copy
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -141,8 +144,30 @@ class ControlledHandle:
         self.mode = mode
         self.policy = _ControlledPolicy(self)
         self.task: str | None = None
-        self.instruction = ""
-        self.episode_stats = EpisodeStats()
+        self.instructions: list[str] = []
+        """Per episode of the batch: the instruction the rollout handed the preprocessor."""
+        self.rows: list[EpisodeStats] = []
+        """Per episode of the batch (sized at its first chunk): what it ran."""
+        self._controllers: list[Controller] = []
+
+    @property
+    def instruction(self) -> str:
+        return self.instructions[0] if self.instructions else ""
+
+    @instruction.setter
+    def instruction(self, text: str) -> None:
+        self.instructions = [text]
+
+    @property
+    def episode_stats(self) -> EpisodeStats:
+        """The stats of the one episode this handle runs (a batch of one: the server's episodes)."""
+        if len(self.rows) > 1:
+            raise RuntimeError(f"{len(self.rows)} episodes run together: read handle.rows")
+        return self.rows[0] if self.rows else EpisodeStats()
+
+    def episode_reports(self) -> list[dict]:
+        """Per episode of the batch just run: its stored controller fields (the rollout's ``report``)."""
+        return [stats.report() for stats in self.rows]
 
     @property
     def postprocessor(self):
@@ -151,28 +176,55 @@ class ControlledHandle:
     def preprocessor(self, batch: dict) -> dict:
         task = batch.get("task")
         if task:
-            self.instruction = str(task[0] if isinstance(task, (list, tuple)) else task)
+            self.instructions = [str(t) for t in task] if isinstance(task, (list, tuple)) else [str(task)]
         return self.exited.preprocessor(batch)
 
     def start_episode(self) -> None:
-        self.controller.reset()
-        self.episode_stats = EpisodeStats()
+        """A new batch of episodes (the rollout's ``policy.reset()``): stats and controllers come fresh
+        at its first chunk, one per episode."""
+        self.rows, self._controllers = [], []
+
+    def _start_rows(self, n: int) -> None:
+        self.rows = [EpisodeStats() for _ in range(n)]
+        self._controllers = [copy.copy(self.controller) for _ in range(n)]
+        for controller in self._controllers:
+            controller.reset()
 
     def next_chunk(self, observation: dict, noise=None):
+        """One chunk for every episode of the batch (rows of ``observation``), each at the budgets
+        its own controller chooses (:mod:`eebench.controllers.lockstep`)."""
         import torch
 
-        stats = self.episode_stats
-        device = next(self.exited.policy.parameters()).device
+        from eebench.controllers.lockstep import choose
+
+        n = _batch_size(observation)
+        if len(self.rows) != n:
+            self._start_rows(n)
         if noise is None:  # lerobot's sample_noise: torch.normal(0, 1, size, float32, device), global RNG
-            noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(1), dtype=torch.float32, device=device)
-        ctx = ChunkContext(task=self.task or "", instruction=self.instruction, observation=observation,
-                           chunk_index=stats.chunks, history=tuple(stats.executed))
-        t0 = time.perf_counter()
+            device = next(self.exited.policy.parameters()).device
+            noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(n), dtype=torch.float32, device=device)
+        instructions = self.instructions if len(self.instructions) == n else [self.instruction] * n
+        contexts = [ChunkContext(task=self.task or "", instruction=instructions[j], observation=_row(observation, j, n),
+                                 chunk_index=stats.chunks, history=tuple(stats.executed))
+                    for j, stats in enumerate(self.rows)]
         with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
-            actions, budget = self.controller.act(ctx, chunk.run)
-        wall = time.perf_counter() - t0
-        stats.add_runs(chunk.runs)
-        stats.overhead_s += max(0.0, wall - sum(r.seconds for r in chunk.runs))
-        stats.chunks += 1
-        stats.executed.append(budget)
-        return actions
+            choices = choose(self._controllers, contexts, chunk)
+        for stats, choice in zip(self.rows, choices, strict=True):
+            stats.add_runs(choice.runs)
+            stats.overhead_s += choice.overhead_s
+            stats.chunks += 1
+            stats.executed.append(choice.budget)
+        return torch.cat([choice.actions for choice in choices])
+
+
+def _batch_size(observation: dict) -> int:
+    return next(len(v) for v in observation.values() if hasattr(v, "shape") and len(v.shape))
+
+
+def _row(observation: dict, j: int, n: int) -> dict:
+    """Episode ``j``'s part of a preprocessed batch of ``n``, still a batch of one."""
+    if n == 1:
+        return observation
+    return {k: v[j : j + 1] if hasattr(v, "shape") and len(v.shape) and len(v) == n
+            else [v[j]] if isinstance(v, (list, tuple)) and len(v) == n else v
+            for k, v in observation.items()}

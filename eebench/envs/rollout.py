@@ -97,8 +97,8 @@ class EpisodeResult:
     ``budget`` is the budget the handle ran, or None for the policy as it is.
     ``latency_ms`` is the median per action-chunk inference (None if the model never ran).
     ``report`` is what the handle reported about the episode beyond the rollout's own measures
-    (a controller's chunks and budgets: ``ControlledHandle.episode_stats.report()``), set by the
-    caller that knows the handle; the rollout only carries it.
+    (a controller's chunks and budgets: ``ControlledHandle.episode_reports()``); the rollout only
+    carries it.
     """
 
     task: str
@@ -286,8 +286,10 @@ def run_episodes(
     while the others run on. An episode's steps, reward and success stop at its own first
     termination (lerobot-eval's done mask); the policy's noise comes from :class:`EpisodeNoise`.
 
-    Returns one ``{"success", "steps", "reward", "latencies_ms", "actions", "frames"}`` per seed;
-    ``latencies_ms`` are the batch's chunk inferences while that episode ran.
+    Returns one ``{"success", "steps", "reward", "latencies_ms", "actions", "frames", "report"}`` per
+    seed; ``latencies_ms`` are the batch's chunk inferences while that episode ran; ``report`` is
+    what the handle reports of each episode (``handle.episode_reports()``: a controller's budgets),
+    None for a handle that reports nothing.
     """
     import gymnasium as gym
     from lerobot.envs.utils import FreezeAfterEpisodeEnd
@@ -385,6 +387,7 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
         done |= ended
         if on_step is not None:
             on_step(step)
+    reports = handle.episode_reports() if hasattr(handle, "episode_reports") else [None] * n
     return [
         {
             "success": success[j],
@@ -393,6 +396,7 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
             "latencies_ms": [ms for s, ms in latencies if s < steps[j]],  # inferences while it ran
             "actions": np.stack(actions[j]) if record_actions and actions[j] else None,
             "frames": frames[j],
+            "report": reports[j],
         }
         for j in range(n)
     ]
@@ -490,6 +494,7 @@ def run_task(
                         budget=budget,
                         actions=ep["actions"],
                         frames=ep["frames"] if keep_frames else None,
+                        report=ep["report"],
                     )
                     if video:
                         result.video = str(write_mp4(_video_path(videos_dir, ref.name, result), ep["frames"], fps))

@@ -83,6 +83,58 @@ def needed_work(budget: Budget, options: RunOptions) -> dict[str, int]:
     }
 
 
+class WorkLedger:
+    """What one episode's runs of a chunk would compute on their own, run by run, counted without
+    computing anything: :class:`ChunkCache`'s rules (each shared piece once) kept per episode.
+
+    A batch of episodes whose controllers ask for different budgets runs each budget once for the
+    whole batch (:mod:`eebench.controllers.lockstep`); each episode is charged what its own runs
+    would have computed alone, so its record does not depend on the batch it ran in. (The tests
+    hold the ledger to the cache's own counts in every mode.)
+
+        >>> from eebench import Budget
+        >>> from eebench.policies.adapter import RunOptions
+        >>> ledger = WorkLedger(RunOptions())
+        >>> ledger.charge(Budget(4, 8, 1))
+        {'prefix': 1, 'backbone_layers': 4, 'vlm_exit': 1, 'kv_synthesis': 4, 'denoising': 1}
+        >>> ledger.charge(Budget(4, 8, 10)), ledger.charge(Budget(4, 8, 10))["denoising"]
+        ({'prefix': 0, 'backbone_layers': 0, 'vlm_exit': 0, 'kv_synthesis': 0, 'denoising': 9}, 0)
+    """
+
+    def __init__(self, options: RunOptions, shares_first: bool = True) -> None:
+        self.options = options
+        self.shares_first = shares_first
+        """False under real-time chunking guidance: it changes every velocity, so nothing is shared."""
+        self._prefix = False
+        self._depth = 0  # backbone layers 1.._depth run
+        self._above: dict[int, int] = {}  # V -> layers V.._above[V]-1 filled from the exit's output
+        self._first: set[tuple[int, int]] = set()  # (V, A) whose first velocity is known
+        self._done: set[Budget] = set()
+
+    def charge(self, budget: Budget) -> dict[str, int]:
+        """The units a run of ``budget`` computes after this episode's earlier runs (and note it)."""
+        work = dict.fromkeys(PHASES, 0)
+        if budget in self._done:  # the same budget again: its actions are known
+            return work
+        self._done.add(budget)
+        v, a = budget.V, budget.A
+        work["prefix"], self._prefix = int(not self._prefix), True
+        work["backbone_layers"], self._depth = max(0, v - self._depth), max(v, self._depth)
+        if v < a:
+            if v not in self._above:
+                self._above[v] = v
+                work["vlm_exit"] = int(not self.options.truncate)
+            filled = self._above[v]
+            if a > filled:  # synthesised K/V, or (without synthesis) backbone layers on the exit's output
+                work["kv_synthesis" if self.options.kv_synthesis else "backbone_layers"] += a - filled
+                self._above[v] = a
+        known = self.shares_first and (v, a) in self._first
+        work["denoising"] = budget.D - int(known)
+        if self.shares_first:
+            self._first.add((v, a))
+        return work
+
+
 @dataclass
 class _Backbone:
     """Backbone layers 1..depth over the prefix: their K/V and the residual stream at exit depths."""
@@ -259,6 +311,10 @@ class ChunkCache:
         self.runs.append(run)
         self.actions[budget] = actions
         return run
+
+    def ledger(self) -> WorkLedger:
+        """A fresh :class:`WorkLedger` for one episode's runs over this cache."""
+        return WorkLedger(self.options, shares_first=not self.adapter.model._rtc_enabled())  # noqa: SLF001
 
     def take_work(self) -> dict:
         work, self._last_work = self._last_work, None

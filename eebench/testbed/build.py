@@ -85,8 +85,9 @@ class TestbedConfig:
     """Step limit of every evaluated episode."""
     eval_batch: int = 10
     """Episodes of one task and budget stepped together through one vector env (``eval --batch-size``,
-    lerobot-eval's ``eval.batch_size``); an episode's row is the same at any size, so this is a
-    speed setting only: one batch per cell at 10 episodes (the policy runs the batch in one call)."""
+    lerobot-eval's ``eval.batch_size``), controllers' episodes too (each chooses its own budgets);
+    an episode's row is the same at any size, so this is a speed setting only: one batch per cell
+    at 10 episodes (the policy runs the batch in one call)."""
     seed: int = 1000
     """First evaluation seed (the demos use 0..999, so every evaluation is on held-out seeds)."""
     modes: bool = True
@@ -333,7 +334,8 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
         out = evaluate_controller(EvalRequest(
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
-            image_size=config.image_size, workers=config.workers, results=results), show_progress=show_progress)
+            image_size=config.image_size, workers=config.workers, batch_size=config.eval_batch, results=results),
+            show_progress=show_progress)
         success.update(out["success"])  # keyed by the canonical spec
         identity = out["policy_id"]
     with ResultsStore.open(results) as store:  # by the weights: episodes of any spelling of the checkpoint
