@@ -321,3 +321,59 @@ def test_an_error_in_one_episodes_controller_is_raised_and_no_thread_is_left(tin
         choose([Fails(j) for j in range(3)], [ChunkContext("t", "i", {})] * 3, c)
     assert threading.active_count() == before
     assert [r.budget for r in c.runs] == [Budget(8, 8, 1), Budget(8, 8, 2)]  # the others finished their chunk
+
+
+def test_an_ended_episode_of_a_batch_is_not_chosen_for_or_counted_any_more(tiny):
+    """The rollout tells a controller's handle when a row's episode ends (the batch runs on): that
+    row's controller chooses no more, its record stops there, its env gets idle actions."""
+    from eebench.controllers.runtime import ControlledHandle
+
+    handle = ControlledHandle(tiny, parse_controller("adaptive-steps:threshold=0").bind(tiny))
+    batch = tiny.sample_batch(3, seed=2)
+    noise = torch.randn(tiny.noise_shape(3), generator=torch.Generator().manual_seed(3))
+    handle.start_episode()
+    first = handle.next_chunk(batch, noise)
+    handle.end_episode(1)
+    second = handle.next_chunk(batch, noise)
+    assert [stats.chunks for stats in handle.rows] == [2, 1, 2]
+    twice, once = {"8,8,1": 2, "8,8,2": 2, "8,8,10": 2}, {"8,8,1": 1, "8,8,2": 1, "8,8,10": 1}
+    assert [report["budget_counts"] for report in handle.episode_reports()] == [twice, once, twice]
+    assert torch.equal(second[1], torch.zeros_like(second[1])) and torch.equal(second[0], first[0])
+    handle.start_episode()  # the next batch starts with every row running
+    handle.next_chunk(batch, noise)
+    assert [stats.chunks for stats in handle.rows] == [1, 1, 1]
+
+
+def test_the_rollout_tells_the_handle_when_each_episode_ends(tiny, monkeypatch):
+    """Two episodes of a batch ending at different steps: each row's record stops at its own end."""
+    from eebench.controllers.runtime import ControlledHandle
+    from eebench.envs.metaworld import Look, _env_class, cached_env
+    from eebench.envs.rollout import run_task
+
+    n = tiny.policy.config.n_action_steps
+    look = Look("fast", 64)
+    cls = _env_class()
+    original = cls.step
+
+    def step(self, action):  # episode j terminates after its own number of steps
+        out = original(self, action)
+        self.taken += 1
+        return out[0], out[1], self.taken >= self.lasts, *out[3:]
+
+    monkeypatch.setattr(cls, "step", step)
+    for j, lasts in enumerate((n + 1, 2 * n + 1)):  # two chunks, three chunks
+        env = cached_env("reach-v3", look, j)
+        monkeypatch.setattr(env, "taken", 0, raising=False)
+        monkeypatch.setattr(env, "lasts", lasts, raising=False)
+    ended = []
+
+    class Spy(ControlledHandle):
+        def end_episode(self, row):
+            ended.append((row, self.rows[row].chunks))
+            super().end_episode(row)
+
+    handle = Spy(tiny, parse_controller("static:8,8,10").bind(tiny))
+    results = run_task(handle, "reach", 2, batch_size=2, look=look, max_steps=3 * n)
+    assert [r.steps for r in results] == [n + 1, 2 * n + 1]
+    assert ended == [(0, 2), (1, 3)]
+    assert [r.report["chunks"] for r in results] == [2, 3] == [r.chunk_calls for r in results]

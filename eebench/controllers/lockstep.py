@@ -11,10 +11,12 @@ waiting, so which budgets run, and in which order (sorted), follows from the epi
 choices alone: the same at any thread timing.
 
 An episode is charged what its own runs would have computed alone
-(:class:`~eebench.policies.chunk.WorkLedger`), so its record (budgets run, their work, the
-budget executed per chunk) is the one it gets at batch size 1; its actions agree up to a batched
-matmul's round-off (tested). Rows that did not ask for a budget get it computed anyway (the batch
-runs as one): what that costs is wall time, never what an episode is charged.
+(:class:`~eebench.policies.chunk.WorkLedger`): on the same inputs, its decisions, budgets run and
+their work are the ones it gets at batch size 1, its actions equal up to a batched matmul's
+round-off (tested). Over a long contact-rich episode that round-off can move it onto another
+trajectory, as it moves a static budget's batched episodes (``benchmarks/controller_batch.py``
+measures how often). Rows that did not ask for a budget get it computed anyway (the batch runs
+as one): what that costs is wall time, never what an episode is charged.
 
     >>> import torch
     >>> from eebench.controllers import parse_controller
@@ -65,13 +67,16 @@ class _Stopped(BaseException):
     """Raised in a controller's thread when the chunk is abandoned (an error or Ctrl-C elsewhere)."""
 
 
-def choose(controllers: Sequence[Controller], contexts: Sequence[ChunkContext], chunk: Any) -> list[RowChoice]:
-    """Every row's ``controllers[j].act(contexts[j], run)`` over one chunk of the batch (``ExitedPolicy.chunk``)."""
+def choose(controllers: Sequence[Controller], contexts: Sequence[ChunkContext], chunk: Any,
+           rows: Sequence[int] | None = None) -> list[RowChoice]:
+    """Each ``controllers[k].act(contexts[k], run)`` over one chunk of the batch (``ExitedPolicy.chunk``);
+    controller ``k`` chooses for the batch's row ``rows[k]`` (default: row ``k``)."""
     from eebench.policies.chunk import RunWork, needed_work
 
     n = len(controllers)
-    if n != len(contexts):
-        raise ValueError(f"{n} controllers for {len(contexts)} episodes")
+    rows = list(range(n)) if rows is None else list(rows)
+    if not n == len(contexts) == len(rows):
+        raise ValueError(f"{n} controllers for {len(contexts)} episodes and {len(rows)} rows")
     lock = threading.Condition()
     asked: dict[int, Budget] = {}  # row -> the budget it waits for
     answers: dict[int, Any] = {}
@@ -124,7 +129,7 @@ def choose(controllers: Sequence[Controller], contexts: Sequence[ChunkContext], 
                 for j in (j for j, b in round_.items() if b == budget):
                     runs[j].append(RunWork(budget, ledgers[j].charge(budget), needed_work(budget, chunk.cache.options),
                                            seconds))
-                    results[j] = actions[j : j + 1]
+                    results[j] = actions[rows[j] : rows[j] + 1]
             with lock:
                 answers.update(results)
                 lock.notify_all()

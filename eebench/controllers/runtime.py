@@ -16,8 +16,8 @@ together): the chunks, the budgets run (counts, every run counted: a probe is pa
 each budget's runs computed (per phase, as a share of that budget's own: what the shared cost is
 summed from), the budget executed per chunk, the model's measured time and the controller's own
 time (the chunk's wall time minus its model runs). Episodes stepped together choose each their own
-budgets, their runs batched (:mod:`eebench.controllers.lockstep`), and each records what it
-records alone.
+budgets, their runs batched (:mod:`eebench.controllers.lockstep`), each charged what its own
+runs compute.
 """
 
 from __future__ import annotations
@@ -148,6 +148,8 @@ class ControlledHandle:
         """Per episode of the batch: the instruction the rollout handed the preprocessor."""
         self.rows: list[EpisodeStats] = []
         """Per episode of the batch (sized at its first chunk): what it ran."""
+        self.ended: set[int] = set()
+        """Rows whose episode has ended (the rollout says so): their controllers choose no more."""
         self._controllers: list[Controller] = []
 
     @property
@@ -164,6 +166,10 @@ class ControlledHandle:
         if len(self.rows) > 1:
             raise RuntimeError(f"{len(self.rows)} episodes run together: read handle.rows")
         return self.rows[0] if self.rows else EpisodeStats()
+
+    def end_episode(self, row: int) -> None:
+        """Row ``row``'s episode ended while the batch runs on: nothing more is chosen or counted for it."""
+        self.ended.add(row)
 
     def episode_reports(self) -> list[dict]:
         """Per episode of the batch just run: its stored controller fields (the rollout's ``report``)."""
@@ -182,7 +188,7 @@ class ControlledHandle:
     def start_episode(self) -> None:
         """A new batch of episodes (the rollout's ``policy.reset()``): stats and controllers come fresh
         at its first chunk, one per episode."""
-        self.rows, self._controllers = [], []
+        self.rows, self._controllers, self.ended = [], [], set()
 
     def _start_rows(self, n: int) -> None:
         self.rows = [EpisodeStats() for _ in range(n)]
@@ -204,17 +210,22 @@ class ControlledHandle:
             device = next(self.exited.policy.parameters()).device
             noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(n), dtype=torch.float32, device=device)
         instructions = self.instructions if len(self.instructions) == n else [self.instruction] * n
+        running = [j for j in range(n) if j not in self.ended]  # an ended episode's env ignores its actions
         contexts = [ChunkContext(task=self.task or "", instruction=instructions[j], observation=_row(observation, j, n),
-                                 chunk_index=stats.chunks, history=tuple(stats.executed))
-                    for j, stats in enumerate(self.rows)]
+                                 chunk_index=self.rows[j].chunks, history=tuple(self.rows[j].executed))
+                    for j in running]
         with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
-            choices = choose(self._controllers, contexts, chunk)
-        for stats, choice in zip(self.rows, choices, strict=True):
+            choices = choose([self._controllers[j] for j in running], contexts, chunk, rows=running)
+        actions = {}
+        for j, choice in zip(running, choices, strict=True):
+            stats = self.rows[j]
             stats.add_runs(choice.runs)
             stats.overhead_s += choice.overhead_s
             stats.chunks += 1
             stats.executed.append(choice.budget)
-        return torch.cat([choice.actions for choice in choices])
+            actions[j] = choice.actions
+        idle = torch.zeros_like(choices[0].actions)
+        return torch.cat([actions.get(j, idle) for j in range(n)])
 
 
 def _batch_size(observation: dict) -> int:

@@ -12,7 +12,12 @@ limit, or ``max_steps``); success = any step succeeded; reward = sum over the st
 
 Noise: a flow-matching policy's noise for episode ``i`` comes from a generator seeded by that
 episode's seed (:class:`EpisodeNoise`, passed as ``predict_action_chunk(batch, noise=...)``), so
-an episode's outcome does not depend on the batch, the worker, the shard or what ran before it.
+an episode's noise does not depend on the batch, the worker, the shard or what ran before it, and
+the same blocks of episodes give the same rows bit for bit. Another batch size (or torch thread
+count) changes an action only by a matmul's round-off (~1e-7), but over a long contact-rich
+episode that can move it onto another trajectory: on the testbed's 300-step episodes, batch 10
+and batch 1 agree in most episodes' success, not in every step count and reward
+(``benchmarks/controller_batch.py`` counts them).
 (lerobot-eval draws it from the global stream after one ``set_seed``; per episode the two differ,
 in distribution they agree: ``benchmarks/noise_parity.py``.) The tests check the loop against
 lerobot's own ``rollout``/``eval_policy`` driven with the same per-episode noise
@@ -289,7 +294,8 @@ def run_episodes(
     Returns one ``{"success", "steps", "reward", "latencies_ms", "actions", "frames", "report"}`` per
     seed; ``latencies_ms`` are the batch's chunk inferences while that episode ran; ``report`` is
     what the handle reports of each episode (``handle.episode_reports()``: a controller's budgets),
-    None for a handle that reports nothing.
+    None for a handle that reports nothing. A handle with ``end_episode(j)`` is told when row
+    ``j``'s episode ends (the batch runs on; a controller stops choosing and counting for it).
     """
     import gymnasium as gym
     from lerobot.envs.utils import FreezeAfterEpisodeEnd
@@ -331,6 +337,7 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
     from lerobot.utils.constants import ACTION
 
     policy, n = handle.policy, len(envs)
+    end_episode = getattr(handle, "end_episode", None)  # told when a row's episode ends (a controller's handle)
     descriptions = [env.task_description for env in envs]
     for env in envs:
         if hasattr(env, "render_next"):
@@ -376,6 +383,9 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
         step += 1
         ok = _step_successes(info, n)
         ended = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        if end_episode is not None:
+            for j in np.flatnonzero(ended & ~done):
+                end_episode(int(j))
         for j in np.flatnonzero(~done):
             steps[j] = step
             reward[j] += float(np.asarray(rew).reshape(-1)[j])
@@ -436,7 +446,8 @@ def run_task(
     The first ``video_episodes`` episodes per (task, budget) are saved as mp4 under ``videos_dir``.
     ``progress`` is called with each finished episode.
     ``batch_size`` episodes of a budget step together through one vector env
-    (:func:`run_episodes`, lerobot-eval's ``eval.batch_size``); the rows are the same at any size.
+    (:func:`run_episodes`, lerobot-eval's ``eval.batch_size``); the rows agree at any size up to
+    round-off (see the module docstring).
     ``episode_ids`` runs only those episode indices (a sweep unit's block) instead of ``range(episodes)``;
     ``wall_s`` is the block's wall time shared evenly by its episodes.
     """
@@ -463,7 +474,7 @@ def run_task(
     for budget in budgets:
         with at_budget(handle, budget, mode):
             # Blocks of batch_size episodes in episode order; an episode's outcome depends only on
-            # its own seed (EpisodeNoise), so how the episodes are blocked changes nothing stored.
+            # its own seed (EpisodeNoise), so how the episodes are blocked changes no more than round-off.
             for block in (todo[k : k + batch_size] for k in range(0, len(todo), batch_size)):
                 want_video = [videos_dir is not None and i < video_episodes for i in block]
                 t0 = time.perf_counter()

@@ -86,8 +86,9 @@ class TestbedConfig:
     eval_batch: int = 10
     """Episodes of one task and budget stepped together through one vector env (``eval --batch-size``,
     lerobot-eval's ``eval.batch_size``), controllers' episodes too (each chooses its own budgets);
-    an episode's row is the same at any size, so this is a speed setting only: one batch per cell
-    at 10 episodes (the policy runs the batch in one call)."""
+    an episode's actions agree at any size up to round-off, so this is a speed setting (one batch
+    per cell at 10 episodes, the policy runs the batch in one call), though round-off can move a
+    long episode onto another trajectory."""
     seed: int = 1000
     """First evaluation seed (the demos use 0..999, so every evaluation is on held-out seeds)."""
     modes: bool = True
