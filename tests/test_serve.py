@@ -399,6 +399,8 @@ def test_serve_help_lists_both_protocols():
     "args, words",
     [
         (["--protocol", "lerobot", "--max-steps", "5"], ["--max-steps", "vla-eval"]),
+        (["--protocol", "lerobot", "--max-wait-ms", "50"], ["--max-wait-ms", "vla-eval"]),
+        (["--protocol", "vla-eval", "--max-wait-ms", "-1"], ["--max-wait-ms", "0"]),
         (["--protocol", "vla-eval", "--vad", "4,6,3", "--controller", "adaptive-steps"], ["one of --vad"]),
         (["--protocol", "vla-eval", "--controller", "router"], ["fitted"]),
         (["--protocol", "lerobot", "--budget-map", "m.json"], ["--task"]),
@@ -470,7 +472,8 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
                 time.sleep(0.1)
         return [r for r in episodes(Path(server.served.request.results)) if r["run_id"] in server.stored]
 
-    static = sessions(VlaEvalServer(served, port=0, max_batch_size=2), task_id=1)
+    # a long wait fills the second batch however late the machine delivers the sessions' observations
+    static = sessions(VlaEvalServer(served, port=0, max_batch_size=2, max_wait_ms=3000), task_id=1)
     assert sorted(r["episode"] for r in static) == [10, 11, 12]
     calls = [json.loads(r["extra"])["requests"][0]["ms"] for r in static]
     assert len(set(calls)) < len(calls)  # one timed call served two sessions

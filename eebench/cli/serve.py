@@ -70,6 +70,16 @@ def serve_command(
         int,
         typer.Option("--max-batch-size", help="vla-eval: observations of concurrent sessions run as one batch.", min=1),
     ] = 1,
+    max_wait_ms: Annotated[
+        float | None,
+        typer.Option(
+            "--max-wait-ms",
+            help="vla-eval: after a batch, how long to wait for the next to fill (vla-eval's max_wait_time; "
+            "default 10 ms).",
+            min=0,
+            max=60_000,
+        ),
+    ] = None,
     task: Annotated[
         str | None,
         typer.Option("--task", help="lerobot: the task the robot does (for --budget-map and task-map controllers)."),
@@ -109,7 +119,8 @@ def serve_command(
     proto = protocol.value
     wrong = {
         "vla-eval": [("--task", task is not None), ("--inference-latency", inference_latency != 1 / 30)],
-        "lerobot": [("--max-steps", max_steps is not None), ("--max-batch-size", max_batch_size != 1)],
+        "lerobot": [("--max-steps", max_steps is not None), ("--max-batch-size", max_batch_size != 1),
+                    ("--max-wait-ms", max_wait_ms is not None)],
     }[proto]
     given = [flag for flag, set_ in wrong if set_]
     if given:
@@ -149,6 +160,7 @@ def serve_command(
     if proto == "vla-eval":
         from eebench.serve.vlaeval import (
             DEFAULT_MAX_MESSAGE_MB,
+            DEFAULT_MAX_WAIT_MS,
             DEFAULT_PORT,
             VlaEvalServer,
         )
@@ -160,6 +172,7 @@ def serve_command(
             port=DEFAULT_PORT if port is None else port,
             max_steps=max_steps,
             max_batch_size=max_batch_size,
+            max_wait_ms=DEFAULT_MAX_WAIT_MS if max_wait_ms is None else max_wait_ms,
             max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
             report=say,
         )

@@ -47,6 +47,7 @@ HARNESS = "vla-eval"
 PROTOCOL = "vla-eval"
 DEFAULT_PORT = 8000
 DEFAULT_MAX_MESSAGE_MB = 16.0  # two 256 px camera frames are ~0.4 MiB raw
+DEFAULT_MAX_WAIT_MS = 10.0  # vla-eval's PredictModelServer default (max_wait_time=0.01)
 
 log = logging.getLogger(__name__)
 
@@ -147,9 +148,10 @@ def model_server_class():
             *,
             max_steps: int | None = None,
             max_batch_size: int = 1,
+            max_wait_time: float = DEFAULT_MAX_WAIT_MS / 1000,
             on_episode: Callable[..., None] | None = None,
         ) -> None:
-            super().__init__(chunk_size=served.chunk_steps, max_batch_size=max_batch_size)
+            super().__init__(chunk_size=served.chunk_steps, max_batch_size=max_batch_size, max_wait_time=max_wait_time)
             self.served, self.layout, self.max_steps = served, layout, max_steps
             config = served.ep.policy.config
             self.policy_cameras = set(config.image_features)
@@ -397,6 +399,9 @@ class VlaEvalServer:
     port: int = DEFAULT_PORT
     max_steps: int | None = None
     max_batch_size: int = 1
+    max_wait_ms: float = DEFAULT_MAX_WAIT_MS
+    """After a batch, how long vla-eval waits for the next one to fill before it runs what has come
+    (its ``max_wait_time``): longer fills batches under load, shorter answers a lone session sooner."""
     max_message_mb: float = DEFAULT_MAX_MESSAGE_MB
     stored: list[int] = field(default_factory=list)
     refused: list[str] = field(default_factory=list)
@@ -405,6 +410,8 @@ class VlaEvalServer:
     def __post_init__(self) -> None:
         if self.max_batch_size < 1:
             raise EEBenchError(f"--max-batch-size {self.max_batch_size}: give at least 1")
+        if not 0 <= self.max_wait_ms <= 60_000:
+            raise EEBenchError(f"--max-wait-ms {self.max_wait_ms}: give 0..60000 milliseconds")
         if not 0 < self.max_message_mb <= 1024:
             raise EEBenchError(f"--max-message-mb {self.max_message_mb}: give a size in (0, 1024] MiB")
         self.layout = layout_for(self.benchmark)
@@ -419,6 +426,7 @@ class VlaEvalServer:
             self.layout,
             max_steps=self.max_steps,
             max_batch_size=self.max_batch_size,
+            max_wait_time=self.max_wait_ms / 1000,
             on_episode=self.store,
         )
 
@@ -455,6 +463,7 @@ class VlaEvalServer:
                 "harness_version": vla_eval.__version__,
                 "server": f"{self.host}:{self.port}",
                 "max_batch_size": self.max_batch_size,
+                "max_wait_ms": self.max_wait_ms,
             },
         )
         self.stored.append(run)
