@@ -294,6 +294,8 @@ def test_a_batch_of_controllers_chooses_what_each_chooses_alone(trained_like, tm
             assert [(r.budget, r.computed, r.needed) for r in a.runs] == [(r.budget, r.computed, r.needed)
                                                                           for r in b.runs], controller.spec
             torch.testing.assert_close(a.actions, b.actions, rtol=0, atol=1e-5)
+            # its own time: its decisions' CPU time, not the batch's runs or the other rows' turns
+            assert 0 <= b.overhead_s < min(0.05, sum(r.seconds for r in b.runs)), controller.spec
 
 
 def test_an_error_in_one_episodes_controller_is_raised_and_no_thread_is_left(tiny):

@@ -60,7 +60,7 @@ class RowChoice:
     runs: list[RunWork]
     """Per run the episode asked for, in order: what it computed and reused (``RunWork``)."""
     overhead_s: float = 0.0
-    """The chunk's wall time less its model runs (the controllers' own time and the rounds')."""
+    """The controller's own time: the CPU time of its decisions (its thread's, waiting for runs excluded)."""
 
 
 class _Stopped(BaseException):
@@ -77,70 +77,79 @@ def choose(controllers: Sequence[Controller], contexts: Sequence[ChunkContext], 
     rows = list(range(n)) if rows is None else list(rows)
     if not n == len(contexts) == len(rows):
         raise ValueError(f"{n} controllers for {len(contexts)} episodes and {len(rows)} rows")
-    lock = threading.Condition()
+    lock = threading.Lock()
+    everyone_waits = threading.Event()  # set when every row has asked for a run or chosen
+    answered = [threading.Event() for _ in range(n)]
     asked: dict[int, Budget] = {}  # row -> the budget it waits for
     answers: dict[int, Any] = {}
     outcomes: dict[int, Any] = {}  # row -> (actions, budget), or the exception its act raised
+    own = [0.0] * n  # CPU seconds of each row's own thread: its controller's decisions
+    choosing = n  # rows neither waiting nor done
     stopped = False
+
+    def settle() -> None:  # under the lock: one more row waits or is done
+        nonlocal choosing
+        choosing -= 1
+        if choosing == 0:
+            everyone_waits.set()
 
     def runner(j: int):
         def run(budget) -> torch.Tensor:
             budget = chunk.exited.budget(budget)
             with lock:
                 asked[j] = budget
-                lock.notify_all()
-                lock.wait_for(lambda: j in answers or stopped)
-                if j not in answers:
-                    raise _Stopped
-                return answers.pop(j)
+                settle()
+            answered[j].wait()
+            answered[j].clear()
+            if stopped:
+                raise _Stopped
+            return answers.pop(j)
 
         return run
 
     def act(j: int) -> None:
+        start = time.thread_time()
         try:
             outcome = controllers[j].act(contexts[j], runner(j))
         except BaseException as err:  # noqa: BLE001  (re-raised in the caller's thread)
             outcome = err
+        own[j] = time.thread_time() - start
         with lock:
             outcomes[j] = outcome
-            lock.notify_all()
+            settle()
 
     ledgers = [chunk.cache.ledger() for _ in range(n)]
     runs: list[list[RunWork]] = [[] for _ in range(n)]
-    model_s = 0.0
-    t0 = time.perf_counter()
     threads = [threading.Thread(target=act, args=(j,), name=f"controller-{j}", daemon=True) for j in range(n)]
     try:
         for thread in threads:
             thread.start()
         while True:
-            with lock:  # a round: every row is waiting for a run or has chosen
-                lock.wait_for(lambda: len(asked) + len(outcomes) == n)
+            everyone_waits.wait()  # a round: every row is waiting for a run or has chosen
+            with lock:
                 round_ = dict(asked)
                 asked.clear()
+                everyone_waits.clear()
+                choosing = len(round_)
             if not round_:
                 break
-            results = {}
             for budget in sorted(set(round_.values())):
                 started = time.perf_counter()
                 actions = chunk.run(budget)
                 seconds = time.perf_counter() - started
-                model_s += seconds
                 for j in (j for j, b in round_.items() if b == budget):
                     runs[j].append(RunWork(budget, ledgers[j].charge(budget), needed_work(budget, chunk.cache.options),
                                            seconds))
-                    results[j] = actions[rows[j] : rows[j] + 1]
-            with lock:
-                answers.update(results)
-                lock.notify_all()
+                    answers[j] = actions[rows[j] : rows[j] + 1]
+            for j in round_:
+                answered[j].set()
     finally:
-        with lock:
-            stopped = True
-            lock.notify_all()
+        stopped = True
+        for event in answered:
+            event.set()
         for thread in threads:
             thread.join()
     for j in range(n):
         if isinstance(outcomes.get(j), BaseException):
             raise outcomes[j]
-    overhead = max(0.0, time.perf_counter() - t0 - model_s)
-    return [RowChoice(outcomes[j][0], outcomes[j][1], runs[j], overhead) for j in range(n)]
+    return [RowChoice(outcomes[j][0], outcomes[j][1], runs[j], own[j]) for j in range(n)]

@@ -15,9 +15,9 @@ Per episode (:attr:`ControlledHandle.rows`, one per episode of the batch the rol
 together): the chunks, the budgets run (counts, every run counted: a probe is paid for), the work
 each budget's runs computed (per phase, as a share of that budget's own: what the shared cost is
 summed from), the budget executed per chunk, the model's measured time and the controller's own
-time (the chunk's wall time minus its model runs). Episodes stepped together choose each their own
-budgets, their runs batched (:mod:`eebench.controllers.lockstep`), each charged what its own
-runs compute.
+time (the CPU time of its decisions, waiting for runs excluded). Episodes stepped together each
+choose their own budgets, their runs batched (:mod:`eebench.controllers.lockstep`), each charged
+what its own runs compute.
 """
 
 from __future__ import annotations
