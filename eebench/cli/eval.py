@@ -55,7 +55,10 @@ def eval_command(
     batch_size: Annotated[
         int,
         typer.Option(
-            "--batch-size", help="Episodes of a task and budget stepped together (one policy call per step).", min=1
+            "--batch-size",
+            help="Episodes of a task and budget (or controller) stepped together, one policy call per chunk "
+            "for all; under --controller each episode still chooses its own budgets.",
+            min=1,
         ),
     ] = 1,
     videos: Annotated[
