@@ -4,7 +4,9 @@ in one run, with every episode's row checked equal.
 Each controller runs the same episodes (tasks, seeds, step limit, look) twice in this one process,
 one torch thread (what a testbed build's worker has): one episode at a time, and ``--batch-size B``
 episodes of a task stepped together, each choosing its own budgets, their runs batched
-(:mod:`eebench.controllers.lockstep`). The ratio of the wall times is what batching buys; how many
+(:mod:`eebench.controllers.lockstep`). Each wall time is one ``eval --controller`` call, loading
+the policy included (a few seconds, the same at both sizes; the envs are built by a warm-up). The
+ratio of the wall times is what batching buys; how many
 episodes keep their success, steps and budgets per chunk is reported beside it (a batched matmul's
 round-off can move a long episode onto another trajectory, a static budget's too: ``static:V,A,D``
 runs one through the same path for reference).

@@ -202,6 +202,7 @@ class ControlledHandle:
         import torch
 
         from eebench.controllers.lockstep import choose
+        from eebench.policies.rows import split_batch
 
         n = _batch_size(observation)
         if len(self.rows) != n:
@@ -211,7 +212,8 @@ class ControlledHandle:
             noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(n), dtype=torch.float32, device=device)
         instructions = self.instructions if len(self.instructions) == n else [self.instruction] * n
         running = [j for j in range(n) if j not in self.ended]  # an ended episode's env ignores its actions
-        contexts = [ChunkContext(task=self.task or "", instruction=instructions[j], observation=_row(observation, j, n),
+        observations = split_batch(observation, n) if n > 1 else [observation]
+        contexts = [ChunkContext(task=self.task or "", instruction=instructions[j], observation=observations[j],
                                  chunk_index=self.rows[j].chunks, history=tuple(self.rows[j].executed))
                     for j in running]
         with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
@@ -230,12 +232,3 @@ class ControlledHandle:
 
 def _batch_size(observation: dict) -> int:
     return next(len(v) for v in observation.values() if hasattr(v, "shape") and len(v.shape))
-
-
-def _row(observation: dict, j: int, n: int) -> dict:
-    """Episode ``j``'s part of a preprocessed batch of ``n``, still a batch of one."""
-    if n == 1:
-        return observation
-    return {k: v[j : j + 1] if hasattr(v, "shape") and len(v.shape) and len(v) == n
-            else [v[j]] if isinstance(v, (list, tuple)) and len(v) == n else v
-            for k, v in observation.items()}

@@ -33,6 +33,7 @@ from typing import Any
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
 from eebench.mode import DEFAULT_MODE
+from eebench.policies.rows import split_batch
 
 LANG_TOKENS_KEY = "observation.language.tokens"  # lerobot's OBS_LANGUAGE_TOKENS (tokenizer processor output)
 
@@ -282,35 +283,3 @@ class ServedPolicy:
             count = mode_flops(self.ep, budget, int(lang_tokens), self.mode)
             self._flops[key] = None if count is None else count["total"] * 1e-9
         return self._flops[key]
-
-
-def split_batch(batch: dict, n: int) -> list[dict]:
-    """Row ``i`` of every tensor (and list) of a batch of ``n``, as ``n`` batches of one."""
-    import torch
-
-    out = [{} for _ in range(n)]
-    for key, value in batch.items():
-        for i in range(n):
-            if isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == n:
-                out[i][key] = value[i : i + 1]
-            elif isinstance(value, (list, tuple)) and len(value) == n:
-                out[i][key] = type(value)([value[i]])
-            else:
-                out[i][key] = value
-    return out
-
-
-def stack_batches(batches: list[dict]) -> dict:
-    """The batch of ``len(batches)`` rows made of batches of one (the inverse of :func:`split_batch`)."""
-    import torch
-
-    out = {}
-    for key, first in batches[0].items():
-        values = [b[key] for b in batches]
-        if isinstance(first, torch.Tensor) and first.ndim:
-            out[key] = torch.cat(values)
-        elif isinstance(first, (list, tuple)):
-            out[key] = type(first)(x for v in values for x in v)
-        else:
-            out[key] = first
-    return out

@@ -41,7 +41,8 @@ from dataclasses import dataclass, field
 from typing import Any, Self
 
 from eebench.errors import EEBenchError
-from eebench.serve.policy import ServedEpisode, ServedPolicy, stack_batches
+from eebench.policies.rows import stack_batches
+from eebench.serve.policy import ServedEpisode, ServedPolicy
 
 HARNESS = "vla-eval"
 PROTOCOL = "vla-eval"
