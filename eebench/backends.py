@@ -21,9 +21,11 @@ Rows do not depend on the backend: each episode's outcome depends on its own see
 
 Local (:class:`LocalBackend`): ``workers=1`` runs every unit here on one loaded policy;
 ``workers>1`` spawns processes that each rebuild the policy once and report every episode as it
-ends. Ray (the ``ray`` extra): long-lived actors each load the policy once and take units one at a
-time; a unit whose actor dies goes back in the queue for another actor (a replacement actor is
-started), up to ``max_retries`` times. ``address=None`` starts a local instance;
+ends; ``keep_workers`` keeps those processes, their loaded policy and their envs, for the backend's
+next runs (``testbed build`` makes about ten evaluation calls on one pool). Ray (the ``ray``
+extra): long-lived actors each load the policy once and take units one at a time; a unit whose
+actor dies goes back in the queue for another actor (a replacement actor is started), up to
+``max_retries`` times. ``address=None`` starts a local instance;
 ``"auto"`` or ``"HOST:PORT"`` joins a running cluster (``ray start --head`` on the head node).
 """
 
@@ -33,7 +35,6 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -122,6 +123,8 @@ class UnitJob:
     """What every unit of one run shares."""
 
     policy: PolicyRecipe
+    """The policy's recipe, or one that wraps it (a controller's: ``.policy`` the PolicyRecipe,
+    ``.on(policy)`` the handle on it)."""
     benchmark: str
     look: str
     """The look's label, e.g. ``fast@64``."""
@@ -170,38 +173,43 @@ def _init_worker(threads: int | None, events: Any = None) -> None:
         import torch
 
         torch.set_num_threads(threads)
-    _WORKER["events"] = events
+    _WORKER["events"], _WORKER["threads"] = events, threads
+
+
+def _worker_handle(recipe: Any) -> Any:
+    """This process's handle for ``recipe``: a :class:`PolicyRecipe`'s policy is loaded at its first
+    unit and kept for every later unit and run (one at a time: another recipe replaces it); a
+    recipe that wraps one (a controller's, ``recipe.policy``) builds its handle on the loaded
+    policy with ``recipe.on(policy)``."""
+    base = recipe if isinstance(recipe, PolicyRecipe) else recipe.policy
+    if _WORKER.get("recipe") != base:
+        _WORKER.pop("loaded", None)  # the old policy goes before the new one is built
+        _WORKER["loaded"], _WORKER["recipe"] = base(), base
+    return _WORKER["loaded"] if recipe is base else recipe.on(_WORKER["loaded"])
 
 
 def _worker_unit(job: UnitJob, unit: Unit, index: int) -> list:
-    # One policy per worker process, loaded at its first unit and kept for the rest; each episode
-    # goes to the driver as it ends (the unit's list comes back too, in case an event was lost).
-    if _WORKER.get("policy") != job.policy:
-        _WORKER["handle"], _WORKER["policy"] = job.policy(), job.policy
+    # Each episode goes to the driver as it ends (the unit's list comes back too, in case an event
+    # was lost). A kept pool serves jobs of other thread counts too.
+    if job.threads and job.threads != _WORKER.get("threads"):
+        _init_worker(job.threads, _WORKER.get("events"))
     events = _WORKER.get("events")
     progress = (lambda r: events.put((index, r.light()))) if events is not None else None
-    return run_unit(_WORKER["handle"], job, unit, progress)
+    return run_unit(_worker_handle(job.policy), job, unit, progress)
 
 
-@contextmanager
-def _stopped_on_interrupt(pool):
-    """``with pool``, except that Ctrl-C, SIGTERM or an error stops its workers at once: a
-    ``ProcessPoolExecutor`` leaving its block waits for every unit submitted to it, queued ones
-    included (minutes of episodes after the signal). The episodes they had not reported run
-    again when the command is re-run."""
-    try:
-        yield pool
-    except BaseException:
-        # Python 3.14 has pool.terminate_workers(); before it, the executor's own process table
-        # (read first: shutdown() empties it)
-        processes = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            process.join(timeout=10)
-        raise
-    pool.shutdown(wait=True)
+def _terminate(pool) -> None:
+    """Stop ``pool``'s workers at once: a ``ProcessPoolExecutor``'s own shutdown waits for every
+    unit submitted to it, queued ones included (minutes of episodes after a Ctrl-C). The episodes
+    they had not reported run again when the command is re-run."""
+    # Python 3.14 has pool.terminate_workers(); before it, the executor's own process table (read
+    # first: shutdown() empties it)
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 @dataclass
@@ -209,16 +217,32 @@ class LocalBackend:
     """``workers=1``: every unit here, on ``handle`` (an already loaded policy, else one built
     from the job). ``workers>1``: spawned processes (one policy each), every episode reported as it
     ends; a worker that dies (killed, out of memory) breaks the pool, which is rebuilt and the
-    episodes not yet reported run again."""
+    episodes not yet reported run again.
+
+    ``keep_workers``: the pool outlives a run, so the next run, of any job, finds its workers with
+    their imports done, the policy loaded (kept while the recipe is the same) and the envs built
+    (one per task, look and batch slot: a Meta-World env is ~0.5 s to build, a worker builds one per
+    task and slot); :meth:`close` (or leaving a ``with`` block) stops it. An episode does not depend
+    on which worker or run it meets: each starts from its own seed."""
 
     workers: int = 1
     max_retries: int = 2
     handle: Any = None
+    keep_workers: bool = False
+    _pool: Any = field(default=None, repr=False)
+    _manager: Any = field(default=None, repr=False)
+    _events: Any = field(default=None, repr=False)
+
+    def __enter__(self) -> LocalBackend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def run(self, job: UnitJob, units: Sequence[Unit], on_episode: OnEpisode) -> None:
         if self.workers < 1:
             raise EEBenchError(f"--workers {self.workers}: give at least 1")
-        if self.workers == 1 or len(units) <= 1:
+        if self.workers == 1 or (len(units) <= 1 and not self.keep_workers):
             handle = self.handle if self.handle is not None else job.policy()
             if job.threads:
                 _init_worker(job.threads)
@@ -228,16 +252,47 @@ class LocalBackend:
         if self.handle is not None:
             raise EEBenchError("workers > 1 rebuild the policy from its picklable recipe (PolicyRecipe), "
                                "not from a live policy: give the backend no handle")
-        self._run_pool(job, list(units), on_episode)
+        try:
+            self._run_pool(job, list(units), on_episode)
+        except BaseException:
+            self.close(at_once=True)
+            raise
+        if not self.keep_workers:
+            self.close()
 
-    def _run_pool(self, job: UnitJob, units: list[Unit], on_episode: OnEpisode) -> None:
+    @property
+    def pids(self) -> list[int]:
+        """The worker processes' ids (none while no pool runs)."""
+        return sorted((getattr(self._pool, "_processes", None) or {}).keys()) if self._pool is not None else []
+
+    def close(self, at_once: bool = False) -> None:
+        """Stop the worker processes (``at_once``: without waiting for their units)."""
+        if self._pool is not None:
+            _terminate(self._pool) if at_once else self._pool.shutdown(wait=True)
+        if self._manager is not None:
+            self._manager.shutdown()
+        self._pool = self._manager = self._events = None
+
+    def _started(self, job: UnitJob):
+        """The pool, started if there is none (or the last one broke)."""
         import multiprocessing as mp
-        import queue as queue_mod
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-        from concurrent.futures.process import BrokenProcessPool
+        from concurrent.futures import ProcessPoolExecutor
 
         ctx = mp.get_context("spawn")  # a forked child would inherit torch threads and GL state
-        threads = job.threads or max(1, (os.cpu_count() or 1) // self.workers)
+        if self._manager is None:
+            self._manager = ctx.Manager()
+            self._events = self._manager.Queue()
+        if self._pool is None:
+            threads = job.threads or max(1, (os.cpu_count() or 1) // self.workers)
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                             initargs=(threads, self._events))
+        return self._pool
+
+    def _run_pool(self, job: UnitJob, units: list[Unit], on_episode: OnEpisode) -> None:
+        import queue as queue_mod
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
         reported: list[set[int]] = [set() for _ in units]
 
         def report(index: int, result) -> None:
@@ -245,51 +300,48 @@ class LocalBackend:
                 reported[index].add(result.episode)
                 on_episode(units[index], result)
 
-        def drain(events, timeout: float = 0.0) -> None:
+        def drain(timeout: float = 0.0) -> None:
             while True:
                 try:
-                    index, result = events.get(timeout=timeout) if timeout else events.get_nowait()
+                    index, result = self._events.get(timeout=timeout) if timeout else self._events.get_nowait()
                 except queue_mod.Empty:
                     return
                 report(index, result)
                 timeout = 0.0
 
-        manager = ctx.Manager()
-        events = manager.Queue()
         todo, attempts = list(range(len(units))), 0
-        try:
-            while todo:
-                with _stopped_on_interrupt(ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
-                                                               initargs=(threads, events))) as pool:
-                    futures = {}
-                    for i in todo:
-                        left = units[i].without(reported[i])
-                        if left is not None:
-                            futures[pool.submit(_worker_unit, job, left, i)] = i
-                    todo = [i for i in todo if i in futures.values()]
-                    broken = False
-                    while futures and not broken:
-                        done, _ = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
-                        drain(events)
-                        for fut in done:
-                            i = futures.pop(fut)
-                            try:
-                                results = fut.result()
-                            except BrokenProcessPool:
-                                broken = True  # not finished: what it did not report runs again
-                                continue
-                            drain(events)
-                            for r in results:
-                                report(i, r)
-                            todo.remove(i)
-                drain(events)
-                if todo:
-                    attempts += 1
-                    if attempts > self.max_retries:
-                        raise EEBenchError(f"local workers died {attempts} times; {len(todo)} units left "
-                                           "(re-run the same command to resume)")
-        finally:
-            manager.shutdown()
+        while todo:
+            pool = self._started(job)
+            futures = {}
+            for i in todo:
+                left = units[i].without(reported[i])
+                if left is not None:
+                    futures[pool.submit(_worker_unit, job, left, i)] = i
+            todo = [i for i in todo if i in futures.values()]
+            broken = False
+            while futures and not broken:
+                done, _ = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
+                drain()
+                for fut in done:
+                    i = futures.pop(fut)
+                    try:
+                        results = fut.result()
+                    except BrokenProcessPool:
+                        broken = True  # not finished: what it did not report runs again
+                        continue
+                    drain()
+                    for r in results:
+                        report(i, r)
+                    todo.remove(i)
+            drain()
+            if broken:
+                _terminate(pool)
+                self._pool = None
+            if todo:
+                attempts += 1
+                if attempts > self.max_retries:
+                    raise EEBenchError(f"local workers died {attempts} times; {len(todo)} units left "
+                                       "(re-run the same command to resume)")
 
 
 # --- Ray --------------------------------------------------------------------------------------------

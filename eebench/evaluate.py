@@ -45,8 +45,11 @@ def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[s
     return {ref.name: budgets for ref in refs}
 
 
-def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
-    """Run (or resume) an evaluation; returns counts and per-budget success of this request."""
+def evaluate(req: EvalRequest, show_progress: bool = True, backend=None) -> dict:
+    """Run (or resume) an evaluation; returns counts and per-budget success of this request.
+
+    ``backend``: where the episodes run (a kept :class:`~eebench.backends.LocalBackend` of
+    ``req.workers`` workers serves several calls); None: a pool of ``req.workers`` for this call."""
     if req.controller is not None:
         raise ValueError("evaluate() runs budgets: a request naming a controller goes to "
                          "eebench.controllers.eval.evaluate_controller")
@@ -74,7 +77,7 @@ def evaluate(req: EvalRequest, show_progress: bool = True) -> dict:
     with ResultsStore.open(req.results) as store:
         done = produce(
             EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
-            LocalBackend(req.workers, handle=ep if req.workers == 1 else None), device=req.device,
+            backend or LocalBackend(req.workers, handle=ep if req.workers == 1 else None), device=req.device,
             extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
                    "workers": req.workers, "batch_size": req.batch_size,
                    "budgets": {t: [b.as_list() for b in bs] for t, bs in budgets.items()}},

@@ -127,21 +127,36 @@ def test_router_eval_runs_only_the_fold_it_was_not_fitted_on(store_with_controll
 def test_controller_episodes_are_the_same_on_worker_processes_and_in_batches(tmp_path):
     """``eval --controller --workers 2``: each worker rebuilds the policy and runs its copy of the
     bound controller; ``--batch-size 2`` steps a task's episodes together; every episode's row
-    (outcome, budgets per chunk, work) equals one process's at batch 1."""
+    (outcome, budgets per chunk, work) equals one process's at batch 1. The workers run on a kept
+    pool (``testbed build``'s) that served a static evaluation first: the same processes, their
+    loaded policy and envs serve the controller, and its rows are still one process's."""
+    from eebench.backends import LocalBackend
     from eebench.controllers.eval import evaluate_controller
+    from eebench.evaluate import evaluate
     from eebench.request import EvalRequest
     from eebench.store import ResultsStore
 
     cols = ["task", "seed", "success", "reward", "steps", "chunks", "chunk_budgets", "budget_counts", "budget_work"]
     rows = {}
-    for workers, batch in ((1, 1), (2, 1), (1, 2)):
-        out = tmp_path / f"w{workers}b{batch}.sqlite"
-        summary = evaluate_controller(EvalRequest(
-            policy="smolvla-tiny", tasks="reach-v3,push-v3", controller="adaptive-steps:threshold=0.1", episodes=2,
-            max_steps=10, render="fast", workers=workers, batch_size=batch, results=str(out)), show_progress=False)
-        assert summary["written"] == 4
-        with ResultsStore.open(out, create=False) as store:
-            rows[workers, batch] = store.episodes(controller=summary["controller"])[cols].sort_values(["task", "seed"])
+    with LocalBackend(2, keep_workers=True) as pool:
+        static = evaluate(EvalRequest(policy="smolvla-tiny", tasks="reach-v3,push-v3", episodes=2, max_steps=10,
+                                      render="fast", workers=2, batch_size=1, results=str(tmp_path / "static.sqlite")),
+                          show_progress=False, backend=pool)
+        assert static["written"] == 4
+        pids = pool.pids
+        assert len(pids) == 2
+        for workers, batch in ((1, 1), (2, 1), (1, 2)):
+            out = tmp_path / f"w{workers}b{batch}.sqlite"
+            summary = evaluate_controller(EvalRequest(
+                policy="smolvla-tiny", tasks="reach-v3,push-v3", controller="adaptive-steps:threshold=0.1", episodes=2,
+                max_steps=10, render="fast", workers=workers, batch_size=batch, results=str(out)), show_progress=False,
+                backend=pool if workers == 2 else None)
+            assert summary["written"] == 4
+            with ResultsStore.open(out, create=False) as store:
+                stored = store.episodes(controller=summary["controller"])
+            rows[workers, batch] = stored[cols].sort_values(["task", "seed"])
+        assert pool.pids == pids  # the same two processes served both evaluations
+    assert pool.pids == []
     assert rows[1, 1].to_dict("records") == rows[2, 1].to_dict("records")
     # --batch-size 2: both episodes of a task stepped together, each choosing its own budgets:
     # the same rows, the summed reward up to a batched matmul's round-off

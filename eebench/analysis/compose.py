@@ -216,9 +216,10 @@ def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int,
 
 
 def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: bool = True, workers: int = 1,
-                   batch_size: int = 1) -> dict:
+                   batch_size: int = 1, backend=None) -> dict:
     """Evaluate ``budgets`` (mode ``exits``) on ``tasks`` under the stored episodes' conditions ``context``
-    (an :class:`~eebench.analysis.commands.EvalContext`): what ``eebench compose --run`` does."""
+    (an :class:`~eebench.analysis.commands.EvalContext`): what ``eebench compose --run`` does
+    (``backend``: as :func:`eebench.evaluate.evaluate` takes it)."""
     from eebench.evaluate import EvalRequest, evaluate
 
     look, _, size = context.render.partition("@")
@@ -228,7 +229,7 @@ def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: 
                                 render=look if look in ("fast", "faithful") else "faithful",
                                 image_size=int(size) if size else None, workers=workers, batch_size=batch_size,
                                 results=results),
-                    show_progress=show_progress)
+                    show_progress=show_progress, backend=backend)
 
 
 @dataclass(frozen=True)

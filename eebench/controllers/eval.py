@@ -20,8 +20,9 @@ from dataclasses import asdict
 from eebench.errors import EEBenchError
 
 
-def evaluate_controller(req, show_progress: bool = True) -> dict:
-    """An evaluation (:class:`~eebench.request.EvalRequest`) that names a controller, run or resumed."""
+def evaluate_controller(req, show_progress: bool = True, backend=None) -> dict:
+    """An evaluation (:class:`~eebench.request.EvalRequest`) that names a controller, run or resumed
+    (``backend``: as :func:`eebench.evaluate.evaluate` takes it)."""
     from eebench import mode as modes
     from eebench.backends import LocalBackend, PolicyRecipe, Unit, UnitJob
     from eebench.controllers import FitSource, parse_controller
@@ -70,7 +71,7 @@ def evaluate_controller(req, show_progress: bool = True) -> dict:
     with ResultsStore.open(req.results) as store:
         done = produce(
             EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
-            LocalBackend(req.workers, handle=handle), device=req.device,
+            backend or LocalBackend(req.workers, handle=handle), device=req.device,
             extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
                    "workers": req.workers, "controller": spec, "controller_params": controller.params()},
             what=spec, show_progress=show_progress)

@@ -131,7 +131,11 @@ class ControlledRecipe:
     """Run mode of every run the controller makes."""
 
     def __call__(self, meta: bool = False) -> ControlledHandle:
-        return ControlledHandle(self.policy(meta=meta), self.controller, mode=self.mode)
+        return self.on(self.policy(meta=meta))
+
+    def on(self, exited) -> ControlledHandle:
+        """The handle on an already loaded policy (a worker keeps one across recipes that share it)."""
+        return ControlledHandle(exited, self.controller, mode=self.mode)
 
 
 class ControlledHandle:

@@ -198,27 +198,30 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
 
     stage("profile", lambda: profile(scope.exits_budgets, "exits"))
 
-    def run_eval(budgets, mode: str = "exits") -> dict:
-        return evaluate(EvalRequest(
-            policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, vads=list(budgets),
-            episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
-            image_size=config.image_size, workers=config.workers, batch_size=config.eval_batch, results=results,
-            mode=mode),
-            show_progress=show_progress)
+    # one pool of workers for every evaluation call: imports, the policy and ~100 envs per worker once
+    with _pool(config) as pool:
+        def run_eval(budgets, mode: str = "exits") -> dict:
+            return evaluate(EvalRequest(
+                policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, vads=list(budgets),
+                episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
+                image_size=config.image_size, workers=config.workers, batch_size=config.eval_batch, results=results,
+                mode=mode),
+                show_progress=show_progress, backend=pool)
 
-    evaluation = stage("eval", lambda: run_eval(config.budgets))
-    if config.modes:
-        # exits episodes at every axis depth too: the figure sets each truncated depth beside its exit
-        stage("truncation", lambda: {mode: run_eval(scope.axis_budgets, mode)["success"]
-                                     for mode in ("exits", "truncate")})
-        stage("kv", lambda: {"episodes": run_eval(scope.kv_budgets, "no-kv-synthesis")["success"],
-                             "profiles": profile(scope.kv_budgets, "no-kv-synthesis")})
-        stage("compose", lambda: _compose(results, checkpoint, exits, evaluation, config, show_progress,
-                                          profile=lambda budgets: profile(budgets, "exits")))
-    if config.controllers:
-        stage("controllers", lambda: _controllers(results, checkpoint, exits, config, show_progress,
-                                                  profile=lambda budgets: profile(budgets, "exits"),
-                                                  demos=demos_dir, calibrations=root / "calibration.json"))
+        evaluation = stage("eval", lambda: run_eval(config.budgets))
+        if config.modes:
+            # exits episodes at every axis depth too: the figure sets each truncated depth beside its exit
+            stage("truncation", lambda: {mode: run_eval(scope.axis_budgets, mode)["success"]
+                                         for mode in ("exits", "truncate")})
+            stage("kv", lambda: {"episodes": run_eval(scope.kv_budgets, "no-kv-synthesis")["success"],
+                                 "profiles": profile(scope.kv_budgets, "no-kv-synthesis")})
+            stage("compose", lambda: _compose(results, checkpoint, exits, evaluation, config, show_progress,
+                                              profile=lambda budgets: profile(budgets, "exits"), backend=pool))
+        if config.controllers:
+            stage("controllers", lambda: _controllers(results, checkpoint, exits, config, show_progress,
+                                                      profile=lambda budgets: profile(budgets, "exits"),
+                                                      demos=demos_dir, calibrations=root / "calibration.json",
+                                                      backend=pool))
     reports = root / "report"
 
     def run_plots() -> list[str]:
@@ -264,6 +267,15 @@ class _PolicyBudgets:
         return cls(tuple(evaluated), tuple(text), tuple(kv), ep.policy_id())
 
 
+def _pool(config: TestbedConfig):
+    """The build's evaluation workers, kept across its calls (each call's own pool when one worker)."""
+    from contextlib import nullcontext
+
+    from eebench.backends import LocalBackend
+
+    return LocalBackend(config.workers, keep_workers=True) if config.workers > 1 else nullcontext()
+
+
 def _profile_missing(results, checkpoint: str, policy_id: str, exits: str, budgets, mode: str,
                      config: TestbedConfig) -> int:
     from eebench.budget import Budget
@@ -283,7 +295,7 @@ def _profile_missing(results, checkpoint: str, policy_id: str, exits: str, budge
 
 
 def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: TestbedConfig, show_progress: bool,
-             profile) -> dict:
+             profile, backend=None) -> dict:
     """``eebench compose`` (default rule) on the eval's scope; its joint budget evaluated if missing."""
     from eebench.analysis import compose as co
     from eebench.analysis.scope import ScopeOptions
@@ -298,14 +310,15 @@ def _compose(results, checkpoint: str, exits: str, evaluation: dict, config: Tes
     lacking = co.tasks_lacking(found.scope.episodes, found.scope.full, [found.composition.joint])
     if lacking:
         co.evaluate_joint(context, list(lacking), sorted(set().union(*lacking.values())), results,
-                          show_progress=show_progress, workers=config.workers, batch_size=config.eval_batch)
+                          show_progress=show_progress, workers=config.workers, batch_size=config.eval_batch,
+                          backend=backend)
     joint = ",".join(map(str, found.composition.joint))
     profiles = profile([joint])  # the table's joint cost
     return {**found.composition.to_json(), "evaluated": bool(lacking), "profiles": profiles}
 
 
 def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, show_progress: bool, profile,
-                 demos: Path, calibrations: Path) -> dict:
+                 demos: Path, calibrations: Path, backend=None) -> dict:
     """Each controller of the config calibrated at each target cost on the demos' held-out frames
     (kept in ``calibrations``, so a rebuild does not redo them), evaluated (resumable), then the
     budgets they ran profiled."""
@@ -336,7 +349,7 @@ def _controllers(results, checkpoint: str, exits: str, config: TestbedConfig, sh
             policy=checkpoint, exits=exits, benchmark="metaworld", tasks=config.tasks, controller=spec,
             episodes=config.eval_episodes, seed=config.seed, max_steps=config.eval_max_steps, render="fast",
             image_size=config.image_size, workers=config.workers, batch_size=config.eval_batch, results=results),
-            show_progress=show_progress)
+            show_progress=show_progress, backend=backend)
         success.update(out["success"])  # keyed by the canonical spec
         identity = out["policy_id"]
     with ResultsStore.open(results) as store:  # by the weights: episodes of any spelling of the checkpoint
