@@ -135,6 +135,67 @@ def test_batch_of_four_equals_batch_of_one(tiny):
     assert len({r.reward for r in together}) == 4  # four different episodes, not one four times
 
 
+def _ends_at(env, step: int):
+    """Make ``env`` (a lerobot MetaworldEnv) terminate at its ``step``-th step of every episode."""
+    original, count = env.step, [0]
+
+    def step_then_end(action):
+        count[0] += 1
+        out = list(original(action))
+        out[2] = out[2] or count[0] == step  # terminated
+        return tuple(out)
+
+    def reset(**kw):
+        count[0] = 0
+        return type(env).reset(env, **kw)
+
+    env.step, env.reset = step_then_end, reset
+    return lambda: env.__dict__.pop("step") and env.__dict__.pop("reset")
+
+
+@pytest.mark.parametrize("controlled", [False, True], ids=["static", "controller"])
+def test_ended_episodes_leave_the_model_batch(tiny, controlled):
+    """Episode 1 of a batch of two ends at step 7: from the next chunk on the model runs episode 0's
+    row alone (its row, noise and controller state untouched; the ended one's env is frozen), and
+    each episode's row equals the one it gets alone."""
+    from eebench.envs.metaworld import cached_env
+
+    if controlled:
+        from eebench.controllers import parse_controller
+        from eebench.controllers.runtime import ControlledHandle
+        from eebench.policies.exited import ExitedPolicy
+
+        exited = ExitedPolicy.load("smolvla-tiny")
+        handle = ControlledHandle(exited, parse_controller("adaptive-steps:threshold=0.1").bind(exited))
+        handle.task = "reach-v3"
+        owner, name = handle, "next_chunk"  # where the batch of each chunk arrives
+    else:
+        handle = tiny
+        owner, name = tiny.policy, "predict_action_chunk"
+    sizes = []
+    original = getattr(owner, name)
+    k = handle.policy.config.n_action_steps
+    kw = dict(look=Look("fast", 64), max_steps=4 * k, record_actions=True)
+    ended = 2 * k - 3  # inside the second chunk
+    try:
+        setattr(owner, name, lambda batch, *a, **kws: sizes.append(len(batch["observation.state"])) or
+                original(batch, *a, **kws))
+        restore = _ends_at(cached_env("reach-v3", Look("fast", 64), slot=1), ended)
+        together = run_task(handle, "reach", 2, batch_size=2, **kw)
+        restore()
+        assert sizes == [2, 2, 1, 1]  # chunks at steps 0, k, 2k, 3k: episode 1 ended in the second
+        assert together[1].steps == ended and together[0].steps == 4 * k
+        alone = run_task(handle, "reach", 2, **kw)  # episode 1 alone runs to the step limit
+    finally:
+        delattr(owner, name)
+    a, b = alone[0], together[0]
+    assert (a.success, a.steps, a.chunk_calls) == (b.success, b.steps, b.chunk_calls)
+    np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
+    np.testing.assert_allclose(alone[1].actions[:ended], together[1].actions, atol=1e-5)
+    if controlled:
+        assert [r.report["chunks"] for r in together] == [4, 2]
+
+
 def test_only_the_frames_the_policy_reads_are_rendered(tiny, monkeypatch):
     """Meta-World renders an observation only where the policy runs the model on it (once per
     n_action_steps, plus the reset); recording frames renders every step; rows are the same."""

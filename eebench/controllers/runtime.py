@@ -208,30 +208,37 @@ class ControlledHandle:
         from eebench.controllers.lockstep import choose
         from eebench.policies.rows import split_batch
 
-        n = _batch_size(observation)
-        if len(self.rows) != n:
-            self._start_rows(n)
+        m = _batch_size(observation)
+        if not self.rows:
+            self._start_rows(m)
+        n = len(self.rows)
+        running = [j for j in range(n) if j not in self.ended]  # an ended episode's env ignores its actions
+        if m == n:  # every episode's row, ended ones too (they get zeros)
+            positions = running
+        elif m == len(running):  # the running episodes' rows only (the rollout's batches)
+            positions = list(range(m))
+        else:
+            raise ValueError(f"a batch of {m} rows for {n} episodes of which {len(running)} run")
         if noise is None:  # lerobot's sample_noise: torch.normal(0, 1, size, float32, device), global RNG
             device = next(self.exited.policy.parameters()).device
-            noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(n), dtype=torch.float32, device=device)
-        instructions = self.instructions if len(self.instructions) == n else [self.instruction] * n
-        running = [j for j in range(n) if j not in self.ended]  # an ended episode's env ignores its actions
-        observations = split_batch(observation, n) if n > 1 else [observation]
-        contexts = [ChunkContext(task=self.task or "", instruction=instructions[j], observation=observations[j],
+            noise = torch.normal(mean=0.0, std=1.0, size=self.exited.noise_shape(m), dtype=torch.float32, device=device)
+        instructions = self.instructions if len(self.instructions) == m else [self.instruction] * m
+        observations = split_batch(observation, m) if m > 1 else [observation]
+        contexts = [ChunkContext(task=self.task or "", instruction=instructions[p], observation=observations[p],
                                  chunk_index=self.rows[j].chunks, history=tuple(self.rows[j].executed))
-                    for j in running]
+                    for j, p in zip(running, positions, strict=True)]
         with self.exited.chunk(observation, noise, mode=self.mode) as chunk:
-            choices = choose([self._controllers[j] for j in running], contexts, chunk, rows=running)
+            choices = choose([self._controllers[j] for j in running], contexts, chunk, rows=positions)
         actions = {}
-        for j, choice in zip(running, choices, strict=True):
+        for j, p, choice in zip(running, positions, choices, strict=True):
             stats = self.rows[j]
             stats.add_runs(choice.runs)
             stats.overhead_s += choice.overhead_s
             stats.chunks += 1
             stats.executed.append(choice.budget)
-            actions[j] = choice.actions
+            actions[p] = choice.actions
         idle = torch.zeros_like(choices[0].actions)
-        return torch.cat([actions.get(j, idle) for j in range(n)])
+        return torch.cat([actions.get(p, idle) for p in range(m)])
 
 
 def _batch_size(observation: dict) -> int:

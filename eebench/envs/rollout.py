@@ -206,12 +206,14 @@ class EpisodeNoise:
             device = "cpu"
         return cls(seeds, (cfg.chunk_size, cfg.max_action_dim), device)
 
-    def draw(self) -> Any:
-        """The next (batch, *shape) float32 noise: one draw from each episode's generator."""
+    def draw(self, rows: Sequence[int] | None = None) -> Any:
+        """The next (batch, *shape) float32 noise: one draw from each episode's generator (of the
+        episodes ``rows`` only: the others, ended, draw nothing)."""
         import torch
 
-        rows = [torch.randn(self.shape, generator=g, dtype=torch.float32) for g in self.generators]
-        return torch.stack(rows).to(self.device)
+        generators = self.generators if rows is None else [self.generators[j] for j in rows]
+        draws = [torch.randn(self.shape, generator=g, dtype=torch.float32) for g in generators]
+        return torch.stack(draws).to(self.device)
 
 
 @contextlib.contextmanager
@@ -242,20 +244,32 @@ class _ChunkedActions:
     def runs_model(self) -> bool:
         return len(self.queue) == 0 if self.chunked else _queue_empty(self.policy)
 
-    def __call__(self, batch: dict) -> Any:
+    def __call__(self, batch: dict, rows: Sequence[int] | None = None, n: int | None = None) -> Any:
+        """The next action of every episode; when the model runs, ``batch`` holds the rows ``rows``
+        of the ``n`` episodes (the running ones), and the others' actions are zeros."""
         if not self.chunked:
             return self.policy.select_action(batch)
         if not self.queue:
-            chunk = self.policy.predict_action_chunk(batch, noise=self.noise.draw())
-            self.queue.extend(chunk[:, : self.policy.config.n_action_steps].transpose(0, 1))
+            chunk = self.policy.predict_action_chunk(batch, noise=self.noise.draw(rows))
+            chunk = chunk[:, : self.policy.config.n_action_steps]
+            if rows is not None and len(rows) != n:
+                whole = chunk.new_zeros((n, *chunk.shape[1:]))
+                whole[list(rows)] = chunk
+                chunk = whole
+            self.queue.extend(chunk.transpose(0, 1))
         return self.queue.popleft()
 
 
 def _row(observation: Any, j: int) -> Any:
     """Sub-env ``j``'s part of a vector-env observation, still shaped as a batch of one."""
+    return _rows(observation, slice(j, j + 1))
+
+
+def _rows(observation: Any, rows: Any) -> Any:
+    """The sub-envs ``rows`` (a slice or index list) of a vector-env observation, as a batch."""
     if isinstance(observation, Mapping):
-        return {k: _row(v, j) for k, v in observation.items()}
-    return observation[j : j + 1]
+        return {k: _rows(v, rows) for k, v in observation.items()}
+    return observation[rows]
 
 
 def _step_successes(info: dict, n: int) -> list[bool]:
@@ -288,8 +302,10 @@ def run_episodes(
     ``envs`` are distinct single lerobot envs of one task of ``benchmark`` (from its
     ``env_for(ref, look, episode, slot=j)``), each set to its episode's start state. Each is wrapped
     in lerobot's ``FreezeAfterEpisodeEnd``, so an episode that ended stops costing simulator time
-    while the others run on. An episode's steps, reward and success stop at its own first
-    termination (lerobot-eval's done mask); the policy's noise comes from :class:`EpisodeNoise`.
+    while the others run on, and a chunked policy (lerobot's flow-matching ones, a controller's
+    handle) runs only the running episodes' rows (lerobot-eval runs every row to the end). An
+    episode's steps, reward and success stop at its own first termination (lerobot-eval's done
+    mask); the policy's noise comes from :class:`EpisodeNoise`.
 
     Returns one ``{"success", "steps", "reward", "latencies_ms", "actions", "frames", "report"}`` per
     seed; ``latencies_ms`` are the batch's chunk inferences while that episode ran; ``report`` is
@@ -357,18 +373,23 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
     step = 0
     while not done.all() and step < limit:
         runs_model = act.runs_model()
+        rows = None
         if runs_model or not act.chunked:
             stale = [envs[j].task for j in range(n) if lazy[j] and not done[j] and envs[j].stale]
             if runs_model and stale:  # never: the model reads only what was rendered for it
                 raise RuntimeError(f"the policy would read an unrendered frame of {stale} at step {step}")
-            batch = preprocess_observation(observation)
-            batch["task"] = list(descriptions)
+            # A chunked policy runs only the episodes still running: an ended one's env is frozen
+            # and ignores its actions, so computing its rows would be wasted work.
+            rows = [int(j) for j in np.flatnonzero(~done)] if act.chunked else list(range(n))
+            seen = observation if len(rows) == n else _rows(observation, rows)
+            batch = preprocess_observation(seen)
+            batch["task"] = [descriptions[j] for j in rows]
             batch = handle.preprocessor(env_pre(batch))
         else:  # the action comes from the queue: the observation is not read
             batch = None
         t0 = time.perf_counter()
         with torch.inference_mode():
-            action = act(batch)
+            action = act(batch, rows, n)
         if cuda:
             torch.cuda.synchronize()
         if runs_model:
