@@ -102,8 +102,8 @@ def build(
         str,
         typer.Option(
             "--config",
-            help="Named configuration: full (the three research questions; hours on 2 CPU cores, see the README) or "
-                "ci.",
+            help="Named configuration: full (the three research questions; about 70 minutes on 2 CPU cores, "
+                 "see the README) or ci.",
         ),
     ] = "full",
     root: Annotated[str, typer.Option("--root", help="Where every stage caches its output.")] = "results/testbed",
