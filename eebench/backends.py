@@ -220,9 +220,9 @@ class LocalBackend:
     episodes not yet reported run again.
 
     ``keep_workers``: the pool outlives a run, so the next run, of any job, finds its workers with
-    their imports done, the policy loaded (kept while the recipe is the same) and the envs built
-    (one per task, look and batch slot: a Meta-World env is ~0.5 s to build, a worker builds one per
-    task and slot); :meth:`close` (or leaving a ``with`` block) stops it. An episode does not depend
+    their imports done, the policy loaded (kept while the recipe is the same) and the envs built (a
+    worker keeps one per task, look and batch slot; a Meta-World env takes ~0.5 s to build);
+    :meth:`close` (or leaving a ``with`` block) stops it. An episode does not depend
     on which worker or run it meets: each starts from its own seed."""
 
     workers: int = 1
