@@ -99,3 +99,36 @@ def test_task_parts_make_collection_resumable(tmp_path):
     assert events and events[0]["cached"]  # loaded, not simulated
     np.testing.assert_array_equal(again["demos"][0].images, first["demos"][0].images)
     np.testing.assert_array_equal(again["demos"][0].actions, first["demos"][0].actions)
+
+
+def test_column_reader_gives_lerobots_samples_bit_for_bit(demos, monkeypatch):
+    """eebench's window query (lerobot #4392 worked around) returns lerobot's own samples, every one."""
+    import torch
+    from lerobot.datasets.dataset_reader import DatasetReader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eebench import lerobot_reader
+
+    stock = lerobot_reader._stock or DatasetReader._query_hf_dataset
+    assert stock is not lerobot_reader._query_columns
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", stock)
+    # a window on two keys, reaching before the episode's start and past its end (padding)
+    delta = {"action": [i / 80 for i in range(10)], "observation.state": [-2 / 80, 0.0]}
+    ds = LeRobotDataset("eebench/metaworld-demos", root=demos, delta_timestamps=delta)
+    want = [ds[i] for i in range(len(ds))]
+    lerobot_reader.read_queried_columns()
+    assert DatasetReader._query_hf_dataset is lerobot_reader._query_columns
+    got = [ds[i] for i in range(len(ds))]
+    assert got[0]["action"].shape == (10, 4) and bool(got[0]["observation.state_is_pad"][0])
+    for a, b in zip(want, got, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]) if isinstance(a[key], torch.Tensor) else a[key] == b[key], key
+
+
+def test_column_reader_refuses_a_lerobot_it_was_not_written_for(monkeypatch):
+    from eebench import lerobot_reader
+
+    monkeypatch.setattr(lerobot_reader, "version", lambda name: "0.9.0")
+    with pytest.raises(EEBenchError, match="lerobot 0.9.0.*_query_hf_dataset"):
+        lerobot_reader.read_queried_columns()

@@ -8,7 +8,9 @@ tests/test_testbed_build.py trains one.)
 
 ``lerobot-train`` runs as a subprocess with the ``smolvla-testbed`` geometry passed as ordinary
 ``--policy.*`` flags, exactly as a user would type them, so the model, loss, optimiser, data order
-and checkpoint format are lerobot's. eebench adds a progress bar (read from lerobot's log lines),
+and checkpoint format are lerobot's; the process is :mod:`eebench.testbed.lerobot_train` (lerobot's
+own ``main`` with its reader decoding only the columns a sample's action window asks for: the same
+samples and checkpoint bit for bit, without lerobot 0.6.1's ten wasted PNG decodes per sample). eebench adds a progress bar (read from lerobot's log lines),
 resume (``--resume``: lerobot's own sample-exact resume from the last checkpoint), and makes the
 final checkpoint self-contained: the local VLM directory is copied in as ``vlm/`` and the config
 and tokenizer step point at it, so ``--policy <dir>`` and stock ``lerobot-eval`` load it anywhere.
@@ -82,8 +84,7 @@ def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: in
 
 
 def _lerobot_train() -> list[str]:
-    exe = Path(sys.executable).with_name("lerobot-train")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+    return [sys.executable, "-m", "eebench.testbed.lerobot_train"]
 
 
 def last_checkpoint(out: Path) -> Path | None:

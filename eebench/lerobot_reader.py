@@ -1,0 +1,64 @@
+"""lerobot's dataset reader, made to decode only the columns an action window asks for.
+
+lerobot 0.6.1 reads a sample's ``delta_timestamps`` window (SmolVLA's ``chunk_size`` actions)
+through ``hf_dataset[key][rows]``; under the reader's ``set_transform`` that formats *every*
+column of those rows, so each sample decodes ``chunk_size`` PNG frames and throws them away
+(lerobot issue #4392, fixed in 0.7.1). On the testbed's demos that is 5x the cost of the sample
+itself and makes the loader, not the model, set the training speed.
+
+:func:`read_queried_columns` swaps the reader's window query for one that formats only the
+queried column, through a ``select_columns`` view of the same dataset (same arrow rows, same
+transform), so every sample is the same tensors as lerobot's own, bit for bit
+(``tests/test_lerobot_reader.py`` compares every sample of a demos dataset). It refuses a lerobot
+whose reader it does not know, so an upgrade fails loudly instead of silently reading differently.
+
+    >>> from eebench.lerobot_reader import read_queried_columns
+    >>> read_queried_columns()  # doctest: +SKIP
+    >>> # from here on every LeRobotDataset in this process reads its windows column by column
+
+(Skipped: it changes a lerobot class for the rest of the process.)
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import version
+
+from eebench.errors import EEBenchError
+
+#: lerobot versions whose ``DatasetReader._query_hf_dataset`` this replaces (0.7.1 has the fix).
+KNOWN_LEROBOT = ("0.6.1",)
+_stock = None  # lerobot's own method, once replaced (tests compare against it)
+
+
+def _query_columns(self, query_indices: dict[str, list[int]]) -> dict:
+    """``DatasetReader._query_hf_dataset``, formatting one column per key instead of whole rows."""
+    import torch
+
+    views = self.__dict__.get("_eebench_views")
+    if views is None or views[0] is not self.hf_dataset:  # a reader may reload its hf_dataset
+        views = self.__dict__["_eebench_views"] = (self.hf_dataset, {})
+    result: dict = {}
+    for key, q_idx in query_indices.items():
+        if key in self._meta.video_keys:
+            continue
+        rows = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
+        view = views[1].get(key)
+        if view is None:
+            view = views[1][key] = self.hf_dataset.select_columns([key])
+        result[key] = torch.stack(view[rows][key])
+    return result
+
+
+def read_queried_columns() -> None:
+    """Make lerobot's ``DatasetReader`` in this process format only the columns a window queries."""
+    have = version("lerobot")
+    if have not in KNOWN_LEROBOT:
+        raise EEBenchError(f"lerobot {have}: eebench's column reader is written against lerobot "
+                           f"{', '.join(KNOWN_LEROBOT)}; check DatasetReader._query_hf_dataset and update "
+                           "eebench/lerobot_reader.py (lerobot 0.7.1 needs none)")
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    global _stock
+    if DatasetReader._query_hf_dataset is not _query_columns:
+        _stock = DatasetReader._query_hf_dataset
+        DatasetReader._query_hf_dataset = _query_columns
