@@ -1,4 +1,4 @@
-"""lerobot's dataset reader, made to decode only the columns an action window asks for.
+"""How eebench reads lerobot datasets: only the columns an action window asks for, and a quiet video backend.
 
 lerobot 0.6.1 reads a sample's ``delta_timestamps`` window (SmolVLA's ``chunk_size`` actions)
 through ``hf_dataset[key][rows]``; under the reader's ``set_transform`` that formats *every*
@@ -47,6 +47,18 @@ def _query_columns(self, query_indices: dict[str, list[int]]) -> dict:
             view = views[1][key] = self.hf_dataset.select_columns([key])
         result[key] = torch.stack(view[rows][key])
     return result
+
+
+def video_backend() -> str:
+    """lerobot's choice (torchcodec if it loads, else pyav), without the multi-line traceback lerobot
+    logs when torchcodec is installed but cannot load (no FFmpeg libraries on this machine)."""
+    import importlib
+
+    try:
+        importlib.import_module("torchcodec")
+        return "torchcodec"
+    except (ImportError, OSError, RuntimeError):
+        return "pyav"
 
 
 def read_queried_columns() -> None:

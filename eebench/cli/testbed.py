@@ -66,8 +66,8 @@ def demos(
         rate = info["episodes"] / max(info["collect_s"], 1e-9) * 60
         print(
             f"wrote {out}: {info['episodes']} episodes, {info['frames']} frames, {len(info['tasks'])} tasks, "
-            f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min), written in "
-            f"{info['write_s']:.1f} s"
+            f"look {info['look']}; collected in {info['collect_s']:.1f} s ({rate:.1f} episodes/min) while writing "
+            f"finished tasks, the rest written in {info['write_s']:.1f} s"
         )
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from eebench.errors import EEBenchError
-from eebench.lerobot_reader import read_queried_columns
+from eebench.lerobot_reader import read_queried_columns, video_backend
 
 VAL_EPISODE_FRACTION = 0.1
 
@@ -51,18 +51,7 @@ def open_dataset(spec: str, config, episodes: list[int] | None = None):
     check_features(meta.features, config, spec)
     delta = resolve_delta_timestamps(config, meta)
     read_queried_columns()  # the same samples, without decoding every frame of an action window
-    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta, episodes=episodes, video_backend=_video_backend())
-
-
-def _video_backend() -> str:
-    """lerobot's choice (torchcodec if it loads, else pyav), without its multi-line warning on failure."""
-    import importlib
-
-    try:
-        importlib.import_module("torchcodec")
-        return "torchcodec"
-    except (ImportError, OSError, RuntimeError):
-        return "pyav"
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta, episodes=episodes, video_backend=video_backend())
 
 
 def check_features(features: dict, config, name: str = "dataset") -> None:

@@ -17,9 +17,11 @@ episodes are kept (an episode ends at its first success, as in evaluation). Seed
 
 Layout of ``out``: a LeRobotDataset (``meta/``, ``data/``; images stored as PNG in parquet) plus
 ``eebench.json`` (render mode, image size, tasks, seeds used, expert success counts) so that
-evaluation can render the same look (:func:`dataset_look`). Collection is resumable: each task's
-finished episodes are kept in ``<out>.parts/<task>.npz`` until the dataset is written, and the
-dataset itself is written to ``<out>.tmp`` and renamed, so ``out`` only ever holds a complete one.
+evaluation can render the same look (:func:`dataset_look`). Each finished task is written while
+later ones are still collected (in task order, so the dataset is the same). Collection is
+resumable: each task's finished episodes are kept in ``<out>.parts/<task>.npz`` until the dataset
+is written, and the dataset itself is written to ``<out>.tmp`` and renamed, so ``out`` only ever
+holds a complete one.
 Running again with the same arguments on a complete dataset is a no-op.
 """
 
@@ -250,17 +252,20 @@ def collect_demos(
         shutil.rmtree(out)
     parts = out.with_name(out.name + ".parts")
     t0 = time.perf_counter()
-    summaries = _collect_all(refs, episodes_per_task, look, parts, workers, max_steps, show_progress)
-    collect_s = time.perf_counter() - t0
-    info = _write_dataset(refs, parts, out, want, summaries, repo_id, show_progress)
-    info["collect_s"] = round(collect_s, 2)
-    info["write_s"] = round(time.perf_counter() - t0 - collect_s, 2)
+    info, collected = _collect_all(refs, episodes_per_task, look, parts, out, want, repo_id, workers, max_steps,
+                                   show_progress)
+    info["collect_s"] = round(collected - t0, 2)
+    info["write_s"] = round(time.perf_counter() - collected, 2)  # the writing left after the last task's collection
     (out / SIDE_CAR).write_text(json.dumps(info, indent=2) + "\n")
     shutil.rmtree(parts, ignore_errors=True)
     return info
 
 
-def _collect_all(refs, episodes, look, parts, workers, max_steps, show_progress) -> dict[str, dict]:
+def _collect_all(refs, episodes, look, parts, out, sidecar, repo_id, workers, max_steps,
+                 show_progress) -> tuple[dict, float]:
+    """Collect every task's demos, writing each finished task into the dataset (in task order) while
+    later ones are still collected (the main process is otherwise idle, and so is a core once only
+    the last task runs); returns the dataset's sidecar and the ``perf_counter`` time collection ended."""
     from eebench.envs.progress import episode_progress
 
     workers = max(1, min(workers or (os.cpu_count() or 1), len(refs)))
@@ -286,16 +291,23 @@ def _collect_all(refs, episodes, look, parts, workers, max_steps, show_progress)
 
     summaries: dict[str, dict] = {}
     with bar:
-        if workers == 1:
-            for ref in refs:
-                r = collect_task(ref, episodes, look, parts_dir=parts, max_steps=max_steps, progress=on_event)
-                summaries[ref.name] = {k: v for k, v in r.items() if k != "demos"}
-        else:
-            _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event, summaries)
-    return summaries
+        writer = _DatasetWriter(refs, parts, out, sidecar, repo_id, bar)
+        try:
+            if workers == 1:
+                for ref in refs:
+                    r = collect_task(ref, episodes, look, parts_dir=parts, max_steps=max_steps, progress=on_event)
+                    summaries[ref.name] = {k: v for k, v in r.items() if k != "demos"}
+                    writer.write_ready(set(summaries))
+            else:
+                _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event, summaries, writer)
+        except BaseException:
+            writer.close()
+            raise
+        info = writer.finish(summaries)
+        return info, writer.collected_at
 
 
-def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event, summaries) -> None:
+def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event, summaries, writer) -> None:
     import multiprocessing as mp
     import queue as queue_mod
     from concurrent.futures import ProcessPoolExecutor
@@ -318,6 +330,8 @@ def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event,
 
             while not all(f.done() for f in futures):
                 drain(block=True)
+                collected = {ref.name for f, ref in futures.items() if f.done() and f.exception() is None}
+                writer.write_ready(collected, between=lambda: drain(block=False))
             drain(block=False)
             for f, ref in futures.items():
                 summaries[ref.name] = f.result()  # re-raises a worker's EEBenchError here
@@ -325,40 +339,50 @@ def _collect_parallel(refs, episodes, look, parts, workers, max_steps, on_event,
         manager.shutdown()
 
 
-def _write_dataset(
-    refs, parts: Path, out: Path, sidecar: dict, summaries: dict, repo_id: str, show_progress: bool = True
-) -> dict:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+class _DatasetWriter:
+    """The LeRobotDataset at ``<out>.tmp``, written task by task in the requested order from the
+    tasks' ``.npz`` parts, and renamed to ``out`` only once complete."""
 
-    from eebench.envs.progress import episode_progress
+    def __init__(self, refs, parts: Path, out: Path, sidecar: dict, repo_id: str, bar) -> None:
+        import datasets
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    ds = LeRobotDataset.create(
-        repo_id=repo_id,
-        fps=FPS,
-        features=features(sidecar["image_size"]),
-        root=tmp,
-        robot_type="sawyer",
-        use_videos=False,  # 64 px frames: PNG in parquet is small, and needs no video codec to read
-    )
-    frames = 0
-    seeds: dict[str, list[int]] = {}
-    import datasets
+        from eebench.lerobot_reader import video_backend
 
-    # lerobot's save_episode runs a datasets `Map` with its own tqdm bar per episode; ours says it all.
-    datasets.disable_progress_bars()
-    bar = episode_progress(disable=not show_progress)
-    job = bar.add_task("writing dataset", total=sidecar["episodes_per_task"] * len(refs), steps=0, note=str(out))
-    try:
-        bar.start()
-        for ref in refs:
-            part = load_part(parts / f"{ref.name}.npz")
-            demos = part["demos"][: sidecar["episodes_per_task"]]
-            seeds[ref.name] = [d.seed for d in demos]
+        self.refs, self.parts, self.out, self.sidecar, self.bar = refs, parts, out, sidecar, bar
+        self.tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self.ds = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=FPS,
+            features=features(sidecar["image_size"]),
+            root=self.tmp,
+            robot_type="sawyer",
+            use_videos=False,  # 64 px frames: PNG in parquet is small, and needs no video codec to read
+            video_backend=video_backend(),
+        )
+        # lerobot's save_episode runs a datasets `Map` with its own tqdm bar per episode; ours says it all.
+        datasets.disable_progress_bars()
+        self.job = bar.add_task("writing dataset", total=sidecar["episodes_per_task"] * len(refs), steps=0,
+                                note=str(out), start=False)
+        self.written = 0  # tasks written, a prefix of refs
+        self.frames = 0
+        self.seeds: dict[str, list[int]] = {}
+        self.closed = False
+        self.collected_at: float | None = None
+
+    def write_ready(self, collected: set[str], between: Callable[[], None] | None = None) -> None:
+        """Write the next tasks in order whose demos are all collected; ``between`` runs after each episode."""
+        if self.collected_at is None and len(collected) == len(self.refs):
+            self.collected_at = time.perf_counter()  # what is left from here on is writing alone
+        while self.written < len(self.refs) and self.refs[self.written].name in collected:
+            ref = self.refs[self.written]
+            self.bar.start_task(self.job)
+            demos = load_part(self.parts / f"{ref.name}.npz")["demos"][: self.sidecar["episodes_per_task"]]
+            self.seeds[ref.name] = [d.seed for d in demos]
             for d in demos:
                 for t in range(len(d.actions)):
-                    ds.add_frame(
+                    self.ds.add_frame(
                         {
                             "observation.image": d.images[t],
                             "observation.state": d.states[t],
@@ -366,20 +390,34 @@ def _write_dataset(
                             "task": ref.description,
                         }
                     )
-                ds.save_episode()
-                frames += len(d.actions)
-                bar.update(job, advance=1, steps=frames)
-    finally:
-        ds.finalize()
-        bar.stop()
-        datasets.enable_progress_bars()
-    info = sidecar | {
-        "complete": True,
-        "episodes": sum(len(s) for s in seeds.values()),
-        "frames": frames,
-        "seeds": seeds,
-        "expert_tried": {name: summaries[name]["tried"] for name in seeds},
-    }
-    (tmp / SIDE_CAR).write_text(json.dumps(info, indent=2) + "\n")
-    os.replace(tmp, out)
-    return info
+                self.ds.save_episode()
+                self.frames += len(d.actions)
+                self.bar.update(self.job, advance=1, steps=self.frames)
+                if between is not None:
+                    between()
+            self.written += 1
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.ds.finalize()
+            import datasets
+
+            datasets.enable_progress_bars()
+
+    def finish(self, summaries: dict) -> dict:
+        """Write what is left, finalise, and move the complete dataset to ``out``; returns its sidecar."""
+        try:
+            self.write_ready(set(summaries))
+        finally:
+            self.close()
+        info = self.sidecar | {
+            "complete": True,
+            "episodes": sum(len(s) for s in self.seeds.values()),
+            "frames": self.frames,
+            "seeds": self.seeds,
+            "expert_tried": {name: summaries[name]["tried"] for name in self.seeds},
+        }
+        (self.tmp / SIDE_CAR).write_text(json.dumps(info, indent=2) + "\n")
+        os.replace(self.tmp, self.out)
+        return info

@@ -10,10 +10,11 @@ tests/test_testbed_build.py trains one.)
 ``--policy.*`` flags, exactly as a user would type them, so the model, loss, optimiser, data order
 and checkpoint format are lerobot's; the process is :mod:`eebench.testbed.lerobot_train` (lerobot's
 own ``main`` with its reader decoding only the columns a sample's action window asks for: the same
-samples and checkpoint bit for bit, without lerobot 0.6.1's ten wasted PNG decodes per sample). eebench adds a progress bar (read from lerobot's log lines),
-resume (``--resume``: lerobot's own sample-exact resume from the last checkpoint), and makes the
-final checkpoint self-contained: the local VLM directory is copied in as ``vlm/`` and the config
-and tokenizer step point at it, so ``--policy <dir>`` and stock ``lerobot-eval`` load it anywhere.
+samples and checkpoint bit for bit, without lerobot 0.6.1's ten wasted PNG decodes per sample).
+eebench adds a progress bar (read from lerobot's log lines), resume (``--resume``: lerobot's own
+sample-exact resume from the last checkpoint), and makes the final checkpoint self-contained: the
+local VLM directory is copied in as ``vlm/`` and the config and tokenizer step point at it, so
+``--policy <dir>`` and stock ``lerobot-eval`` load it anywhere.
 """
 
 from __future__ import annotations
