@@ -3,13 +3,14 @@
 lerobot 0.6.1 reads a sample's ``delta_timestamps`` window (SmolVLA's ``chunk_size`` actions)
 through ``hf_dataset[key][rows]``; under the reader's ``set_transform`` that formats *every*
 column of those rows, so each sample decodes ``chunk_size`` PNG frames and throws them away
-(lerobot issue #4392, fixed in 0.7.1). On the testbed's demos that is 5x the cost of the sample
-itself and makes the loader, not the model, set the training speed.
+(lerobot issue #4392, fixed in 0.7.1). On the testbed's demos a sample costs 5.5x what it needs
+(``benchmarks/train_loader.py``); where reading is not hidden behind the step (distillation reads
+in its own process; a GPU step is faster than a batch's reading) the loader sets the pace.
 
 :func:`read_queried_columns` swaps the reader's window query for one that formats only the
 queried column, through a ``select_columns`` view of the same dataset (same arrow rows, same
 transform), so every sample is the same tensors as lerobot's own, bit for bit
-(``tests/test_lerobot_reader.py`` compares every sample of a demos dataset). It refuses a lerobot
+(``tests/test_testbed_demos.py`` compares every sample of a demos dataset). It refuses a lerobot
 whose reader it does not know, so an upgrade fails loudly instead of silently reading differently.
 
     >>> from eebench.lerobot_reader import read_queried_columns
