@@ -102,7 +102,7 @@ def build(
         str,
         typer.Option(
             "--config",
-            help="Named configuration: full (the three research questions; about 70 minutes on 2 CPU cores, "
+            help="Named configuration: full (the three research questions; 50-70 minutes on 2 CPU cores, "
                  "see the README) or ci.",
         ),
     ] = "full",
