@@ -12,6 +12,10 @@ per sample, and in ``lerobot-train`` at the testbed build's settings.
    more run at 0 workers and 2 threads, the fastest setting found, trains a different checkpoint
    by round-off (recorded, not required). Seconds per step are wall time between lerobot's log
    lines after the first, so start-up is left out.
+3. Distil exits (``eebench distil``'s trainer, batch 16 as ``testbed build``; the build's checkpoint
+   when there is one, else the ``smolvla-testbed`` geometry) for ``--distil-steps`` steps with
+   lerobot's reader, eebench's, and lerobot's again; distillation reads in its own process, so
+   here reading is not hidden behind the step. Timed from the first step to the end.
 
 Writes results/benchmarks/train_loader.{md,json}; times compare only within one run (ratios); the
 load average is recorded beside them.
@@ -106,11 +110,37 @@ def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: 
     return row
 
 
+def distil(root: Path, tmp: Path, policy: str, reader: str, steps: int) -> dict:
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    import eebench.distil.data as data
+    from eebench import lerobot_reader
+    from eebench.distil.trainer import DistilConfig
+    from eebench.distil.trainer import train as distil_train
+
+    stock_query, install = DatasetReader._query_hf_dataset, data.read_queried_columns
+    if reader == "lerobot":
+        DatasetReader._query_hf_dataset = lerobot_reader._stock or stock_query
+        data.read_queried_columns = lambda: None
+    out, started = tmp / f"distil-{reader}", {}
+    cfg = DistilConfig(policy=policy, dataset=str(root), out=str(out), steps=steps, batch_size=16, lr=5e-4,
+                       warmup=min(50, steps // 4), val_frames=64, save_every=10**9)
+    try:
+        distil_train(cfg, progress=False, on_start=lambda _: started.setdefault("t", time.perf_counter()))
+    finally:
+        DatasetReader._query_hf_dataset, data.read_queried_columns = stock_query, install
+    row = {"reader": reader, "steps": steps, "s_per_step": (time.perf_counter() - started["t"]) / steps}
+    shutil.rmtree(out)
+    print(f"distil, {reader}'s reader: {row['s_per_step']:.3f} s/step", file=sys.stderr, flush=True)
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", help="a demos LeRobotDataset (default: the build's, else 2 tasks x 10 demos)")
     parser.add_argument("--samples", type=int, default=300)
     parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--distil-steps", type=int, default=100)
     parser.add_argument("--out", default="results/benchmarks")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -125,11 +155,17 @@ def main() -> None:
             ("lerobot.scripts.lerobot_train", 1, 1), ("eebench.testbed.lerobot_train", 1, 1),
             ("eebench.testbed.lerobot_train", 0, 2), ("lerobot.scripts.lerobot_train", 1, 1))]
         load.append(os.getloadavg()[0])
+        from _testbed import default_policy
+
+        policy = default_policy(fallback="smolvla-testbed")
+        distils = [distil(root, tmp, policy, reader, args.distil_steps) for reader in ("lerobot", "eebench", "lerobot")]
+        load.append(os.getloadavg()[0])
         frames = json.loads((root / "meta" / "info.json").read_text())["total_frames"]
     stock, ours, fastest, _ = runs
     if ours["sha256"] != stock["sha256"]:
         raise SystemExit("eebench's reader trained a different checkpoint than lerobot's at the same settings")
-    doc = {"dataset": str(root), "frames": frames, "per_sample": sample, "train": runs,
+    doc = {"dataset": str(root), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
+           "distil_policy": policy,
            "same_checkpoint": True, "fastest_same_checkpoint": fastest["sha256"] == stock["sha256"],
            "load_average": load, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
     out = Path(args.out)
@@ -139,7 +175,8 @@ def main() -> None:
         "# Training data: lerobot's reader against eebench's column reader",
         "",
         f"`python benchmarks/train_loader.py --steps {args.steps}` on {root.name} ({frames} frames), {os.cpu_count()} "
-        f"CPUs, load average {', '.join(f'{x:.2f}' for x in load)} (start, after sampling, after training).",
+        f"CPUs, load average {', '.join(f'{x:.2f}' for x in load)} (start, after sampling, after training, "
+        "after distillation).",
         "",
         f"Per sample (SmolVLA's window of {sample['window']} actions, {sample['samples']} samples, equal tensor for "
         f"tensor): lerobot {sample['lerobot_ms']:.2f} ms, eebench {sample['eebench_ms']:.2f} ms, "
@@ -157,6 +194,12 @@ def main() -> None:
     md += ["", f"Batch 64, {args.steps} steps, the testbed geometry; s/step between lerobot's log lines after the "
            "first. Whether the reader sets the pace depends on the machine: with one worker it reads in parallel "
            "with the step, so its cost shows only when reading a batch takes longer than computing one."]
+    teacher = "smolvla-testbed (random weights)" if policy == "smolvla-testbed" else "the testbed build's checkpoint"
+    md += ["", f"Distillation ({args.distil_steps} steps, batch 16, teacher {teacher}; it reads in its own "
+           "process, so reading is not hidden behind the step):", "",
+           "| reader | s/step | vs lerobot's first |", "|---|---:|---:|"]
+    md += [f"| {d['reader']} | {d['s_per_step']:.3f} | {distils[0]['s_per_step'] / d['s_per_step']:.2f}x |"
+           for d in distils]
     (out / "train_loader.md").write_text("\n".join(md) + "\n")
     print((out / "train_loader.md").read_text())
 
