@@ -174,7 +174,8 @@ def main() -> None:
     md = [
         "# Training data: lerobot's reader against eebench's column reader",
         "",
-        f"`python benchmarks/train_loader.py --steps {args.steps}` on {root.name} ({frames} frames), {os.cpu_count()} "
+        f"`python benchmarks/train_loader.py --steps {args.steps} --distil-steps {args.distil_steps}` on {root} "
+        f"({frames} frames), {os.cpu_count()} "
         f"CPUs, load average {', '.join(f'{x:.2f}' for x in load)} (start, after sampling, after training, "
         "after distillation).",
         "",
