@@ -28,7 +28,6 @@ import hashlib
 import json
 import os
 import platform
-import re
 import shutil
 import subprocess
 import sys
@@ -38,7 +37,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-STEP = re.compile(r"step:(\S+) ")
 
 
 def demos_dataset(given: str | None, tmp: Path) -> Path:
@@ -85,7 +83,7 @@ def per_sample(root: Path, samples: int) -> dict:
 
 
 def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: int) -> dict:
-    from eebench.testbed.train import lerobot_train_args
+    from eebench.testbed.train import STEP_LINE, lerobot_train_args
 
     out = tmp / f"train-{entry}-{workers}-{threads}"
     log_every = max(1, steps // 6)
@@ -97,7 +95,7 @@ def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     for line in proc.stdout:
         lines.append(line)
-        if STEP.search(line):
+        if STEP_LINE.search(line):
             stamps.append(time.perf_counter() - t0)
     if proc.wait() != 0 or len(stamps) < 3:
         raise SystemExit(f"{entry} failed: {''.join(lines[-5:])}")

@@ -10,8 +10,8 @@ in its own process; a GPU step is faster than a batch's reading) the loader sets
 :func:`read_queried_columns` swaps the reader's window query for one that formats only the
 queried column, through a ``select_columns`` view of the same dataset (same arrow rows, same
 transform), so every sample is the same tensors as lerobot's own, bit for bit
-(``tests/test_testbed_demos.py`` compares every sample of a demos dataset). It refuses a lerobot
-whose reader it does not know, so an upgrade fails loudly instead of silently reading differently.
+(``tests/test_testbed_demos.py`` compares every sample of a demos dataset). A lerobot whose reader
+it does not know keeps its own (correct, only slower), and a test fails loudly on that version.
 
     >>> from eebench.lerobot_reader import read_queried_columns
     >>> read_queried_columns()  # doctest: +SKIP
@@ -22,9 +22,8 @@ whose reader it does not know, so an upgrade fails loudly instead of silently re
 
 from __future__ import annotations
 
+import logging
 from importlib.metadata import version
-
-from eebench.errors import EEBenchError
 
 #: lerobot versions whose ``DatasetReader._query_hf_dataset`` this replaces (0.7.1 has the fix).
 KNOWN_LEROBOT = ("0.6.1",)
@@ -62,16 +61,18 @@ def video_backend() -> str:
         return "pyav"
 
 
-def read_queried_columns() -> None:
-    """Make lerobot's ``DatasetReader`` in this process format only the columns a window queries."""
+def read_queried_columns() -> bool:
+    """Make lerobot's ``DatasetReader`` in this process format only the columns a window queries;
+    False (lerobot's reader left as it is) on a lerobot this was not written against."""
     have = version("lerobot")
     if have not in KNOWN_LEROBOT:
-        raise EEBenchError(f"lerobot {have}: eebench's column reader is written against lerobot "
-                           f"{', '.join(KNOWN_LEROBOT)}; check DatasetReader._query_hf_dataset and update "
-                           "eebench/lerobot_reader.py (lerobot 0.7.1 needs none)")
+        logging.getLogger(__name__).debug("lerobot %s: its own dataset reader is kept (eebench's column reader "
+                                          "is written against %s)", have, ", ".join(KNOWN_LEROBOT))
+        return False
     from lerobot.datasets.dataset_reader import DatasetReader
 
     global _stock
     if DatasetReader._query_hf_dataset is not _query_columns:
         _stock = DatasetReader._query_hf_dataset
         DatasetReader._query_hf_dataset = _query_columns
+    return True

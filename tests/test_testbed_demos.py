@@ -126,9 +126,23 @@ def test_column_reader_gives_lerobots_samples_bit_for_bit(demos, monkeypatch):
             assert torch.equal(a[key], b[key]) if isinstance(a[key], torch.Tensor) else a[key] == b[key], key
 
 
-def test_column_reader_refuses_a_lerobot_it_was_not_written_for(monkeypatch):
+def test_column_reader_is_written_for_the_installed_lerobot():
+    """Fails on a lerobot upgrade: check its DatasetReader._query_hf_dataset, then update KNOWN_LEROBOT
+    (lerobot 0.7.1 fixed #4392 itself: eebench/lerobot_reader.py can go)."""
+    from importlib.metadata import version
+
     from eebench import lerobot_reader
 
+    assert version("lerobot") in lerobot_reader.KNOWN_LEROBOT
+
+
+def test_column_reader_leaves_an_unknown_lerobots_reader_alone(monkeypatch):
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    from eebench import lerobot_reader
+
+    stock = lerobot_reader._stock or DatasetReader._query_hf_dataset
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", stock)
     monkeypatch.setattr(lerobot_reader, "version", lambda name: "0.9.0")
-    with pytest.raises(EEBenchError, match="lerobot 0.9.0.*_query_hf_dataset"):
-        lerobot_reader.read_queried_columns()
+    assert lerobot_reader.read_queried_columns() is False
+    assert DatasetReader._query_hf_dataset is stock

@@ -5,7 +5,7 @@ The dataset is opened exactly as ``lerobot-train`` opens it: ``LeRobotDataset`` 
 policy config (an action chunk of ``chunk_size`` steps, with ``action_is_pad`` past the episode end).
 Batches are collated with torch's ``default_collate`` and then go through the policy's own
 preprocessor (tokenizer, normaliser, device), as in lerobot-train. Windows are read column by
-column (:mod:`eebench.lerobot_reader`): the same samples, 4-5x faster on image-in-parquet datasets.
+column (:mod:`eebench.lerobot_reader`): the same samples, 5x faster on image-in-parquet datasets.
 
 Determinism: sample ``i`` of the run (``i = step * batch_size + j``) is frame
 ``perm_e[i mod n]`` of the training frames, ``perm_e`` a permutation seeded by ``(seed, e)`` with

@@ -57,9 +57,9 @@ class TestbedConfig:
     train_steps: int = 3000
     """lerobot-train steps of the policy trained from scratch."""
     train_workers: int = 1
-    """DataLoader workers: one reads the next batch while the trainer computes (session 10, one
-    thread: 0.43 s/step, against 0.40 s compute + 0.10 s reading in one process). More threads
-    instead (0 workers, 2 threads: 0.37 s/step) would train a different checkpoint by round-off."""
+    """DataLoader workers: one reads the next batch while the trainer computes. Two threads and no
+    worker train 1.20x faster but a different checkpoint by round-off
+    (``benchmarks/train_loader.py``, ``results/benchmarks/train_loader.md``)."""
     train_batch: int = 64
     """Training batch size."""
     train_lr: float = 5e-4
