@@ -369,6 +369,12 @@ VALIDATION = [
         ["--out", "cannot create a folder"],
     ),
     (
+        "testbed-train-processes-split-batch",
+        ["testbed", "train", "--out", "{tmp}/train", "--processes", "3", "--batch-size", "64"],
+        {},
+        ["64 over 3 processes", "divides the batch"],
+    ),
+    (
         "testbed-build-root-under-file",
         ["testbed", "build", "--config", "ci", "--root", "{text}/x"],
         {},

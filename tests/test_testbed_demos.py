@@ -146,3 +146,24 @@ def test_column_reader_leaves_an_unknown_lerobots_reader_alone(monkeypatch):
     monkeypatch.setattr(lerobot_reader, "version", lambda name: "0.9.0")
     assert lerobot_reader.read_queried_columns() is False
     assert DatasetReader._query_hf_dataset is stock
+
+
+def test_training_processes_are_seeded_apart(monkeypatch):
+    """lerobot seeds every lerobot-train process alike; eebench.testbed.lerobot_train adds the rank,
+    so each process draws its own flow-matching noise (rank 0 keeps the seed, and so the data order
+    and the initial weights DDP copies to the others). Fails loudly if lerobot moves set_seed."""
+    import lerobot.scripts.lerobot_train as train
+    import torch
+
+    from eebench.testbed import lerobot_train
+
+    monkeypatch.setattr(train, "set_seed", train.set_seed)  # restored after the test
+    lerobot_train.seed_per_rank()
+    lerobot_train.seed_per_rank()  # installing twice adds the rank once
+    draws = {}
+    for rank in ("0", "1"):
+        monkeypatch.setenv("RANK", rank)
+        train.set_seed(7)
+        draws[rank] = (torch.initial_seed(), torch.rand(3))
+    assert draws["0"][0] == 7 and draws["1"][0] == 8
+    assert not torch.equal(draws["0"][1], draws["1"][1])

@@ -81,6 +81,9 @@ def train(
     batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size.")] = 64,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (cosine decay after warm-up).")] = 5e-4,
     warmup: Annotated[int, typer.Option("--warmup", help="Warm-up steps.")] = 200,
+    processes: Annotated[int, typer.Option(
+        "--processes", help="lerobot-train processes on this machine (torch.distributed.run), each computing "
+                            "batch-size / processes samples of every step; the build uses 2 on 2 cores.")] = 1,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in --out.")] = False,
 ) -> None:
     """Train the smolvla-testbed policy from scratch with lerobot-train; prints the checkpoint directory."""
@@ -92,7 +95,8 @@ def train(
 
     with on_interrupt(lambda: (f"lerobot-train's last checkpoint kept in {out}",
                                f"continue with `eebench testbed train --out {out} --resume`")):
-        checkpoint = train_policy(dataset, out, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, resume=resume)
+        checkpoint = train_policy(dataset, out, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, resume=resume,
+                                  processes=processes, threads=1 if processes > 1 else None)
     print(f"checkpoint: {checkpoint}  (use it as --policy {checkpoint})")
 
 

@@ -56,12 +56,17 @@ class TestbedConfig:
     """Square camera image size (pixels) of the demos and of every evaluation (look ``fast``)."""
     train_steps: int = 3000
     """lerobot-train steps of the policy trained from scratch."""
-    train_workers: int = 1
-    """DataLoader workers: one reads the next batch while the trainer computes. Two threads and no
-    worker train 1.20x faster but a different checkpoint by round-off
-    (``benchmarks/train_loader.py``, ``results/benchmarks/train_loader.md``)."""
+    train_processes: int = 2
+    """lerobot-train processes (``torch.distributed.run``, lerobot's accelerate path): each computes
+    ``train_batch / train_processes`` samples of every step on one thread and the gradients are
+    averaged, so both cores train (one process with two threads gains only 1.20x: its small
+    matrices do not split well; ``benchmarks/train_loader.py``, ``results/benchmarks/train_loader.md``)."""
+    train_workers: int = 0
+    """DataLoader workers per training process. With two processes on two cores a worker only
+    competes with them for a core (measured slower); with one process, one worker reads the next
+    batch while the trainer computes."""
     train_batch: int = 64
-    """Training batch size."""
+    """Training batch size: the whole step's, over all ``train_processes``."""
     train_lr: float = 5e-4
     """Peak training learning rate (cosine decay after warm-up)."""
     train_warmup: int = 200
@@ -121,7 +126,7 @@ CONFIGS = {
     # Minutes-sized: the same stages on one task, a handful of demos and steps, one policy call per
     # episode (CI runs this); two episodes per cell are the least the held-out split takes.
     # Its eval stage's budgets are few: the truncation stage adds every exit depth on both axes.
-    "ci": TestbedConfig("ci", tasks="drawer-close", demos_per_task=2, train_steps=20, train_batch=8, train_workers=0,
+    "ci": TestbedConfig("ci", tasks="drawer-close", demos_per_task=2, train_steps=20, train_batch=8,
                         distil_steps=6, distil_batch=4, distil_warmup=1, budgets=("8,8,10", "8,8,2"),
                         eval_episodes=2, eval_max_steps=5, workers=1, profile_repeats=1,
                         controllers=("adaptive-steps",), calibration_frames=2),
@@ -173,7 +178,7 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
     checkpoint = stage("train", lambda: str(train_policy(
         demos_dir, root / "train", steps=config.train_steps, batch_size=config.train_batch, lr=config.train_lr,
         warmup=config.train_warmup, save_freq=max(1, config.train_steps // 4), threads=config.threads,
-        num_workers=config.train_workers,
+        num_workers=config.train_workers, processes=config.train_processes,
         show_progress=show_progress)))
 
     distil_dir = root / "distil"

@@ -11,6 +11,9 @@ tests/test_testbed_build.py trains one.)
 and checkpoint format are lerobot's; the process is :mod:`eebench.testbed.lerobot_train` (lerobot's
 own ``main`` with its reader decoding only the columns a sample's action window asks for: the same
 samples and checkpoint bit for bit, without lerobot 0.6.1's ten wasted PNG decodes per sample).
+With ``processes > 1`` it runs under ``torch.distributed.run`` (lerobot's accelerate path, gloo on
+CPU): each process computes ``batch_size / processes`` samples of every step on its own core and
+the gradients are averaged, so the step is the same batch with another summation order.
 eebench adds a progress bar (read from lerobot's log lines), resume (``--resume``: lerobot's own
 sample-exact resume from the last checkpoint), and makes the final checkpoint self-contained: the
 local VLM directory is copied in as ``vlm/`` and the config and tokenizer step point at it, so
@@ -84,8 +87,13 @@ def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: in
     ]
 
 
-def _lerobot_train() -> list[str]:
-    return [sys.executable, "-m", "eebench.testbed.lerobot_train"]
+def _lerobot_train(processes: int = 1) -> list[str]:
+    """The command that runs lerobot-train in ``processes`` processes (``torch.distributed.run``
+    on one machine when more than one; its rendezvous binds a free local port)."""
+    entry = ["-m", "eebench.testbed.lerobot_train"]
+    if processes == 1:
+        return [sys.executable, *entry]
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}", *entry]
 
 
 def last_checkpoint(out: Path) -> Path | None:
@@ -107,30 +115,41 @@ def train_policy(
     device: str = "cpu",
     resume: bool = False,
     threads: int | None = None,
+    processes: int = 1,
     show_progress: bool = True,
 ) -> Path:
-    """Train (or resume, or reuse) the testbed policy; returns the final ``pretrained_model`` directory."""
+    """Train (or resume, or reuse) the testbed policy; returns the final ``pretrained_model`` directory.
+    ``batch_size`` is the step's whole batch, ``batch_size / processes`` samples per process."""
     dataset_root, out = Path(dataset_root).resolve(), Path(out).resolve()
+    if processes < 1 or batch_size % processes:
+        raise EEBenchError(f"training batch {batch_size} over {processes} processes: give a number of processes "
+                           f"that divides the batch")
     if not (dataset_root / "meta" / "info.json").exists():
         raise EEBenchError(f"no LeRobotDataset at {dataset_root}: run `eebench testbed demos` first")
     done = out / "eebench-train.json"
-    if done.exists() and json.loads(done.read_text()).get("steps") == steps:
-        return Path(json.loads(done.read_text())["checkpoint"])
+    want = {"steps": steps, "batch_size": batch_size, "processes": processes}
+    if done.exists():
+        record = json.loads(done.read_text())
+        if {k: record.get(k) for k in want} == want:
+            return Path(record["checkpoint"])
+        raise EEBenchError(f"{out} holds a policy trained with {({k: record.get(k) for k in want})}, not {want}: "
+                           f"remove {out} to train again")
     if out.exists() and not resume:
         if last_checkpoint(out) is None:
             shutil.rmtree(out)  # a run killed before its first checkpoint leaves nothing to resume
         else:
             resume = True
     if resume and last_checkpoint(out) is not None:
-        cmd = _lerobot_train() + [
+        cmd = _lerobot_train(processes) + [
             f"--config_path={last_checkpoint(out) / 'pretrained_model' / 'train_config.json'}",
             "--resume=true",
         ]
     else:
         if out.exists():
             shutil.rmtree(out)
-        cmd = _lerobot_train() + lerobot_train_args(dataset_root, out, steps, batch_size, lr, warmup, seed, save_freq,
-                                                     log_freq, num_workers, device)
+        cmd = _lerobot_train(processes) + lerobot_train_args(
+            dataset_root, out, steps, batch_size // processes, lr, warmup, seed, save_freq, log_freq, num_workers,
+            device)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
     if threads:
         env["OMP_NUM_THREADS"] = str(threads)
@@ -142,9 +161,8 @@ def train_policy(
     if ckpt is None:
         raise EEBenchError(f"lerobot-train finished without a checkpoint in {out}; see {log_path}")
     pretrained = make_self_contained(ckpt / "pretrained_model")
-    done.write_text(
-        json.dumps({"steps": steps, "checkpoint": str(pretrained), "seconds": round(time.perf_counter() - start, 1)})
-    )
+    seconds = round(time.perf_counter() - start, 1)
+    done.write_text(json.dumps({**want, "checkpoint": str(pretrained), "seconds": seconds}))
     return pretrained
 
 
