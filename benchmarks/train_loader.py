@@ -8,10 +8,11 @@ per sample, and in ``lerobot-train`` at the testbed build's settings.
    ``_query_hf_dataset`` and through eebench's; they must be equal, tensor for tensor.
 2. Train the ``smolvla-testbed`` geometry for ``--steps`` steps (batch 64, as ``testbed build``)
    with stock ``lerobot-train`` and with ``python -m eebench.testbed.lerobot_train``, both at the
-   build's one DataLoader worker and one thread; the two checkpoints must be the same bytes. One
-   more run at 0 workers and 2 threads, the fastest setting found, trains a different checkpoint
-   by round-off (recorded, not required). Seconds per step are wall time between lerobot's log
-   lines after the first, so start-up is left out.
+   session-10 build's one DataLoader worker and one thread; the two checkpoints must be the same
+   bytes. Two more runs train a different checkpoint by round-off (recorded, not required): one
+   process at 0 workers and 2 threads, and the build's setting now, two processes
+   (``torch.distributed.run``) of batch 32 each at 0 workers and one thread. Seconds per step are
+   wall time between lerobot's log lines after the first, so start-up is left out.
 3. Distil exits (``eebench distil``'s trainer, batch 16 as ``testbed build``; the build's checkpoint
    when there is one, else the ``smolvla-testbed`` geometry) for ``--distil-steps`` steps with
    lerobot's reader, eebench's, and lerobot's again; distillation reads in its own process, so
@@ -82,13 +83,14 @@ def per_sample(root: Path, samples: int) -> dict:
             "ratio": lerobot_ms / (times["eebench"] * 1e3), "equal": True}
 
 
-def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: int) -> dict:
-    from eebench.testbed.train import STEP_LINE, lerobot_train_args
+def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: int, processes: int = 1) -> dict:
+    from eebench.testbed.train import STEP_LINE, _lerobot_train, lerobot_train_args
 
-    out = tmp / f"train-{entry}-{workers}-{threads}"
+    out = tmp / f"train-{entry}-{workers}-{threads}-{processes}"
     log_every = max(1, steps // 6)
-    cmd = [sys.executable, "-m", entry, *lerobot_train_args(root, out, steps, 64, 5e-4, 200, 0, steps, log_every,
-                                                              workers, "cpu")]
+    launch = _lerobot_train(processes) if entry == "eebench.testbed.lerobot_train" else [sys.executable, "-m", entry]
+    cmd = [*launch, *lerobot_train_args(root, out, steps, 64 // processes, 5e-4, 200, 0, steps, log_every, workers,
+                                        "cpu")]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": str(threads),
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     t0, stamps, lines = time.perf_counter(), [], []
@@ -100,11 +102,12 @@ def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: 
     if proc.wait() != 0 or len(stamps) < 3:
         raise SystemExit(f"{entry} failed: {''.join(lines[-5:])}")
     weights = out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
-    row = {"entry": entry, "workers": workers, "threads": threads, "steps": steps,
+    row = {"entry": entry, "processes": processes, "workers": workers, "threads": threads, "steps": steps,
            "s_per_step": (stamps[-1] - stamps[0]) / (log_every * (len(stamps) - 1)),
            "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(), "wall_s": time.perf_counter() - t0}
     shutil.rmtree(out)
-    print(f"{entry} workers {workers} threads {threads}: {row['s_per_step']:.3f} s/step", file=sys.stderr, flush=True)
+    print(f"{entry} processes {processes} workers {workers} threads {threads}: {row['s_per_step']:.3f} s/step",
+          file=sys.stderr, flush=True)
     return row
 
 
@@ -149,9 +152,11 @@ def main() -> None:
         sample = per_sample(root, args.samples)
         load.append(os.getloadavg()[0])
         # stock twice, first and last, so that the machine's drift over the run shows
-        runs = [train(root, tmp, entry, workers, threads, args.steps) for entry, workers, threads in (
-            ("lerobot.scripts.lerobot_train", 1, 1), ("eebench.testbed.lerobot_train", 1, 1),
-            ("eebench.testbed.lerobot_train", 0, 2), ("lerobot.scripts.lerobot_train", 1, 1))]
+        ours = "eebench.testbed.lerobot_train"
+        runs = [train(root, tmp, entry, workers, threads, args.steps, processes)
+                for entry, workers, threads, processes in (
+                    ("lerobot.scripts.lerobot_train", 1, 1, 1), (ours, 1, 1, 1), (ours, 0, 2, 1), (ours, 0, 1, 2),
+                    ("lerobot.scripts.lerobot_train", 1, 1, 1))]
         load.append(os.getloadavg()[0])
         from _testbed import default_policy
 
@@ -159,12 +164,13 @@ def main() -> None:
         distils = [distil(root, tmp, policy, reader, args.distil_steps) for reader in ("lerobot", "eebench", "lerobot")]
         load.append(os.getloadavg()[0])
         frames = json.loads((root / "meta" / "info.json").read_text())["total_frames"]
-    stock, ours, fastest, _ = runs
+    stock, ours, threaded, processes, _ = runs
     if ours["sha256"] != stock["sha256"]:
         raise SystemExit("eebench's reader trained a different checkpoint than lerobot's at the same settings")
     doc = {"dataset": str(root), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
-           "distil_policy": policy,
-           "same_checkpoint": True, "fastest_same_checkpoint": fastest["sha256"] == stock["sha256"],
+           "distil_policy": policy, "same_checkpoint": True,
+           "two_threads_same_checkpoint": threaded["sha256"] == stock["sha256"],
+           "two_processes_same_checkpoint": processes["sha256"] == stock["sha256"],
            "load_average": load, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -181,18 +187,20 @@ def main() -> None:
         f"tensor): lerobot {sample['lerobot_ms']:.2f} ms, eebench {sample['eebench_ms']:.2f} ms, "
         f"**{sample['ratio']:.1f}x**.",
         "",
-        "| trainer | DataLoader workers | threads | s/step | vs lerobot-train | checkpoint |",
-        "|---|---:|---:|---:|---:|---|",
+        "| trainer | processes | DataLoader workers | threads | s/step | vs lerobot-train | checkpoint |",
+        "|---|---:|---:|---:|---:|---:|---|",
     ]
     for r in runs:
         same = "the same bytes" if r["sha256"] == stock["sha256"] else "differs (round-off)"
         trainer = "lerobot-train" if r["entry"].startswith("lerobot") else "eebench.testbed.lerobot_train"
-        md.append(f"| {trainer} | {r['workers']} | {r['threads']} | {r['s_per_step']:.3f} | "
+        md.append(f"| {trainer} | {r['processes']} | {r['workers']} | {r['threads']} | {r['s_per_step']:.3f} | "
                   f"{stock['s_per_step'] / r['s_per_step']:.2f}x | {same} |")
     md += ["", "(lerobot-train runs first and last; the two show how much the machine moved during the run.)"]
-    md += ["", f"Batch 64, {args.steps} steps, the testbed geometry; s/step between lerobot's log lines after the "
-           "first. Whether the reader sets the pace depends on the machine: with one worker it reads in parallel "
-           "with the step, so its cost shows only when reading a batch takes longer than computing one."]
+    md += ["", f"Batch 64 a step (32 per process with two), {args.steps} steps, the testbed geometry; s/step "
+           "between lerobot's log lines after the first. Whether the reader sets the pace depends on the machine: "
+           "with one worker it reads in parallel with the step, so its cost shows only when reading a batch takes "
+           "longer than computing one. Two processes (`testbed build`'s setting, `torch.distributed.run`; each "
+           "rank seeded apart) average their gradients: the same samples a step, another summation order."]
     teacher = "smolvla-testbed (random weights)" if policy == "smolvla-testbed" else "the testbed build's checkpoint"
     md += ["", f"Distillation ({args.distil_steps} steps, batch 16, teacher {teacher}; it reads in its own "
            "process, so reading is not hidden behind the step):", "",

@@ -106,7 +106,7 @@ def build(
         str,
         typer.Option(
             "--config",
-            help="Named configuration: full (the three research questions; 50-70 minutes on 2 CPU cores, "
+            help="Named configuration: full (the three research questions; 50-60 minutes on 2 CPU cores, "
                  "see the README) or ci.",
         ),
     ] = "full",
