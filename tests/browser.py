@@ -9,9 +9,12 @@ closed network refuses Chromium's own connections), a fresh profile.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -38,8 +41,12 @@ class Rendered:
 def render(page: Path, timeout_s: float = 60.0) -> Rendered:
     from websockets.sync.client import connect
 
-    with tempfile.TemporaryDirectory() as profile:
-        proc = subprocess.Popen([chromium(), *FLAGS, f"--user-data-dir={profile}"], stderr=subprocess.PIPE, text=True)
+    # Chromium's helper processes can still be writing the profile when the browser is killed
+    # (seen once: "Directory not empty: 'Default'" on cleanup), so the whole process group is
+    # killed, and a file one of them writes after that does not fail the test.
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
+        proc = subprocess.Popen([chromium(), *FLAGS, f"--user-data-dir={profile}"], stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
         try:
             port = _devtools_port(proc, timeout_s)
             targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json", timeout=timeout_s))
@@ -47,7 +54,8 @@ def render(page: Path, timeout_s: float = 60.0) -> Rendered:
             with connect(url, max_size=None, open_timeout=timeout_s) as ws:
                 return _drive(ws, page, timeout_s)
         finally:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
 
 
