@@ -83,7 +83,7 @@ def train(
     warmup: Annotated[int, typer.Option("--warmup", help="Warm-up steps.")] = 200,
     processes: Annotated[int, typer.Option(
         "--processes", help="lerobot-train processes on this machine (torch.distributed.run), each computing "
-                            "batch-size / processes samples of every step; the build uses 2 on 2 cores.")] = 1,
+                            "batch-size / processes samples of every step; the build uses 2 on 2 cores.", min=1)] = 1,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in --out.")] = False,
 ) -> None:
     """Train the smolvla-testbed policy from scratch with lerobot-train; prints the checkpoint directory."""
