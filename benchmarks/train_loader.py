@@ -84,11 +84,12 @@ def per_sample(root: Path, samples: int) -> dict:
 
 
 def train(root: Path, tmp: Path, entry: str, workers: int, threads: int, steps: int, processes: int = 1) -> dict:
-    from eebench.testbed.train import STEP_LINE, _lerobot_train, lerobot_train_args
+    from eebench.testbed.train import STEP_LINE, lerobot_train_args, lerobot_train_command
 
     out = tmp / f"train-{entry}-{workers}-{threads}-{processes}"
     log_every = max(1, steps // 6)
-    launch = _lerobot_train(processes) if entry == "eebench.testbed.lerobot_train" else [sys.executable, "-m", entry]
+    ours = entry == "eebench.testbed.lerobot_train"
+    launch = lerobot_train_command(processes) if ours else [sys.executable, "-m", entry]
     cmd = [*launch, *lerobot_train_args(root, out, steps, 64 // processes, 5e-4, 200, 0, steps, log_every, workers,
                                         "cpu")]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": str(threads),

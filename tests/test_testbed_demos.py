@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -160,10 +161,26 @@ def test_training_processes_are_seeded_apart(monkeypatch):
     monkeypatch.setattr(train, "set_seed", train.set_seed)  # restored after the test
     lerobot_train.seed_per_rank()
     lerobot_train.seed_per_rank()  # installing twice adds the rank once
-    draws = {}
-    for rank in ("0", "1"):
-        monkeypatch.setenv("RANK", rank)
-        train.set_seed(7)
-        draws[rank] = (torch.initial_seed(), torch.rand(3))
+    draws, states = {}, (random.getstate(), np.random.get_state())
+    with torch.random.fork_rng():  # the random streams of later tests in this process stay theirs
+        for rank in ("0", "1"):
+            monkeypatch.setenv("RANK", rank)
+            train.set_seed(7)
+            draws[rank] = (torch.initial_seed(), torch.rand(3))
+    random.setstate(states[0])
+    np.random.set_state(states[1])
     assert draws["0"][0] == 7 and draws["1"][0] == 8
     assert not torch.equal(draws["0"][1], draws["1"][1])
+
+
+def test_resuming_training_at_another_batch_is_one_line(tmp_path, demos):
+    """lerobot resumes at the per-process batch its checkpoint saved: asking for another split is
+    refused before lerobot-train starts, naming what the checkpoint was trained with."""
+    from eebench.testbed.train import train_policy
+
+    pretrained = tmp_path / "train" / "checkpoints" / "000010" / "pretrained_model"
+    pretrained.mkdir(parents=True)
+    (pretrained / "train_config.json").write_text(json.dumps({"batch_size": 32}))
+    (tmp_path / "train" / "checkpoints" / "last").symlink_to("000010")
+    with pytest.raises(EEBenchError, match=r"batch 32 per process, not 64 \(64 over 1\)"):
+        train_policy(demos, tmp_path / "train", steps=20, batch_size=64, processes=1, resume=True)

@@ -8,8 +8,9 @@ data order, checkpoints, resume), in one process or, under ``torch.distributed.r
 (lerobot's accelerate path: each process computes ``--batch_size`` samples of every step and
 the gradients are averaged). Two differences, each a function below:
 
-* :func:`eebench.lerobot_reader.read_queried_columns` makes each sample the same tensors 4-5x
-  faster on image-in-parquet datasets such as the testbed's demos (lerobot issue #4392);
+* :func:`eebench.lerobot_reader.read_queried_columns` makes each sample the same tensors 5-6x
+  faster on image-in-parquet datasets such as the testbed's demos (lerobot issue #4392;
+  ``benchmarks/train_loader.py``);
 * :func:`seed_per_rank`: lerobot seeds every process alike, so each would draw the same
   flow-matching noise and times for its share of the batch; process ``r`` is seeded ``seed + r``.
 """

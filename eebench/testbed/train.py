@@ -87,7 +87,7 @@ def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: in
     ]
 
 
-def _lerobot_train(processes: int = 1) -> list[str]:
+def lerobot_train_command(processes: int = 1) -> list[str]:
     """The command that runs lerobot-train in ``processes`` processes (``torch.distributed.run``
     on one machine when more than one; its rendezvous binds a free local port)."""
     entry = ["-m", "eebench.testbed.lerobot_train"]
@@ -140,14 +140,17 @@ def train_policy(
         else:
             resume = True
     if resume and last_checkpoint(out) is not None:
-        cmd = _lerobot_train(processes) + [
-            f"--config_path={last_checkpoint(out) / 'pretrained_model' / 'train_config.json'}",
-            "--resume=true",
-        ]
+        config_path = last_checkpoint(out) / "pretrained_model" / "train_config.json"
+        saved = json.loads(config_path.read_text()).get("batch_size")
+        if saved != batch_size // processes:  # lerobot resumes at the saved per-process batch
+            raise EEBenchError(f"{out} was trained at batch {saved} per process, not {batch_size // processes} "
+                               f"({batch_size} over {processes}): resume with the batch size and processes it was "
+                               f"started with, or remove {out}")
+        cmd = lerobot_train_command(processes) + [f"--config_path={config_path}", "--resume=true"]
     else:
         if out.exists():
             shutil.rmtree(out)
-        cmd = _lerobot_train(processes) + lerobot_train_args(
+        cmd = lerobot_train_command(processes) + lerobot_train_args(
             dataset_root, out, steps, batch_size // processes, lr, warmup, seed, save_freq, log_freq, num_workers,
             device)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
