@@ -83,16 +83,16 @@ def main(args: list[str] | None = None) -> None:
     except EEBenchError as err:
         _fail(str(err))
     except Interrupted as err:
-        print(f"eebench: {err}", file=sys.stderr)
+        _last_line(f"eebench: {err}", own_process=args is None)
         raise SystemExit(err.exit_code) from None
     except KeyboardInterrupt as err:  # before typer ran the command (imports)
-        _interrupted(err)
+        _interrupted(err, own_process=args is None)
     except Exception as err:
         if not _is_click_error(err):
             raise
         _usage_error(err)
     if status == 130:  # typer turned a KeyboardInterrupt no command described into Exit(130)
-        _interrupted(None)
+        _interrupted(None, own_process=args is None)
     if isinstance(status, int) and status:  # typer.Exit(n) is returned, not raised, here
         raise SystemExit(status)
 
@@ -102,15 +102,32 @@ def _fail(message: str) -> None:
     raise SystemExit(2) from None
 
 
-def _interrupted(err: BaseException | None) -> None:
+def _interrupted(err: BaseException | None, own_process: bool) -> None:
     import signal
 
     from eebench.errors import last_signal
 
     signum = getattr(err, "signum", None) or last_signal() or signal.SIGINT
-    print(f"eebench: interrupted by {signal.Signals(signum).name} before anything was written "
-          "(run the command again)", file=sys.stderr)
+    _last_line(f"eebench: interrupted by {signal.Signals(signum).name} before anything was written "
+               "(run the command again)", own_process)
     raise SystemExit(128 + signum) from None
+
+
+def _last_line(text: str, own_process: bool) -> None:
+    """Print an interrupted command's one line as the last thing on stderr: what was kept is already
+    saved, and the shutdown that follows (worker pools and queues cut off mid-message) could
+    otherwise add noise such as "SystemError: deallocated BytesIO object has exported buffers"
+    (seen once after SIGTERM to `eval --workers 2`). Only when ``main`` runs the process's own
+    command line: called with ``args`` (in-process, as tests do) the caller's stderr stays open."""
+    import os
+
+    print(text, file=sys.stderr, flush=True)
+    if not own_process:
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    os.close(devnull)
+    sys.stderr = open(os.devnull, "w")  # noqa: SIM115 (open until the interpreter exits)
 
 
 def _is_click_error(err: BaseException) -> bool:
