@@ -375,6 +375,12 @@ VALIDATION = [
         ["64 over 3 processes", "divides the batch"],
     ),
     (
+        "testbed-train-n-action-steps-past-chunk",
+        ["testbed", "train", "--out", "{tmp}/train", "--n-action-steps", "11"],
+        {},
+        ["--n-action-steps 11", "give 1..10"],
+    ),
+    (
         "testbed-build-root-under-file",
         ["testbed", "build", "--config", "ci", "--root", "{text}/x"],
         {},

@@ -184,3 +184,18 @@ def test_resuming_training_at_another_batch_is_one_line(tmp_path, demos):
     (tmp_path / "train" / "checkpoints" / "last").symlink_to("000010")
     with pytest.raises(EEBenchError, match=r"batch 32 per process, not 64 \(64 over 1\)"):
         train_policy(demos, tmp_path / "train", steps=20, batch_size=64, processes=1, resume=True)
+
+
+def test_resuming_training_with_another_n_action_steps_is_one_line(tmp_path, demos):
+    """lerobot resumes with the policy config its checkpoint saved: another ``n_action_steps`` is
+    refused before lerobot-train starts (it would be ignored), and a new run writes the asked one."""
+    from eebench.testbed.train import lerobot_train_args, train_policy
+
+    pretrained = tmp_path / "train" / "checkpoints" / "000010" / "pretrained_model"
+    pretrained.mkdir(parents=True)
+    (pretrained / "train_config.json").write_text(json.dumps({"batch_size": 64, "policy": {"n_action_steps": 5}}))
+    (tmp_path / "train" / "checkpoints" / "last").symlink_to("000010")
+    with pytest.raises(EEBenchError, match=r"started with n_action_steps 5, not 10: resume with --n-action-steps 5"):
+        train_policy(demos, tmp_path / "train", steps=20, batch_size=64, processes=1, n_action_steps=10, resume=True)
+    args = lerobot_train_args(demos, tmp_path / "new", 20, 8, 5e-4, 1, 0, 20, 10, 0, "cpu", n_action_steps=10)
+    assert "--policy.n_action_steps=10" in args and "--policy.chunk_size=10" in args

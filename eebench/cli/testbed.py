@@ -77,13 +77,16 @@ def train(
         str, typer.Option("--dataset", help="Demos dataset from `eebench testbed demos`.")
     ] = "results/testbed/demos",
     out: Annotated[str, typer.Option("--out", "-o", help="lerobot-train output directory.")] = "results/testbed/train",
-    steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 3000,
+    steps: Annotated[int, typer.Option("--steps", help="Training steps.")] = 2000,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size.")] = 64,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (cosine decay after warm-up).")] = 5e-4,
     warmup: Annotated[int, typer.Option("--warmup", help="Warm-up steps.")] = 200,
     processes: Annotated[int, typer.Option(
         "--processes", help="lerobot-train processes on this machine (torch.distributed.run), each computing "
                             "batch-size / processes samples of every step; the build uses 2 on 2 cores.", min=1)] = 1,
+    n_action_steps: Annotated[int, typer.Option(
+        "--n-action-steps", help="Actions the policy executes per predicted chunk of 10 (its config's "
+                                 "n_action_steps; the build uses 10, the whole chunk).")] = 10,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in --out.")] = False,
 ) -> None:
     """Train the smolvla-testbed policy from scratch with lerobot-train; prints the checkpoint directory."""
@@ -96,7 +99,8 @@ def train(
     with on_interrupt(lambda: (f"lerobot-train's last checkpoint kept in {out}",
                                f"continue with `eebench testbed train --out {out} --resume`")):
         checkpoint = train_policy(dataset, out, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, resume=resume,
-                                  processes=processes, threads=1 if processes > 1 else None)
+                                  processes=processes, n_action_steps=n_action_steps,
+                                  threads=1 if processes > 1 else None)
     print(f"checkpoint: {checkpoint}  (use it as --policy {checkpoint})")
 
 

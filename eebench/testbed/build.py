@@ -54,8 +54,13 @@ class TestbedConfig:
     """Successful scripted-expert demos recorded per task (seeds 0 and up)."""
     image_size: int = 64
     """Square camera image size (pixels) of the demos and of every evaluation (look ``fast``)."""
-    train_steps: int = 3000
-    """lerobot-train steps of the policy trained from scratch."""
+    train_steps: int = 2000
+    """lerobot-train steps of the policy trained from scratch (cosine decay over all of them)."""
+    n_action_steps: int = 10
+    """Actions the trained policy executes per predicted chunk (its config's ``n_action_steps``; it
+    predicts ``chunk_size`` = 10): the whole chunk, as lerobot's SmolVLA does by default. The policy
+    runs half as often as at 5, and only the frames it reads are rendered: on one checkpoint the
+    full budget's 100 episodes scored 79% at 10 against 78% at 5 and ran 1.2x faster."""
     train_processes: int = 2
     """lerobot-train processes (``torch.distributed.run``, lerobot's accelerate path): each computes
     ``train_batch / train_processes`` samples of every step on one thread and the gradients are
@@ -178,7 +183,7 @@ def build(config: TestbedConfig, root: str | Path = "results/testbed", results: 
     checkpoint = stage("train", lambda: str(train_policy(
         demos_dir, root / "train", steps=config.train_steps, batch_size=config.train_batch, lr=config.train_lr,
         warmup=config.train_warmup, save_freq=max(1, config.train_steps // 4), threads=config.threads,
-        num_workers=config.train_workers, processes=config.train_processes,
+        num_workers=config.train_workers, processes=config.train_processes, n_action_steps=config.n_action_steps,
         show_progress=show_progress)))
 
     distil_dir = root / "distil"

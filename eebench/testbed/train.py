@@ -48,8 +48,13 @@ def _steps_from(text: str) -> int:
 
 
 def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: int, lr: float, warmup: int,
-                       seed: int, save_freq: int, log_freq: int, num_workers: int, device: str) -> list[str]:
-    """The ``lerobot-train`` command line for the testbed policy on a local dataset."""
+                       seed: int, save_freq: int, log_freq: int, num_workers: int, device: str,
+                       n_action_steps: int | None = None) -> list[str]:
+    """The ``lerobot-train`` command line for the testbed policy on a local dataset.
+
+    ``n_action_steps`` (default: the preset's) is kept in the checkpoint's config: the actions a
+    policy executes per predicted chunk at inference (training predicts ``chunk_size`` either way).
+    """
     p = get_preset(PRESET)
     s = p.vision.image_size
     info = json.loads((dataset_root / "meta" / "info.json").read_text())
@@ -61,7 +66,7 @@ def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: in
         f"--policy.num_vlm_layers={p.num_vlm_layers}",
         f"--policy.expert_width_multiplier={p.expert_width}",
         f"--policy.chunk_size={p.chunk_size}",
-        f"--policy.n_action_steps={p.n_action_steps}",
+        f"--policy.n_action_steps={n_action_steps or p.n_action_steps}",
         f"--policy.num_steps={p.num_steps}",
         f"--policy.resize_imgs_with_padding=[{s},{s}]",
         # from scratch: lerobot's defaults freeze the (random) VLM and vision tower
@@ -116,18 +121,25 @@ def train_policy(
     resume: bool = False,
     threads: int | None = None,
     processes: int = 1,
+    n_action_steps: int | None = None,
     show_progress: bool = True,
 ) -> Path:
     """Train (or resume, or reuse) the testbed policy; returns the final ``pretrained_model`` directory.
-    ``batch_size`` is the step's whole batch, ``batch_size / processes`` samples per process."""
+    ``batch_size`` is the step's whole batch, ``batch_size / processes`` samples per process;
+    ``n_action_steps`` (default: the preset's) goes into the checkpoint's config."""
     dataset_root, out = Path(dataset_root).resolve(), Path(out).resolve()
     if processes < 1 or batch_size % processes:
         raise EEBenchError(f"training batch {batch_size} over {processes} processes: give a number of processes "
                            f"that divides the batch")
+    chunk = get_preset(PRESET).chunk_size
+    n_action_steps = n_action_steps or get_preset(PRESET).n_action_steps
+    if not 1 <= n_action_steps <= chunk:
+        raise EEBenchError(f"--n-action-steps {n_action_steps}: give 1..{chunk} (the policy predicts {chunk} actions "
+                           f"a chunk)")
     if not (dataset_root / "meta" / "info.json").exists():
         raise EEBenchError(f"no LeRobotDataset at {dataset_root}: run `eebench testbed demos` first")
     done = out / "eebench-train.json"
-    want = {"steps": steps, "batch_size": batch_size, "processes": processes}
+    want = {"steps": steps, "batch_size": batch_size, "processes": processes, "n_action_steps": n_action_steps}
     if done.exists():
         record = json.loads(done.read_text())
         if {k: record.get(k) for k in want} == want:
@@ -141,18 +153,23 @@ def train_policy(
             resume = True
     if resume and last_checkpoint(out) is not None:
         config_path = last_checkpoint(out) / "pretrained_model" / "train_config.json"
-        saved = json.loads(config_path.read_text()).get("batch_size")
+        saved_config = json.loads(config_path.read_text())
+        saved = saved_config.get("batch_size")
         if saved != batch_size // processes:  # lerobot resumes at the saved per-process batch
             raise EEBenchError(f"{out} was trained at batch {saved} per process, not {batch_size // processes} "
                                f"({batch_size} over {processes}): resume with the batch size and processes it was "
                                f"started with, or remove {out}")
+        saved_steps = saved_config.get("policy", {}).get("n_action_steps", n_action_steps)
+        if saved_steps != n_action_steps:  # lerobot resumes with the saved policy config
+            raise EEBenchError(f"{out} was started with n_action_steps {saved_steps}, not {n_action_steps}: resume "
+                               f"with --n-action-steps {saved_steps}, or remove {out}")
         cmd = lerobot_train_command(processes) + [f"--config_path={config_path}", "--resume=true"]
     else:
         if out.exists():
             shutil.rmtree(out)
         cmd = lerobot_train_command(processes) + lerobot_train_args(
             dataset_root, out, steps, batch_size // processes, lr, warmup, seed, save_freq, log_freq, num_workers,
-            device)
+            device, n_action_steps)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
     if threads:
         env["OMP_NUM_THREADS"] = str(threads)
