@@ -93,3 +93,19 @@ def test_a_part_the_store_cannot_fill_names_the_command(tmp_path):
     assert "Not in the store yet" in kv and "no-kv-synthesis" in kv and "eebench " in kv
     assert not (tmp_path / "out" / "truncation.json").exists() and (tmp_path / "out" / "summary.json").exists()
     assert "truncation: the store lacks" in proc.stdout
+
+
+def test_compose_table_signs_the_joint_change_against_base():
+    """A joint budget slower than base (CPU latencies move between profile runs) reads as +7.3%, not
+    as a doubled minus; a cut reads as -11.7%."""
+    from eebench.analysis.tables import compose_markdown
+
+    def version(budget, latency, gflops):
+        return {"budget": budget, "success": 0.77, "ci_low": 0.68, "ci_high": 0.84, "successes": 77, "n": 100,
+                "latency_ms": latency, "gflops": gflops}
+
+    doc = {"base": version([8, 8, 10], 106.89, 0.38), "joint": version([4, 8, 10], 114.68, 0.335),
+           "delta_success_pp": 0.0, "latency_reduction_pct": -7.3, "gflops_reduction_pct": 11.7,
+           "points": {"V": [4, 8, 10]}, "rule": "r", "rule_text": "t"}
+    row = next(line for line in compose_markdown(doc).splitlines() if line.startswith("| joint vs base"))
+    assert "| +7.3% | -11.7% |" in row and "--" not in row

@@ -96,8 +96,8 @@ def compose_markdown(doc: dict) -> str:
         r = doc[version]
         rows.append([version, _budget(r["budget"]), _sr(r), f"{r['successes']}/{r['n']}", _num(r["latency_ms"], ".2f"),
                      _num(r["gflops"], ".2f")])
-    def cut(pct) -> str:
-        return "-" if pct is None or pct != pct else f"-{pct:.1f}%"
+    def cut(pct) -> str:  # a reduction as the joint's change against base: 11.7 -> "-11.7%", -7.3 -> "+7.3%"
+        return "-" if pct is None or pct != pct else f"{-pct:+.1f}%"
 
     rows.append(["joint vs base", "-", _num(doc["delta_success_pp"], "+.1f") + " pp", "-",
                  cut(doc["latency_reduction_pct"]), cut(doc["gflops_reduction_pct"])])

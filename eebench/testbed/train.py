@@ -37,6 +37,7 @@ from eebench.policies.smolvla.build import local_vlm_dir
 
 PRESET = "smolvla-testbed"
 STEP_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)")
+TQDM_STEP = re.compile(r"\| *(\d+)/\d+ \[")  # lerobot-train's tqdm bar: "Training:  92%|...| 1850/2000 [10:19<..."
 
 
 def _steps_from(text: str) -> int:
@@ -45,6 +46,23 @@ def _steps_from(text: str) -> int:
     if text[-1] in units:
         return int(float(text[:-1]) * units[text[-1]])
     return int(float(text))
+
+
+def parse_progress(line: str) -> tuple[int | None, str | None]:
+    """The step and loss one chunk of lerobot-train's output reports (None where it reports none).
+
+    The step comes from lerobot's tqdm bar when the chunk has one: its log line rounds the step
+    ('step:2K' from 1500 on), which would call a 2000-step run done three quarters of the way in.
+
+        >>> parse_progress("Training:  92%|#########2| 1850/2000 [10:19<00:57]INFO step:2K smpl:118K loss:0.123")
+        (1850, '0.123')
+        >>> parse_progress("INFO step:200 smpl:13K ep:182 loss:0.581"), parse_progress("Creating dataset")
+        ((200, '0.581'), (None, None))
+    """
+    bars = TQDM_STEP.findall(line)
+    match = STEP_LINE.search(line)
+    step = int(bars[-1]) if bars else (_steps_from(match.group(1)) if match else None)
+    return step, match.group(2) if match else None
 
 
 def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: int, lr: float, warmup: int,
@@ -203,9 +221,11 @@ def _run_with_progress(cmd: list[str], env: dict, steps: int, log_path: Path, sh
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         for line in proc.stdout:
             log.write(line)
-            match = STEP_LINE.search(line)
-            if match:
-                progress.update(task, completed=min(steps, _steps_from(match.group(1))), loss=match.group(2))
+            step, loss = parse_progress(line)
+            if step is not None:
+                progress.update(task, completed=min(steps, step))
+            if loss is not None:
+                progress.update(task, loss=loss)
         if proc.wait() != 0:
             tail = log_path.read_text().strip().splitlines()[-1:] or ["(no output)"]
             raise EEBenchError(f"lerobot-train failed (exit {proc.returncode}): {tail[0][:200]}; full log: {log_path}")
