@@ -99,3 +99,26 @@ def test_ci_build_runs_every_stage_and_the_three_questions(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     db = ResultsStore.open(store, create=False)
     assert {t: db.count(t) for t in counts} == counts
+
+
+def test_a_later_stage_keeps_the_full_budget_profile_of_the_first(tmp_path):
+    """profile_budgets profiles the full budget first as its reference; a later stage's profile run
+    must not replace the full budget's record that the `profile` stage measured beside the others."""
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.store import ResultsStore
+    from eebench.testbed.build import CONFIGS, _profile_missing
+
+    store, config = str(tmp_path / "store.sqlite"), CONFIGS["ci"]
+    policy_id = ExitedPolicy.load("smolvla-tiny", meta=True).policy_id()
+
+    def runs() -> dict:
+        with ResultsStore.open(store) as s:
+            rows = s.profiles(policy_id=policy_id)
+        return {(int(v), int(a), int(d)): int(r) for v, a, d, r in zip(rows["V"], rows["A"], rows["D"], rows["run_id"])}
+
+    assert _profile_missing(store, "smolvla-tiny", policy_id, None, ["8,8,10", "8,8,2"], "exits", config) == 2
+    first = runs()
+    assert _profile_missing(store, "smolvla-tiny", policy_id, None, ["8,8,1"], "exits", config) == 3
+    later = runs()
+    assert later[(8, 8, 10)] == later[(8, 8, 2)] == first[(8, 8, 10)]
+    assert later[(8, 8, 1)] != first[(8, 8, 10)]

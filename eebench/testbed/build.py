@@ -299,9 +299,17 @@ def _profile_missing(results, checkpoint: str, policy_id: str, exits: str, budge
     todo = [b for b in budgets if tuple(Budget.parse(b).as_list()) not in done]
     if todo:
         run = store.start_run("profile", policy=checkpoint, device="cpu", extra={"testbed": config.name, "mode": mode})
+
+        def keep(rec) -> None:
+            # profile_budgets profiles the full budget first, as its reference; storing it again would
+            # replace the record an earlier stage measured beside the other budgets (the store keeps
+            # one per budget), and the tables would set budgets from two runs side by side.
+            if tuple(rec.vad) not in done:
+                store.add_profile(run, rec.store_record())
+
         with store.finishing(run):
             profile_budgets(checkpoint, vads=todo, exits=exits, device="cpu", repeats=config.profile_repeats, warmup=1,
-                            mode=mode, on_record=lambda rec: store.add_profile(run, rec.store_record()))
+                            mode=mode, on_record=keep)
     return len(store.profiles(policy_id=policy_id, mode=mode))
 
 
