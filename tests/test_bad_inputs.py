@@ -381,6 +381,12 @@ VALIDATION = [
         ["--n-action-steps 11", "give 1..10"],
     ),
     (
+        "testbed-train-n-action-steps-zero",
+        ["testbed", "train", "--out", "{tmp}/train", "--n-action-steps", "0"],
+        {},
+        ["--n-action-steps 0", "give 1..10"],
+    ),
+    (
         "testbed-build-root-under-file",
         ["testbed", "build", "--config", "ci", "--root", "{text}/x"],
         {},

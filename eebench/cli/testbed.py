@@ -110,7 +110,7 @@ def build(
         str,
         typer.Option(
             "--config",
-            help="Named configuration: full (the three research questions; 50-60 minutes on 2 CPU cores, "
+            help="Named configuration: full (the three research questions; 35-50 minutes on 2 CPU cores, "
                  "see the README) or ci.",
         ),
     ] = "full",

@@ -84,7 +84,7 @@ def lerobot_train_args(dataset_root: Path, out: Path, steps: int, batch_size: in
         f"--policy.num_vlm_layers={p.num_vlm_layers}",
         f"--policy.expert_width_multiplier={p.expert_width}",
         f"--policy.chunk_size={p.chunk_size}",
-        f"--policy.n_action_steps={n_action_steps or p.n_action_steps}",
+        f"--policy.n_action_steps={p.n_action_steps if n_action_steps is None else n_action_steps}",
         f"--policy.num_steps={p.num_steps}",
         f"--policy.resize_imgs_with_padding=[{s},{s}]",
         # from scratch: lerobot's defaults freeze the (random) VLM and vision tower
@@ -150,7 +150,7 @@ def train_policy(
         raise EEBenchError(f"training batch {batch_size} over {processes} processes: give a number of processes "
                            f"that divides the batch")
     chunk = get_preset(PRESET).chunk_size
-    n_action_steps = n_action_steps or get_preset(PRESET).n_action_steps
+    n_action_steps = get_preset(PRESET).n_action_steps if n_action_steps is None else n_action_steps
     if not 1 <= n_action_steps <= chunk:
         raise EEBenchError(f"--n-action-steps {n_action_steps}: give 1..{chunk} (the policy predicts {chunk} actions "
                            f"a chunk)")
