@@ -2,9 +2,9 @@
 synthesis ablation", counted on the meta device (no compute, no memory; equal to real compute).
 
 Every budget is one action-generation call at batch 1 (random weights, real geometry, the presets'
-inputs), counted in both conventions by ``eebench.profiling.record.profile_budgets``:
+inputs), counted in three conventions by ``eebench.profiling.record.profile_budgets``:
 ``profiler`` (torch.profiler with_flops, the paper's tool) and ``complete`` (FlopCounterMode with
-SDPA counted). KV synthesis off = layers V < i <= A run in full after the VLM exit.
+SDPA counted), and ``fvcore`` (one FLOP per multiply-add). KV synthesis off = layers V < i <= A run in full after the VLM exit.
 
     PYTHONPATH=. nice -n 19 python benchmarks/paper_flops.py
 Writes results/benchmarks/paper_flops.{md,json}.
@@ -76,9 +76,9 @@ def _g(rec, conv, *path):
 
 def joint_table(data) -> list[str]:
     lines = [
-        "| policy | (V,A,D) | ours, profiler convention | ours, complete | paper | ours / paper | ratio to full: ours "
-        "profiler / complete / paper |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | (V,A,D) | ours, profiler convention | ours, complete | ours, fvcore | paper | ours / paper | "
+        "ratio to full: ours profiler / complete / paper |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for policy, rows in JOINT.items():
         if policy not in data:
@@ -89,7 +89,8 @@ def joint_table(data) -> list[str]:
         for vad, paper in rows:
             r = recs[vad]
             lines.append(
-                f"| {policy} | ({vad}) | {r['gflops_profiler']:.1f} | {r['gflops_full']:.1f} | {paper:.1f} | "
+                f"| {policy} | ({vad}) | {r['gflops_profiler']:.1f} | {r['gflops_full']:.1f} | "
+                f"{r['gflops_fvcore']:.1f} | {paper:.1f} | "
                 f"{r['gflops_profiler'] / paper:.3f} | {r['gflops_profiler'] / full['gflops_profiler']:.3f} / "
                 f"{r['gflops_full'] / full['gflops_full']:.3f} / {paper / full_paper:.3f} |"
             )
@@ -107,11 +108,11 @@ def breakdown_table(data) -> list[str]:
             continue
         for vad, _ in rows:
             r = data[policy]["kv"][vad]
-            for conv in ("profiler", "full"):
+            for conv in ("profiler", "full", "fvcore"):
                 g = r["gflops_breakdown"][conv]
                 dn = g["denoising"]
                 lines.append(
-                    f"| {policy} | ({vad}) | {'profiler' if conv == 'profiler' else 'complete'} | {g['vision']:.1f} | "
+                    f"| {policy} | ({vad}) | {'complete' if conv == 'full' else conv} | {g['vision']:.1f} | "
                     f"{g['backbone_layers']:.1f} | {g['vlm_exit']:.1f} | {g['kv_synthesis']:.1f} | {dn['total']:.1f} "
                     f"({dn['expert_layers']:.1f} / {dn['expert_exit']:.1f} / {dn['action_io']:.2f}) | "
                     f"{g['other']:.3f} | {g['total']:.1f} |"
@@ -157,7 +158,9 @@ def markdown(data, command: str, seconds: float) -> str:
         "*Profiler convention* = the paper's tool, `torch.profiler(with_flops=True)` summed over operators: counts "
         "mm/addmm/bmm/baddbmm/mul/add (so eager text/expert attention, RMSNorm multiplies, residual adds), 0 for SDPA "
         "(SigLIP attention) and for the patch conv2d. *Complete* = `FlopCounterMode` with SDPA counted: matmuls, "
-        "convolutions and attention, no element-wise arithmetic.",
+        "convolutions and attention, no element-wise arithmetic. *fvcore* = `fvcore.nn.FlopCountAnalysis` "
+        "(eebench.profiling.modules): one FLOP per multiply-add, matmuls and norms, 0 for SDPA and the patch conv. "
+        "How the three relate, operator by operator: results/benchmarks/flop_conventions.md.",
         "",
         "## Base and joint configurations",
         "",

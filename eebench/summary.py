@@ -277,8 +277,10 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
 
     from eebench.store import NO_EXITS
 
-    if flops not in ("profiler", "full"):
-        raise EEBenchError(f"--flops must be 'profiler' or 'full', not {flops!r}")
+    from eebench.store import GFLOPS_COLUMNS
+
+    if flops not in GFLOPS_COLUMNS:
+        raise EEBenchError(f"--flops must be one of {', '.join(GFLOPS_COLUMNS)}, not {flops!r}")
     exits_id = scope.exits_id
     if device is not None:
         devices = sorted(set(store.profiles(policy_id=scope.policy_id, mode=scope.mode)["device"]))
@@ -293,10 +295,19 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
     # Rows of the chosen exits id win over plain-policy rows for the same budget, then newest wins.
     prof = prof.assign(_own=(prof["exits_id"] == exits_id).astype(int)).sort_values(["_own", "id"])
     prof = prof.groupby(BUDGET_COLS, as_index=False).last()
-    primary, fallback = (
-        ("gflops_profiler", "gflops_full") if flops == "profiler" else ("gflops_full", "gflops_profiler")
-    )
-    gflops = prof[primary].where(prof[primary].notna(), prof[fallback])
+    if flops == "fvcore":  # never filled in from another convention: fvcore's is half of theirs for a matmul
+        missing = prof[prof["gflops_fvcore"].isna()]
+        if len(missing):
+            budgets = ", ".join(f"({r.V},{r.A},{r.D})" for r in missing.itertuples())
+            raise EEBenchError(f"--flops fvcore: the profiles of {budgets} have no fvcore count (profiled before "
+                               f"it was counted); run `eebench profile --policy {scope.policy}` for them again, "
+                               "or choose --flops profiler")
+        gflops = prof["gflops_fvcore"]
+    else:
+        primary, fallback = (
+            ("gflops_profiler", "gflops_full") if flops == "profiler" else ("gflops_full", "gflops_profiler")
+        )
+        gflops = prof[primary].where(prof[primary].notna(), prof[fallback])
     return pd.DataFrame(
         {
             "V": prof["V"].astype(int),

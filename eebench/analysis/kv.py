@@ -72,8 +72,10 @@ def kv_table(episodes: pd.DataFrame, profiles: pd.DataFrame, full, flops: str = 
     """One row per VLM exit V: the GFLOPs, latency and paired ΔSR columns (NaN where missing)."""
     import pandas as pd
 
-    convention = "profiler" if flops == "profiler" else "full"
-    total_col = "gflops_profiler" if flops == "profiler" else "gflops_full"
+    from eebench.store import GFLOPS_COLUMNS
+
+    convention = flops if flops in GFLOPS_COLUMNS else "full"
+    total_col = GFLOPS_COLUMNS[convention]
     rows = []
     for V in vlm_depths(episodes, profiles, full):
         budget = (V, full[1], full[2])

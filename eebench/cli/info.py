@@ -1,12 +1,16 @@
 """``eebench info``: a policy's depths, attached exits, parameter counts and profiling inputs.
 
     $ eebench info --policy smolvla-libero
+    $ eebench info --policy smolvla-tiny --by-module --depth 2   # fvcore's parameter_count_table
     $ eebench presets
 """
 
 from __future__ import annotations
 
 import json
+from typing import Annotated
+
+import typer
 
 from eebench.cli import options
 from eebench.cli.app import app
@@ -17,6 +21,10 @@ def info(
     policy: options.Policy = options.DEFAULT_POLICY,
     exits: options.Exits = None,
     as_json: options.Json = False,
+    by_module: Annotated[bool, typer.Option(
+        "--by-module", help="Also fvcore's parameter_count_table of the policy with its exits (builds it on meta).")
+    ] = False,
+    depth: Annotated[int, typer.Option("--depth", help="Module levels shown by --by-module.", min=0)] = 3,
 ) -> None:
     """Depths, exits and parameter counts (base, per exit, added) of a policy, built on the meta device
     once and then answered from the cache under $EEBENCH_HOME (eebench.profiling.cache)."""
@@ -38,8 +46,14 @@ def info(
         "expert_exits": shape.expert_exits,
         "params": shape.params,
     }
+    table_text = None
+    if by_module:
+        from eebench.policies.exited import ExitedPolicy
+        from eebench.profiling.modules import parameter_table
+
+        table_text = parameter_table(ExitedPolicy.load(policy, exits=exits, meta=True), depth)
     if as_json:
-        print(json.dumps(record))
+        print(json.dumps(record if table_text is None else {**record, "parameter_table": table_text}))
         return
     table = Table(
         title=f"{policy} ({shape.family}): backbone {shape.backbone_depth} layers, expert {shape.expert_depth}, "
@@ -54,6 +68,8 @@ def info(
         table.add_row(f"expert exit at A={depth}", f"{n / 1e6:.2f} M")
     table.add_row("all exits", f"{counts['added'] / 1e6:.1f} M (+{counts['added_percent']:.1f}%)")
     Console().print(table)
+    if table_text is not None:
+        print(table_text)
 
 
 @app.command()

@@ -164,10 +164,12 @@ Controller = Annotated[
 # ---- the store scope: which rows of the results store a report reads ----------------------------
 
 class FlopCount(str, Enum):
-    """profiler: torch.profiler's count (the paper's convention); full: FlopCounterMode's complete count."""
+    """profiler: torch.profiler's count (the paper's convention); full: FlopCounterMode's complete count;
+    fvcore: fvcore's (one FLOP per multiply-add)."""
 
     profiler = "profiler"
     full = "full"
+    fvcore = "fvcore"
 
 
 PolicyFilter = Annotated[
@@ -178,7 +180,7 @@ RenderFilter = Annotated[str | None, typer.Option(
     "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
 DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
 Flops = Annotated[
-    FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention) or full (complete).")
+    FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention), full (complete) or fvcore (one per multiply-add).")
 ]
 FullBudget = Annotated[
     str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")

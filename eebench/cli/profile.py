@@ -3,6 +3,7 @@
     $ eebench profile --vad 8,8,3                         # smolvla-tiny, CPU
     $ eebench profile --policy smolvla-metaworld --vad 8,8,3 --device meta --json
     $ eebench profile --policy smolvla-tiny --sweep d
+    $ eebench profile --policy smolvla-tiny --vad 4,6,3 --by-module --depth 2   # fvcore per module
 
 Imports only typer and the standard library at module level.
 """
@@ -55,8 +56,15 @@ def profile(
             help="Count FLOPs again instead of answering from the cache under $EEBENCH_HOME (and refresh it).",
         ),
     ] = False,
+    by_module: Annotated[
+        bool, typer.Option("--by-module", help="Also fvcore's FLOPs and parameters per module of each budget.")
+    ] = False,
+    depth: Annotated[
+        int, typer.Option("--depth", help="Module levels below the call shown by --by-module.", min=0)
+    ] = 3,
 ) -> None:
-    """Profile budgets (V, A, D): GFLOPs (paper's profiler convention and complete), latency, memory, parameters."""
+    """Profile budgets (V, A, D): GFLOPs (the paper's profiler convention, complete, fvcore), latency, memory,
+    parameters."""
     from eebench.errors import EEBenchError
 
     _quiet_native_logs()
@@ -107,13 +115,16 @@ def profile(
             records = profile_budgets(
                 policy, vads=vad, sweep=sweep.value if sweep else None, exits=exits, device=device, dtype=dtype.value,
                 repeats=repeats, warmup=warmup, lang_tokens=lang_tokens, mode=run_mode, on_record=emit,
-                cache=not no_cache,
+                cache=not no_cache, by_module=depth if by_module else None,
             )
     path = str(resolve_path(results))
     if as_json:
         print(json.dumps({"store": path, "run_id": run.id, "records": [r.to_dict() for r in records]}))
     elif not as_jsonl:
         print_table(records, path)
+        if by_module:
+            for rec in records:
+                print_modules(rec)
 
 
 def _revision(policy_id: str) -> str | None:
@@ -183,33 +194,84 @@ def print_table(records, out: str | None = None) -> None:
         return t
 
     cost = table("cost per action chunk (* full budget)",
-                 ["(V,A,D)", "GFLOPs\nprofiler", "GFLOPs\ncomplete", "GFLOPs\nformula", "FLOP\nratio",
-                  "latency\nms", "lat.\nratio", "params\nadded"])
+                 ["(V,A,D)", "GFLOPs\nprofiler", "GFLOPs\ncomplete", "GFLOPs\nfvcore", "GFLOPs\nformula",
+                  "FLOP\nratio", "latency\nms", "params\nadded"])
     phases = table("GFLOPs per phase (profiler convention)",
                    ["(V,A,D)", "vision", "backbone", "VLM exit", "KV synth", "denoise\n/step", "denoise\nall"])
-    times = table("latency (ms)", ["(V,A,D)", "median", "p10", "p90", "vision", "prefix", "denoise"])
+    times = table("latency (ms)", ["(V,A,D)", "median", "p10", "p90", "vision", "prefix", "denoise", "ratio"])
     for r in records:
         b = r.gflops_breakdown["profiler"]
         lat = r.latency_ms or {}
         ph = r.latency_phases_ms or {}
         label = f"({r.vad[0]},{r.vad[1]},{r.vad[2]})" + ("*" if r.is_full else "")
-        cost.add_row(label, g(r.gflops_profiler), g(r.gflops_full), g(r.gflops_analytic),
-                     f"{r.ratios['flops_profiler']:.3f}", _fmt(lat.get("median")), _fmt(r.ratios["latency"], ".3f"),
+        cost.add_row(label, g(r.gflops_profiler), g(r.gflops_full), g(r.gflops_fvcore), g(r.gflops_analytic),
+                     f"{r.ratios['flops_profiler']:.3f}", _fmt(lat.get("median")),
                      f"{r.params_added['budget_percent']:.2f}%")
         phases.add_row(label, g(b["vision"]), g(b["backbone_layers"]), g(b["vlm_exit"]), g(b["kv_synthesis"]),
                        g(b["denoising"]["per_step"]), g(b["denoising"]["total"]))
         times.add_row(label, _fmt(lat.get("median")), _fmt(lat.get("p10")), _fmt(lat.get("p90")),
-                      *(_fmt((ph.get(k) or {}).get("median")) for k in ("vision", "prefix", "denoising")))
+                      *(_fmt((ph.get(k) or {}).get("median")) for k in ("vision", "prefix", "denoising")),
+                      _fmt(r.ratios["latency"], ".3f"))
     console.print(cost)
     console.print(phases)
     if any(r.latency_ms for r in records):
         console.print(times)
     console.print(
         "profiler GFLOPs: torch.profiler with_flops (no SDPA, no conv), the paper's convention; "
-        "complete: FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise)."
+        "complete: FlopCounterMode (matmuls, conv, attention incl. CPU SDPA; no element-wise); "
+        "fvcore: one FLOP per multiply-add (matmuls, norms; no SDPA). FLOP ratio: profiler convention."
         + (f" Records stored in {out}." if out else "")
     )
+    console.print(unsupported_note(first.fvcore_unsupported))
     console.print(count_note(records))
+
+
+def unsupported_note(unsupported: dict) -> str:
+    """The operators fvcore counts as 0: by name where another convention counts them, else as a number."""
+    from eebench.profiling.modules import COMPUTE_OPS
+
+    compute = sorted(op for op in unsupported if any(word in op for word in COMPUTE_OPS))
+    named = ", ".join(f"{op} x{unsupported[op]}" for op in compute)
+    rest = len(unsupported) - len(compute)
+    return (f"fvcore counts as 0: {named or 'no matmul, attention or convolution'}"
+            f"{f' and {rest} element-wise or data operators' if rest else ''} (--json lists each)."
+            if unsupported else "fvcore counted every operator of the call.")
+
+
+def print_modules(rec) -> None:
+    """fvcore's module tree of one budget (``--by-module``): FLOPs, share and parameters per module."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    mods = rec.modules
+    total = rec.flops_fvcore or 1
+    label = f"({rec.vad[0]},{rec.vad[1]},{rec.vad[2]})"
+    t = Table(title=f"fvcore FLOPs per module at {label}, {mods['depth']} levels", title_justify="left",
+              box=box.SIMPLE_HEAD)
+    for i, name in enumerate(("module", "role", "GFLOPs", "share", "params")):
+        t.add_column(name, justify="left" if i < 2 else "right", overflow="fold", no_wrap=i != 1)
+    skipped: str | None = None  # inside a module that did not run, its parts are not listed
+    roles: list[str] = []  # the roles of the row's ancestors: a role is shown where it starts
+    for row in mods["rows"]:
+        if skipped is not None and row["module"].startswith(skipped + "."):
+            continue
+        skipped = None if row["run"] else row["module"]
+        del roles[row["depth"]:]
+        role = "" if row["role"] in roles else row["role"]
+        roles.append(row["role"])
+        name = row["module"].rsplit(".", 1)[-1]
+        t.add_row("  " * row["depth"] + name, role, _small(row["flops"] * 1e-9) if row["run"] else "-",
+                  f"{100 * row['flops'] / total:.1f}%", _params(row["params"]))
+    Console().print(t)
+
+
+def _small(gflops: float) -> str:
+    return f"{gflops:.3g}" if gflops >= 0.01 or not gflops else f"{gflops:.1e}"
+
+
+def _params(n: int) -> str:
+    return f"{n / 1e6:.2f} M" if n >= 1e5 else f"{n / 1e3:.1f} K" if n else "0"
 
 
 def count_note(records) -> str:

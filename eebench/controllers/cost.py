@@ -64,7 +64,9 @@ class PhaseCost:
     @classmethod
     def of(cls, breakdown: Mapping, flops: str = "profiler", latency_ms: float | None = None) -> PhaseCost | None:
         """From a profile's ``breakdown`` JSON (None when it has no per-phase count)."""
-        counts = breakdown.get(flops) or breakdown.get("full" if flops == "profiler" else "profiler")
+        # profiler and complete stand in for each other where one is missing; fvcore's count is never guessed
+        counts = breakdown.get(flops) or (None if flops == "fvcore"
+                                          else breakdown.get("full" if flops == "profiler" else "profiler"))
         if not counts:
             return None
         flat = {k: v for k, v in counts.items() if not isinstance(v, Mapping)}

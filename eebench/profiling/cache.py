@@ -17,7 +17,7 @@ never sees half of one):
   budget, parameter counts (base and per exit), the profiling inputs and the weights' identity.
   Keyed by the policy's declared geometry (a preset's fingerprint, or a checkpoint's
   ``config.json`` bytes and its weights file's size and modification time) and the exit depths.
-* a **count**: one budget's FLOPs in both conventions (per phase) and its analytic count. Keyed by
+* a **count**: one budget's FLOPs in each convention (per phase) and its analytic count. Keyed by
   the shape's key, the inputs (prompt length), the budget, the run mode, the dtype and device type.
 
 Every key also holds what could change a count without changing those: the versions of torch,
@@ -41,7 +41,8 @@ from pathlib import Path
 from eebench.budget import Budget, sweep_budgets
 
 FORMAT = 1  # of the entries; a new format is a new directory, old entries are simply never read
-CONVENTIONS = ("profiler", "complete")  # the FLOP conventions a count holds (eebench.profiling.flops)
+# the FLOP conventions a count holds (eebench.profiling.flops, and fvcore's: eebench.profiling.modules)
+CONVENTIONS = ("profiler", "complete", "fvcore")
 _PACKAGES = ("torch", "lerobot", "transformers")
 _CODE = ("profiling", "policies", "phases.py", "mode.py", "budget.py")  # under eebench/
 
@@ -183,10 +184,11 @@ class PolicyShape:
 class Count:
     """One budget's FLOPs: per convention its total and GFLOPs per phase; the analytic count per phase."""
 
-    totals: dict  # {"profiler": int, "complete": int}
-    gflops: dict  # {"profiler": {...}, "complete": {...}} (FlopCount.gflops())
+    totals: dict  # {convention: int} for each of CONVENTIONS
+    gflops: dict  # {convention: {...}} (FlopBreakdown.gflops())
     analytic: dict | None
     count_s: float = 0.0  # how long counting it took (the cold time)
+    unsupported: dict = field(default_factory=dict)  # operators fvcore cannot count -> occurrences
     source: str = field(default="counted", compare=False)  # "counted" now, or "cache"
 
 

@@ -9,8 +9,9 @@ A :class:`BudgetProfile` is everything one budget's measurement found (for the t
 ``--json``); :meth:`BudgetProfile.store_record` turns it into the results store's one
 :class:`~eebench.store.ProfileRecord`.
 
-Every budget gets one action-generation call at batch 1 counted twice (the paper's
-``torch.profiler`` convention and the complete ``FlopCounterMode`` count), an analytic count
+Every budget gets one action-generation call at batch 1 counted three times (the paper's
+``torch.profiler`` convention, the complete ``FlopCounterMode`` count and fvcore's, one FLOP per
+multiply-add: :mod:`eebench.profiling.modules`), an analytic count
 where the family has a formula, and (not on meta) latency over ``repeats`` after ``warmup``
 and peak memory. The full budget is always profiled first; ratios are against it.
 
@@ -64,6 +65,10 @@ class BudgetProfile:
     machine: dict
     flops_profiler: int = 0  # exact integers behind the GFLOPs
     flops_full: int = 0
+    gflops_fvcore: float | None = None  # fvcore's convention (eebench.profiling.modules)
+    flops_fvcore: int = 0
+    fvcore_unsupported: dict = field(default_factory=dict)  # operators fvcore counts as 0 -> occurrences
+    modules: dict | None = None  # --by-module: fvcore's module tree ({"depth", "rows", "tree"})
     eebench_version: str = __version__
     torch_version: str = ""
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
@@ -92,8 +97,9 @@ class BudgetProfile:
         lat = self.latency_ms or {}
         return ProfileRecord(
             policy=self.policy, exits_id="none", budget=Budget(*self.vad), device=self.device, dtype=self.dtype,
-            gflops_profiler=self.gflops_profiler, gflops_full=self.gflops_full,
-            breakdown={**self.gflops_breakdown, "latency_phases_ms": self.latency_phases_ms,
+            gflops_profiler=self.gflops_profiler, gflops_full=self.gflops_full, gflops_fvcore=self.gflops_fvcore,
+            breakdown={**self.gflops_breakdown, "fvcore_unsupported": self.fvcore_unsupported,
+                       "latency_phases_ms": self.latency_phases_ms,
                        "analytic": self.gflops_analytic, "ratios": self.ratios, "peak_memory": self.peak_memory},
             latency_median_ms=lat.get("median"), latency_p10_ms=lat.get("p10"), latency_p90_ms=lat.get("p90"),
             peak_memory_mb=peak, params_added=self.params_added["budget"],
@@ -230,12 +236,14 @@ def profile_budgets(
     on_record: Callable[[BudgetProfile], None] | None = None,
     ep=None,
     cache: bool = True,
+    by_module: int | None = None,
 ) -> list[BudgetProfile]:
     """Profile the full budget, then ``vads``, then ``sweep``'s budgets, in run ``mode``.
 
     FLOP counts (and, on meta, the policy's shape) come from :mod:`eebench.profiling.cache` when
     counted before; ``cache=False`` recounts them (and refreshes the cache). A policy passed as
-    ``ep`` (already loaded) is counted, not looked up."""
+    ``ep`` (already loaded) is counted, not looked up. ``by_module=N`` also gives each record fvcore's
+    module tree to depth N (``BudgetProfile.modules``; always traced, never from the cache)."""
     from eebench.profiling import cache as caching
 
     mode = modes.check(mode)
@@ -246,6 +254,8 @@ def profile_budgets(
         raise EEBenchError(f"--repeats must be >= 1 and --warmup >= 0 (got {repeats}, {warmup})")
     if lang_tokens is not None and lang_tokens < 1:
         raise EEBenchError(f"--lang-tokens must be >= 1 (got {lang_tokens})")
+    if by_module is not None and by_module < 0:
+        raise EEBenchError(f"--depth must be >= 0 (got {by_module})")
     meta = device == "meta"
     store = caching.CountCache(read=cache)
     key = caching.policy_key(policy, exits) if ep is None else None  # validates policy and exits first
@@ -274,10 +284,13 @@ def profile_budgets(
         counted_as = modes.DEFAULT_MODE if budget == shape.full_budget else mode
         ckey = None if key is None else caching.count_key(key, budget, n_lang, counted_as, dtype, device)
         count = store.count(ckey) if ckey is not None else None
+        modules = None
         if count is None:
-            count = _count(model, budget, n_lang, mode, meta)
+            count, modules = _count(model, budget, n_lang, mode, meta)
             if ckey is not None:
                 store.put_count(ckey, count)
+        if by_module is not None and modules is None:
+            modules = _count_modules(model, budget, n_lang, mode)
         lat = mem = None
         if not meta:
             from eebench.profiling import latency, peak
@@ -296,7 +309,8 @@ def profile_budgets(
             inputs=inputs,
             gflops_profiler=count.totals["profiler"] * 1e-9,
             gflops_full=count.totals["complete"] * 1e-9,
-            gflops_breakdown={"profiler": count.gflops["profiler"], "full": count.gflops["complete"]},
+            gflops_breakdown={"profiler": count.gflops["profiler"], "full": count.gflops["complete"],
+                              "fvcore": count.gflops["fvcore"]},
             gflops_analytic=None if count.analytic is None else count.analytic["total"] * 1e-9,
             latency_ms=None if lat is None else lat.summary(),
             latency_phases_ms=None if lat is None else lat.phases,
@@ -312,6 +326,11 @@ def profile_budgets(
             machine=machine,
             flops_profiler=count.totals["profiler"],
             flops_full=count.totals["complete"],
+            gflops_fvcore=count.totals["fvcore"] * 1e-9,
+            flops_fvcore=count.totals["fvcore"],
+            fvcore_unsupported=count.unsupported,
+            modules=None if by_module is None else {"depth": by_module, "rows": modules.rows(by_module),
+                                                    "tree": modules.tree(by_module)},
             torch_version=caching.versions()["torch"] or "",
             mode=mode,
             flops_from=count.source,
@@ -322,6 +341,7 @@ def profile_budgets(
         rec.ratios = {
             "flops_profiler": rec.flops_profiler / full.flops_profiler,
             "flops_full": rec.flops_full / full.flops_full,
+            "flops_fvcore": rec.flops_fvcore / full.flops_fvcore,
             "latency": None if lat is None else rec.latency_ms["median"] / full.latency_ms["median"],
         }
         records.append(rec)
@@ -346,15 +366,24 @@ def _call(model: _Model, budget, lang_tokens: int, mode: str):
     return flops.budget_call(model.get(), budget, batch, noise, mode)
 
 
+def _count_modules(model: _Model, budget, lang_tokens: int, mode: str):
+    from eebench.profiling.modules import count_modules
+
+    batch, noise = model.inputs(lang_tokens)
+    return count_modules(model.get(), budget, batch, noise, mode)
+
+
 def _count(model: _Model, budget, lang_tokens: int, mode: str, meta: bool):
-    """Count one budget's FLOPs (both conventions) and its analytic formula, timing the count."""
+    """Count one budget's FLOPs (every convention) and its analytic formula, timing the count; also
+    returns fvcore's module count behind its convention."""
     from eebench.profiling import analytic, flops
     from eebench.profiling.cache import Count
 
     t0 = time.perf_counter()
     call = _call(model, budget, lang_tokens, mode)
     count = flops.count_flops(call, steps=budget.D, meta=meta)
+    modules = _count_modules(model, budget, lang_tokens, mode)
     ana = analytic.mode_flops(model.get(), budget, lang_tokens, mode)
-    return Count(totals={"profiler": count.profiler.total, "complete": count.complete.total},
-                 gflops={"profiler": count.profiler.gflops(), "complete": count.complete.gflops()},
-                 analytic=ana, count_s=time.perf_counter() - t0)
+    found = {"profiler": count.profiler, "complete": count.complete, "fvcore": modules.breakdown}
+    return Count(totals={k: b.total for k, b in found.items()}, gflops={k: b.gflops() for k, b in found.items()},
+                 analytic=ana, count_s=time.perf_counter() - t0, unsupported=modules.unsupported), modules

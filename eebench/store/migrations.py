@@ -251,10 +251,21 @@ def migrate_v6_budget_work(cur: sqlite3.Cursor) -> None:
     cur.execute("ALTER TABLE episodes ADD COLUMN budget_work TEXT")
 
 
+# ---- schema v7: fvcore's FLOP convention -----------------------------------------------------------
+
+def migrate_v7_fvcore(cur: sqlite3.Cursor) -> None:
+    """Profiles gain ``gflops_fvcore``: fvcore's count of the call (:mod:`eebench.profiling.modules`).
+
+    Rows profiled before hold NULL: their fvcore count is absent, never guessed from another
+    convention (re-profile to add it). No key changes, so a column is added.
+    """
+    cur.execute("ALTER TABLE profile_records ADD COLUMN gflops_fvcore REAL")
+
+
 # target version -> the step that makes it from the one before
 MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
     2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity, 5: migrate_v5_controller_budgets,
-    6: migrate_v6_budget_work,
+    6: migrate_v6_budget_work, 7: migrate_v7_fvcore,
 }
 
 

@@ -146,6 +146,7 @@ class ProfileRecord:
     dtype: str
     gflops_profiler: float | None = None
     gflops_full: float | None = None
+    gflops_fvcore: float | None = None
     breakdown: dict[str, Any] = field(default_factory=dict)
     latency_median_ms: float | None = None
     latency_p10_ms: float | None = None
@@ -174,6 +175,10 @@ class ProfileRecord:
     def identity_row(self) -> tuple:
         """The v4 columns in :data:`PROFILE_IDENTITY_COLUMNS` order."""
         return (self.policy_id or name_policy_id(self.policy),)
+
+    def fvcore_row(self) -> tuple:
+        """The v7 columns in :data:`PROFILE_FVCORE_COLUMNS` order."""
+        return (self.gflops_fvcore,)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from eebench.store.schema import (
     EPISODE_COLUMNS,
     NO_EXITS,
     PROFILE_COLUMNS,
+    PROFILE_FVCORE_COLUMNS,
     PROFILE_IDENTITY_COLUMNS,
     SCHEMA_VERSION,
     STATIC_CONTROLLER,
@@ -402,12 +403,11 @@ class ResultsStore:
 
     def add_profile(self, run_id: int, rec: ProfileRecord) -> None:
         """Store a profile; an existing row with the same key is replaced (newest measurement wins)."""
-        row = rec.row(run_id) + rec.identity_row()
+        row = rec.row(run_id) + rec.identity_row() + rec.fvcore_row()
+        columns = PROFILE_COLUMNS + PROFILE_IDENTITY_COLUMNS + PROFILE_FVCORE_COLUMNS
 
         def insert(cur: sqlite3.Cursor) -> None:
-            cur.execute(
-                _insert_sql("profile_records", PROFILE_COLUMNS + PROFILE_IDENTITY_COLUMNS, "INSERT OR REPLACE"), row
-            )
+            cur.execute(_insert_sql("profile_records", columns, "INSERT OR REPLACE"), row)
             self._beat(cur, run_id)
 
         self._write(insert)

@@ -3,13 +3,13 @@
 Editing anything here changes files already on users' disks: see the package docstring
 (:mod:`eebench.store`) for which edits need a migration and how to write one.
 
-Schema (version 6)
+Schema (version 7)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (6)
+``schema_version.version``    integer schema version of this file (7)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
@@ -49,6 +49,8 @@ table / column                meaning
                               and a CHECK allows NULLs only there: see :func:`migrate_v5_controller_budgets`
 ``episodes`` (v6)             ``budget_work`` JSON ``{"V,A,D": {phase: share}}``, what a controller's
                               runs computed (not reused): see :func:`migrate_v6_budget_work`
+``profile_records`` (v7)     ``gflops_fvcore``: fvcore's count (one FLOP per multiply-add); NULL for
+                              rows profiled before it was counted: see :func:`migrate_v7_fvcore`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
@@ -63,9 +65,9 @@ would defeat idempotency; V, A, D, NULL for a controller's episodes, enter the k
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 6  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
+SCHEMA_VERSION = 7  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
 # 4: profiles keyed by policy_id (migrate_v4_profile_identity); 5: controller episodes store no budget
-# (migrate_v5_controller_budgets); 6: controllers' work (migrate_v6_budget_work)
+# (migrate_v5_controller_budgets); 6: controllers' work (migrate_v6_budget_work); 7: fvcore's count (migrate_v7_fvcore)
 NO_EXITS = "none"
 STATIC_CONTROLLER = "static"  # the controller of a fixed-budget episode (schema v3)
 UNKNOWN_STEP_LIMIT = 0  # a benchmark eebench does not know: its own limit cannot be looked up
@@ -163,6 +165,10 @@ PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dty
                    "params_added", "inputs", "inputs_hash", "mode")
 # schema v4: the profiles' column after PROFILE_COLUMNS; see migrate_v4_profile_identity
 PROFILE_IDENTITY_COLUMNS = ("policy_id",)
+# schema v7: the profiles' column after PROFILE_IDENTITY_COLUMNS; see migrate_v7_fvcore
+PROFILE_FVCORE_COLUMNS = ("gflops_fvcore",)
+# a report's --flops convention -> the profile column of its total (the key of its phases in ``breakdown``)
+GFLOPS_COLUMNS = {"profiler": "gflops_profiler", "full": "gflops_full", "fvcore": "gflops_fvcore"}
 
 
 def _statements(script: str) -> list[str]:
