@@ -109,3 +109,20 @@ def test_compose_table_signs_the_joint_change_against_base():
            "points": {"V": [4, 8, 10]}, "rule": "r", "rule_text": "t"}
     row = next(line for line in compose_markdown(doc).splitlines() if line.startswith("| joint vs base"))
     assert "| +7.3% | -11.7% |" in row and "--" not in row
+
+
+def test_report_names_a_checkpoint_relative_to_the_working_directory(tmp_path, monkeypatch):
+    """A policy stored by its absolute path reads, in the title, the scope and every command, as the
+    path relative to the directory the report was written from (the repository), never the absolute one."""
+    import analysis_data
+
+    checkpoint = tmp_path / "results" / "train" / "pretrained_model"
+    monkeypatch.setattr(analysis_data, "POLICY", str(checkpoint))
+    monkeypatch.chdir(tmp_path)
+    store = make_store(tmp_path / "r.sqlite", [(FULL, "exits"), *((b, "exits") for b in AXIS)], episodes=4)
+    proc = report(store, tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert str(tmp_path) not in md and str(tmp_path) not in (tmp_path / "out" / "report.html").read_text()
+    assert md.startswith("# eebench report: results/train/pretrained_model (")
+    assert "Command: `eebench results summary metaworld --policy results/train/pretrained_model " in md

@@ -80,10 +80,43 @@ class Report:
     files: list[Path] = field(default_factory=list)
 
 
+def portable_policy(policy: str, policy_id: str, root: Path | None = None) -> str:
+    """How the report names a policy: a preset or hub name as stored; a checkpoint directory relative to ``root``
+    (default: the working directory, the repository a build runs in); one outside ``root`` by its weights id,
+    which every report accepts as ``--policy``. Never the absolute path of the machine that wrote it.
+
+        >>> portable_policy("smolvla-tiny", "fp:1a2b")
+        'smolvla-tiny'
+        >>> portable_policy("/repo/results/ckpt/pretrained_model", "sha256:8a07", root=Path("/repo"))
+        'results/ckpt/pretrained_model'
+        >>> portable_policy("/elsewhere/ckpt", "sha256:8a07", root=Path("/repo"))
+        'sha256:8a07'
+    """
+    path = Path(policy)
+    if not path.is_absolute():
+        return policy
+    root = (root or Path.cwd()).resolve()
+    try:
+        return str(path.relative_to(root))
+    except ValueError:
+        return policy_id
+
+
+def relative_to_root(text: str, root: Path | None = None) -> str:
+    """``text`` with every absolute path under ``root`` (default: the working directory) written relative to it.
+
+        >>> relative_to_root("eebench eval --exits /repo/results/exits --tasks all", root=Path("/repo"))
+        'eebench eval --exits results/exits --tasks all'
+    """
+    prefix = str((root or Path.cwd()).resolve()).rstrip("/") + "/"
+    return text.replace(prefix, "") if prefix != "/" else text
+
+
 def _scope_words(options: ScopeOptions, scope) -> str:
-    words = ["--policy", scope.policy, "--exits", scope.exits_id, "--render", scope.render]
+    words = ["--policy", portable_policy(scope.policy, scope.policy_id), "--exits", scope.exits_id,
+             "--render", scope.render]
     if options.results:
-        words += ["--results", str(options.results)]
+        words += ["--results", relative_to_root(str(options.results))]
     return " ".join(shlex.quote(str(w)) for w in words)
 
 
@@ -143,10 +176,11 @@ def build_report(store: ResultsStore, benchmark: str, options: ScopeOptions, fig
         try:
             part.doc, part.markdown, part.figures, part.power = builders[spec.key]()
         except EEBenchError as err:
-            part.missing = str(err)
+            part.missing = relative_to_root(str(err))
         part.runs = runs_behind(store, scope, spec)
         parts.append(part)
-    return Report(benchmark, scope.policy, {"policy": scope.policy, "policy_id": scope.policy_id,
+    policy = portable_policy(scope.policy, scope.policy_id)
+    return Report(benchmark, policy, {"policy": policy, "policy_id": scope.policy_id,
                                             "exits_id": scope.exits_id, "render": scope.render,
                                             "step_limit": scope.step_limit, "full": list(scope.full),
                                             "folds": scheme.to_json()}, parts)
@@ -348,7 +382,9 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = out_dir / "figures"
     written: list[Path] = []
-    title = f"eebench report: {report.policy} on {report.benchmark}"
+    weights_id = report.scope["policy_id"]
+    weights = "" if report.policy == weights_id else f" ({weights_id})"
+    title = f"eebench report: {report.policy}{weights} on {report.benchmark}"
     scope = report.scope
     head = (f"Scope: policy `{scope['policy']}` (weights `{scope['policy_id']}`), exits `{scope['exits_id']}`, look "
             f"`{scope['render']}`, step limit {scope['step_limit']}, full budget {tuple(scope['full'])}; held out: "
@@ -381,7 +417,7 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
             md += [f"*Power*: {part.power}"]
             body.append(f'<p class="power">Power: {html.escape(part.power)}</p>')
             (out_dir / f"{spec.key}.json").write_text(
-                json.dumps(part.doc, indent=2, allow_nan=False, default=str) + "\n"
+                relative_to_root(json.dumps(part.doc, indent=2, allow_nan=False, default=str)) + "\n"
             )
             written.append(out_dir / f"{spec.key}.json")
             if part.markdown:
@@ -390,11 +426,14 @@ def write_report(report: Report, out_dir: Path, html_name: str = "report.html") 
         runs = _runs_md(part.runs)
         md += ["", "Runs behind it:", "", runs]
         body.append(f"<details><summary>Runs behind it ({len(part.runs)})</summary>{_md_to_html(runs)}</details>")
+    # paths under the working directory are written relative to it: the files are read on other machines
+    body = [b if b.startswith("<p><img") else relative_to_root(b) for b in body]
     page = (
-        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
-        f'<link rel="icon" href="data:,"><style>{CSS}</style></head><body>\n' + "\n".join(body) + "\n</body></html>\n"
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{html.escape(relative_to_root(title))}'
+        f'</title><link rel="icon" href="data:,"><style>{CSS}</style></head><body>\n' + "\n".join(body)
+        + "\n</body></html>\n"
     )
     (out_dir / html_name).write_text(page)
-    (out_dir / "report.md").write_text("\n".join(md) + "\n")
+    (out_dir / "report.md").write_text(relative_to_root("\n".join(md)) + "\n")
     report.files = [out_dir / html_name, out_dir / "report.md", *written]
     return report.files
