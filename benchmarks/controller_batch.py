@@ -104,9 +104,11 @@ def main() -> None:
                          "speedup": round(walls[1] / walls[args.batch], 2),
                          "success_rate": {str(b): float(stored[b]["success"].mean()) for b in stored},
                          "same": same})
-    doc = {"policy": args.policy, "exits": args.exits, "tasks": args.tasks, "episodes": args.episodes,
-           "max_steps": args.max_steps, "look": f"fast@{args.image_size}", "batch": args.batch, "torch_threads": 1,
-           "cpus": os.cpu_count(), "note": args.note, "rows": rows}
+    from _provenance import portable
+
+    doc = {"policy": portable(args.policy), "exits": portable(args.exits), "tasks": args.tasks,
+           "episodes": args.episodes, "max_steps": args.max_steps, "look": f"fast@{args.image_size}",
+           "batch": args.batch, "torch_threads": 1, "cpus": os.cpu_count(), "note": args.note, "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "controller_batch.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -114,7 +116,7 @@ def main() -> None:
     lines = [
         "# Controllers at batch 1 and batched",
         "",
-        f"`python benchmarks/controller_batch.py`: policy `{Path(args.policy).name}`, tasks {args.tasks}, "
+        f"`python benchmarks/controller_batch.py`: policy `{doc['policy']}`, tasks {args.tasks}, "
         f"{args.episodes} episodes per task, at most {args.max_steps} steps, look fast@{args.image_size}, "
         f"one process, 1 torch thread, {os.cpu_count()} CPUs{'; ' + args.note if args.note else ''}.",
         "",

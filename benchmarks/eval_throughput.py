@@ -254,15 +254,17 @@ def main() -> None:
     base = next(r["episodes_per_min"] for r in rows if r["config"] == "eebench, one process" and r["batch_size"] == 1)
     for r in rows:
         r["vs_eebench_batch1"] = r["episodes_per_min"] / base
-    meta = {"policy": policy, "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500, "look": str(look),
-            "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(), "machine": platform.machine(),
-            "command": " ".join(["python", "benchmarks/eval_throughput.py", *sys.argv[1:]])}
+    from _provenance import command_line, portable
+
+    meta = {"policy": portable(policy), "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500,
+            "look": str(look), "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(),
+            "machine": platform.machine(), "command": command_line("benchmarks/eval_throughput.py", sys.argv[1:])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval_throughput.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
         "# Evaluation throughput", "",
-        f"`{meta['command']}`: policy `{policy}`, {ref.name}, {E} episodes per configuration, at most "
+        f"`{meta['command']}`: policy `{meta['policy']}`, {ref.name}, {E} episodes per configuration, at most "
         f"{meta['max_steps']} steps, look {look}, full budget {full}, {args.threads} torch thread(s) per process, "
         f"{meta['cpus']} CPUs.", "",
         "| configuration | batch | wall s | episodes/min | vs eebench batch 1 |", "|---|---:|---:|---:|---:|",

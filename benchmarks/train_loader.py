@@ -168,8 +168,10 @@ def main() -> None:
     stock, ours, threaded, processes, _ = runs
     if ours["sha256"] != stock["sha256"]:
         raise SystemExit("eebench's reader trained a different checkpoint than lerobot's at the same settings")
-    doc = {"dataset": str(root), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
-           "distil_policy": policy, "same_checkpoint": True,
+    from _provenance import portable
+
+    doc = {"dataset": portable(str(root)), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
+           "distil_policy": portable(policy), "same_checkpoint": True,
            "two_threads_same_checkpoint": threaded["sha256"] == stock["sha256"],
            "two_processes_same_checkpoint": processes["sha256"] == stock["sha256"],
            "load_average": load, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
@@ -179,8 +181,8 @@ def main() -> None:
     md = [
         "# Training data: lerobot's reader against eebench's column reader",
         "",
-        f"`python benchmarks/train_loader.py --steps {args.steps} --distil-steps {args.distil_steps}` on {root} "
-        f"({frames} frames), {os.cpu_count()} "
+        f"`python benchmarks/train_loader.py --steps {args.steps} --distil-steps {args.distil_steps}` on "
+        f"{doc['dataset']} ({frames} frames), {os.cpu_count()} "
         f"CPUs, load average {', '.join(f'{x:.2f}' for x in load)} (start, after sampling, after training, "
         "after distillation).",
         "",
