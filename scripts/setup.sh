@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Creates .venv at the repository root with Python 3.12 and installs eebench with its test, LIBERO, Ray and serve extras.
+# Creates .venv at the repository root with Python 3.12 and installs eebench with its test, docs, LIBERO, Ray and serve extras.
 # Usage: bash scripts/setup.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +17,7 @@ find_python() {
 PY=$(find_python) || { echo "eebench setup: Python 3.12 not found; install it (e.g. 'pyenv install 3.12') and rerun" >&2; exit 1; }
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -e ".[test,libero,ray,serve]"
+.venv/bin/python -m pip install --quiet -e ".[test,docs,libero,ray,serve]"
 # Headless Chromium renders `eebench report`'s page in tests/test_report.py: Debian's package (no
 # browser download is possible here, so Playwright's own browsers are not an option).
 if ! command -v chromium >/dev/null 2>&1; then
