@@ -1,8 +1,8 @@
 """Evaluation throughput (episodes per minute) in one run: eebench at batch 1 against batched
 rollouts, one process against local workers and a local Ray instance with two actors, and
 lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference, and eebench rendering
-every observation (as it did before it rendered only those the policy reads) beside it: the
-before/after ratio of that cut, same episodes, rows checked equal.
+every observation beside eebench rendering only those the policy reads: what that saves, on the
+same episodes, rows checked equal.
 
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy (or its size)
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py --policy smolvla-tiny --episodes 4 --max-steps 20

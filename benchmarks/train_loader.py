@@ -7,10 +7,10 @@ per sample, and in ``lerobot-train`` at the testbed build's settings.
 1. Read the same samples (SmolVLA's window: ``chunk_size`` actions) through lerobot 0.6.1's own
    ``_query_hf_dataset`` and through eebench's; they must be equal, tensor for tensor.
 2. Train the ``smolvla-testbed`` geometry for ``--steps`` steps (batch 64, as ``testbed build``)
-   with stock ``lerobot-train`` and with ``python -m eebench.testbed.lerobot_train``, both at the
-   session-10 build's one DataLoader worker and one thread; the two checkpoints must be the same
+   with stock ``lerobot-train`` and with ``python -m eebench.testbed.lerobot_train``, both at one
+   DataLoader worker and one thread; the two checkpoints must be the same
    bytes. Two more runs train a different checkpoint by round-off (recorded, not required): one
-   process at 0 workers and 2 threads, and the build's setting now, two processes
+   process at 0 workers and 2 threads, and the build's setting, two processes
    (``torch.distributed.run``) of batch 32 each at 0 workers and one thread. Seconds per step are
    wall time between lerobot's log lines after the first, so start-up is left out.
 3. Distil exits (``eebench distil``'s trainer, batch 16 as ``testbed build``; the build's checkpoint

@@ -1,4 +1,4 @@
-"""Bad inputs through the real CLI (issue 11): each ends in one line on stderr, no traceback, the
+"""Bad inputs through the real CLI: each ends in one line on stderr, no traceback, the
 right exit status, and a store left as it was.
 
 Every case runs ``python -m eebench`` in a process of its own: forked from a server that has
@@ -229,7 +229,7 @@ VALIDATION = [
         ["--out", "does not exist"],
     ),
     ("merge-into-itself", ["results", "merge", "{store}", "--out", "{store}"], {}, ["also --out"]),
-    # issue 23: other people's files are left alone; merge inputs are checked before --out is made
+    # other people's files are left alone; merge inputs are checked before --out is made
     (
         "eval-results-foreign-sqlite",
         ["eval", "--tasks", "reach-v3", "--results", "{foreign}"],

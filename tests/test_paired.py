@@ -21,7 +21,8 @@ FIXTURE = json.loads((Path(__file__).parent / "fixtures" / "heldout_parity.json"
 
 @pytest.fixture(scope="module")
 def parity_stores(tmp_path_factory):
-    """The stores tests/fixtures/heldout_parity.json was computed on, by the code before repeated cross-fitting."""
+    """The stores tests/fixtures/heldout_parity.json was computed on, by the two-fold cross-fitting
+    (``--folds 2 --repeats 1``)."""
     from analysis_data import make_store
     from storedata import populate
 

@@ -64,7 +64,7 @@ def test_heatmap_fifty_tasks(tmp_path):
     assert width > 2.5 * height  # the figure widens with 50 columns
 
 
-# ---- content: what a reader of a paper needs (issue 11 item 8) -------------------------------
+# ---- content: what a reader of a paper needs ----------------------------------------------------
 
 
 def _font_sizes(fig):

@@ -2,7 +2,7 @@
 
 from eebench.policies.presets import PRESETS
 
-# Measured on the presets before SmolVLA's geometry left the generic Preset (commit f64caf2).
+# The fingerprints stored results are keyed by: a preset whose fingerprint moves orphans its stored results.
 FINGERPRINTS = {
     "pi0-libero": "85ceda66c87f", "pi0-tiny": "4aadc43a55e4", "pi05-libero": "c23cfa41460d",
     "pi05-metaworld": "43a4ebbc123a", "pi05-tiny": "c21c4f5e92ca", "smolvla-libero": "ba322f8e32e2",

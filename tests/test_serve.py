@@ -372,7 +372,7 @@ def test_lerobot_grpc_chunks_equal_in_process_and_bad_messages(served, tmp_path)
         channel.close()
 
     ep = served.ep
-    generator = torch.Generator().manual_seed(1000)  # session 0: --seed + 0, one draw per chunk
+    generator = torch.Generator().manual_seed(1000)  # the first session: --seed + 0, one draw per chunk
     shape = (1, ep.policy.config.chunk_size, ep.policy.config.max_action_dim)
     for obs, actions in zip(sent, got):
         batch = ep.preprocessor(raw_observation_to_observation(obs, features, ep.policy.config.image_features))

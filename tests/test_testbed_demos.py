@@ -129,7 +129,7 @@ def test_column_reader_gives_lerobots_samples_bit_for_bit(demos, monkeypatch):
 
 def test_column_reader_is_written_for_the_installed_lerobot():
     """Fails on a lerobot upgrade: check its DatasetReader._query_hf_dataset, then update KNOWN_LEROBOT
-    (lerobot 0.7.1 fixed #4392 itself: eebench/lerobot_reader.py can go)."""
+    (lerobot 0.7.1 fixed lerobot issue #4392 itself: eebench/lerobot_reader.py can go)."""
     from importlib.metadata import version
 
     from eebench import lerobot_reader
