@@ -104,9 +104,10 @@ def main() -> None:
                          "speedup": round(walls[1] / walls[args.batch], 2),
                          "success_rate": {str(b): float(stored[b]["success"].mean()) for b in stored},
                          "same": same})
-    from _provenance import portable
+    from _provenance import portable, provenance, with_provenance
 
-    doc = {"policy": portable(args.policy), "exits": portable(args.exits), "tasks": args.tasks,
+    prov = provenance("benchmarks/controller_batch.py", sys.argv[1:])
+    doc = {"provenance": prov, "policy": portable(args.policy), "exits": portable(args.exits), "tasks": args.tasks,
            "episodes": args.episodes, "max_steps": args.max_steps, "look": f"fast@{args.image_size}",
            "batch": args.batch, "torch_threads": 1, "cpus": os.cpu_count(), "note": args.note, "rows": rows}
     out = Path(args.out)
@@ -134,7 +135,7 @@ def main() -> None:
               "(~1e-7 per action) moves a long contact-rich episode onto another trajectory; a static budget's "
               "episodes (`static:`) do the same.", "",
               "Full specs: " + "; ".join(f"`{r['controller']}`" for r in rows), ""]
-    (out / "controller_batch.md").write_text("\n".join(lines))
+    (out / "controller_batch.md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -91,8 +92,12 @@ def main() -> None:
     ref = statistics.median(times["static D=10 (full)"])
     rows = [{"case": k, "median_ms": statistics.median(v), "p10_ms": percentile(v, 10), "p90_ms": percentile(v, 90),
              "ratio_to_full": statistics.median(v) / ref, "n": len(v)} for k, v in times.items()]
-    doc = {"preset": args.preset, "full_budget": full.as_list(), "repeats": args.repeats, "warmup": args.warmup,
-           "threads": torch.get_num_threads(), "machine": machine_info("cpu"), "note": args.note, "rows": rows}
+    from _provenance import provenance, with_provenance
+
+    prov = provenance("benchmarks/controller_latency.py", sys.argv[1:])
+    doc = {"provenance": prov, "preset": args.preset, "full_budget": full.as_list(), "repeats": args.repeats,
+           "warmup": args.warmup, "threads": torch.get_num_threads(), "machine": machine_info("cpu"), "note": args.note,
+           "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "controller_latency.json").write_text(json.dumps(doc, indent=2))
@@ -109,7 +114,7 @@ def main() -> None:
     lines += ["| case | median ms | p10-p90 ms | ratio to full |", "|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['median_ms']:.0f} | {r['p10_ms']:.0f}-{r['p90_ms']:.0f} | {r['ratio_to_full']:.2f} |"
               for r in rows]
-    (out / "controller_latency.md").write_text("\n".join(lines) + "\n")
+    (out / "controller_latency.md").write_text("\n".join(with_provenance(lines, prov)) + "\n")
     print("\n".join(lines))
 
 

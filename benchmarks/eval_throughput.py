@@ -254,9 +254,11 @@ def main() -> None:
     base = next(r["episodes_per_min"] for r in rows if r["config"] == "eebench, one process" and r["batch_size"] == 1)
     for r in rows:
         r["vs_eebench_batch1"] = r["episodes_per_min"] / base
-    from _provenance import command_line, portable
+    from _provenance import command_line, portable, provenance, with_provenance
 
-    meta = {"policy": portable(policy), "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500,
+    prov = provenance("benchmarks/eval_throughput.py", sys.argv[1:])
+    meta = {"provenance": prov,
+            "policy": portable(policy), "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500,
             "look": str(look), "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(),
             "machine": platform.machine(), "command": command_line("benchmarks/eval_throughput.py", sys.argv[1:])}
     out = Path(args.out)
@@ -295,7 +297,7 @@ def main() -> None:
                 f"{r['per_step_ms'][k]:.2f} ({100 * r['per_step_ms'][k] * r['steps'] / 1e3 / r['wall_s']:.0f}%)"
                 for k in PARTS) + " |" for r in split], "",
         ]
-    (out / "eval_throughput.md").write_text("\n".join(lines))
+    (out / "eval_throughput.md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

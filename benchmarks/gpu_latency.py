@@ -179,10 +179,14 @@ def main() -> None:
     t0 = time.perf_counter()
     rows = [row for p in policies for row in measure(p, args.device, dtypes, compiles, args.compile_backend,
                                                      args.repeats, args.warmup, budgets)]
+    from _provenance import command_line, provenance, with_provenance
+
     name = device_name(args.device)
-    meta = {"device": args.device, "device_name": name, "torch": torch.__version__, "repeats": args.repeats,
+    prov = provenance("benchmarks/gpu_latency.py", sys.argv[1:])
+    meta = {"provenance": prov,
+            "device": args.device, "device_name": name, "torch": torch.__version__, "repeats": args.repeats,
             "warmup": args.warmup, "compile_backend": args.compile_backend, "wall_s": time.perf_counter() - t0,
-            "command": " ".join(["python", "benchmarks/gpu_latency.py", *sys.argv[1:]])}
+            "command": command_line("benchmarks/gpu_latency.py", sys.argv[1:])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gpu_latency.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
@@ -193,7 +197,7 @@ def main() -> None:
         f"(backend {args.compile_backend}), compilation excluded. Ratio rows: joint / base.", "",
         *table(rows), "",
     ]
-    (out / "gpu_latency.md").write_text("\n".join(lines))
+    (out / "gpu_latency.md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

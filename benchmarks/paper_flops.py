@@ -178,6 +178,8 @@ def markdown(data, command: str, seconds: float) -> str:
 
 
 def main(argv=None) -> None:
+    from _provenance import provenance, with_provenance
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", nargs="*", default=list(JOINT))
     ap.add_argument("--out", default="results/benchmarks/paper_flops")
@@ -189,6 +191,8 @@ def main(argv=None) -> None:
     if args.from_json:
         saved = json.loads(out.with_suffix(".json").read_text())
         md = markdown(saved["records"], saved["command"], saved["seconds"])
+        if "provenance" in saved:
+            md = "\n".join(with_provenance(md.split("\n"), saved["provenance"]))
         notes = Path(__file__).with_name("paper_flops_notes.md")
         if notes.exists():
             md += "\n" + notes.read_text()
@@ -202,13 +206,15 @@ def main(argv=None) -> None:
     data = run(args.policies)
     seconds = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)
-    md = markdown(data, command, seconds)
+    prov = provenance("benchmarks/paper_flops.py", sys.argv[1:] if argv is None else argv)
+    md = "\n".join(with_provenance(markdown(data, command, seconds).split("\n"), prov))
     notes = Path(__file__).with_name("paper_flops_notes.md")
     if notes.exists():
         md += "\n" + notes.read_text()
     out.with_suffix(".md").write_text(md)
     out.with_suffix(".json").write_text(json.dumps(
-        {"command": command, "seconds": seconds, "machine": machine_info("meta"), "paper_joint": JOINT,
+        {"provenance": prov, "command": command, "seconds": seconds, "machine": machine_info("meta"),
+         "paper_joint": JOINT,
          "paper_kv_ablation": {p: {"A": a, "D": d, "rows": {str(v): dict(zip(("vlm_wo", "vlm_w", "vla_wo", "vla_w"), r))
                                                              for v, r in rows.items()}}
                                for p, (a, d, rows) in ABLATION.items()},

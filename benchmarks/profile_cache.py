@@ -79,7 +79,11 @@ def main() -> None:
         "profile": first["wall_s"] / again["wall_s"],
         "info": by["info", "first"]["wall_s"] / by["info", "repeated"]["wall_s"],
     }
-    meta = {"policy": args.policy, "vad": args.vad, "cpus": os.cpu_count(), "machine": platform.machine(),
+    from _provenance import provenance, with_provenance
+
+    prov = provenance("benchmarks/profile_cache.py", sys.argv[1:])
+    meta = {"provenance": prov,
+            "policy": args.policy, "vad": args.vad, "cpus": os.cpu_count(), "machine": platform.machine(),
             "load_average_1min": load, "command": " ".join(["python", "benchmarks/profile_cache.py", *sys.argv[1:]])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,7 +107,7 @@ def main() -> None:
         f"{ratios['info']:.1f}x faster than the first.",
         "",
     ]
-    (out / "profile_cache.md").write_text("\n".join(lines))
+    (out / "profile_cache.md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -116,7 +117,11 @@ def main():
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"machine": machine, "device": args.device, "repeats": args.repeats, "warmup": args.warmup,
+    from _provenance import provenance, with_provenance
+
+    prov = provenance("benchmarks/profile_overhead.py", sys.argv[1:])
+    result = {"provenance": prov,
+              "machine": machine, "device": args.device, "repeats": args.repeats, "warmup": args.warmup,
               "torch": torch.__version__, "rows": rows}
     out.with_suffix(".json").write_text(json.dumps(result, indent=2))
 
@@ -176,7 +181,7 @@ def main():
             f"{lj['median'] / le['median']:.3f} |"
         )
     lines.append("")
-    out.with_suffix(".md").write_text("\n".join(lines))
+    out.with_suffix(".md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

@@ -168,9 +168,11 @@ def main() -> None:
     stock, ours, threaded, processes, _ = runs
     if ours["sha256"] != stock["sha256"]:
         raise SystemExit("eebench's reader trained a different checkpoint than lerobot's at the same settings")
-    from _provenance import portable
+    from _provenance import portable, provenance, with_provenance
 
-    doc = {"dataset": portable(str(root)), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
+    prov = provenance("benchmarks/train_loader.py", sys.argv[1:])
+    doc = {"provenance": prov,
+           "dataset": portable(str(root)), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
            "distil_policy": portable(policy), "same_checkpoint": True,
            "two_threads_same_checkpoint": threaded["sha256"] == stock["sha256"],
            "two_processes_same_checkpoint": processes["sha256"] == stock["sha256"],
@@ -210,7 +212,7 @@ def main() -> None:
            "| reader | s/step | vs lerobot's first |", "|---|---:|---:|"]
     md += [f"| {d['reader']} | {d['s_per_step']:.3f} | {distils[0]['s_per_step'] / d['s_per_step']:.2f}x |"
            for d in distils]
-    (out / "train_loader.md").write_text("\n".join(md) + "\n")
+    (out / "train_loader.md").write_text("\n".join(with_provenance(md, prov)) + "\n")
     print((out / "train_loader.md").read_text())
 
 

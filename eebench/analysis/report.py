@@ -187,7 +187,7 @@ def build_report(store: ResultsStore, benchmark: str, options: ScopeOptions, fig
 
 
 def runs_behind(store: ResultsStore, scope, spec: PartSpec) -> list[dict]:
-    """The eval and profile runs whose rows a part reads: id, kind, date, git revision, weights."""
+    """The eval and profile runs whose rows a part reads: id, kind, date, git revision, weights, machine."""
     from eebench.store import NO_EXITS
 
     ids: set[int] = set()
@@ -201,8 +201,22 @@ def runs_behind(store: ResultsStore, scope, spec: PartSpec) -> list[dict]:
     runs = runs[runs["id"].isin(ids)].sort_values("id")
     return [{"id": int(r["id"]), "kind": r["kind"], "started_at": str(r["started_at"])[:19].replace("T", " "),
              "git_revision": (r["git_revision"] or "-")[:10], "policy_revision": r["policy_revision"] or "-",
-             "exits_hash": (r["exits_hash"] or "-")[:10], "eebench": r["eebench_version"] or "-"}
+             "exits_hash": (r["exits_hash"] or "-")[:10], "eebench": r["eebench_version"] or "-",
+             "machine": _machine(r.get("host"), r.get("device"))}
             for _, r in runs.iterrows()]
+
+
+def _machine(host, device) -> str:
+    """``host (device)`` of a run, ``-`` where neither was recorded.
+
+        >>> _machine("vm", "cpu"), _machine(None, None)
+        ('vm (cpu)', '-')
+    """
+    host = host if isinstance(host, str) and host else None
+    device = device if isinstance(device, str) and device else None
+    if host and device:
+        return f"{host} ({device})"
+    return host or device or "-"
 
 
 # ---- the parts --------------------------------------------------------------------------------
@@ -369,9 +383,10 @@ def _inline(text: str) -> str:
 def _runs_md(runs: list[dict]) -> str:
     from eebench.analysis.tables import _table
 
-    return _table(["run", "kind", "started (UTC)", "git revision", "policy revision", "exits hash", "eebench"],
+    return _table(["run", "kind", "started (UTC)", "git revision", "policy revision", "exits hash", "eebench",
+                   "machine"],
                   [[str(r["id"]), r["kind"], r["started_at"], r["git_revision"], str(r["policy_revision"]),
-                    r["exits_hash"], r["eebench"]] for r in runs]) if runs else "(no runs)"
+                    r["exits_hash"], r["eebench"], r.get("machine", "-")] for r in runs]) if runs else "(no runs)"
 
 
 def write_report(report: Report, out_dir: Path, html_name: str = "report.html") -> list[Path]:
