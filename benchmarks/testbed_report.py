@@ -5,7 +5,7 @@
 
 Reads only ``results/testbed/<config>/build.json``, the results store and the report stage's
 tables (``results/testbed/<config>/report/*.md``: ``ablation truncation``, ``ablation kv``,
-``compose``, ``best --held-out``, ``controllers``); writes ``results/testbed_<config>.md``, which the README quotes.
+``compose``, ``best --held-out``, ``controllers``); writes ``results/testbed_<config>.md``.
 """
 
 from __future__ import annotations

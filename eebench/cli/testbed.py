@@ -111,7 +111,7 @@ def build(
         typer.Option(
             "--config",
             help="Named configuration: full (the three research questions; 35-50 minutes on 2 CPU cores, "
-                 "see the README) or ci.",
+                 "see docs/testbed.md) or ci.",
         ),
     ] = "full",
     root: Annotated[str, typer.Option("--root", help="Where every stage caches its output.")] = "results/testbed",
