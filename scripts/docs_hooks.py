@@ -24,9 +24,22 @@ INCLUDE = re.compile(r'<!-- eebench:include (\S+) "([^"]+)" -->')
 RESULT_SUFFIXES = {".md", ".png"}
 
 
+def committed_results() -> list[Path]:
+    """The files git tracks under ``results/`` (every file there outside a git checkout): what a run
+    left there locally is not part of the site."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-z", "results"], capture_output=True,
+                             check=True).stdout.decode()
+        return sorted(ROOT / name for name in out.split("\0") if name)
+    except (OSError, subprocess.CalledProcessError):
+        return sorted(p for p in (ROOT / "results").rglob("*") if p.is_file())
+
+
 def on_files(files, config):
     """Add every committed result page and figure under ``results/`` at the same path in the site."""
-    for path in sorted((ROOT / "results").rglob("*")):
+    for path in committed_results():
         if path.suffix in RESULT_SUFFIXES and path.is_file():
             uri = path.relative_to(ROOT).as_posix()
             if files.get_file_from_path(uri) is None:
