@@ -145,3 +145,11 @@ def test_every_readme_command_parses():
         if proc.returncode != 0 or "Usage" not in proc.stdout:
             failed.append(f"eebench {' '.join(words)}: {proc.returncode} {proc.stderr.strip()[-300:]}")
     assert failed == []
+
+
+def test_readme_set_up_and_test_commands_are_what_ci_runs():
+    lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    ci = [line for line in lines if line and not line.startswith(("#", "set ", "cd "))]
+    blocks = re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    assert ci == ["bash scripts/setup.sh", ".venv/bin/python -m pytest -x -q"]
+    assert [b.strip() for b in blocks[:2]] == ci
