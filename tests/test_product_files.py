@@ -153,3 +153,10 @@ def test_readme_set_up_and_test_commands_are_what_ci_runs():
     blocks = re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
     assert ci == ["bash scripts/setup.sh", ".venv/bin/python -m pytest -x -q"]
     assert [b.strip() for b in blocks[:2]] == ci
+
+
+def test_readme_links_resolve():
+    """Every relative link and image of README.md names a file or folder of the repository."""
+    text = (ROOT / "README.md").read_text()
+    targets = [t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if not re.match(r"[a-z]+:", t)]
+    assert targets and [t for t in targets if t and not (ROOT / t).exists()] == []
