@@ -1,8 +1,8 @@
 """Evaluation throughput (episodes per minute) in one run: eebench at batch 1 against batched
 rollouts, one process against local workers and a local Ray instance with two actors, and
 lerobot-eval's own ``eval_policy`` at the same batch sizes as the reference, and eebench rendering
-every observation (as it did before it rendered only those the policy reads) beside it: the
-before/after ratio of that cut, same episodes, rows checked equal.
+every observation beside eebench rendering only those the policy reads: what that saves, on the
+same episodes, rows checked equal.
 
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py                      # the testbed policy (or its size)
     $ MUJOCO_GL=egl python benchmarks/eval_throughput.py --policy smolvla-tiny --episodes 4 --max-steps 20
@@ -254,15 +254,19 @@ def main() -> None:
     base = next(r["episodes_per_min"] for r in rows if r["config"] == "eebench, one process" and r["batch_size"] == 1)
     for r in rows:
         r["vs_eebench_batch1"] = r["episodes_per_min"] / base
-    meta = {"policy": policy, "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500, "look": str(look),
-            "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(), "machine": platform.machine(),
-            "command": " ".join(["python", "benchmarks/eval_throughput.py", *sys.argv[1:]])}
+    from _provenance import command_line, portable, provenance, with_provenance
+
+    prov = provenance("benchmarks/eval_throughput.py", sys.argv[1:])
+    meta = {"provenance": prov,
+            "policy": portable(policy), "task": ref.name, "episodes": E, "max_steps": args.max_steps or 500,
+            "look": str(look), "budget": full.as_list(), "threads": args.threads, "cpus": os.cpu_count(),
+            "machine": platform.machine(), "command": command_line("benchmarks/eval_throughput.py", sys.argv[1:])}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval_throughput.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [
         "# Evaluation throughput", "",
-        f"`{meta['command']}`: policy `{policy}`, {ref.name}, {E} episodes per configuration, at most "
+        f"`{meta['command']}`: policy `{meta['policy']}`, {ref.name}, {E} episodes per configuration, at most "
         f"{meta['max_steps']} steps, look {look}, full budget {full}, {args.threads} torch thread(s) per process, "
         f"{meta['cpus']} CPUs.", "",
         "| configuration | batch | wall s | episodes/min | vs eebench batch 1 |", "|---|---:|---:|---:|---:|",
@@ -293,7 +297,7 @@ def main() -> None:
                 f"{r['per_step_ms'][k]:.2f} ({100 * r['per_step_ms'][k] * r['steps'] / 1e3 / r['wall_s']:.0f}%)"
                 for k in PARTS) + " |" for r in split], "",
         ]
-    (out / "eval_throughput.md").write_text("\n".join(lines))
+    (out / "eval_throughput.md").write_text("\n".join(with_provenance(lines, prov)))
     print("\n".join(lines))
 
 

@@ -7,10 +7,10 @@ per sample, and in ``lerobot-train`` at the testbed build's settings.
 1. Read the same samples (SmolVLA's window: ``chunk_size`` actions) through lerobot 0.6.1's own
    ``_query_hf_dataset`` and through eebench's; they must be equal, tensor for tensor.
 2. Train the ``smolvla-testbed`` geometry for ``--steps`` steps (batch 64, as ``testbed build``)
-   with stock ``lerobot-train`` and with ``python -m eebench.testbed.lerobot_train``, both at the
-   session-10 build's one DataLoader worker and one thread; the two checkpoints must be the same
+   with stock ``lerobot-train`` and with ``python -m eebench.testbed.lerobot_train``, both at one
+   DataLoader worker and one thread; the two checkpoints must be the same
    bytes. Two more runs train a different checkpoint by round-off (recorded, not required): one
-   process at 0 workers and 2 threads, and the build's setting now, two processes
+   process at 0 workers and 2 threads, and the build's setting, two processes
    (``torch.distributed.run``) of batch 32 each at 0 workers and one thread. Seconds per step are
    wall time between lerobot's log lines after the first, so start-up is left out.
 3. Distil exits (``eebench distil``'s trainer, batch 16 as ``testbed build``; the build's checkpoint
@@ -168,8 +168,12 @@ def main() -> None:
     stock, ours, threaded, processes, _ = runs
     if ours["sha256"] != stock["sha256"]:
         raise SystemExit("eebench's reader trained a different checkpoint than lerobot's at the same settings")
-    doc = {"dataset": str(root), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
-           "distil_policy": policy, "same_checkpoint": True,
+    from _provenance import portable, provenance, with_provenance
+
+    prov = provenance("benchmarks/train_loader.py", sys.argv[1:])
+    doc = {"provenance": prov,
+           "dataset": portable(str(root)), "frames": frames, "per_sample": sample, "train": runs, "distil": distils,
+           "distil_policy": portable(policy), "same_checkpoint": True,
            "two_threads_same_checkpoint": threaded["sha256"] == stock["sha256"],
            "two_processes_same_checkpoint": processes["sha256"] == stock["sha256"],
            "load_average": load, "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
@@ -179,8 +183,8 @@ def main() -> None:
     md = [
         "# Training data: lerobot's reader against eebench's column reader",
         "",
-        f"`python benchmarks/train_loader.py --steps {args.steps} --distil-steps {args.distil_steps}` on {root} "
-        f"({frames} frames), {os.cpu_count()} "
+        f"`python benchmarks/train_loader.py --steps {args.steps} --distil-steps {args.distil_steps}` on "
+        f"{doc['dataset']} ({frames} frames), {os.cpu_count()} "
         f"CPUs, load average {', '.join(f'{x:.2f}' for x in load)} (start, after sampling, after training, "
         "after distillation).",
         "",
@@ -208,7 +212,7 @@ def main() -> None:
            "| reader | s/step | vs lerobot's first |", "|---|---:|---:|"]
     md += [f"| {d['reader']} | {d['s_per_step']:.3f} | {distils[0]['s_per_step'] / d['s_per_step']:.2f}x |"
            for d in distils]
-    (out / "train_loader.md").write_text("\n".join(md) + "\n")
+    (out / "train_loader.md").write_text("\n".join(with_provenance(md, prov)) + "\n")
     print((out / "train_loader.md").read_text())
 
 
