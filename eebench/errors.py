@@ -145,3 +145,57 @@ def unknown(kind: str, name: str, choices: Iterable[str]) -> EEBenchError:
     """``unknown policy 'x' (did you mean 'y'?); choose from: a, b``."""
     choices = sorted(choices)
     return EEBenchError(f"unknown {kind} {name!r}{did_you_mean(name, choices)}; choose from: {', '.join(choices)}")
+
+
+# --- JSON from files and clients, nesting bounded before it is parsed ------------------------------
+
+MAX_JSON_DEPTH = 64  # eebench's own documents nest a handful of levels; Python's parser recurses per level
+_JSON_STRING = None  # compiled on first use
+
+
+class JSONTooDeep(EEBenchError, ValueError):
+    """JSON nested deeper than a reader allows (a ValueError too, like any JSON that cannot be read)."""
+
+
+def json_depth(text: str, stop_above: int | None = None) -> int:
+    """How deeply ``text`` nests arrays and objects (brackets inside strings do not count); counting
+    stops once the depth passes ``stop_above``.
+
+    >>> json_depth('{"a": [1, {"b": "]]]["}], "c": []}')
+    3
+    """
+    import re
+
+    global _JSON_STRING
+    if _JSON_STRING is None:
+        _JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+    depth = deepest = 0
+    for match in re.finditer(r"[\[\]{}]", _JSON_STRING.sub('""', text)):
+        depth += 1 if match.group() in "[{" else -1
+        if depth > deepest:
+            deepest = depth
+            if stop_above is not None and deepest > stop_above:
+                break
+    return deepest
+
+
+def load_json(text: str | bytes, what: str = "JSON", max_depth: int = MAX_JSON_DEPTH):
+    """``json.loads(text)`` for text from a user's file or a client, refused in one line
+    (:class:`JSONTooDeep`) when it nests deeper than ``max_depth`` levels, before it is parsed (a
+    200,000-deep document would otherwise end in RecursionError). Invalid JSON raises
+    ``json.JSONDecodeError`` as ``json.loads`` does.
+
+    >>> load_json('{"budgets": {"reach-v3": [8, 16, 10]}}')
+    {'budgets': {'reach-v3': [8, 16, 10]}}
+    >>> load_json("[" * 200_000 + "]" * 200_000, "results.json")
+    Traceback (most recent call last):
+    ...
+    eebench.errors.JSONTooDeep: results.json nests JSON deeper than 64 levels: not a document eebench reads
+    """
+    import json
+
+    if isinstance(text, (bytes, bytearray)):
+        text = bytes(text).decode("utf-8")
+    if json_depth(text, stop_above=max_depth) > max_depth:
+        raise JSONTooDeep(f"{what} nests JSON deeper than {max_depth} levels: not a document eebench reads")
+    return json.loads(text)

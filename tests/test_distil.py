@@ -145,7 +145,8 @@ def test_distil_learns_and_beats_truncation(tiny_teacher, tiny_dataset, tmp_path
         assert row["mse_exit"] < row["mse_truncation"], row
         assert row["mse_exit"] < row["mse_untrained"], row
     assert (tmp_path / "run" / "checkpoints" / "last").resolve().name == "000060"
-    assert (tmp_path / "run" / "checkpoints" / "000050" / "training_state.pt").exists()
+    assert (tmp_path / "run" / "checkpoints" / "000050" / "training_state.safetensors").exists()
+    assert not (tmp_path / "run" / "checkpoints" / "000050" / "training_state.pt").exists()
 
     # The report prints as a table through the CLI.
     res = invoke("distil", "--report", str(tmp_path / "run"))
@@ -220,3 +221,100 @@ def test_mismatched_dataset_is_a_one_line_error(tmp_path, kind):
 def test_resume_without_a_run_is_an_error(tmp_path):
     res = invoke("distil", "--out", str(tmp_path / "nothing"), "--resume")
     assert res.returncode == 2 and res.stderr.startswith("eebench: error: nothing to resume")
+
+
+# --- resume state: nothing in a run folder is unpickled ----------------------------------------------
+
+
+class _Payload:
+    """Unpickling this creates ``path`` (what a planted pickle would do with os.system)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+@pytest.fixture(scope="module")
+def short_run(tiny_dataset, tmp_path_factory):
+    """A 4-step distillation run of smolvla-tiny with checkpoints at steps 2 and 4."""
+    out = tmp_path_factory.mktemp("short") / "run"
+    res = invoke(*_distil_args("smolvla-tiny", tiny_dataset, out, 4, 2))
+    assert res.returncode == 0, res.stderr[-2000:]
+    return out
+
+
+def _plant(run, tmp_path, case):
+    """A copy of ``run`` whose last checkpoint's state is replaced as ``case`` says; the marker a payload would make."""
+    import pickle
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, symlinks=True)
+    last = (copy / "checkpoints" / "last").resolve()
+    marker = tmp_path / "payload-ran"
+    state, tensors = last / "training_state.json", last / "training_state.safetensors"
+    payload = pickle.dumps(_Payload(marker))
+    if case == "old pickle":  # an older eebench's file name, holding a payload
+        state.unlink()
+        tensors.unlink()
+        (last / "training_state.pt").write_bytes(payload)
+    elif case == "pickle as tensors":
+        tensors.write_bytes(payload)
+    elif case == "pickle as json":
+        state.write_bytes(payload)
+    elif case == "deep json":
+        state.write_text("[" * 200_000 + "]" * 200_000)
+    elif case == "torn json":
+        state.write_text(state.read_text()[:100])
+    elif case == "foreign json":
+        state.write_text(json.dumps({"format": "eebench-distil-state/1", "state": {"step": "two"}}))
+    elif case == "missing tensor":
+        state.write_text(state.read_text().replace('"__tensor__": "t0"', '"__tensor__": "t999"'))
+    elif case == "deep config":
+        (copy / "distil_config.json").write_text("{\"a\":" * 200_000 + "1" + "}" * 200_000)
+    return copy, marker
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("old pickle", "older eebench's pickled training state"),
+        ("pickle as tensors", "not a safetensors file"),
+        ("pickle as json", "not an eebench training state"),
+        ("deep json", "deeper than"),
+        ("torn json", "not an eebench training state"),
+        ("foreign json", "lacks a valid step"),
+        ("missing tensor", "tensor 't999' is missing"),
+        ("deep config", "not an eebench distil config"),
+    ],
+)
+def test_resume_from_a_planted_or_malformed_state_is_one_line(short_run, tmp_path, case, words):
+    run, marker = _plant(short_run, tmp_path, case)
+    res = invoke("distil", "--out", str(run), "--resume")
+    assert not marker.exists(), "a planted pickle ran"
+    assert res.returncode == 2, res.stderr[-2000:]
+    [line] = res.stderr.strip().splitlines()
+    assert line.startswith("eebench: error:") and words in line, line
+
+
+def test_a_run_resumed_from_its_safe_state_trains_the_same_exits(short_run, tmp_path):
+    """Back at step 2's checkpoint, the same command trains steps 3-4 again to the same exits."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    run = tmp_path / "run"
+    shutil.copytree(short_run, run, symlinks=True)
+    last = run / "checkpoints" / "last"
+    last.unlink()
+    last.symlink_to("000002")
+    shutil.rmtree(run / "checkpoints" / "000004")
+    res = invoke("distil", "--out", str(run), "--resume")
+    assert res.returncode == 0, res.stderr[-2000:]
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert {"event": "resume", "step": 2, "checkpoint": "000002"} in log
+    assert last.resolve().name == "000004"
+    a, b = (load_file(str(r / "checkpoints" / "000004" / "exits.safetensors")) for r in (short_run, run))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

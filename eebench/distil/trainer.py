@@ -20,7 +20,8 @@ run's own steps (lerobot's class rescales warm-up on short runs, which would bre
 
 Out directory: ``distil_config.json``; ``log.jsonl`` (one JSON object per logged step, and the
 validations); ``checkpoints/<step>/`` = ``exits.safetensors`` + ``exits.json`` (``save_exits``) +
-``training_state.pt`` (optimizer, scheduler, torch/numpy/python RNG states, step, sampler position);
+``training_state.safetensors`` + ``training_state.json`` (optimizer, scheduler, torch/numpy/python RNG
+states, step, sampler position: :mod:`eebench.distil.resume_state`, no pickle);
 ``checkpoints/last`` -> the latest; ``report.json`` at the end. The frozen policy is never saved.
 """
 
@@ -48,7 +49,6 @@ VAL_SEED = 12345
 CONFIG_FILE = "distil_config.json"
 LOG_FILE = "log.jsonl"
 REPORT_FILE = "report.json"
-STATE_FILE = "training_state.pt"
 INITIAL_VAL_FILE = "val_initial.json"
 
 # How a run goes, not what it computes: on a resume each is the run's own unless the command line
@@ -247,7 +247,7 @@ def _set_rng_states(states: dict) -> None:
 
 def save_checkpoint(out: Path, ep, step: int, optimizer, scheduler, sampler, cfg: DistilConfig, base_hash: str) -> Path:
     """Exits + training state into checkpoints/<step>/, then repoint checkpoints/last (atomic rename)."""
-    import torch
+    from eebench.distil.resume_state import save_state
 
     d = checkpoints_dir(out) / f"{step:06d}"
     ep.save_exits(d, extra={"distil": {"step": step, "policy": cfg.policy, "dataset": cfg.dataset}})
@@ -260,9 +260,7 @@ def save_checkpoint(out: Path, ep, step: int, optimizer, scheduler, sampler, cfg
         "config": asdict(cfg),
         "base_weights_hash": base_hash,
     }
-    tmp = d / (STATE_FILE + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(d / STATE_FILE)
+    save_state(d, state)
     link = checkpoints_dir(out) / "last"
     tmp_link = checkpoints_dir(out) / ".last.tmp"
     if tmp_link.is_symlink() or tmp_link.exists():
@@ -270,6 +268,63 @@ def save_checkpoint(out: Path, ep, step: int, optimizer, scheduler, sampler, cfg
     tmp_link.symlink_to(d.name)
     os.replace(tmp_link, link)
     return d
+
+
+def _read_config(path: Path) -> DistilConfig:
+    """The run's saved ``distil_config.json``; one line if it is not a config eebench distil wrote."""
+    from eebench.errors import load_json
+
+    try:
+        doc = load_json(path.read_text(), str(path))
+        if not isinstance(doc, dict):
+            raise ValueError(f"a JSON {type(doc).__name__}, not an object")
+        return DistilConfig.from_dict(doc)
+    except (OSError, ValueError, TypeError) as err:
+        raise EEBenchError(
+            f"{path} is not an eebench distil config ({str(err).splitlines()[0][:200]}): "
+            "start a new run with another --out"
+        ) from None
+
+
+def _read_state(ckpt: Path) -> dict:
+    """Checkpoint ``ckpt``'s training state, read (on the CPU) before any model is built; a state
+    file that is not one eebench distil wrote is refused in one line (nothing is unpickled)."""
+    from eebench.distil.resume_state import JSON_FILE, load_state
+
+    state = load_state(ckpt)
+    kinds = {"step": int, "base_weights_hash": str, "optimizer": dict, "scheduler": dict, "rng": dict}
+    wrong = [k for k, kind in kinds.items() if not isinstance(state.get(k), kind) or isinstance(state.get(k), bool)]
+    if wrong:
+        raise EEBenchError(
+            f"{ckpt / JSON_FILE} lacks a valid {', '.join(wrong)}: it is not an eebench distil state "
+            "(start a new run with another --out)"
+        )
+    return state
+
+
+def _restore(ckpt: Path, state: dict, base_hash: str, optimizer, scheduler) -> int:
+    """Load a state :func:`_read_state` read into the optimizer, scheduler and RNGs; its step."""
+    from eebench.distil.resume_state import JSON_FILE
+
+    fix = "start a new run with another --out"
+    if state["base_weights_hash"] != base_hash:
+        raise EEBenchError(
+            f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash}): "
+            "resume with the weights the run started from, or start a new run with another --out"
+        )
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _set_rng_states(state["rng"])
+        for group in optimizer.param_groups:
+            for param in group["params"]:
+                for name, value in optimizer.state.get(param, {}).items():
+                    if name.startswith("exp_avg") and tuple(value.shape) != tuple(param.shape):
+                        raise ValueError(f"{name} of shape {tuple(value.shape)} for a parameter of {tuple(param.shape)}")
+    except (KeyError, ValueError, TypeError, RuntimeError, IndexError) as err:
+        reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        raise EEBenchError(f"{ckpt / JSON_FILE} does not fit this run's exits ({reason}): {fix}") from None
+    return state["step"]
 
 
 def _check_resume(saved: DistilConfig, given: DistilConfig | None) -> tuple[DistilConfig, list[str]]:
@@ -326,7 +381,7 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
         resume = True  # the same command again continues the run it started, as eval and sweep do
         cfg = cfg.resolved()
     if resume:
-        cfg, notes = _check_resume(DistilConfig.from_dict(json.loads(cfg_path.read_text())), cfg)
+        cfg, notes = _check_resume(_read_config(cfg_path), cfg)
         for note in notes:
             print(f"eebench: note: {note} (saved as the run's setting)", file=sys.stderr)
         if notes:
@@ -334,6 +389,7 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
     else:
         cfg = cfg.resolved()
 
+    saved_state = _read_state(last_checkpoint(out)) if resume else None
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise EEBenchError(f"--device {cfg.device}: CUDA is not available on this machine (use --device cpu)")
@@ -369,16 +425,7 @@ def train(cfg: DistilConfig, resume: bool = False, console=None, progress: bool 
     if resume:
         ckpt = last_checkpoint(out)
         ep.load_exits(ckpt)
-        state = torch.load(ckpt / STATE_FILE, map_location=device, weights_only=False)
-        if state["base_weights_hash"] != base_hash:
-            raise EEBenchError(
-                f"the policy's weights changed since {ckpt} was written ({state['base_weights_hash']} -> {base_hash}): "
-                "resume with the weights the run started from, or start a new run with another --out"
-            )
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        _set_rng_states(state["rng"])
-        start = state["step"]
+        start = _restore(ckpt, saved_state, base_hash, optimizer, scheduler)
         write_log({"event": "resume", "step": start, "checkpoint": ckpt.name})
     else:
         (out / CONFIG_FILE).write_text(json.dumps(asdict(cfg), indent=2))
