@@ -23,13 +23,42 @@ Nothing here imports torch, vla-eval or grpc at import time.
 from __future__ import annotations
 
 import importlib
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import ModuleType
 
-from eebench.errors import unknown
+from eebench.errors import EEBenchError, unknown
 
 # protocol name -> module that serves it (each has ``serve(request, host, port, ...)``)
 PROTOCOLS = {"vla-eval": "eebench.serve.vlaeval", "lerobot": "eebench.serve.lerobot_grpc"}
 LOOPBACK = "127.0.0.1"
+
+log = logging.getLogger(__name__)
+
+
+class InternalError(Exception):
+    """What a client is told when the server itself failed (the details are in the server's log)."""
+
+
+@contextmanager
+def internal_errors(doing: str) -> Iterator[None]:
+    """Let a client's own error (EEBenchError) through; anything else is logged with its traceback
+    and answered as a generic :class:`InternalError`, so no server internals reach a client.
+
+    >>> with internal_errors("answering an observation"):
+    ...     1 / 0
+    Traceback (most recent call last):
+    ...
+    eebench.serve.InternalError: internal error while answering an observation (the server's log has the details)
+    """
+    try:
+        yield
+    except EEBenchError:
+        raise
+    except Exception:
+        log.exception("internal error while %s", doing)
+        raise InternalError(f"internal error while {doing} (the server's log has the details)") from None
 
 
 def protocol_module(name: str) -> ModuleType:

@@ -22,10 +22,15 @@ always runs to the step limit, so one whose step count differs from the limit th
 is reported and not stored (restart with the harness's ``--max-steps``).
 
 Robustness: frames over ``--max-message-mb`` close the connection (WebSocket 1009); a frame
-that is not a vla-eval message (not msgpack, no type/payload/seq/timestamp, an unknown type) is
-answered with an ERROR message and the connection goes on; an error while answering an
-observation is answered with ERROR by vla-eval's handler. The server keeps serving other
-clients throughout.
+that is not a vla-eval message (not msgpack, no type/payload/seq/timestamp, an unknown type,
+nested deeper than 32 levels, an ``__ndarray__`` whose bytes do not fit its shape and dtype, an
+image whose PNG or JPEG header declares more than 4 times the camera side) is answered with an
+ERROR message naming the field, before any image is decoded, and the connection goes on. What
+the frames decode to is bounded across clients too: a frame waits until the images and arrays of
+the frames in flight leave room for its own (1 GiB in all). An observation whose values the
+policy cannot take (a camera that is not HxWx3 uint8, a state of another length, NaN or inf) is
+answered with an ERROR naming the field; an error inside the server is answered with a generic
+ERROR, its traceback goes to the server's log. The server keeps serving other clients throughout.
 
 Wraps vla-eval 0.8.0 (pinned): ``model_servers.serve._handle_connection`` and
 ``_make_process_request`` are used as they are, with websockets' ``max_size`` bounding frames
@@ -42,6 +47,7 @@ from typing import Any, Self
 
 from eebench.errors import EEBenchError
 from eebench.policies.rows import stack_batches
+from eebench.serve import internal_errors
 from eebench.serve.policy import ServedEpisode, ServedPolicy
 
 HARNESS = "vla-eval"
@@ -49,6 +55,9 @@ PROTOCOL = "vla-eval"
 DEFAULT_PORT = 8000
 DEFAULT_MAX_MESSAGE_MB = 16.0  # two 256 px camera frames are ~0.4 MiB raw
 DEFAULT_MAX_WAIT_MS = 10.0  # vla-eval's PredictModelServer default (max_wait_time=0.01)
+MAX_SIDE_FACTOR = 4  # an image may be this many times the benchmark's (or the policy's) camera side
+DECODE_BUDGET_MB = 1024.0  # decoded images and arrays of every frame in flight, all clients together
+MAX_PAYLOAD_DEPTH = 32  # a vla-eval message nests a few levels; msgpack itself allows 1024
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +166,9 @@ def model_server_class():
             config = served.ep.policy.config
             self.policy_cameras = set(config.image_features)
             self.has_state = config.robot_state_feature is not None
+            self.state_dim = int(config.robot_state_feature.shape[0]) if self.has_state else None
+            sides = [max(f.shape[-2:]) for f in config.image_features.values()] + [layout.image_size]
+            self.max_side = MAX_SIDE_FACTOR * max(sides)
             missing = sorted(self.policy_cameras - set(layout.cameras.values()))
             if missing:
                 raise EEBenchError(
@@ -190,8 +202,14 @@ def model_server_class():
             task = config.get("task") if isinstance(config, dict) else None
             if not isinstance(task, dict):
                 raise EEBenchError("episode_start needs a 'task' object")
+            from eebench.checks import MAX_SEED
+
+            index, top = task.get("episode_idx", 0), MAX_SEED - self.served.request.seed
+            if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index <= top:
+                raise EEBenchError(f"task.episode_idx {index!r}: give an episode index from 0 to {top}")
             name, group = self.layout.task(task)
-            episode = self.served.start_episode(name, group, str(task.get("name", "")), int(task.get("episode_idx", 0)))
+            with internal_errors("starting an episode"):
+                episode = self.served.start_episode(name, group, str(task.get("name", "")), index)
             with self.lock:
                 self.episodes[ctx.session_id] = episode
             await super().on_episode_start(config, ctx)
@@ -216,6 +234,10 @@ def model_server_class():
                 await run_sync(self.on_episode, episode, bool(metrics["success"]), result.get("steps"), look)
 
         # --- inference ---
+        async def on_observation(self, obs, ctx) -> None:
+            check_observation(obs, self.layout, self.policy_cameras, self.state_dim)  # before it joins a batch
+            await super().on_observation(obs, ctx)
+
         def frame(self, obs: dict, ctx) -> dict:
             """The preprocessed batch of one vla-eval observation (vla-eval's LeRobot bridge's frame)."""
             import numpy as np
@@ -257,11 +279,12 @@ def model_server_class():
             import torch
 
             episodes = [self.episode_of(ctx) for ctx in ctx_batch]
-            batch = stack_batches([self.frame(o, c) for o, c in zip(obs_batch, ctx_batch)])
-            with torch.inference_mode():
-                chunk = self.served.chunk(episodes, batch)
-                actions = self.served.ep.postprocessor(chunk)
-            actions = actions.detach().to("cpu").float().numpy()
+            with internal_errors("answering an observation"):
+                batch = stack_batches([self.frame(o, c) for o, c in zip(obs_batch, ctx_batch)])
+                with torch.inference_mode():
+                    chunk = self.served.chunk(episodes, batch)
+                    actions = self.served.ep.postprocessor(chunk)
+                actions = actions.detach().to("cpu").float().numpy()
             return [{"actions": a} for a in actions]
 
     return EEBenchModelServer
@@ -270,12 +293,37 @@ def model_server_class():
 # --- serving with bounded frames -----------------------------------------------------------------
 
 
-class _CheckedSocket:
-    """The client's WebSocket as vla-eval's handler reads it, with frames that are no vla-eval
-    message answered with an ERROR and skipped (the connection goes on)."""
+class DecodeBudget:
+    """Bytes that frames in flight may decode to, shared by every connection: a frame waits until
+    the frames before it have been answered and leave room for its images and arrays."""
 
-    def __init__(self, ws: Any) -> None:
-        self._ws = ws
+    def __init__(self, total_bytes: int) -> None:
+        self.total, self.used = int(total_bytes), 0
+        self._changed = None
+
+    async def acquire(self, n: int) -> None:
+        import anyio
+
+        if self._changed is None:
+            self._changed = anyio.Condition()
+        async with self._changed:
+            while self.used and self.used + n > self.total:
+                await self._changed.wait()
+            self.used += n
+
+    async def release(self, n: int) -> None:
+        async with self._changed:
+            self.used -= n
+            self._changed.notify_all()
+
+
+class _CheckedSocket:
+    """The client's WebSocket as vla-eval's handler reads it: a frame that is no vla-eval message,
+    or would decode to too much, is answered with an ERROR and skipped (the connection goes on);
+    the others pass once the shared :class:`DecodeBudget` has room for what they decode to."""
+
+    def __init__(self, ws: Any, max_side: int | None = None, budget: DecodeBudget | None = None) -> None:
+        self._ws, self.max_side, self.budget = ws, max_side, budget
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._ws, name)
@@ -285,9 +333,22 @@ class _CheckedSocket:
 
     async def _frames(self):
         async for raw in self._ws:
-            problem = message_problem(raw)
+            budget = self.budget
+            problem, decoded = inspect_frame(raw, self.max_side)
+            if problem is None and budget is not None and decoded > budget.total:
+                problem = (
+                    f"the frame's images and arrays decode to {decoded / 2**20:.0f} MiB, over the server's "
+                    f"{budget.total / 2**20:.0f} MiB: send fewer or smaller images"
+                )
             if problem is None:
-                yield raw
+                if budget is None:
+                    yield raw
+                    continue
+                await budget.acquire(decoded)
+                try:
+                    yield raw  # the handler answers this frame before it asks for the next
+                finally:
+                    await budget.release(decoded)
                 continue
             from vla_eval.protocol.messages import Message, MessageType, pack_message
 
@@ -295,7 +356,7 @@ class _CheckedSocket:
             await self._ws.send(pack_message(Message(type=MessageType.ERROR, payload={"error": problem}, seq=0)))
 
 
-def message_problem(raw: Any) -> str | None:
+def message_problem(raw: Any, max_side: int | None = None) -> str | None:
     """Why ``raw`` is not a vla-eval message (None if it is one); cheap: images are not decoded.
 
     >>> import msgpack
@@ -304,30 +365,145 @@ def message_problem(raw: Any) -> str | None:
     >>> message_problem(msgpack.packb({"type": "hello", "payload": {}, "seq": 1, "timestamp": 0.0}))
     >>> message_problem(msgpack.packb({"type": "shutdown", "payload": {}, "seq": 1, "timestamp": 0.0}))
     "unknown message type 'shutdown' (vla-eval protocol 1 has: hello, observation, ..., error)"
+    >>> state = {"__ndarray__": True, "data": b"\\0" * 12, "dtype": "<f4", "shape": [8]}
+    >>> message_problem(msgpack.packb({"type": "observation", "payload": {"states": state}, "seq": 1,
+    ...                                "timestamp": 0.0}))
+    'payload.states: 12 bytes do not fit an array of shape [8] and dtype <f4 (32 bytes)'
+    """
+    return inspect_frame(raw, max_side)[0]
+
+
+def inspect_frame(raw: Any, max_side: int | None = None) -> tuple[str | None, int]:
+    """(why ``raw`` is not a vla-eval message or None, the bytes its images and arrays decode to).
+
+    Arrays are checked against their declared shape and dtype, and PNG and JPEG images by their
+    headers (no pixel is decoded): a side over ``max_side`` is refused.
     """
     import msgpack
     from vla_eval.protocol.messages import PROTOCOL_VERSION, MessageType
 
     if not isinstance(raw, (bytes, bytearray)):
-        return "text frame: vla-eval messages are binary msgpack"
+        return "text frame: vla-eval messages are binary msgpack", 0
     try:
         doc = msgpack.unpackb(raw, raw=False)
     except Exception as err:  # noqa: BLE001 (msgpack raises several classes for garbage)
-        return f"not a msgpack vla-eval message ({type(err).__name__})"
+        return f"not a msgpack vla-eval message ({type(err).__name__})", 0
     if not isinstance(doc, dict):
-        return f"a vla-eval message is a msgpack map, not {type(doc).__name__}"
+        return f"a vla-eval message is a msgpack map, not {type(doc).__name__}", 0
     missing = [k for k in ("type", "payload", "seq", "timestamp") if k not in doc]
     if missing:
-        return f"message lacks {', '.join(missing)}"
+        return f"message lacks {', '.join(missing)}", 0
     if doc["type"] not in {t.value for t in MessageType}:
         return (
             f"unknown message type {doc['type']!r} (vla-eval protocol {PROTOCOL_VERSION} has: "
             + ", ".join(t.value for t in MessageType)
             + ")"
-        )
+        ), 0
     if not isinstance(doc["payload"], dict) or not isinstance(doc["seq"], int):
-        return "message payload must be a map and seq an integer"
-    return None
+        return "message payload must be a map and seq an integer", 0
+    decoded = 0
+    stack: list[tuple[str, Any, int]] = [("payload", doc["payload"], 1)]
+    while stack:  # iterative: msgpack nests up to 1024 levels, deeper than Python's recursion
+        where, value, depth = stack.pop()
+        if depth > MAX_PAYLOAD_DEPTH:
+            return f"{where}: the payload nests deeper than {MAX_PAYLOAD_DEPTH} levels", 0
+        if isinstance(value, dict):
+            if "__ndarray__" in value or "__image__" in value:
+                problem, size = _array_problem(where, value, max_side)
+                if problem is not None:
+                    return problem, 0
+                decoded += size
+                continue
+            stack.extend((f"{where}.{k}", v, depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{where}[{i}]", v, depth + 1) for i, v in enumerate(value))
+    return None, decoded
+
+
+def _array_problem(where: str, value: dict, max_side: int | None) -> tuple[str | None, int]:
+    """What is wrong with one encoded array or image (vla-eval's numpy and image codecs), and its decoded size."""
+    import numpy as np
+
+    fmt = value.get("format", "raw") if "__image__" in value else "raw"
+    data, shape = value.get("data"), value.get("shape")
+    if not isinstance(data, bytes):
+        return f"{where}: an encoded array needs 'data' bytes", 0
+    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape) or len(shape) > 8:
+        return f"{where}: 'shape' must be a list of at most 8 non-negative integers, not {shape!r}", 0
+    if fmt == "raw":
+        try:
+            dtype = np.dtype(value.get("dtype"))
+        except (TypeError, ValueError):
+            return f"{where}: unknown dtype {value.get('dtype')!r}", 0
+        if dtype.kind not in "biuf":
+            return f"{where}: dtype {dtype} is not bool, integer or float", 0
+        size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if size != len(data):
+            return (
+                f"{where}: {len(data)} bytes do not fit an array of shape {shape} and dtype "
+                f"{value.get('dtype')} ({size} bytes)"
+            ), 0
+        if max_side is not None and len(shape) == 3 and max(shape[:2]) > max_side:
+            return f"{where}: a {shape[0]}x{shape[1]} image is over this server's {max_side} pixels a side", 0
+        return None, size
+    if fmt not in ("png", "jpeg"):
+        return f"{where}: image format {fmt!r} is not raw, png or jpeg", 0
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as image:  # reads the header only
+            (width, height), bands, kind = image.size, len(image.getbands()), image.format
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as err:
+        return f"{where}: not a {fmt} image ({type(err).__name__})", 0
+    if kind != fmt.upper():
+        return f"{where}: the data is {kind}, not {fmt}", 0
+    if max_side is not None and max(width, height) > max_side:
+        return (
+            f"{where}: a {width}x{height} image is over this server's {max_side} pixels a side "
+            "(send the benchmark's camera size)"
+        ), 0
+    return None, width * height * bands
+
+
+def check_observation(obs: Any, layout: Layout, cameras: set[str], state_dim: int | None) -> None:
+    """A one-line EEBenchError naming the field when a decoded observation holds what the policy
+    cannot take: a camera that is not HxWx3 uint8, a state of another length, NaN or inf."""
+    import numpy as np
+
+    if not isinstance(obs, dict):
+        raise EEBenchError(f"an observation is a map, not {type(obs).__name__}")
+    images = obs.get("images")
+    if not isinstance(images, dict):
+        raise EEBenchError("observation needs an 'images' object of camera -> HxWx3 uint8")
+    for cam, key in layout.cameras.items():
+        if key not in cameras:
+            continue
+        if cam not in images:
+            raise EEBenchError(f"observation lacks camera {cam!r} (it has {sorted(images)})")
+        image = images[cam]
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            kind = image.dtype if isinstance(image, np.ndarray) else type(image).__name__
+            raise EEBenchError(f"images.{cam} is {kind}: send HxWx3 uint8 pixels (0-255)")
+        if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+            raise EEBenchError(f"images.{cam} has shape {list(image.shape)}: send HxWx3 uint8 pixels")
+    if state_dim is not None:
+        name = layout.state
+        state = obs.get(name)
+        if state is None:
+            raise EEBenchError(f"observation lacks the state {name!r}")
+        try:
+            values = np.asarray(state, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise EEBenchError(f"{name} must be {state_dim} numbers") from None
+        if values.ndim != 1 or values.shape[0] != state_dim:
+            raise EEBenchError(f"{name} has shape {list(values.shape)}: the policy takes {state_dim} values")
+        if not np.isfinite(values).all():
+            raise EEBenchError(f"{name} holds NaN or inf: send finite values")
+    text = obs.get("task_description", "")
+    if not isinstance(text, str):
+        raise EEBenchError(f"task_description must be a string, not {type(text).__name__}")
 
 
 async def _serve(model_server: Any, host: str, port: int, max_bytes: int, *, task_status) -> None:
@@ -335,8 +511,11 @@ async def _serve(model_server: Any, host: str, port: int, max_bytes: int, *, tas
     from vla_eval.model_servers.serve import _handle_connection, _make_process_request
     from websockets.asyncio.server import serve as ws_serve
 
+    budget = DecodeBudget(int(DECODE_BUDGET_MB * 2**20))
+    max_side = getattr(model_server, "max_side", None)
+
     async def handler(ws: Any) -> None:
-        await _handle_connection(_CheckedSocket(ws), model_server)
+        await _handle_connection(_CheckedSocket(ws, max_side, budget), model_server)
 
     async with anyio.create_task_group() as tg:
         await model_server.on_serve_start(tg)
