@@ -492,3 +492,206 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
             sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1
         )  # threshold 0 climbs the ladder
         assert json.loads(row["extra"])["requests"][0]["gflops"] > 0
+
+
+# --- lerobot: hostile and malformed clients ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lerobot_server(served):
+    from eebench.serve.lerobot_grpc import LerobotServer
+
+    with LerobotServer(served, port=0, inference_latency=0.0, max_message_mb=1.0) as server:
+        yield server
+
+
+def _lerobot_features(joints: int = 8):
+    from lerobot.utils.feature_utils import hw_to_dataset_features
+
+    hw = {f"joint{i}.pos": float for i in range(joints)} | {"image": (64, 64, 3), "image2": (64, 64, 3)}
+    return hw_to_dataset_features(hw, "observation", use_video=False)
+
+
+def _raw_observation(rng, **changes):
+    raw = (
+        {f"joint{i}.pos": float(rng.normal()) for i in range(8)}
+        | {"task": SENTENCE}
+        | {cam: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for cam in ("image", "image2")}
+    )
+    return raw | changes
+
+
+def _session(stub, joints: int = 8):
+    """Ready and the policy instructions of a client of the served policy."""
+    from lerobot.async_inference.helpers import RemotePolicyConfig
+    from lerobot.transport import services_pb2
+
+    stub.Ready(services_pb2.Empty())
+    setup = RemotePolicyConfig("smolvla", POLICY, _lerobot_features(joints), actions_per_chunk=4, device="cpu")
+    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(setup)))
+
+
+def _answered(stub, rng) -> int:
+    """A good observation is answered with a chunk (the server is up and serving): its length."""
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+
+    _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+    reply = stub.GetActions(services_pb2.Empty())
+    return len(pickle.loads(reply.data))
+
+
+class _Reduce:
+    """Pickles as ``function(*args)``: what a hostile client plants."""
+
+    def __init__(self, function, *args):
+        self.function, self.args = function, args
+
+    def __reduce__(self):
+        return (self.function, self.args)
+
+
+def test_lerobot_payloads_are_refused_before_they_run(lerobot_server, tmp_path):
+    """Pickles naming os.system, exec or open (alone, inside a TimedObservation or inside a
+    RemotePolicyConfig) are refused with INVALID_ARGUMENT; none of their markers appears and the
+    server goes on answering."""
+    import builtins
+    import os
+
+    import torch
+    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
+    from lerobot.transport import services_pb2
+
+    rng = np.random.default_rng(5)
+    markers = [tmp_path / f"ran-{i}" for i in range(4)]
+    payloads = [
+        _Reduce(os.system, f"touch {markers[0]}"),
+        _Reduce(builtins.exec, f"open({str(markers[1])!r}, 'w')"),
+        _Reduce(builtins.open, str(markers[2]), "w"),
+        _Reduce(builtins.eval, f"open({str(markers[3])!r}, 'w')"),
+    ]
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        for payload in payloads:
+            setup = RemotePolicyConfig("smolvla", POLICY, {"observation.state": payload}, 4, "cpu")
+            for bad in (payload, setup):
+                with pytest.raises(grpc.RpcError) as err:
+                    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(bad)))
+                assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        _session(stub)
+        for payload in payloads:
+            inside = TimedObservation(time.time(), 0, _raw_observation(rng, image=payload), must_go=True)
+            for bad in (payload, inside):
+                with pytest.raises(grpc.RpcError) as err:
+                    _send(stub, bad)
+                assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        sparse = torch.zeros(64, 64, 3, dtype=torch.uint8).to_sparse()  # torch rebuilds it with another helper
+        sparse = TimedObservation(time.time(), 0, _raw_observation(rng, image=sparse), must_go=True)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, sparse)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        assert _answered(stub, rng) == 4
+    assert not any(m.exists() for m in markers), "a payload ran on the server"
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"joint3.pos": float("nan")}, "'joint3.pos' is nan"),
+        ({"joint0.pos": float("inf")}, "'joint0.pos' is inf"),
+        ({"joint1.pos": "0.5"}, "'joint1.pos' is str"),
+        ({"image": np.random.default_rng(0).random((64, 64, 3))}, "'image' is float64"),
+        ({"image2": np.zeros((64, 64), np.uint8)}, "'image2' has shape [64, 64]"),
+        ({"task": {"x": 1}}, "'task' is dict"),
+    ],
+)
+def test_lerobot_bad_values_are_answered_naming_the_field(lerobot_server, change, words):
+    from lerobot.async_inference.helpers import TimedObservation
+
+    rng = np.random.default_rng(6)
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng, **change), must_go=True))
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and words in err.value.details()
+        assert _answered(stub, rng) == 4
+
+
+def test_lerobot_a_3_value_state_is_refused_in_the_instructions(lerobot_server):
+    channel, stub = _stub(lerobot_server.address)
+    with channel, pytest.raises(grpc.RpcError) as err:
+        _session(stub, joints=3)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "observation.state has 3 values; the served policy takes 8" in err.value.details()
+
+
+def test_lerobot_a_ready_racing_an_observation_is_no_bad_observation(lerobot_server):
+    """Another client's Ready while an observation streams in: FAILED_PRECONDITION saying so."""
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import TransferState
+
+    rng = np.random.default_rng(7)
+    data = pickle.dumps(TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+    first, other = _stub(lerobot_server.address), _stub(lerobot_server.address)
+    with first[0], other[0]:
+        _session(first[1])
+
+        def pieces():
+            yield services_pb2.Observation(transfer_state=TransferState.TRANSFER_BEGIN, data=data[:1000])
+            other[1].Ready(services_pb2.Empty())  # the second client takes the server mid-stream
+            yield services_pb2.Observation(transfer_state=TransferState.TRANSFER_END, data=data[1000:])
+
+        with pytest.raises(grpc.RpcError) as err:
+            first[1].SendObservations(pieces())
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "another client's Ready" in err.value.details()
+        _session(other[1])
+        assert _answered(other[1], rng) == 4
+
+
+def test_lerobot_robot_client_gets_actions(lerobot_server, tmp_path, monkeypatch):
+    """lerobot's own RobotClient (a hardware-free lerobot Robot) starts, sends its robot's
+    observations and receives action chunks from the server."""
+    import logging
+    import sys
+    import threading
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import lerobot_sim_robot
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    monkeypatch.chdir(tmp_path)  # robot_client's import writes ./logs and takes the root logger
+    try:
+        from lerobot.async_inference.configs import RobotClientConfig
+        from lerobot.async_inference.robot_client import RobotClient
+    finally:
+        root.handlers[:], root.level = handlers, level
+    monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calibration"))
+    config = RobotClientConfig(
+        policy_type="smolvla",
+        pretrained_name_or_path=POLICY,
+        robot=lerobot_sim_robot.SimRobotConfig(calibration_dir=tmp_path / "calibration"),
+        actions_per_chunk=4,
+        server_address=lerobot_server.address,
+        task=SENTENCE,
+    )
+    client = RobotClient(config)
+    assert client.start()
+    receiver = threading.Thread(target=client.receive_actions, daemon=True)
+    receiver.start()
+    client.start_barrier.wait()
+    try:
+        deadline = time.time() + 60
+        while not client.actions_available() and time.time() < deadline:
+            client.control_loop_observation(SENTENCE)
+            time.sleep(0.2)
+        assert client.actions_available(), "lerobot's client got no actions"
+        action = client.control_loop_action()
+        assert sorted(action) == [f"a{i}" for i in range(7)] and all(np.isfinite(list(action.values())))
+    finally:
+        client.stop()
+        receiver.join(timeout=30)

@@ -23,12 +23,18 @@ client's (or the server's stop); its noise comes from a generator seeded ``--see
 one draw per chunk. Every request is logged (budget, milliseconds, GFLOPs) and each session is
 stored as a run with its timings (:mod:`eebench.serve.record`).
 
-Safety: lerobot's protocol unpickles what clients send, so anyone who can reach the port can run
-code in the server: it binds 127.0.0.1 unless ``--host`` says otherwise (then a warning is
-printed). Messages over 4 MiB (lerobot's own limit) and observations over ``--max-message-mb``
-are refused with RESOURCE_EXHAUSTED; a payload that is not the pickled object the call expects,
-or an observation the policy cannot read, gets INVALID_ARGUMENT; an observation before the policy
-instructions gets FAILED_PRECONDITION. The server keeps serving after each.
+Safety: lerobot's protocol is pickle, and lerobot's own server unpickles whatever a client sends;
+this one unpickles with :mod:`eebench.serve.safe_pickle`, which admits only the classes the
+protocol carries (lerobot's ``TimedObservation``, ``TimedAction`` and ``RemotePolicyConfig``,
+numpy arrays, torch tensors, plain containers) and refuses any other global before it is built,
+so a payload that names ``os.system`` gets INVALID_ARGUMENT and never runs. It binds 127.0.0.1
+unless ``--host`` says otherwise (then a warning is printed). Messages over 4 MiB (lerobot's own
+limit) and observations over ``--max-message-mb`` are refused with RESOURCE_EXHAUSTED before they
+are unpickled; a payload that is not the pickled object the call expects, or an observation the
+policy cannot take (a state of another length, NaN or inf, a camera that is not HxWx3 uint8),
+gets INVALID_ARGUMENT naming the field; an observation before the policy instructions, or one
+overtaken by another client's ``Ready``, gets FAILED_PRECONDITION; an error inside the server is
+answered generically, its traceback logged. The server keeps serving after each.
 
 Wraps lerobot 0.6.1 (pinned): ``PolicyServer`` is subclassed, not copied. Importing its module
 makes lerobot create ``./logs/`` and take over the root logger, so eebench imports it from
@@ -45,11 +51,13 @@ from dataclasses import dataclass, field
 from typing import Any, Self
 
 from eebench.errors import EEBenchError
+from eebench.serve import internal_errors
 from eebench.serve.policy import ServedEpisode, ServedPolicy
 
 PROTOCOL = "lerobot"
 DEFAULT_PORT = 8080
 DEFAULT_MAX_MESSAGE_MB = 64.0  # one observation, reassembled from lerobot's 2 MiB pieces
+MAX_IMAGE_SIDE = 4096  # a robot camera's frame (lerobot resizes it to the policy's size)
 
 log = logging.getLogger(__name__)
 
@@ -120,15 +128,17 @@ def server_class():
             self.sessions = 0
             self.episode: ServedEpisode | None = None
             self.infer_lock = threading.Lock()
+            self.session_lock = threading.Lock()  # Ready, the instructions and enqueuing, one client at a time
             served.budget_for(task)  # a budget map without this task fails before any client comes
 
         # --- sessions ---
         def Ready(self, request, context):
-            self.end_session("ok")
-            reply = super().Ready(request, context)
-            self.policy = None  # each client sends its policy instructions again
-            self.episode = self.served.start_episode(self.task, "", "", self.sessions)
-            self.sessions += 1
+            with self.session_lock:
+                self.end_session("ok")
+                reply = super().Ready(request, context)
+                self.policy = None  # each client sends its policy instructions again
+                self.episode = self.served.start_episode(self.task, "", "", self.sessions)
+                self.sessions += 1
             return reply
 
         def end_session(self, status: str) -> None:
@@ -162,16 +172,20 @@ def server_class():
                     f"the policy is served on {served.request.device}, not {specs.device}: "
                     f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}",
                 )
-            if self.episode is None:
-                context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first")
-            self.device, self.policy_type = served.request.device, kind
-            self.lerobot_features, self.actions_per_chunk = specs.lerobot_features, specs.actions_per_chunk
-            apply_rename_map(served.ep.preprocessor, dict(specs.rename_map or {}))
-            self.policy, self.preprocessor, self.postprocessor = (
-                served.ep.policy,
-                served.ep.preprocessor,
-                served.ep.postprocessor,
-            )
+            problem = features_problem(specs.lerobot_features, specs.rename_map, served)
+            if problem is not None:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
+            with self.session_lock:
+                if self.episode is None:
+                    context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first")
+                self.device, self.policy_type = served.request.device, kind
+                self.lerobot_features, self.actions_per_chunk = specs.lerobot_features, specs.actions_per_chunk
+                apply_rename_map(served.ep.preprocessor, dict(specs.rename_map or {}))
+                self.policy, self.preprocessor, self.postprocessor = (
+                    served.ep.policy,
+                    served.ep.preprocessor,
+                    served.ep.postprocessor,
+                )
             log.info(
                 "client %s: %s %s, %d actions per chunk",
                 context.peer(),
@@ -183,8 +197,10 @@ def server_class():
 
         # --- observations in, bounded and checked ---
         def SendObservations(self, request_iterator, context):
-            if self.policy is None or self.episode is None:
-                context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
+            with self.session_lock:  # this client's session, as it stands when the observation starts
+                episode, features = self.episode, self.lerobot_features
+                if self.policy is None or episode is None:
+                    context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
             data = receive_bytes_in_chunks(
                 _bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event
             )
@@ -196,14 +212,29 @@ def server_class():
                     grpc.StatusCode.INVALID_ARGUMENT,
                     f"observations must be a pickled TimedObservation, not {type(obs).__name__}",
                 )
+            problem = observation_problem(obs, features)
+            if problem is not None:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
+            image_features = self.served.ep.policy.config.image_features
             try:  # what _predict_action_chunk does first: an observation the policy cannot read fails here, answered
-                raw_observation_to_observation(obs.get_observation(), self.lerobot_features, self.policy_image_features)
-            except Exception as err:  # noqa: BLE001 (KeyError, shape and dtype errors alike)
+                raw_observation_to_observation(obs.get_observation(), features, image_features)
+            except KeyError as err:
                 context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT,
-                    f"observation does not match the policy's features ({type(err).__name__}: {err})",
+                    grpc.StatusCode.INVALID_ARGUMENT, f"observation does not match the policy's features (lacks {err})"
                 )
-            self._enqueue_observation(obs)
+            except Exception:  # noqa: BLE001 (the details go to the log, not to the client)
+                log.exception("reading an observation from %s", context.peer())
+                context.abort(
+                    grpc.StatusCode.INTERNAL, "internal error while reading the observation (the server's log has it)"
+                )
+            with self.session_lock:
+                if self.episode is not episode:
+                    context.abort(
+                        grpc.StatusCode.FAILED_PRECONDITION,
+                        "another client's Ready started a new session while this observation came in: "
+                        "call Ready and send the policy instructions again",
+                    )
+                self._enqueue_observation(obs)
             return services_pb2.Empty()
 
         # --- one chunk at the served budget ---
@@ -214,7 +245,7 @@ def server_class():
             task = observation.get("task")
             if episode.handle is not None and task:
                 episode.handle.instruction = str(task[0] if isinstance(task, (list, tuple)) else task)
-            with self.infer_lock:
+            with self.infer_lock, internal_errors("computing an action chunk"):
                 chunk = self.served.chunk([episode], observation)
             r = episode.requests[-1]
             log.info("chunk %d at %s: %.1f ms, %s GFLOPs", r["chunk"], "+".join(r["budgets"]), r["ms"], r["gflops"])
@@ -224,14 +255,86 @@ def server_class():
 
 
 def _unpickle(data: bytes, context, what: str) -> Any:
-    import pickle  # nosec: lerobot's protocol (trusted networks only)
-
+    """``data`` unpickled admitting only what lerobot's protocol carries; INVALID_ARGUMENT otherwise."""
     import grpc
 
+    from eebench.serve.safe_pickle import RefusedPickle, loads
+
     try:
-        return pickle.loads(data)  # nosec
+        return loads(data)
+    except RefusedPickle as err:
+        log.warning("refused %s from %s: %s", what, context.peer(), err)
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{what} refused: {err}")
     except Exception as err:  # noqa: BLE001 (garbage raises many classes)
         context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{what} is not a pickle ({type(err).__name__})")
+
+
+def features_problem(features: Any, rename_map: Any, served: ServedPolicy) -> str | None:
+    """What is wrong with a client's ``lerobot_features`` for the served policy (None: nothing):
+    a map of feature dicts whose state names as many values as the policy takes."""
+    if not isinstance(features, dict) or not all(isinstance(f, dict) for f in features.values()):
+        return "lerobot_features must map feature names to feature dicts (hw_to_dataset_features' output)"
+    if rename_map is not None and not (
+        isinstance(rename_map, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in rename_map.items())
+    ):
+        return "rename_map must map observation keys to policy keys (strings)"
+    state = served.ep.policy.config.robot_state_feature
+    names = features.get("observation.state", {}).get("names")
+    if state is not None:
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            return "lerobot_features lacks observation.state's names (the robot's joint keys)"
+        if len(names) != state.shape[0]:
+            return (
+                f"lerobot_features' observation.state has {len(names)} values; the served policy takes "
+                f"{state.shape[0]}: send the robot's {state.shape[0]} joint values"
+            )
+    return None
+
+
+def observation_problem(obs: Any, features: dict) -> str | None:
+    """What is wrong with a TimedObservation's values (None: nothing), naming the field: the
+    state's values finite numbers, the cameras HxWx3 uint8 arrays, the task a string."""
+    import numbers
+
+    import numpy as np
+    import torch
+
+    raw = obs.observation
+    if not isinstance(obs.get_timestep(), int) or isinstance(obs.get_timestep(), bool) or obs.get_timestep() < 0:
+        return f"timestep {obs.get_timestep()!r}: give a non-negative integer"
+    if not isinstance(obs.get_timestamp(), numbers.Real) or not np.isfinite(obs.get_timestamp()):
+        return f"timestamp {obs.get_timestamp()!r}: give a finite number of seconds"
+    for name in features.get("observation.state", {}).get("names") or []:
+        value = raw.get(name)
+        if value is None:
+            return f"observation lacks the state value {name!r}"
+        if isinstance(value, (np.ndarray, torch.Tensor)) and value.ndim == 0:
+            value = value.item()
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            return f"observation {name!r} is {type(value).__name__}: send a number"
+        if not np.isfinite(float(value)):
+            return f"observation {name!r} is {value}: send finite values"
+    for key, feature in features.items():
+        if feature.get("dtype") not in ("image", "video"):
+            continue
+        cam = key.removeprefix("observation.images.")
+        if cam not in raw:
+            return f"observation lacks camera {cam!r} (lerobot_features names {key})"
+        image = raw[cam]
+        pixels = (isinstance(image, np.ndarray) and image.dtype == np.uint8) or (
+            isinstance(image, torch.Tensor) and image.dtype == torch.uint8 and image.layout == torch.strided
+        )
+        if not pixels:
+            kind = getattr(image, "dtype", type(image).__name__)
+            return f"observation {cam!r} is {kind}: send HxWx3 uint8 pixels (0-255)"
+        if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+            return f"observation {cam!r} has shape {list(image.shape)}: send HxWx3 uint8 pixels"
+        if max(image.shape[:2]) > MAX_IMAGE_SIDE:
+            return f"observation {cam!r} is {image.shape[1]}x{image.shape[0]}: at most {MAX_IMAGE_SIDE} pixels a side"
+    task = raw.get("task", "")
+    if not isinstance(task, str):
+        return f"observation 'task' is {type(task).__name__}: send the instruction as a string"
+    return None
 
 
 def _bounded(iterator, max_bytes: int, context):
