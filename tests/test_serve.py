@@ -695,3 +695,129 @@ def test_lerobot_robot_client_gets_actions(lerobot_server, tmp_path, monkeypatch
     finally:
         client.stop()
         receiver.join(timeout=30)
+
+
+# --- vla-eval: hostile and malformed frames ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def vla_server(served):
+    from eebench.serve.vlaeval import VlaEvalServer
+
+    server = VlaEvalServer(served, port=0)
+    with server.start() as handle:
+        yield handle
+
+
+def _in_episode(ws, episode: int = 20) -> None:
+    task = {"name": SENTENCE, "suite": "libero_spatial", "task_id": 0, "episode_idx": episode}
+    ws.send(_message("episode_start", {"task": task}))
+
+
+def _png(height: int, width: int) -> dict:
+    """vla-eval's PNG encoding of a black HxWx3 image (its image codec's dict)."""
+    from vla_eval.protocol.image_codec import encode_image
+
+    return encode_image(np.zeros((height, width, 3), np.uint8), "png")
+
+
+def _raw_frame(payload: dict, kind: str = "observation") -> bytes:
+    import msgpack
+
+    return msgpack.packb({"type": kind, "payload": payload, "seq": 2, "timestamp": 0.0}, use_bin_type=True)
+
+
+def _deep(levels: int):
+    value = {}
+    for _ in range(levels):
+        value = {"x": [value]}
+    return value
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("2000 px png", "a 2000x2000 image is over this server's 1024 pixels a side"),
+        ("ndarray bytes", "payload.states: 12 bytes do not fit an array of shape [8]"),
+        ("nan state", "states holds NaN or inf"),
+        ("inf state", "states holds NaN or inf"),
+        ("3-value state", "states has shape [3]: the policy takes 8 values"),
+        ("float image", "images.agentview is float32: send HxWx3 uint8"),
+        ("nested payload", "nests deeper than 32 levels"),
+        ("deep json text", "text frame"),
+        ("object dtype", "dtype object is not bool, integer or float"),
+    ],
+)
+def test_vla_eval_bad_frames_are_answered_naming_the_field(vla_server, case, words):
+    """Each is answered with one ERROR (the field named, no image decoded); the same connection
+    is then served an action."""
+    from websockets.sync.client import connect
+
+    rng = np.random.default_rng(8)
+    obs = _observation(rng)
+    frame = None
+    if case == "2000 px png":
+        frame = _raw_frame({**obs, "images": {"agentview": _png(2000, 2000), "wrist": _png(256, 256)}, "states": []})
+    elif case == "ndarray bytes":
+        frame = _raw_frame({"states": {"__ndarray__": True, "data": b"\0" * 12, "dtype": "<f4", "shape": [8]}})
+    elif case == "nan state":
+        obs["states"][2] = np.nan
+    elif case == "inf state":
+        obs["states"][0] = -np.inf
+    elif case == "3-value state":
+        obs["states"] = obs["states"][:3]
+    elif case == "float image":
+        obs["images"]["agentview"] = rng.random((256, 256, 3), dtype=np.float32)
+    elif case == "nested payload":
+        frame = _raw_frame({"deep": _deep(200)})
+    elif case == "deep json text":
+        frame = "[" * 200_000 + "]" * 200_000
+    elif case == "object dtype":
+        frame = _raw_frame({"states": {"__ndarray__": True, "data": b"\0" * 8, "dtype": "|O", "shape": [1]}})
+    with connect(vla_server.url, max_size=None) as ws:
+        _in_episode(ws)
+        ws.send(frame if frame is not None else _message("observation", obs))
+        kind, err = _reply(ws)
+        assert kind == "error" and words in err["error"], err
+        ws.send(_message("observation", _observation(rng), seq=3))
+        kind, action = _reply(ws)
+        assert kind == "action" and np.asarray(action["actions"]).shape == (7,)
+
+
+def test_vla_eval_internal_errors_reach_the_client_as_a_generic_error(vla_server, served, monkeypatch, caplog):
+    from websockets.sync.client import connect
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("permute(sparse_coo): number of dimensions in the tensor input does not match")
+
+    monkeypatch.setattr(served, "chunk", broken)
+    with connect(vla_server.url, max_size=None) as ws:
+        _in_episode(ws, episode=21)
+        ws.send(_message("observation", _observation(np.random.default_rng(9))))
+        kind, err = _reply(ws)
+    assert kind == "error" and "internal error while answering an observation" in err["error"]
+    assert "permute" not in err["error"] and "RuntimeError" not in err["error"]
+    assert any("permute(sparse_coo)" in r.exc_text for r in caplog.records if r.exc_text)
+
+
+def test_vla_eval_decode_memory_is_bounded_across_clients(served, monkeypatch):
+    """With room for one frame's images at a time, two clients are both answered (one waits);
+    a frame that would decode to more than all the room is refused with an ERROR."""
+    from websockets.sync.client import connect
+
+    from eebench.serve import vlaeval
+
+    one_frame = 2 * 256 * 256 * 3 + 8 * 4
+    monkeypatch.setattr(vlaeval, "DECODE_BUDGET_MB", 1.5 * one_frame / 2**20)
+    rng = np.random.default_rng(10)
+    server = vlaeval.VlaEvalServer(served, port=0)
+    with server.start() as handle, connect(handle.url, max_size=None) as a, connect(handle.url, max_size=None) as b:
+        for i, ws in enumerate((a, b)):
+            _in_episode(ws, episode=30 + i)
+        a.send(_message("observation", _observation(rng)))
+        b.send(_message("observation", _observation(rng)))
+        assert _reply(a)[0] == "action" and _reply(b)[0] == "action"
+        big = {**_observation(rng), "extra": [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)] * 2}
+        a.send(_message("observation", big, seq=3))
+        kind, err = _reply(a)
+        assert kind == "error" and "decode to" in err["error"]
