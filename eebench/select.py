@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from eebench.budget import Budget
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, JSONTooDeep, load_json
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -134,11 +134,23 @@ class BudgetMap:
     mode: str = "exits"  # the run mode the budgets were chosen in
 
     def budget_for(self, task: str) -> Budget:
-        """The budget chosen for ``task``; an EEBenchError naming the map's tasks if it has none."""
-        if task not in self.budgets:
-            from eebench.errors import unknown
+        """The budget chosen for ``task``; an EEBenchError naming the map's tasks if it has none.
 
-            raise unknown("task in budget map", task, self.budgets)
+        >>> BudgetMap("p", "metaworld", {"reach-v99": Budget(8, 8, 3)}).budget_for("reach-v3")
+        Traceback (most recent call last):
+        ...
+        eebench.errors.EEBenchError: the budget map has no budget for task 'reach-v3' (it has 'reach-v99', \
+a misspelling of it?); it covers: reach-v99 (write one that covers reach-v3 with `eebench best --out`)
+        """
+        if task not in self.budgets:
+            import difflib
+
+            close = difflib.get_close_matches(task, list(self.budgets), n=3, cutoff=0.6)
+            hint = f" (it has {' or '.join(map(repr, close))}, a misspelling of it?)" if close else ""
+            raise EEBenchError(
+                f"the budget map has no budget for task {task!r}{hint}; it covers: {', '.join(sorted(self.budgets))} "
+                f"(write one that covers {task} with `eebench best --out`)"
+            )
         return self.budgets[task]
 
 
@@ -184,7 +196,9 @@ def load_budget_map(path: str | Path) -> BudgetMap:
     if not path.is_file():
         raise EEBenchError(f"no budget map at {path}: write one with `eebench best BENCHMARK --out {path}`")
     try:
-        doc = json.loads(path.read_text())
+        doc = load_json(path.read_text(), f"budget map {path}")
+    except JSONTooDeep:
+        raise
     except (OSError, ValueError) as err:
         raise EEBenchError(f"budget map {path} is not JSON ({err}): give a map `eebench best --out` wrote") from None
     if (

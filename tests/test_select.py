@@ -79,7 +79,7 @@ def test_budget_map_round_trip(hand_store, tmp_path):
     assert raw["budgets"] == {"t1": [8, 8, 3], "t2": [16, 16, 2]} and raw["policy"] == "p"
     bmap = load_budget_map(path)
     assert bmap.benchmark == "metaworld" and bmap.budget_for("t2") == Budget(16, 16, 2)
-    with pytest.raises(EEBenchError, match="unknown task in budget map 't3'"):
+    with pytest.raises(EEBenchError, match="the budget map has no budget for task 't3'"):
         bmap.budget_for("t3")
 
 

@@ -821,3 +821,56 @@ def test_vla_eval_decode_memory_is_bounded_across_clients(served, monkeypatch):
         a.send(_message("observation", big, seq=3))
         kind, err = _reply(a)
         assert kind == "error" and "decode to" in err["error"]
+
+
+# --- the CLI checks options and the policy against the protocol before it builds a model ---------
+
+
+@pytest.fixture(scope="module")
+def weightless(tmp_path_factory) -> dict[str, Path]:
+    """Checkpoint folders with a real config.json and weights cut short (so any model build fails
+    with a message of its own), an exits folder with malformed depths, one made for another family, and
+    a budget map chosen on Meta-World."""
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.policies.load import load_policy, save_checkpoint
+
+    root = tmp_path_factory.mktemp("weightless")
+    out = {}
+    for name, preset in (("libero", POLICY), ("metaworld", "smolvla-tiny")):
+        folder = save_checkpoint(load_policy(preset), root / name)
+        for weights in folder.glob("*.safetensors"):
+            weights.write_bytes(weights.read_bytes()[:4096])
+        out[name] = folder
+    for name in ("depths", "family"):
+        ExitedPolicy.load(POLICY).save_exits(root / f"exits-{name}")
+        meta = json.loads((root / f"exits-{name}" / "exits.json").read_text())
+        meta |= {"vlm_exits": "2,4"} if name == "depths" else {"base_family": "pi05", "base_policy": "pi05-tiny"}
+        (root / f"exits-{name}" / "exits.json").write_text(json.dumps(meta))
+        out[f"exits-{name}"] = root / f"exits-{name}"
+    out["metaworld-map"] = root / "map.json"
+    doc = {"policy": str(out["libero"]), "benchmark": "metaworld", "budgets": {"reach-v3": [4, 6, 3]}}
+    out["metaworld-map"].write_text(json.dumps(doc))
+    return out
+
+
+@pytest.mark.parametrize(
+    "policy, args, words",
+    [
+        ("metaworld", [], ["cameras observation.image", "vla-eval's libero does not send"]),
+        ("libero", ["--max-message-mb", "-5"], ["--max-message-mb -5", "(0, 1024]"]),
+        ("libero", ["--max-message-mb", "0"], ["--max-message-mb 0", "(0, 1024]"]),
+        ("libero", ["--budget-map", "{metaworld-map}"], ["was chosen on metaworld, not libero"]),
+        ("libero", ["--exits", "{exits-depths}"], ["vlm_exits is '2,4'", "not a list of depths"]),
+        ("libero", ["--exits", "{exits-family}"], ["made for 'pi05-tiny' (pi05)", "not for"]),
+        ("libero", ["--protocol", "lerobot", "--budget-map", "{metaworld-map}", "--task", "reach-v33"],
+         ["no budget for task 'reach-v33' (it has 'reach-v3', a misspelling of it?)"]),
+    ],
+)
+def test_serve_refuses_before_building_the_model(weightless, policy, args, words):
+    """Each is one line naming the problem, not the missing weights a model build would meet."""
+    args = [str(weightless[a[1:-1]]) if a.startswith("{") else a for a in args]
+    protocol = [] if "--protocol" in args else ["--protocol", "vla-eval"]
+    out = eebench("serve", *protocol, "--policy", str(weightless[policy]), "--port", "0", *args)
+    assert out.returncode == 2 and out.stdout == ""
+    [line] = out.stderr.strip().splitlines()
+    assert line.startswith("eebench: error:") and all(w in line for w in words), line

@@ -128,6 +128,8 @@ def serve_command(
         raise EEBenchError(f"{', '.join(given)} applies to --protocol {other}, not {proto}: drop it")
     if proto == "lerobot" and task is None and (budget_map or (controller or "").startswith("task-map")):
         raise EEBenchError("a budget map serves each task its budget: name the robot's task with --task")
+    if max_message_mb is not None and not 0 < max_message_mb <= 1024:
+        raise EEBenchError(f"--max-message-mb {max_message_mb:g}: give a size in (0, 1024] MiB")
     request = ServeRequest(
         policy=policy,
         exits=exits,
@@ -141,6 +143,7 @@ def serve_command(
         rename_map=tuple(parse_rename_map(rename_map).items()),
     ).check()
     _check_extra(proto)
+    _check_fits(request, proto, benchmark.value, task)
     check_bindable(host, (8000 if proto == "vla-eval" else 8080) if port is None else port)
     if host not in (LOOPBACK, "localhost", "::1"):
         unpickles = (
@@ -173,7 +176,7 @@ def serve_command(
             max_steps=max_steps,
             max_batch_size=max_batch_size,
             max_wait_ms=DEFAULT_MAX_WAIT_MS if max_wait_ms is None else max_wait_ms,
-            max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
+            max_message_mb=DEFAULT_MAX_MESSAGE_MB if max_message_mb is None else max_message_mb,
             report=say,
         )
         handle = server.start()
@@ -191,7 +194,7 @@ def serve_command(
             port=DEFAULT_PORT if port is None else port,
             task=task or "",
             inference_latency=inference_latency,
-            max_message_mb=max_message_mb or DEFAULT_MAX_MESSAGE_MB,
+            max_message_mb=DEFAULT_MAX_MESSAGE_MB if max_message_mb is None else max_message_mb,
             report=say,
         ).start()
         where, stop = server.address, lambda: server.close("interrupted")
@@ -220,6 +223,31 @@ def serve_command(
 
 def _say(line: str) -> None:
     print(f"eebench serve: {line}", file=sys.stderr, flush=True)
+
+
+def _check_fits(request, protocol: str, benchmark: str, task: str | None) -> None:
+    """What the protocol asks of the policy and the budget map, checked before a model is built
+    (as ``eebench eval`` checks them): vla-eval's benchmark sends the policy's cameras, state and
+    actions, and the map was chosen on that benchmark for this policy; lerobot's --task is in the map."""
+    from eebench.errors import EEBenchError
+    from eebench.select import load_budget_map
+
+    if protocol == "vla-eval":
+        from eebench.envs.registry import benchmark_spec
+        from eebench.request import check_budget_map
+        from eebench.serve.vlaeval import check_policy_fits
+
+        check_policy_fits(request.policy, benchmark)
+        if request.budget_map is not None:
+            chosen_on = load_budget_map(request.budget_map).benchmark
+            if chosen_on != benchmark:
+                raise EEBenchError(
+                    f"budget map {request.budget_map} was chosen on {chosen_on}, not {benchmark} (what vla-eval's "
+                    f"harness runs here): serve a map made with `eebench best {benchmark} --out FILE`"
+                )
+            check_budget_map(request.budget_map, [], request.policy, benchmark_spec(benchmark), [], request.mode)
+    elif request.budget_map is not None and task is not None:
+        load_budget_map(request.budget_map).budget_for(task)
 
 
 def _check_extra(protocol: str) -> None:

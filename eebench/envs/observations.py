@@ -73,8 +73,12 @@ def parse_rename_map(text: str | None) -> dict[str, str]:
     """``--rename-map`` JSON (observation key -> policy key) as a dict; a one-line error if malformed."""
     if not text:
         return {}
+    from eebench.errors import JSONTooDeep, load_json
+
     try:
-        mapping = json.loads(text)
+        mapping = load_json(text, "--rename-map")
+    except JSONTooDeep:
+        raise
     except ValueError as err:
         raise EEBenchError(f"--rename-map {text!r} is not JSON ({err.msg}): give e.g. "
                            """'{"observation.image": "observation.images.image"}'""") from None

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, load_json
 
 EXITS_WEIGHTS = "exits.safetensors"
 EXITS_META = "exits.json"
@@ -51,7 +51,7 @@ def read_exits_meta(directory: str | Path) -> dict:
             "`eebench distil --out` wrote, or distil one"
         )
     try:
-        meta = json.loads(path.read_text())
+        meta = load_json(path.read_text(), str(path))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise EEBenchError(
             f"{path} is not valid JSON ({err}); distil the exits again or restore the checkpoint"

@@ -79,6 +79,8 @@ class ServeRequest:
         check_seed(self.seed)
         check_device(self.device)
         check_results_path(self.results)
+        if self.exits is not None:
+            check_exits_files(self.exits, self.policy)
         if self.vad is not None:
             Budget.parse(self.vad)
         if self.budget_map is not None:
@@ -98,6 +100,45 @@ class ServeRequest:
                     "off them: serve a budget map (`eebench best --out`) or a per-chunk controller"
                 )
         return self
+
+
+def check_exits_files(exits: str, policy: str) -> None:
+    """An exits checkpoint that can be served with ``policy``, as far as its files tell without a
+    model: ``exits.json`` readable and well formed, the weights' header readable, the exits made
+    for the policy's family."""
+    from eebench.policies.exits_files import EXITS_META, exits_weight_names, read_exits_meta
+
+    meta = read_exits_meta(exits)
+    where = f"{exits}/{EXITS_META}"
+    for key in ("vlm_exits", "expert_exits"):
+        depths = meta[key]
+        if not isinstance(depths, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1
+                                                   for d in depths):
+            raise EEBenchError(f"{where}: {key} is {depths!r}, not a list of depths (positive integers); "
+                               "distil the exits again or restore the checkpoint")
+    exits_weight_names(exits)
+    family = _policy_family(policy)
+    if family is not None and meta.get("base_family") not in (None, family):
+        raise EEBenchError(
+            f"exits in {exits} were made for {meta.get('base_policy')!r} ({meta.get('base_family')}), not for "
+            f"{policy!r} ({family}): serve them with the policy they were distilled for"
+        )
+
+
+def _policy_family(policy: str) -> str | None:
+    """The policy's family (smolvla, pi05, pi0) from its preset or config.json; None if unknown here."""
+    import json
+    from pathlib import Path
+
+    from eebench.policies.presets import PRESETS
+
+    if policy in PRESETS:
+        return PRESETS[policy].family
+    try:
+        kind = json.loads((Path(policy).expanduser() / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return kind if isinstance(kind, str) else None
 
 
 @dataclass

@@ -78,6 +78,10 @@ class Layout:
     """The constructor flag that makes vla-eval send the state."""
     image_size: int = 256
     """The camera size the harness renders (the look label of its episodes when no frame was seen)."""
+    state_dim: int | None = None
+    """Values in the state the harness sends."""
+    action_dim: int | None = None
+    """Values in an action the harness executes."""
 
     def task(self, task: dict) -> tuple[str, str]:
         """``(task, group)`` of the harness's task descriptor."""
@@ -128,8 +132,10 @@ LAYOUTS: dict[str, Layout] = {
         "states",
         camera_params={"wrist": "send_wrist_image"},
         state_param="send_state",
-        image_size=256,
-    ),  # LIBERO_ENV_RESOLUTION
+        image_size=256,  # LIBERO_ENV_RESOLUTION
+        state_dim=8,  # eef position, axis-angle rotation, 2 gripper joints
+        action_dim=7,
+    ),
 }
 
 
@@ -139,6 +145,50 @@ def layout_for(benchmark: str) -> Layout:
     if benchmark not in LAYOUTS:
         raise unknown("vla-eval benchmark layout", benchmark, LAYOUTS)
     return LAYOUTS[benchmark]
+
+
+def check_policy_fits(policy: str, benchmark: str) -> None:
+    """Before a model is built, from the policy's preset or ``config.json``: it takes no camera
+    vla-eval's benchmark does not send, and its state and actions have the benchmark's sizes
+    (a policy whose files say nothing here is checked once it is loaded)."""
+    layout = layout_for(benchmark)
+    found = _policy_inputs(policy)
+    if found is None:
+        return
+    cameras, state_dim, action_dim = found
+    missing = sorted(cameras - set(layout.cameras.values()))
+    if missing:
+        raise EEBenchError(
+            f"policy {policy} takes cameras {', '.join(missing)} that vla-eval's {benchmark} does not send "
+            f"(it sends {', '.join(sorted(layout.cameras.values()))}); serve a policy made for it"
+        )
+    for what, theirs, mine in (("state", layout.state_dim, state_dim), ("action", layout.action_dim, action_dim)):
+        if theirs is not None and mine is not None and theirs != mine:
+            raise EEBenchError(
+                f"policy {policy} has a {mine}-d {what} but vla-eval's {benchmark} has {theirs}-d ones: "
+                "serve a policy made for it"
+            )
+
+
+def _policy_inputs(policy: str) -> tuple[set[str], int | None, int | None] | None:
+    """(cameras, state dim, action dim) from a preset or a checkpoint's config.json; None: not known here."""
+    import json
+    from pathlib import Path
+
+    from eebench.policies.presets import PRESETS
+
+    if policy in PRESETS:
+        preset = PRESETS[policy]
+        return set(preset.cameras), preset.state_dim, preset.action_dim
+    try:
+        config = json.loads((Path(policy).expanduser() / "config.json").read_text())
+        features = config.get("input_features") or {}
+        cameras = {k for k, f in features.items() if isinstance(f, dict) and f.get("type") == "VISUAL"}
+        state = (features.get("observation.state") or {}).get("shape")
+        action = ((config.get("output_features") or {}).get("action") or {}).get("shape")
+        return cameras, int(state[0]) if state else None, int(action[0]) if action else None
+    except (OSError, ValueError, AttributeError, TypeError, IndexError, KeyError):
+        return None
 
 
 def model_server_class():
