@@ -413,6 +413,21 @@ VALIDATION = [
     ("export-unknown-benchmark",
      ["results", "export", "{tmp}/out.csv", "--benchmark", "libero", "--results", "{store}"], {},
      ["unknown benchmark 'libero'", "metaworld"]),
+    # serve: options and the policy against the protocol, before a model is built
+    ("serve-max-message-negative", ["serve", "--protocol", "vla-eval", "--policy", "smolvla-libero-tiny",
+                                    "--max-message-mb", "-5"], {}, ["--max-message-mb -5", "(0, 1024]"]),
+    ("serve-max-message-zero", ["serve", "--protocol", "lerobot", "--policy", "smolvla-libero-tiny",
+                                "--max-message-mb", "0"], {}, ["--max-message-mb 0", "(0, 1024]"]),
+    ("serve-cameras-of-another-benchmark", ["serve", "--protocol", "vla-eval", "--policy", "smolvla-tiny"], {},
+     ["cameras observation.image", "vla-eval's libero does not send"]),
+    ("serve-map-of-another-benchmark", ["serve", "--protocol", "vla-eval", "--policy", "smolvla-libero-tiny",
+                                        "--budget-map", "{map:metaworld:smolvla-libero-tiny}"], {},
+     ["chosen on metaworld, not libero", "eebench best libero"]),
+    ("serve-map-without-the-task", ["serve", "--protocol", "lerobot", "--policy", "smolvla-tiny",
+                                    "--budget-map", "{map:metaworld:smolvla-tiny}", "--task", "reach-v33"], {},
+     ["no budget for task 'reach-v33' (it has 'reach-v3', a misspelling of it?)"]),
+    ("serve-rename-map-deep", ["serve", "--protocol", "vla-eval", "--policy", "smolvla-libero-tiny",
+                               "--rename-map", "[" * 60_000 + "]" * 60_000], {}, ["--rename-map nests JSON deeper"]),
 ]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])

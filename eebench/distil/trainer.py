@@ -320,7 +320,8 @@ def _restore(ckpt: Path, state: dict, base_hash: str, optimizer, scheduler) -> i
             for param in group["params"]:
                 for name, value in optimizer.state.get(param, {}).items():
                     if name.startswith("exp_avg") and tuple(value.shape) != tuple(param.shape):
-                        raise ValueError(f"{name} of shape {tuple(value.shape)} for a parameter of {tuple(param.shape)}")
+                        shapes = f"{tuple(value.shape)} for a parameter of {tuple(param.shape)}"
+                        raise ValueError(f"{name} of shape {shapes}")
     except (KeyError, ValueError, TypeError, RuntimeError, IndexError) as err:
         reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
         raise EEBenchError(f"{ckpt / JSON_FILE} does not fit this run's exits ({reason}): {fix}") from None

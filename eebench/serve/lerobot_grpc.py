@@ -99,13 +99,8 @@ def _lerobot_server_module():
 def server_class():
     """:class:`BudgetPolicyServer`, built on first use (grpc and lerobot's server are an optional extra)."""
     import grpc
-    from lerobot.async_inference.helpers import (
-        RemotePolicyConfig,
-        TimedObservation,
-        raw_observation_to_observation,
-    )
+    from lerobot.async_inference.helpers import RemotePolicyConfig
     from lerobot.transport import services_pb2
-    from lerobot.transport.utils import receive_bytes_in_chunks
 
     from eebench.envs.observations import apply_rename_map
 
@@ -156,23 +151,7 @@ def server_class():
                 )
             served = self.served
             kind = served.ep.policy.config.type
-            if specs.policy_type != kind or specs.pretrained_name_or_path != served.request.policy:
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT,
-                    f"this server serves {kind} policy {served.request.policy!r}, not {specs.policy_type} "
-                    f"{specs.pretrained_name_or_path!r}: ask for that one (it loads nothing else)",
-                )
-            if not isinstance(specs.actions_per_chunk, int) or specs.actions_per_chunk < 1:
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT, f"actions_per_chunk {specs.actions_per_chunk!r}: give at least 1"
-                )
-            if str(specs.device) != served.request.device:
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT,
-                    f"the policy is served on {served.request.device}, not {specs.device}: "
-                    f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}",
-                )
-            problem = features_problem(specs.lerobot_features, specs.rename_map, served)
+            problem = instructions_problem(specs, served)
             if problem is not None:
                 context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
             with self.session_lock:
@@ -180,7 +159,7 @@ def server_class():
                     context.abort(grpc.StatusCode.FAILED_PRECONDITION, "call Ready first")
                 self.device, self.policy_type = served.request.device, kind
                 self.lerobot_features, self.actions_per_chunk = specs.lerobot_features, specs.actions_per_chunk
-                apply_rename_map(served.ep.preprocessor, dict(specs.rename_map or {}))
+                apply_rename_map(served.ep.preprocessor, dict(getattr(specs, "rename_map", None) or {}))
                 self.policy, self.preprocessor, self.postprocessor = (
                     served.ep.policy,
                     served.ep.preprocessor,
@@ -197,45 +176,7 @@ def server_class():
 
         # --- observations in, bounded and checked ---
         def SendObservations(self, request_iterator, context):
-            with self.session_lock:  # this client's session, as it stands when the observation starts
-                episode, features = self.episode, self.lerobot_features
-                if self.policy is None or episode is None:
-                    context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
-            data = receive_bytes_in_chunks(
-                _bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event
-            )
-            if data is None:  # shutting down
-                return services_pb2.Empty()
-            obs = _unpickle(data, context, "observation")
-            if not isinstance(obs, TimedObservation) or not isinstance(obs.observation, dict):
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT,
-                    f"observations must be a pickled TimedObservation, not {type(obs).__name__}",
-                )
-            problem = observation_problem(obs, features)
-            if problem is not None:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
-            image_features = self.served.ep.policy.config.image_features
-            try:  # what _predict_action_chunk does first: an observation the policy cannot read fails here, answered
-                raw_observation_to_observation(obs.get_observation(), features, image_features)
-            except KeyError as err:
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT, f"observation does not match the policy's features (lacks {err})"
-                )
-            except Exception:  # noqa: BLE001 (the details go to the log, not to the client)
-                log.exception("reading an observation from %s", context.peer())
-                context.abort(
-                    grpc.StatusCode.INTERNAL, "internal error while reading the observation (the server's log has it)"
-                )
-            with self.session_lock:
-                if self.episode is not episode:
-                    context.abort(
-                        grpc.StatusCode.FAILED_PRECONDITION,
-                        "another client's Ready started a new session while this observation came in: "
-                        "call Ready and send the policy instructions again",
-                    )
-                self._enqueue_observation(obs)
-            return services_pb2.Empty()
+            return receive_observation(self, request_iterator, context)
 
         # --- one chunk at the served budget ---
         def _get_action_chunk(self, observation: dict):
@@ -254,6 +195,56 @@ def server_class():
     return BudgetPolicyServer
 
 
+def receive_observation(self, request_iterator, context):
+    """``SendObservations`` of :class:`BudgetPolicyServer` (``self``): the streamed pieces bounded,
+    unpickled with the protocol's allowlist, the values checked, and the observation queued for
+    the session it came in for."""
+    import grpc
+    from lerobot.async_inference.helpers import TimedObservation, raw_observation_to_observation
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import receive_bytes_in_chunks
+
+    with self.session_lock:  # this client's session, as it stands when the observation starts
+        episode, features = self.episode, self.lerobot_features
+        if self.policy is None or episode is None:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send Ready and the policy instructions first")
+    data = receive_bytes_in_chunks(
+        _bounded(request_iterator, self.max_bytes, context), None, self.shutdown_event
+    )
+    if data is None:  # shutting down
+        return services_pb2.Empty()
+    obs = _unpickle(data, context, "observation")
+    if not isinstance(obs, TimedObservation) or not isinstance(getattr(obs, "observation", None), dict):
+        context.abort(
+            grpc.StatusCode.INVALID_ARGUMENT,
+            f"observations must be a pickled TimedObservation, not {type(obs).__name__}",
+        )
+    problem = observation_problem(obs, features)
+    if problem is not None:
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
+    image_features = self.served.ep.policy.config.image_features
+    try:  # what _predict_action_chunk does first: an observation the policy cannot read fails here, answered
+        raw_observation_to_observation(obs.get_observation(), features, image_features)
+    except KeyError as err:
+        context.abort(
+            grpc.StatusCode.INVALID_ARGUMENT, f"observation does not match the policy's features (lacks {err})"
+        )
+    except Exception:  # noqa: BLE001 (the details go to the log, not to the client)
+        log.exception("reading an observation from %s", context.peer())
+        context.abort(
+            grpc.StatusCode.INTERNAL, "internal error while reading the observation (the server's log has it)"
+        )
+    with self.session_lock:
+        if self.episode is not episode:
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                "another client's Ready started a new session while this observation came in: "
+                "call Ready and send the policy instructions again",
+            )
+        self._enqueue_observation(obs)
+    return services_pb2.Empty()
+
+
 def _unpickle(data: bytes, context, what: str) -> Any:
     """``data`` unpickled admitting only what lerobot's protocol carries; INVALID_ARGUMENT otherwise."""
     import grpc
@@ -267,6 +258,28 @@ def _unpickle(data: bytes, context, what: str) -> Any:
         context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{what} refused: {err}")
     except Exception as err:  # noqa: BLE001 (garbage raises many classes)
         context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{what} is not a pickle ({type(err).__name__})")
+
+
+def instructions_problem(specs: Any, served: ServedPolicy) -> str | None:
+    """What is wrong with a client's ``RemotePolicyConfig`` for the served policy (None: nothing)."""
+    fields = ("policy_type", "pretrained_name_or_path", "lerobot_features", "actions_per_chunk", "device")
+    missing = [f for f in fields if not hasattr(specs, f)]
+    if missing:
+        return f"the RemotePolicyConfig lacks {', '.join(missing)}"
+    kind = served.ep.policy.config.type
+    if specs.policy_type != kind or specs.pretrained_name_or_path != served.request.policy:
+        return (
+            f"this server serves {kind} policy {served.request.policy!r}, not {specs.policy_type} "
+            f"{specs.pretrained_name_or_path!r}: ask for that one (it loads nothing else)"
+        )
+    if not isinstance(specs.actions_per_chunk, int) or specs.actions_per_chunk < 1:
+        return f"actions_per_chunk {specs.actions_per_chunk!r}: give at least 1"
+    if str(specs.device) != served.request.device:
+        return (
+            f"the policy is served on {served.request.device}, not {specs.device}: "
+            f"restart `eebench serve --device {specs.device}` or ask for {served.request.device}"
+        )
+    return features_problem(specs.lerobot_features, getattr(specs, "rename_map", None), served)
 
 
 def features_problem(features: Any, rename_map: Any, served: ServedPolicy) -> str | None:
@@ -300,6 +313,9 @@ def observation_problem(obs: Any, features: dict) -> str | None:
     import torch
 
     raw = obs.observation
+    missing = [f for f in ("timestamp", "timestep", "must_go") if not hasattr(obs, f)]
+    if missing:
+        return f"the TimedObservation lacks {', '.join(missing)}"
     if not isinstance(obs.get_timestep(), int) or isinstance(obs.get_timestep(), bool) or obs.get_timestep() < 0:
         return f"timestep {obs.get_timestep()!r}: give a non-negative integer"
     if not isinstance(obs.get_timestamp(), numbers.Real) or not np.isfinite(obs.get_timestamp()):

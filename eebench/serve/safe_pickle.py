@@ -15,10 +15,10 @@ unrestricted ``torch.load``) is read by ``torch.load(..., weights_only=True)`` i
     >>> class Payload:
     ...     def __reduce__(self):
     ...         return (os.system, ("echo ran",))
-    >>> loads(pickle.dumps(Payload()))
+    >>> loads(pickle.dumps(Payload()))  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    eebench.serve.safe_pickle.RefusedPickle: the payload names posix.system, which lerobot's async-inference protocol does not carry (it admits lerobot's TimedObservation, TimedAction and RemotePolicyConfig, numpy arrays, torch tensors and plain containers)
+    eebench.serve.safe_pickle.RefusedPickle: the payload names posix.system, which lerobot's async-inference ...
 """
 
 from __future__ import annotations
