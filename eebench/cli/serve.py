@@ -147,7 +147,8 @@ def serve_command(
     check_bindable(host, (8000 if proto == "vla-eval" else 8080) if port is None else port)
     if host not in (LOOPBACK, "localhost", "::1"):
         unpickles = (
-            " and lerobot's protocol unpickles what clients send (anyone who reaches it can run code here)"
+            " (lerobot's protocol is pickle: eebench admits only its classes, but anyone who reaches the port "
+            "can take the robot's session)"
             if proto == "lerobot"
             else ""
         )

@@ -257,8 +257,8 @@ def model_server_class():
             index, top = task.get("episode_idx", 0), MAX_SEED - self.served.request.seed
             if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index <= top:
                 raise EEBenchError(f"task.episode_idx {index!r}: give an episode index from 0 to {top}")
-            name, group = self.layout.task(task)
             with internal_errors("starting an episode"):
+                name, group = self.layout.task(task)
                 episode = self.served.start_episode(name, group, str(task.get("name", "")), index)
             with self.lock:
                 self.episodes[ctx.session_id] = episode
