@@ -847,6 +847,12 @@ def weightless(tmp_path_factory) -> dict[str, Path]:
         meta |= {"vlm_exits": "2,4"} if name == "depths" else {"base_family": "pi05", "base_policy": "pi05-tiny"}
         (root / f"exits-{name}" / "exits.json").write_text(json.dumps(meta))
         out[f"exits-{name}"] = root / f"exits-{name}"
+    out["deep"] = root / "deep"
+    out["deep"].mkdir()
+    (out["deep"] / "config.json").write_text('{"a": ' * 200_000 + "1" + "}" * 200_000)
+    (out["deep"] / "model.safetensors").write_bytes(b"")
+    out["deep-map"] = root / "deep-map.json"
+    out["deep-map"].write_text("[" * 200_000 + "]" * 200_000)
     out["metaworld-map"] = root / "map.json"
     doc = {"policy": str(out["libero"]), "benchmark": "metaworld", "budgets": {"reach-v3": [4, 6, 3]}}
     out["metaworld-map"].write_text(json.dumps(doc))
@@ -862,6 +868,8 @@ def weightless(tmp_path_factory) -> dict[str, Path]:
         ("libero", ["--budget-map", "{metaworld-map}"], ["was chosen on metaworld, not libero"]),
         ("libero", ["--exits", "{exits-depths}"], ["vlm_exits is '2,4'", "not a list of depths"]),
         ("libero", ["--exits", "{exits-family}"], ["made for 'pi05-tiny' (pi05)", "not for"]),
+        ("deep", [], ["config.json nests JSON deeper than 64 levels"]),
+        ("libero", ["--budget-map", "{deep-map}"], ["deep-map.json nests JSON deeper than 64 levels"]),
         ("libero", ["--protocol", "lerobot", "--budget-map", "{metaworld-map}", "--task", "reach-v33"],
          ["no budget for task 'reach-v33' (it has 'reach-v3', a misspelling of it?)"]),
     ],

@@ -578,7 +578,17 @@ def read_report(directory: str | Path) -> dict:
         raise EEBenchError(
             f"no distillation report at {path} (run `eebench distil --out {directory}` to the end first)"
         )
-    return json.loads(path.read_text())
+    from eebench.errors import load_json
+
+    try:
+        report = load_json(path.read_text(), str(path))
+    except (OSError, ValueError) as err:
+        raise EEBenchError(f"{path} is not a distillation report ({str(err).splitlines()[0][:200]}): "
+                           f"run `eebench distil --out {directory}` to the end again") from None
+    if not isinstance(report, dict):
+        raise EEBenchError(f"{path} is not a distillation report (a JSON {type(report).__name__}): "
+                           f"run `eebench distil --out {directory}` to the end again")
+    return report
 
 
 def report_table(report: dict):

@@ -59,7 +59,9 @@ def _policy_features(source: str) -> tuple[set[str], int | None] | None:
         return set(PRESETS[source].cameras), PRESETS[source].action_dim
     path = Path(source).expanduser() / "config.json"
     try:
-        cfg = json.loads(path.read_text())
+        from eebench.errors import load_json
+
+        cfg = load_json(path.read_text(), str(path))
         features = cfg.get("input_features") or {}
         action = (cfg.get("output_features") or {}).get("action") or {}
         cameras = {k for k, f in features.items() if isinstance(f, dict) and f.get("type") == "VISUAL"}

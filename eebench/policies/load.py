@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, load_json
 from eebench.policies.adapter import families, family_module
 from eebench.policies.presets import PRESETS, Preset, get_preset
 
@@ -126,7 +126,7 @@ def check_checkpoint_directory(path: Path, source: str) -> str:
             "(save_pretrained writes config.json and model.safetensors), or a preset"
         )
     try:
-        data = json.loads(config.read_text())
+        data = load_json(config.read_text(), str(config))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise EEBenchError(f"{config} is not valid JSON ({err}); restore it from the policy's checkpoint") from None
     policy_type = data.get("type") if isinstance(data, dict) else None
