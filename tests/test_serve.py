@@ -882,3 +882,24 @@ def test_serve_refuses_before_building_the_model(weightless, policy, args, words
     assert out.returncode == 2 and out.stdout == ""
     [line] = out.stderr.strip().splitlines()
     assert line.startswith("eebench: error:") and all(w in line for w in words), line
+
+
+def test_lerobot_internal_errors_reach_the_client_as_a_generic_status(lerobot_server, monkeypatch, caplog):
+    from lerobot.async_inference.helpers import TimedObservation
+
+    def broken(obs):
+        return 1 / 0
+
+    rng = np.random.default_rng(11)
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        monkeypatch.setattr(lerobot_server.servicer, "_enqueue_observation", broken)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+        assert err.value.code() == grpc.StatusCode.INTERNAL
+        assert "internal error while reading an observation" in err.value.details()
+        assert "ZeroDivisionError" not in err.value.details() and "division" not in err.value.details()
+        monkeypatch.undo()
+        assert _answered(stub, rng) == 4
+    assert any("ZeroDivisionError" in r.exc_text for r in caplog.records if r.exc_text)

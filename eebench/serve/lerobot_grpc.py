@@ -127,6 +127,7 @@ def server_class():
             served.budget_for(task)  # a budget map without this task fails before any client comes
 
         # --- sessions ---
+        @_answered("a client's Ready")
         def Ready(self, request, context):
             with self.session_lock:
                 self.end_session("ok")
@@ -142,6 +143,7 @@ def server_class():
                 self.on_session(episode, status)
 
         # --- the RemotePolicyConfig contract ---
+        @_answered("reading the policy instructions")
         def SendPolicyInstructions(self, request, context):
             specs = _unpickle(request.data, context, "policy instructions")
             if not isinstance(specs, RemotePolicyConfig):
@@ -175,6 +177,7 @@ def server_class():
             return services_pb2.Empty()
 
         # --- observations in, bounded and checked ---
+        @_answered("reading an observation")
         def SendObservations(self, request_iterator, context):
             return receive_observation(self, request_iterator, context)
 
@@ -193,6 +196,32 @@ def server_class():
             return chunk[:, : self.actions_per_chunk, :]
 
     return BudgetPolicyServer
+
+
+def _answered(doing: str):
+    """A servicer method whose errors reach the client as a status, never as grpc's raw
+    "Exception calling application": an EEBenchError (the client's request cannot be served) as
+    INVALID_ARGUMENT with its line, anything else as a generic INTERNAL with the traceback logged."""
+    import functools
+
+    def wrap(method):
+        @functools.wraps(method)
+        def run(self, request, context):
+            import grpc
+
+            try:
+                return method(self, request, context)
+            except Exception as err:
+                if context.code() is not None:  # context.abort already answered
+                    raise
+                if isinstance(err, EEBenchError):
+                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
+                log.exception("internal error while %s", doing)
+                context.abort(grpc.StatusCode.INTERNAL, f"internal error while {doing} (the server's log has it)")
+
+        return run
+
+    return wrap
 
 
 def receive_observation(self, request_iterator, context):
