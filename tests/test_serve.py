@@ -6,6 +6,12 @@
 * lerobot: its gRPC stubs and pickled payloads (a policy setup and observations answered with
   chunks equal to in-process ``predict_action_chunk`` at the same budget and noise; bad and
   oversized messages refused, the next request served).
+* lerobot's own ``RobotClient`` (on a hardware-free lerobot ``Robot``) getting actions; pickled
+  payloads (``os.system``, ``exec``, ``open``, a sparse tensor) refused before they are built, their
+  markers never created; bad values named; a racing ``Ready``; internal errors kept generic.
+* vla-eval frames checked before decoding (array bytes, PNG header sides, nesting), values named,
+  internal errors kept generic, decode memory bounded across clients.
+* ``serve`` refusing bad options, policies, exits and budget maps before it builds a model.
 * ``results export --format lerobot-eval`` then ``results import``: the same successes.
 """
 
@@ -656,11 +662,9 @@ def test_lerobot_robot_client_gets_actions(lerobot_server, tmp_path, monkeypatch
     """lerobot's own RobotClient (a hardware-free lerobot Robot) starts, sends its robot's
     observations and receives action chunks from the server."""
     import logging
-    import sys
     import threading
 
-    sys.path.insert(0, str(Path(__file__).parent))
-    import lerobot_sim_robot
+    import lerobot_sim_robot  # beside this file, as helpers is
 
     root = logging.getLogger()
     handlers, level = list(root.handlers), root.level
@@ -670,7 +674,6 @@ def test_lerobot_robot_client_gets_actions(lerobot_server, tmp_path, monkeypatch
         from lerobot.async_inference.robot_client import RobotClient
     finally:
         root.handlers[:], root.level = handlers, level
-    monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calibration"))
     config = RobotClientConfig(
         policy_type="smolvla",
         pretrained_name_or_path=POLICY,
