@@ -6,6 +6,12 @@
 * lerobot: its gRPC stubs and pickled payloads (a policy setup and observations answered with
   chunks equal to in-process ``predict_action_chunk`` at the same budget and noise; bad and
   oversized messages refused, the next request served).
+* lerobot's own ``RobotClient`` (on a hardware-free lerobot ``Robot``) getting actions; pickled
+  payloads (``os.system``, ``exec``, ``open``, a sparse tensor) refused before they are built, their
+  markers never created; bad values named; a racing ``Ready``; internal errors kept generic.
+* vla-eval frames checked before decoding (array bytes, PNG header sides, nesting), values named,
+  internal errors kept generic, decode memory bounded across clients.
+* ``serve`` refusing bad options, policies, exits and budget maps before it builds a model.
 * ``results export --format lerobot-eval`` then ``results import``: the same successes.
 """
 
@@ -492,3 +498,411 @@ def test_vla_eval_batches_sessions_and_serves_a_controller(served, tmp_path):
             sum(json.loads(row["budget_counts"]).values()) >= 2 and row["chunks"] == 1
         )  # threshold 0 climbs the ladder
         assert json.loads(row["extra"])["requests"][0]["gflops"] > 0
+
+
+# --- lerobot: hostile and malformed clients ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lerobot_server(served):
+    from eebench.serve.lerobot_grpc import LerobotServer
+
+    with LerobotServer(served, port=0, inference_latency=0.0, max_message_mb=1.0) as server:
+        yield server
+
+
+def _lerobot_features(joints: int = 8):
+    from lerobot.utils.feature_utils import hw_to_dataset_features
+
+    hw = {f"joint{i}.pos": float for i in range(joints)} | {"image": (64, 64, 3), "image2": (64, 64, 3)}
+    return hw_to_dataset_features(hw, "observation", use_video=False)
+
+
+def _raw_observation(rng, **changes):
+    raw = (
+        {f"joint{i}.pos": float(rng.normal()) for i in range(8)}
+        | {"task": SENTENCE}
+        | {cam: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for cam in ("image", "image2")}
+    )
+    return raw | changes
+
+
+def _session(stub, joints: int = 8):
+    """Ready and the policy instructions of a client of the served policy."""
+    from lerobot.async_inference.helpers import RemotePolicyConfig
+    from lerobot.transport import services_pb2
+
+    stub.Ready(services_pb2.Empty())
+    setup = RemotePolicyConfig("smolvla", POLICY, _lerobot_features(joints), actions_per_chunk=4, device="cpu")
+    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(setup)))
+
+
+def _answered(stub, rng) -> int:
+    """A good observation is answered with a chunk (the server is up and serving): its length."""
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+
+    _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+    reply = stub.GetActions(services_pb2.Empty())
+    return len(pickle.loads(reply.data))
+
+
+class _Reduce:
+    """Pickles as ``function(*args)``: what a hostile client plants."""
+
+    def __init__(self, function, *args):
+        self.function, self.args = function, args
+
+    def __reduce__(self):
+        return (self.function, self.args)
+
+
+def test_lerobot_payloads_are_refused_before_they_run(lerobot_server, tmp_path):
+    """Pickles naming os.system, exec or open (alone, inside a TimedObservation or inside a
+    RemotePolicyConfig) are refused with INVALID_ARGUMENT; none of their markers appears and the
+    server goes on answering."""
+    import builtins
+    import os
+
+    import torch
+    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
+    from lerobot.transport import services_pb2
+
+    rng = np.random.default_rng(5)
+    markers = [tmp_path / f"ran-{i}" for i in range(4)]
+    payloads = [
+        _Reduce(os.system, f"touch {markers[0]}"),
+        _Reduce(builtins.exec, f"open({str(markers[1])!r}, 'w')"),
+        _Reduce(builtins.open, str(markers[2]), "w"),
+        _Reduce(builtins.eval, f"open({str(markers[3])!r}, 'w')"),
+    ]
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        for payload in payloads:
+            setup = RemotePolicyConfig("smolvla", POLICY, {"observation.state": payload}, 4, "cpu")
+            for bad in (payload, setup):
+                with pytest.raises(grpc.RpcError) as err:
+                    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(bad)))
+                assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        _session(stub)
+        for payload in payloads:
+            inside = TimedObservation(time.time(), 0, _raw_observation(rng, image=payload), must_go=True)
+            for bad in (payload, inside):
+                with pytest.raises(grpc.RpcError) as err:
+                    _send(stub, bad)
+                assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        sparse = torch.zeros(64, 64, 3, dtype=torch.uint8).to_sparse()  # torch rebuilds it with another helper
+        sparse = TimedObservation(time.time(), 0, _raw_observation(rng, image=sparse), must_go=True)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, sparse)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "refused" in err.value.details()
+        assert _answered(stub, rng) == 4
+    assert not any(m.exists() for m in markers), "a payload ran on the server"
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"joint3.pos": float("nan")}, "'joint3.pos' is nan"),
+        ({"joint0.pos": float("inf")}, "'joint0.pos' is inf"),
+        ({"joint1.pos": "0.5"}, "'joint1.pos' is str"),
+        ({"image": np.random.default_rng(0).random((64, 64, 3))}, "'image' is float64"),
+        ({"image2": np.zeros((64, 64), np.uint8)}, "'image2' has shape [64, 64]"),
+        ({"task": {"x": 1}}, "'task' is dict"),
+    ],
+)
+def test_lerobot_bad_values_are_answered_naming_the_field(lerobot_server, change, words):
+    from lerobot.async_inference.helpers import TimedObservation
+
+    rng = np.random.default_rng(6)
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng, **change), must_go=True))
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and words in err.value.details()
+        assert _answered(stub, rng) == 4
+
+
+def test_lerobot_a_3_value_state_is_refused_in_the_instructions(lerobot_server):
+    channel, stub = _stub(lerobot_server.address)
+    with channel, pytest.raises(grpc.RpcError) as err:
+        _session(stub, joints=3)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "observation.state has 3 values; the served policy takes 8" in err.value.details()
+
+
+def test_lerobot_a_ready_racing_an_observation_is_no_bad_observation(lerobot_server):
+    """Another client's Ready while an observation streams in: FAILED_PRECONDITION saying so."""
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import TransferState
+
+    rng = np.random.default_rng(7)
+    data = pickle.dumps(TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+    first, other = _stub(lerobot_server.address), _stub(lerobot_server.address)
+    with first[0], other[0]:
+        _session(first[1])
+
+        def pieces():
+            yield services_pb2.Observation(transfer_state=TransferState.TRANSFER_BEGIN, data=data[:1000])
+            other[1].Ready(services_pb2.Empty())  # the second client takes the server mid-stream
+            yield services_pb2.Observation(transfer_state=TransferState.TRANSFER_END, data=data[1000:])
+
+        with pytest.raises(grpc.RpcError) as err:
+            first[1].SendObservations(pieces())
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "another client's Ready" in err.value.details()
+        _session(other[1])
+        assert _answered(other[1], rng) == 4
+
+
+def test_lerobot_robot_client_gets_actions(lerobot_server, tmp_path, monkeypatch):
+    """lerobot's own RobotClient (a hardware-free lerobot Robot) starts, sends its robot's
+    observations and receives action chunks from the server."""
+    import logging
+    import threading
+
+    import lerobot_sim_robot  # beside this file, as helpers is
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    monkeypatch.chdir(tmp_path)  # robot_client's import writes ./logs and takes the root logger
+    try:
+        from lerobot.async_inference.configs import RobotClientConfig
+        from lerobot.async_inference.robot_client import RobotClient
+    finally:
+        root.handlers[:], root.level = handlers, level
+    config = RobotClientConfig(
+        policy_type="smolvla",
+        pretrained_name_or_path=POLICY,
+        robot=lerobot_sim_robot.SimRobotConfig(calibration_dir=tmp_path / "calibration"),
+        actions_per_chunk=4,
+        server_address=lerobot_server.address,
+        task=SENTENCE,
+    )
+    client = RobotClient(config)
+    assert client.start()
+    receiver = threading.Thread(target=client.receive_actions, daemon=True)
+    receiver.start()
+    client.start_barrier.wait()
+    try:
+        deadline = time.time() + 60
+        while not client.actions_available() and time.time() < deadline:
+            client.control_loop_observation(SENTENCE)
+            time.sleep(0.2)
+        assert client.actions_available(), "lerobot's client got no actions"
+        action = client.control_loop_action()
+        assert sorted(action) == [f"a{i}" for i in range(7)] and all(np.isfinite(list(action.values())))
+    finally:
+        client.stop()
+        receiver.join(timeout=30)
+
+
+# --- vla-eval: hostile and malformed frames ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def vla_server(served):
+    from eebench.serve.vlaeval import VlaEvalServer
+
+    server = VlaEvalServer(served, port=0)
+    with server.start() as handle:
+        yield handle
+
+
+def _in_episode(ws, episode: int = 20) -> None:
+    task = {"name": SENTENCE, "suite": "libero_spatial", "task_id": 0, "episode_idx": episode}
+    ws.send(_message("episode_start", {"task": task}))
+
+
+def _png(height: int, width: int) -> dict:
+    """vla-eval's PNG encoding of a black HxWx3 image (its image codec's dict)."""
+    from vla_eval.protocol.image_codec import encode_image
+
+    return encode_image(np.zeros((height, width, 3), np.uint8), "png")
+
+
+def _raw_frame(payload: dict, kind: str = "observation") -> bytes:
+    import msgpack
+
+    return msgpack.packb({"type": kind, "payload": payload, "seq": 2, "timestamp": 0.0}, use_bin_type=True)
+
+
+def _deep(levels: int):
+    value = {}
+    for _ in range(levels):
+        value = {"x": [value]}
+    return value
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("2000 px png", "a 2000x2000 image is over this server's 1024 pixels a side"),
+        ("ndarray bytes", "payload.states: 12 bytes do not fit an array of shape [8]"),
+        ("nan state", "states holds NaN or inf"),
+        ("inf state", "states holds NaN or inf"),
+        ("3-value state", "states has shape [3]: the policy takes 8 values"),
+        ("float image", "images.agentview is float32: send HxWx3 uint8"),
+        ("nested payload", "nests deeper than 32 levels"),
+        ("deep json text", "text frame"),
+        ("object dtype", "dtype object is not bool, integer or float"),
+    ],
+)
+def test_vla_eval_bad_frames_are_answered_naming_the_field(vla_server, case, words):
+    """Each is answered with one ERROR (the field named, no image decoded); the same connection
+    is then served an action."""
+    from websockets.sync.client import connect
+
+    rng = np.random.default_rng(8)
+    obs = _observation(rng)
+    frame = None
+    if case == "2000 px png":
+        frame = _raw_frame({**obs, "images": {"agentview": _png(2000, 2000), "wrist": _png(256, 256)}, "states": []})
+    elif case == "ndarray bytes":
+        frame = _raw_frame({"states": {"__ndarray__": True, "data": b"\0" * 12, "dtype": "<f4", "shape": [8]}})
+    elif case == "nan state":
+        obs["states"][2] = np.nan
+    elif case == "inf state":
+        obs["states"][0] = -np.inf
+    elif case == "3-value state":
+        obs["states"] = obs["states"][:3]
+    elif case == "float image":
+        obs["images"]["agentview"] = rng.random((256, 256, 3), dtype=np.float32)
+    elif case == "nested payload":
+        frame = _raw_frame({"deep": _deep(200)})
+    elif case == "deep json text":
+        frame = "[" * 200_000 + "]" * 200_000
+    elif case == "object dtype":
+        frame = _raw_frame({"states": {"__ndarray__": True, "data": b"\0" * 8, "dtype": "|O", "shape": [1]}})
+    with connect(vla_server.url, max_size=None) as ws:
+        _in_episode(ws)
+        ws.send(frame if frame is not None else _message("observation", obs))
+        kind, err = _reply(ws)
+        assert kind == "error" and words in err["error"], err
+        ws.send(_message("observation", _observation(rng), seq=3))
+        kind, action = _reply(ws)
+        assert kind == "action" and np.asarray(action["actions"]).shape == (7,)
+
+
+def test_vla_eval_internal_errors_reach_the_client_as_a_generic_error(vla_server, served, monkeypatch, caplog):
+    from websockets.sync.client import connect
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("permute(sparse_coo): number of dimensions in the tensor input does not match")
+
+    monkeypatch.setattr(served, "chunk", broken)
+    with connect(vla_server.url, max_size=None) as ws:
+        _in_episode(ws, episode=21)
+        ws.send(_message("observation", _observation(np.random.default_rng(9))))
+        kind, err = _reply(ws)
+    assert kind == "error" and "internal error while answering an observation" in err["error"]
+    assert "permute" not in err["error"] and "RuntimeError" not in err["error"]
+    assert any("permute(sparse_coo)" in r.exc_text for r in caplog.records if r.exc_text)
+
+
+def test_vla_eval_decode_memory_is_bounded_across_clients(served, monkeypatch):
+    """With room for one frame's images at a time, two clients are both answered (one waits);
+    a frame that would decode to more than all the room is refused with an ERROR."""
+    from websockets.sync.client import connect
+
+    from eebench.serve import vlaeval
+
+    one_frame = 2 * 256 * 256 * 3 + 8 * 4
+    monkeypatch.setattr(vlaeval, "DECODE_BUDGET_MB", 1.5 * one_frame / 2**20)
+    rng = np.random.default_rng(10)
+    server = vlaeval.VlaEvalServer(served, port=0)
+    with server.start() as handle, connect(handle.url, max_size=None) as a, connect(handle.url, max_size=None) as b:
+        for i, ws in enumerate((a, b)):
+            _in_episode(ws, episode=30 + i)
+        a.send(_message("observation", _observation(rng)))
+        b.send(_message("observation", _observation(rng)))
+        assert _reply(a)[0] == "action" and _reply(b)[0] == "action"
+        big = {**_observation(rng), "extra": [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)] * 2}
+        a.send(_message("observation", big, seq=3))
+        kind, err = _reply(a)
+        assert kind == "error" and "decode to" in err["error"]
+
+
+# --- the CLI checks options and the policy against the protocol before it builds a model ---------
+
+
+@pytest.fixture(scope="module")
+def weightless(tmp_path_factory) -> dict[str, Path]:
+    """Checkpoint folders with a real config.json and weights cut short (so any model build fails
+    with a message of its own), an exits folder with malformed depths, one made for another family, and
+    a budget map chosen on Meta-World."""
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.policies.load import load_policy, save_checkpoint
+
+    root = tmp_path_factory.mktemp("weightless")
+    out = {}
+    for name, preset in (("libero", POLICY), ("metaworld", "smolvla-tiny")):
+        folder = save_checkpoint(load_policy(preset), root / name)
+        for weights in folder.glob("*.safetensors"):
+            weights.write_bytes(weights.read_bytes()[:4096])
+        out[name] = folder
+    for name in ("depths", "family"):
+        ExitedPolicy.load(POLICY).save_exits(root / f"exits-{name}")
+        meta = json.loads((root / f"exits-{name}" / "exits.json").read_text())
+        meta |= {"vlm_exits": "2,4"} if name == "depths" else {"base_family": "pi05", "base_policy": "pi05-tiny"}
+        (root / f"exits-{name}" / "exits.json").write_text(json.dumps(meta))
+        out[f"exits-{name}"] = root / f"exits-{name}"
+    out["deep"] = root / "deep"
+    out["deep"].mkdir()
+    (out["deep"] / "config.json").write_text('{"a": ' * 200_000 + "1" + "}" * 200_000)
+    (out["deep"] / "model.safetensors").write_bytes(b"")
+    out["deep-map"] = root / "deep-map.json"
+    out["deep-map"].write_text("[" * 200_000 + "]" * 200_000)
+    out["metaworld-map"] = root / "map.json"
+    doc = {"policy": str(out["libero"]), "benchmark": "metaworld", "budgets": {"reach-v3": [4, 6, 3]}}
+    out["metaworld-map"].write_text(json.dumps(doc))
+    return out
+
+
+@pytest.mark.parametrize(
+    "policy, args, words",
+    [
+        ("metaworld", [], ["cameras observation.image", "vla-eval's libero does not send"]),
+        ("libero", ["--max-message-mb", "-5"], ["--max-message-mb -5", "(0, 1024]"]),
+        ("libero", ["--max-message-mb", "0"], ["--max-message-mb 0", "(0, 1024]"]),
+        ("libero", ["--budget-map", "{metaworld-map}"], ["was chosen on metaworld, not libero"]),
+        ("libero", ["--exits", "{exits-depths}"], ["vlm_exits is '2,4'", "not a list of depths"]),
+        ("libero", ["--exits", "{exits-family}"], ["made for 'pi05-tiny' (pi05)", "not for"]),
+        ("deep", [], ["config.json nests JSON deeper than 64 levels"]),
+        ("libero", ["--budget-map", "{deep-map}"], ["deep-map.json nests JSON deeper than 64 levels"]),
+        ("libero", ["--protocol", "lerobot", "--budget-map", "{metaworld-map}", "--task", "reach-v33"],
+         ["no budget for task 'reach-v33' (it has 'reach-v3', a misspelling of it?)"]),
+    ],
+)
+def test_serve_refuses_before_building_the_model(weightless, policy, args, words):
+    """Each is one line naming the problem, not the missing weights a model build would meet."""
+    args = [str(weightless[a[1:-1]]) if a.startswith("{") else a for a in args]
+    protocol = [] if "--protocol" in args else ["--protocol", "vla-eval"]
+    out = eebench("serve", *protocol, "--policy", str(weightless[policy]), "--port", "0", *args)
+    assert out.returncode == 2 and out.stdout == ""
+    [line] = out.stderr.strip().splitlines()
+    assert line.startswith("eebench: error:") and all(w in line for w in words), line
+
+
+def test_lerobot_internal_errors_reach_the_client_as_a_generic_status(lerobot_server, monkeypatch, caplog):
+    from lerobot.async_inference.helpers import TimedObservation
+
+    def broken(obs):
+        return 1 / 0
+
+    rng = np.random.default_rng(11)
+    channel, stub = _stub(lerobot_server.address)
+    with channel:
+        _session(stub)
+        monkeypatch.setattr(lerobot_server.servicer, "_enqueue_observation", broken)
+        with pytest.raises(grpc.RpcError) as err:
+            _send(stub, TimedObservation(time.time(), 0, _raw_observation(rng), must_go=True))
+        assert err.value.code() == grpc.StatusCode.INTERNAL
+        assert "internal error while reading an observation" in err.value.details()
+        assert "ZeroDivisionError" not in err.value.details() and "division" not in err.value.details()
+        monkeypatch.undo()
+        assert _answered(stub, rng) == 4
+    assert any("ZeroDivisionError" in r.exc_text for r in caplog.records if r.exc_text)

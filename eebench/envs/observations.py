@@ -59,7 +59,9 @@ def _policy_features(source: str) -> tuple[set[str], int | None] | None:
         return set(PRESETS[source].cameras), PRESETS[source].action_dim
     path = Path(source).expanduser() / "config.json"
     try:
-        cfg = json.loads(path.read_text())
+        from eebench.errors import load_json
+
+        cfg = load_json(path.read_text(), str(path))
         features = cfg.get("input_features") or {}
         action = (cfg.get("output_features") or {}).get("action") or {}
         cameras = {k for k, f in features.items() if isinstance(f, dict) and f.get("type") == "VISUAL"}
@@ -73,8 +75,12 @@ def parse_rename_map(text: str | None) -> dict[str, str]:
     """``--rename-map`` JSON (observation key -> policy key) as a dict; a one-line error if malformed."""
     if not text:
         return {}
+    from eebench.errors import JSONTooDeep, load_json
+
     try:
-        mapping = json.loads(text)
+        mapping = load_json(text, "--rename-map")
+    except JSONTooDeep:
+        raise
     except ValueError as err:
         raise EEBenchError(f"--rename-map {text!r} is not JSON ({err.msg}): give e.g. "
                            """'{"observation.image": "observation.images.image"}'""") from None
