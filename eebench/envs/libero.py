@@ -612,6 +612,9 @@ def _spec() -> Any:
         import_task=import_task,
         claims_group=lambda task_group: task_group.startswith("libero"),
         export_task=export_task,
+        control_hz=20,  # lerobot's env config fps
+        # relative end-effector deltas (lerobot's control_mode "relative"), then the gripper
+        absolute_channels=(ACTION_DIM - 1,),
     )
 
 

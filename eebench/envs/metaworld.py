@@ -425,6 +425,8 @@ def _spec():
         import_task=import_task,
         claims_group=claims_group,
         export_task=export_task,
+        control_hz=80,  # lerobot's env config fps
+        absolute_channels=(ACTION_DIM - 1,),  # xyz deltas, then the gripper's position target
     )
 
 

@@ -65,6 +65,12 @@ class Benchmark:
 
     * ``cameras`` -> the camera keys observations carry when they reach the policy preprocessor;
       ``state_dim``/``action_dim`` -> the sizes of ``observation.state`` and of the action.
+    * ``control_hz`` -> the control rate in Hz (lerobot's env config ``fps``: Meta-World 80,
+      LIBERO 20), the default ``f`` of a delay ``d = ceil(L * f)`` (:mod:`eebench.execution`).
+    * ``absolute_channels`` -> the action channels that set a target rather than a delta (the
+      gripper on both benchmarks); :meth:`hold_action` is what the robot executes at a step that
+      has no action (naive async execution when the previous chunk ran out): zero on the delta
+      channels, the last executed value on the absolute ones (zero there would open the gripper).
     * ``lerobot_config()`` -> lerobot's env config standing for the benchmark (one task: the
       observation layout does not depend on it).
     * ``import_task(task_group, task_id)`` -> ``(group, task)`` of a lerobot-eval
@@ -90,11 +96,28 @@ class Benchmark:
     import_task: Callable[[str, int], tuple[str, str]]
     claims_group: Callable[[str], bool]
     export_task: Callable[[str, str], tuple[str, int]]
+    control_hz: int = 0
+    absolute_channels: tuple[int, ...] = ()
     step_limit: Callable[[Any], int] = _lerobot_step_limit
     _processors: dict = field(default_factory=dict, repr=False, compare=False)
 
     def default_look(self) -> Any:
         return self.look()
+
+    def hold_action(self, last: Any) -> Any:
+        """The hold action after the executed actions ``last`` ((batch, action_dim) numpy): zeros, but
+        for the absolute channels, which keep their last value.
+
+            >>> import numpy as np
+            >>> benchmark_spec("metaworld").hold_action(np.array([[0.3, -0.2, 0.1, 0.8]], dtype=np.float32))
+            array([[0. , 0. , 0. , 0.8]], dtype=float32)
+        """
+        import numpy as np
+
+        hold = np.zeros_like(last)
+        for channel in self.absolute_channels:
+            hold[..., channel] = last[..., channel]
+        return hold
 
     def processors(self, policy_config: Any = None) -> tuple:
         key = type(policy_config).__name__

@@ -86,7 +86,10 @@ from eebench.envs.look import Look
 from eebench.envs.metaworld import BENCHMARK
 from eebench.envs.registry import Benchmark, benchmark_spec
 from eebench.errors import EEBenchError
+from eebench.execution import Execution
 from eebench.mode import DEFAULT_MODE, Mode
+
+HOLD = None  # eebench.envs.realtime.HOLD: a step with no action, the benchmark's hold action runs
 
 START_SEED = 1000  # lerobot-eval's default `--seed`; episode i of every task uses START_SEED + i
 VIDEO_FPS = 80  # lerobot's MetaworldEnv and LiberoEnv metadata["render_fps"], when an env has none
@@ -260,6 +263,37 @@ class _ChunkedActions:
         return self.queue.popleft()
 
 
+@dataclass(frozen=True)
+class RealtimeSpec:
+    """A unit's execution under ``async``/``rtc`` as the rollout needs it: every chunk's delay
+    ``delay`` (control steps) after the first, and whether lerobot's guidance is on (``rtc``, with
+    ``max_guidance_weight`` ``guidance_weight``: the budget's D)."""
+
+    delay: int
+    rtc: bool = False
+    guidance_weight: float = 10.0
+
+
+def _actions(policy: Any, noise: EpisodeNoise | None, realtime: RealtimeSpec | None):
+    """The rollout's action source: the synchronous queue, or :class:`~eebench.envs.realtime.RealtimeActions`."""
+    if realtime is None:
+        return _ChunkedActions(policy, noise)
+    if noise is None or not hasattr(policy, "predict_action_chunk"):
+        raise EEBenchError(f"--execution async/rtc needs a flow-matching chunk policy (SmolVLA, pi0, pi0.5), "
+                           f"not {type(policy).__name__}")
+    from eebench.envs.realtime import RealtimeActions
+
+    return RealtimeActions(policy, noise, realtime.delay, rtc=realtime.rtc)
+
+
+def _guidance(policy: Any, realtime: RealtimeSpec | None) -> AbstractContextManager:
+    if realtime is None or not realtime.rtc:
+        return contextlib.nullcontext()
+    from eebench.envs.realtime import realtime_chunking
+
+    return realtime_chunking(policy, realtime.guidance_weight, int(policy.config.n_action_steps))
+
+
 def _row(observation: Any, j: int) -> Any:
     """Sub-env ``j``'s part of a vector-env observation, still shaped as a batch of one."""
     return _rows(observation, slice(j, j + 1))
@@ -295,6 +329,7 @@ def run_episodes(
     record_actions: bool = False,
     on_step: Callable[[int], None] | None = None,
     benchmark: str = BENCHMARK,
+    realtime: RealtimeSpec | None = None,
 ) -> list[dict]:
     """Episodes ``seeds`` stepped together through one gymnasium vector env, as lerobot-eval's
     ``rollout`` steps ``eval.batch_size`` of them: one policy call per step for the whole batch.
@@ -312,6 +347,11 @@ def run_episodes(
     what the handle reports of each episode (``handle.episode_reports()``: a controller's budgets),
     None for a handle that reports nothing. A handle with ``end_episode(j)`` is told when row
     ``j``'s episode ends (the batch runs on; a controller stops choosing and counting for it).
+
+    ``realtime``: the world moves during inference (:mod:`eebench.envs.realtime`: each chunk after
+    the first is ``realtime.delay`` steps late, the robot executing the previous chunk's next
+    actions meanwhile; ``realtime.rtc``: with lerobot's real-time chunking guidance); each
+    episode's ``report`` then holds its ``chunk_delays`` and ``stale_chunks``. None: ``sync``.
     """
     import gymnasium as gym
     from lerobot.envs.utils import FreezeAfterEpisodeEnd
@@ -331,13 +371,14 @@ def run_episodes(
     limit = int(max_steps or spec.step_limit(envs[0]))
 
     policy.reset()
-    act = _ChunkedActions(policy, EpisodeNoise.for_policy(policy, seeds))
+    act = _actions(policy, EpisodeNoise.for_policy(policy, seeds), realtime)
     # Envs that can skip rendering (Meta-World's ``render_next``) render only the observations the
     # policy reads: those of the steps where it runs the model (and every one of a recorded episode).
     lazy = [act.chunked and hasattr(env, "render_next") and not frames_for[j] for j, env in enumerate(envs)]
     try:
-        return _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit, lazy, frames_for,
-                              record_actions, on_step, cuda)
+        with _guidance(policy, realtime):
+            return _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit, lazy, frames_for,
+                                  record_actions, on_step, cuda)
     finally:
         for env in envs:
             if hasattr(env, "render_next"):
@@ -370,6 +411,9 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
     success, reward, steps = [False] * n, [0.0] * n, [0] * n
     done = np.zeros(n, dtype=bool)
     policy.eval()
+    # lerobot's real-time chunking guidance differentiates: it cannot run under inference_mode
+    grad_mode = torch.no_grad if getattr(act, "needs_grad", False) else torch.inference_mode
+    last_action = None  # what the robot executed last (a hold action keeps its absolute channels)
     step = 0
     while not done.all() and step < limit:
         runs_model = act.runs_model()
@@ -388,14 +432,18 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
         else:  # the action comes from the queue: the observation is not read
             batch = None
         t0 = time.perf_counter()
-        with torch.inference_mode():
+        with grad_mode():
             action = act(batch, rows, n)
         if cuda:
             torch.cuda.synchronize()
         if runs_model:
             latencies.append((step, (time.perf_counter() - t0) * 1000.0))
-        action = env_post({ACTION: handle.postprocessor(action)})[ACTION]
-        action_np = action.to("cpu").numpy()
+        if action is HOLD:  # async: the previous chunk ran out while this one is computed
+            action_np = spec.hold_action(last_action)
+        else:
+            action = env_post({ACTION: handle.postprocessor(action)})[ACTION]
+            action_np = action.to("cpu").numpy()
+        last_action = action_np
         reads_next = act.runs_model()  # whether the next step runs the model on the observation this one returns
         for env, skip in zip(envs, lazy):
             if skip:
@@ -419,6 +467,8 @@ def _step_episodes(vec, envs, handle, act, spec, env_pre, env_post, seeds, limit
         if on_step is not None:
             on_step(step)
     reports = handle.episode_reports() if hasattr(handle, "episode_reports") else [None] * n
+    if hasattr(act, "report"):  # the chunks' delays
+        reports = [{**(reports[j] or {}), **act.report(steps[j])} for j in range(n)]
     return [
         {
             "success": success[j],
@@ -454,6 +504,7 @@ def run_task(
     benchmark: str = BENCHMARK,
     batch_size: int = 1,
     episode_ids: Collection[int] | None = None,
+    execution: Execution | None = None,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` episodes of one task for each budget; seeds ``start_seed + i``.
 
@@ -471,6 +522,9 @@ def run_task(
     round-off (see the module docstring).
     ``episode_ids`` runs only those episode indices (a sweep unit's block) instead of ``range(episodes)``;
     ``wall_s`` is the block's wall time shared evenly by its episodes.
+    ``execution`` (:class:`~eebench.execution.Execution`; None: ``sync``): under ``async``/``rtc``
+    each budget's chunks after the first are ``execution.delay(budget)`` control steps late
+    (:mod:`eebench.envs.realtime`); each result's ``report`` holds its chunks' delays.
     """
     spec = benchmark_spec(benchmark)
     ref = spec.resolve_tasks(task)[0] if isinstance(task, str) else task
@@ -507,6 +561,7 @@ def run_task(
                     record_frames=[w or keep_frames for w in want_video],
                     record_actions=record_actions,
                     benchmark=spec,
+                    realtime=realtime_spec(execution, budget, handle),
                 )
                 wall = (time.perf_counter() - t0) / len(block)
                 for i, ep, video in zip(block, eps, want_video, strict=True):
@@ -534,6 +589,20 @@ def run_task(
                     if progress is not None:
                         progress(result)
     return results
+
+
+def realtime_spec(execution: Execution | None, budget: Budget | None, handle: Any) -> RealtimeSpec | None:
+    """What the rollout needs of ``execution`` at ``budget`` (None under ``sync``): the delay and,
+    under ``rtc``, the guidance weight (the budget's D; the policy's own D for budget None)."""
+    if execution is None or not execution.realtime:
+        return None
+    if budget is None:
+        full = getattr(handle, "full_budget", None)
+        if full is None:
+            raise EEBenchError("--execution async/rtc needs a budget to price its chunks: run the policy through "
+                               "ExitedPolicy (its full budget), or give a budget")
+        budget = full
+    return RealtimeSpec(execution.delay(budget), rtc=execution.rtc, guidance_weight=float(budget.D))
 
 
 def _video_path(videos_dir: str | Path, task: str, r: EpisodeResult) -> Path:

@@ -88,6 +88,7 @@ from eebench.store.migrations import (
     migrate_v4_profile_identity,
     migrate_v5_controller_budgets,
     migrate_v6_budget_work,
+    migrate_v7_execution,
     upgrade,
 )
 from eebench.store.records import (
@@ -112,6 +113,8 @@ from eebench.store.results_store import (
 from eebench.store.schema import (
     CONTROLLER_COLUMNS,
     EPISODE_COLUMNS,
+    EXECUTION_COLUMNS,
+    EXECUTION_KEY,
     NO_EXITS,
     PROFILE_COLUMNS,
     PROFILE_IDENTITY_COLUMNS,
@@ -127,6 +130,8 @@ __all__ = [
     "DEFAULT_PATH",
     "ENV_VAR",
     "EPISODE_COLUMNS",
+    "EXECUTION_COLUMNS",
+    "EXECUTION_KEY",
     "MIGRATIONS",
     "NO_EXITS",
     "PROFILE_COLUMNS",
@@ -150,6 +155,7 @@ __all__ = [
     "migrate_v4_profile_identity",
     "migrate_v5_controller_budgets",
     "migrate_v6_budget_work",
+    "migrate_v7_execution",
     "name_policy_id",
     "policy_identity",
     "resolve_path",

@@ -251,10 +251,44 @@ def migrate_v6_budget_work(cur: sqlite3.Cursor) -> None:
     cur.execute("ALTER TABLE episodes ADD COLUMN budget_work TEXT")
 
 
+# ---- schema v7: the execution condition (sync, async, rtc) ---------------------------------------
+
+def migrate_v7_execution(cur: sqlite3.Cursor) -> None:
+    """Episodes gain the execution condition (:mod:`eebench.execution`) in their key, and each
+    episode's delays.
+
+    Key columns (added to the unique index :data:`EPISODE_KEY_INDEX`): ``execution`` (``sync``,
+    ``async`` or ``rtc``), ``latency_model``, ``latency_scale``, ``control_hz`` and
+    ``executed_horizon``. Every older episode was synchronous: it reads ``sync`` with the
+    parameters a ``sync`` episode has (``none``, 1, 0, 0), which are also what a new ``sync``
+    episode stores, so a re-run finds it and every report reads it as before. Beside the key:
+    ``chunk_delays`` (JSON list, each chunk's delay d in control steps; NULL under ``sync``) and
+    ``stale_chunks`` (chunks whose d reached the chunk size: none of their actions ran). The key
+    is an index since v5, so columns are added and the index is remade over them.
+    """
+    for column in (
+        "execution TEXT NOT NULL DEFAULT 'sync' CHECK (execution IN ('sync', 'async', 'rtc'))",
+        "latency_model TEXT NOT NULL DEFAULT 'none'",
+        "latency_scale REAL NOT NULL DEFAULT 1.0",
+        "control_hz REAL NOT NULL DEFAULT 0.0",
+        "executed_horizon INTEGER NOT NULL DEFAULT 0",
+        "chunk_delays TEXT",
+        "stale_chunks INTEGER",
+    ):
+        cur.execute(f"ALTER TABLE episodes ADD COLUMN {column}")
+    index = cur.execute("SELECT sql FROM sqlite_master WHERE type = 'index' AND name = ?",
+                        (EPISODE_KEY_INDEX,)).fetchone()[0]
+    columns = index[index.index("(", index.index(" ON ")) + 1: index.rindex(")")]
+    added = ", ".join(f'"{c}"' for c in ("execution", "latency_model", "latency_scale", "control_hz",
+                                          "executed_horizon"))
+    cur.execute(f"DROP INDEX {EPISODE_KEY_INDEX}")
+    cur.execute(f"CREATE UNIQUE INDEX {EPISODE_KEY_INDEX} ON episodes ({columns}, {added})")
+
+
 # target version -> the step that makes it from the one before
 MIGRATIONS: dict[int, Callable[[sqlite3.Cursor], Any]] = {
     2: migrate_v1, 3: migrate_v3_controllers, 4: migrate_v4_profile_identity, 5: migrate_v5_controller_budgets,
-    6: migrate_v6_budget_work,
+    6: migrate_v6_budget_work, 7: migrate_v7_execution,
 }
 
 

@@ -9,6 +9,7 @@ from typing import Any
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.execution import EXECUTIONS
 from eebench.mode import DEFAULT_MODE
 from eebench.mode import check as check_mode
 from eebench.provenance import name_policy_id
@@ -96,6 +97,14 @@ class EpisodeRecord:
     controller_overhead_ms: float | None = None
     # schema v6: see migrate_v6_budget_work
     budget_work: dict[str, dict[str, float]] | None = None
+    # schema v7 (execution modes): see migrate_v7_execution; the defaults are a sync episode's
+    execution: str = "sync"
+    latency_model: str = "none"
+    latency_scale: float = 1.0
+    control_hz: float = 0.0
+    executed_horizon: int = 0
+    chunk_delays: list[int] | None = None
+    stale_chunks: int | None = None
 
     def __post_init__(self) -> None:
         if (self.budget is None) != ((self.controller or STATIC_CONTROLLER) != STATIC_CONTROLLER):
@@ -127,6 +136,18 @@ class EpisodeRecord:
     def work_row(self) -> tuple:
         """The v6 columns in :data:`WORK_COLUMNS` order."""
         return (None if self.budget_work is None else json.dumps(self.budget_work, sort_keys=True),)
+
+    def execution_key(self) -> tuple:
+        """The v7 key columns in :data:`EXECUTION_KEY` order."""
+        if self.execution not in EXECUTIONS:
+            raise ValueError(f"execution {self.execution!r} is not one of {EXECUTIONS}")
+        return (self.execution, self.latency_model, float(self.latency_scale), float(self.control_hz),
+                int(self.executed_horizon))
+
+    def execution_row(self) -> tuple:
+        """The v7 columns in :data:`EXECUTION_COLUMNS` order."""
+        return (*self.execution_key(), None if self.chunk_delays is None else json.dumps(list(self.chunk_delays)),
+                self.stale_chunks)
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,8 @@ from eebench.store.schema import (
     _SCHEMA,
     CONTROLLER_COLUMNS,
     EPISODE_COLUMNS,
+    EXECUTION_COLUMNS,
+    EXECUTION_KEY,
     NO_EXITS,
     PROFILE_COLUMNS,
     PROFILE_IDENTITY_COLUMNS,
@@ -387,12 +389,13 @@ class ResultsStore:
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
         """Store several episodes in one transaction (imports); returns how many were new."""
-        rows = [r.row(run_id) + r.controller_row() + r.work_row() for r in recs]
+        rows = [r.row(run_id) + r.controller_row() + r.work_row() + r.execution_row() for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
             before = self._conn.total_changes
             cur.executemany(
-                _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows
+                _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS + EXECUTION_COLUMNS,
+                            "INSERT OR IGNORE"), rows
             )
             added = self._conn.total_changes - before
             self._beat(cur, run_id)
@@ -449,13 +452,15 @@ class ResultsStore:
         policy_id: str | None = None,
         group: str = "",
         controller: str = STATIC_CONTROLLER,
+        execution: dict | None = None,
     ) -> set[tuple[int, int]]:
         """``{(episode, seed)}`` already stored under this key (skip these when resuming).
 
         The key is the episodes' UNIQUE key without (episode, seed); left out, ``policy_id``,
         ``render`` and ``step_limit`` take the defaults :class:`EpisodeRecord` gives them
         (``group`` is needed for LIBERO's per-suite default limit). A controller's episodes have
-        ``budget`` None and ``controller`` its spec.
+        ``budget`` None and ``controller`` its spec; ``execution`` is the execution condition's key
+        (:meth:`eebench.execution.Execution.key`; None: ``sync``).
         """
         probe = EpisodeRecord(
             policy,
@@ -472,9 +477,12 @@ class ResultsStore:
             step_limit=step_limit,
             policy_id=policy_id,
             controller=controller,
+            **(execution or {}),
         )
         row = dict(zip(EPISODE_COLUMNS, probe.row(0)))
-        key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit")
+        row.update(zip(EXECUTION_KEY, probe.execution_key()))
+        key = ("policy_id", "exits_id", "benchmark", "task", "V", "A", "D", "mode", "render", "step_limit",
+               *EXECUTION_KEY)
         rows = self._conn.execute(  # IS: a controller's V, A, D are NULL
             "SELECT episode, seed FROM episodes WHERE " + " AND ".join(f'"{k}" IS ?' for k in (*key, "controller")),
             tuple(row[k] for k in key) + (controller,),
@@ -527,10 +535,14 @@ class ResultsStore:
         step_limit: int | None = None,
         policy_id: str | None = None,
         controller: str | None = STATIC_CONTROLLER,
+        execution: str | None = "sync",
     ) -> pd.DataFrame:
         """Episode rows of one mode (``mode=None``: every mode), optionally filtered; ``success`` as bool.
 
         By default only fixed-budget rows (``controller='static'``); ``controller=None`` gives all.
+        By default only synchronous rows (``execution='sync'``, every row stored before execution
+        modes existed), so a report never mixes a run with latency into one without;
+        ``execution=None`` gives all.
         """
         where, params = self._where(
             {
@@ -543,6 +555,7 @@ class ResultsStore:
                 "step_limit": step_limit,
                 "policy_id": policy_id,
                 "controller": controller,
+                "execution": execution,
             }
         )
         df = self._frame(f"SELECT * FROM episodes{where} ORDER BY id", params)

@@ -3,13 +3,13 @@
 Editing anything here changes files already on users' disks: see the package docstring
 (:mod:`eebench.store`) for which edits need a migration and how to write one.
 
-Schema (version 6)
+Schema (version 7)
 ------------------
 
 ============================  ===============================================================
 table / column                meaning
 ============================  ===============================================================
-``schema_version.version``    integer schema version of this file (6)
+``schema_version.version``    integer schema version of this file (7)
 ``runs.id``                   run id (``INTEGER PRIMARY KEY``), referenced by the record tables
 ``runs.kind``                 ``profile`` | ``eval`` | ``distil`` | ``import``
 ``runs.status``               ``running`` until :meth:`finish_run`: ``ok``, ``failed``, ``interrupted``
@@ -49,6 +49,12 @@ table / column                meaning
                               and a CHECK allows NULLs only there: see :func:`migrate_v5_controller_budgets`
 ``episodes`` (v6)             ``budget_work`` JSON ``{"V,A,D": {phase: share}}``, what a controller's
                               runs computed (not reused): see :func:`migrate_v6_budget_work`
+``episodes`` (v7)             the execution condition, in the key: ``execution`` (``sync``, ``async``,
+                              ``rtc``), ``latency_model`` (``none`` under sync, else ``ms:X``,
+                              ``table:<hash>``, ``profile:<device>:<hash>``), ``latency_scale``,
+                              ``control_hz``, ``executed_horizon``; and ``chunk_delays`` (JSON list
+                              of each chunk's delay d in control steps), ``stale_chunks`` (chunks
+                              whose d reached the chunk size): see :func:`migrate_v7_execution`
 ``distil_records``            run_id, policy, exits_id, ``axis`` (``vlm``/``expert``), depth,
                               metric, value, step
 ============================  ===============================================================
@@ -63,9 +69,10 @@ would defeat idempotency; V, A, D, NULL for a controller's episodes, enter the k
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 6  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
+SCHEMA_VERSION = 7  # 2: run modes, policy_id, step_limit (migrate_v1); 3: controllers (migrate_v3_controllers);
 # 4: profiles keyed by policy_id (migrate_v4_profile_identity); 5: controller episodes store no budget
-# (migrate_v5_controller_budgets); 6: controllers' work (migrate_v6_budget_work)
+# (migrate_v5_controller_budgets); 6: controllers' work (migrate_v6_budget_work); 7: execution modes
+# (migrate_v7_execution)
 NO_EXITS = "none"
 STATIC_CONTROLLER = "static"  # the controller of a fixed-budget episode (schema v3)
 UNKNOWN_STEP_LIMIT = 0  # a benchmark eebench does not know: its own limit cannot be looked up
@@ -158,6 +165,10 @@ EPISODE_COLUMNS = ("run_id", "policy", "policy_id", "exits_id", "benchmark", "gr
 CONTROLLER_COLUMNS = ("controller", "budget_counts", "chunk_budgets", "chunks", "controller_overhead_ms")
 # schema v6: the episodes' column after CONTROLLER_COLUMNS; see migrate_v6_budget_work
 WORK_COLUMNS = ("budget_work",)
+# schema v7: the episodes' columns after WORK_COLUMNS; see migrate_v7_execution
+EXECUTION_KEY = ("execution", "latency_model", "latency_scale", "control_hz", "executed_horizon")
+"""The execution condition's key columns (:meth:`eebench.execution.Execution.key`)."""
+EXECUTION_COLUMNS = (*EXECUTION_KEY, "chunk_delays", "stale_chunks")
 PROFILE_COLUMNS = ("run_id", "policy", "exits_id", "V", "A", "D", "device", "dtype", "gflops_profiler", "gflops_full",
                    "breakdown", "latency_median_ms", "latency_p10_ms", "latency_p90_ms", "peak_memory_mb",
                    "params_added", "inputs", "inputs_hash", "mode")
