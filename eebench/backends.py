@@ -40,6 +40,7 @@ from typing import Any
 
 from eebench.budget import Budget
 from eebench.errors import EEBenchError, unknown
+from eebench.execution import Execution
 from eebench.mode import Mode
 from eebench.store import STATIC_CONTROLLER
 
@@ -139,6 +140,8 @@ class UnitJob:
     video_episodes: int = 0
     record_actions: bool = False
     """Keep each episode's actions in its result (parity checks)."""
+    execution: Execution = Execution()
+    """How chunks meet the world (:mod:`eebench.execution`): ``sync``, or ``async``/``rtc`` with delays."""
 
 
 def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], None] | None = None) -> list:
@@ -158,7 +161,7 @@ def run_unit(handle: Any, job: UnitJob, unit: Unit, progress: Callable[[Any], No
         handle, ref, max(unit.episodes) + 1, episode_ids=unit.episodes, budgets=[unit.budget], mode=unit.mode,
         look=Look.from_label(job.look), start_seed=job.seed, max_steps=job.max_steps, batch_size=job.batch_size,
         benchmark=job.benchmark, progress=progress, videos_dir=job.videos_dir, video_episodes=job.video_episodes,
-        record_actions=job.record_actions,
+        record_actions=job.record_actions, execution=job.execution,
     )
     return [r.light() for r in results]
 

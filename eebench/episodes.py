@@ -7,7 +7,8 @@ their own loop when episodes arrive one at a time. This module owns the rest, on
 
 * what the store already holds is skipped (:meth:`EpisodeLog.pending`), under the full key:
   the policy's weights (``policy_id``), exits, benchmark, look, task, step limit, budget or
-  controller, run mode, episode and seed;
+  controller, run mode, execution condition (:mod:`eebench.execution`: ``sync``, or ``async``/``rtc``
+  with the latency model, scale, control rate and executed horizon), episode and seed;
 * a run starts with full provenance (:meth:`EpisodeLog.recording`: ``policy_revision`` and
   ``exits_hash`` for every producer, versions, command line);
 * each episode is written as it ends (:meth:`Recording.record`), idempotently;
@@ -58,6 +59,7 @@ from typing import Any
 from eebench.backends import PolicyRecipe, Unit, UnitJob
 from eebench.budget import Budget
 from eebench.errors import EEBenchError
+from eebench.execution import Execution
 from eebench.store import STATIC_CONTROLLER, EpisodeRecord, ResultsStore
 
 __all__ = ["EpisodeLog", "Identity", "PolicyRecipe", "Recording", "Unit", "UnitJob", "produce", "step_limits"]
@@ -139,8 +141,11 @@ class EpisodeLog:
     """The episodes of one :class:`Identity` in one results store: what is stored, one run's
     records, and success. ``groups`` and ``limits`` map each task to its group and step limit."""
 
-    def __init__(self, store: ResultsStore, identity: Identity, groups: dict[str, str], limits: dict[str, int]):
+    def __init__(self, store: ResultsStore, identity: Identity, groups: dict[str, str], limits: dict[str, int],
+                 execution: Execution = Execution()):
         self.store, self.identity, self.groups, self.limits = store, identity, dict(groups), dict(limits)
+        self.execution = execution
+        """Every episode's execution condition (:mod:`eebench.execution`; part of the key)."""
         self._stored: dict[tuple, set[int]] = {}
 
     def record_of(self, unit: Unit, result: Any) -> EpisodeRecord:
@@ -151,7 +156,8 @@ class EpisodeLog:
             task=unit.task, budget=unit.budget, episode=result.episode,
             seed=result.seed, success=result.success, steps=result.steps, reward=result.reward,
             latency_ms=result.latency_ms, render=who.render, mode=unit.mode, step_limit=self.limits[unit.task],
-            policy_id=who.policy_id, controller=unit.controller, **(getattr(result, "report", None) or {}),
+            policy_id=who.policy_id, controller=unit.controller, **self.execution.key(),
+            **(getattr(result, "report", None) or {}),
         )
 
     def stored(self, unit: Unit) -> set[int]:
@@ -163,7 +169,7 @@ class EpisodeLog:
             done = self.store.finished_episodes(
                 who.policy, who.exits_id, who.benchmark, unit.task, unit.budget,
                 render=who.render, mode=unit.mode, step_limit=self.limits[unit.task], policy_id=who.policy_id,
-                group=self.groups[unit.task], controller=unit.controller)
+                group=self.groups[unit.task], controller=unit.controller, execution=self.execution.key())
             self._stored[key] = {i for i, s in done if s == who.seed + i}
         return self._stored[key]
 
@@ -188,7 +194,7 @@ class EpisodeLog:
             "eval", policy=who.policy, policy_revision=who.policy_revision, exits_id=who.exits_id,
             exits_hash=who.exits_hash, device=device,
             extra={"benchmark": who.benchmark, "render": who.render, "policy_id": who.policy_id, "seed": who.seed,
-                   "step_limits": self.limits, **(extra or {})},
+                   "step_limits": self.limits, "execution": self.execution.as_dict(), **(extra or {})},
         )
         rec = Recording(self, run)
         with self.store.finishing(run, kept=lambda: f"{rec.written} new episodes{' of ' + what if what else ''} "
@@ -206,7 +212,10 @@ class EpisodeLog:
             asked.setdefault((_arm(u), u.mode), None)
             cells.update((u.task, _arm(u), u.mode, i) for i in u.episodes)
         df = self.store.episodes(benchmark=who.benchmark, policy_id=who.policy_id, exits_id=who.exits_id,
-                                 render=who.render, mode=None, controller=None)
+                                 render=who.render, mode=None, controller=None, execution=None)
+        if len(df):  # this run's execution condition only
+            key = self.execution.key()
+            df = df[(df[list(key)] == list(key.values())).all(axis=1)]
         tally: dict[tuple, list[int]] = {k: [0, 0] for k in asked}
         for task, v, a, d, ctl, mode, episode, seed, limit, ok in zip(
                 df["task"], df["V"], df["A"], df["D"], df["controller"], df["mode"], df["episode"], df["seed"],

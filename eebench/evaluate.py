@@ -45,6 +45,25 @@ def plan_budgets(ep, refs, vads, budget_map, mode: str = DEFAULT_MODE) -> dict[s
     return {ref.name: budgets for ref in refs}
 
 
+def plan_execution(req: EvalRequest, recipe, refs, bench):
+    """The run's :class:`~eebench.execution.Execution`, checked on the meta device (depths, the
+    executed horizon, every budget's latency; a ``profile`` latency read from the store) before
+    any weights load."""
+    from eebench.execution import Execution
+    from eebench.request import resolve_execution
+    from eebench.store import ResultsStore
+
+    if req.execution == "sync":
+        return Execution()
+    meta = recipe(meta=True)
+    planned = plan_budgets(meta, refs, req.vads, req.budget_map, req.mode)
+    budgets = list(dict.fromkeys(b for bs in planned.values() for b in bs))
+    if not (req.latency or "").startswith("profile"):
+        return resolve_execution(req, meta, bench, budgets)
+    with ResultsStore.open(req.results, create=False) as store:
+        return resolve_execution(req, meta, bench, budgets, store)
+
+
 def evaluate(req: EvalRequest, show_progress: bool = True, backend=None) -> dict:
     """Run (or resume) an evaluation; returns counts and per-budget success of this request.
 
@@ -66,17 +85,19 @@ def evaluate(req: EvalRequest, show_progress: bool = True, backend=None) -> dict
     limits = step_limits(bench, refs, req.max_steps)
     look = bench.look(req.render, req.image_size)
     recipe = PolicyRecipe(req.policy, device=req.device, exits=req.exits, rename_map=tuple(req.rename_map.items()))
+    execution = plan_execution(req, recipe, refs, bench)  # before any weights load
     # In one process the loaded policy runs the episodes; with workers each rebuilds its own and
     # this process only needs depths and exits, which the meta device gives for free.
     ep = recipe(meta=req.workers > 1)
     budgets = plan_budgets(ep, refs, req.vads, req.budget_map, mode)
     who = Identity.of(req.policy, ep, bench.name, str(look), req.seed)
     units = [Unit(ref.name, b, mode, tuple(range(req.episodes))) for ref in refs for b in budgets[ref.name]]
-    job = UnitJob(recipe, bench.name, who.render, req.seed, req.max_steps, req.batch_size,
-                  videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos)
     with ResultsStore.open(req.results) as store:
+        job = UnitJob(recipe, bench.name, who.render, req.seed, req.max_steps, req.batch_size,
+                      videos_dir=req.videos_dir if req.videos else None, video_episodes=req.videos,
+                      execution=execution)
         done = produce(
-            EpisodeLog(store, who, {r.name: r.group for r in refs}, limits), units, job,
+            EpisodeLog(store, who, {r.name: r.group for r in refs}, limits, execution), units, job,
             backend or LocalBackend(req.workers, handle=ep if req.workers == 1 else None), device=req.device,
             extra={"tasks": [r.name for r in refs], "episodes": req.episodes, "max_steps": req.max_steps, "mode": mode,
                    "workers": req.workers, "batch_size": req.batch_size,
@@ -85,4 +106,5 @@ def evaluate(req: EvalRequest, show_progress: bool = True, backend=None) -> dict
     success = {str(row["budget"]): {"episodes": row["episodes"], "success_rate": row["success_rate"]}
                for row in done.pop("success")}
     return {"request": asdict(req), "exits_id": who.exits_id, "render": who.render, "mode": mode,
-            "policy_id": who.policy_id, "step_limits": limits, **done, "success": success}
+            "execution": execution.as_dict(), "policy_id": who.policy_id, "step_limits": limits, **done,
+            "success": success}

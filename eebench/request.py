@@ -43,6 +43,10 @@ class EvalRequest:
     results: str | None = None
     mode: str = DEFAULT_MODE  # exits | truncate | no-kv-synthesis (eebench.mode)
     rename_map: dict[str, str] = field(default_factory=dict)  # observation key -> policy key (lerobot-eval's)
+    execution: str = "sync"  # sync | async | rtc (eebench.execution)
+    latency: str | None = None  # ms:X | table:FILE | profile[:REF] (async and rtc)
+    latency_scale: float = 1.0
+    control_hz: float | None = None  # None: the benchmark's control rate
 
 
 def _benchmark(name: str):
@@ -72,6 +76,7 @@ def validate(req: EvalRequest) -> None:
     check_seed(req.seed + req.episodes - 1, "--seed + --episodes - 1")
     check_device(req.device)
     check_results_path(req.results)
+    check_execution_request(req.execution, req.latency, req.latency_scale, req.control_hz, req.policy)
     bench = _benchmark(req.benchmark)
     check_inputs(req.policy, bench.name, req.rename_map)
     for text in req.vads:  # the syntax here; the depths against the policy once it is loaded
@@ -79,6 +84,121 @@ def validate(req: EvalRequest) -> None:
             raise EEBenchError(f"--vad {text}: V, A and D must each be at least 1")
     if req.budget_map is not None:
         check_budget_map(req.budget_map, req.vads, req.policy, bench, bench.resolve_tasks(req.tasks), req.mode)
+
+
+def check_execution_request(execution: str, latency: str | None, scale: float, control_hz: float | None,
+                            policy: str) -> None:
+    """The execution options, before anything loads: the mode, a latency model only beside
+    ``async``/``rtc`` and always there (its syntax, a table file's content), the scale and rate
+    positive, and ``rtc`` only for a policy family lerobot's real-time chunking supports."""
+    from eebench import execution as ex
+
+    mode = ex.check_execution(execution)
+    ex.check_scale(scale)
+    if control_hz is not None:
+        ex.check_control_hz(control_hz)
+    if mode == ex.SYNC:
+        given = [o for o, v in (("--latency", latency), ("--control-hz", control_hz)) if v is not None]
+        if scale != 1.0:
+            given.append("--latency-scale")
+        if given:
+            raise EEBenchError(f"{', '.join(given)} set(s) the delay of --execution async or rtc; the default "
+                               "--execution sync has none: add --execution async (or rtc), or leave them out")
+        return
+    if latency is None:
+        raise EEBenchError(f"--execution {mode} needs --latency: ms:X (fixed), table:FILE (per budget) or "
+                           "profile (the store's measured latencies)")
+    ex.parse_latency(latency)
+    if mode == "rtc":
+        family = policy_family(policy)
+        if family is not None and family not in ex.RTC_FAMILIES:
+            raise EEBenchError(f"--execution rtc: lerobot's real-time chunking does not support {family} policies "
+                               f"({', '.join(ex.RTC_FAMILIES)} only); use --execution async")
+
+
+def policy_family(source: str) -> str | None:
+    """The lerobot policy type of a preset or checkpoint directory without building it; None for a hub id."""
+    import json
+    from pathlib import Path
+
+    from eebench.policies.presets import PRESETS
+
+    if source in PRESETS:
+        return PRESETS[source].family
+    try:
+        return str(json.loads((Path(source).expanduser() / "config.json").read_text())["type"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def resolve_execution(req: EvalRequest, policy, bench, budgets, store=None):
+    """The run's :class:`~eebench.execution.Execution`: ``f`` (``--control-hz``, else the
+    benchmark's rate), ``s`` (the policy's ``n_action_steps``) and the latency model, a
+    ``profile`` one read from ``store``; every budget of ``budgets`` must have a latency.
+    ``policy`` is the (meta-loaded will do) :class:`~eebench.policies.exited.ExitedPolicy`."""
+    from eebench import execution as ex
+
+    mode = ex.check_execution(req.execution)
+    if mode == ex.SYNC:
+        return ex.Execution()
+    if mode == "rtc" and not policy.policy.supports_rtc():
+        raise EEBenchError(f"--execution rtc: lerobot's {type(policy.policy).__name__} does not support real-time "
+                           "chunking; use --execution async")
+    model = ex.parse_latency(req.latency)
+    if model.kind == "profile":
+        model = profile_latency(model, store, policy, req, budgets)
+    model.check_budgets(budgets)
+    return ex.Execution(mode, model, ex.check_scale(req.latency_scale),
+                        ex.check_control_hz(req.control_hz or bench.control_hz),
+                        int(policy.policy.config.n_action_steps))
+
+
+BUSY_SPREAD = 2.0
+"""A profile whose p90 is over this many times its p10 was measured on a busy machine (warned)."""
+
+
+def profile_latency(model, store, policy, req: EvalRequest, budgets):
+    """``--latency profile[:REF]`` resolved from the store's profile records of this policy
+    (weights), exits, mode and ``--device``: each budget's median per chunk, or with ``REF`` its
+    ratio to the full budget's median measured in the same profile run (so a machine's load
+    cancels), times ``REF`` ms. One line naming the ``eebench profile`` command when absent."""
+    import dataclasses
+    import logging
+
+    from eebench.store import NO_EXITS
+
+    full = policy.full_budget
+    wanted = list(dict.fromkeys([*budgets, *([full] if model.reference_ms is not None else [])]))
+    prof = store.profiles(policy_id=policy.policy_id(), device=req.device, mode=req.mode)
+    prof = prof[prof["exits_id"].isin({policy.exits_id(), NO_EXITS}) & prof["latency_median_ms"].notna()]
+    rows = {}
+    ranked = prof.assign(_own=(prof["exits_id"] == policy.exits_id()).astype(int)).sort_values(["_own", "id"])
+    for r in ranked.itertuples(index=False):
+        rows[(int(r.V), int(r.A), int(r.D))] = r  # own exits win, then the newest
+    missing = [b for b in wanted if tuple(b.as_list()) not in rows]
+    if missing:
+        vads = " ".join(f"--vad {','.join(str(x) for x in b.as_list())}" for b in missing)
+        raise EEBenchError(f"--latency profile: the store has no {req.device} latency of {len(missing)} budget(s) "
+                           f"of {req.policy} in mode {req.mode}: run `eebench profile --policy {req.policy} {vads} "
+                           f"--device {req.device} --mode {req.mode}` first (same --results), or give --latency ms:X")
+    table, busy = {}, []
+    for b in budgets:
+        r = rows[tuple(b.as_list())]
+        ms = float(r.latency_median_ms)
+        if model.reference_ms is not None:
+            same_run = prof[(prof["run_id"] == r.run_id) & (prof["V"] == full.V) & (prof["A"] == full.A)
+                            & (prof["D"] == full.D)]
+            ref_row = same_run.iloc[-1] if len(same_run) else rows[tuple(full.as_list())]
+            ms = ms / float(ref_row["latency_median_ms"]) * model.reference_ms
+        table[",".join(str(x) for x in b.as_list())] = ms
+        if r.latency_p10_ms and r.latency_p90_ms and r.latency_p90_ms > BUSY_SPREAD * r.latency_p10_ms:
+            busy.append(str(b))
+    if busy:
+        logging.getLogger(__name__).warning(
+            "--latency profile: the profile of %s spreads over %.0fx between p10 and p90: the machine was busy when "
+            "it was measured (profile:REF takes ratios to the full budget, which a steady load cancels)",
+            ", ".join(busy), BUSY_SPREAD)
+    return dataclasses.replace(model, table=table, device=req.device)
 
 
 def check_budget_map(path: str, vads, policy: str, bench, refs, mode: str):

@@ -47,8 +47,8 @@ def test_migration_empties_controller_budgets_and_keeps_everything_else(v4):
     profiles = raw(v4, "SELECT * FROM profile_records")
     store = ResultsStore.open(v4)  # a writer: migrates in place
     assert (
-        raw(v4, "SELECT version FROM schema_version") == [(SCHEMA_VERSION,)] == [(6,)] and store.integrity_ok()
-    )  # v5, then v6 (budget_work)
+        raw(v4, "SELECT version FROM schema_version") == [(SCHEMA_VERSION,)] == [(7,)] and store.integrity_ok()
+    )  # v5, then v6 (budget_work), v7 (the execution condition)
     after = raw(v4, ROWS)
     assert [r[0] for r in after] == [r[0] for r in before]  # same rows, same ids
     for old, new in zip(before, after, strict=True):

@@ -6,6 +6,7 @@
     $ eebench eval --policy smolvla-libero-tiny -b metaworld --tasks reach-v3 \\
           --rename-map '{"observation.image": "observation.images.image"}'
     $ eebench eval --policy smolvla-tiny --tasks reach-v3 --controller adaptive-steps:threshold=0.05 --render fast
+    $ eebench eval --policy smolvla-tiny --tasks reach-v3 --vad 8,8,10 --execution rtc --latency ms:80 --render fast
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ def eval_command(
     ] = 0,
     device: options.Device = "cpu",
     mode: options.Mode = options.DEFAULT_MODE_CHOICE,
+    execution: options.Execution = options.ExecutionChoice.sync,
+    latency: options.Latency = None,
+    latency_scale: options.LatencyScale = 1.0,
+    control_hz: options.ControlHz = None,
     results: options.Results = None,
     as_json: options.Json = False,
 ) -> None:
@@ -96,6 +101,10 @@ def eval_command(
         results=results,
         mode=mode.value,
         rename_map=parse_rename_map(rename_map),
+        execution=execution.value,
+        latency=latency,
+        latency_scale=latency_scale,
+        control_hz=control_hz,
     )
     if controller is None:
         from eebench.evaluate import evaluate as run
@@ -106,7 +115,8 @@ def eval_command(
         print(json.dumps(summary))
         return
     table = Table(title=f"{policy} on {benchmark.value}", caption=(
-        f"{summary['render']}; {summary['mode']}; exits {summary['exits_id']}; {summary['written']} episodes written, "
+        f"{summary['render']}; {summary['mode']}; {_execution_caption(summary)}exits {summary['exits_id']}; "
+        f"{summary['written']} episodes written, "
         f"{summary['skipped']} already in {summary['store']}"))
     table.add_column("(V,A,D)", no_wrap=True)
     table.add_column("episodes", justify="right")
@@ -117,6 +127,15 @@ def eval_command(
     Console().print(table)
     for line in _announce_videos(summary.get("videos") or []):
         print(line)
+
+
+def _execution_caption(summary: dict) -> str:
+    """``async ms:80 x1 at 80 Hz, s=5; `` for a run with delays (nothing for sync)."""
+    ex = summary.get("execution") or {}
+    if ex.get("execution", "sync") == "sync":
+        return ""
+    return (f"{ex['execution']} {ex['latency_given']} x{ex['latency_scale']:g} at {ex['control_hz']:g} Hz, "
+            f"s={ex['executed_horizon']}; ")
 
 
 def _announce_videos(paths: list[str]) -> list[str]:

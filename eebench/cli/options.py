@@ -161,6 +161,42 @@ Controller = Annotated[
 ]
 
 
+class ExecutionChoice(str, Enum):
+    """How chunks meet the world (eebench.execution)."""
+
+    sync = "sync"
+    async_ = "async"
+    rtc = "rtc"
+
+
+Execution = Annotated[
+    ExecutionChoice,
+    typer.Option(
+        "--execution",
+        help="sync (the world waits for every chunk), async (the robot runs the previous chunk's next d actions "
+        "while a chunk is computed, then the new one from index d) or rtc (async with lerobot's real-time "
+        "chunking guidance); d = ceil(latency x scale x control rate). See docs/realtime.md.",
+    ),
+]
+Latency = Annotated[
+    str | None,
+    typer.Option(
+        "--latency",
+        help="async/rtc: each budget's per-chunk latency: ms:X (fixed), table:FILE (JSON {\"V,A,D\": ms}), "
+        "profile (the store's measured medians on --device) or profile:REF (their ratios to the full budget "
+        "times REF ms).",
+    ),
+]
+LatencyScale = Annotated[
+    float, typer.Option("--latency-scale", help="async/rtc: the latencies times K (0.5: hardware twice as fast).")
+]
+ControlHz = Annotated[
+    float | None,
+    typer.Option("--control-hz", help="async/rtc: the control rate f in Hz (default: the benchmark's, lerobot's env "
+                 "fps: Meta-World 80, LIBERO 20)."),
+]
+
+
 # ---- the store scope: which rows of the results store a report reads ----------------------------
 
 class FlopCount(str, Enum):

@@ -33,6 +33,10 @@ def evaluate_controller(req, show_progress: bool = True, backend=None) -> dict:
     from eebench.store import ResultsStore
 
     validate(req)  # the request's own checks, before anything heavy is imported
+    if req.execution != "sync":
+        raise EEBenchError(f"--execution {req.execution} runs fixed budgets (--vad, --budget-map) only: a "
+                           "controller's chunks are priced per chunk, which eebench does not do yet; run "
+                           "--controller under --execution sync")
     if req.vads or req.budget_map:
         raise EEBenchError(
             "give --controller, or --vad / --budget-map, not both (static budgets: --controller static:V,A,D)"
