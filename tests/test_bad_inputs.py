@@ -65,6 +65,7 @@ USAGE = [
     ("eval-mode-choice", ["eval", "--mode", "fast"], {}, ["--mode", "'truncate'"]),
     ("eval-batch-size-zero", ["eval", "--batch-size", "0"], {}, ["--batch-size", "greater than or equal to 1"]),
     ("merge-missing-argument", ["results", "merge", "--out", "{tmp}/all.sqlite"], {}, ["missing argument"]),
+    ("eval-execution-choice", ["eval", "--execution", "live"], {}, ["--execution", "'async'"]),
 ]
 VALIDATION = [
     ("eval-seed", ["eval", "--seed", "-5", "--results", "{store}"], {}, ["--seed -5", "4294967295"]),
@@ -414,6 +415,47 @@ VALIDATION = [
      ["results", "export", "{tmp}/out.csv", "--benchmark", "libero", "--results", "{store}"], {},
      ["unknown benchmark 'libero'", "metaworld"]),
 ]
+ASYNC = ["eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--vad", "4,6,3", "--execution", "async"]
+EXECUTION = [  # the execution options: refused before a model loads
+    ("eval-latency-without-async", ["eval", "--latency", "ms:10", "--results", "{store}"], {},
+     ["--latency", "--execution async"]),
+    ("eval-latency-scale-without-async", ["eval", "--latency-scale", "2", "--results", "{store}"], {},
+     ["--latency-scale", "--execution sync"]),
+    ("eval-async-without-latency", [*ASYNC, "--results", "{store}"], {}, ["--execution async needs --latency"]),
+    ("eval-latency-ms-malformed", [*ASYNC, "--latency", "ms:fast", "--results", "{store}"], {},
+     ["--latency ms:fast", "e.g. ms:80"]),
+    ("eval-latency-ms-negative", [*ASYNC, "--latency", "ms:-5", "--results", "{store}"], {},
+     ["--latency ms:-5", ">= 0"]),
+    ("eval-latency-unknown-kind", [*ASYNC, "--latency", "gpu:3", "--results", "{store}"], {},
+     ["--latency gpu:3", "ms:X", "table:FILE", "profile"]),
+    ("eval-latency-table-missing", [*ASYNC, "--latency", "table:{tmp}/nope.json", "--results", "{store}"], {},
+     ["no such file", "nope.json"]),
+    ("eval-latency-table-not-json", [*ASYNC, "--latency", "table:{file:t.json:8,8,10 50}", "--results", "{store}"],
+     {}, ["t.json is not JSON"]),
+    ("eval-latency-table-bad-key", [*ASYNC, "--latency", 'table:{file:t.json:{"8,8": 50}}', "--results", "{store}"],
+     {}, ["key '8,8' is not a budget"]),
+    ("eval-latency-table-bad-value",
+     [*ASYNC, "--latency", 'table:{file:t.json:{"4,6,3": -2}}', "--results", "{store}"], {},
+     ["latency of 4,6,3 is -2", ">= 0"]),
+    ("eval-latency-table-lacks-budget",
+     [*ASYNC, "--latency", 'table:{file:t.json:{"8,8,10": 50}}', "--results", "{store}"], {},
+     ["no latency for budget 4,6,3", "add \"4,6,3\""]),
+    ("eval-latency-scale-negative", [*ASYNC, "--latency", "ms:10", "--latency-scale", "-1", "--results", "{store}"],
+     {}, ["--latency-scale -1", "> 0"]),
+    ("eval-latency-scale-zero", [*ASYNC, "--latency", "ms:10", "--latency-scale", "0", "--results", "{store}"],
+     {}, ["--latency-scale 0", "> 0"]),
+    ("eval-control-hz-zero", [*ASYNC, "--latency", "ms:10", "--control-hz", "0", "--results", "{store}"],
+     {}, ["--control-hz 0", "> 0"]),
+    ("eval-latency-profile-absent", [*ASYNC, "--latency", "profile", "--results", "{store}"], {},
+     ["no cpu latency", "eebench profile --policy smolvla-tiny --vad 4,6,3"]),
+    ("eval-latency-profile-no-store", [*ASYNC, "--latency", "profile", "--results", "{tmp}/missing.sqlite"], {},
+     ["no results store", "eebench profile"]),
+    ("eval-latency-profile-bad-reference", [*ASYNC, "--latency", "profile:-1", "--results", "{store}"], {},
+     ["--latency profile:-1", "profile:397"]),
+    ("eval-controller-async",
+     ["eval", "--controller", "static:8,8,10", "--execution", "rtc", "--latency", "ms:10", "--results", "{store}"],
+     {}, ["--execution rtc", "--controller under --execution sync"]),
+]
 NO_GPU = [
     (f"{cmd}-cuda-without-gpu", [cmd, "--device", "cuda", *extra], {}, ["--device cuda", "no CUDA GPU"])
     for cmd, extra in [
@@ -474,6 +516,11 @@ def _fill(items, store: Path, tmp: Path):
             if "{" + name + "}" in x:
                 make(tmp / f"{name}.sqlite")
                 x = x.replace("{" + name + "}", str(tmp / f"{name}.sqlite"))
+        if "{file:" in x:  # {file:NAME:CONTENT}: a file NAME holding CONTENT, by its path
+            start = x.index("{file:")
+            name, _, content = x[start + 6: x.rindex("}")].partition(":")
+            (tmp / name).write_text(content)
+            x = x[:start] + str(tmp / name) + x[x.rindex("}") + 1:]
         if "{truncated}" in x:
             _truncated(store, tmp / "truncated.sqlite")
             x = x.replace("{truncated}", str(tmp / "truncated.sqlite"))
@@ -489,7 +536,7 @@ def _fill(items, store: Path, tmp: Path):
 
 
 @pytest.mark.parametrize(
-    "args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + NO_GPU]
+    "args, env, words", [pytest.param(a, e, w, id=i) for i, a, e, w in USAGE + VALIDATION + EXECUTION + NO_GPU]
 )
 def test_bad_input_is_one_line_and_changes_nothing(args, env, words, small_store, tmp_path, request):
     if "cuda-without-gpu" in request.node.callspec.id and _cuda():
