@@ -216,7 +216,9 @@ def test_a_v4_store_gains_budget_work_and_keeps_every_row(tmp_path):
     after = dump(path)
     assert after["version"] == [(SCHEMA_VERSION,)] and store.integrity_ok()
     assert [r[0] for r in after["episodes"]] == [r[0] for r in before["episodes"]]  # v5 rewrote V, A, D only
-    assert {r[-1] for r in after["episodes"]} == {None}  # v6: budget_work, NULL = every run from scratch
+    assert {r[0] for r in raw(path, "SELECT budget_work FROM episodes")} == {None}  # v6: NULL = every run from scratch
+    # v7: every older episode ran synchronously
+    assert set(raw(path, "SELECT execution, latency_model, chunk_delays FROM episodes")) == {("sync", "none", None)}
     run = store.start_run("eval", policy="p")
     work = {"8,8,2": {"prefix": 0.0, "denoising": 0.5}}
     store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", None, 0, 1000, True,

@@ -231,7 +231,8 @@ def export_cmd(
         if table == "episodes":
             if benchmark is not None and benchmark not in store.benchmarks():
                 raise unknown("benchmark", benchmark, store.benchmarks())
-            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode, controller=None)  # controllers too
+            # controllers and every execution mode too
+            df = store.episodes(benchmark=benchmark, policy=policy, mode=mode, controller=None, execution=None)
         elif table == "runs":
             df = store.runs()
         elif table == "profiles":

@@ -79,7 +79,7 @@ def seconds_per_step(store, policy: str) -> float | None:
     runs = mine if not mine.empty else runs
     if runs.empty:
         return None
-    episodes = store.episodes(mode=None)
+    episodes = store.episodes(mode=None, execution=None)  # every run's steps, with or without latency
     steps = episodes.groupby("run_id")["steps"].sum()
     wall = (pd.to_datetime(runs["ended_at"]) - pd.to_datetime(runs["started_at"])).dt.total_seconds()
     total_steps = float(sum(steps.get(r, 0) for r in runs["id"]))
