@@ -818,6 +818,15 @@ SPECS = [
     ("budget-syntax", 'budgets = ["1,2"]', ["'1,2' is not V,A,D"]),
     ("unknown-key", "episode = 3", ["'episode'", "did you mean 'episodes'"]),
     ("mode-typo", 'modes = ["trunc"]', ["did you mean 'truncate'"]),
+    ("execution-typo", 'execution = "asink"', ["did you mean 'async'"]),
+    ("execution-without-latency", 'execution = "async"', ["execution async needs latency"]),
+    ("latency-malformed", 'execution = "rtc"\nlatency = "ms:x"', ["latency ms:x", "e.g. ms:80"]),
+    ("latency-scale-negative", 'execution = "async"\nlatency = "ms:5"\nlatency_scale = -2',
+     ["latency_scale -2", "> 0"]),
+    ("latency-scale-string", 'latency_scale = "x"', ['latency_scale = "x"', "a number"]),
+    ("latency-without-execution", 'latency = "ms:5"', ["latency", "execution async"]),
+    ("profile-many-modes", 'execution = "async"\nlatency = "profile"\nmodes = ["exits", "truncate"]',
+     ["prices each budget in one mode"]),
 ]
 
 

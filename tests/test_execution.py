@@ -260,3 +260,30 @@ def test_a_latency_model_is_checked_against_every_budget_before_a_run():
     model.check_budgets([Budget(8, 8, 10)])
     with pytest.raises(EEBenchError, match="no latency for budget 4,6,3"):
         model.check_budgets([Budget(8, 8, 10), Budget(4, 6, 3)])
+
+
+def test_a_sweep_spec_names_its_execution_and_never_reuses_another_conditions_episodes(tmp_path):
+    from eebench.envs.rollout import EpisodeResult
+    from eebench.episodes import EpisodeLog, Unit
+    from eebench.store import ResultsStore
+    from eebench.sweep.run import SweepRequest, plan_sweep
+    from eebench.sweep.spec import builtin, from_dict
+
+    path = tmp_path / "s.sqlite"
+    smoke = builtin("smoke").replace(policy="smolvla-tiny")
+    plan = plan_sweep(SweepRequest(smoke, results=str(path)))
+    with ResultsStore.open(path) as store:  # the smoke sweep's episodes, stored as sync ones
+        log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits)
+        with log.recording(device="cpu") as rec:
+            for u in plan.units:
+                for i in u.episodes:
+                    rec.record(Unit(u.task, u.budget, u.mode, (i,)), EpisodeResult(
+                        u.task, "easy", i, 1000 + i, False, steps=20, reward=1.0, latency_ms=1.0, render="fast@64"))
+    assert plan_sweep(SweepRequest(smoke, results=str(path))).summary()["to_run"] == 0
+    late = smoke.replace(execution="async", latency="ms:40")
+    planned = plan_sweep(SweepRequest(late, results=str(path)))
+    assert planned.summary()["to_run"] == plan.summary()["episodes"] > 0
+    assert planned.execution.key()["latency_model"] == "ms:40" and planned.execution.horizon == 5
+    spec = from_dict({"policy": "smolvla-tiny", "execution": "rtc", "latency": "ms:10", "latency_scale": 2,
+                      "control_hz": 40}, "x")
+    assert (spec.execution, spec.latency_scale, spec.control_hz) == ("rtc", 2.0, 40.0)

@@ -89,6 +89,15 @@ def sweep_command(
             max=100,
         ),
     ] = None,
+    execution: Annotated[
+        options.ExecutionChoice | None,
+        typer.Option("--execution", help="sync, async or rtc, as eval's (overrides the spec's)."),
+    ] = None,
+    latency: options.Latency = None,
+    latency_scale: Annotated[
+        float | None, typer.Option("--latency-scale", help="async/rtc: the latencies times K (overrides the spec's).")
+    ] = None,
+    control_hz: options.ControlHz = None,
     device: options.Device = "cpu",
     results: options.Results = None,
     as_json: options.Json = False,
@@ -120,6 +129,10 @@ def sweep_command(
         look=render.value if render else None,
         image_size=image_size,
         rename_map=parse_rename_map(rename_map) if rename_map else None,
+        execution=execution.value if execution else None,
+        latency=latency,
+        latency_scale=latency_scale,
+        control_hz=control_hz,
     )
     req = SweepRequest(
         chosen,

@@ -14,8 +14,9 @@ units to a backend, and is the single writer of every finished episode to the re
 (The run is not a doctest: it rolls out 8 episodes in the Meta-World simulator.)
 
 A re-run of the same request skips what the store holds (same policy weights, exits, task,
-budget, mode, episode, seed, look and step limit), so an interrupted sweep resumes where it stopped; shards of
-one sweep (``shard="K/N"``) write disjoint episodes, and ``eebench results merge`` joins their stores.
+budget, mode, execution condition, episode, seed, look and step limit), so an interrupted sweep
+resumes where it stopped; shards of one sweep (``shard="K/N"``) write disjoint episodes, and
+``eebench results merge`` joins their stores.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import Any, Literal
 
 from eebench.backends import PolicyRecipe, Unit
 from eebench.errors import EEBenchError
+from eebench.execution import Execution
 from eebench.sweep.spec import SweepSpec, paper_exit_depths
 from eebench.sweep.units import expected_steps, plan_units, seconds_per_step, shard, sweep_budgets
 
@@ -75,6 +77,7 @@ class Plan:
     expert_exits: list[int] = field(default_factory=list)
     seconds_per_step: float | None = None
     estimate_s: float | None = None
+    execution: Execution = Execution()
 
     def summary(self) -> dict:
         spec = self.request.spec
@@ -98,6 +101,7 @@ class Plan:
             "expert_exits": self.expert_exits,
             "budgets": [b.as_list() for b in self.budgets],
             "modes": list(spec.modes),
+            "execution": self.execution.as_dict(),
             "units": len(self.units),
             "episodes": sum(len(u.episodes) for u in self.units),
             "stored": self.stored,
@@ -166,8 +170,9 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     if own:  # a plan only reads: a missing store holds nothing and is not created
         store = ResultsStore.open(req.results, create=False) if resolve_path(req.results).exists() else None
     try:
+        execution = _execution(spec, req, ep, bench, budgets, store)
         groups = {r.name: r.group for r in refs}
-        pending = units if store is None else EpisodeLog(store, who, groups, limits).pending(units)
+        pending = units if store is None else EpisodeLog(store, who, groups, limits, execution).pending(units)
         stored = sum(len(u.episodes) for u in units) - sum(len(u.episodes) for u in pending)
         sps = None if store is None else seconds_per_step(store, spec.policy)
         estimate = None
@@ -177,7 +182,23 @@ def plan_sweep(req: SweepRequest, store=None) -> Plan:
     finally:
         if own and store is not None:
             store.close()
-    return Plan(req, recipe, who, refs, budgets, limits, units, pending, stored, vlm, expert, sps, estimate)
+    return Plan(req, recipe, who, refs, budgets, limits, units, pending, stored, vlm, expert, sps, estimate, execution)
+
+
+def _execution(spec: SweepSpec, req: SweepRequest, ep, bench, budgets, store) -> Execution:
+    """The spec's execution condition, resolved as ``eval`` resolves its options (a ``profile``
+    latency from ``store``, in the spec's one mode)."""
+    from eebench.request import EvalRequest, resolve_execution
+
+    if spec.execution == "sync":
+        return Execution()
+    if str(spec.latency).startswith("profile") and store is None:
+        raise EEBenchError(f"latency = \"{spec.latency}\": no results store at {req.results or 'the default path'} "
+                           f"to read profiles from: run `eebench profile --policy {spec.policy}` first")
+    asked = EvalRequest(policy=spec.policy, benchmark=spec.benchmark, execution=spec.execution, latency=spec.latency,
+                        latency_scale=spec.latency_scale, control_hz=spec.control_hz, device=req.device,
+                        mode=spec.modes[0])
+    return resolve_execution(asked, ep, bench, budgets, store)
 
 
 def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_written=None) -> dict:
@@ -201,9 +222,10 @@ def run_sweep(req: SweepRequest, show_progress: bool = True, backend=None, on_wr
                 cpus_per_worker=req.cpus_per_worker,
             )
         job = UnitJob(
-            plan.policy, spec.benchmark, plan.identity.render, spec.seed, spec.max_steps, req.batch_size, req.threads
+            plan.policy, spec.benchmark, plan.identity.render, spec.seed, spec.max_steps, req.batch_size, req.threads,
+            execution=plan.execution,
         )
-        log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits)
+        log = EpisodeLog(store, plan.identity, {r.name: r.group for r in plan.refs}, plan.limits, plan.execution)
         done = produce(
             log,
             plan.units,

@@ -14,6 +14,10 @@ A TOML spec names everything that changes a result (keys not given take the defa
     look = "fast"
     image_size = 64
     max_steps = 30
+    execution = "async"          # sync (default) | async | rtc (docs/realtime.md)
+    latency = "ms:80"            # ms:X | table:FILE | profile[:REF]
+    latency_scale = 1.0
+    control_hz = 80              # default: the benchmark's control rate
 
 Built-in specs reproduce the paper's grids; their exit depths are the paper's "Training
 hyperparameters" table, which each family's adapter declares as fractions of its depth (SmolVLA
@@ -102,6 +106,15 @@ class SweepSpec:
     rename_map: dict[str, str] = dataclasses.field(default_factory=dict)
     """Observation keys to the policy's (as ``eval --rename-map``), e.g. a table
     ``[rename_map]`` with ``"observation.image" = "observation.images.image"``."""
+    execution: Literal["sync", "async", "rtc"] = "sync"
+    """How chunks meet the world (:mod:`eebench.execution`): ``sync``, or ``async``/``rtc`` with delays."""
+    latency: str | None = None
+    """``async``/``rtc``: each budget's per-chunk latency, as ``eval --latency`` (``ms:X``,
+    ``table:FILE``, ``profile[:REF]``)."""
+    latency_scale: float = 1.0
+    """``async``/``rtc``: the latencies times this factor."""
+    control_hz: float | None = None
+    """``async``/``rtc``: the control rate in Hz; None: the benchmark's."""
     description: str = ""
     """One line saying what the sweep reproduces (``--list``)."""
 
@@ -118,6 +131,7 @@ class SweepSpec:
         out = [_choice("benchmark", self.benchmark, BENCHMARKS), _choice("look", self.look, get_args(LookMode))]
         out += [_choice("axis", axis, get_args(Axis)) for axis in self.axes]
         out += [_choice("mode", mode, MODES) for mode in self.modes]
+        out.append(_execution_problem(self))
         if isinstance(self.exit_depths, str):
             out.append(_choice("exit_depths", self.exit_depths, get_args(ExitDepths)))
         elif not self.exit_depths or any(d < 1 for d in self.exit_depths):
@@ -154,6 +168,23 @@ class SweepSpec:
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _execution_problem(spec: SweepSpec) -> str:
+    """'' when the spec's execution fields fit together (``eval``'s checks), else their one line."""
+    from eebench.request import check_execution_request
+
+    if spec.execution not in ("sync", "async", "rtc"):
+        return _choice("execution", spec.execution, ("sync", "async", "rtc"))
+    try:
+        check_execution_request(spec.execution, spec.latency, spec.latency_scale, spec.control_hz, spec.policy or "")
+    except EEBenchError as err:
+        return str(err).replace("--execution", "execution").replace("--latency-scale", "latency_scale") \
+            .replace("--latency", "latency").replace("--control-hz", "control_hz")
+    if spec.execution != "sync" and str(spec.latency).startswith("profile") and len(spec.modes) > 1:
+        return ("latency = \"profile\" prices each budget in one mode: give one mode, or latency = \"ms:X\" or "
+                "\"table:FILE\"")
+    return ""
 
 
 class SpecError(EEBenchError):
@@ -198,6 +229,9 @@ def _conform(key: str, value: Any, hint: Any) -> tuple[Any, str]:
         return dict(value) if fits else value, "" if fits else f"{key} = {_toml(value)}: give {_what(hint)}"
     if origin is Literal:
         return value, "" if isinstance(value, str) else f"{key} = {_toml(value)}: give {_what(hint)}"
+    if hint is float:  # TOML's 2 is an integer, and a fine factor
+        fits = isinstance(value, int | float) and not isinstance(value, bool)
+        return (float(value) if fits else value), "" if fits else f"{key} = {_toml(value)}: give {_what(hint)}"
     fits = isinstance(value, hint) and not (hint is int and isinstance(value, bool))
     return value, "" if fits else f"{key} = {_toml(value)}: give {_what(hint)}"
 
@@ -213,7 +247,7 @@ def _what(hint: Any) -> str:
         return "a table of strings"
     if origin is Literal:
         return " or ".join(f'"{a}"' for a in args)
-    return {int: "an integer", str: "a string", bool: "true or false"}[hint]
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}[hint]
 
 
 def _toml(value: Any) -> str:
