@@ -287,3 +287,68 @@ def test_a_sweep_spec_names_its_execution_and_never_reuses_another_conditions_ep
     spec = from_dict({"policy": "smolvla-tiny", "execution": "rtc", "latency": "ms:10", "latency_scale": 2,
                       "control_hz": 40}, "x")
     assert (spec.execution, spec.latency_scale, spec.control_hz) == ("rtc", 2.0, 40.0)
+
+
+# ---- the report ----------------------------------------------------------------------------------
+
+def _realtime_store(path):
+    """Two budgets on 4 (task, seed) episodes, under sync and one async condition: the full budget
+    loses 2 of 4 successes to latency (d = 32, every chunk stale), the cheap one keeps its 3."""
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    late = Execution("async", parse_latency("ms:397"), 1.0, 80, 5).key()
+    outcomes = {  # (budget, condition) -> success per episode
+        ((8, 8, 10), "sync"): [1, 1, 1, 0], ((8, 8, 10), "async"): [1, 0, 0, 0],
+        ((4, 6, 3), "sync"): [1, 1, 1, 0], ((4, 6, 3), "async"): [1, 1, 1, 0],
+    }
+    delays = {(8, 8, 10): [0, 32, 32], (4, 6, 3): [0, 7, 7]}
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="p")
+        for (budget, condition), wins in outcomes.items():
+            for i, ok in enumerate(wins):
+                extra = {} if condition == "sync" else {**late, "chunk_delays": delays[budget],
+                                                        "stale_chunks": 2 if budget == (8, 8, 10) else 0}
+                store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(*budget),
+                                                     i, 1000 + i, bool(ok), steps=20, render="fast@64",
+                                                     step_limit=20, **extra))
+
+
+def test_the_realtime_report_pairs_each_budget_against_sync_and_the_full_budget(tmp_path):
+    from helpers import invoke
+
+    path = tmp_path / "s.sqlite"
+    _realtime_store(path)
+    res = invoke("realtime", "metaworld", "--results", path, "--out", tmp_path / "plots", "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    rows = {(r["condition"], tuple(r["budget"])): r for r in doc["rows"]}
+    assert set(rows) == {("sync", (8, 8, 10)), ("sync", (4, 6, 3)), ("async ms:397 x1 @80Hz s=5", (8, 8, 10)),
+                         ("async ms:397 x1 @80Hz s=5", (4, 6, 3))}
+    full, cheap = rows[("async ms:397 x1 @80Hz s=5", (8, 8, 10))], rows[("async ms:397 x1 @80Hz s=5", (4, 6, 3))]
+    assert (full["rate"], full["median_delay"], full["stale_share"]) == (0.25, 32, 1.0)
+    assert (cheap["rate"], cheap["median_delay"], cheap["stale_share"]) == (0.75, 7, 0.0)
+    assert full["vs_sync"]["difference"] == -0.5 and full["vs_sync"]["pairs"] == 4
+    assert cheap["vs_sync"]["difference"] == 0.0
+    assert cheap["vs_full"]["difference"] == 0.5  # the cheap budget beats the full one once latency counts
+    assert rows[("sync", (4, 6, 3))]["vs_full"]["difference"] == 0.0 and rows[("sync", (8, 8, 10))]["vs_sync"] is None
+    assert sorted(Path(f).name for f in doc["files"]) == ["realtime_metaworld.pdf", "realtime_metaworld.png"]
+    table = invoke("realtime", "metaworld", "--results", path, "--out", tmp_path / "plots")
+    assert table.returncode == 0 and "async ms:397" in table.stdout and "+50" in table.stdout, table.stdout
+
+
+def test_the_realtime_report_without_async_episodes_is_one_line(tmp_path):
+    from helpers import invoke
+
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path = tmp_path / "s.sqlite"
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="p")
+        store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(8, 8, 10), 0, 1000,
+                                             True, render="fast@64", step_limit=20))
+    before = path.read_bytes()
+    res = invoke("realtime", "metaworld", "--results", path, "--out", tmp_path / "plots")
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert "eebench eval --policy p --execution async" in lines[0]
+    assert path.read_bytes() == before and not (tmp_path / "plots").exists()

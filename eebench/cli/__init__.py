@@ -26,6 +26,7 @@ SUBCOMMAND_MODULES = [
     "eebench.cli.ablation",
     "eebench.cli.compose",
     "eebench.cli.controllers",
+    "eebench.cli.realtime",
     "eebench.cli.testbed",
     "eebench.cli.sweep",
     "eebench.cli.report",
