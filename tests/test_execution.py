@@ -216,6 +216,30 @@ def test_rtc_passes_the_delay_and_the_leftover_on_every_chunk_after_the_first():
     assert all(kwargs == {} for kwargs in policy.calls)  # naive async: never
 
 
+def test_episodes_that_ended_get_no_rows_and_the_running_ones_keep_their_own_leftover():
+    from eebench.envs.realtime import RealtimeActions
+
+    calls = []
+
+    def predict(batch, noise=None, **kwargs):  # chunk k, row r: actions (k, r, i)
+        k, rows = len(calls), batch["rows"]
+        calls.append(kwargs)
+        i = torch.arange(10, dtype=torch.float32)
+        return torch.stack([torch.stack([torch.full_like(i, k), torch.full_like(i, r), i], -1) for r in rows])
+
+    policy = SimpleNamespace(config=SimpleNamespace(chunk_size=10, n_action_steps=5), predict_action_chunk=predict)
+    act = RealtimeActions(policy, SimpleNamespace(draw=lambda rows=None: None), 2, rtc=True)
+    for _ in range(5):
+        act({"rows": [0, 1]}, [0, 1], 2)
+    first = act({"rows": [1]}, [1], 2)  # episode 0 ended: the model runs row 1 only
+    assert first.tolist() == [[0, 0, 5], [0, 1, 5]]  # the leftover: each episode's own chunk 0
+    assert calls[1]["prev_chunk_left_over"].tolist() == [[[0, 1, i] for i in range(5, 10)]]  # row 1's alone
+    for _ in range(2):
+        act({"rows": [1]}, [1], 2)
+    new = act({"rows": [1]}, [1], 2)  # after d = 2 steps the new chunk from index 2, zeros for the ended row
+    assert new.tolist() == [[0, 0, 0], [1, 1, 3]]
+
+
 # ---- lerobot's guidance through eebench's budgets ------------------------------------------------
 
 @pytest.mark.parametrize("preset", ["smolvla-tiny", "pi05-tiny", "pi0-tiny"])
