@@ -69,3 +69,23 @@ def make_store(path: Path, cells, profiles=(), episodes: int = 6, wins=outcome, 
         if profiles:
             write_profiles(store, profiles, gflops_scale)
     return path
+
+
+def write_async_episodes(store: ResultsStore, budgets, episodes: int = 6, seed: int = 1000,
+                         render: str = "fast@64") -> None:
+    """Mode ``exits`` episodes of ``budgets`` under ``async`` at a fixed 397 ms per chunk (80 Hz, s=5):
+    the full budget's chunks are 32 steps late and fail every third episode more than under sync."""
+    key = {"execution": "async", "latency_model": "ms:397", "latency_scale": 1.0, "control_hz": 80.0,
+           "executed_horizon": 5}
+    run = store.start_run("eval", policy=POLICY, exits_id="none", device="cpu",
+                          argv=["eebench", "eval", "--policy", POLICY, "--execution", "async", "--latency", "ms:397"])
+    recs = []
+    for b in budgets:
+        d = 32 if tuple(b) == FULL else 16
+        for ti, (group, task) in enumerate(TASKS):
+            for e in range(episodes):
+                ok = outcome(ti, b, "exits", seed + e) and not (tuple(b) == FULL and e % 3 == 0)
+                recs.append(EpisodeRecord(POLICY, "none", "metaworld", group, task, Budget(*b), e, seed + e, ok, 10,
+                                          1.0, 5.0, render=render, **key, chunk_delays=[0, d], stale_chunks=1))
+    store.add_episodes(run, recs)
+    store.finish_run(run, "ok")

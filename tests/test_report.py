@@ -7,7 +7,7 @@ import json
 import re
 
 import pytest
-from analysis_data import FULL, make_store
+from analysis_data import FULL, make_store, write_async_episodes
 from browser import chromium, render
 from helpers import invoke
 
@@ -23,7 +23,8 @@ CELLS = [
 ]
 PROFILES = [(FULL, "exits"), *((b, "exits") for b in AXIS), ((16, 16, 5), "exits"), ((16, 16, 2), "exits"),
             ((8, 16, 10), "no-kv-synthesis"), ((4, 16, 10), "no-kv-synthesis")]
-PARTS = ["summary", "heatmap", "pareto", "truncation", "ablation_kv", "compose", "best_held_out", "controllers"]
+PARTS = ["summary", "heatmap", "pareto", "truncation", "ablation_kv", "compose", "best_held_out", "controllers",
+         "realtime"]
 
 
 def report(store, out, *extra):
@@ -34,6 +35,10 @@ def report(store, out, *extra):
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     store = make_store(root / "r.sqlite", CELLS, PROFILES, episodes=6)
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(store) as s:
+        write_async_episodes(s, [FULL, AXIS[0]])
     proc = report(store, root / "out")
     assert proc.returncode == 0, proc.stderr
     return root / "out", proc
@@ -41,7 +46,7 @@ def written(tmp_path_factory):
 
 def test_report_fills_every_part_with_command_runs_and_power(written):
     out, proc = written
-    assert "8 of 8 parts filled" in proc.stdout
+    assert "9 of 9 parts filled" in proc.stdout
     md = (out / "report.md").read_text()
     page = (out / "report.html").read_text()
     for key in PARTS:
@@ -72,7 +77,7 @@ def test_report_renders_in_headless_chromium(written):
     page = render(out / "report.html")
     assert page.errors == []
     n_img = (out / "report.html").read_text().count("<img ")
-    assert n_img == 4 and len(page.images) == n_img  # heatmap, Pareto, truncation, controllers
+    assert n_img == 5 and len(page.images) == n_img  # heatmap, Pareto, truncation, controllers, realtime
     assert all(i["complete"] and i["width"] > 100 for i in page.images), page.images
     shot = Image.open(io.BytesIO(page.screenshot)).convert("L")
     low, high = shot.getextrema()

@@ -2,7 +2,8 @@
 
 Parts, in the paper's order (:data:`PARTS`): the summary with paired differences to the full
 budget, the per-task heatmap, the Pareto curves, early exits against layer truncation, the KV-cache
-synthesis ablation, the joint composition, the held-out per-task best, and the controllers. Each
+synthesis ablation, the joint composition, the held-out per-task best, the controllers, and success
+in real time (budgets under ``async``/``rtc`` execution, :mod:`eebench.analysis.realtime`). Each
 part carries the command that reproduces it, the runs behind it (their revisions and dates) and its
 power statement (the smallest difference its pairs detect at 80% power); a part the store cannot
 fill says so and names the command that would fill it (the analysis's own one-line error).
@@ -12,7 +13,7 @@ script), its markdown twin ``report.md`` (figures beside it under ``figures/``),
 JSON document and markdown table as ``<part>.json`` / ``<part>.md``.
 
     >>> [p.key for p in PARTS]
-    ['summary', 'heatmap', 'pareto', 'truncation', 'ablation_kv', 'compose', 'best_held_out', 'controllers']
+    ['summary', 'heatmap', 'pareto', 'truncation', 'ablation_kv', 'compose', 'best_held_out', 'controllers', 'realtime']
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ class PartSpec:
     command: str  # the eebench words, before BENCH and the scope options
     modes: tuple[str, ...] = ("exits",)
     controllers: bool = False  # reads controller episodes too
+    executions: bool = False  # reads the episodes of every execution mode
 
 
 PARTS = (
@@ -54,6 +56,7 @@ PARTS = (
     PartSpec("compose", "Base and joint budget", "compose"),
     PartSpec("best_held_out", "Per-task best budget, in-sample and held out", "best"),
     PartSpec("controllers", "Compute controllers against the static budgets", "controllers", controllers=True),
+    PartSpec("realtime", "Success in real time: budgets while the robot keeps moving", "realtime", executions=True),
 )
 
 
@@ -133,6 +136,7 @@ def build_report(store: ResultsStore, benchmark: str, options: ScopeOptions, fig
         "compose": lambda: _compose(store, benchmark, options, scheme),
         "best_held_out": lambda: _best(store, benchmark, options, scheme),
         "controllers": lambda: _controllers(store, benchmark, options, scheme, figures_dir),
+        "realtime": lambda: _realtime(store, benchmark, options, figures_dir),
     }
     extra = {"compose": f" --held-out --folds {scheme.folds} --repeats {scheme.repeats}",
              "best_held_out": f" --held-out --folds {scheme.folds} --repeats {scheme.repeats}",
@@ -159,7 +163,8 @@ def runs_behind(store: ResultsStore, scope, spec: PartSpec) -> list[dict]:
     ids: set[int] = set()
     for mode in spec.modes:
         ep = store.episodes(benchmark=scope.benchmark, policy_id=scope.policy_id, render=scope.render, mode=mode,
-                            step_limit=scope.step_limit, controller=None if spec.controllers else "static")
+                            step_limit=scope.step_limit, controller=None if spec.controllers else "static",
+                            execution=None if spec.executions else "sync")
         ids |= set(int(x) for x in ep[ep["exits_id"].isin({scope.exits_id, NO_EXITS})]["run_id"])
     prof = store.profiles(policy_id=scope.policy_id, mode=None)  # the costs beside the success
     ids |= set(int(x) for x in prof[prof["exits_id"].isin({scope.exits_id, NO_EXITS})]["run_id"])
@@ -290,6 +295,17 @@ def _controllers(store, benchmark, options, scheme, figures_dir):
     power = (f"each row - {doc['reference'] or 'the held-out best static budget'}, paired per (task, seed): the pairs "
              f"detect {_range((r.get('vs_best_static') or {}).get('detectable') for r in doc['rows'])} at 80% power")
     return doc, controllers_markdown(doc), [f for f in files if f.suffix == ".png"], power
+
+
+def _realtime(store, benchmark, options, figures_dir):
+    from eebench.analysis.realtime import realtime_document
+    from eebench.analysis.tables import realtime_markdown
+
+    doc = realtime_document(store, benchmark, options, figures_dir)
+    detectable = [p.get("detectable") for r in doc["rows"] for p in (r["vs_sync"], r["vs_full"]) if p]
+    power = ("each budget paired against itself under sync and against the full budget under the same condition, "
+             f"per (task, seed): the pairs detect {_range(detectable)} at 80% power")
+    return doc, realtime_markdown(doc), [Path(f) for f in doc["files"] if f.endswith(".png")], power
 
 
 # ---- writing ----------------------------------------------------------------------------------

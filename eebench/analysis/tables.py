@@ -89,6 +89,23 @@ def kv_markdown(doc: dict) -> str:
                    "ΔSR pp [95%]", "pairs", "detects (pp)"], rows)
 
 
+def realtime_markdown(doc: dict) -> str:
+    """Success per execution condition and budget (``eebench realtime``)."""
+    def paired(p):
+        if not p or not p["pairs"]:
+            return "-"
+        return (f"{_num(p['difference'], '+.1f', 100)} [{_num(p['ci_low'], '+.1f', 100)}, "
+                f"{_num(p['ci_high'], '+.1f', 100)}]")
+
+    rows = [[r["condition"], "({},{},{})".format(*r["budget"]),
+             f"{_num(r['rate'], '.1f', 100)} [{_num(r['ci_low'], '.1f', 100)}, {_num(r['ci_high'], '.1f', 100)}]",
+             f"{r['successes']}/{r['episodes']}", _num(r["median_delay"], "g"),
+             _num(r["stale_share"], ".0f", 100) + "%",
+             paired(r["vs_sync"]), paired(r["vs_full"])] for r in doc["rows"]]
+    return _table(["condition", "budget", "success (%) [95% CI]", "episodes", "median d", "stale chunks",
+                   "vs sync pp [95%]", "vs full pp [95%]"], rows)
+
+
 def compose_markdown(doc: dict) -> str:
     """The base and the joint budget (``eebench compose``), the joint's success in-sample."""
     rows = []
