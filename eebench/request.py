@@ -188,8 +188,9 @@ def profile_latency(model, store, policy, req: EvalRequest, budgets):
         if model.reference_ms is not None:
             same_run = prof[(prof["run_id"] == r.run_id) & (prof["V"] == full.V) & (prof["A"] == full.A)
                             & (prof["D"] == full.D)]
-            ref_row = same_run.iloc[-1] if len(same_run) else rows[tuple(full.as_list())]
-            ms = ms / float(ref_row["latency_median_ms"]) * model.reference_ms
+            reference = (float(same_run.iloc[-1]["latency_median_ms"]) if len(same_run)
+                         else float(rows[tuple(full.as_list())].latency_median_ms))  # else the newest full budget's
+            ms = ms / reference * model.reference_ms
         table[",".join(str(x) for x in b.as_list())] = ms
         if r.latency_p10_ms and r.latency_p90_ms and r.latency_p90_ms > BUSY_SPREAD * r.latency_p10_ms:
             busy.append(str(b))

@@ -79,6 +79,11 @@ def test_profile_latencies_come_from_the_store_as_medians_or_ratios_to_the_full_
         assert model.table == {"4,6,3": 100.0} and model.label.startswith("profile:cpu:")
         scaled = profile_latency(parse_latency("profile:200"), store, ep, req, [Budget(4, 6, 3), ep.full_budget])
         assert scaled.table == {"4,6,3": 50.0, "8,8,10": 200.0} and scaled.label != model.label
+        other_run = store.start_run("profile", policy="smolvla-tiny", device="cpu")  # a budget profiled alone
+        store.add_profile(other_run, ProfileRecord("smolvla-tiny", "none", Budget(2, 4, 1), "cpu", "float32",
+                                                   latency_median_ms=20.0, policy_id=ep.policy_id()))
+        alone = profile_latency(parse_latency("profile:200"), store, ep, req, [Budget(2, 4, 1)])
+        assert alone.table == {"2,4,1": 10.0}  # its ratio to the newest full budget's median
         with pytest.raises(EEBenchError, match="eebench profile --policy smolvla-tiny --vad 2,2,1"):
             profile_latency(parse_latency("profile"), store, ep, req, [Budget(2, 2, 1)])
         other = EvalRequest(policy="smolvla-tiny", execution="async", latency="profile", device="cuda")
