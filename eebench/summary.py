@@ -144,6 +144,10 @@ def load_scope(
                                f"choose --mode {others[0]}, or run `eebench eval --mode {mode}`")
         raise unknown("benchmark", benchmark, store.benchmarks())
     df = store.episodes(benchmark=benchmark, mode=mode)
+    if df.empty and not store.episodes(benchmark=benchmark, mode=mode, execution=None).empty:
+        raise EEBenchError(f"no sync episodes of {benchmark} in {store.path}, only async/rtc ones (reports read sync "
+                           "episodes, the realtime report pairs against them): run `eebench eval` with the default "
+                           "--execution sync first")
     policy_id, policy = _choose_policy(df, policy)
     df = df[df["policy_id"] == policy_id]
     exit_ids = sorted(set(df["exits_id"]) - {NO_EXITS}) or [NO_EXITS]

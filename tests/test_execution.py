@@ -381,3 +381,21 @@ def test_the_realtime_report_without_async_episodes_is_one_line(tmp_path):
     assert res.returncode == 2 and len(lines) == 1, res.stderr
     assert "eebench eval --policy p --execution async" in lines[0]
     assert path.read_bytes() == before and not (tmp_path / "plots").exists()
+
+
+def test_a_store_with_only_async_episodes_is_one_line_for_every_report(tmp_path):
+    from helpers import invoke
+
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path = tmp_path / "s.sqlite"
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="p")
+        store.add_episode(run, EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(8, 8, 10), 0, 1000,
+                                             True, render="fast@64", step_limit=20, chunk_delays=[0, 1],
+                                             **Execution("async", parse_latency("ms:5"), 1.0, 80, 5).key()))
+    for command in (["results", "summary", "metaworld"], ["pareto", "metaworld"], ["realtime", "metaworld"]):
+        res = invoke(*command, "--results", path)
+        lines = [line for line in res.stderr.splitlines() if line.strip()]
+        assert res.returncode == 2 and len(lines) == 1, (command, res.stderr)
+        assert "no sync episodes of metaworld" in lines[0] and "--execution sync" in lines[0]
