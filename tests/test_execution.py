@@ -399,3 +399,23 @@ def test_a_store_with_only_async_episodes_is_one_line_for_every_report(tmp_path)
         lines = [line for line in res.stderr.splitlines() if line.strip()]
         assert res.returncode == 2 and len(lines) == 1, (command, res.stderr)
         assert "no sync episodes of metaworld" in lines[0] and "--execution sync" in lines[0]
+
+
+def test_a_profile_measured_on_a_busy_machine_is_warned_about(tmp_path, caplog):
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.request import EvalRequest, profile_latency
+    from eebench.store import ProfileRecord, ResultsStore
+
+    ep = ExitedPolicy.load("smolvla-tiny", meta=True)
+    req = EvalRequest(policy="smolvla-tiny", execution="async", latency="profile")
+    with ResultsStore.open(tmp_path / "s.sqlite") as store:
+        run = store.start_run("profile", policy="smolvla-tiny", device="cpu")
+        for budget, (p10, p90) in ((ep.full_budget, (90.0, 110.0)), (Budget(4, 6, 3), (25.0, 90.0))):
+            store.add_profile(run, ProfileRecord("smolvla-tiny", "none", budget, "cpu", "float32",
+                                                 latency_median_ms=p90, latency_p10_ms=p10, latency_p90_ms=p90,
+                                                 policy_id=ep.policy_id()))
+        with caplog.at_level("WARNING", logger="eebench.request"):
+            profile_latency(parse_latency("profile"), store, ep, req, [ep.full_budget])
+            assert not caplog.records  # a steady profile
+            profile_latency(parse_latency("profile"), store, ep, req, [Budget(4, 6, 3)])
+        assert len(caplog.records) == 1 and "(4,6,3)" in caplog.text and "busy" in caplog.text
