@@ -88,6 +88,7 @@ from eebench.store.migrations import (
     migrate_v4_profile_identity,
     migrate_v5_controller_budgets,
     migrate_v6_budget_work,
+    migrate_v7_execution,
     upgrade,
 )
 from eebench.store.records import (
@@ -112,6 +113,8 @@ from eebench.store.results_store import (
 from eebench.store.schema import (
     CONTROLLER_COLUMNS,
     EPISODE_COLUMNS,
+    EXECUTION_COLUMNS,
+    EXECUTION_KEY,
     GFLOPS_COLUMNS,
     NO_EXITS,
     PROFILE_COLUMNS,
@@ -129,6 +132,8 @@ __all__ = [
     "DEFAULT_PATH",
     "ENV_VAR",
     "EPISODE_COLUMNS",
+    "EXECUTION_COLUMNS",
+    "EXECUTION_KEY",
     "MIGRATIONS",
     "NO_EXITS",
     "GFLOPS_COLUMNS",
@@ -154,6 +159,7 @@ __all__ = [
     "migrate_v4_profile_identity",
     "migrate_v5_controller_budgets",
     "migrate_v6_budget_work",
+    "migrate_v7_execution",
     "name_policy_id",
     "policy_identity",
     "resolve_path",
