@@ -48,6 +48,7 @@ nav:
       - Controllers: controllers.md
       - Serving: serving.md
       - The testbed: testbed.md
+      - Success in real time: realtime.md
   - Maintaining eebench:
       - Architecture and layers: architecture.md
       - Adding a policy family: adding-a-family.md

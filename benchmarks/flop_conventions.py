@@ -12,7 +12,6 @@ Writes results/benchmarks/flop_conventions.{md,json}.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import os
 import sys
@@ -84,11 +83,13 @@ def _g(n: int) -> str:
     return f"{n * 1e-9:.1f}"
 
 
-def markdown(data: dict, command: str, seconds: float, machine: str, date: str) -> str:
+def markdown(data: dict, prov: dict, seconds: float, versions: str) -> str:
+    from _provenance import made_by
+
     lines = [
         "# FLOP conventions: profiler, complete and fvcore on the same call",
         "",
-        f"Made by `{command}` on {date} in {seconds:.0f} s ({machine}). Each policy at its full budget, batch 1, "
+        f"{made_by(prov)} Counting took {seconds:.0f} s ({versions}). Each policy at its full budget, batch 1, "
         "one action-generation call on the meta device (real geometry, random weights, the presets' inputs). "
         "GFLOPs = 1e9 FLOPs.",
         "",
@@ -133,13 +134,11 @@ def main(argv=None) -> None:
     ap.add_argument("--policies", nargs="*", default=list(POLICIES))
     ap.add_argument("--out", default="results/benchmarks/flop_conventions")
     args = ap.parse_args(argv)
-    import platform
-
     import torch
+    from _provenance import provenance
 
     torch.set_num_threads(1)
-    command = "PYTHONPATH=. nice -n 19 python benchmarks/flop_conventions.py" + (
-        "" if args.policies == list(POLICIES) else " --policies " + " ".join(args.policies))
+    prov = provenance("benchmarks/flop_conventions.py", sys.argv[1:] if argv is None else argv)
     t0 = time.perf_counter()
     data = {}
     for policy in args.policies:
@@ -147,13 +146,14 @@ def main(argv=None) -> None:
         data[policy] = count(policy)
         print(f"{policy}: counted in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     seconds = time.perf_counter() - t0
-    machine = f"{platform.platform()}, torch {torch.__version__}, fvcore 0.1.5"
-    date = dt.date.today().isoformat()
+    from importlib.metadata import version
+
+    versions = f"torch {torch.__version__}, fvcore {version('fvcore')}, transformers {version('transformers')}"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"command": command, "seconds": seconds, "machine": machine,
-                                                    "date": date, "records": data}, indent=1))
-    md = markdown(data, command, seconds, machine, date)
+    out.with_suffix(".json").write_text(json.dumps({"provenance": prov, "seconds": seconds, "versions": versions,
+                                                    "records": data}, indent=1))
+    md = markdown(data, prov, seconds, versions)
     out.with_suffix(".md").write_text(md)
     print(md)
 
