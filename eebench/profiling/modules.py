@@ -32,6 +32,7 @@ breakdown is attributed exactly as the profiler convention's is.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -218,7 +219,10 @@ def count_modules(ep, budget, batch: dict | None = None, noise=None, mode: str =
     hooks = []
     meta = meta_device() if on_meta(ep) else contextlib.nullcontext()
     try:
-        with meta, tracing(), torch.no_grad(), ep.adapter.phase_hooks(), phases.tracking(_RangeListener()):
+        with warnings.catch_warnings(), meta, tracing(), torch.no_grad(), ep.adapter.phase_hooks(), \
+                phases.tracking(_RangeListener()):
+            # fvcore 0.1.5 calls torch.jit.script (deprecated in torch 2.11) for its own helpers
+            warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*torch.jit.script.*")
             # after the adapter's phase hooks, so a module marked as a phase is seen inside it
             hooks = [m.register_forward_pre_hook(seen) for m in names]
             analysis = FlopCountAnalysis(module, inputs)
