@@ -98,19 +98,68 @@ def test_every_part_of_the_key_and_the_versions_matter(tmp_path, monkeypatch):
     assert store.count(key).totals["profiler"] == 9
 
 
-def test_a_checkpoint_directory_is_keyed_by_its_config_and_weights_file(tmp_path):
+def test_a_checkpoint_directory_is_keyed_by_its_config_and_weights_content(tmp_path):
+    import os
+
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     (ckpt / "config.json").write_text('{"type": "smolvla"}')
-    (ckpt / "model.safetensors").write_bytes(b"x" * 10)
+    weights = ckpt / "model.safetensors"
+    weights.write_bytes(b"x" * 10)
     first = caching.policy_key(str(ckpt))
-    (ckpt / "model.safetensors").write_bytes(b"y" * 11)  # retrained at the same path
+    assert caching.policy_key(str(ckpt)) == first
+    stamp = weights.stat()
+    weights.write_bytes(b"y" * 10)  # other weights of the same size, the modification time restored
+    os.utime(weights, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    assert weights.stat().st_mtime_ns == stamp.st_mtime_ns and caching.policy_key(str(ckpt)) != first
+    weights.write_bytes(b"x" * 10)
+    (ckpt / "config.json").write_text('{"type": "smolvla", "n_action_steps": 3}')  # reconfigured
     assert caching.policy_key(str(ckpt)) != first
     assert caching.policy_key("lerobot/smolvla_base") is None  # a hub id is never cached
     from eebench.errors import EEBenchError
 
     with pytest.raises(EEBenchError, match="no exits checkpoint"):
         caching.policy_key("smolvla-tiny", exits=tmp_path / "nope")
+
+
+@pytest.mark.parametrize("garbage", ["[]", "null", "7", '{"key": 1}', "wrong fields", "unknown field",
+                                     "missing field", "wrong type", "value null"])
+def test_an_entry_of_another_shape_is_a_miss(tmp_path, garbage):
+    """Valid JSON that is not an entry this version writes is counted again, never a traceback."""
+    store = caching.CountCache(tmp_path)
+    key = caching.count_key(caching.policy_key("smolvla-tiny"), Budget(4, 6, 3), 8, "exits", "float32", "meta")
+    store.put_count(key, _count(7))
+    [path] = tmp_path.glob("count-*.json")
+    entry = json.loads(path.read_text())
+    value = entry["value"]
+    text = {"wrong fields": json.dumps({**entry, "value": {"a": 1}}),
+            "unknown field": json.dumps({**entry, "value": {**value, "surprise": 1}}),
+            "missing field": json.dumps({**entry, "value": {k: v for k, v in value.items() if k != "totals"}}),
+            "wrong type": json.dumps({**entry, "value": {**value, "count_s": "slow"}}),
+            "value null": json.dumps({**entry, "value": None})}.get(garbage, garbage)
+    path.write_text(text)
+    assert store.count(key) is None
+    store.put_count(key, _count(9))  # the recount overwrites it
+    assert store.count(key).totals["profiler"] == 9
+
+
+def test_a_shape_entry_of_another_shape_is_recounted_through_the_cli(tmp_path):
+    """`profile --device meta` over cache entries of the wrong shape counts again (exit 0), and refreshes them."""
+    from helpers import invoke
+
+    env = {"EEBENCH_HOME": tmp_path / "home"}
+    args = ["profile", "--device", "meta", "--vad", "4,6,3", "--json", "--results", tmp_path / "p.sqlite"]
+    first = invoke(*args, env=env)
+    assert first.returncode == 0, first.stderr
+    entries = sorted((tmp_path / "home" / "cache" / "flops").rglob("*.json"))
+    assert {p.name.split("-")[0] for p in entries} == {"shape", "count"}
+    for path, garbage in zip(entries, ("[]", "null")):
+        path.write_text(garbage)
+    again = invoke(*args, env=env)
+    assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr
+    counted = json.loads(again.stdout)["records"]
+    assert {r["flops_from"] for r in counted} == {"counted"}
+    assert all(isinstance(json.loads(path.read_text()).get("value"), dict) for path in entries)  # refreshed
 
 
 @pytest.mark.parametrize("name", ["eebench.profiling.cache", "eebench.policies.exits_files"])

@@ -39,9 +39,10 @@ from eebench.policies.exits_files import (  # noqa: F401  (re-exported: the chec
     EXITS_WEIGHTS,
     check_exits_base,
     exits_weight_names,
+    exits_weights_hash,
     read_exits_meta,
 )
-from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash
+from eebench.policies.load import LoadedPolicy, load_policy, state_dict_hash, weights_revision
 from eebench.provenance import name_policy_id
 
 
@@ -253,9 +254,11 @@ class ExitedPolicy:
     def policy_id(self) -> str:
         """The identity of the base weights, which keys episodes and profiles in the results store.
 
-        A preset's fingerprint or a checkpoint directory's ``model.safetensors`` hash (so a
-        checkpoint retrained at the same path gets new rows), else the hash of the loaded state
-        dict; only a policy loaded without weights (meta) and without either falls back to its name.
+        A preset's fingerprint, or a checkpoint's ``model.safetensors`` hash together with the hash of
+        what else it carries that changes actions (``config.json``'s behaviour fields, the processors:
+        :func:`eebench.policies.load.checkpoint_revision`), so a checkpoint retrained or reconfigured at
+        the same path gets new rows; else the hash of the loaded state dict; only a policy loaded
+        without weights (meta) and without either falls back to its name.
         """
         if self.loaded.revision:
             return self.loaded.revision
@@ -300,7 +303,8 @@ class ExitedPolicy:
         mine = self.base_identity()
         check_exits_base(meta, mine["base_family"], mine["base_structure_hash"], directory, self.loaded.source)
         theirs_w, mine_w = meta.get("base_weights_hash"), mine["base_weights_hash"]
-        if theirs_w and mine_w is None and meta.get("base_revision") != self.loaded.revision:
+        same_weights = weights_revision(meta.get("base_revision")) == weights_revision(self.loaded.revision)
+        if theirs_w and mine_w is None and not same_weights:
             # On the meta device there are no weights to hash: a preset's weights follow from its
             # fingerprint, so only exits made elsewhere need the real weights built to compare.
             from eebench.policies.load import load_policy
@@ -319,8 +323,9 @@ class ExitedPolicy:
             )
         weights = Path(directory) / EXITS_WEIGHTS
         device = next(self.policy.parameters()).device
-        # the id is the hash recorded at save time, so a meta-device load names the same exits
-        self._exits_hash = meta.get("exits_hash") or "unknown"
+        # the id is the weights file's content hash (read from the file, so a meta-device load names
+        # the same exits); for an untouched folder it is the exits_hash recorded when it was saved
+        self._exits_hash = exits_weights_hash(directory)
         self.exits_source = str(directory)
         if device.type != "meta":
             try:

@@ -12,6 +12,13 @@ loading, every tensor of the policy's state dict is checked against ``model.safe
 warning when the state dict does not load, so a partial checkpoint is an error here, naming the
 tensors. What differs per family (how a preset is built, what a checkpoint carries beside
 lerobot's files) comes from ``eebench/policies/<family>/build.py`` and ``checkpoint.py``.
+
+A loaded policy's ``revision`` (its ``policy_id`` in the results store) is its identity: a
+preset's fingerprint (every field of the preset), or for a checkpoint (a directory or a hub id)
+``sha256:<weights>+config:<behaviour>`` (:func:`checkpoint_revision`): the hash of
+``model.safetensors`` and the hash of everything else lerobot reads that can change the actions,
+in canonical form, so an edit of ``n_action_steps`` is a new id and a re-indented ``config.json``
+is not (:func:`behaviour_identity` says which fields count).
 """
 
 from __future__ import annotations
@@ -31,6 +38,19 @@ from eebench.policies.presets import PRESETS, Preset, get_preset
 
 WEIGHTS_FILE = "model.safetensors"  # lerobot's SAFETENSORS_SINGLE_FILE
 CONFIG_FILE = "config.json"
+# The processors lerobot's make_pre_post_processors reads beside the config (its default pipeline names);
+# their steps' state files (normalisation statistics) are named inside them.
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
+# config.json fields that cannot change a loaded policy's actions: where it is published (the hub's
+# bookkeeping), what it was fine-tuned from (lerobot loads the weights given, never these), the device
+# (eebench sets it from --device), and the optimiser's and scheduler's settings (training only).
+# Every other field counts, including ones only training reads (freeze_*, train_*): when in doubt, a
+# field is part of the identity, since a needless new id costs a re-run and a missing one a stale result.
+NON_BEHAVIOUR_FIELDS = frozenset(
+    {"push_to_hub", "repo_id", "private", "tags", "license", "pretrained_path", "pretrained_revision", "device"}
+)
+NON_BEHAVIOUR_PREFIXES = ("optimizer_", "scheduler_")
+CONFIG_ID_MARK = "+config:"  # between the weights' hash and the behaviour's in a checkpoint's revision
 
 
 @dataclass
@@ -198,7 +218,7 @@ def _load_pretrained(path_or_id: str, source: str, device: str) -> LoadedPolicy:
     weights = _weights_file(path_or_id)
     loaded_count = check_weights_loaded(policy, weights, source)
     freeze(policy)
-    revision = _file_revision(weights)
+    revision = checkpoint_revision(path_or_id)
     return LoadedPolicy(
         policy.to(device),
         pre,
@@ -276,11 +296,103 @@ def _names(names: list[str], limit: int = 5) -> str:
 
 
 def _file_revision(weights: Path) -> str:
+    return "sha256:" + file_sha256(weights)[:16]
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file's bytes, read in 1 MiB blocks (a multi-GiB checkpoint never sits in memory)."""
     h = hashlib.sha256()
-    with weights.open("rb") as f:
+    with Path(path).open("rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    return "sha256:" + h.hexdigest()[:16]
+    return h.hexdigest()
+
+
+def checkpoint_revision(path_or_id: str) -> str:
+    """A checkpoint's identity: ``sha256:<weights, 16 hex>+config:<behaviour, 12 hex>``.
+
+    The weights are ``model.safetensors``' bytes; the behaviour is :func:`behaviour_identity` of the
+    files beside it (a directory's, or for a hub id the local cache's). Torch-free: the FLOP cache
+    keys checkpoints by it without building anything.
+    """
+    return _file_revision(_weights_file(path_or_id)) + CONFIG_ID_MARK + behaviour_identity(
+        lambda name: _checkpoint_file(path_or_id, name))
+
+
+def weights_revision(revision: str | None) -> str | None:
+    """The weights' part of a revision (a preset's fingerprint is all weights: returned as it is).
+
+    >>> weights_revision("sha256:0123456789abcdef+config:0123456789ab")
+    'sha256:0123456789abcdef'
+    """
+    return revision.split(CONFIG_ID_MARK)[0] if revision else revision
+
+
+def behaviour_config(config: dict) -> dict:
+    """``config.json`` without the fields that cannot change actions (:data:`NON_BEHAVIOUR_FIELDS`).
+
+    >>> behaviour_config({"type": "smolvla", "n_action_steps": 5, "repo_id": "me/x", "optimizer_lr": 1e-4})
+    {'type': 'smolvla', 'n_action_steps': 5}
+    """
+    return {k: v for k, v in config.items() if k not in NON_BEHAVIOUR_FIELDS and not k.startswith(NON_BEHAVIOUR_PREFIXES)}
+
+
+def behaviour_identity(read) -> str:
+    """12 hex digits over what a checkpoint carries beside its weights that can change its actions.
+
+    ``read(name)`` gives a file's path (or None when absent). Counted: ``config.json``
+    (:func:`behaviour_config`), the processors (:data:`PROCESSOR_FILES`: tokenizer, normalisation
+    and device steps with their settings) and the state files their steps name (normalisation
+    statistics, by content). JSON is parsed and dumped with sorted keys, so whitespace and key
+    order do not count; a file that is not JSON counts by its bytes (loading it then fails on its own).
+
+    >>> import json, tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "config.json").write_text(json.dumps({"type": "smolvla", "n_action_steps": 5}))
+    >>> a = behaviour_identity(lambda name: d / name if (d / name).exists() else None)
+    >>> _ = (d / "config.json").write_text(json.dumps({"n_action_steps": 5, "type": "smolvla"}, indent=4))
+    >>> a == behaviour_identity(lambda name: d / name if (d / name).exists() else None)
+    True
+    """
+    parts: dict = {}
+    config = _json_or_bytes(read(CONFIG_FILE))
+    parts[CONFIG_FILE] = behaviour_config(config) if isinstance(config, dict) else config
+    for name in PROCESSOR_FILES:
+        processor = _json_or_bytes(read(name))
+        if processor is None:
+            continue
+        parts[name] = processor
+        steps = processor.get("steps") if isinstance(processor, dict) else None
+        for step in steps if isinstance(steps, list) else []:
+            state = step.get("state_file") if isinstance(step, dict) else None
+            if isinstance(state, str):
+                found = read(state) if Path(state).name == state else None  # a plain name beside the file
+                parts[state] = file_sha256(found) if found is not None else None
+    text = json.dumps(parts, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _json_or_bytes(path: Path | None):
+    """A file's parsed JSON, else ``{"sha256": <its bytes'>}`` (None when there is no file)."""
+    if path is None:
+        return None
+    raw = Path(path).read_bytes()
+    try:
+        return json.loads(raw)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return {"not_json_sha256": hashlib.sha256(raw).hexdigest()}
+
+
+def _checkpoint_file(path_or_id: str, name: str) -> Path | None:
+    """A checkpoint's file ``name`` in its directory, or for a hub id in the local cache; None when absent."""
+    local = Path(path_or_id)
+    if local.is_dir():
+        path = local / name
+        return path if path.is_file() else None
+    from huggingface_hub import try_to_load_from_cache
+
+    cached = try_to_load_from_cache(path_or_id, name)
+    return Path(cached) if isinstance(cached, str) else None
 
 
 def _state_dict_error(err: Exception) -> str:

@@ -15,8 +15,10 @@ never sees half of one):
 
 * a **shape**: what a policy is without its weights: depths, attached exit depths, the full
   budget, parameter counts (base and per exit), the profiling inputs and the weights' identity.
-  Keyed by the policy's declared geometry (a preset's fingerprint, or a checkpoint's
-  ``config.json`` bytes and its weights file's size and modification time) and the exit depths.
+  Keyed by the policy's declared geometry and content (a preset's fingerprint, or a checkpoint's
+  ``config.json`` bytes and its identity: the hash of its weights' bytes and of what else changes its
+  actions, :func:`eebench.policies.load.checkpoint_revision`; never a file's size or modification
+  time, which another file can share) and the exit depths.
 * a **count**: one budget's FLOPs in both conventions (per phase) and its analytic count. Keyed by
   the shape's key, the inputs (prompt length), the budget, the run mode, the dtype and device type.
 
@@ -24,7 +26,9 @@ Every key also holds what could change a count without changing those: the versi
 lerobot and transformers, and a hash of eebench's own counting and policy code
 (``eebench/profiling``, ``eebench/policies``, ``phases.py``, ``mode.py``, ``budget.py``), so an
 edit to the code or an upgrade is a miss, never a stale answer. A hub id is never cached (its
-identity needs lerobot to resolve). ``--no-cache`` recounts and refreshes the entries.
+identity needs lerobot to resolve). ``--no-cache`` recounts and refreshes the entries. An entry
+that is not what this version writes (unreadable, not JSON, JSON of another shape, a field
+missing, unknown or of another type) is a miss: counted again and overwritten.
 """
 
 from __future__ import annotations
@@ -93,7 +97,7 @@ def policy_key(source: str, exits: str | Path | None = None) -> dict | None:
     """The declared identity of ``source`` (and the exit depths of ``exits``), or None when it has none
     short of loading it (a hub id). Bad input fails here, in one line, as loading would."""
     from eebench.policies.exits_files import exits_weight_names, read_exits_meta
-    from eebench.policies.load import CONFIG_FILE, WEIGHTS_FILE, check_checkpoint_directory
+    from eebench.policies.load import CONFIG_FILE, check_checkpoint_directory, checkpoint_revision
     from eebench.policies.presets import PRESETS
 
     depths = None
@@ -108,10 +112,11 @@ def policy_key(source: str, exits: str | Path | None = None) -> dict | None:
         if not path.is_dir():
             return None
         check_checkpoint_directory(path, source)
-        weights = (path / WEIGHTS_FILE).stat()
+        # by content: the weights' bytes are hashed on every lookup (a size and mtime can be restored
+        # on other weights); the identity is the one the stored shape's policy_id carries
         key = {"checkpoint": str(path.resolve()),
                "config_sha256": hashlib.sha256((path / CONFIG_FILE).read_bytes()).hexdigest(),
-               "weights": [weights.st_size, weights.st_mtime_ns]}
+               "identity": checkpoint_revision(str(path))}
     return {**key, "exit_depths": depths}
 
 
@@ -214,11 +219,12 @@ class CountCache:
         path = self.root / self._name(kind, key)
         try:
             entry = json.loads(path.read_text())
-        except (OSError, ValueError):  # absent, or unreadable: count again (and overwrite it)
+        except (OSError, ValueError, RecursionError):  # absent, or unreadable: count again (and overwrite it)
             return None
-        if entry.get("key") != key or entry.get("versions") != versions():  # a hash collision, or a stray file
-            return None
-        return entry["value"]
+        if not isinstance(entry, dict) or entry.get("key") != key or entry.get("versions") != versions():
+            return None  # another shape, a hash collision, or a stray file
+        value = entry.get("value")
+        return value if isinstance(value, dict) else None
 
     def _put(self, kind: str, key: dict, value: dict) -> None:
         try:
@@ -234,20 +240,60 @@ class CountCache:
                   "(set EEBENCH_HOME to a writable directory)", file=sys.stderr)
 
     def shape(self, key: dict) -> PolicyShape | None:
-        value = self._get("shape", key)
+        value = _fields_of(PolicyShape, self._get("shape", key))
         return None if value is None else PolicyShape(**value)
 
     def put_shape(self, key: dict, shape: PolicyShape) -> None:
         self._put("shape", key, asdict(shape))
 
     def count(self, key: dict) -> Count | None:
-        value = self._get("count", key)
+        value = _fields_of(Count, self._get("count", key), stored_without=("source",))
         return None if value is None else Count(**value, source="cache")
 
     def put_count(self, key: dict, count: Count) -> None:
         value = asdict(count)
         del value["source"]
         self._put("count", key, value)
+
+
+def _fields_of(cls, value: dict | None, stored_without: tuple[str, ...] = ()) -> dict | None:
+    """``value`` when it holds exactly the fields of dataclass ``cls`` an entry stores, each of its
+    declared type (``int``, ``list[int]``, ``dict | None``, ...: the outer type is checked), else None.
+
+    >>> _fields_of(Count, {"totals": {}, "gflops": {}, "analytic": None, "count_s": 1.5})["count_s"]
+    1.5
+    >>> _fields_of(Count, {"totals": [], "gflops": {}, "analytic": None, "count_s": 1.5}) is None
+    True
+    """
+    import dataclasses
+    import typing
+
+    if not isinstance(value, dict):
+        return None
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in stored_without}
+    required = {n for n, f in fields.items()
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    if not required <= value.keys() <= fields.keys():
+        return None
+    return value if all(_is_a(value[n], hints[n]) for n in value) else None
+
+
+def _is_a(item, hint) -> bool:
+    """Is ``item`` (decoded JSON) of type ``hint``'s outer type (a bool is no number here)?"""
+    import types
+    import typing
+
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_is_a(item, h) for h in typing.get_args(hint))
+    outer = typing.get_origin(hint) or hint
+    if outer is type(None):
+        return item is None
+    if outer is float:
+        return isinstance(item, (int, float)) and not isinstance(item, bool)
+    if outer is int:
+        return isinstance(item, int) and not isinstance(item, bool)
+    return isinstance(item, outer) if isinstance(outer, type) else True
 
 
 def describe(source: str, exits: str | Path | None = None, cache: bool = True) -> PolicyShape:

@@ -331,12 +331,10 @@ def profile_budgets(
 
 
 def _exits_id(exits) -> str:
-    """As ExitedPolicy.exits_id, from the checkpoint's exits.json (the hash recorded when it was saved)."""
-    if exits is None:
-        return "untrained"
-    from eebench.policies.exits_files import read_exits_meta
+    """As ExitedPolicy.exits_id, from the checkpoint's weights file (no torch needed)."""
+    from eebench.policies.exits_files import exits_id
 
-    return "exits:" + (read_exits_meta(exits).get("exits_hash") or "unknown")
+    return exits_id(exits)
 
 
 def _call(model: _Model, budget, lang_tokens: int, mode: str):
