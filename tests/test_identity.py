@@ -146,3 +146,37 @@ def test_the_exits_file_hash_is_the_state_dicts_for_every_dtype(tmp_path):
         (tmp_path / "exits.safetensors").write_bytes(garbage)
         with pytest.raises(EEBenchError, match="cannot read exit weights"):
             exits_weights_hash(tmp_path)
+
+
+def test_one_dataset_one_id_whatever_the_hash_seed(tmp_path):
+    """`testbed demos` under PYTHONHASHSEED 1 and 2 writes the same data (lerobot's meta/stats.json in
+    another key order) and gets one dataset id. The expert's episodes come from the same saved task
+    parts (the command resumes from them), so no simulator runs: what is under test is the writing."""
+    import os
+    import subprocess
+
+    import numpy as np
+    from helpers import CLI, cli_env
+
+    from eebench.controllers.calibrate import dataset_identity
+    from eebench.testbed.demos import Demo, save_part
+
+    rng = np.random.default_rng(0)
+    demos = [Demo("reach-v3", seed, rng.integers(0, 255, (6, 64, 64, 3), dtype=np.uint8),
+                  rng.standard_normal((6, 4), dtype=np.float32), rng.uniform(-1, 1, (6, 4)).astype(np.float32))
+             for seed in (0, 1)]
+    runs = {}
+    for seed in (1, 2):
+        out = tmp_path / f"hashseed-{seed}" / "demos"
+        save_part(out.with_name("demos.parts") / "reach-v3.npz", demos, tried=2)
+        env = {**cli_env(), "PYTHONHASHSEED": str(seed), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        runs[seed] = (out, subprocess.Popen([*CLI, "testbed", "demos", "--tasks", "reach", "-n", "2", "--workers",
+                                             "1", "--out", str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                                            stderr=subprocess.PIPE, text=True))
+    for out, proc in runs.values():
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+    (one, _), (two, _) = runs.values()
+    assert json.loads((one / "meta" / "stats.json").read_text()) == json.loads((two / "meta" / "stats.json").read_text())
+    assert dataset_identity(one, [0, 5, 11]) == dataset_identity(two, [0, 5, 11])
+    assert dataset_identity(one, [0, 5, 11]) != dataset_identity(one, [0, 5])

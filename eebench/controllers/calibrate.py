@@ -49,14 +49,54 @@ def choose_threshold(candidates: Iterable[float], cost: Callable[[float], float]
 
 
 def dataset_identity(root: Path, frames: list[int]) -> str:
-    """name@hash/frames: the dataset's metadata files and the frames used, hashed."""
+    """name@hash/frames: the dataset's metadata (``meta/``) by content, and the frames used, hashed.
+
+    Content, not bytes: a JSON file counts as its parsed value dumped with sorted keys, a parquet
+    file as its table (columns sorted by name, values and types, without the writer's schema
+    metadata), anything else by its bytes; so identical data has one id however its writer ordered
+    keys (lerobot's ``meta/stats.json`` follows Python's hash randomisation) or stamped its files.
+
+        >>> import json, tempfile, pathlib
+        >>> root = pathlib.Path(tempfile.mkdtemp()) / "demos"; (root / "meta").mkdir(parents=True)
+        >>> _ = (root / "meta" / "stats.json").write_text(json.dumps({"b": 1, "a": [2]}))
+        >>> first = dataset_identity(root, [0, 5])
+        >>> _ = (root / "meta" / "stats.json").write_text(json.dumps({"a": [2], "b": 1}, indent=4))
+        >>> dataset_identity(root, [0, 5]) == first, first.startswith("demos@"), first.endswith("/2")
+        (True, True, True)
+    """
     h = hashlib.sha256()
     for path in sorted((root / "meta").rglob("*")):
         if path.is_file():
             h.update(path.relative_to(root).as_posix().encode())
-            h.update(path.read_bytes())
+            h.update(_canonical_content(path))
     h.update(json.dumps(frames).encode())
     return f"{root.name}@{h.hexdigest()[:12]}/{len(frames)}"
+
+
+def _canonical_content(path: Path) -> bytes:
+    """A metadata file's content in a canonical form (see :func:`dataset_identity`), prefixed by what it is."""
+    raw = path.read_bytes()
+    if path.suffix == ".json":
+        try:
+            return b"json:" + json.dumps(json.loads(raw), sort_keys=True, separators=(",", ":")).encode()
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            pass
+    if path.suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        try:
+            table = pq.read_table(path)
+        except (pa.ArrowException, OSError):
+            table = None
+        if table is not None:
+            table = table.select(sorted(table.column_names)).replace_schema_metadata(None).combine_chunks()
+            table = pa.Table.from_arrays(table.columns, schema=pa.schema([f.remove_metadata() for f in table.schema]))
+            sink = pa.BufferOutputStream()
+            with pa.ipc.new_stream(sink, table.schema) as writer:
+                writer.write_table(table)
+            return b"table:" + sink.getvalue().to_pybytes()
+    return b"bytes:" + raw
 
 
 @dataclass(frozen=True)

@@ -334,7 +334,8 @@ def behaviour_config(config: dict) -> dict:
     >>> behaviour_config({"type": "smolvla", "n_action_steps": 5, "repo_id": "me/x", "optimizer_lr": 1e-4})
     {'type': 'smolvla', 'n_action_steps': 5}
     """
-    return {k: v for k, v in config.items() if k not in NON_BEHAVIOUR_FIELDS and not k.startswith(NON_BEHAVIOUR_PREFIXES)}
+    return {k: v for k, v in config.items()
+            if k not in NON_BEHAVIOUR_FIELDS and not k.startswith(NON_BEHAVIOUR_PREFIXES)}
 
 
 def behaviour_identity(read) -> str:

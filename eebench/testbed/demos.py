@@ -110,8 +110,6 @@ def collect_task(
     Returns ``{"task", "demos": [Demo], "tried": n, "seeds": [...]}``; with ``parts_dir`` the result
     is saved as ``<task>.npz`` (and loaded from there on a rerun).
     """
-    import numpy as np
-
     part = parts_dir / f"{ref.name}.npz" if parts_dir is not None else None
     if part is not None and part.exists():
         loaded = load_part(part)
@@ -149,14 +147,21 @@ def collect_task(
         )
     result = {"task": ref.name, "demos": demos, "tried": tried, "seeds": [d.seed for d in demos]}
     if part is not None:
-        part.parent.mkdir(parents=True, exist_ok=True)
-        tmp = part.with_suffix(".tmp.npz")
-        arrays = {"tried": np.array(tried), "seeds": np.array(result["seeds"])}
-        for i, d in enumerate(demos):
-            arrays[f"images_{i}"], arrays[f"states_{i}"], arrays[f"actions_{i}"] = d.images, d.states, d.actions
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, part)
+        save_part(part, demos, tried)
     return result
+
+
+def save_part(part: Path, demos: list[Demo], tried: int) -> None:
+    """A task's finished demos (and how many episodes the expert tried) as ``part`` (an ``.npz``), atomically."""
+    import numpy as np
+
+    part.parent.mkdir(parents=True, exist_ok=True)
+    tmp = part.with_suffix(".tmp.npz")
+    arrays = {"tried": np.array(tried), "seeds": np.array([d.seed for d in demos])}
+    for i, d in enumerate(demos):
+        arrays[f"images_{i}"], arrays[f"states_{i}"], arrays[f"actions_{i}"] = d.images, d.states, d.actions
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, part)
 
 
 def load_part(path: Path) -> dict:
