@@ -58,6 +58,17 @@ benchmark, task or controller spec). Changing a preset's weights or fingerprint 
 schema edit, but it changes ``policy_id``: its old episodes stay under the old id, on purpose
 (they measured other weights).
 
+The same rule covers what an identity is made of. A checkpoint's ``policy_id`` was once its
+``model.safetensors`` hash alone (``sha256:<16 hex>``); it is now that hash and the hash of its
+behaviour (``sha256:<16 hex>+config:<12 hex>``: ``config.json``'s fields that change actions
+and the processors, :func:`eebench.policies.load.checkpoint_revision`). No migration can give
+an old row the new form: which config the folder had when the row was measured was never
+recorded. So rows written before keep their weights-only id, valid for what they are (those
+weights, with the config of their day); reports and queries read them as before (``--policy``
+takes either id), and a new eval of the checkpoint runs its episodes again under the new id
+rather than trusting them. An exits id (``exits:<16 hex>``) is the hash of the exits' weights
+file in the form ``exits.json`` has always recorded, so an untouched exits folder keeps its id.
+
 How to write one (version N to N+1)
 -----------------------------------
 
