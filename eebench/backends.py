@@ -364,7 +364,15 @@ class _UnitActor:
 @dataclass
 class RayBackend:
     """Units over ``workers`` long-lived Ray actors, each with ``cpus_per_worker`` CPUs and
-    ``gpus_per_worker`` GPUs (fractions allowed, e.g. 0.25: four actors share one GPU)."""
+    ``gpus_per_worker`` GPUs (fractions allowed, e.g. 0.25: four actors share one GPU).
+
+    A unit goes only to an actor that has started (loaded its policy), and its episodes are handed
+    on only when the whole unit is back, so a lost actor (its node killed, say) loses its unit and
+    nothing else: the unit runs again on the next free actor, and a replacement actor is asked for.
+    A replacement the cluster has no room for (the lost node's CPUs are gone) is never waited on
+    while another actor can work: the run finishes on the actors that are left. Only when none is
+    left and none starts within ``start_timeout_s`` (or the cluster has no room for one at all)
+    does the run stop, in one line that says to re-run the same command (it resumes)."""
 
     workers: int = 2
     address: str | None = None
@@ -373,9 +381,11 @@ class RayBackend:
     max_retries: int = 3
     num_cpus: int | None = None  # a local instance's CPUs (None: Ray's own count)
     keep_actors: bool = False  # keep the actors (and their loaded policy) for the next run of the same job
-    actors: list = field(default_factory=list, repr=False)
+    start_timeout_s: float = 900.0  # how long a run with no working actor waits for one to start
+    actors: list = field(default_factory=list, repr=False)  # started: they take units
     job: UnitJob | None = field(default=None, repr=False)
     busy: dict = field(default_factory=dict, repr=False)  # ObjectRef -> (actor, unit)
+    starting: dict = field(default_factory=dict, repr=False)  # ObjectRef of its pid() -> actor not yet started
     startup_s: float | None = None
 
     def _connect(self, local_env: bool):
@@ -407,60 +417,107 @@ class RayBackend:
             self.startup_s = time.perf_counter() - t0
         return ray
 
-    def _new_actor(self, ray, job: UnitJob):
+    def _new_actor(self, ray, job: UnitJob) -> None:
+        """Ask for one more actor; it takes units once its ``pid()`` answers (its policy is loaded)."""
         remote = ray.remote(num_cpus=self.cpus_per_worker, num_gpus=self.gpus_per_worker)(_UnitActor)
-        return remote.remote(job)
+        actor = remote.remote(job)
+        self.starting[actor.pid.remote()] = actor
 
     def run(self, job: UnitJob, units: Sequence[Unit], on_episode: OnEpisode) -> None:
         if self.workers < 1:
             raise EEBenchError(f"--workers {self.workers}: give at least 1")
         ray = self._connect(local_env=self.address is None)
-        from ray.exceptions import RayActorError
-
         if job.threads is None:
             job = UnitJob(**{**job.__dict__, "threads": max(1, int(self.cpus_per_worker))})
         queue, retries = deque(units), {}
-        if self.job != job or not self.actors:
+        if self.job != job or not (self.actors or self.starting):
             self.close()
-            self.actors = [self._new_actor(ray, job) for _ in range(min(self.workers, len(units)))]
             self.job = job
+            for _ in range(min(self.workers, len(units))):
+                self._new_actor(ray, job)
         idle = deque(self.actors)
+        waiting_since = None
         try:
             while queue or self.busy:
                 while queue and idle:
                     actor, unit = idle.popleft(), queue.popleft()
                     self.busy[actor.run.remote(unit)] = (actor, unit)
-                ready, _ = ray.wait(list(self.busy), num_returns=1, timeout=1.0)
+                if self.busy or idle:
+                    waiting_since = None
+                else:  # units left, and no actor that has started: wait for one, within bounds
+                    waiting_since = waiting_since or time.monotonic()
+                    self._check_some_actor_can_start(ray, len(queue), time.monotonic() - waiting_since)
+                ready, _ = ray.wait([*self.busy, *self.starting], num_returns=1, timeout=1.0)
                 for ref in ready:
+                    if ref in self.starting:
+                        if self._started(ray, ref):
+                            idle.append(self.actors[-1])
+                        continue
                     actor, unit = self.busy.pop(ref)
-                    try:
-                        results = ray.get(ref)
-                    except RayActorError as err:
-                        retries[unit] = retries.get(unit, 0) + 1
-                        if retries[unit] > self.max_retries:
-                            raise EEBenchError(f"unit {unit.label} lost its actor {retries[unit]} times ({err}); "
-                                               "re-run the same command to resume") from None
+                    results = self._results(ray, ref, actor, unit, retries)
+                    if results is None:
                         queue.appendleft(unit)  # to the next free actor
-                        replacement = self._new_actor(ray, job)
-                        self.actors[self.actors.index(actor)] = replacement
-                        idle.append(replacement)
+                        self._new_actor(ray, job)
                         continue
                     for r in results:
                         on_episode(unit, r)
                     idle.append(actor)
         finally:
             self.busy = {}
+            for actor in self.starting.values():  # never started here: the next run asks for its own
+                ray.kill(actor)
+            self.starting = {}
             if not self.keep_actors:
                 self.close()
 
+    def _started(self, ray, ref) -> bool:
+        """A starting actor answered: it joins :attr:`actors` (True), or it died starting (False)."""
+        from ray.exceptions import RayActorError
+
+        actor = self.starting.pop(ref)
+        try:
+            ray.get(ref)
+        except RayActorError:
+            return False
+        self.actors.append(actor)
+        return True
+
+    def _results(self, ray, ref, actor, unit: Unit, retries: dict) -> list | None:
+        """The unit's results, or None when its actor was lost (the actor is dropped; the unit's
+        retries are counted, and past :attr:`max_retries` the run stops in one line)."""
+        from ray.exceptions import ObjectLostError, RayActorError
+
+        try:
+            return ray.get(ref)
+        except (RayActorError, ObjectLostError) as err:
+            retries[unit] = retries.get(unit, 0) + 1
+            if actor in self.actors:
+                self.actors.remove(actor)
+            ray.kill(actor)
+            if retries[unit] > self.max_retries:
+                raise EEBenchError(f"unit {unit.label} lost its actor {retries[unit]} times "
+                                   f"({str(err).splitlines()[0]}); re-run the same command to resume") from None
+            return None
+
+    def _check_some_actor_can_start(self, ray, left: int, waited_s: float) -> None:
+        """Every actor is lost and the replacements have not started: stop (one line) when the
+        cluster has no room for one at all, or none started within :attr:`start_timeout_s`."""
+        total = ray.cluster_resources()
+        room = total.get("CPU", 0.0) >= self.cpus_per_worker and total.get("GPU", 0.0) >= self.gpus_per_worker
+        if not self.starting or not room or waited_s > self.start_timeout_s:
+            why = ("the cluster has no node with room for one" if not room else
+                   f"none started within {self.start_timeout_s:.0f} s")
+            raise EEBenchError(f"no Ray actor is left to run the {left} units not yet done ({why}); "
+                               "re-run the same command to resume (add nodes, or fewer --cpus-per-worker)")
+
     def close(self) -> None:
         """Stop this backend's actors."""
-        if self.actors:
+        if self.actors or self.starting:
             import ray
 
-            for actor in self.actors:
+            for actor in [*self.actors, *self.starting.values()]:
                 ray.kill(actor)
-        self.actors, self.job = [], None
+        self.actors, self.starting, self.job = [], {}, None
 
     def busy_actors(self) -> list:
         """Actors running a unit right now (tests kill one of them)."""
