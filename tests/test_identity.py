@@ -95,6 +95,9 @@ def test_which_files_and_fields_make_a_checkpoints_identity(checkpoint):
     assert len({named, with_stats, other_stats}) == 3
     processor.write_text(json.dumps(pipeline, indent=3))  # re-indented: the same processors
     assert checkpoint_revision(str(checkpoint)) == other_stats
+    vlm = checkpoint / "vlm" / "config.json"  # the VLM's own config, which eebench loads from the checkpoint
+    vlm.write_text(json.dumps({**json.loads(vlm.read_text()), "tie_word_embeddings": True}))
+    assert checkpoint_revision(str(checkpoint)) != other_stats
 
 
 def test_exits_are_identified_by_their_weights_not_their_json(tmp_path):
@@ -173,10 +176,11 @@ def test_one_dataset_one_id_whatever_the_hash_seed(tmp_path):
         runs[seed] = (out, subprocess.Popen([*CLI, "testbed", "demos", "--tasks", "reach", "-n", "2", "--workers",
                                              "1", "--out", str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
                                             stderr=subprocess.PIPE, text=True))
-    for out, proc in runs.values():
+    for _, proc in runs.values():
         _, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err
     (one, _), (two, _) = runs.values()
-    assert json.loads((one / "meta" / "stats.json").read_text()) == json.loads((two / "meta" / "stats.json").read_text())
+    stats = [json.loads((root / "meta" / "stats.json").read_text()) for root in (one, two)]
+    assert stats[0] == stats[1]
     assert dataset_identity(one, [0, 5, 11]) == dataset_identity(two, [0, 5, 11])
     assert dataset_identity(one, [0, 5, 11]) != dataset_identity(one, [0, 5])

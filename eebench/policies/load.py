@@ -316,7 +316,7 @@ def checkpoint_revision(path_or_id: str) -> str:
     keys checkpoints by it without building anything.
     """
     return _file_revision(_weights_file(path_or_id)) + CONFIG_ID_MARK + behaviour_identity(
-        lambda name: _checkpoint_file(path_or_id, name))
+        lambda name: _checkpoint_file(path_or_id, name), _family_files(path_or_id))
 
 
 def weights_revision(revision: str | None) -> str | None:
@@ -338,14 +338,16 @@ def behaviour_config(config: dict) -> dict:
             if k not in NON_BEHAVIOUR_FIELDS and not k.startswith(NON_BEHAVIOUR_PREFIXES)}
 
 
-def behaviour_identity(read) -> str:
+def behaviour_identity(read, family_files: dict | None = None) -> str:
     """12 hex digits over what a checkpoint carries beside its weights that can change its actions.
 
     ``read(name)`` gives a file's path (or None when absent). Counted: ``config.json``
     (:func:`behaviour_config`), the processors (:data:`PROCESSOR_FILES`: tokenizer, normalisation
-    and device steps with their settings) and the state files their steps name (normalisation
-    statistics, by content). JSON is parsed and dumped with sorted keys, so whitespace and key
-    order do not count; a file that is not JSON counts by its bytes (loading it then fails on its own).
+    and device steps with their settings), the state files their steps name (normalisation
+    statistics, by content) and ``family_files`` (``{relative name: path}``: what eebench's family
+    code reads beside lerobot's files, :func:`_family_files`). JSON is parsed and dumped with sorted
+    keys, so whitespace and key order do not count; a file that is not JSON counts by its bytes
+    (loading it then fails on its own).
 
     >>> import json, tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -369,8 +371,31 @@ def behaviour_identity(read) -> str:
             if isinstance(state, str):
                 found = read(state) if Path(state).name == state else None  # a plain name beside the file
                 parts[state] = file_sha256(found) if found is not None else None
+    for name, path in sorted((family_files or {}).items()):
+        parts[name] = _json_or_bytes(path)
     text = json.dumps(parts, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _family_files(path_or_id: str) -> dict:
+    """``{relative name: path}`` of the files the checkpoint's family reads beside lerobot's
+    (``BEHAVIOUR_FILES`` of ``eebench/policies/<family>/checkpoint.py``: SmolVLA's ``vlm/``, the Gemma
+    families' geometry and ``tokenizer/``), every file of a directory; none for a hub id."""
+    local = Path(path_or_id)
+    if not local.is_dir():
+        return {}
+    try:
+        family = json.loads((local / CONFIG_FILE).read_text()).get("type")
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return {}
+    if family not in families():
+        return {}
+    found = {}
+    for name in getattr(family_module(family, "checkpoint"), "BEHAVIOUR_FILES", ()):
+        path = local / name
+        files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] * path.is_file()
+        found.update({f.relative_to(local).as_posix(): f for f in files})
+    return found
 
 
 def _json_or_bytes(path: Path | None):

@@ -18,6 +18,7 @@ from eebench.policies.gemma.geometry import REAL_PALIGEMMA, GemmaGeometry, PaliG
 
 GEOMETRY_FILES = ("eebench_geometry.json", "eebench_pi05.json")  # written, and read (the older name too)
 TOKENIZER_DIR = "tokenizer"  # beside a saved checkpoint: the local tokenizer its processor uses
+BEHAVIOUR_FILES = (*GEOMETRY_FILES, TOKENIZER_DIR)  # what loading reads beside lerobot's files
 
 
 def save_checkpoint(loaded, directory: str | Path) -> Path:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from eebench.policies.gemma import checkpoint as gemma
 
 save_checkpoint = gemma.save_checkpoint
+BEHAVIOUR_FILES = gemma.BEHAVIOUR_FILES
 
 
 def loading(path_or_id: str, config):

@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 LOCAL_VLM_DIR = "vlm"  # beside a saved checkpoint: the VLM model directory it was built with
+BEHAVIOUR_FILES = (LOCAL_VLM_DIR,)  # what loading reads beside lerobot's files (its config and tokenizer)
 
 
 def save_checkpoint(loaded, directory: str | Path) -> Path:
