@@ -31,7 +31,9 @@ actor dies goes back in the queue for another actor (a replacement actor is star
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -387,6 +389,7 @@ class RayBackend:
     busy: dict = field(default_factory=dict, repr=False)  # ObjectRef -> (actor, unit)
     starting: dict = field(default_factory=dict, repr=False)  # ObjectRef of its pid() -> actor not yet started
     startup_s: float | None = None
+    connected: bool = field(default=False, repr=False)  # this backend called ray.init (so it shuts Ray down)
 
     def _connect(self, local_env: bool):
         try:
@@ -415,6 +418,7 @@ class RayBackend:
                     if handler is not None:
                         signal.signal(signum, handler)
             self.startup_s = time.perf_counter() - t0
+            self.connected = True
         return ray
 
     def _new_actor(self, ray, job: UnitJob) -> None:
@@ -429,12 +433,19 @@ class RayBackend:
         ray = self._connect(local_env=self.address is None)
         if job.threads is None:
             job = UnitJob(**{**job.__dict__, "threads": max(1, int(self.cpus_per_worker))})
-        queue, retries = deque(units), {}
+        queue = deque(units)
         if self.job != job or not (self.actors or self.starting):
             self.close()
             self.job = job
             for _ in range(min(self.workers, len(units))):
                 self._new_actor(ray, job)
+        # Ray's driver prints the cluster's events (a node's death, with its log) to stdout from a thread
+        # of its own: they go to stderr, so stdout stays the command's (--json is one document)
+        with contextlib.redirect_stdout(sys.stderr):
+            self._run_units(ray, job, queue, on_episode)
+
+    def _run_units(self, ray, job: UnitJob, queue: deque, on_episode: OnEpisode) -> None:
+        retries: dict = {}
         idle = deque(self.actors)
         waiting_since = None
         try:
@@ -469,6 +480,9 @@ class RayBackend:
             self.starting = {}
             if not self.keep_actors:
                 self.close()
+                if self.connected:  # ends Ray's printing threads here, inside the redirect
+                    ray.shutdown()
+                    self.connected = False
 
     def _started(self, ray, ref) -> bool:
         """A starting actor answered: it joins :attr:`actors` (True), or it died starting (False)."""

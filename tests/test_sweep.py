@@ -146,6 +146,19 @@ def test_a_killed_ray_actor_loses_and_duplicates_nothing(local_store, ray_instan
     assert _rows(tmp_path / "killed.sqlite").equals(_rows(local_store))
 
 
+def test_actors_the_cluster_has_no_room_for_end_the_run_in_one_line(ray_instance, tmp_path):
+    """An actor asking for a GPU on a CPU-only cluster is never placed: the run stops (resume advice), never hangs."""
+    from eebench.backends import RayBackend
+    from eebench.sweep.run import run_sweep
+
+    with pytest.raises(EEBenchError, match="no Ray actor is left .*no node with room.*re-run the same command"):
+        run_sweep(_request(tmp_path, "gpu"), show_progress=False, backend=RayBackend(workers=1, gpus_per_worker=1))
+    from eebench.store import ResultsStore
+
+    with ResultsStore.open(tmp_path / "gpu.sqlite", create=False) as store:
+        assert store.runs()["status"].tolist() == ["failed"] and store.episodes(mode=None).empty
+
+
 def test_shards_merge_into_the_whole_sweep(local_store, tmp_path):
     from eebench.merge import merge_stores
     from eebench.sweep.run import run_sweep
