@@ -184,3 +184,30 @@ def test_one_dataset_one_id_whatever_the_hash_seed(tmp_path):
     assert stats[0] == stats[1]
     assert dataset_identity(one, [0, 5, 11]) == dataset_identity(two, [0, 5, 11])
     assert dataset_identity(one, [0, 5, 11]) != dataset_identity(one, [0, 5])
+
+
+def test_other_weights_of_the_same_size_and_time_are_another_policy_to_the_flop_cache(checkpoint, tmp_path):
+    """`profile --device meta` answers a checkpoint from the FLOP cache only for the same content:
+    weights replaced by others of the same size, their modification time restored, are counted as
+    the new weights (their id), never filed under the old one."""
+    import os
+
+    env = {"EEBENCH_HOME": tmp_path / "home"}
+    args = ["profile", "--policy", checkpoint, "--device", "meta", "--vad", "4,6,3", "--json",
+            "--results", tmp_path / "p.sqlite"]
+    first = invoke(*args, env=env)
+    assert first.returncode == 0, first.stderr
+    old_id = {r["policy_id"] for r in json.loads(first.stdout)["records"]}
+    weights = checkpoint / "model.safetensors"
+    stamp, size = weights.stat(), weights.stat().st_size
+    data = bytearray(weights.read_bytes())
+    data[-2] ^= 0x01  # another value in the last tensor: other weights, the same header and size
+    weights.write_bytes(bytes(data))
+    os.utime(weights, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    assert (weights.stat().st_size, weights.stat().st_mtime_ns) == (size, stamp.st_mtime_ns)
+    again = invoke(*args, env=env)
+    assert again.returncode == 0, again.stderr
+    new_id = {r["policy_id"] for r in json.loads(again.stdout)["records"]}
+    from eebench.policies.load import checkpoint_revision
+
+    assert len(old_id) == len(new_id) == 1 and new_id != old_id and new_id == {checkpoint_revision(str(checkpoint))}
