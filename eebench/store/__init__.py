@@ -60,8 +60,9 @@ schema edit, but it changes ``policy_id``: its old episodes stay under the old i
 
 The same rule covers what an identity is made of. A checkpoint's ``policy_id`` was once its
 ``model.safetensors`` hash alone (``sha256:<16 hex>``); it is now that hash and the hash of its
-behaviour (``sha256:<16 hex>+config:<12 hex>``: ``config.json``'s fields that change actions
-and the processors, :func:`eebench.policies.load.checkpoint_revision`). No migration can give
+behaviour (``sha256:<16 hex>+config:<12 hex>``: ``config.json``'s fields that change actions,
+the processors and what eebench's family code loads beside them,
+:func:`eebench.policies.load.checkpoint_revision`). No migration can give
 an old row the new form: which config the folder had when the row was measured was never
 recorded. So rows written before keep their weights-only id, valid for what they are (those
 weights, with the config of their day); reports and queries read them as before (``--policy``
