@@ -16,7 +16,7 @@ lerobot's files) comes from ``eebench/policies/<family>/build.py`` and ``checkpo
 A loaded policy's ``revision`` (its ``policy_id`` in the results store) is its identity: a
 preset's fingerprint (every field of the preset), or for a checkpoint (a directory or a hub id)
 ``sha256:<weights>+config:<behaviour>`` (:func:`checkpoint_revision`): the hash of
-``model.safetensors`` and the hash of everything else lerobot reads that can change the actions,
+``model.safetensors`` and the hash of everything else loaded with it that can change the actions,
 in canonical form, so an edit of ``n_action_steps`` is a new id and a re-indented ``config.json``
 is not (:func:`behaviour_identity` says which fields count).
 """
