@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from helpers import CLI, ROOT, cli_env
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.cluster]  # opt-in: -m cluster
 pytest.importorskip("ray")
 
 EPISODES = 3  # per budget and mode: 2 budgets x 2 modes x 3 = 12 units of one episode
