@@ -18,14 +18,16 @@ lerobot always runs the full policy, e.g. ``16,16,10`` for SmolVLA).
 
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from eebench.budget import Budget
+from eebench.checks import MAX_SEED
 from eebench.envs.registry import BENCHMARKS, benchmark_spec
 from eebench.errors import EEBenchError, unknown
+from eebench.jsonio import load_json_bounded
 from eebench.store import NO_EXITS, EpisodeRecord, ResultsStore, policy_identity
 
 LEROBOT_DEFAULT_SEED = 1000
@@ -52,25 +54,60 @@ def guess_benchmark(info: dict[str, Any]) -> str:
     return claimed[0]
 
 
+FIX = "give the eval_info.json lerobot-eval wrote, unedited"
+
+
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def read_eval_info(path: str | Path) -> dict[str, Any]:
-    """Load and check the structure of a lerobot ``eval_info.json``."""
+    """Load a lerobot ``eval_info.json`` and check every field eebench reads (:func:`check_entry`)."""
     path = Path(path)
     if not path.is_file():
         raise EEBenchError(f"no such file: {path} (lerobot-eval writes <output_dir>/eval_info.json)")
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise EEBenchError(f"{path} is not JSON ({err}): give the eval_info.json lerobot-eval wrote") from None
+    info = load_json_bounded(path, str(path), "give the eval_info.json lerobot-eval wrote")
     per_task = info.get("per_task") if isinstance(info, dict) else None
     if not isinstance(per_task, list) or not per_task:
         raise EEBenchError(f"{path} has no 'per_task' list, so it is not a lerobot-eval eval_info.json: "
                            "give the eval_info.json lerobot-eval wrote")
-    for entry in per_task:
-        if not (isinstance(entry, dict) and "task_group" in entry and "task_id" in entry
-                and isinstance(entry.get("metrics", {}).get("successes"), list)):
-            raise EEBenchError(f"{path}: per_task entries need task_group, task_id and metrics.successes: "
-                               "give the eval_info.json lerobot-eval wrote, unedited")
+    seen: dict[tuple[str, int], int] = {}
+    for i, entry in enumerate(per_task):
+        check_entry(entry, f"{path}: per_task[{i}]")
+        key = (entry["task_group"], entry["task_id"])
+        if key in seen:
+            raise EEBenchError(f"{path}: per_task[{i}] is task {key[1]} of {key[0]!r} again (per_task[{seen[key]}] "
+                               "too): each episode is stored once; remove one of them")
+        seen[key] = i
     return info
+
+
+def check_entry(entry: Any, where: str) -> None:
+    """One ``per_task`` entry: its task named, a success per episode, a reward (or none) per success."""
+    if not (isinstance(entry, dict) and "task_group" in entry and "task_id" in entry
+            and isinstance(entry.get("metrics"), dict) and isinstance(entry["metrics"].get("successes"), list)):
+        raise EEBenchError(f"{where}: per_task entries need task_group, task_id and metrics.successes: {FIX}")
+    if not isinstance(entry["task_group"], str):
+        raise EEBenchError(f"{where}.task_group is {entry['task_group']!r}, not a task group's name: {FIX}")
+    if not (_whole(entry["task_id"]) and entry["task_id"] >= 0):
+        raise EEBenchError(f"{where}.task_id is {entry['task_id']!r}, not a task index (a whole number >= 0): {FIX}")
+    metrics = entry["metrics"]
+    successes = metrics["successes"]
+    for k, success in enumerate(successes):
+        if not isinstance(success, bool):
+            raise EEBenchError(f"{where}.metrics.successes[{k}] is {success!r}, not true or false: {FIX}")
+    for name in ("sum_rewards", "max_rewards"):
+        rewards = metrics.get(name)
+        if rewards is None:
+            continue
+        if not isinstance(rewards, list) or len(rewards) != len(successes):
+            got = f"{len(rewards)} values" if isinstance(rewards, list) else repr(rewards)
+            raise EEBenchError(f"{where}.metrics.{name} is {got} for {len(successes)} successes: lerobot-eval "
+                               f"writes one per episode; {FIX}")
+        for k, reward in enumerate(rewards):
+            if reward is not None and not (isinstance(reward, (int, float)) and not isinstance(reward, bool)
+                                           and math.isfinite(reward)):
+                raise EEBenchError(f"{where}.metrics.{name}[{k}] is {reward!r}, not a finite number: {FIX}")
 
 
 def episodes_from_eval_info(
@@ -88,10 +125,20 @@ def episodes_from_eval_info(
     lerobot-eval runs the stock policy (mode ``exits`` at the full budget is the same computation)
     to the benchmark's own step limit; ``render`` None is the stock look (``faithful@<size>``).
     """
-    records = []
-    for entry in info["per_task"]:
-        group, task = resolve_task(benchmark, str(entry["task_group"]), int(entry["task_id"]))
+    records, seen = [], {}
+    for n, entry in enumerate(info["per_task"]):
+        try:
+            group, task = resolve_task(benchmark, str(entry["task_group"]), int(entry["task_id"]))
+        except EEBenchError as err:
+            raise EEBenchError(f"per_task[{n}]: {err}") from None
+        if task in seen:
+            raise EEBenchError(f"per_task[{n}] is task {task} again (per_task[{seen[task]}] too): each episode is "
+                               "stored once; remove one of them")
+        seen[task] = n
         metrics = entry["metrics"]
+        if seed + len(metrics["successes"]) - 1 > MAX_SEED:
+            raise EEBenchError(f"per_task[{n}] has {len(metrics['successes'])} episodes: seeds from --seed {seed} "
+                               f"would pass {MAX_SEED}; give a smaller --seed")
         rewards = metrics.get("sum_rewards") or []
         for i, success in enumerate(metrics["successes"]):
             records.append(
@@ -128,7 +175,10 @@ def prepare_import(
     benchmark = benchmark or guess_benchmark(info)
     if benchmark not in BENCHMARKS:
         raise unknown("benchmark", benchmark, BENCHMARKS)
-    records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render, policy_revision)
+    try:
+        records = episodes_from_eval_info(info, benchmark, policy, budget, exits_id, seed, render, policy_revision)
+    except EEBenchError as err:
+        raise EEBenchError(f"{path}: {err}") from None
     run = dict(policy=policy, policy_revision=policy_revision, exits_id=exits_id,
                extra={"source": str(Path(path).resolve()), "benchmark": benchmark, "budget": budget.as_list(),
                       "seed": seed,

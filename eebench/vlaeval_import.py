@@ -15,37 +15,112 @@ outcomes and are left out (counted).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from eebench.budget import Budget
+from eebench.checks import MAX_SEED
 from eebench.errors import EEBenchError
+from eebench.jsonio import load_json_bounded
 
 # vla-eval benchmark class -> eebench's benchmark (its layout in eebench.serve.vlaeval.LAYOUTS)
 BENCHMARK_CLASSES = {"vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark": "libero"}
 
 
-def read_results(path: str | Path) -> list[dict[str, Any]]:
-    """The benchmark results in a vla-eval results file (one object, or a list of them)."""
+FIX = "give the <benchmark>_aggregate.json vla-eval wrote, unedited"
+
+
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def read_results(path: str | Path, seed: int = 1000) -> list[dict[str, Any]]:
+    """The benchmark results in a vla-eval results file (one object, or a list of them), every
+    field eebench reads checked (:func:`check_result`; ``seed``: episode 0's, so every episode's seed
+    ``seed + episode_id`` is one a run can have)."""
     path = Path(path)
     if not path.is_file():
         raise EEBenchError(f"no such file: {path} (vla-eval writes <output_dir>/<benchmark>_aggregate.json)")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise EEBenchError(f"{path} is not JSON ({err}): give the <benchmark>_aggregate.json vla-eval wrote") from None
+    doc = load_json_bounded(path, str(path), FIX)
     docs = doc if isinstance(doc, list) else [doc]
-    for d in docs:
+    for i, d in enumerate(docs):
+        where = f"{path}: " + (f"result [{i}]: " if isinstance(doc, list) else "")
         if not (isinstance(d, dict) and isinstance(d.get("tasks"), list) and isinstance(d.get("config"), dict)):
-            raise EEBenchError(f"{path} has no 'tasks' and 'config', so it is not a vla-eval results file: "
+            raise EEBenchError(f"{where}no 'tasks' list and 'config' object, so it is not a vla-eval results file: "
                                "give the <benchmark>_aggregate.json vla-eval wrote")
+        check_result(d, where, seed)
     return docs
 
 
+def check_result(result: dict, where: str, seed: int = 1000) -> None:
+    """Refuse, in one line naming the entry and the field, whatever of a result eebench would
+    store wrongly: types, ranges, steps beyond the step limit, an episode given twice."""
+    benchmark_of(result)
+    max_steps = result["config"].get("max_steps")
+    if max_steps is not None and not (_whole(max_steps) and max_steps >= 1):
+        raise EEBenchError(f"{where}config.max_steps is {max_steps!r}, not a step limit (a whole number >= 1): {FIX}")
+    seen: dict[tuple[str, int], str] = {}
+    for i, entry in enumerate(result["tasks"]):
+        if not isinstance(entry, dict):
+            raise EEBenchError(f"{where}tasks[{i}] is {entry!r}, not an object with 'episodes': {FIX}")
+        episodes = entry.get("episodes")
+        if episodes is None:
+            continue
+        if not isinstance(episodes, list):
+            raise EEBenchError(f"{where}tasks[{i}].episodes is {episodes!r}, not a list of episodes: {FIX}")
+        for j, ep in enumerate(episodes):
+            check_episode(ep, f"{where}tasks[{i}].episodes[{j}]", result, seen, seed)
+
+
+def check_episode(ep: Any, entry: str, result: dict, seen: dict[tuple[str, int], str], seed: int) -> None:
+    """One episode's fields (``seen``: the (task, episode id)s of the entries before it)."""
+    if not isinstance(ep, dict):
+        raise EEBenchError(f"{entry} is {ep!r}, not an episode object: {FIX}")
+    episode_id = ep.get("episode_id")
+    if not (_whole(episode_id) and 0 <= episode_id <= MAX_SEED - seed):
+        got = "missing" if "episode_id" not in ep else f"{episode_id!r}"
+        raise EEBenchError(f"{entry}.episode_id is {got}, not an episode number (a whole number 0..{MAX_SEED - seed}, "
+                           f"so that its seed --seed + episode_id is at most {MAX_SEED}): {FIX}")
+    if ep.get("failure_reason"):  # left out, so nothing else of it is read
+        return
+    metrics = ep.get("metrics")
+    if not isinstance(metrics, dict):
+        raise EEBenchError(f"{entry}.metrics is {'missing' if metrics is None else repr(metrics)}, "
+                           f"not an object with 'success': {FIX}")
+    if not isinstance(metrics.get("success"), bool):
+        got = "missing" if "success" not in metrics else repr(metrics["success"])
+        raise EEBenchError(f"{entry}.metrics.success is {got}, not true or false: {FIX}")
+    layout = layout_of(result)
+    try:
+        task, group = layout.task(ep)
+    except EEBenchError as err:
+        raise EEBenchError(f"{entry}: {err}") from None
+    limit = step_limit_of(result, layout, group)
+    steps = ep.get("steps")
+    if steps is not None and not (_whole(steps) and 0 <= steps <= limit):
+        raise EEBenchError(f"{entry}.steps is {steps!r}, not a step count within the step limit "
+                           f"(a whole number 0..{limit}): {FIX}")
+    key = (task, episode_id)
+    if key in seen:
+        raise EEBenchError(f"{entry}.episode_id {episode_id} of task {task} is given twice ({seen[key]} too): "
+                           "each episode is stored once; remove one of them")
+    seen[key] = entry
+
+
+def layout_of(result: dict):
+    from eebench.serve.vlaeval import layout_for
+
+    return layout_for(benchmark_of(result))
+
+
+def step_limit_of(result: dict, layout, group: str) -> int:
+    """The step limit the harness ran: ``config.max_steps``, else vla-eval's default for the group."""
+    return int(result["config"].get("max_steps") or layout.step_limit(group))
+
+
 def benchmark_of(result: dict) -> str:
-    cls = str(result["config"].get("benchmark", ""))
-    if cls not in BENCHMARK_CLASSES:
+    cls = result["config"].get("benchmark", "")
+    if not isinstance(cls, str) or cls not in BENCHMARK_CLASSES:
         raise EEBenchError(
             f"vla-eval benchmark {cls or result.get('benchmark')!r} has no eebench layout "
             f"(eebench reads {', '.join(BENCHMARK_CLASSES)})"
@@ -56,13 +131,12 @@ def benchmark_of(result: dict) -> str:
 def episodes_from_results(
     result: dict, policy: str, budget: Budget, exits_id: str, seed: int, policy_id: str
 ) -> tuple[list, int]:
-    """(EpisodeRecords, errored episodes left out) of one benchmark result."""
-    from eebench.serve.vlaeval import HARNESS, layout_for
+    """(EpisodeRecords, errored episodes left out) of one benchmark result (checked by :func:`read_results`)."""
+    from eebench.serve.vlaeval import HARNESS
     from eebench.store import EpisodeRecord
 
     benchmark = benchmark_of(result)
-    layout = layout_for(benchmark)
-    max_steps = result["config"].get("max_steps")
+    layout = layout_of(result)
     records, errored = [], 0
     for entry in result["tasks"]:
         for ep in entry.get("episodes") or []:
@@ -70,8 +144,7 @@ def episodes_from_results(
                 errored += 1
                 continue
             task, group = layout.task(ep)
-            metrics = ep.get("metrics") or {}
-            episode = int(ep["episode_id"])
+            episode = ep["episode_id"]
             records.append(
                 EpisodeRecord(
                     policy=policy,
@@ -82,10 +155,10 @@ def episodes_from_results(
                     budget=budget,
                     episode=episode,
                     seed=seed + episode,
-                    success=bool(metrics.get("success")),
+                    success=ep["metrics"]["success"],
                     steps=ep.get("steps"),
                     render=f"{HARNESS}@{layout.image_size}",
-                    step_limit=int(max_steps or layout.step_limit(group)),
+                    step_limit=step_limit_of(result, layout, group),
                     policy_id=policy_id,
                 )
             )
@@ -105,7 +178,7 @@ def import_results(
     from eebench.policies.presets import PRESETS
     from eebench.store import policy_identity
 
-    docs = read_results(path)
+    docs = read_results(path, seed)
     if revision is None and policy in PRESETS:  # a preset's identity is its fingerprint, as when it is served
         revision = PRESETS[policy].fingerprint()
     policy_id = policy_identity(policy, revision)

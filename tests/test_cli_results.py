@@ -269,3 +269,118 @@ def test_summary_fits_80_columns_unfolded(wide_store, args):
         assert {"button-press-topdown-wall-v3", "disassemble-v3"} <= set(words) and "task / budget" in outs["80"]
     if "--vs" in args:
         assert "-100 [-100," in outs["80"] and ("0.002" if args[1] != "budget" else "<0.001") in words
+
+
+# --- imports check every field -----------------------------------------------------------------
+
+def _vla_eval_doc() -> dict:
+    """A vla-eval results file as vla-eval 0.8 writes it: two LIBERO episodes at step limit 5."""
+    def episode(i: int, success: bool) -> dict:
+        return {"episode_id": i, "metrics": {"success": success}, "steps": 3 + i, "suite": "libero_spatial",
+                "task_id": 0, "episode_idx": i}
+
+    return {"benchmark": "libero_spatial", "harness_version": "0.8.0",
+            "config": {"benchmark": "vla_eval.benchmarks.libero.benchmark:LIBEROBenchmark", "max_steps": 5,
+                       "params": {}},
+            "tasks": [{"task": "t0", "episodes": [episode(0, True), episode(1, False)]}]}
+
+
+def _edit(path: str, value):
+    """A copy of the file's document with the field at ``path`` (dots; ``-`` deletes it) set to ``value``."""
+    def edited(doc):
+        *parents, last = path.split(".")
+        node = doc
+        for key in parents:
+            node = node[int(key)] if isinstance(node, list) else node[key]
+        if value == "-":
+            del node[last]
+        elif isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+        return doc
+    return edited
+
+
+EP = "tasks.0.episodes.0"
+BAD_VLA_EVAL = [
+    ("tasks-of-numbers", _edit("tasks", [1, 2]), ["tasks[0]", "not an object"]),
+    ("episodes-a-number", _edit("tasks.0.episodes", 7), ["tasks[0].episodes", "not a list"]),
+    ("episode-a-string", _edit("tasks.0.episodes", ["x"]), ["tasks[0].episodes[0]", "not an episode"]),
+    ("no-episode-id", _edit(f"{EP}.episode_id", "-"), ["tasks[0].episodes[0].episode_id is missing"]),
+    ("episode-id-text", _edit(f"{EP}.episode_id", "abc"), ["episode_id is 'abc'"]),
+    ("episode-id-negative", _edit(f"{EP}.episode_id", -5), ["episode_id is -5"]),
+    ("episode-id-twice", _edit("tasks.0.episodes.1.episode_id", 0), ["episodes[1].episode_id 0", "twice"]),
+    ("max-steps-text", _edit("config.max_steps", "abc"), ["config.max_steps is 'abc'"]),
+    ("max-steps-negative", _edit("config.max_steps", -3), ["config.max_steps is -3"]),
+    ("metrics-text", _edit(f"{EP}.metrics", "yes"), ["episodes[0].metrics is 'yes'"]),
+    ("success-text", _edit(f"{EP}.metrics.success", "false"), ["metrics.success is 'false'", "true or false"]),
+    ("steps-text", _edit(f"{EP}.steps", "7"), ["episodes[0].steps is '7'"]),
+    ("steps-past-limit", _edit(f"{EP}.steps", 999), ["steps is 999", "0..5"]),
+    ("deep", lambda doc: "[" * 200_000 + "]" * 200_000, ["nested deeper than"]),
+]
+BAD_LEROBOT_EVAL = [
+    ("rewards-fewer-than-successes", _edit("per_task.0.metrics.sum_rewards", [1.0]),
+     ["per_task[0].metrics.sum_rewards is 1 values for 3 successes"]),
+    ("success-text", _edit("per_task.0.metrics.successes.1", "false"), ["per_task[0].metrics.successes[1]"]),
+    ("reward-text", _edit("per_task.0.metrics.sum_rewards.0", "1.0"), ["sum_rewards[0] is '1.0'"]),
+    ("task-id-text", _edit("per_task.0.task_id", "abc"), ["per_task[0].task_id is 'abc'"]),
+    ("task-twice", _edit("per_task.1", {"task_group": "easy", "task_id": 23,
+                                        "metrics": {"successes": [True]}}), ["per_task[1]", "again"]),
+    ("task-twice-by-name", _edit("per_task.1", {"task_group": "reach-v3", "task_id": 0,
+                                                "metrics": {"successes": [True]}}), ["per_task[1]", "reach-v3 again"]),
+    ("deep", lambda doc: '{"per_task": ' + "[" * 200_000 + "]" * 200_000 + "}", ["nested deeper than"]),
+]
+
+
+def _import_refused(tmp_path, doc, fmt: str, words: list[str]) -> None:
+    """``results import`` of ``doc`` is one line naming the file and the words, exit 2, no store written."""
+    path = tmp_path / "results.json"
+    path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    store = tmp_path / "new.sqlite"
+    res = eebench("results", "import", path, "--format", fmt, "--policy", "someones-model", "--vad", "16,16,10",
+                  "--results", store)
+    lines = res.stderr.splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert str(path) in lines[0] and all(w in lines[0] for w in words), lines[0]
+    assert not store.exists()
+
+
+@pytest.mark.parametrize("edit,words", [c[1:] for c in BAD_VLA_EVAL], ids=[c[0] for c in BAD_VLA_EVAL])
+def test_vla_eval_import_refuses_each_bad_field(tmp_path, edit, words):
+    _import_refused(tmp_path, edit(_vla_eval_doc()), "vla-eval", words)
+
+
+@pytest.mark.parametrize("edit,words", [c[1:] for c in BAD_LEROBOT_EVAL], ids=[c[0] for c in BAD_LEROBOT_EVAL])
+def test_lerobot_eval_import_refuses_each_bad_field(tmp_path, edit, words):
+    info = write_eval_info(tmp_path / "good.json", [("easy", 23, [True, False, True]), ("hard", 0, [False])])
+    _import_refused(tmp_path, edit(json.loads(info.read_text())), "lerobot-eval", words)
+
+
+def test_vla_eval_import_stores_its_fields_typed(tmp_path):
+    path = tmp_path / "libero_spatial_aggregate.json"
+    path.write_text(json.dumps(_vla_eval_doc()))
+    store = tmp_path / "s.sqlite"
+    res = eebench("results", "import", path, "--format", "vla-eval", "--policy", "someones-model", "--vad",
+                  "16,16,10", "--results", store, "--json")
+    assert res.returncode == 0 and json.loads(res.stdout)["new_episodes"] == 2, res.stderr
+    import sqlite3
+    from contextlib import closing
+
+    with closing(sqlite3.connect(store)) as conn:
+        rows = conn.execute("SELECT episode, typeof(steps), steps, success, step_limit FROM episodes "
+                            "ORDER BY episode").fetchall()
+    assert rows == [(0, "integer", 3, 1, 5), (1, "integer", 4, 0, 5)]
+
+
+def test_store_refuses_a_wrongly_typed_episode(tmp_path):
+    from eebench.budget import Budget
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    with ResultsStore.open(tmp_path / "s.sqlite") as store:
+        run = store.start_run("import")
+        good = EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(16, 16, 10), 0, 1000, True, steps=3)
+        for field, value in [("steps", "3"), ("success", "false"), ("reward", "1.5"), ("episode", 1.0)]:
+            with pytest.raises(TypeError, match=field):
+                store.add_episodes(run, [good, EpisodeRecord(**{**good.__dict__, field: value})])
+        assert store.count("episodes") == 0

@@ -296,18 +296,20 @@ def import_cmd(
 ) -> None:
     """Import a lerobot-eval or vla-eval result as episodes of a run of kind 'import' (beside eebench's own)."""
     from eebench.budget import Budget
+    from eebench.checks import check_seed
     from eebench.cli.render import print_json
     from eebench.errors import EEBenchError
     from eebench.store import ResultsStore
 
     budget = Budget.parse(vad)
+    check_seed(seed)
     errored = 0
     if fmt.value == "vla-eval":
         if benchmark is not None or render is not None:
             raise EEBenchError("a vla-eval results file names its benchmark and look: drop --benchmark/--render")
         from eebench.vlaeval_import import import_results, read_results
 
-        read_results(eval_info)  # a wrong file fails before the store is opened
+        read_results(eval_info, seed)  # a wrong file fails before the store is opened
         with ResultsStore.open(results) as store:
             run, added, total, errored = import_results(store, eval_info, policy, budget, exits, seed, revision)
             path = store.path

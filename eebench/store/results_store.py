@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import numbers
 import os
 import random
 import socket
@@ -386,7 +387,10 @@ class ResultsStore:
         return self.add_episodes(run_id, [rec]) == 1
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
-        """Store several episodes in one transaction (imports); returns how many were new."""
+        """Store several episodes in one transaction (imports); returns how many were new. A value of
+        the wrong type (:func:`check_episode_types`) is refused before anything is written."""
+        for rec in recs:
+            check_episode_types(rec)
         rows = [r.row(run_id) + r.controller_row() + r.work_row() for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
@@ -598,6 +602,40 @@ class ResultsStore:
     def integrity_ok(self) -> bool:
         """SQLite's own consistency check of the file."""
         return self._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def _integral(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_episode_types(rec: EpisodeRecord) -> None:
+    """Refuse (``TypeError``) an episode whose columns would store a value SQLite keeps as given
+    (its INTEGER and REAL columns take text): whole numbers for the counts, numbers for the
+    measurements, a truth value for success. Producers check their input first (an import names
+    the file's entry); this is the store's own guarantee, so a reader never meets a text ``steps``.
+
+        >>> from eebench.budget import Budget
+        >>> rec = EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(1, 1, 1), 0, 1000, True, steps="7")
+        >>> check_episode_types(rec)
+        Traceback (most recent call last):
+        TypeError: episode 0 of reach-v3: steps is '7', not a whole number >= 0 (or None)
+    """
+    def refuse(field: str, want: str) -> None:
+        raise TypeError(f"episode {rec.episode!r} of {rec.task}: {field} is {getattr(rec, field)!r}, not {want}")
+
+    for field in ("episode", "seed"):
+        if not (_integral(getattr(rec, field)) and getattr(rec, field) >= 0):
+            refuse(field, "a whole number >= 0")
+    for field in ("steps", "step_limit", "chunks"):
+        value = getattr(rec, field)
+        if value is not None and not (_integral(value) and value >= 0):
+            refuse(field, "a whole number >= 0 (or None)")
+    for field in ("reward", "latency_ms", "controller_overhead_ms"):
+        value = getattr(rec, field)
+        if value is not None and not (isinstance(value, numbers.Real) and not isinstance(value, bool)):
+            refuse(field, "a number (or None)")
+    if isinstance(rec.success, (str, bytes)) or rec.success not in (0, 1):
+        refuse("success", "True or False")
 
 
 def foreign(path: Path) -> str:
