@@ -120,10 +120,16 @@ def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) 
     created = not into.exists()
     try:
         counts = _merge_all(paths, into)
-    except BaseException:
+    except BaseException as err:
         if created:
             for leftover in (into, into.with_name(into.name + "-wal"), into.with_name(into.name + "-shm")):
                 leftover.unlink(missing_ok=True)
+        if isinstance(err, sqlite3.Error):  # a merge is one transaction per source: a failed one left nothing
+            from eebench.store import disk_trouble
+
+            trouble = disk_trouble(err, into, "create" if created else "write", "--out")
+            if trouble is not None:
+                raise trouble from None
         raise
     return counts
 
@@ -195,5 +201,6 @@ def _merge_one(conn: sqlite3.Connection, path: Path, counts: dict) -> None:
             counts[table] = counts.get(table, 0) + conn.total_changes - before
         conn.execute("COMMIT")
     except BaseException:
-        conn.execute("ROLLBACK")
+        if conn.in_transaction:  # SQLite may have rolled back already (a full disk's SQLITE_FULL)
+            conn.execute("ROLLBACK")
         raise

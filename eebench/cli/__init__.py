@@ -88,6 +88,8 @@ def main(args: list[str] | None = None) -> None:
     except KeyboardInterrupt as err:  # before typer ran the command (imports)
         _interrupted(err, own_process=args is None)
     except Exception as err:
+        if _is_disk_full(err):
+            _fail(_disk_full_line(err))
         if not _is_click_error(err):
             raise
         _usage_error(err)
@@ -95,6 +97,23 @@ def main(args: list[str] | None = None) -> None:
         _interrupted(None, own_process=args is None)
     if isinstance(status, int) and status:  # typer.Exit(n) is returned, not raised, here
         raise SystemExit(status)
+
+
+def _is_disk_full(err: BaseException) -> bool:
+    from eebench.outputs import is_disk_full
+
+    return is_disk_full(err) or (err.__cause__ is not None and is_disk_full(err.__cause__))
+
+
+def _disk_full_line(err: BaseException) -> str:
+    """A write no command caught (a library's own, a cache's): what it was, when the error names it."""
+    from eebench.outputs import disk_full_error
+
+    cause = err if getattr(err, "filename", None) else err.__cause__ or err
+    target = getattr(cause, "filename", None)
+    if target:
+        return str(disk_full_error("", target, fix="free some space there, or point the command elsewhere"))
+    return f"the disk is full ({type(err).__name__}: {err}); free some space, or point the command elsewhere"
 
 
 def _fail(message: str) -> None:

@@ -141,9 +141,18 @@ def distil(
         stack.enter_context(store.finishing(run))  # ok, failed, or interrupted (Ctrl-C, SIGTERM)
         opened.update(store=store, run=run)
 
-    with on_interrupt(lambda: _kept(out)), ExitStack() as stack:
-        rep = train(cfg, resume=resume, console=console, on_start=lambda c: start(stack, c))
-        record_to_store(rep, store=opened["store"], run=opened["run"])
+    try:
+        with on_interrupt(lambda: _kept(out)), ExitStack() as stack:
+            rep = train(cfg, resume=resume, console=console, on_start=lambda c: start(stack, c))
+            record_to_store(rep, store=opened["store"], run=opened["run"])
+    except Exception as err:  # a checkpoint or log the disk had no room for: say what is kept
+        from eebench.outputs import disk_full_error, is_disk_full
+
+        if isinstance(err, EEBenchError) or not is_disk_full(err):
+            raise
+        kept, resume_how = _kept(out)
+        raise disk_full_error("the distillation run", out, fix=f"{kept}; free some space there, then {resume_how}"
+                              ) from None
     if json_out:
         print(json.dumps(rep, indent=2))
     else:

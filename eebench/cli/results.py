@@ -207,25 +207,36 @@ def export_cmd(
     options: ScopeOptions = ScopeOptions(),
 ) -> None:
     """Write a table of the store (or a summary) as CSV, Parquet or JSON, or episodes as lerobot-eval eval_info.json."""
-    from eebench.checks import check_output_file
-    from eebench.errors import EEBenchError, unknown
-    from eebench.store import ResultsStore
-    from eebench.summary import summary_table
+    from eebench.errors import EEBenchError, on_interrupt
 
     if (out_arg is None) == (out_opt is None):
         raise EEBenchError(
             "give the output once: as OUT or as --out" if out_arg else "no output given: name it as OUT or --out"
         )
     out = out_arg or out_opt
-    table, by = table.value, by.value
     benchmark = benchmark.value if benchmark is not None else None
-    if fmt is not None and fmt.value == "lerobot-eval":
-        _export_lerobot_eval(out, benchmark, options)
-        return
-    fmt = fmt.value if fmt is not None else out.suffix.lstrip(".").lower()
+    # what is written appears whole or not at all: nothing to keep, nothing partial left
+    with on_interrupt(lambda: ("nothing written", "run the same command again")):
+        if fmt is not None and fmt.value == "lerobot-eval":
+            _export_lerobot_eval(out, benchmark, options)
+        else:
+            _export_table(out, table.value, fmt.value if fmt is not None else None, benchmark, by.value, options)
+
+
+def _export_table(out: Path, table: str, fmt: str | None, benchmark: str | None, by: str,
+                  options: ScopeOptions) -> None:
+    """``results export OUT``: one table as CSV, Parquet or JSON, rendered in memory and written whole."""
+    from eebench.checks import check_output_file
+    from eebench.errors import EEBenchError, unknown
+    from eebench.outputs import atomic_write
+    from eebench.store import ResultsStore
+    from eebench.summary import summary_table
+
+    fmt = fmt if fmt is not None else out.suffix.lstrip(".").lower()
     if fmt not in EXPORT_FORMATS:
         raise EEBenchError(f"cannot tell the export format of {out}: use a .csv, .parquet or .json name, or --format")
-    check_output_file(out, "OUT")
+    flag = "OUT"
+    check_output_file(out, flag)
     policy, mode = options.policy, options.mode
     with ResultsStore.open(options.results, create=False) as store:
         if table == "episodes":
@@ -246,11 +257,12 @@ def export_cmd(
             + f" (choose another --table or benchmark, or fill it first with `eebench {_FILLED_BY.get(table, 'eval')}`)"
         )
     if fmt == "csv":
-        df.to_csv(out, index=False)
+        data = df.to_csv(index=False)
     elif fmt == "parquet":
-        df.to_parquet(out, index=False)
+        data = df.to_parquet(None, index=False)
     else:
-        df.to_json(out, orient="records", indent=2)
+        data = df.to_json(None, orient="records", indent=2)
+    atomic_write(out, data, f"the {table} table", flag)
     print(f"wrote {len(df)} {table} rows to {out}")
 
 
@@ -342,6 +354,7 @@ def _export_lerobot_eval(out: Path, benchmark: str | None, options: ScopeOptions
     from eebench.checks import check_output_dir
     from eebench.errors import EEBenchError
     from eebench.lerobot_export import export_scope
+    from eebench.outputs import staged_dir
     from eebench.store import ResultsStore
     from eebench.summary import load_scope
 
@@ -354,8 +367,9 @@ def _export_lerobot_eval(out: Path, benchmark: str | None, options: ScopeOptions
                 )
             benchmark = known[0]
         scope = load_scope(store, benchmark, options.policy, options.exits, options.render, mode=options.mode)
-    check_output_dir(out, "--out")
-    written = export_scope(scope, out)
+    check_output_dir(out, "--out", create=False)
+    with staged_dir(out, "lerobot-eval files", "--out") as stage:
+        written = [out / p.relative_to(stage) for p in export_scope(scope, stage)]
     print(
         f"wrote {len(written)} eval_info.json files ({scope.benchmark}, {scope.policy}, {scope.render}, "
         f"step limit {scope.step_limit}) under {out}"

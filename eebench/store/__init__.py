@@ -106,6 +106,7 @@ from eebench.store.results_store import (
     STALE_AFTER_S,
     OpenRun,
     ResultsStore,
+    disk_trouble,
     resolve_path,
     run_state,
 )
@@ -145,6 +146,7 @@ __all__ = [
     "ProfileRecord",
     "ResultsStore",
     "default_step_limit",
+    "disk_trouble",
     "migrate_v1",
     "migrate_v3_controllers",
     "migrate_v4_profile_identity",

@@ -21,6 +21,7 @@ from eebench.budget import Budget
 from eebench.errors import EEBenchError, Interrupted, signum_of
 from eebench.mode import DEFAULT_MODE, MODES
 from eebench.mode import check as check_mode
+from eebench.outputs import disk_full_error, free_bytes, full_or_io_error, is_disk_full, is_disk_io_error, size_text
 from eebench.provenance import collect, utc_now
 from eebench.store.migrations import upgrade
 from eebench.store.records import DistilMetric, EpisodeRecord, ProfileRecord
@@ -65,6 +66,25 @@ def resolve_path(path: str | os.PathLike | None = None) -> Path:
         return Path(path)
     env = os.environ.get(ENV_VAR)
     return Path(env) if env else DEFAULT_PATH
+
+
+def disk_trouble(err: sqlite3.Error, path: Path, doing: str = "write", flag: str = "--results") -> EEBenchError | None:
+    """The one line for SQLite failing on a full disk or an I/O error (None for anything else:
+    corruption, a foreign file). A full disk is never called damage: the store is intact, and a user
+    told otherwise may delete a good store."""
+    if full_or_io_error(err, path):
+        free = free_bytes(path)
+        room = "" if free is None else f", {size_text(free)} free"
+        if doing == "create":
+            return EEBenchError(f"cannot create results store {path}: the disk is full{room}; nothing was written: "
+                                f"free some space there, or choose another {flag}")
+        why = (f" (reading a WAL store makes {path.name}-shm beside it)" if doing == "read" else "")
+        return EEBenchError(f"cannot {doing} results store {path}: the disk is full{room}{why}; the store is "
+                            "intact: free some space there and run the command again")
+    if is_disk_io_error(err):
+        return EEBenchError(f"cannot {doing} results store {path}: {err} (the disk refused a {doing}, the file is "
+                            "not damaged by it; check the file system, then run the command again)")
+    return None
 
 
 def _is_lock_error(err: sqlite3.OperationalError) -> bool:
@@ -140,15 +160,17 @@ class ResultsStore:
                 # write lock up front instead of failing when it upgrades from a read lock.
                 conn = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
         except sqlite3.OperationalError as err:
-            raise EEBenchError(f"cannot open results store {path}: {err} (give a readable --results)") from None
+            raise disk_trouble(err, path, "read" if readonly else "write") or EEBenchError(
+                f"cannot open results store {path}: {err} (give a readable --results)") from None
         conn.row_factory = sqlite3.Row
         store = cls(path, conn)
         try:
             store._setup_readonly() if readonly else store._setup()
         except sqlite3.DatabaseError as err:
             store.close()
-            raise EEBenchError(f"{path} is not an eebench results store ({err}); point --results at an eebench "
-                               "store, or at a new file to create one") from None
+            raise disk_trouble(err, path, "read" if readonly else "write") or EEBenchError(
+                f"{path} is not an eebench results store ({err}); point --results at an eebench "
+                "store, or at a new file to create one") from None
         except BaseException:
             store.close()
             raise
@@ -172,9 +194,15 @@ class ResultsStore:
             except FileExistsError:
                 pass
         except OSError as err:
+            if is_disk_full(err):
+                raise disk_full_error("the results store", path, fix="free some space there, or choose another "
+                                      "--results") from None
             raise EEBenchError(
                 f"cannot create results store {path}: {err.strerror} (choose another --results)"
             ) from None
+        except sqlite3.Error as err:
+            raise disk_trouble(err, path, "create") or EEBenchError(
+                f"cannot create results store {path}: {err} (choose another --results)") from None
         finally:
             for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
                 leftover.unlink(missing_ok=True)
@@ -254,7 +282,8 @@ class ResultsStore:
         try:
             yield cur
         except BaseException:
-            cur.execute("ROLLBACK")
+            if self._conn.in_transaction:  # SQLite may have rolled back already (a full disk's SQLITE_FULL)
+                cur.execute("ROLLBACK")
             raise
         else:
             cur.execute("COMMIT")
@@ -264,7 +293,10 @@ class ResultsStore:
             with self._transaction() as cur:
                 return fn(cur)
 
-        return _retry(attempt)
+        try:
+            return _retry(attempt)
+        except sqlite3.OperationalError as err:  # the transaction rolled back: nothing of it was written
+            raise disk_trouble(err, self.path) or err from None
 
     # ---- runs ----------------------------------------------------------------------------
 
@@ -651,6 +683,9 @@ def foreign(path: Path) -> str:
             conn.close()
     except sqlite3.DatabaseError as err:
         drop_sidecars(missing)
+        trouble = disk_trouble(err, path, "read")
+        if trouble is not None:
+            raise trouble from None
         return "not an SQLite database" if "not a database" in str(err) else f"it is damaged: {err}"
     if "schema_version" not in tables:
         drop_sidecars(missing)
