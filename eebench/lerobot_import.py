@@ -188,9 +188,7 @@ def prepare_import(
 
 def store_import(store: ResultsStore, batch: ImportBatch) -> tuple[int, int, int]:
     """Store a prepared import as a run of kind ``import``; returns (run id, new episodes, episodes in file)."""
-    run = store.start_run("import", **batch.run)
-    with store.finishing(run):  # one transaction: an interrupted import kept nothing, so no `kept` line
-        added = store.add_episodes(run, batch.records)
+    run, added = store.import_run(batch.records, **batch.run)  # one transaction: a failed import kept nothing
     return run, added, len(batch.records)
 
 

@@ -137,7 +137,7 @@ def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) 
 def _merge_all(paths: list[Path], into: Path) -> dict:
     from eebench.store import ResultsStore
 
-    ResultsStore.open(into).close()  # create OUT with the current schema (or check it)
+    ResultsStore.open(into, flag="--out").close()  # create OUT with the current schema (or check it)
     conn = sqlite3.connect(str(into), timeout=30.0, isolation_level=None, uri=True)
     counts = {"sources": len(paths), "runs": 0, "runs_known": 0}
     try:

@@ -15,6 +15,7 @@ outcomes and are left out (counted).
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -90,12 +91,11 @@ def check_episode(ep: Any, entry: str, result: dict, seen: dict[tuple[str, int],
     if not isinstance(metrics.get("success"), bool):
         got = "missing" if "success" not in metrics else repr(metrics["success"])
         raise EEBenchError(f"{entry}.metrics.success is {got}, not true or false: {FIX}")
-    layout = layout_of(result)
     try:
-        task, group = layout.task(ep)
+        task, group = task_of(result, ep)
     except EEBenchError as err:
         raise EEBenchError(f"{entry}: {err}") from None
-    limit = step_limit_of(result, layout, group)
+    limit = step_limit_of(result, group)
     steps = ep.get("steps")
     if steps is not None and not (_whole(steps) and 0 <= steps <= limit):
         raise EEBenchError(f"{entry}.steps is {steps!r}, not a step count within the step limit "
@@ -113,9 +113,36 @@ def layout_of(result: dict):
     return layout_for(benchmark_of(result))
 
 
-def step_limit_of(result: dict, layout, group: str) -> int:
+# the task fields vla-eval's episodes carry (a LIBERO task: its suite and index in it)
+TASK_FIELDS = ("suite", "task_id")
+
+
+@functools.cache
+def _task(benchmark: str, fields: tuple) -> tuple[str, str]:
+    from eebench.serve.vlaeval import layout_for
+
+    return layout_for(benchmark).task(dict(zip(TASK_FIELDS, fields)))
+
+
+def task_of(result: dict, ep: dict) -> tuple[str, str]:
+    """``(task, group)`` of an episode, through the benchmark's layout (resolved once per task: a
+    file holds thousands of episodes of a few tasks)."""
+    fields = tuple(ep.get(k) for k in TASK_FIELDS)
+    if not all(isinstance(f, (str, int, type(None))) for f in fields):
+        return layout_of(result).task(ep)  # refused there, in the layout's words
+    return _task(benchmark_of(result), fields)
+
+
+@functools.cache
+def _default_step_limit(benchmark: str, group: str) -> int:
+    from eebench.serve.vlaeval import layout_for
+
+    return int(layout_for(benchmark).step_limit(group))
+
+
+def step_limit_of(result: dict, group: str) -> int:
     """The step limit the harness ran: ``config.max_steps``, else vla-eval's default for the group."""
-    return int(result["config"].get("max_steps") or layout.step_limit(group))
+    return int(result["config"].get("max_steps") or _default_step_limit(benchmark_of(result), group))
 
 
 def benchmark_of(result: dict) -> str:
@@ -143,7 +170,7 @@ def episodes_from_results(
             if ep.get("failure_reason"):
                 errored += 1
                 continue
-            task, group = layout.task(ep)
+            task, group = task_of(result, ep)
             episode = ep["episode_id"]
             records.append(
                 EpisodeRecord(
@@ -158,7 +185,7 @@ def episodes_from_results(
                     success=ep["metrics"]["success"],
                     steps=ep.get("steps"),
                     render=f"{HARNESS}@{layout.image_size}",
-                    step_limit=step_limit_of(result, layout, group),
+                    step_limit=step_limit_of(result, group),
                     policy_id=policy_id,
                 )
             )
@@ -188,8 +215,8 @@ def import_results(
         records += recs
         errored += errs
     first = docs[0]
-    run = store.start_run(
-        "import",
+    run, added = store.import_run(  # one transaction: a failed import kept nothing
+        records,
         policy=policy,
         policy_revision=revision,
         exits_id=exits_id,
@@ -206,6 +233,4 @@ def import_results(
             "errored_left_out": errored,
         },
     )
-    with store.finishing(run):
-        added = store.add_episodes(run, records)
     return run, added, len(records), errored

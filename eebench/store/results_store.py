@@ -126,14 +126,16 @@ class ResultsStore:
 
     @classmethod
     def open(
-        cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None
+        cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None,
+        flag: str = "--results",
     ) -> ResultsStore:
         """Open (and with ``create``, create) the store at :func:`resolve_path` ``(path)``.
 
         Readers pass ``create=False``: a missing file is an :class:`EEBenchError`, not a new empty
         store, and the handle is read-only (``readonly`` defaults to ``not create``): nothing is
         written to the file, not even a schema-v1 file's migration, which happens in memory.
-        A writer's handle migrates a v1 file in place.
+        A writer's handle migrates a v1 file in place. ``flag`` is the option that named the file
+        (in the line for a store that cannot be created).
         """
         path = resolve_path(path)
         readonly = (not create) if readonly is None else readonly
@@ -144,7 +146,7 @@ class ResultsStore:
                     "or `eebench results import`, or point --results / EEBENCH_RESULTS at a store"
                 )
             path.parent.mkdir(parents=True, exist_ok=True)
-            cls._create(path)
+            cls._create(path, flag)
         elif path.is_dir():
             raise EEBenchError(f"results store {path} is a directory; give a .sqlite file path")
         why = foreign(path)
@@ -177,7 +179,7 @@ class ResultsStore:
         return store
 
     @classmethod
-    def _create(cls, path: Path) -> None:
+    def _create(cls, path: Path, flag: str = "--results") -> None:
         """A new store at ``path``, made whole under a temporary name and then linked in place, so
         an existing file is always a complete store (a writer racing this one opens the winner's).
         The temporary name is this call's own: threads of one process (a server storing two
@@ -196,13 +198,13 @@ class ResultsStore:
         except OSError as err:
             if is_disk_full(err):
                 raise disk_full_error("the results store", path, fix="free some space there, or choose another "
-                                      "--results") from None
+                                      f"{flag}") from None
             raise EEBenchError(
-                f"cannot create results store {path}: {err.strerror} (choose another --results)"
+                f"cannot create results store {path}: {err.strerror} (choose another {flag})"
             ) from None
         except sqlite3.Error as err:
-            raise disk_trouble(err, path, "create") or EEBenchError(
-                f"cannot create results store {path}: {err} (choose another --results)") from None
+            raise disk_trouble(err, path, "create", flag) or EEBenchError(
+                f"cannot create results store {path}: {err} (choose another {flag})") from None
         finally:
             for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
                 leftover.unlink(missing_ok=True)
@@ -313,6 +315,37 @@ class ResultsStore:
         argv: list[str] | None = None,
     ) -> int:
         """Record the start of a run with its provenance; returns the run id for the record calls."""
+        row = self._run_row(kind, policy, policy_revision, exits_id, exits_hash, device, extra, argv)
+        return self._write(lambda cur: self._insert_run(cur, row))
+
+    def import_run(self, records: list[EpisodeRecord], **run: Any) -> tuple[int, int]:
+        """A finished run of kind ``import`` and its episodes in one transaction, so a failed import
+        (a full disk, Ctrl-C) leaves not even its run; ``run``: :meth:`start_run`'s keywords.
+        Returns (run id, new episodes)."""
+        for rec in records:
+            check_episode_types(rec)
+        row = self._run_row("import", **run)
+
+        def insert(cur: sqlite3.Cursor) -> tuple[int, int]:
+            run_id = self._insert_run(cur, row)
+            added = self._insert_episodes(cur, run_id, records)
+            now = utc_now()
+            cur.execute("UPDATE runs SET status = 'ok', ended_at = ?, heartbeat_at = ? WHERE id = ?",
+                        (now, now, run_id))
+            return run_id, added
+
+        return self._write(insert)
+
+    @staticmethod
+    def _insert_run(cur: sqlite3.Cursor, row: dict) -> int:
+        cols = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        return cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
+
+    @staticmethod
+    def _run_row(kind: str, policy: str | None = None, policy_revision: str | None = None, exits_id: str = NO_EXITS,
+                 exits_hash: str | None = None, device: str | None = None, extra: dict[str, Any] | None = None,
+                 argv: list[str] | None = None) -> dict:
         if kind not in RUN_KINDS:
             raise ValueError(f"run kind {kind!r} is not one of {RUN_KINDS}")
         prov = collect(device=device, argv=argv)
@@ -330,11 +363,7 @@ class ResultsStore:
             "host": socket.gethostname(),
             "heartbeat_at": utc_now(),
         }
-        cols = ", ".join(row)
-        marks = ", ".join("?" for _ in row)
-        return self._write(
-            lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
-        )
+        return row
 
     def describe_run(
         self,
@@ -423,18 +452,21 @@ class ResultsStore:
         the wrong type (:func:`check_episode_types`) is refused before anything is written."""
         for rec in recs:
             check_episode_types(rec)
-        rows = [r.row(run_id) + r.controller_row() + r.work_row() for r in recs]
 
         def insert(cur: sqlite3.Cursor) -> int:
-            before = self._conn.total_changes
-            cur.executemany(
-                _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows
-            )
-            added = self._conn.total_changes - before
+            added = self._insert_episodes(cur, run_id, recs)
             self._beat(cur, run_id)
             return added
 
         return self._write(insert)
+
+    def _insert_episodes(self, cur: sqlite3.Cursor, run_id: int, recs: list[EpisodeRecord]) -> int:
+        rows = [r.row(run_id) + r.controller_row() + r.work_row() for r in recs]
+        before = self._conn.total_changes
+        cur.executemany(
+            _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS, "INSERT OR IGNORE"), rows
+        )
+        return self._conn.total_changes - before
 
     def add_profile(self, run_id: int, rec: ProfileRecord) -> None:
         """Store a profile; an existing row with the same key is replaced (newest measurement wins)."""
