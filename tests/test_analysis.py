@@ -268,6 +268,41 @@ def test_compose_run_evaluates_the_missing_joint_budget(tmp_path):
     assert doc["joint"]["budget"] == [4, 4, 3] and doc["joint"]["n"] == 2
 
 
+def test_compose_run_on_a_sweep_store_keeps_the_base_step_limit_and_resumes(tmp_path):
+    """A sweep records its episodes' limits as ``step_limits`` (no ``max_steps``): compose --run evaluates
+    the joint budget at the base's step limit, its printed commands carry that limit and the store, and
+    after an interrupt that kept 1 of the base's 2 joint episodes it evaluates the other one."""
+    from eebench.budget import Budget
+    from eebench.policies.presets import get_preset
+    from eebench.store import EpisodeRecord, ResultsStore
+
+    path = tmp_path / "sweep.sqlite"
+    full, points, joint = (8, 8, 10), [(4, 8, 10), (8, 4, 10), (8, 8, 3)], (4, 4, 3)
+    weights = get_preset("smolvla-tiny").fingerprint()
+    with ResultsStore.open(path) as store:
+        run = store.start_run("eval", policy="smolvla-tiny", exits_id="untrained", device="cpu",
+                              argv=["eebench", "sweep", "mine.toml"],
+                              extra={"sweep": {"max_steps": 5}, "step_limits": {"reach-v3": 5}})
+        store.add_episodes(run, [
+            EpisodeRecord("smolvla-tiny", "untrained", "metaworld", "easy", "reach-v3", Budget(*b), e, 1000 + e,
+                          True, 5, 0.0, 1.0, render="fast@32", mode="exits", step_limit=5, policy_id=weights)
+            for b, e in [(b, e) for b in [full, *points] for e in range(2)] + [(joint, 0)]])
+        store.finish_run(run, "ok")
+    proc = cli(path, "compose", "metaworld", "--rule", "within-full-ci")
+    assert_one_line_error(proc, "(4,4,3) has fewer episodes than the base", "--vad 4,4,3", "--max-steps 5",
+                          f"--results {path}", "--step-limit 5 --rule within-full-ci", "--run")
+    proc = cli(path, "compose", "metaworld", "--rule", "within-full-ci", "--run", "--json")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["joint"]["budget"] == list(joint) and doc["joint"]["n"] == doc["base"]["n"] == 2
+    import sqlite3
+    from contextlib import closing
+
+    with closing(sqlite3.connect(path)) as conn:
+        limits = conn.execute("SELECT DISTINCT step_limit FROM episodes").fetchall()
+    assert limits == [(5,)]
+
+
 @pytest.mark.parametrize("kept", [True, False], ids=["path-kept", "path-unknown"])
 def test_compose_run_uses_the_scopes_exits_or_refuses(tmp_path, kept):
     """The eval runs keep their exits folder (run extra ``exits``), which compose --run and the

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import shlex
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from eebench.errors import EEBenchError
@@ -42,6 +43,7 @@ class EvalContext:
     seed: int = 1000
     max_steps: int | None = None
     exits_id: str | None = None  # the stored exits identity of those episodes
+    results: str | None = None  # the store, where it is not the default one (--results)
 
     @property
     def exits_unknown(self) -> bool:
@@ -82,9 +84,10 @@ def eval_command(ctx: EvalContext, budgets, mode: str, tasks) -> str:
     look, _, size = ctx.render.partition("@")
     render = f" --render {look}" + (f" --image-size {size}" if size else "") if look in ("fast", "faithful") else ""
     steps = f" --max-steps {ctx.max_steps}" if ctx.max_steps else ""
+    store = f" --results {shlex.quote(ctx.results)}" if ctx.results else ""
     return (
         f"eebench eval {_policy_opts(ctx)} --benchmark {ctx.benchmark} --tasks {','.join(tasks)} {_vads(budgets)} "
-        f"--mode {mode} --episodes {ctx.episodes} --seed {ctx.seed}{steps}{render}"
+        f"--mode {mode} --episodes {ctx.episodes} --seed {ctx.seed}{steps}{render}{store}"
     )
 
 
@@ -108,7 +111,10 @@ def missing_error(gaps: list[Gap], ctx: EvalContext, device: str = "cpu") -> EEB
 
 def eval_context(store: ResultsStore, scope: Scope) -> EvalContext:
     """The conditions of ``scope``'s episodes: episodes and first seed per task at the full budget,
-    the look, and the step limit and ``--exits`` of the eval runs that wrote them."""
+    the look, their step limit (the episodes' own, whichever producer wrote them: eval records
+    ``max_steps``, sweep ``step_limits``), the ``--exits`` of the eval runs that wrote them, and the
+    store where it is not the default."""
+    from eebench.store import resolve_path
     ep = scope.episodes
     at_full = ep[ep["budget"] == scope.full] if "budget" in ep else ep
     per_task = at_full.groupby("task")["seed"].nunique()
@@ -127,5 +133,9 @@ def eval_context(store: ResultsStore, scope: Scope) -> EvalContext:
                 exits = words[i + 1]
             elif w.startswith("--exits="):
                 exits = w.split("=", 1)[1]
+    if scope.step_limit:  # the episodes' own limit: a new episode at another limit is another key
+        max_steps = {int(scope.step_limit)}
+    default = Path(resolve_path(None)).resolve()
     return EvalContext(scope.policy, exits, scope.benchmark, scope.render, episodes, seed,
-                       max_steps.pop() if len(max_steps) == 1 else None, exits_id=scope.exits_id)
+                       max_steps.pop() if len(max_steps) == 1 else None, exits_id=scope.exits_id,
+                       results=None if Path(store.path).resolve() == default else str(store.path))

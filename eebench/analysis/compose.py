@@ -215,6 +215,22 @@ def tasks_lacking(episodes: pd.DataFrame, full, budgets) -> dict[tuple[int, int,
     return {b: t for b, t in lacking.items() if t}
 
 
+def missing_episodes(episodes: pd.DataFrame, full, budgets) -> int:
+    """How many of the full budget's (task, seed) episodes ``budgets`` lack, all together.
+
+    >>> import pandas as pd
+    >>> ep = pd.DataFrame({"V": [8, 8, 4], "A": [8, 8, 4], "D": [10, 10, 3], "task": ["t"] * 3, "seed": [0, 1, 0]})
+    >>> missing_episodes(ep, (8, 8, 10), [(4, 4, 3)])
+    1
+    """
+    at = list(zip(episodes["V"].astype(int), episodes["A"].astype(int), episodes["D"].astype(int)))
+    have: dict[tuple, set] = {}
+    for b, task, seed in zip(at, episodes["task"], episodes["seed"]):
+        have.setdefault(b, set()).add((task, int(seed)))
+    base = have.get(tuple(int(x) for x in full), set())
+    return sum(len(base - have.get(tuple(int(x) for x in b), set())) for b in budgets)
+
+
 def evaluate_joint(context, budgets, tasks, results: str | None, show_progress: bool = True, workers: int = 1,
                    batch_size: int = 1, backend=None) -> dict:
     """Evaluate ``budgets`` (mode ``exits``) on ``tasks`` under the stored episodes' conditions ``context``

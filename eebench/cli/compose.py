@@ -36,7 +36,7 @@ class CostChoice(str, enum.Enum):
 
 
 @app.command("compose")
-@scope_options("policy", "exits", "render", "device", "flops", "full", "results")
+@scope_options("policy", "exits", "render", "device", "flops", "full", "step_limit", "results")
 def compose_cmd(
     benchmark: BenchArgument,
     rule: Annotated[
@@ -94,10 +94,11 @@ def compose_cmd(
             names = ", ".join(str(Budget(*b)) for b in lacking)
             some = ep[ep["task"].isin(missing_tasks) & ep["budget"].isin(list(lacking))]  # an interrupted --run's
             what = "fewer episodes than the base" if len(some) else "no episodes"
+            again = _compose_command(benchmark, scope, context, rule.value, margin, cost.value, options)
             raise EEBenchError(
                 f"the joint budget{'s' * (len(lacking) > 1)} {names} ha{'ve' if len(lacking) > 1 else 's'} "
                 f"{what} on {len(missing_tasks)} task(s) "
-                f"(evaluate it: {command}; or add --run)"
+                f"(evaluate it: {command}; or: {again} --run)"
             )
         if context.exits_unknown:  # else --run would evaluate with the policy's untrained exits
             raise EEBenchError(
@@ -108,9 +109,15 @@ def compose_cmd(
         # a plain-policy scope gains the exits id the evaluation used (a budget below full runs exits)
         exits_id = None if scope.exits_id == NO_EXITS else scope.exits_id
         again = replace(options, policy=scope.policy_id, exits=exits_id, render=scope.render,
-                        full=",".join(map(str, scope.full)))
+                        full=",".join(map(str, scope.full)), step_limit=scope.step_limit)
         with ResultsStore.open(results, create=False) as store:
             ep = again.load(store, benchmark, mode="exits").episodes
+        short = co.missing_episodes(ep, scope.full, needed)
+        if short:  # reported only on the base's episodes: say what is missing instead
+            raise EEBenchError(
+                f"the joint budget still lacks {short} of the base's episodes after --run (the evaluation stored "
+                f"them under other conditions than the base's); evaluate them: {command}"
+            )
     doc = co.compose_document(
         found, ep, cost.value, options.flops, scheme, share, select if ep is scope.episodes else None
     )
@@ -118,6 +125,27 @@ def compose_cmd(
         print_json(plain(doc))
         return
     _print_table(doc, profile_hint(doc, context, options.device))
+
+
+def _compose_command(benchmark: str, scope, context, rule: str, margin: float, cost: str, options) -> str:
+    """This ``eebench compose`` line with the scope spelt out (policy, exits, look, step limit, store)."""
+    import shlex
+
+    words = ["eebench", "compose", benchmark, "--policy", scope.policy, "--exits", scope.exits_id,
+             "--render", scope.render, "--step-limit", scope.step_limit, "--rule", rule]
+    if rule == "paired-non-inferior" and margin != 5.0:
+        words += ["--margin", f"{margin:g}"]
+    if cost != "gflops":
+        words += ["--cost", cost]
+    if options.full:
+        words += ["--full", options.full]
+    if options.device:
+        words += ["--device", options.device]
+    if options.flops != "profiler":
+        words += ["--flops", options.flops]
+    if context.results:
+        words += ["--results", context.results]
+    return " ".join(shlex.quote(str(w)) for w in words)
 
 
 def profile_hint(table: dict, context, device: str | None) -> str:
