@@ -384,3 +384,29 @@ def test_store_refuses_a_wrongly_typed_episode(tmp_path):
             with pytest.raises(TypeError, match=field):
                 store.add_episodes(run, [good, EpisodeRecord(**{**good.__dict__, field: value})])
         assert store.count("episodes") == 0
+
+
+def test_an_interrupted_export_writes_nothing(small_store, tmp_path, monkeypatch):
+    """Ctrl-C while a table is read, or once lerobot-eval files are half written: one line, exit 130,
+    and neither the file nor the -o folder is left."""
+    import eebench.lerobot_export as le
+    from eebench.store import ResultsStore
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    line = ["eebench: interrupted by SIGINT: nothing written (run the same command again)"]
+    with monkeypatch.context() as m:
+        m.setattr(ResultsStore, "episodes", interrupt)
+        res = eebench("results", "export", tmp_path / "out.csv", "--results", small_store)
+    assert res.returncode == 130 and res.stderr.strip().splitlines() == line, res.stderr
+    real = le.export_scope
+
+    def write_then_interrupt(scope, out_dir):
+        assert real(scope, out_dir)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(le, "export_scope", write_then_interrupt)
+    res = eebench("results", "export", "--format", "lerobot-eval", "-o", tmp_path / "le", "--results", small_store)
+    assert res.returncode == 130 and res.stderr.strip().splitlines() == line, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("small.sqlite")) == []

@@ -109,3 +109,35 @@ def test_compose_table_signs_the_joint_change_against_base():
            "points": {"V": [4, 8, 10]}, "rule": "r", "rule_text": "t"}
     row = next(line for line in compose_markdown(doc).splitlines() if line.startswith("| joint vs base"))
     assert "| +7.3% | -11.7% |" in row and "--" not in row
+
+
+def test_report_to_a_folder_nothing_can_be_written_under_fails_before_the_work(tmp_path, monkeypatch):
+    import eebench.analysis.report as rp
+
+    store = make_store(tmp_path / "r.sqlite", CELLS[:3], PROFILES[:3], episodes=2)
+    monkeypatch.setattr(rp, "build_report", lambda *a, **k: pytest.fail("the report was built"))
+    proc = report(store, "/proc/eebench-x")
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "--out /proc/eebench-x" in lines[0] and "choose another --out" in lines[0]
+
+
+def test_an_interrupted_report_leaves_no_folder(tmp_path, monkeypatch):
+    """Ctrl-C once the figures are drawn: one line, exit 130, and neither -o nor its figures/ left."""
+    import eebench.analysis.report as rp
+
+    store = make_store(tmp_path / "r.sqlite", CELLS, PROFILES, episodes=2)
+    real = rp.write_report
+
+    def write_then_interrupt(report, out_dir, *args):
+        real(report, out_dir, *args)
+        assert (out_dir / "figures").is_dir()  # drawn, then Ctrl-C
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rp, "write_report", write_then_interrupt)
+    out = tmp_path / "out" / "report"
+    proc = report(store, out)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["eebench: interrupted by SIGINT: nothing written (run the same "
+                                                "command again)"]
+    assert not (tmp_path / "out").exists() and not [p for p in tmp_path.iterdir() if "partial" in p.name]
