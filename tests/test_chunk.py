@@ -4,6 +4,7 @@ built-in controller), each run's work by phase, and what a chunk then costs."""
 from __future__ import annotations
 
 import json
+import subprocess
 
 import forked
 import pandas as pd
@@ -248,14 +249,18 @@ def test_calibrate_puts_threshold_target_and_dataset_in_the_spec(tiny_dataset):
 
     [full] = profile_budgets("smolvla-tiny", device="meta")
     assert doc["full_gflops"] == pytest.approx(full.gflops_profiler, rel=1e-9)
-    for bad, what in (
-        (["--target-cost", "0"], "--target-cost 0.0 must be"),
-        (["--dataset", "/nonexistent"], "not a local LeRobotDataset"),
+    for spec, bad, what in (
+        ("adaptive-steps", ["--target-cost", "0"], "--target-cost 0.0 must be"),
+        ("adaptive-steps", ["--dataset", "/nonexistent"], "not a local LeRobotDataset"),
+        ("adaptive-steps:threshold=0.2", [], "gives threshold, which calibrate chooses"),
+        ("adaptive-steps:threshold=0.2,target=0.3", [], "gives target, threshold, which calibrate chooses"),
+        ("adaptive-steps", ["--device", "tpu"], "unknown device 'tpu'"),
+        *([] if torch.cuda.is_available() else [("adaptive-steps", ["--device", "cuda"], "no CUDA GPU")]),
     ):
         args = [
             "controllers",
             "calibrate",
-            "adaptive-steps",
+            spec,
             "--dataset",
             str(tiny_dataset),
             "--target-cost",
@@ -379,3 +384,16 @@ def test_the_rollout_tells_the_handle_when_each_episode_ends(tiny, monkeypatch):
     assert [r.steps for r in results] == [n + 1, 2 * n + 1]
     assert ended == [(0, 2), (1, 3)]
     assert [r.report["chunks"] for r in results] == [2, 3] == [r.chunk_calls for r in results]
+
+
+def test_calibrate_prints_its_result_and_no_native_noise(tiny_dataset):
+    """In a fresh interpreter (torch's native logging is set when it loads): no kineto
+    ``gpuGetDeviceCount failed`` and no c10 conv2d FLOP warnings, only the result."""
+    from helpers import CLI
+
+    p = subprocess.run([*CLI, "controllers", "calibrate", "adaptive-steps", "--dataset", str(tiny_dataset),
+                        "--target-cost", "0.7", "--frames", "1"], capture_output=True, text=True, env=cli_env(),
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "gpuGetDeviceCount" not in p.stderr and "compute flops" not in p.stderr, p.stderr
+    assert p.stdout.splitlines()[-1].startswith("adaptive-steps:threshold=")

@@ -154,20 +154,23 @@ def calibrate_cmd(
     json_out: Json = False,
 ) -> None:
     """Choose a controller's threshold so its mean cost per chunk on a dataset's frames is F of the full budget's."""
+    from eebench.cli.profile import _quiet_native_logs, _quiet_third_party
     from eebench.cli.render import print_json
     from eebench.controllers.calibrate import calibrate
 
-    doc = calibrate(
-        spec,
-        str(dataset),
-        target_cost,
-        frames=frames,
-        policy=policy,
-        exits=exits,
-        device=device,
-        mode=mode,
-        show_progress=not json_out,
-    )
+    _quiet_native_logs()  # calibrate prices budgets as `eebench profile` does: the same known noise, silenced
+    with _quiet_third_party():
+        doc = calibrate(
+            spec,
+            str(dataset),
+            target_cost,
+            frames=frames,
+            policy=policy,
+            exits=exits,
+            device=device,
+            mode=mode,
+            show_progress=not json_out,
+        )
     if json_out:
         print_json(doc)
         return

@@ -78,8 +78,9 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
                       show_progress: bool = True) -> list[dict]:
     """:func:`calibrate` at several target costs from one pass over the frames (one document each)."""
     from eebench import mode as modes
+    from eebench.checks import check_device
     from eebench.controllers import parse_controller
-    from eebench.controllers.base import AgreementLadder
+    from eebench.controllers.base import AgreementLadder, _parse_params
 
     for target in targets:
         if not 0 < target <= 1:
@@ -91,6 +92,15 @@ def calibrate_targets(spec: str, dataset: str, targets: list[float], frames: int
         raise EEBenchError(
             f"{controller.name!r} has no threshold to calibrate: give adaptive-steps or consistency-exit"
         )
+    chosen_here = sorted({"threshold", "target", "dataset"} & set(_parse_params(type(controller),
+                                                                                spec.partition(":")[2])))
+    if chosen_here:  # calibration sets them: one given would be replaced without a word
+        raise EEBenchError(
+            f"controller spec {spec!r} gives {', '.join(chosen_here)}, which calibrate chooses (--target-cost, "
+            f"--dataset): drop {' and '.join(f'{k}=' for k in chosen_here)} from the spec, or run the spec as it is "
+            f"(`eebench eval --controller {spec}`)"
+        )
+    check_device(device)
     root = Path(dataset).expanduser()
     if not (root / "meta" / "info.json").is_file():
         raise EEBenchError(f"--dataset {dataset} is not a local LeRobotDataset directory (no meta/info.json): "
