@@ -64,6 +64,10 @@ USAGE = [
     ("sweep-workers-zero", ["sweep", "smoke", "--workers", "0"], {}, ["--workers", "greater than or equal to 1"]),
     ("eval-mode-choice", ["eval", "--mode", "fast"], {}, ["--mode", "'truncate'"]),
     ("eval-batch-size-zero", ["eval", "--batch-size", "0"], {}, ["--batch-size", "greater than or equal to 1"]),
+    # the range --help states ([16<=x<=1024]) is the one the look accepts
+    ("eval-image-size-8", ["eval", "--image-size", "8"], {}, ["--image-size", "greater than or equal to 16"]),
+    ("eval-image-size-huge", ["eval", "--image-size", "2000"], {}, ["--image-size", "less than or equal to 1024"]),
+    ("sweep-image-size-8", ["sweep", "smoke", "--image-size", "8"], {}, ["--image-size", "greater than or equal to 16"]),
     ("merge-missing-argument", ["results", "merge", "--out", "{tmp}/all.sqlite"], {}, ["missing argument"]),
 ]
 VALIDATION = [
@@ -940,3 +944,15 @@ def test_signal_during_start_up_is_the_interrupt_line(delay, signum, status, tmp
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=300)
     assert_one_line(subprocess.CompletedProcess(args, proc.returncode, out, err), status, "eebench: interrupted")
+
+
+def test_image_size_help_states_the_range_the_look_accepts():
+    from eebench.envs.look import Look
+    from eebench.errors import EEBenchError
+
+    res = subprocess.run([*CLI, "eval", "--help"], capture_output=True, text=True, env={**cli_env(), "COLUMNS": "200"})
+    assert "[16<=x<=1024]" in res.stdout, res.stdout
+    assert Look("fast", 16).image_size == 16 and Look("fast", 1024).image_size == 1024
+    for size in (15, 1025):
+        with pytest.raises(EEBenchError, match="16..1024"):
+            Look("fast", size)

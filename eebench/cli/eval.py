@@ -17,6 +17,7 @@ import typer
 
 from eebench.cli import options
 from eebench.cli.app import app
+from eebench.envs.look import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 
 
 @app.command("eval")
@@ -41,7 +42,9 @@ def eval_command(
     ] = None,
     render: options.Look = options.LookMode.faithful,
     image_size: Annotated[
-        int | None, typer.Option("--image-size", help="Camera resolution (fast look allows small ones).", min=8)
+        int | None,
+        typer.Option("--image-size", help="Camera resolution in pixels (fast look allows small ones).",
+                     min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE),
     ] = None,
     rename_map: Annotated[
         str | None,

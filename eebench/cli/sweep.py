@@ -18,6 +18,7 @@ import typer
 
 from eebench.cli import options
 from eebench.cli.app import app
+from eebench.envs.look import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 
 
 class Backend(str, Enum):
@@ -53,7 +54,8 @@ def sweep_command(
             "--render", help="faithful (lerobot's look) or fast (no shadows/MSAA/reflections); overrides the spec's."
         ),
     ] = None,
-    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution.", min=8)] = None,
+    image_size: Annotated[int | None, typer.Option("--image-size", help="Camera resolution in pixels.",
+                                                   min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE)] = None,
     rename_map: Annotated[
         str | None,
         typer.Option(

@@ -25,6 +25,9 @@ from typing import ClassVar
 
 from eebench.errors import EEBenchError, did_you_mean
 
+MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 16, 1024
+"""The camera sizes a look renders (pixels, square); ``--image-size`` takes these (its help says so)."""
+
 RENDER_MODES = ("faithful", "fast")
 FAST_DEFAULT_SIZE = 64
 
@@ -53,8 +56,9 @@ class Look:
                     "the faithful look needs an image size: use a benchmark's look (e.g. metaworld.Look)"
                 )
             object.__setattr__(self, "image_size", size)
-        if not (16 <= int(self.image_size) <= 1024):
-            raise EEBenchError(f"--image-size {self.image_size} is out of range: give 16..1024 pixels")
+        if not (MIN_IMAGE_SIZE <= int(self.image_size) <= MAX_IMAGE_SIZE):
+            raise EEBenchError(f"--image-size {self.image_size} is out of range: "
+                               f"give {MIN_IMAGE_SIZE}..{MAX_IMAGE_SIZE} pixels")
         object.__setattr__(self, "image_size", int(self.image_size))
 
     @classmethod

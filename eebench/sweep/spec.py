@@ -44,6 +44,7 @@ from pathlib import Path
 from types import UnionType
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
+from eebench.envs.look import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 from eebench.envs.registry import BENCHMARKS
 from eebench.errors import EEBenchError, unknown
 from eebench.mode import MODES, Mode
@@ -134,8 +135,8 @@ class SweepSpec:
             out.append(f"seed + episodes - 1 = {self.seed + self.episodes - 1}: episode seeds go up to {MAX_SEED}")
         if self.max_steps is not None and self.max_steps < 1:
             out.append(f"max_steps = {self.max_steps}: give at least 1")
-        if self.image_size is not None and self.image_size < 8:
-            out.append(f"image_size = {self.image_size}: give at least 8")
+        if self.image_size is not None and not MIN_IMAGE_SIZE <= self.image_size <= MAX_IMAGE_SIZE:
+            out.append(f"image_size = {self.image_size}: give {MIN_IMAGE_SIZE}..{MAX_IMAGE_SIZE} pixels")
         if not self.steps or any(d < 1 for d in self.steps):
             out.append(f"steps = {list(self.steps)}: give D values of at least 1")
         for text in self.budgets:
