@@ -120,3 +120,17 @@ def test_docstring_examples(name):
 
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_an_unwritable_cache_is_noted_once_per_command(tmp_path):
+    """Every budget's count would be an entry: the note that none can be kept comes once."""
+    from helpers import invoke
+
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "cache").write_text("a file where the cache folder goes\n")
+    out = invoke("profile", "--policy", "smolvla-tiny", "--device", "meta", "--vad", "8,8,10", "--vad", "8,4,10",
+                 "--vad", "4,8,5", "--json", "--results", tmp_path / "p.sqlite", env={"EEBENCH_HOME": str(home)})
+    assert out.returncode == 0, out.stderr
+    assert out.stderr.count("note: cannot write the FLOP-count cache") == 1, out.stderr
+    assert len(json.loads(out.stdout)["records"]) == 3

@@ -40,6 +40,7 @@ from pathlib import Path
 
 from eebench.budget import Budget, sweep_budgets
 
+_UNWRITABLE: set[Path] = set()  # cache folders this process was told it cannot write (noted once each)
 FORMAT = 1  # of the entries; a new format is a new directory, old entries are simply never read
 CONVENTIONS = ("profiler", "complete")  # the FLOP conventions a count holds (eebench.profiling.flops)
 _PACKAGES = ("torch", "lerobot", "transformers")
@@ -221,6 +222,7 @@ class CountCache:
         return entry["value"]
 
     def _put(self, kind: str, key: dict, value: dict) -> None:
+        tmp = None
         try:
             self.root.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".entry-", suffix=".tmp")
@@ -230,6 +232,11 @@ class CountCache:
         except OSError as err:  # a read-only home must not fail a count that succeeded: say so and go on
             import sys
 
+            if tmp is not None:  # a full disk: no partial entry left behind
+                Path(tmp).unlink(missing_ok=True)
+            if self.root in _UNWRITABLE:  # said once per command, not once per entry
+                return
+            _UNWRITABLE.add(self.root)
             print(f"note: cannot write the FLOP-count cache in {self.root} ({err.strerror}); the count is not kept "
                   "(set EEBENCH_HOME to a writable directory)", file=sys.stderr)
 
