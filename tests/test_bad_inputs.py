@@ -67,7 +67,8 @@ USAGE = [
     # the range --help states ([16<=x<=1024]) is the one the look accepts
     ("eval-image-size-8", ["eval", "--image-size", "8"], {}, ["--image-size", "greater than or equal to 16"]),
     ("eval-image-size-huge", ["eval", "--image-size", "2000"], {}, ["--image-size", "less than or equal to 1024"]),
-    ("sweep-image-size-8", ["sweep", "smoke", "--image-size", "8"], {}, ["--image-size", "greater than or equal to 16"]),
+    ("sweep-image-size-8", ["sweep", "smoke", "--image-size", "8"], {},
+     ["--image-size", "greater than or equal to 16"]),
     ("merge-missing-argument", ["results", "merge", "--out", "{tmp}/all.sqlite"], {}, ["missing argument"]),
 ]
 VALIDATION = [
