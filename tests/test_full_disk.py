@@ -131,3 +131,12 @@ def _vla_eval_doc(episodes: int) -> dict:
             "tasks": [{"task": "t0", "episodes": [
                 {"episode_id": i, "metrics": {"success": i % 2 == 0}, "steps": 5, "suite": "libero_spatial",
                  "task_id": 0} for i in range(episodes)]}]}
+
+
+def test_profile_with_its_home_on_a_full_disk(disk, tmp_path):
+    """EEBENCH_HOME (built presets, the FLOP cache) on a full disk: a write no command catches itself
+    still ends in one line naming the file."""
+    disk.fill()
+    res = invoke("profile", "--policy", "smolvla-tiny", "--device", "meta", "--vad", "8,8,10", "--results",
+                 tmp_path / "p.sqlite", env={"EEBENCH_HOME": str(disk.root / "home")})
+    refused(res, f"cannot write under EEBENCH_HOME {disk.root / 'home'}", "the disk is full", "set EEBENCH_HOME")

@@ -109,10 +109,23 @@ def _disk_full_line(err: BaseException) -> str:
     """A write no command caught (a library's own, a cache's): what it was, when the error names it."""
     from eebench.outputs import disk_full_error
 
+    import os
+    from pathlib import Path
+
+    from eebench.outputs import LOW_SPACE, free_bytes
+
     cause = err if getattr(err, "filename", None) else err.__cause__ or err
     target = getattr(cause, "filename", None)
     if target:
         return str(disk_full_error("", target, fix="free some space there, or point the command elsewhere"))
+    # the error does not say where: name the places a command writes whose disk is the full one
+    home = os.environ.get("EEBENCH_HOME") or str(Path.home() / ".cache" / "eebench")
+    for label, place in (("under EEBENCH_HOME", home), ("in the current folder", os.getcwd())):
+        free = free_bytes(place)
+        if free is not None and free < LOW_SPACE:
+            return str(disk_full_error(label, place, fix="free some space there, or point the command elsewhere"
+                                       + (" (set EEBENCH_HOME to a folder on another disk)" if "HOME" in label
+                                          else "")))
     return f"the disk is full ({type(err).__name__}: {err}); free some space, or point the command elsewhere"
 
 
