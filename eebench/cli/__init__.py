@@ -107,12 +107,10 @@ def _is_disk_full(err: BaseException) -> bool:
 
 def _disk_full_line(err: BaseException) -> str:
     """A write no command caught (a library's own, a cache's): what it was, when the error names it."""
-    from eebench.outputs import disk_full_error
-
     import os
     from pathlib import Path
 
-    from eebench.outputs import LOW_SPACE, free_bytes
+    from eebench.outputs import LOW_SPACE, disk_full_error, free_bytes
 
     cause = err if getattr(err, "filename", None) else err.__cause__ or err
     target = getattr(cause, "filename", None)
