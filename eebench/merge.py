@@ -94,7 +94,7 @@ def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike)
 
 def _damage(path: Path) -> str:
     """'' when SQLite finds the file whole, else what it found (a truncated or corrupt store)."""
-    from eebench.store.results_store import absent_sidecars, drop_sidecars
+    from eebench.store.results_store import absent_sidecars, disk_trouble, drop_sidecars
 
     missing = absent_sidecars(path)
     try:
@@ -104,6 +104,10 @@ def _damage(path: Path) -> str:
         finally:
             conn.close()
     except sqlite3.DatabaseError as err:
+        trouble = disk_trouble(err, path, "read")  # a full disk is not damage
+        if trouble is not None:
+            drop_sidecars(missing)
+            raise trouble from None
         verdict = str(err)
     if verdict == "ok":
         return ""

@@ -114,6 +114,9 @@ def test_a_store_on_a_full_disk_is_full_not_damaged(disk, store, tmp_path):
     disk.fill()
     refused(invoke("results", "summary", "metaworld", "--results", on_disk), f"cannot read results store {on_disk}",
             "the disk is full")
+    refused(invoke("results", "merge", on_disk, "--out", tmp_path / "all.sqlite"),
+            f"cannot read results store {on_disk}", "the disk is full")
+    assert not (tmp_path / "all.sqlite").exists()
 
 
 def test_distil_on_a_full_disk_says_what_is_kept(disk, tiny_dataset):
