@@ -106,7 +106,7 @@ def check_entry(entry: Any, where: str) -> None:
                                f"writes one per episode; {FIX}")
         for k, reward in enumerate(rewards):
             if reward is not None and not (isinstance(reward, (int, float)) and not isinstance(reward, bool)
-                                           and math.isfinite(reward)):
+                                           and not math.isinf(reward)):  # NaN: not known (eebench's export)
                 raise EEBenchError(f"{where}.metrics.{name}[{k}] is {reward!r}, not a finite number: {FIX}")
 
 
@@ -139,13 +139,13 @@ def episodes_from_eval_info(
         if seed + len(metrics["successes"]) - 1 > MAX_SEED:
             raise EEBenchError(f"per_task[{n}] has {len(metrics['successes'])} episodes: seeds from --seed {seed} "
                                f"would pass {MAX_SEED}; give a smaller --seed")
-        rewards = metrics.get("sum_rewards") or []
+        rewards = [None if r is None or math.isnan(r) else float(r) for r in metrics.get("sum_rewards") or []]
         for i, success in enumerate(metrics["successes"]):
             records.append(
                 EpisodeRecord(
                     policy=policy, exits_id=exits_id, benchmark=benchmark, group=group, task=task, budget=budget,
                     episode=i, seed=seed + i, success=bool(success),
-                    reward=float(rewards[i]) if i < len(rewards) and rewards[i] is not None else None,
+                    reward=rewards[i] if i < len(rewards) else None,
                     render=render, policy_id=policy_identity(policy, policy_revision),
                 )
             )

@@ -324,6 +324,8 @@ BAD_LEROBOT_EVAL = [
      ["per_task[0].metrics.sum_rewards is 1 values for 3 successes"]),
     ("success-text", _edit("per_task.0.metrics.successes.1", "false"), ["per_task[0].metrics.successes[1]"]),
     ("reward-text", _edit("per_task.0.metrics.sum_rewards.0", "1.0"), ["sum_rewards[0] is '1.0'"]),
+    ("reward-infinite", lambda doc: json.dumps(doc).replace('"sum_rewards": [10.0', '"sum_rewards": [Infinity'),
+     ["sum_rewards[0] is inf"]),
     ("task-id-text", _edit("per_task.0.task_id", "abc"), ["per_task[0].task_id is 'abc'"]),
     ("task-twice", _edit("per_task.1", {"task_group": "easy", "task_id": 23,
                                         "metrics": {"successes": [True]}}), ["per_task[1]", "again"]),
