@@ -210,7 +210,8 @@ def test_compose_says_which_profile_is_missing(tmp_path):
     assert proc.returncode == 0, proc.stderr
     (line,) = [x for x in proc.stdout.splitlines() if x.startswith("joint vs base")]
     assert line == ("joint vs base: success +0.0 pp, latency and GFLOPs reduction unknown: (8,8,3) has no profile "
-                    "(measure it: eebench profile --policy smolvla-metaworld --vad 8,8,3 --mode exits --device cpu)")
+                    "(measure it: eebench profile --policy smolvla-metaworld --vad 8,8,3 --mode exits --device cpu "
+                    f"--results {store})")  # the same store, so the profile lands beside the episodes
     profiled = make_store(tmp_path / "p.sqlite", [*cells, ((8, 8, 3), "exits")], [*cells, ((8, 8, 3), "exits")],
                           episodes=4, wins=lambda *a: True)
     assert (

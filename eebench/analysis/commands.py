@@ -93,7 +93,8 @@ def eval_command(ctx: EvalContext, budgets, mode: str, tasks) -> str:
 
 def profile_command(ctx: EvalContext, budgets, mode: str, device: str = "cpu") -> str:
     """The ``eebench profile`` line that profiles ``budgets`` in ``mode``."""
-    return f"eebench profile {_policy_opts(ctx)} {_vads(budgets)} --mode {mode} --device {device}"
+    store = f" --results {shlex.quote(ctx.results)}" if ctx.results else ""
+    return f"eebench profile {_policy_opts(ctx)} {_vads(budgets)} --mode {mode} --device {device}{store}"
 
 
 def missing_error(gaps: list[Gap], ctx: EvalContext, device: str = "cpu") -> EEBenchError:
