@@ -143,3 +143,12 @@ def test_profile_with_its_home_on_a_full_disk(disk, tmp_path):
     res = invoke("profile", "--policy", "smolvla-tiny", "--device", "meta", "--vad", "8,8,10", "--results",
                  tmp_path / "p.sqlite", env={"EEBENCH_HOME": str(disk.root / "home")})
     refused(res, f"cannot write under EEBENCH_HOME {disk.root / 'home'}", "the disk is full", "set EEBENCH_HOME")
+
+
+def test_eval_to_a_new_store_on_a_full_disk(disk):
+    disk.fill()
+    res = invoke("eval", "--policy", "smolvla-tiny", "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "2",
+                 "--render", "fast", "--image-size", "16", "--results", disk.root / "e.sqlite")
+    refused(res, f"cannot create results store {disk.root / 'e.sqlite'}", "the disk is full", "nothing was written",
+            progress=True)
+    assert disk.contents() == []
