@@ -94,7 +94,7 @@ def check_sources(sources: Sequence[str | os.PathLike], into: str | os.PathLike)
 
 def _damage(path: Path) -> str:
     """'' when SQLite finds the file whole, else what it found (a truncated or corrupt store)."""
-    from eebench.store.results_store import absent_sidecars, drop_sidecars
+    from eebench.store.results_store import absent_sidecars, disk_trouble, drop_sidecars
 
     missing = absent_sidecars(path)
     try:
@@ -104,6 +104,10 @@ def _damage(path: Path) -> str:
         finally:
             conn.close()
     except sqlite3.DatabaseError as err:
+        trouble = disk_trouble(err, path, "read")  # a full disk is not damage
+        if trouble is not None:
+            drop_sidecars(missing)
+            raise trouble from None
         verdict = str(err)
     if verdict == "ok":
         return ""
@@ -120,10 +124,16 @@ def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) 
     created = not into.exists()
     try:
         counts = _merge_all(paths, into)
-    except BaseException:
+    except BaseException as err:
         if created:
             for leftover in (into, into.with_name(into.name + "-wal"), into.with_name(into.name + "-shm")):
                 leftover.unlink(missing_ok=True)
+        if isinstance(err, sqlite3.Error):  # a merge is one transaction per source: a failed one left nothing
+            from eebench.store import disk_trouble
+
+            trouble = disk_trouble(err, into, "create" if created else "write", "--out")
+            if trouble is not None:
+                raise trouble from None
         raise
     return counts
 
@@ -131,7 +141,7 @@ def merge_stores(sources: Sequence[str | os.PathLike], into: str | os.PathLike) 
 def _merge_all(paths: list[Path], into: Path) -> dict:
     from eebench.store import ResultsStore
 
-    ResultsStore.open(into).close()  # create OUT with the current schema (or check it)
+    ResultsStore.open(into, flag="--out").close()  # create OUT with the current schema (or check it)
     conn = sqlite3.connect(str(into), timeout=30.0, isolation_level=None, uri=True)
     counts = {"sources": len(paths), "runs": 0, "runs_known": 0}
     try:
@@ -195,5 +205,6 @@ def _merge_one(conn: sqlite3.Connection, path: Path, counts: dict) -> None:
             counts[table] = counts.get(table, 0) + conn.total_changes - before
         conn.execute("COMMIT")
     except BaseException:
-        conn.execute("ROLLBACK")
+        if conn.in_transaction:  # SQLite may have rolled back already (a full disk's SQLITE_FULL)
+            conn.execute("ROLLBACK")
         raise

@@ -89,6 +89,8 @@ def main(args: list[str] | None = None) -> None:
     except KeyboardInterrupt as err:  # before typer ran the command (imports)
         _interrupted(err, own_process=args is None)
     except Exception as err:
+        if _is_disk_full(err):
+            _fail(_disk_full_line(err))
         if not _is_click_error(err):
             raise
         _usage_error(err)
@@ -96,6 +98,34 @@ def main(args: list[str] | None = None) -> None:
         _interrupted(None, own_process=args is None)
     if isinstance(status, int) and status:  # typer.Exit(n) is returned, not raised, here
         raise SystemExit(status)
+
+
+def _is_disk_full(err: BaseException) -> bool:
+    from eebench.outputs import is_disk_full
+
+    return is_disk_full(err) or (err.__cause__ is not None and is_disk_full(err.__cause__))
+
+
+def _disk_full_line(err: BaseException) -> str:
+    """A write no command caught (a library's own, a cache's): what it was, when the error names it."""
+    import os
+    from pathlib import Path
+
+    from eebench.outputs import LOW_SPACE, disk_full_error, free_bytes
+
+    cause = err if getattr(err, "filename", None) else err.__cause__ or err
+    target = getattr(cause, "filename", None)
+    if target:
+        return str(disk_full_error("", target, fix="free some space there, or point the command elsewhere"))
+    # the error does not say where: name the places a command writes whose disk is the full one
+    home = os.environ.get("EEBENCH_HOME") or str(Path.home() / ".cache" / "eebench")
+    for label, place in (("under EEBENCH_HOME", home), ("in the current folder", os.getcwd())):
+        free = free_bytes(place)
+        if free is not None and free < LOW_SPACE:
+            return str(disk_full_error(label, place, fix="free some space there, or point the command elsewhere"
+                                       + (" (set EEBENCH_HOME to a folder on another disk)" if "HOME" in label
+                                          else "")))
+    return f"the disk is full ({type(err).__name__}: {err}); free some space, or point the command elsewhere"
 
 
 def _fail(message: str) -> None:

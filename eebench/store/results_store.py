@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import numbers
 import os
 import random
 import socket
@@ -20,6 +21,7 @@ from eebench.budget import Budget
 from eebench.errors import EEBenchError, Interrupted, signum_of
 from eebench.mode import DEFAULT_MODE, MODES
 from eebench.mode import check as check_mode
+from eebench.outputs import disk_full_error, free_bytes, full_or_io_error, is_disk_full, is_disk_io_error, size_text
 from eebench.provenance import collect, utc_now
 from eebench.store.migrations import upgrade
 from eebench.store.records import DistilMetric, EpisodeRecord, ProfileRecord
@@ -69,6 +71,25 @@ def resolve_path(path: str | os.PathLike | None = None) -> Path:
     return Path(env) if env else DEFAULT_PATH
 
 
+def disk_trouble(err: sqlite3.Error, path: Path, doing: str = "write", flag: str = "--results") -> EEBenchError | None:
+    """The one line for SQLite failing on a full disk or an I/O error (None for anything else:
+    corruption, a foreign file). A full disk is never called damage: the store is intact, and a user
+    told otherwise may delete a good store."""
+    if full_or_io_error(err, path):
+        free = free_bytes(path)
+        room = "" if free is None else f", {size_text(free)} free"
+        if doing == "create":
+            return EEBenchError(f"cannot create results store {path}: the disk is full{room}; nothing was written: "
+                                f"free some space there, or choose another {flag}")
+        why = (f" (reading a WAL store makes {path.name}-shm beside it)" if doing == "read" else "")
+        return EEBenchError(f"cannot {doing} results store {path}: the disk is full{room}{why}; the store is "
+                            "intact: free some space there and run the command again")
+    if is_disk_io_error(err):
+        return EEBenchError(f"cannot {doing} results store {path}: {err} (the disk refused a {doing}, the file is "
+                            "not damaged by it; check the file system, then run the command again)")
+    return None
+
+
 def _is_lock_error(err: sqlite3.OperationalError) -> bool:
     text = str(err).lower()
     return "locked" in text or "busy" in text
@@ -108,14 +129,16 @@ class ResultsStore:
 
     @classmethod
     def open(
-        cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None
+        cls, path: str | os.PathLike | None = None, *, create: bool = True, readonly: bool | None = None,
+        flag: str = "--results",
     ) -> ResultsStore:
         """Open (and with ``create``, create) the store at :func:`resolve_path` ``(path)``.
 
         Readers pass ``create=False``: a missing file is an :class:`EEBenchError`, not a new empty
         store, and the handle is read-only (``readonly`` defaults to ``not create``): nothing is
         written to the file, not even a schema-v1 file's migration, which happens in memory.
-        A writer's handle migrates a v1 file in place.
+        A writer's handle migrates a v1 file in place. ``flag`` is the option that named the file
+        (in the line for a store that cannot be created).
         """
         path = resolve_path(path)
         readonly = (not create) if readonly is None else readonly
@@ -126,7 +149,7 @@ class ResultsStore:
                     "or `eebench results import`, or point --results / EEBENCH_RESULTS at a store"
                 )
             path.parent.mkdir(parents=True, exist_ok=True)
-            cls._create(path)
+            cls._create(path, flag)
         elif path.is_dir():
             raise EEBenchError(f"results store {path} is a directory; give a .sqlite file path")
         why = foreign(path)
@@ -142,22 +165,24 @@ class ResultsStore:
                 # write lock up front instead of failing when it upgrades from a read lock.
                 conn = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
         except sqlite3.OperationalError as err:
-            raise EEBenchError(f"cannot open results store {path}: {err} (give a readable --results)") from None
+            raise disk_trouble(err, path, "read" if readonly else "write") or EEBenchError(
+                f"cannot open results store {path}: {err} (give a readable --results)") from None
         conn.row_factory = sqlite3.Row
         store = cls(path, conn)
         try:
             store._setup_readonly() if readonly else store._setup()
         except sqlite3.DatabaseError as err:
             store.close()
-            raise EEBenchError(f"{path} is not an eebench results store ({err}); point --results at an eebench "
-                               "store, or at a new file to create one") from None
+            raise disk_trouble(err, path, "read" if readonly else "write") or EEBenchError(
+                f"{path} is not an eebench results store ({err}); point --results at an eebench "
+                "store, or at a new file to create one") from None
         except BaseException:
             store.close()
             raise
         return store
 
     @classmethod
-    def _create(cls, path: Path) -> None:
+    def _create(cls, path: Path, flag: str = "--results") -> None:
         """A new store at ``path``, made whole under a temporary name and then linked in place, so
         an existing file is always a complete store (a writer racing this one opens the winner's).
         The temporary name is this call's own: threads of one process (a server storing two
@@ -174,9 +199,15 @@ class ResultsStore:
             except FileExistsError:
                 pass
         except OSError as err:
+            if is_disk_full(err):
+                raise disk_full_error("the results store", path, fix="free some space there, or choose another "
+                                      f"{flag}") from None
             raise EEBenchError(
-                f"cannot create results store {path}: {err.strerror} (choose another --results)"
+                f"cannot create results store {path}: {err.strerror} (choose another {flag})"
             ) from None
+        except sqlite3.Error as err:
+            raise disk_trouble(err, path, "create", flag) or EEBenchError(
+                f"cannot create results store {path}: {err} (choose another {flag})") from None
         finally:
             for leftover in (tmp, tmp.with_name(tmp.name + "-wal"), tmp.with_name(tmp.name + "-shm")):
                 leftover.unlink(missing_ok=True)
@@ -256,7 +287,8 @@ class ResultsStore:
         try:
             yield cur
         except BaseException:
-            cur.execute("ROLLBACK")
+            if self._conn.in_transaction:  # SQLite may have rolled back already (a full disk's SQLITE_FULL)
+                cur.execute("ROLLBACK")
             raise
         else:
             cur.execute("COMMIT")
@@ -266,7 +298,10 @@ class ResultsStore:
             with self._transaction() as cur:
                 return fn(cur)
 
-        return _retry(attempt)
+        try:
+            return _retry(attempt)
+        except sqlite3.OperationalError as err:  # the transaction rolled back: nothing of it was written
+            raise disk_trouble(err, self.path) or err from None
 
     # ---- runs ----------------------------------------------------------------------------
 
@@ -283,6 +318,37 @@ class ResultsStore:
         argv: list[str] | None = None,
     ) -> int:
         """Record the start of a run with its provenance; returns the run id for the record calls."""
+        row = self._run_row(kind, policy, policy_revision, exits_id, exits_hash, device, extra, argv)
+        return self._write(lambda cur: self._insert_run(cur, row))
+
+    def import_run(self, records: list[EpisodeRecord], **run: Any) -> tuple[int, int]:
+        """A finished run of kind ``import`` and its episodes in one transaction, so a failed import
+        (a full disk, Ctrl-C) leaves not even its run; ``run``: :meth:`start_run`'s keywords.
+        Returns (run id, new episodes)."""
+        for rec in records:
+            check_episode_types(rec)
+        row = self._run_row("import", **run)
+
+        def insert(cur: sqlite3.Cursor) -> tuple[int, int]:
+            run_id = self._insert_run(cur, row)
+            added = self._insert_episodes(cur, run_id, records)
+            now = utc_now()
+            cur.execute("UPDATE runs SET status = 'ok', ended_at = ?, heartbeat_at = ? WHERE id = ?",
+                        (now, now, run_id))
+            return run_id, added
+
+        return self._write(insert)
+
+    @staticmethod
+    def _insert_run(cur: sqlite3.Cursor, row: dict) -> int:
+        cols = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        return cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
+
+    @staticmethod
+    def _run_row(kind: str, policy: str | None = None, policy_revision: str | None = None, exits_id: str = NO_EXITS,
+                 exits_hash: str | None = None, device: str | None = None, extra: dict[str, Any] | None = None,
+                 argv: list[str] | None = None) -> dict:
         if kind not in RUN_KINDS:
             raise ValueError(f"run kind {kind!r} is not one of {RUN_KINDS}")
         prov = collect(device=device, argv=argv)
@@ -300,11 +366,7 @@ class ResultsStore:
             "host": socket.gethostname(),
             "heartbeat_at": utc_now(),
         }
-        cols = ", ".join(row)
-        marks = ", ".join("?" for _ in row)
-        return self._write(
-            lambda cur: cur.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", list(row.values())).lastrowid
-        )
+        return row
 
     def describe_run(
         self,
@@ -389,20 +451,26 @@ class ResultsStore:
         return self.add_episodes(run_id, [rec]) == 1
 
     def add_episodes(self, run_id: int, recs: list[EpisodeRecord]) -> int:
-        """Store several episodes in one transaction (imports); returns how many were new."""
-        rows = [r.row(run_id) + r.controller_row() + r.work_row() + r.execution_row() for r in recs]
+        """Store several episodes in one transaction (imports); returns how many were new. A value of
+        the wrong type (:func:`check_episode_types`) is refused before anything is written."""
+        for rec in recs:
+            check_episode_types(rec)
 
         def insert(cur: sqlite3.Cursor) -> int:
-            before = self._conn.total_changes
-            cur.executemany(
-                _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS + EXECUTION_COLUMNS,
-                            "INSERT OR IGNORE"), rows
-            )
-            added = self._conn.total_changes - before
+            added = self._insert_episodes(cur, run_id, recs)
             self._beat(cur, run_id)
             return added
 
         return self._write(insert)
+
+    def _insert_episodes(self, cur: sqlite3.Cursor, run_id: int, recs: list[EpisodeRecord]) -> int:
+        rows = [r.row(run_id) + r.controller_row() + r.work_row() + r.execution_row() for r in recs]
+        before = self._conn.total_changes
+        cur.executemany(
+            _insert_sql("episodes", EPISODE_COLUMNS + CONTROLLER_COLUMNS + WORK_COLUMNS + EXECUTION_COLUMNS,
+                        "INSERT OR IGNORE"), rows
+        )
+        return self._conn.total_changes - before
 
     def add_profile(self, run_id: int, rec: ProfileRecord) -> None:
         """Store a profile; an existing row with the same key is replaced (newest measurement wins)."""
@@ -613,6 +681,40 @@ class ResultsStore:
         return self._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
 
 
+def _integral(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_episode_types(rec: EpisodeRecord) -> None:
+    """Refuse (``TypeError``) an episode whose columns would store a value SQLite keeps as given
+    (its INTEGER and REAL columns take text): whole numbers for the counts, numbers for the
+    measurements, a truth value for success. Producers check their input first (an import names
+    the file's entry); this is the store's own guarantee, so a reader never meets a text ``steps``.
+
+        >>> from eebench.budget import Budget
+        >>> rec = EpisodeRecord("p", "none", "metaworld", "easy", "reach-v3", Budget(1, 1, 1), 0, 1000, True, steps="7")
+        >>> check_episode_types(rec)
+        Traceback (most recent call last):
+        TypeError: episode 0 of reach-v3: steps is '7', not a whole number >= 0 (or None)
+    """
+    def refuse(field: str, want: str) -> None:
+        raise TypeError(f"episode {rec.episode!r} of {rec.task}: {field} is {getattr(rec, field)!r}, not {want}")
+
+    for field in ("episode", "seed"):
+        if not (_integral(getattr(rec, field)) and getattr(rec, field) >= 0):
+            refuse(field, "a whole number >= 0")
+    for field in ("steps", "step_limit", "chunks"):
+        value = getattr(rec, field)
+        if value is not None and not (_integral(value) and value >= 0):
+            refuse(field, "a whole number >= 0 (or None)")
+    for field in ("reward", "latency_ms", "controller_overhead_ms"):
+        value = getattr(rec, field)
+        if value is not None and not (isinstance(value, numbers.Real) and not isinstance(value, bool)):
+            refuse(field, "a number (or None)")
+    if isinstance(rec.success, (str, bytes)) or rec.success not in (0, 1):
+        refuse("success", "True or False")
+
+
 def foreign(path: Path) -> str:
     """Why the existing file ``path`` is not an eebench store ('' when it is one), read without writing."""
     if path.stat().st_size == 0:
@@ -626,6 +728,9 @@ def foreign(path: Path) -> str:
             conn.close()
     except sqlite3.DatabaseError as err:
         drop_sidecars(missing)
+        trouble = disk_trouble(err, path, "read")
+        if trouble is not None:
+            raise trouble from None
         return "not an SQLite database" if "not a database" in str(err) else f"it is damaged: {err}"
     if "schema_version" not in tables:
         drop_sidecars(missing)
