@@ -3,8 +3,9 @@ synthesis ablation", counted on the meta device (no compute, no memory; equal to
 
 Every budget is one action-generation call at batch 1 (random weights, real geometry, the presets'
 inputs), counted in three conventions by ``eebench.profiling.record.profile_budgets``:
-``profiler`` (torch.profiler with_flops, the paper's tool) and ``complete`` (FlopCounterMode with
-SDPA counted), and ``fvcore`` (one FLOP per multiply-add). KV synthesis off = layers V < i <= A run in full after the VLM exit.
+``profiler`` (torch.profiler with_flops, the paper's tool), ``complete`` (FlopCounterMode with
+SDPA counted) and ``fvcore`` (one FLOP per multiply-add). KV synthesis off = layers V < i <= A
+run in full after the VLM exit.
 
     PYTHONPATH=. nice -n 19 python benchmarks/paper_flops.py
 Writes results/benchmarks/paper_flops.{md,json}.

@@ -17,32 +17,26 @@ checked first, and either failure is one :class:`~eebench.errors.EEBenchError` l
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Any
 
-from eebench.errors import EEBenchError
+from eebench.errors import EEBenchError, json_depth
 
 MAX_DEPTH = 100
 """Deepest nesting accepted: results files nest a handful of levels (tasks, episodes, metrics)."""
 MAX_BYTES = 256 * 2**20
 """Largest file accepted (a vla-eval or lerobot-eval results file of 100,000 episodes is a few MiB)."""
 
-_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)  # a JSON string, escapes included
-_BRACKET = re.compile(r"[\[\]{}]")
 
 
 def nesting_depth(text: str) -> int:
-    """How deep ``text``'s arrays and objects nest, brackets inside strings not counted.
+    """How deep ``text``'s arrays and objects nest, brackets inside strings not counted
+    (:func:`eebench.errors.json_depth`, which the servers' reader uses too).
 
     >>> nesting_depth('[1, {"a": [2]}]'), nesting_depth('"[[["'), nesting_depth("3")
     (3, 0, 0)
     """
-    depth = deepest = 0
-    for bracket in _BRACKET.finditer(_STRING.sub('""', text)):
-        depth += 1 if bracket.group() in "[{" else -1
-        deepest = max(deepest, depth)
-    return deepest
+    return json_depth(text)
 
 
 def load_json_bounded(
@@ -72,7 +66,7 @@ def load_json_bounded(
         text = data.decode("utf-8") if isinstance(data, bytes) else data
     except UnicodeDecodeError as err:
         raise EEBenchError(f"{what} is not JSON (not UTF-8 text: {err.reason}): {fix}") from None
-    if nesting_depth(text) > max_depth:
+    if json_depth(text, stop_above=max_depth) > max_depth:
         raise EEBenchError(f"{what} is nested deeper than {max_depth} levels (the limit): {fix}")
     try:
         return json.loads(text)

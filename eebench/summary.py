@@ -279,9 +279,7 @@ def cost_table(store: ResultsStore, scope: Scope, device: str | None = None, flo
     and mode."""
     import pandas as pd
 
-    from eebench.store import NO_EXITS
-
-    from eebench.store import GFLOPS_COLUMNS
+    from eebench.store import GFLOPS_COLUMNS, NO_EXITS
 
     if flops not in GFLOPS_COLUMNS:
         raise EEBenchError(f"--flops must be one of {', '.join(GFLOPS_COLUMNS)}, not {flops!r}")

@@ -131,8 +131,8 @@ def test_profile_by_module_through_the_cli(tmp_path):
     cut = records[1]
     assert cut["vad"] == [4, 6, 3] and cut["flops_fvcore"] > 0
     tree = cut["modules"]["tree"]
-    assert tree["flops"] == cut["flops_fvcore"] and [c["module"] for c in tree["children"]] == ["call.(own)", "call.policy",
-                                                                                               "call.exits"]
+    assert tree["flops"] == cut["flops_fvcore"]
+    assert [c["module"] for c in tree["children"]] == ["call.(own)", "call.policy", "call.exits"]
     assert cut["gflops_breakdown"]["fvcore"]["total"] == pytest.approx(cut["gflops_fvcore"])
     assert cut["fvcore_unsupported"]["aten::scaled_dot_product_attention"] >= 1
     stored = sqlite3.connect(store).execute("SELECT V, A, D, gflops_fvcore FROM profile_records ORDER BY id").fetchall()

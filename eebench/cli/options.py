@@ -216,7 +216,9 @@ RenderFilter = Annotated[str | None, typer.Option(
     "--render", help="Look of the episodes: faithful or fast (as eval's --render), or a stored label such as fast@64.")]
 DeviceFilter = Annotated[str | None, typer.Option("--device", help="Use profile records of this device only.")]
 Flops = Annotated[
-    FlopCount, typer.Option("--flops", help="FLOP count: profiler (the paper's convention), full (complete) or fvcore (one per multiply-add).")
+    FlopCount,
+    typer.Option("--flops", help="FLOP count: profiler (the paper's convention), full (complete) or fvcore "
+                 "(one per multiply-add)."),
 ]
 FullBudget = Annotated[
     str | None, typer.Option("--full", help="Full budget V,A,D (default: max V, max A, max D seen).")
