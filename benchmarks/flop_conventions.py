@@ -6,7 +6,7 @@ Every policy is counted at its full budget, batch 1, on the meta device (real ge
 compute), with the presets' inputs: SmolVLA at Meta-World and LIBERO geometry, pi0.5 and pi0.
 
     PYTHONPATH=. nice -n 19 python benchmarks/flop_conventions.py
-Writes results/benchmarks/flop_conventions.{md,json}.
+Writes results/benchmarks/flop_conventions.{md,json} (``--from-json`` re-renders the markdown alone).
 """
 
 from __future__ import annotations
@@ -36,7 +36,10 @@ KINDS = (
 WHY = {
     "matmul": "a multiply-add is 2 FLOPs in the profiler and complete counts, 1 in fvcore's; complete also "
               "counts SDPA's matmuls (on meta SDPA runs as its math decomposition), which the profiler and fvcore "
-              "count 0 (fvcore lists aten::scaled_dot_product_attention as unsupported)",
+              "count 0 (fvcore lists aten::scaled_dot_product_attention as unsupported); and fvcore's torch.jit "
+              "trace drops work whose result nothing reads (dead-code elimination): pi0 and pi0.5 run the last "
+              "backbone layer's attention output and MLP over the prefix, which nothing reads, so fvcore is under "
+              "half the profiler count there (tests/test_profile_fvcore.py); lerobot's SmolVLA skips that work",
     "attention": "SDPA counted as one operator (complete, on CPU/GPU); the profiler and fvcore count 0",
     "convolution": "the patch embedding: complete counts it; the profiler counts 0 with string padding; fvcore "
                    "has no formula for aten::_convolution_mode (unsupported, 0)",
@@ -133,7 +136,15 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", nargs="*", default=list(POLICIES))
     ap.add_argument("--out", default="results/benchmarks/flop_conventions")
+    ap.add_argument("--from-json", action="store_true",
+                    help="re-render the markdown from the existing .json (no counting)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        saved = json.loads(Path(args.out).with_suffix(".json").read_text())
+        md = markdown(saved["records"], saved["provenance"], saved["seconds"], saved["versions"])
+        Path(args.out).with_suffix(".md").write_text(md)
+        print(md)
+        return
     import torch
     from _provenance import provenance
 

@@ -78,6 +78,36 @@ def test_linear_layers_count_half_the_complete_count(tiny):
         assert 2 * fv.by_module[name] == complete[name], name
 
 
+def test_fvcore_leaves_out_work_nothing_reads_on_pi05():
+    """torch.jit's trace drops dead code: pi0.5 runs its last backbone layer's attention output and MLP
+    over the prefix, which nothing reads; the complete count has them, fvcore's has not. Every other
+    linear layer counts exactly half."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from eebench.policies.exited import ExitedPolicy
+    from eebench.profiling.flops import meta_device
+    from eebench.profiling.modules import _Call, count_modules
+
+    ep = ExitedPolicy.load("pi05-tiny", meta=True)
+    budget, batch = ep.full_budget, ep.sample_batch(1, seed=0)
+    noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to("meta")
+    fv = count_modules(ep, budget, batch, noise)
+    module, inputs = _Call(ep, budget, batch, noise, "exits")
+    counter = FlopCounterMode(display=False)
+    with meta_device(), torch.no_grad(), counter:
+        module(*inputs)
+    complete = {name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items()
+                if "." in name}
+    linears = [n for n, m in module.named_modules() if isinstance(m, torch.nn.Linear) and complete.get(n)]
+    differ = {n for n in linears if 2 * fv.by_module.get(n, 0) != complete[n]}
+    last = f"policy.model.paligemma_with_expert.paligemma.model.language_model.layers.{ep.backbone_depth - 1}"
+    assert differ == {f"{last}.self_attn.q_proj", f"{last}.self_attn.o_proj", f"{last}.mlp.gate_proj",
+                      f"{last}.mlp.up_proj", f"{last}.mlp.down_proj"}
+    assert all(fv.by_module.get(n, 0) == 0 for n in differ)
+    assert fv.by_module[f"{last}.self_attn.k_proj"] * 2 == complete[f"{last}.self_attn.k_proj"] > 0
+
+
 def test_a_cut_budget_is_cheaper_in_exactly_the_layers_it_skips(counts):
     full, cut = counts[("8,8,3", "truncate")], counts[("4,4,3", "truncate")]
     skipped = [f"{TEXT}.{i}" for i in range(4, 8)] + [f"{EXPERT}.{i}" for i in range(4, 8)]
