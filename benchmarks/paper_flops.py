@@ -68,6 +68,10 @@ def run(policies) -> dict:
     return out
 
 
+def _fvcore(rec) -> str:
+    return "-" if rec.get("gflops_fvcore") is None else f"{rec['gflops_fvcore']:.1f}"
+
+
 def _g(rec, conv, *path):
     x = rec["gflops_breakdown"][conv]
     for p in path:
@@ -91,7 +95,7 @@ def joint_table(data) -> list[str]:
             r = recs[vad]
             lines.append(
                 f"| {policy} | ({vad}) | {r['gflops_profiler']:.1f} | {r['gflops_full']:.1f} | "
-                f"{r['gflops_fvcore']:.1f} | {paper:.1f} | "
+                f"{_fvcore(r)} | {paper:.1f} | "
                 f"{r['gflops_profiler'] / paper:.3f} | {r['gflops_profiler'] / full['gflops_profiler']:.3f} / "
                 f"{r['gflops_full'] / full['gflops_full']:.3f} / {paper / full_paper:.3f} |"
             )
@@ -110,6 +114,8 @@ def breakdown_table(data) -> list[str]:
         for vad, _ in rows:
             r = data[policy]["kv"][vad]
             for conv in ("profiler", "full", "fvcore"):
+                if conv not in r["gflops_breakdown"]:  # a record counted before fvcore was (a --from-json render)
+                    continue
                 g = r["gflops_breakdown"][conv]
                 dn = g["denoising"]
                 lines.append(
