@@ -48,7 +48,7 @@ def test_migration_empties_controller_budgets_and_keeps_everything_else(v4):
     store = ResultsStore.open(v4)  # a writer: migrates in place
     assert (
         raw(v4, "SELECT version FROM schema_version") == [(SCHEMA_VERSION,)] == [(8,)] and store.integrity_ok()
-    )  # v5, then v6 (budget_work), v7 (the execution condition)
+    )  # v5, then v6 (budget_work), v7 (the execution condition), v8 (fvcore's count)
     after = raw(v4, ROWS)
     assert [r[0] for r in after] == [r[0] for r in before]  # same rows, same ids
     for old, new in zip(before, after, strict=True):
@@ -56,7 +56,7 @@ def test_migration_empties_controller_budgets_and_keeps_everything_else(v4):
             assert new == old
         else:  # V, A, D (columns 4-6) empty, the rest as it was
             assert new[4:7] == (None, None, None) and new[:4] + new[7:] == old[:4] + old[7:]
-    assert raw(v4, "SELECT * FROM profile_records") == profiles
+    assert raw(v4, "SELECT * FROM profile_records") == [(*row, None) for row in profiles]  # v8: no fvcore count
     # the fixed budgets read as before; the controller's episodes still resume by their spec
     static = store.episodes(mode=None)
     assert sorted({(int(v), int(a), int(d)) for v, a, d in zip(static["V"], static["A"], static["D"])}) == [
