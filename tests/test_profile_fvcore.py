@@ -54,43 +54,16 @@ def test_the_module_tree_sums_to_fvcore_total(counts):
     check(tree)
 
 
-def test_linear_layers_count_half_the_complete_count(tiny):
-    """One multiply-add is one FLOP in fvcore's convention and two in the complete count."""
+def _fvcore_and_complete(ep, budget):
+    """fvcore's count of one call at ``budget`` on meta, the call's linear layers, and the complete count
+    (``FlopCounterMode``) per module of the same call."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from eebench.profiling.flops import meta_device
     from eebench.profiling.modules import _Call, count_modules
 
-    budget = tiny.budget("4,6,3")
-    batch = tiny.sample_batch(1, seed=0)
-    noise = torch.randn(tiny.noise_shape(1), generator=torch.Generator().manual_seed(0)).to("meta")
-    fv = count_modules(tiny, budget, batch, noise)
-    module, inputs = _Call(tiny, budget, batch, noise, "exits")
-    counter = FlopCounterMode(display=False)
-    with meta_device(), torch.no_grad(), counter:
-        module(*inputs)
-    complete = {name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items()
-                if "." in name}
-    linears = [n for n, m in module.named_modules() if isinstance(m, torch.nn.Linear) and fv.by_module.get(n)]
-    assert len(linears) > 50
-    for name in linears:
-        assert 2 * fv.by_module[name] == complete[name], name
-
-
-def test_fvcore_leaves_out_work_nothing_reads_on_pi05():
-    """torch.jit's trace drops dead code: pi0.5 runs its last backbone layer's attention output and MLP
-    over the prefix, which nothing reads; the complete count has them, fvcore's has not. Every other
-    linear layer counts exactly half."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
-    from eebench.policies.exited import ExitedPolicy
-    from eebench.profiling.flops import meta_device
-    from eebench.profiling.modules import _Call, count_modules
-
-    ep = ExitedPolicy.load("pi05-tiny", meta=True)
-    budget, batch = ep.full_budget, ep.sample_batch(1, seed=0)
+    batch = ep.sample_batch(1, seed=0)
     noise = torch.randn(ep.noise_shape(1), generator=torch.Generator().manual_seed(0)).to("meta")
     fv = count_modules(ep, budget, batch, noise)
     module, inputs = _Call(ep, budget, batch, noise, "exits")
@@ -100,6 +73,25 @@ def test_fvcore_leaves_out_work_nothing_reads_on_pi05():
     complete = {name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items()
                 if "." in name}
     linears = [n for n, m in module.named_modules() if isinstance(m, torch.nn.Linear) and complete.get(n)]
+    return fv, linears, complete
+
+
+def test_linear_layers_count_half_the_complete_count(tiny):
+    """One multiply-add is one FLOP in fvcore's convention and two in the complete count."""
+    fv, linears, complete = _fvcore_and_complete(tiny, tiny.budget("4,6,3"))
+    assert len(linears) > 50
+    for name in linears:
+        assert 2 * fv.by_module[name] == complete[name], name
+
+
+def test_fvcore_leaves_out_work_nothing_reads_on_pi05():
+    """torch.jit's trace drops dead code: pi0.5 runs its last backbone layer's attention output and MLP
+    over the prefix, which nothing reads; the complete count has them, fvcore's has not. Every other
+    linear layer counts exactly half."""
+    from eebench.policies.exited import ExitedPolicy
+
+    ep = ExitedPolicy.load("pi05-tiny", meta=True)
+    fv, linears, complete = _fvcore_and_complete(ep, ep.full_budget)
     differ = {n for n in linears if 2 * fv.by_module.get(n, 0) != complete[n]}
     last = f"policy.model.paligemma_with_expert.paligemma.model.language_model.layers.{ep.backbone_depth - 1}"
     assert differ == {f"{last}.self_attn.q_proj", f"{last}.self_attn.o_proj", f"{last}.mlp.gate_proj",
